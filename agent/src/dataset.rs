@@ -1,0 +1,225 @@
+//! The labelled dataset layout and `failrag-agent index build`.
+//!
+//! ```text
+//! DATASET/
+//!   <operation>/
+//!     operation.toml          frames_per_window = 8   (optional: canvas_side = 448)
+//!     template.json           the operation's answer template
+//!     <scenario>/
+//!       ground_truth.json     the template filled for this scenario
+//!       <rate>hz/             sampling rate, e.g. 2hz, 0.5hz, 0.05hz
+//!         <instance>/         a folder of frames (.png/.jpg) sampled at that rate, in name order
+//!         <instance>.png      or one already composed time-sequence image
+//! ```
+
+use crate::compose::{compose, plan_composition, DEFAULT_CANVAS_SIDE};
+use crate::embed::Embedder;
+use crate::template::{parse_ground_truth, template_objects};
+use anyhow::{bail, Context, Result};
+use failrag_index::{CompositionSettings, EntryRecord, IndexWriter, OperationSettings};
+use image::RgbImage;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OperationFile {
+    frames_per_window: u32,
+    #[serde(default)]
+    canvas_side: Option<u32>,
+}
+
+/// One instance to embed.
+#[derive(Debug, Clone)]
+pub struct InstanceSource {
+    pub record: EntryRecord,
+    pub kind: InstanceKind,
+}
+
+#[derive(Debug, Clone)]
+pub enum InstanceKind {
+    Frames(Vec<PathBuf>),
+    Composed(PathBuf),
+}
+
+/// The dataset, read and checked, before any embedding.
+#[derive(Debug)]
+pub struct Dataset {
+    pub operations: Vec<OperationSettings>,
+    pub instances: Vec<InstanceSource>,
+}
+
+fn sorted_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
+fn name_of(p: &Path) -> String {
+    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
+/// Parses a rate folder name (`2hz`, `0.5Hz`).
+pub fn parse_rate(name: &str) -> Option<f32> {
+    let lower = name.to_ascii_lowercase();
+    let number = lower.strip_suffix("hz")?;
+    number.parse::<f32>().ok().filter(|r| r.is_finite() && *r > 0.0)
+}
+
+fn read_image(p: &Path) -> Result<RgbImage> {
+    Ok(image::open(p).with_context(|| format!("decoding {}", p.display()))?.to_rgb8())
+}
+
+impl Dataset {
+    /// Reads the layout and checks every template and ground truth, without decoding frames.
+    pub fn scan(root: &Path) -> Result<Self> {
+        let mut operations = Vec::new();
+        let mut instances = Vec::new();
+        for op_dir in sorted_dirs(root)? {
+            let op = name_of(&op_dir);
+            let op_file: OperationFile = toml::from_str(
+                &std::fs::read_to_string(op_dir.join("operation.toml"))
+                    .with_context(|| format!("operation {op}: reading operation.toml"))?,
+            )
+            .with_context(|| format!("operation {op}: parsing operation.toml"))?;
+            if !(1..=crate::compose::MAX_FRAMES_PER_WINDOW as u32).contains(&op_file.frames_per_window) {
+                bail!("operation {op}: frames_per_window must be 1..=25, got {}", op_file.frames_per_window);
+            }
+            let template_json = std::fs::read_to_string(op_dir.join("template.json"))
+                .with_context(|| format!("operation {op}: reading template.json"))?;
+            template_objects(&template_json).with_context(|| format!("operation {op}: template.json"))?;
+            let n = op_file.frames_per_window as usize;
+            let mut first_frame: Option<PathBuf> = None;
+            for sc_dir in sorted_dirs(&op_dir)? {
+                let scenario = name_of(&sc_dir);
+                let gt_path = sc_dir.join("ground_truth.json");
+                let ground_truth_json = std::fs::read_to_string(&gt_path)
+                    .with_context(|| format!("{op}/{scenario}: reading ground_truth.json"))?;
+                parse_ground_truth(&template_json, &ground_truth_json)
+                    .with_context(|| format!("{op}/{scenario}/ground_truth.json"))?;
+                for rate_dir in sorted_dirs(&sc_dir)? {
+                    let rate_name = name_of(&rate_dir);
+                    let rate_hz = parse_rate(&rate_name)
+                        .with_context(|| format!("{op}/{scenario}/{rate_name}: rate folders are named like 2hz or 0.5hz"))?;
+                    let mut entries: Vec<PathBuf> = std::fs::read_dir(&rate_dir)?
+                        .filter_map(|e| e.ok().map(|e| e.path()))
+                        .collect();
+                    entries.sort();
+                    for inst in entries {
+                        let instance = inst.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                        let kind = if inst.is_dir() {
+                            let frames = failrag_camera_bridge::source::list_images(&inst)?;
+                            if frames.len() < n {
+                                bail!("{}: {} frames, the operation needs {n} per window", inst.display(), frames.len());
+                            }
+                            if frames.len() > n {
+                                tracing::warn!(instance = %inst.display(), frames = frames.len(), used = n,
+                                    "instance has more frames than a window; using the first");
+                            }
+                            let frames: Vec<PathBuf> = frames.into_iter().take(n).collect();
+                            first_frame.get_or_insert_with(|| frames[0].clone());
+                            InstanceKind::Frames(frames)
+                        } else if failrag_camera_bridge::source::is_image(&inst) {
+                            InstanceKind::Composed(inst.clone())
+                        } else {
+                            continue;
+                        };
+                        let record = EntryRecord {
+                            operation: op.clone(),
+                            scenario: scenario.clone(),
+                            rate_hz,
+                            instance,
+                            ground_truth_json: ground_truth_json.clone(),
+                        };
+                        instances.push(InstanceSource { record, kind });
+                    }
+                }
+            }
+            // The grid is planned from the operation's frame size, so live frames of the same camera tile alike.
+            let (w, h) = match &first_frame {
+                Some(p) => read_image(p)?.dimensions(),
+                None => (4, 3),
+            };
+            let composition =
+                plan_composition(op_file.frames_per_window, w, h, op_file.canvas_side.unwrap_or(DEFAULT_CANVAS_SIDE));
+            operations.push(OperationSettings { name: op, template_json, composition });
+        }
+        if instances.is_empty() {
+            bail!("dataset {} holds no instances (see the layout in README.md)", root.display());
+        }
+        Ok(Self { operations, instances })
+    }
+
+    pub fn composition(&self, operation: &str) -> Option<&CompositionSettings> {
+        self.operations.iter().find(|o| o.name == operation).map(|o| &o.composition)
+    }
+}
+
+/// The composed image of an instance, exactly as live windows are composed.
+pub fn instance_image(inst: &InstanceSource, settings: &CompositionSettings) -> Result<RgbImage> {
+    match &inst.kind {
+        InstanceKind::Composed(p) => read_image(p),
+        InstanceKind::Frames(paths) => {
+            let frames = paths.iter().map(|p| read_image(p)).collect::<Result<Vec<_>>>()?;
+            let refs: Vec<&RgbImage> = frames.iter().collect();
+            Ok(compose(&refs, settings))
+        }
+    }
+}
+
+/// Embeds every instance and writes the index atomically. `progress` is called after each instance.
+pub fn build_index(dataset: &Dataset, embedder: &dyn Embedder, out: &Path, mut progress: impl FnMut(&EntryRecord)) -> Result<()> {
+    let mut writer = IndexWriter::new(embedder.identity().clone(), dataset.operations.clone());
+    for inst in &dataset.instances {
+        let settings = dataset
+            .composition(&inst.record.operation)
+            .context("instance of an operation without settings")?;
+        let img = instance_image(inst, settings)?;
+        let v = embedder
+            .embed(&img)
+            .with_context(|| format!("embedding {}/{}/{}", inst.record.operation, inst.record.scenario, inst.record.instance))?;
+        writer.push(inst.record.clone(), &v)?;
+        progress(&inst.record);
+    }
+    writer.write(out)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rate_names() {
+        assert_eq!(parse_rate("2hz"), Some(2.0));
+        assert_eq!(parse_rate("0.05Hz"), Some(0.05));
+        assert_eq!(parse_rate("fast"), None);
+        assert_eq!(parse_rate("0hz"), None);
+    }
+
+    #[test]
+    fn scan_explains_what_is_missing() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let op = dir.path().join("pick");
+        std::fs::create_dir_all(op.join("normal/2hz/i0")).expect("mkdir");
+        std::fs::write(op.join("operation.toml"), "frames_per_window = 2\n").expect("write");
+        let err = format!("{:#}", Dataset::scan(dir.path()).expect_err("no template"));
+        assert!(err.contains("template.json"), "{err}");
+        std::fs::write(op.join("template.json"), r#"{"overall_operation": {"status": "normal | anomalous | unknown"}}"#)
+            .expect("write");
+        std::fs::write(op.join("normal/ground_truth.json"), r#"{"overall_operation": {"status": "normal"}}"#)
+            .expect("write");
+        RgbImage::new(8, 6).save(op.join("normal/2hz/i0/f0.png")).expect("save");
+        let err = format!("{:#}", Dataset::scan(dir.path()).expect_err("too few frames"));
+        assert!(err.contains("needs 2"), "{err}");
+        RgbImage::new(8, 6).save(op.join("normal/2hz/i0/f1.png")).expect("save");
+        let ds = Dataset::scan(dir.path()).expect("valid");
+        assert_eq!(ds.instances.len(), 1);
+        assert_eq!(ds.instances[0].record.rate_hz, 2.0);
+        assert_eq!(ds.composition("pick").expect("settings").frames_per_window, 2);
+    }
+}

@@ -1,0 +1,23 @@
+//! The Fail-RAG agent: from camera frames to verdicts.
+//!
+//! ```text
+//! frames (iceoryx2) → intake → planner → compositor → embedder → retriever → verdict publisher → verdicts (iceoryx2)
+//! ```
+//!
+//! Each stage runs on its own thread; stages are joined by bounded channels that drop the oldest item when full
+//! ([`channel`]). The modules follow the same order; `ARCHITECTURE.md` walks one frame through them.
+
+pub mod channel;
+pub mod compose;
+pub mod config;
+pub mod dataset;
+pub mod embed;
+pub mod intake;
+pub mod logging;
+pub mod pipeline;
+pub mod planner;
+pub mod preprocess;
+pub mod publish;
+pub mod retrieve;
+pub mod template;
+pub mod watch;

@@ -1,0 +1,286 @@
+//! `failrag-agent`: the Fail-RAG agent and its tools.
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use failrag_agent::config::AgentConfig;
+use failrag_agent::dataset::{build_index, Dataset};
+use failrag_agent::embed::{configure_threads, Embedder, TractClipEmbedder};
+use failrag_agent::{logging, pipeline, template, watch};
+use failrag_index::Index;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Watches robot cells through their cameras and says, per window of frames, whether the operation looks normal or
+/// anomalous, which part failed and why: frames are tiled into a time-sequence image, embedded with a CLIP image
+/// encoder, and matched against an index of labelled failure scenarios.
+#[derive(Parser, Debug)]
+#[command(version, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run the agent: subscribe to the cameras in the config, publish a verdict per window.
+    Run {
+        /// The agent's TOML config (see deploy/agent.example.toml).
+        #[arg(long)]
+        config: PathBuf,
+    },
+    /// Build, inspect and verify .fidx embedding indexes.
+    #[command(subcommand)]
+    Index(IndexCommand),
+    /// Print each verdict of a camera as one JSON line, as it arrives.
+    Watch {
+        /// Camera id whose verdicts to print.
+        #[arg(long)]
+        camera: String,
+        /// Exit after this many verdicts.
+        #[arg(long)]
+        count: Option<u64>,
+        /// Exit after this many seconds; an error if --count was given and not reached.
+        #[arg(long, value_name = "SECONDS")]
+        timeout: Option<f64>,
+        /// Also print up to this many verdicts published before watch started (at most 4).
+        #[arg(long, default_value_t = 0)]
+        history: usize,
+        /// iceoryx2 prefix of the deployment (the agent config's ipc_prefix).
+        #[arg(long, env = "FAILRAG_IPC_PREFIX")]
+        ipc_prefix: Option<String>,
+    },
+    /// Inspect an ONNX CLIP image encoder and embed images with it.
+    #[command(subcommand)]
+    Model(ModelCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum IndexCommand {
+    /// Embed every instance of a labelled dataset folder into a new index (layout: README.md, "Dataset layout").
+    Build {
+        #[arg(long)]
+        dataset: PathBuf,
+        /// ONNX CLIP image encoder; live queries must use the same file.
+        #[arg(long)]
+        model: PathBuf,
+        /// Output file; written atomically.
+        #[arg(long)]
+        out: PathBuf,
+        /// Threads for the forward pass.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+    /// Print an index's header, model identity, sizes and entry counts per operation, scenario and rate.
+    Inspect {
+        file: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Check every checksum, offset and record of an index; exit status 0 only when the file is sound.
+    Verify { file: PathBuf },
+}
+
+#[derive(Subcommand, Debug)]
+enum ModelCommand {
+    /// Print the model's inputs, outputs, chosen embedding output, input size and embedding size (JSON).
+    Info { model: PathBuf },
+    /// For each image, print the L2-normalised embedding after the agent's own preprocessing (one JSON array per line).
+    Embed {
+        model: PathBuf,
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    logging::init();
+    let result = match cli.command {
+        Command::Run { config } => run(&config),
+        Command::Index(cmd) => index_command(cmd),
+        Command::Watch { camera, count, timeout, history, ipc_prefix } => (|| {
+            let stop = failrag_camera_bridge::publish::install_stop_flag()?;
+            let opts = watch::WatchOptions {
+                camera,
+                ipc_prefix,
+                count,
+                timeout: timeout.map(Duration::from_secs_f64),
+                history,
+            };
+            watch::run(&opts, &stop).map(|_| ())
+        })(),
+        Command::Model(cmd) => model_command(cmd),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn load_model(path: &Path, threads: usize) -> Result<TractClipEmbedder> {
+    configure_threads(threads);
+    let t = Instant::now();
+    let model = TractClipEmbedder::load(path)?;
+    tracing::info!(model = %path.display(), input_size = model.info().input_size,
+        embedding_dim = model.info().embedding_dim, load_ms = t.elapsed().as_millis() as u64, "model loaded");
+    Ok(model)
+}
+
+fn run(config_path: &Path) -> Result<()> {
+    let cfg = AgentConfig::load(config_path)?;
+    let stop = failrag_camera_bridge::publish::install_stop_flag()?;
+    let embedder = load_model(&cfg.model, cfg.threads)?;
+    let index = Index::open(&cfg.index).with_context(|| format!("index {}", cfg.index.display()))?;
+    let (im, mm) = (&index.meta().model, embedder.identity());
+    if im.sha256 != mm.sha256 {
+        bail!(
+            "index {} was built with model {} (sha256 {}), but the config loads {} (sha256 {}); rebuild the index \
+             with this model or point the config at the index's model",
+            cfg.index.display(), im.name, im.sha256, mm.name, mm.sha256
+        );
+    }
+    tracing::info!(index = %cfg.index.display(), entries = index.len(), content_id = %index.content_id(), "index loaded");
+    let shared = pipeline::Shared {
+        embedder: Arc::new(embedder),
+        index: Arc::new(index),
+        ipc: failrag_ipc::services::ipc_config(cfg.ipc_prefix.as_deref())?,
+        stop: Arc::clone(&stop),
+    };
+    let mut pipelines = Vec::new();
+    for camera in &cfg.cameras {
+        match pipeline::start(camera.clone(), &shared) {
+            Ok(p) => pipelines.push(p),
+            Err(e) => {
+                stop.store(true, Ordering::Relaxed);
+                pipelines.into_iter().for_each(pipeline::CameraPipeline::join);
+                return Err(e);
+            }
+        }
+    }
+    tracing::info!(cameras = pipelines.len(), "agent running");
+    let stats_every = Duration::from_secs_f64(cfg.stats_every_s.max(1.0));
+    let mut last = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(100));
+        if last.elapsed() >= stats_every {
+            last = Instant::now();
+            pipelines.iter().for_each(pipeline::CameraPipeline::log_counters);
+        }
+    }
+    tracing::info!("stop requested; finishing windows in flight");
+    for p in &pipelines {
+        p.log_counters();
+    }
+    pipelines.into_iter().for_each(pipeline::CameraPipeline::join);
+    tracing::info!("agent stopped");
+    Ok(())
+}
+
+fn index_command(cmd: IndexCommand) -> Result<()> {
+    match cmd {
+        IndexCommand::Build { dataset, model, out, threads } => {
+            if out.extension().and_then(|e| e.to_str()) != Some("fidx") {
+                bail!("index files end in .fidx: {}", out.display());
+            }
+            let ds = Dataset::scan(&dataset)?;
+            let embedder = load_model(&model, threads)?;
+            let bar = indicatif::ProgressBar::new(ds.instances.len() as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("{spinner} embedding [{bar:30}] {pos}/{len} {msg} ({eta})")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+            );
+            build_index(&ds, &embedder, &out, |rec| {
+                bar.set_message(format!("{}/{}/{}", rec.operation, rec.scenario, rec.instance));
+                bar.inc(1);
+            })?;
+            bar.finish_and_clear();
+            let idx = Index::open(&out)?;
+            tracing::info!(out = %out.display(), entries = idx.len(), bytes = idx.file_len(), "index written");
+            Ok(())
+        }
+        IndexCommand::Inspect { file, json } => {
+            let idx = Index::open(&file)?;
+            let mut counts: BTreeMap<(String, String, String), usize> = BTreeMap::new();
+            for e in &idx.meta().entries {
+                *counts.entry((e.operation.clone(), e.scenario.clone(), format!("{}hz", e.rate_hz))).or_default() += 1;
+            }
+            let report = serde_json::json!({
+                "file": file.display().to_string(),
+                "format_version": format!("{}.{}", failrag_index::FORMAT_MAJOR, idx.minor_version()),
+                "bytes": idx.file_len(),
+                "entries": idx.len(),
+                "dimension": idx.dimension(),
+                "content_id": idx.content_id(),
+                "model": idx.meta().model,
+                "operations": idx.meta().operations.iter().map(|o| serde_json::json!({
+                    "name": o.name, "composition": o.composition,
+                    "objects": template::template_objects(&o.template_json).unwrap_or_default(),
+                })).collect::<Vec<_>>(),
+                "counts": counts.iter().map(|((o, s, r), n)| serde_json::json!({"operation": o, "scenario": s, "rate": r, "entries": n})).collect::<Vec<_>>(),
+            });
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+                return Ok(());
+            }
+            let m = &idx.meta().model;
+            println!("{}: .fidx {}.{}, {} bytes", file.display(), failrag_index::FORMAT_MAJOR, idx.minor_version(), idx.file_len());
+            println!("  entries {}  dimension {}  content id {}", idx.len(), idx.dimension(), idx.content_id());
+            println!("  model {} (sha256 {}), input {} px, embedding {}", m.name, m.sha256, m.input_size, m.embedding_dim);
+            for o in &idx.meta().operations {
+                let c = &o.composition;
+                println!(
+                    "  operation {}: {} frames, grid {}x{} of {}x{} tiles on a {} px canvas",
+                    o.name, c.frames_per_window, c.columns, c.rows, c.tile_width, c.tile_height, c.canvas_side
+                );
+            }
+            println!("  {:<20} {:<24} {:>8} {:>7}", "operation", "scenario", "rate", "entries");
+            for ((o, s, r), n) in &counts {
+                println!("  {o:<20} {s:<24} {r:>8} {n:>7}");
+            }
+            Ok(())
+        }
+        IndexCommand::Verify { file } => {
+            let idx = Index::open(&file).with_context(|| format!("{} is not sound", file.display()))?;
+            for (i, e) in idx.meta().entries.iter().enumerate() {
+                let op = idx.meta().operation(&e.operation).context("entry of an unknown operation")?;
+                template::parse_ground_truth(&op.template_json, &e.ground_truth_json)
+                    .with_context(|| format!("entry {i} ({}/{}/{}): ground truth", e.operation, e.scenario, e.instance))?;
+            }
+            if let Some(i) = (0..idx.len()).find(|&i| idx.vector(i).is_none_or(|v| v.iter().any(|x| !x.is_finite()))) {
+                bail!("entry {i} has a non-finite vector");
+            }
+            println!("{}: ok ({} entries, all checksums and records valid)", file.display(), idx.len());
+            Ok(())
+        }
+    }
+}
+
+fn model_command(cmd: ModelCommand) -> Result<()> {
+    match cmd {
+        ModelCommand::Info { model } => {
+            let m = TractClipEmbedder::load(&model)?;
+            println!("{}", serde_json::to_string_pretty(m.info())?);
+            Ok(())
+        }
+        ModelCommand::Embed { model, images, threads } => {
+            let m = load_model(&model, threads)?;
+            for p in &images {
+                let img = image::open(p).with_context(|| format!("decoding {}", p.display()))?.to_rgb8();
+                let v = m.embed(&img).with_context(|| format!("embedding {}", p.display()))?;
+                println!("{}", serde_json::to_string(&v)?);
+            }
+            Ok(())
+        }
+    }
+}

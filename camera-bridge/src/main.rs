@@ -1,0 +1,83 @@
+//! `failrag-camera-bridge`: one camera source in, zero-copy frames out.
+
+use clap::Parser;
+use failrag_camera_bridge::{publish, source};
+use std::process::ExitCode;
+use std::time::Duration;
+
+/// Publishes the frames of one camera source into iceoryx2 shared memory (service `failrag/<CAMERA>/frames`),
+/// where `failrag-agent` picks them up. Runs until the source ends or SIGTERM/SIGINT.
+#[derive(Parser, Debug)]
+#[command(version, after_help = "Examples:\n  failrag-camera-bridge --camera cell1 --source synthetic:7 --fps 5\n  failrag-camera-bridge --camera cell1 --source dir:recordings/shift1 --fps 2 --loop")]
+struct Cli {
+    /// Camera id to publish under: 1-32 of [A-Za-z0-9_.-]. The agent's config names the same id.
+    #[arg(long)]
+    camera: String,
+    /// Frame source: `dir:PATH` replays the .png/.jpg files of a folder in name order; `synthetic:SEED` renders
+    /// deterministic moving shapes.
+    #[arg(long)]
+    source: String,
+    /// Frames per second to publish.
+    #[arg(long, default_value_t = 5.0)]
+    fps: f64,
+    /// Replay a `dir:` source endlessly.
+    #[arg(long = "loop")]
+    looping: bool,
+    /// Stop after this many frames.
+    #[arg(long)]
+    frames: Option<u64>,
+    /// Wait up to this many seconds for a subscriber before the first frame (useful for replays).
+    #[arg(long, value_name = "SECONDS")]
+    wait_for_subscriber: Option<f64>,
+    /// iceoryx2 prefix isolating this deployment's shared memory; must match the agent's `ipc_prefix`.
+    #[arg(long, env = "FAILRAG_IPC_PREFIX")]
+    ipc_prefix: Option<String>,
+    /// Seconds between counter log lines.
+    #[arg(long, default_value_t = 30.0)]
+    stats_every: f64,
+}
+
+fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    // Under systemd (JOURNAL_STREAM set) journald adds its own timestamps and colours nothing.
+    let under_journald = std::env::var_os("JOURNAL_STREAM").is_some();
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_from_env("FAILRAG_LOG").unwrap_or_else(|_| EnvFilter::new("info")))
+        .with_writer(std::io::stderr)
+        .with_ansi(!under_journald && std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_target(false);
+    if under_journald {
+        builder.without_time().init();
+    } else {
+        builder.init();
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging();
+    let result = (|| -> anyhow::Result<publish::Counters> {
+        let stop = publish::install_stop_flag()?;
+        let mut src = source::open_source(&cli.source, cli.looping)?;
+        let opts = publish::PublishOptions {
+            camera: cli.camera.clone(),
+            fps: cli.fps,
+            max_frames: cli.frames,
+            wait_for_subscriber: cli.wait_for_subscriber.map(Duration::from_secs_f64),
+            ipc_prefix: cli.ipc_prefix.clone(),
+            stats_every: Duration::from_secs_f64(cli.stats_every.max(0.1)),
+        };
+        publish::run(src.as_mut(), &opts, &stop)
+    })();
+    match result {
+        Ok(c) => {
+            tracing::info!(published = c.published, unheard = c.unheard, skipped = c.skipped_by_source,
+                send_errors = c.send_errors, "bridge stopped");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            tracing::error!("{e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

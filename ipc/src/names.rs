@@ -1,0 +1,44 @@
+//! Service names, derived from the camera id. One camera id is one bridge, one frame service and one verdict service.
+
+/// Longest camera id: it must fit in [`crate::FrameHeader::camera_id`].
+pub const MAX_CAMERA_ID_LEN: usize = 32;
+
+/// A camera id is 1–32 bytes of `[A-Za-z0-9_.-]`, so that it is safe in a service name, a log line and a file name.
+pub fn validate_camera_id(camera: &str) -> Result<(), String> {
+    if camera.is_empty() || camera.len() > MAX_CAMERA_ID_LEN {
+        return Err(format!("camera id must be 1..={MAX_CAMERA_ID_LEN} bytes, got {} ({camera:?})", camera.len()));
+    }
+    if let Some(c) = camera.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))) {
+        return Err(format!("camera id {camera:?} contains {c:?}; allowed are letters, digits, '_', '-', '.'"));
+    }
+    Ok(())
+}
+
+/// `failrag/<camera>/frames`: frames from the bridge (publish-subscribe and event service).
+pub fn frame_service(camera: &str) -> String {
+    format!("failrag/{camera}/frames")
+}
+
+/// `failrag/<camera>/verdicts`: verdicts from the agent (publish-subscribe and event service).
+pub fn verdict_service(camera: &str) -> String {
+    format!("failrag/{camera}/verdicts")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_follow_camera() {
+        assert_eq!(frame_service("cell1"), "failrag/cell1/frames");
+        assert_eq!(verdict_service("cell1"), "failrag/cell1/verdicts");
+    }
+
+    #[test]
+    fn camera_ids_are_checked() {
+        assert!(validate_camera_id("cell-1.top_cam").is_ok());
+        assert!(validate_camera_id("").is_err());
+        assert!(validate_camera_id("a/b").is_err());
+        assert!(validate_camera_id(&"x".repeat(33)).is_err());
+    }
+}

@@ -1,0 +1,133 @@
+//! Opening the services with the contract's settings. Producer and consumers call the same functions, so their
+//! settings cannot drift apart (iceoryx2 refuses to open a service whose settings are below what is asked).
+
+use crate::frame::FrameHeader;
+use crate::limits::*;
+use crate::names;
+use crate::verdict::{VerdictHeader, MAX_VERDICT_BODY_BYTES};
+use iceoryx2::config::Config;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event as event_factory, publish_subscribe as pubsub_factory};
+
+/// The frame publish-subscribe service of one camera.
+pub type FrameService = pubsub_factory::PortFactory<ipc::Service, [u8], FrameHeader>;
+/// The verdict publish-subscribe service of one camera.
+pub type VerdictService = pubsub_factory::PortFactory<ipc::Service, [u8], VerdictHeader>;
+/// An event service paired with one of the above.
+pub type EventService = event_factory::PortFactory<ipc::Service>;
+
+/// Errors while setting up IPC, with the service they concern.
+#[derive(Debug, thiserror::Error)]
+#[error("iceoryx2 {what} for {service:?}: {detail}")]
+pub struct IpcError {
+    pub what: &'static str,
+    pub service: String,
+    pub detail: String,
+}
+
+impl IpcError {
+    pub fn new(what: &'static str, service: &str, detail: impl std::fmt::Debug) -> Self {
+        Self { what, service: service.to_string(), detail: format!("{detail:?}") }
+    }
+}
+
+/// iceoryx2 configuration with an optional `global.prefix`. Distinct prefixes isolate deployments (and tests) that
+/// share `/dev/shm`; every process of one deployment must use the same prefix.
+pub fn ipc_config(prefix: Option<&str>) -> Result<Config, IpcError> {
+    let mut config = Config::default();
+    if let Some(prefix) = prefix {
+        config.global.prefix = FileName::new(prefix.as_bytes())
+            .map_err(|e| IpcError::new("invalid prefix", prefix, e))?;
+    }
+    Ok(config)
+}
+
+/// A node with iceoryx2's own signal handling disabled: the processes handle SIGTERM/SIGINT themselves, and
+/// iceoryx2's handler would compete with them for the signal.
+pub fn create_node(config: &Config, name: &str) -> Result<Node<ipc::Service>, IpcError> {
+    let node_name = NodeName::new(name).map_err(|e| IpcError::new("invalid node name", name, e))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .config(config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| IpcError::new("node creation", name, e))
+}
+
+fn service_name(name: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(name).map_err(|e| IpcError::new("invalid service name", name, e))
+}
+
+/// Opens or creates `failrag/<camera>/frames`.
+pub fn frame_service(node: &Node<ipc::Service>, camera: &str) -> Result<FrameService, IpcError> {
+    let name = names::frame_service(camera);
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<FrameHeader>()
+        .max_publishers(FRAME_MAX_PUBLISHERS)
+        .max_subscribers(FRAME_MAX_SUBSCRIBERS)
+        .max_nodes(FRAME_MAX_NODES)
+        .subscriber_max_buffer_size(FRAME_SUBSCRIBER_BUFFER)
+        .subscriber_max_borrowed_samples(FRAME_SUBSCRIBER_BORROWED)
+        .history_size(FRAME_HISTORY)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| IpcError::new("frame service", &name, e))
+}
+
+/// Opens or creates `failrag/<camera>/verdicts`.
+pub fn verdict_service(node: &Node<ipc::Service>, camera: &str) -> Result<VerdictService, IpcError> {
+    let name = names::verdict_service(camera);
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<VerdictHeader>()
+        .max_publishers(VERDICT_MAX_PUBLISHERS)
+        .max_subscribers(VERDICT_MAX_SUBSCRIBERS)
+        .max_nodes(VERDICT_MAX_NODES)
+        .subscriber_max_buffer_size(VERDICT_SUBSCRIBER_BUFFER)
+        .subscriber_max_borrowed_samples(VERDICT_SUBSCRIBER_BORROWED)
+        .history_size(VERDICT_HISTORY)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| IpcError::new("verdict service", &name, e))
+}
+
+/// Opens or creates the event service that shares its name with a pub-sub service.
+pub fn event_service(node: &Node<ipc::Service>, name: &str, max_nodes: usize) -> Result<EventService, IpcError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(EVENT_MAX_NOTIFIERS)
+        .max_listeners(EVENT_MAX_LISTENERS)
+        .max_nodes(max_nodes)
+        .event_id_max_value(EVENT_ID_MAX_VALUE)
+        .open_or_create()
+        .map_err(|e| IpcError::new("event service", name, e))
+}
+
+/// The frame publisher for frames of exactly `frame_bytes` payload bytes: static allocation of the true maximum, so
+/// the segment never grows (a grown segment can lose samples, and would make the memory budget a guess).
+pub fn frame_publisher(
+    service: &FrameService,
+    frame_bytes: usize,
+) -> Result<iceoryx2::port::publisher::Publisher<ipc::Service, [u8], FrameHeader>, IpcError> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(frame_bytes)
+        .allocation_strategy(AllocationStrategy::Static)
+        .max_loaned_samples(FRAME_PUBLISHER_LOANS)
+        .create()
+        .map_err(|e| IpcError::new("frame publisher", service.name().as_str(), e))
+}
+
+/// The verdict publisher; bodies up to [`MAX_VERDICT_BODY_BYTES`].
+pub fn verdict_publisher(
+    service: &VerdictService,
+) -> Result<iceoryx2::port::publisher::Publisher<ipc::Service, [u8], VerdictHeader>, IpcError> {
+    service
+        .publisher_builder()
+        .initial_max_slice_len(MAX_VERDICT_BODY_BYTES)
+        .allocation_strategy(AllocationStrategy::Static)
+        .max_loaned_samples(VERDICT_PUBLISHER_LOANS)
+        .create()
+        .map_err(|e| IpcError::new("verdict publisher", service.name().as_str(), e))
+}

@@ -1,0 +1,318 @@
+//! The verdict service: a fixed header a client can read without parsing JSON, and a JSON body with the whole
+//! verdict.
+//!
+//! A window can be published more than once: revision 1 is the retrieval-only verdict, published as soon as
+//! retrieval is done; a later revision (the VLM refinement) replaces it for the same `window_id`.
+
+use crate::fixed_str::FixedStr;
+use iceoryx2::prelude::ZeroCopySend;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// Bumped on any change of [`VerdictHeader`]'s layout or meaning; part of the iceoryx2 type name.
+pub const VERDICT_LAYOUT_VERSION: u32 = 1;
+
+/// Version of the JSON body's schema ([`Verdict::schema_version`]). Adding optional fields keeps it; removing or
+/// retyping a field bumps it.
+pub const VERDICT_SCHEMA_VERSION: u32 = 1;
+
+/// Largest JSON body the verdict service carries. Bodies are ~1–4 KiB; the bound leaves room for long VLM reasons.
+pub const MAX_VERDICT_BODY_BYTES: usize = 64 * 1024;
+
+/// Status of one failure object, or of the whole operation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[repr(u32)]
+pub enum Status {
+    Normal = 0,
+    Anomalous = 1,
+    Unknown = 2,
+}
+
+impl Status {
+    pub fn from_code(code: u32) -> Option<Self> {
+        match code {
+            0 => Some(Self::Normal),
+            1 => Some(Self::Anomalous),
+            2 => Some(Self::Unknown),
+            _ => None,
+        }
+    }
+
+    /// Parses the template's spelling (`normal`, `anomalous`, `unknown`, any case).
+    pub fn parse(text: &str) -> Option<Self> {
+        match text.trim().to_ascii_lowercase().as_str() {
+            "normal" => Some(Self::Normal),
+            "anomalous" => Some(Self::Anomalous),
+            "unknown" => Some(Self::Unknown),
+            _ => None,
+        }
+    }
+}
+
+/// Which stage produced a verdict.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+#[repr(u32)]
+pub enum Mode {
+    /// The nearest labelled scenario's ground truth; no VLM involved.
+    RetrievalOnly = 0,
+    /// The VLM's answer, with the retrieved scenarios as context.
+    Vlm = 1,
+}
+
+impl Mode {
+    pub fn from_code(code: u32) -> Option<Self> {
+        match code {
+            0 => Some(Self::RetrievalOnly),
+            1 => Some(Self::Vlm),
+            _ => None,
+        }
+    }
+}
+
+/// Fixed header of a verdict sample; the payload is the UTF-8 JSON of [`Verdict`].
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("failrag::VerdictHeader/v1")]
+#[repr(C)]
+pub struct VerdictHeader {
+    /// [`VERDICT_LAYOUT_VERSION`] of the writer.
+    pub layout_version: u32,
+    /// 1 = retrieval-only, 2.. = refinements of the same window.
+    pub revision: u32,
+    /// Per agent process, per camera, increasing.
+    pub window_id: u64,
+    /// Capture time of the window's first and last frame, ns since the Unix epoch.
+    pub window_start_wall_ns: u64,
+    pub window_end_wall_ns: u64,
+    /// Distance of the nearest reference under the camera's metric (cosine distance: 0 = identical).
+    pub nearest_distance: f32,
+    /// [`Status`] code of the overall operation.
+    pub overall_status: u32,
+    /// [`Mode`] code.
+    pub mode: u32,
+    pub _reserved: u32,
+    pub camera_id: FixedStr<32>,
+    pub operation: FixedStr<32>,
+    pub nearest_scenario: FixedStr<64>,
+}
+
+impl VerdictHeader {
+    /// The header that summarises `verdict`. Names longer than their field are cut; the JSON body has them whole.
+    pub fn summarise(verdict: &Verdict) -> Self {
+        let nearest = verdict.references.first();
+        Self {
+            layout_version: VERDICT_LAYOUT_VERSION,
+            revision: verdict.revision,
+            window_id: verdict.window_id,
+            window_start_wall_ns: verdict.window.start_wall_ns,
+            window_end_wall_ns: verdict.window.end_wall_ns,
+            nearest_distance: nearest.map(|r| r.distance).unwrap_or(f32::NAN),
+            overall_status: verdict.overall_status as u32,
+            mode: verdict.mode as u32,
+            _reserved: 0,
+            camera_id: FixedStr::truncated(&verdict.camera),
+            operation: FixedStr::truncated(&verdict.operation),
+            nearest_scenario: FixedStr::truncated(nearest.map(|r| r.scenario.as_str()).unwrap_or("")),
+        }
+    }
+}
+
+/// One failure object's answer, as in the operation's JSON template.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectVerdict {
+    pub status: Status,
+    #[serde(default)]
+    pub sub_failure: String,
+    #[serde(default)]
+    pub reason: String,
+}
+
+/// One retrieved index entry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Reference {
+    /// 0 = nearest.
+    pub rank: u32,
+    /// Position of the entry in the index file.
+    pub entry: u32,
+    pub operation: String,
+    pub scenario: String,
+    pub rate_hz: f32,
+    pub instance: String,
+    /// Under the metric named in [`IndexIdentity::metric`]; smaller is nearer.
+    pub distance: f32,
+}
+
+/// When the window was captured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WindowSpan {
+    pub start_wall_ns: u64,
+    pub end_wall_ns: u64,
+    pub first_sequence: u64,
+    pub last_sequence: u64,
+    pub frames: u32,
+    pub rate_hz: f32,
+}
+
+/// Time spent per stage, in milliseconds. `total` runs from the last frame's capture to the publish call.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageLatencies {
+    pub compose_ms: f32,
+    pub embed_ms: f32,
+    pub retrieve_ms: f32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vlm_ms: Option<f32>,
+    pub total_ms: f32,
+}
+
+/// Which embedding model produced the query.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelIdentity {
+    pub name: String,
+    pub sha256: String,
+    pub input_size: u32,
+    pub embedding_dim: u32,
+}
+
+/// Which index answered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IndexIdentity {
+    pub path: String,
+    /// CRC-32 of the index's vector section, as hex; changes whenever the content does.
+    pub content_id: String,
+    pub entries: u32,
+    pub metric: String,
+}
+
+/// The whole verdict: the JSON body of a verdict sample, and what `failrag-agent watch` prints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Verdict {
+    pub schema_version: u32,
+    pub window_id: u64,
+    pub camera: String,
+    pub operation: String,
+    pub revision: u32,
+    pub mode: Mode,
+    pub overall_status: Status,
+    /// Per failure object of the operation's template (`robot_arm`, `payload`, …, `overall_operation`).
+    pub objects: BTreeMap<String, ObjectVerdict>,
+    /// The top-k references, nearest first.
+    pub references: Vec<Reference>,
+    pub window: WindowSpan,
+    pub latency: StageLatencies,
+    pub model: ModelIdentity,
+    pub index: IndexIdentity,
+}
+
+/// Why a received verdict sample could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum VerdictDecodeError {
+    #[error("verdict layout version {found}, this client reads {VERDICT_LAYOUT_VERSION}")]
+    LayoutVersion { found: u32 },
+    #[error("verdict body is not a valid verdict JSON: {0}")]
+    Body(#[from] serde_json::Error),
+    #[error("verdict body schema version {found}, this client reads {VERDICT_SCHEMA_VERSION}")]
+    SchemaVersion { found: u32 },
+}
+
+impl Verdict {
+    /// The JSON body, or an error if it would exceed [`MAX_VERDICT_BODY_BYTES`].
+    pub fn to_body(&self) -> Result<Vec<u8>, String> {
+        let body = serde_json::to_vec(self).map_err(|e| e.to_string())?;
+        if body.len() > MAX_VERDICT_BODY_BYTES {
+            return Err(format!("verdict body of {} bytes exceeds {MAX_VERDICT_BODY_BYTES}", body.len()));
+        }
+        Ok(body)
+    }
+
+    /// Reads a received sample, checking the header's layout and the body's schema versions.
+    pub fn decode(header: &VerdictHeader, body: &[u8]) -> Result<Self, VerdictDecodeError> {
+        if header.layout_version != VERDICT_LAYOUT_VERSION {
+            return Err(VerdictDecodeError::LayoutVersion { found: header.layout_version });
+        }
+        let verdict: Verdict = serde_json::from_slice(body)?;
+        if verdict.schema_version != VERDICT_SCHEMA_VERSION {
+            return Err(VerdictDecodeError::SchemaVersion { found: verdict.schema_version });
+        }
+        Ok(verdict)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn sample() -> Verdict {
+        let mut objects = BTreeMap::new();
+        objects.insert(
+            "payload".to_string(),
+            ObjectVerdict { status: Status::Anomalous, sub_failure: "dropped".into(), reason: "box fell".into() },
+        );
+        Verdict {
+            schema_version: VERDICT_SCHEMA_VERSION,
+            window_id: 3,
+            camera: "cell1".into(),
+            operation: "pick_place".into(),
+            revision: 1,
+            mode: Mode::RetrievalOnly,
+            overall_status: Status::Anomalous,
+            objects,
+            references: vec![Reference {
+                rank: 0,
+                entry: 4,
+                operation: "pick_place".into(),
+                scenario: "box_dropped".into(),
+                rate_hz: 2.0,
+                instance: "i1".into(),
+                distance: 0.01,
+            }],
+            window: WindowSpan { start_wall_ns: 10, end_wall_ns: 20, first_sequence: 1, last_sequence: 8, frames: 8, rate_hz: 2.0 },
+            latency: StageLatencies::default(),
+            model: ModelIdentity { name: "m".into(), sha256: "00".into(), input_size: 224, embedding_dim: 32 },
+            index: IndexIdentity { path: "x.fidx".into(), content_id: "abcd".into(), entries: 6, metric: "cosine".into() },
+        }
+    }
+
+    #[test]
+    fn header_summarises_body() {
+        let v = sample();
+        let h = VerdictHeader::summarise(&v);
+        assert_eq!(h.window_id, 3);
+        assert_eq!(h.nearest_scenario.as_str(), Some("box_dropped"));
+        assert_eq!(Status::from_code(h.overall_status), Some(Status::Anomalous));
+        assert_eq!(Mode::from_code(h.mode), Some(Mode::RetrievalOnly));
+        let body = v.to_body().expect("small");
+        assert_eq!(Verdict::decode(&h, &body).expect("decodes"), v);
+    }
+
+    #[test]
+    fn decode_refuses_other_versions_and_garbage() {
+        let v = sample();
+        let mut h = VerdictHeader::summarise(&v);
+        let body = v.to_body().expect("small");
+        h.layout_version = 2;
+        assert!(matches!(Verdict::decode(&h, &body), Err(VerdictDecodeError::LayoutVersion { found: 2 })));
+        h.layout_version = VERDICT_LAYOUT_VERSION;
+        assert!(matches!(Verdict::decode(&h, b"{not json"), Err(VerdictDecodeError::Body(_))));
+        let mut newer = v.clone();
+        newer.schema_version = 9;
+        let body = serde_json::to_vec(&newer).expect("serialises");
+        assert!(matches!(Verdict::decode(&h, &body), Err(VerdictDecodeError::SchemaVersion { found: 9 })));
+    }
+
+    #[test]
+    fn status_spellings() {
+        assert_eq!(Status::parse(" Anomalous "), Some(Status::Anomalous));
+        assert_eq!(Status::parse("broken"), None);
+        assert_eq!(serde_json::to_string(&Status::Unknown).expect("serialises"), "\"unknown\"");
+        assert_eq!(serde_json::to_string(&Mode::RetrievalOnly).expect("serialises"), "\"retrieval_only\"");
+    }
+
+    #[test]
+    fn layout_is_stable() {
+        assert_eq!(std::mem::size_of::<VerdictHeader>(), 176);
+        assert_eq!(std::mem::offset_of!(VerdictHeader, nearest_distance), 32);
+        assert_eq!(std::mem::offset_of!(VerdictHeader, camera_id), 48);
+        assert_eq!(std::mem::offset_of!(VerdictHeader, nearest_scenario), 112);
+    }
+}
