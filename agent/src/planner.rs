@@ -139,10 +139,11 @@ mod tests {
 
     #[test]
     fn samples_at_the_rate_without_drift() {
-        // 30 fps camera, 2 Hz sampling: over 10 s exactly 20 frames, spaced ~500 ms.
+        // 30 fps camera, 2 Hz sampling, frames 0..9967 ms: slots at 0, 500, …, 10000 ms (the last one 34 ms early,
+        // inside the tolerance), so 21 frames, spaced ~500 ms.
         let mut gate = RateGate::new(2.0);
         let kept: Vec<u64> = (0..300u64).map(|i| i * 1000 / 30).filter(|t| gate.admit(t * MS)).collect();
-        assert_eq!(kept.len(), 20, "{kept:?}");
+        assert_eq!(kept.len(), 21, "{kept:?}");
         for w in kept.windows(2) {
             assert!((433..=567).contains(&(w[1] - w[0])), "{kept:?}");
         }

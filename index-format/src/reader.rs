@@ -311,6 +311,7 @@ pub(crate) mod tests {
         let mut major = bytes.clone();
         major[8..10].copy_from_slice(&7u16.to_le_bytes());
         assert!(matches!(open_bytes(&reseal(major)), Err(IndexError::MajorVersion { found: 7 })));
-        assert!(matches!(open_bytes(b"definitely not an index, just text padded out to more than 128 bytes ........................................................"), Err(IndexError::Magic)));
+        assert!(matches!(open_bytes(&[b'x'; 200]), Err(IndexError::Magic)));
+        assert!(matches!(open_bytes(b"FAILRAGX"), Err(IndexError::TooShort { len: 8 })));
     }
 }

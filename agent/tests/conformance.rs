@@ -1,0 +1,89 @@
+//! The loader and preprocessing against graphs from the real CLIP exporters (`../shared/conformance/clip/`), with
+//! onnxruntime's reference outputs. Skipped, with a message, only when that folder is absent.
+
+use failrag_agent::embed::{l2_normalise, Embedder, TractClipEmbedder};
+use failrag_agent::preprocess::to_clip_tensor;
+use std::path::PathBuf;
+
+fn conformance_dir() -> Option<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/conformance/clip");
+    if dir.join("golden.json").is_file() {
+        Some(dir)
+    } else {
+        eprintln!("SKIPPED: {} is absent; conformance graphs not available", dir.display());
+        None
+    }
+}
+
+fn golden(dir: &PathBuf) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("golden.json")).expect("golden.json")).expect("json")
+}
+
+fn preprocessed(dir: &PathBuf) -> Vec<f32> {
+    let bytes = std::fs::read(dir.join("grid-640x240.preprocessed.f32le")).expect("f32le");
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    let na = a.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let nb = b.iter().map(|x| x * x).sum::<f32>().sqrt();
+    dot / (na * nb)
+}
+
+#[test]
+fn every_exporter_layout_loads_and_matches_onnxruntime() {
+    let Some(dir) = conformance_dir() else { return };
+    let g = golden(&dir);
+    let input = preprocessed(&dir);
+    let models = g["models"].as_object().expect("models");
+    assert_eq!(models.len(), 4, "expected the four conformance graphs");
+    for (file, m) in models {
+        let embedder = TractClipEmbedder::load(&dir.join(file)).unwrap_or_else(|e| panic!("{file}: {e:#}"));
+        let want: Vec<f32> = m["embedding_from_preprocessed"]
+            .as_array()
+            .expect("array")
+            .iter()
+            .map(|v| v.as_f64().expect("number") as f32)
+            .collect();
+        assert_eq!(embedder.identity().embedding_dim as usize, want.len(), "{file}: embedding size");
+        assert_eq!(embedder.info().embedding_output, m["output"].as_str().expect("output"), "{file}");
+        let got = embedder.run_preprocessed(input.clone()).expect("runs");
+        let max_err = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(max_err <= 1e-4, "{file}: max abs error {max_err} > 1e-4");
+    }
+}
+
+#[test]
+fn preprocessing_matches_open_clip() {
+    let Some(dir) = conformance_dir() else { return };
+    let img = image::open(dir.join("grid-640x240.png")).expect("png").to_rgb8();
+    let ours = to_clip_tensor(&img, 224);
+    let reference = preprocessed(&dir);
+    assert_eq!(ours.len(), reference.len());
+    let max_err = ours.iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    // One 8-bit step divided by the smallest std is 0.0146; the PIL-exact resampler should stay far below it.
+    eprintln!("preprocessing max abs error vs open_clip: {max_err:e}");
+    assert!(max_err < 1e-5, "max abs error {max_err}");
+}
+
+#[test]
+fn end_to_end_embeddings_agree_with_the_reference() {
+    let Some(dir) = conformance_dir() else { return };
+    let g = golden(&dir);
+    let img = image::open(dir.join("grid-640x240.png")).expect("png").to_rgb8();
+    for (file, m) in g["models"].as_object().expect("models") {
+        let embedder = TractClipEmbedder::load(&dir.join(file)).expect("loads");
+        let want: Vec<f32> = m["embedding_from_preprocessed"]
+            .as_array()
+            .expect("array")
+            .iter()
+            .map(|v| v.as_f64().expect("number") as f32)
+            .collect();
+        let got = embedder.embed(&img).expect("embeds");
+        let c = cosine(&got, &l2_normalise(want));
+        assert!(c >= 0.999, "{file}: cosine {c}");
+        let norm = got.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-5, "{file}: not L2-normalised ({norm})");
+    }
+}

@@ -1,0 +1,36 @@
+//! The bundled untrained fixture encoder loads through the same path as a real export and behaves like an encoder:
+//! deterministic, L2-normalised, and different images give different embeddings.
+
+use failrag_agent::embed::{Embedder, TractClipEmbedder};
+use std::path::PathBuf;
+
+fn fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
+}
+
+#[test]
+fn fixture_encoder_embeds_deterministically() {
+    let m = TractClipEmbedder::load(&fixture()).expect("loads");
+    assert_eq!(m.info().input_size, 224);
+    assert_eq!(m.info().embedding_dim, 32);
+    let a = image::RgbImage::from_fn(300, 200, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 90]));
+    let b = image::RgbImage::from_pixel(300, 200, image::Rgb([200, 30, 30]));
+    let ea = m.embed(&a).expect("embeds");
+    assert_eq!(ea, m.embed(&a).expect("embeds"), "deterministic");
+    let eb = m.embed(&b).expect("embeds");
+    let norm = ea.iter().map(|x| x * x).sum::<f32>().sqrt();
+    assert!((norm - 1.0).abs() < 1e-5);
+    let cos: f32 = ea.iter().zip(&eb).map(|(x, y)| x * y).sum();
+    assert!(cos < 0.9999, "different images gave the same embedding (cos {cos})");
+}
+
+#[test]
+fn unloadable_files_get_a_clear_error() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("garbage.onnx");
+    std::fs::write(&p, b"this is not an onnx protobuf").expect("write");
+    let err = format!("{:#}", TractClipEmbedder::load(&p).err().expect("must fail"));
+    assert!(err.contains("garbage.onnx"), "{err}");
+    let missing = format!("{:#}", TractClipEmbedder::load(&dir.path().join("none.onnx")).err().expect("must fail"));
+    assert!(missing.contains("none.onnx"), "{missing}");
+}
