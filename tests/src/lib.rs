@@ -1,0 +1,144 @@
+//! Helpers for tests that run the real `failrag-camera-bridge` and `failrag-agent` processes.
+
+use anyhow::{bail, Context, Result};
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+/// The workspace root.
+pub fn workspace_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The bundled untrained encoder.
+pub fn fixture_model() -> PathBuf {
+    workspace_root().join("tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
+}
+
+/// A workspace binary next to the test executable (`target/<profile>/NAME`). The test command builds them first:
+/// `cargo build --workspace --bins && cargo test --workspace`.
+pub fn binary(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    let profile_dir = exe.parent().and_then(Path::parent).context("test executable has no target directory")?;
+    let path = profile_dir.join(name);
+    if !path.is_file() {
+        bail!("{} not found: run `cargo build --workspace --bins` before the tests", path.display());
+    }
+    Ok(path)
+}
+
+/// A child process whose stderr lines are collected in the background (and echoed, to show in failed tests).
+pub struct Process {
+    pub name: String,
+    pub child: Child,
+    lines: mpsc::Receiver<String>,
+    pub seen: Vec<String>,
+}
+
+impl Process {
+    pub fn spawn(name: &str, cmd: &mut Command) -> Result<Self> {
+        let mut child = cmd
+            .stderr(Stdio::piped())
+            .stdin(Stdio::null())
+            .env("FAILRAG_LOG", "info")
+            .spawn()
+            .with_context(|| format!("starting {name}"))?;
+        let stderr = child.stderr.take().context("no stderr")?;
+        let (tx, rx) = mpsc::channel();
+        let tag = name.to_string();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                eprintln!("[{tag}] {line}");
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Self { name: name.to_string(), child, lines: rx, seen: Vec::new() })
+    }
+
+    /// Waits until a stderr line contains `needle`.
+    pub fn wait_for_log(&mut self, needle: &str, timeout: Duration) -> Result<()> {
+        let until = Instant::now() + timeout;
+        if self.seen.iter().any(|l| l.contains(needle)) {
+            return Ok(());
+        }
+        while let Some(left) = until.checked_duration_since(Instant::now()) {
+            match self.lines.recv_timeout(left) {
+                Ok(line) => {
+                    let hit = line.contains(needle);
+                    self.seen.push(line);
+                    if hit {
+                        return Ok(());
+                    }
+                }
+                Err(_) => break,
+            }
+        }
+        bail!("{} did not log {needle:?} within {timeout:?}", self.name)
+    }
+
+    /// Sends SIGTERM.
+    pub fn terminate(&self) -> Result<()> {
+        let status = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status()?;
+        if !status.success() {
+            bail!("kill -TERM {} failed", self.child.id());
+        }
+        Ok(())
+    }
+
+    /// Waits for the process to exit, killing it after `timeout`.
+    pub fn wait(&mut self, timeout: Duration) -> Result<ExitStatus> {
+        let until = Instant::now() + timeout;
+        loop {
+            if let Some(status) = self.child.try_wait()? {
+                return Ok(status);
+            }
+            if Instant::now() >= until {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                bail!("{} did not exit within {timeout:?}", self.name);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// Shared-memory objects of an iceoryx2 prefix in /dev/shm. iceoryx2 keeps one persistent `…global_mgmt` node
+/// counter per prefix by design; everything else belongs to live nodes or to stale nodes not cleaned up.
+pub fn shm_objects(prefix: &str) -> Vec<String> {
+    std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(prefix))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Removes the prefix's persistent management segment once no process of the prefix runs (test hygiene).
+pub fn remove_global_mgmt(prefix: &str) {
+    for name in shm_objects(prefix) {
+        if name.ends_with("global_mgmt") {
+            let _ = std::fs::remove_file(Path::new("/dev/shm").join(name));
+        }
+    }
+}
+
+/// A unique iceoryx2 prefix for one test, so parallel tests and other deployments never meet.
+pub fn unique_prefix(tag: &str) -> String {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
+    format!("frt{tag}{}x{nanos:x}_", std::process::id())
+}
