@@ -97,6 +97,20 @@ enum ModelCommand {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
+    /// Time the forward pass (for bench/embed_vs_onnxruntime.py): prints one JSON object with per-run times.
+    Bench {
+        model: PathBuf,
+        /// Preprocessed input, 1x3xSxS float32 little-endian; default: a synthetic frame through the agent's
+        /// preprocessing.
+        #[arg(long)]
+        input_f32le: Option<PathBuf>,
+        #[arg(long, default_value_t = 10)]
+        runs: usize,
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
 }
 
 fn main() -> ExitCode {
@@ -280,6 +294,43 @@ fn model_command(cmd: ModelCommand) -> Result<()> {
                 let v = m.embed(&img).with_context(|| format!("embedding {}", p.display()))?;
                 println!("{}", serde_json::to_string(&v)?);
             }
+            Ok(())
+        }
+        ModelCommand::Bench { model, input_f32le, runs, warmup, threads } => {
+            let t = Instant::now();
+            let m = load_model(&model, threads)?;
+            let load_ms = t.elapsed().as_secs_f64() * 1e3;
+            let side = m.info().input_size;
+            // Preprocessing cost of a full-HD composed grid, the largest image the agent resizes.
+            let grid = image::RgbImage::from_fn(1920, 1080, |x, y| image::Rgb([(x % 251) as u8, (y % 241) as u8, ((x + y) % 239) as u8]));
+            let t = Instant::now();
+            let synthetic = failrag_agent::preprocess::to_clip_tensor(&grid, side);
+            let preprocess_1080p_ms = t.elapsed().as_secs_f64() * 1e3;
+            let input = match input_f32le {
+                Some(p) => {
+                    let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+                    let want = 3 * side as usize * side as usize * 4;
+                    if bytes.len() != want {
+                        bail!("{} has {} bytes; a 1x3x{side}x{side} f32 tensor has {want}", p.display(), bytes.len());
+                    }
+                    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+                }
+                None => synthetic,
+            };
+            for _ in 0..warmup {
+                m.run_preprocessed(input.clone())?;
+            }
+            let mut runs_ms = Vec::with_capacity(runs);
+            for _ in 0..runs.max(1) {
+                let data = input.clone();
+                let t = Instant::now();
+                m.run_preprocessed(data)?;
+                runs_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            println!("{}", serde_json::json!({
+                "engine": "failrag-agent (tract)", "threads": threads, "load_ms": load_ms,
+                "preprocess_1080p_ms": preprocess_1080p_ms, "runs_ms": runs_ms,
+            }));
             Ok(())
         }
     }

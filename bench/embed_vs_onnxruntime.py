@@ -1,0 +1,121 @@
+#!/usr/bin/env python3
+"""CLIP forward pass: the agent's embedder (tract) against onnxruntime, same model, same input, same run.
+
+Rounds alternate the engines (agent 2 threads, onnxruntime 2 threads, onnxruntime 1 thread, agent 1 thread) so that
+machine noise hits all of them alike; medians over all runs; each comparison ends with the ratio
+agent / onnxruntime (below 1 means the agent is faster).
+
+    python3 bench/embed_vs_onnxruntime.py --agent target/debug/failrag-agent --model M.onnx
+    python3 bench/embed_vs_onnxruntime.py --agent ... --preset vit-b-32   # generates a random-init ViT-B/32 tower
+
+The models are untrained (random weights): these are speed figures, never quality figures.
+"""
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def cpu_name():
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def agent_runs(agent, model, tensor_path, runs, threads):
+    out = subprocess.run(
+        [agent, "model", "bench", model, "--input-f32le", tensor_path, "--runs", str(runs), "--warmup", "1",
+         "--threads", str(threads)],
+        check=True, capture_output=True, text=True, env={**os.environ, "FAILRAG_LOG": "warn"})
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def ort_session(model, threads):
+    import onnxruntime as ort
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+
+
+def ort_runs(session, x, runs):
+    name = session.get_inputs()[0].name
+    session.run(None, {name: x})  # warm-up
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        session.run(None, {name: x})
+        times.append((time.perf_counter() - t) * 1e3)
+    return times
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--agent", required=True, help="path to the failrag-agent binary")
+    ap.add_argument("--model", help="ONNX image encoder")
+    ap.add_argument("--preset", choices=["tiny", "vit-b-32"], help="generate a random-init encoder of this shape")
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--runs", type=int, default=4, help="runs per engine per round")
+    ap.add_argument("--json-out", help="also write the figures here")
+    a = ap.parse_args()
+
+    model = a.model
+    if model is None:
+        preset = a.preset or "tiny"
+        cache = os.path.expanduser("~/.cache/failrag-bench")
+        os.makedirs(cache, exist_ok=True)
+        model = os.path.join(cache, f"clip-{preset}-untrained-random-init.onnx")
+        if not os.path.exists(model):
+            here = os.path.dirname(os.path.abspath(__file__))
+            subprocess.run([sys.executable, os.path.join(here, "..", "tests", "fixtures", "make_clip_encoder.py"),
+                            "--preset", preset, "--out", model], check=True)
+
+    import onnxruntime as ort
+    side = ort_session(model, 1).get_inputs()[0].shape[2]
+    side = side if isinstance(side, int) else 224
+    x = np.random.default_rng(7).standard_normal((1, 3, side, side)).astype(np.float32)
+    with tempfile.NamedTemporaryFile(suffix=".f32le", delete=False) as f:
+        f.write(x.astype("<f4").tobytes())
+        tensor_path = f.name
+
+    sessions = {1: ort_session(model, 1), 2: ort_session(model, 2)}
+    times = {"agent_2t": [], "ort_2t": [], "ort_1t": [], "agent_1t": []}
+    meta = {}
+    for _ in range(a.rounds):
+        r = agent_runs(a.agent, model, tensor_path, a.runs, 2)
+        times["agent_2t"] += r["runs_ms"]
+        meta.setdefault("preprocess_1080p_ms", []).append(r["preprocess_1080p_ms"])
+        meta.setdefault("load_ms", []).append(r["load_ms"])
+        times["ort_2t"] += ort_runs(sessions[2], x, a.runs)
+        times["ort_1t"] += ort_runs(sessions[1], x, a.runs)
+        times["agent_1t"] += agent_runs(a.agent, model, tensor_path, a.runs, 1)["runs_ms"]
+    os.unlink(tensor_path)
+
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print(f"model: {os.path.basename(model)} ({os.path.getsize(model) / 1e6:.1f} MB, input {side}px) - UNTRAINED weights")
+    print(f"machine: {cpu_name()}, {os.cpu_count()} cores; onnxruntime {ort.__version__}")
+    print(f"runs per engine: {len(times['agent_2t'])} in {a.rounds} alternating rounds; medians:")
+    for k in ("agent_1t", "ort_1t", "agent_2t", "ort_2t"):
+        print(f"  {k:9} {med[k]:9.2f} ms")
+    print(f"  ratio agent/onnxruntime, 1 thread:  {med['agent_1t'] / med['ort_1t']:.2f}")
+    print(f"  ratio agent/onnxruntime, 2 threads: {med['agent_2t'] / med['ort_2t']:.2f}")
+    print(f"  agent model load: {statistics.median(meta['load_ms']):.0f} ms; "
+          f"preprocessing of a 1920x1080 image: {statistics.median(meta['preprocess_1080p_ms']):.1f} ms")
+    if a.json_out:
+        json.dump({"model": model, "medians_ms": med, "runs": times, "cpu": cpu_name()}, open(a.json_out, "w"), indent=1)
+
+
+if __name__ == "__main__":
+    main()
