@@ -1,7 +1,7 @@
 //! One camera's pipeline: six threads joined by drop-oldest channels.
 //!
 //! ```text
-//! intake ─frames→ planner ─windows→ compositor ─images→ embedder ─embeddings→ retriever+verdict ─→ publisher
+//! intake ─frames→ planner ─windows→ compositor ─images→ embedder ─embeddings→ retriever ─verdicts→ publisher
 //! ```
 //!
 //! Shutdown flows downstream: when `stop` is set the intake returns, dropping its sender; each later stage drains
@@ -50,6 +50,7 @@ pub struct PipelineCounters {
     pub dropped_windows: Arc<AtomicU64>,
     pub dropped_images: Arc<AtomicU64>,
     pub dropped_embeddings: Arc<AtomicU64>,
+    pub dropped_verdicts: Arc<AtomicU64>,
 }
 
 /// A running pipeline.
@@ -81,7 +82,7 @@ impl CameraPipeline {
             windows_discarded = r(&c.windows_discarded),
             verdicts = r(&c.verdicts),
             dropped_frames = r(&c.dropped_frames),
-            dropped_windows = r(&c.dropped_windows) + r(&c.dropped_images) + r(&c.dropped_embeddings),
+            dropped_windows = r(&c.dropped_windows) + r(&c.dropped_images) + r(&c.dropped_embeddings) + r(&c.dropped_verdicts),
             stage_errors = r(&c.stage_errors),
             "pipeline counters"
         );
@@ -135,11 +136,13 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     let (windows_tx, windows_rx, dropped_windows) = drop_oldest::<Window>(1);
     let (images_tx, images_rx, dropped_images) = drop_oldest::<Composed>(1);
     let (emb_tx, emb_rx, dropped_embeddings) = drop_oldest::<Embedded>(2);
+    let (verdicts_tx, verdicts_rx, dropped_verdicts) = drop_oldest::<(Verdict, u64)>(4);
     let counters = Arc::new(PipelineCounters {
         dropped_frames,
         dropped_windows,
         dropped_images,
         dropped_embeddings,
+        dropped_verdicts,
         ..Default::default()
     });
     let mut threads = Vec::new();
@@ -204,42 +207,53 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
             }
         })?);
     }
-    // 5+6. retriever, retrieval-only verdict, publisher (one thread: the publisher's ports are not Send)
+    // 5. retriever and retrieval-only verdict
     {
-        let (index, ipc, c, cam) = (Arc::clone(&shared.index), shared.ipc.clone(), Arc::clone(&counters), camera.clone());
+        let (index, c, cam) = (Arc::clone(&shared.index), Arc::clone(&counters), camera.clone());
         let model = shared.embedder.identity().clone();
-        let stop = Arc::clone(&shared.stop);
-        threads.push(spawn("verdicts", &name, move || {
-            let publisher = match VerdictPublisher::open(&ipc, &cam.name) {
-                Ok(p) => p,
-                Err(e) => {
-                    tracing::error!(camera = %cam.name, "cannot publish verdicts: {e:#}");
-                    stop.store(true, Ordering::Relaxed);
-                    return;
-                }
-            };
+        threads.push(spawn("retriever", &name, move || {
             for embedded in emb_rx.iter() {
                 let t = Instant::now();
                 let references = retrieve(&index, &embedded.embedding, &cam.operation, cam.rate_hz, cam.top_k, cam.metric);
                 let retrieve_ms = ms_since(t);
+                let last_capture_mono_ns = embedded.composed.window.frames.last().map(|f| f.capture_mono_ns).unwrap_or(0);
                 match retrieval_verdict(&index, &cam, &model, embedded, references, retrieve_ms) {
-                    Ok(verdict) => match publisher.publish(&verdict) {
-                        Ok(_) => {
-                            c.verdicts.fetch_add(1, Ordering::Relaxed);
-                            tracing::info!(camera = %cam.name, window = verdict.window_id,
-                                status = ?verdict.overall_status,
-                                nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-"),
-                                distance = verdict.references.first().map(|r| r.distance).unwrap_or(f32::NAN),
-                                total_ms = verdict.latency.total_ms, "verdict");
-                        }
-                        Err(e) => {
-                            c.stage_errors.fetch_add(1, Ordering::Relaxed);
-                            tracing::error!(camera = %cam.name, "publishing verdict failed: {e:#}");
-                        }
-                    },
+                    Ok(verdict) => verdicts_tx.send((verdict, last_capture_mono_ns)),
                     Err(e) => {
                         c.stage_errors.fetch_add(1, Ordering::Relaxed);
                         tracing::error!(camera = %cam.name, "building verdict failed: {e:#}");
+                    }
+                }
+            }
+        })?);
+    }
+    // 6. verdict publisher
+    {
+        let (ipc, c, cam, stop) = (shared.ipc.clone(), Arc::clone(&counters), name.clone(), Arc::clone(&shared.stop));
+        threads.push(spawn("publisher", &name, move || {
+            // The ports live on this thread: iceoryx2 ipc::Service ports cannot move between threads.
+            let publisher = match VerdictPublisher::open(&ipc, &cam) {
+                Ok(p) => p,
+                Err(e) => {
+                    tracing::error!(camera = %cam, "cannot publish verdicts: {e:#}");
+                    stop.store(true, Ordering::Relaxed);
+                    return;
+                }
+            };
+            for (mut verdict, last_capture_mono_ns) in verdicts_rx.iter() {
+                // Total latency runs from the last frame's capture to the publish call, so it is taken here, last.
+                verdict.latency.total_ms = clock::monotonic_ns().saturating_sub(last_capture_mono_ns) as f32 / 1e6;
+                match publisher.publish(&verdict) {
+                    Ok(_) => {
+                        c.verdicts.fetch_add(1, Ordering::Relaxed);
+                        tracing::info!(camera = %cam, window = verdict.window_id, status = ?verdict.overall_status,
+                            nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-"),
+                            distance = verdict.references.first().map(|r| r.distance).unwrap_or(f32::NAN),
+                            total_ms = verdict.latency.total_ms, "verdict");
+                    }
+                    Err(e) => {
+                        c.stage_errors.fetch_add(1, Ordering::Relaxed);
+                        tracing::error!(camera = %cam, "publishing verdict failed: {e:#}");
                     }
                 }
             }
@@ -265,7 +279,6 @@ fn retrieval_verdict(
     };
     let objects = nearest_ground_truth(index, &references)?.unwrap_or_default();
     let overall = if objects.is_empty() { Status::Unknown } else { overall_status(&objects) };
-    let total_ms = clock::monotonic_ns().saturating_sub(last.capture_mono_ns) as f32 / 1e6;
     Ok(Verdict {
         schema_version: VERDICT_SCHEMA_VERSION,
         window_id: window.id,
@@ -289,7 +302,7 @@ fn retrieval_verdict(
             embed_ms: embedded.embed_ms,
             retrieve_ms,
             vlm_ms: None,
-            total_ms,
+            total_ms: 0.0,
         },
         model: ModelIdentity {
             name: model.name.clone(),

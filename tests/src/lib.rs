@@ -80,6 +80,14 @@ impl Process {
         bail!("{} did not log {needle:?} within {timeout:?}", self.name)
     }
 
+    /// Every stderr line, after the process has exited (waits until its stderr closes).
+    pub fn all_lines(&mut self) -> &[String] {
+        while let Ok(line) = self.lines.recv_timeout(Duration::from_secs(5)) {
+            self.seen.push(line);
+        }
+        &self.seen
+    }
+
     /// Sends SIGTERM.
     pub fn terminate(&self) -> Result<()> {
         let status = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status()?;

@@ -1,0 +1,78 @@
+//! A frame whose header disagrees with its payload reaches the real agent: it is rejected, counted and logged, and
+//! the agent keeps running and exits cleanly.
+
+use failrag_ipc::{clock, event, limits, names, services, FixedStr, FrameGeometry, FrameHeader};
+use failrag_tests::*;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+#[test]
+fn the_agent_rejects_frames_that_lie_about_their_size() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let agent_bin = binary("failrag-agent").expect("agent binary");
+    let index = dir.path().join("i.fidx");
+    let built = Command::new(&agent_bin)
+        .args(["index", "build", "--dataset"])
+        .arg(workspace_root().join("tests/fixtures/dataset"))
+        .arg("--model")
+        .arg(fixture_model())
+        .arg("--out")
+        .arg(&index)
+        .status()
+        .expect("runs");
+    assert!(built.success());
+    let prefix = unique_prefix("bad");
+    let camera = format!("bad{}", std::process::id());
+    let config = dir.path().join("agent.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "model = {:?}\nindex = {index:?}\nipc_prefix = {prefix:?}\nstats_every_s = 1\n[[camera]]\nname = {camera:?}\noperation = \"pick_place\"\nrate_hz = 2.5\n",
+            fixture_model()
+        ),
+    )
+    .expect("config");
+    let mut agent = Process::spawn("agent", Command::new(&agent_bin).args(["run", "--config"]).arg(&config)).expect("agent");
+    agent.wait_for_log("agent running", Duration::from_secs(30)).expect("agent starts");
+
+    {
+        let ipc = services::ipc_config(Some(&prefix)).expect("config");
+        let node = services::create_node(&ipc, "liar").expect("node");
+        let service = services::frame_service(&node, &camera).expect("service");
+        let events = services::event_service(&node, &names::frame_service(&camera), limits::FRAME_MAX_NODES).expect("events");
+        let geometry = FrameGeometry::rgb8(320, 240);
+        let publisher = services::frame_publisher(&service, geometry.payload_len()).expect("publisher");
+        let notifier = events.notifier_builder().create().expect("notifier");
+        let until = Instant::now() + Duration::from_secs(10);
+        while service.dynamic_config().number_of_subscribers() == 0 && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        publisher.update_connections().expect("connect");
+        // stride says 320*3 but the header claims 480 rows: payload of 240 rows does not match.
+        let mut h = FrameHeader::new(FixedStr::new(&camera).expect("id"), 0, geometry, clock::wall_ns(), clock::monotonic_ns());
+        h.height = 480;
+        let sample = publisher.loan_slice_uninit(geometry.payload_len()).expect("loan");
+        let mut sample = sample;
+        *sample.user_header_mut() = h;
+        assert_eq!(sample.write_from_fn(|_| 0u8).send().expect("send"), 1, "the agent is subscribed");
+        notifier.notify_with_custom_event_id(EventId::new(event::FRAME)).expect("notify");
+        agent.wait_for_log("malformed frame rejected", Duration::from_secs(5)).expect("rejection is logged");
+        // An unknown pixel format is rejected too.
+        let mut h2 = FrameHeader::new(FixedStr::new(&camera).expect("id"), 1, geometry, clock::wall_ns(), clock::monotonic_ns());
+        h2.pixel_format = 77;
+        let mut sample = publisher.loan_slice_uninit(geometry.payload_len()).expect("loan");
+        *sample.user_header_mut() = h2;
+        sample.write_from_fn(|_| 0u8).send().expect("send");
+        notifier.notify_with_custom_event_id(EventId::new(event::FRAME)).expect("notify");
+        agent.wait_for_log("unknown pixel format code 77", Duration::from_secs(5)).expect("named reason");
+    }
+    agent.wait_for_log("frames_rejected=2", Duration::from_secs(5)).expect("both counted");
+    agent.terminate().expect("SIGTERM");
+    assert!(agent.wait(Duration::from_secs(15)).expect("exits").success());
+    assert!(!agent.all_lines().iter().any(|l| l.contains(" verdict camera=")), "no verdict from rejected frames");
+    let left: Vec<String> = shm_objects(&prefix).into_iter().filter(|n| !n.ends_with("global_mgmt")).collect();
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+    remove_global_mgmt(&prefix);
+}
