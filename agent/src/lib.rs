@@ -13,7 +13,6 @@ pub mod config;
 pub mod dataset;
 pub mod embed;
 pub mod intake;
-pub mod logging;
 pub mod pipeline;
 pub mod planner;
 pub mod preprocess;

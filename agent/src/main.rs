@@ -5,7 +5,7 @@ use clap::{Parser, Subcommand};
 use failrag_agent::config::AgentConfig;
 use failrag_agent::dataset::{build_index, Dataset};
 use failrag_agent::embed::{configure_threads, Embedder, TractClipEmbedder};
-use failrag_agent::{logging, pipeline, template, watch};
+use failrag_agent::{pipeline, template, watch};
 use failrag_index::Index;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -115,12 +115,12 @@ enum ModelCommand {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    logging::init();
+    failrag_camera_bridge::process::init_logging();
     let result = match cli.command {
         Command::Run { config } => run(&config),
         Command::Index(cmd) => index_command(cmd),
         Command::Watch { camera, count, timeout, history, ipc_prefix } => (|| {
-            let stop = failrag_camera_bridge::publish::install_stop_flag()?;
+            let stop = failrag_camera_bridge::process::install_stop_flag()?;
             let opts = watch::WatchOptions {
                 camera,
                 ipc_prefix,
@@ -152,7 +152,7 @@ fn load_model(path: &Path, threads: usize) -> Result<TractClipEmbedder> {
 
 fn run(config_path: &Path) -> Result<()> {
     let cfg = AgentConfig::load(config_path)?;
-    let stop = failrag_camera_bridge::publish::install_stop_flag()?;
+    let stop = failrag_camera_bridge::process::install_stop_flag()?;
     let embedder = load_model(&cfg.model, cfg.threads)?;
     let index = Index::open(&cfg.index).with_context(|| format!("index {}", cfg.index.display()))?;
     let (im, mm) = (&index.meta().model, embedder.identity());

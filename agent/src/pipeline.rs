@@ -19,7 +19,7 @@ use crate::template::overall_status;
 use anyhow::{bail, Context, Result};
 use failrag_index::{CompositionSettings, Index};
 use failrag_ipc::verdict::VERDICT_SCHEMA_VERSION;
-use failrag_ipc::{clock, IndexIdentity, Mode, ModelIdentity, StageLatencies, Status, Verdict, WindowSpan};
+use failrag_ipc::{clock, IndexIdentity, Mode, StageLatencies, Status, Verdict, WindowSpan};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -304,12 +304,7 @@ fn retrieval_verdict(
             vlm_ms: None,
             total_ms: 0.0,
         },
-        model: ModelIdentity {
-            name: model.name.clone(),
-            sha256: model.sha256.clone(),
-            input_size: model.input_size,
-            embedding_dim: model.embedding_dim,
-        },
+        model: model.clone(),
         index: IndexIdentity {
             path: index.path().display().to_string(),
             content_id: index.content_id(),

@@ -19,6 +19,16 @@ fn golden(dir: &PathBuf) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("golden.json")).expect("golden.json")).expect("json")
 }
 
+/// onnxruntime's embedding of the preprocessed picture, for one model of golden.json.
+fn golden_embedding(model: &serde_json::Value) -> Vec<f32> {
+    model["embedding_from_preprocessed"]
+        .as_array()
+        .expect("array")
+        .iter()
+        .map(|v| v.as_f64().expect("number") as f32)
+        .collect()
+}
+
 fn preprocessed(dir: &PathBuf) -> Vec<f32> {
     let bytes = std::fs::read(dir.join("grid-640x240.preprocessed.f32le")).expect("f32le");
     bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
@@ -40,12 +50,7 @@ fn every_exporter_layout_loads_and_matches_onnxruntime() {
     assert_eq!(models.len(), 4, "expected the four conformance graphs");
     for (file, m) in models {
         let embedder = TractClipEmbedder::load(&dir.join(file)).unwrap_or_else(|e| panic!("{file}: {e:#}"));
-        let want: Vec<f32> = m["embedding_from_preprocessed"]
-            .as_array()
-            .expect("array")
-            .iter()
-            .map(|v| v.as_f64().expect("number") as f32)
-            .collect();
+        let want = golden_embedding(m);
         assert_eq!(embedder.identity().embedding_dim as usize, want.len(), "{file}: embedding size");
         assert_eq!(embedder.info().embedding_output, m["output"].as_str().expect("output"), "{file}");
         let got = embedder.run_preprocessed(input.clone()).expect("runs");
@@ -74,12 +79,7 @@ fn end_to_end_embeddings_agree_with_the_reference() {
     let img = image::open(dir.join("grid-640x240.png")).expect("png").to_rgb8();
     for (file, m) in g["models"].as_object().expect("models") {
         let embedder = TractClipEmbedder::load(&dir.join(file)).expect("loads");
-        let want: Vec<f32> = m["embedding_from_preprocessed"]
-            .as_array()
-            .expect("array")
-            .iter()
-            .map(|v| v.as_f64().expect("number") as f32)
-            .collect();
+        let want = golden_embedding(m);
         let got = embedder.embed(&img).expect("embeds");
         let c = cosine(&got, &l2_normalise(want));
         assert!(c >= 0.999, "{file}: cosine {c}");

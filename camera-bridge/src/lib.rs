@@ -4,6 +4,7 @@
 //! Sources are behind [`source::FrameSource`]; the publish loop ([`publish`]) paces them to the requested frame rate
 //! and stamps each frame with its capture time.
 
+pub mod process;
 pub mod publish;
 pub mod source;
 pub mod synthetic;

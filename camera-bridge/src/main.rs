@@ -1,7 +1,7 @@
 //! `failrag-camera-bridge`: one camera source in, zero-copy frames out.
 
 use clap::Parser;
-use failrag_camera_bridge::{publish, source};
+use failrag_camera_bridge::{process, publish, source};
 use std::process::ExitCode;
 use std::time::Duration;
 
@@ -37,27 +37,11 @@ struct Cli {
     stats_every: f64,
 }
 
-fn init_logging() {
-    use tracing_subscriber::EnvFilter;
-    // Under systemd (JOURNAL_STREAM set) journald adds its own timestamps and colours nothing.
-    let under_journald = std::env::var_os("JOURNAL_STREAM").is_some();
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_from_env("FAILRAG_LOG").unwrap_or_else(|_| EnvFilter::new("info")))
-        .with_writer(std::io::stderr)
-        .with_ansi(!under_journald && std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_target(false);
-    if under_journald {
-        builder.without_time().init();
-    } else {
-        builder.init();
-    }
-}
-
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_logging();
+    process::init_logging();
     let result = (|| -> anyhow::Result<publish::Counters> {
-        let stop = publish::install_stop_flag()?;
+        let stop = process::install_stop_flag()?;
         let mut src = source::open_source(&cli.source, cli.looping)?;
         let opts = publish::PublishOptions {
             camera: cli.camera.clone(),

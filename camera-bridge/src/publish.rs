@@ -1,7 +1,7 @@
 //! The publish loop: paces a source to the target frame rate and publishes each frame zero-copy.
 
 use crate::source::{FrameSource, Next};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use failrag_ipc::{clock, event, limits, services, FixedStr, FrameGeometry, FrameHeader};
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
@@ -152,14 +152,4 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
     drop(publisher);
     node.try_cleanup_dead_nodes();
     Ok(counters)
-}
-
-/// Blocks SIGTERM/SIGINT into `flag`; a second signal exits at once (for an operator whose process hangs).
-pub fn install_stop_flag() -> Result<std::sync::Arc<AtomicBool>> {
-    let flag = std::sync::Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
-        signal_hook::flag::register_conditional_shutdown(sig, 1, std::sync::Arc::clone(&flag)).context("signal handler")?;
-        signal_hook::flag::register(sig, std::sync::Arc::clone(&flag)).context("signal handler")?;
-    }
-    Ok(flag)
 }

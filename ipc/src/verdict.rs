@@ -165,14 +165,8 @@ pub struct StageLatencies {
     pub total_ms: f32,
 }
 
-/// Which embedding model produced the query.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ModelIdentity {
-    pub name: String,
-    pub sha256: String,
-    pub input_size: u32,
-    pub embedding_dim: u32,
-}
+/// Which embedding model produced the query: the identity stored in the index, defined once in `failrag-index`.
+pub use failrag_index::ModelIdentity;
 
 /// Which index answered.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -17,6 +17,28 @@ pub fn fixture_model() -> PathBuf {
     workspace_root().join("tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
 }
 
+/// Builds the bundled dataset into `dir/fixture.fidx` with the real `failrag-agent index build`, and checks it
+/// with `index verify`.
+pub fn build_fixture_index(dir: &Path) -> Result<PathBuf> {
+    let agent = binary("failrag-agent")?;
+    let out = dir.join("fixture.fidx");
+    let status = Command::new(&agent)
+        .args(["index", "build", "--dataset"])
+        .arg(workspace_root().join("tests/fixtures/dataset"))
+        .arg("--model")
+        .arg(fixture_model())
+        .arg("--out")
+        .arg(&out)
+        .status()?;
+    if !status.success() {
+        bail!("index build failed: {status}");
+    }
+    if !Command::new(&agent).args(["index", "verify"]).arg(&out).status()?.success() {
+        bail!("a freshly built index does not verify");
+    }
+    Ok(out)
+}
+
 /// A workspace binary next to the test executable (`target/<profile>/NAME`). The test command builds them first:
 /// `cargo build --workspace --bins && cargo test --workspace`.
 pub fn binary(name: &str) -> Result<PathBuf> {

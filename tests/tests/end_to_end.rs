@@ -7,27 +7,10 @@ use std::time::Duration;
 
 const SCENARIOS: [&str; 3] = ["normal", "box_dropped", "box_upside_down"];
 
-fn build_index(dir: &std::path::Path) -> std::path::PathBuf {
-    let out = dir.join("fixture.fidx");
-    let status = Command::new(binary("failrag-agent").expect("agent binary"))
-        .args(["index", "build", "--dataset"])
-        .arg(workspace_root().join("tests/fixtures/dataset"))
-        .arg("--model")
-        .arg(fixture_model())
-        .arg("--out")
-        .arg(&out)
-        .status()
-        .expect("index build runs");
-    assert!(status.success(), "index build failed");
-    let verify = Command::new(binary("failrag-agent").expect("agent binary")).args(["index", "verify"]).arg(&out).status().expect("runs");
-    assert!(verify.success(), "fresh index does not verify");
-    out
-}
-
 #[test]
 fn replayed_sequences_get_one_verdict_per_window_naming_the_scenario() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let index = build_index(dir.path());
+    let index = build_fixture_index(dir.path()).expect("fixture index");
     let prefix = unique_prefix("e2e");
     let camera = format!("e2e{}", std::process::id());
     let config = dir.path().join("agent.toml");
@@ -115,7 +98,7 @@ fn a_frame_source_that_cannot_be_read_is_an_error_not_a_hang() {
 #[test]
 fn the_agent_refuses_an_index_built_with_another_model() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let index = build_index(dir.path());
+    let index = build_fixture_index(dir.path()).expect("fixture index");
     let other_model = dir.path().join("other.onnx");
     let mut bytes = std::fs::read(fixture_model()).expect("model");
     // Same graph, different file: an unknown protobuf field (number 1000, varint 1) appended at the end is skipped

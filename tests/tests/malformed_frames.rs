@@ -12,17 +12,7 @@ use std::time::{Duration, Instant};
 fn the_agent_rejects_frames_that_lie_about_their_size() {
     let dir = tempfile::tempdir().expect("tempdir");
     let agent_bin = binary("failrag-agent").expect("agent binary");
-    let index = dir.path().join("i.fidx");
-    let built = Command::new(&agent_bin)
-        .args(["index", "build", "--dataset"])
-        .arg(workspace_root().join("tests/fixtures/dataset"))
-        .arg("--model")
-        .arg(fixture_model())
-        .arg("--out")
-        .arg(&index)
-        .status()
-        .expect("runs");
-    assert!(built.success());
+    let index = build_fixture_index(dir.path()).expect("fixture index");
     let prefix = unique_prefix("bad");
     let camera = format!("bad{}", std::process::id());
     let config = dir.path().join("agent.toml");
