@@ -16,7 +16,7 @@ use crate::compose::{compose, plan_composition, DEFAULT_CANVAS_SIDE};
 use crate::embed::Embedder;
 use crate::template::{parse_ground_truth, template_objects};
 use anyhow::{bail, Context, Result};
-use failrag_index::{CompositionSettings, EntryRecord, IndexWriter, OperationSettings};
+use failrag_index::{CompositionSettings, ElementType, EntryRecord, IndexWriter, OperationSettings};
 use image::RgbImage;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -171,9 +171,27 @@ pub fn instance_image(inst: &InstanceSource, settings: &CompositionSettings) -> 
     }
 }
 
-/// Embeds every instance and writes the index atomically. `progress` is called after each instance.
-pub fn build_index(dataset: &Dataset, embedder: &dyn Embedder, out: &Path, mut progress: impl FnMut(&EntryRecord)) -> Result<()> {
-    let mut writer = IndexWriter::new(embedder.identity().clone(), dataset.operations.clone());
+/// Side of the JPEG thumbnail stored per entry (the example image the VLM stage sends).
+pub const THUMBNAIL_SIDE: u32 = 336;
+
+/// The composed image as a JPEG thumbnail.
+pub fn thumbnail_jpeg(img: &RgbImage) -> Result<Vec<u8>> {
+    let small = image::imageops::resize(img, THUMBNAIL_SIDE, THUMBNAIL_SIDE, image::imageops::FilterType::Triangle);
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85).encode_image(&small)?;
+    Ok(out)
+}
+
+/// Embeds every instance and writes the index atomically (nothing appears at `out` unless every instance
+/// succeeded). `progress` is called after each instance.
+pub fn build_index(
+    dataset: &Dataset,
+    embedder: &dyn Embedder,
+    out: &Path,
+    element: ElementType,
+    mut progress: impl FnMut(&EntryRecord),
+) -> Result<()> {
+    let mut writer = IndexWriter::create(out, embedder.identity().clone(), dataset.operations.clone(), element)?;
     for inst in &dataset.instances {
         let settings = dataset
             .composition(&inst.record.operation)
@@ -182,10 +200,10 @@ pub fn build_index(dataset: &Dataset, embedder: &dyn Embedder, out: &Path, mut p
         let v = embedder
             .embed(&img)
             .with_context(|| format!("embedding {}/{}/{}", inst.record.operation, inst.record.scenario, inst.record.instance))?;
-        writer.push(inst.record.clone(), &v)?;
+        writer.push(inst.record.clone(), &v, Some(&thumbnail_jpeg(&img)?))?;
         progress(&inst.record);
     }
-    writer.write(out)?;
+    writer.finish()?;
     Ok(())
 }
 

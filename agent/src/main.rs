@@ -73,6 +73,9 @@ enum IndexCommand {
         /// Threads for the forward pass.
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Store vectors as f16 (half the size; distances change by about 1e-3).
+        #[arg(long)]
+        f16: bool,
     },
     /// Print an index's header, model identity, sizes and entry counts per operation, scenario and rate.
     Inspect {
@@ -202,7 +205,7 @@ fn run(config_path: &Path) -> Result<()> {
 
 fn index_command(cmd: IndexCommand) -> Result<()> {
     match cmd {
-        IndexCommand::Build { dataset, model, out, threads } => {
+        IndexCommand::Build { dataset, model, out, threads, f16 } => {
             if out.extension().and_then(|e| e.to_str()) != Some("fidx") {
                 bail!("index files end in .fidx: {}", out.display());
             }
@@ -214,7 +217,8 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
                     .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
                     .progress_chars("=> "),
             );
-            build_index(&ds, &embedder, &out, |rec| {
+            let element = if f16 { failrag_index::ElementType::F16 } else { failrag_index::ElementType::F32 };
+            build_index(&ds, &embedder, &out, element, |rec| {
                 bar.set_message(format!("{}/{}/{}", rec.operation, rec.scenario, rec.instance));
                 bar.inc(1);
             })?;
@@ -226,7 +230,7 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
         IndexCommand::Inspect { file, json } => {
             let idx = Index::open(&file)?;
             let mut counts: BTreeMap<(String, String, String), usize> = BTreeMap::new();
-            for e in &idx.meta().entries {
+            for e in idx.records() {
                 *counts.entry((e.operation.clone(), e.scenario.clone(), format!("{}hz", e.rate_hz))).or_default() += 1;
             }
             let report = serde_json::json!({
@@ -235,6 +239,8 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
                 "bytes": idx.file_len(),
                 "entries": idx.len(),
                 "dimension": idx.dimension(),
+                "element_type": idx.element_type().name(),
+                "thumbnails": (0..idx.len()).filter(|&i| idx.thumbnail(i).is_some()).count(),
                 "content_id": idx.content_id(),
                 "model": idx.meta().model,
                 "operations": idx.meta().operations.iter().map(|o| serde_json::json!({
@@ -249,7 +255,14 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
             }
             let m = &idx.meta().model;
             println!("{}: .fidx {}.{}, {} bytes", file.display(), failrag_index::FORMAT_MAJOR, idx.minor_version(), idx.file_len());
-            println!("  entries {}  dimension {}  content id {}", idx.len(), idx.dimension(), idx.content_id());
+            println!(
+                "  entries {}  dimension {} ({})  thumbnails {}  content id {}",
+                idx.len(),
+                idx.dimension(),
+                idx.element_type().name(),
+                (0..idx.len()).filter(|&i| idx.thumbnail(i).is_some()).count(),
+                idx.content_id()
+            );
             println!("  model {} (sha256 {}), input {} px, embedding {}", m.name, m.sha256, m.input_size, m.embedding_dim);
             for o in &idx.meta().operations {
                 let c = &o.composition;
@@ -266,7 +279,7 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
         }
         IndexCommand::Verify { file } => {
             let idx = Index::open(&file).with_context(|| format!("{} is not sound", file.display()))?;
-            for (i, e) in idx.meta().entries.iter().enumerate() {
+            for (i, e) in idx.records().iter().enumerate() {
                 let op = idx.meta().operation(&e.operation).context("entry of an unknown operation")?;
                 template::parse_ground_truth(&op.template_json, &e.ground_truth_json)
                     .with_context(|| format!("entry {i} ({}/{}/{}): ground truth", e.operation, e.scenario, e.instance))?;

@@ -116,8 +116,7 @@ pub fn composition_for(index: &Index, camera: &CameraConfig) -> Result<Compositi
         format!("camera {}: operation {:?} is not in the index (it has: {})", camera.name, camera.operation, known.join(", "))
     })?;
     let rates: Vec<f32> = index
-        .meta()
-        .entries
+        .records()
         .iter()
         .filter(|e| e.operation == camera.operation)
         .map(|e| e.rate_hz)

@@ -13,7 +13,7 @@ pub fn retrieve(index: &Index, query: &[f32], operation: &str, rate_hz: f32, k: 
 }
 
 fn reference(index: &Index, rank: usize, hit: &Hit) -> Option<Reference> {
-    let rec = index.meta().entries.get(hit.entry)?;
+    let rec = index.records().get(hit.entry)?;
     Some(Reference {
         rank: rank as u32,
         entry: hit.entry as u32,
@@ -28,7 +28,7 @@ fn reference(index: &Index, rank: usize, hit: &Hit) -> Option<Reference> {
 /// The retrieval-only answer: the nearest reference's ground truth, object by object.
 pub fn nearest_ground_truth(index: &Index, references: &[Reference]) -> Result<Option<BTreeMap<String, ObjectVerdict>>> {
     let Some(nearest) = references.first() else { return Ok(None) };
-    let rec = index.meta().entries.get(nearest.entry as usize).context("reference outside the index")?;
+    let rec = index.records().get(nearest.entry as usize).context("reference outside the index")?;
     let op = index.meta().operation(&rec.operation).context("entry of an unknown operation")?;
     Ok(Some(parse_ground_truth(&op.template_json, &rec.ground_truth_json)?))
 }

@@ -1,33 +1,94 @@
-//! On-disk layout of format version 0.
-//!
-//! ```text
-//! offset  size  field
-//!      0     8  magic b"FAILRAGX"
-//!      8     2  major version (u16 LE) = 0
-//!     10     2  minor version (u16 LE)
-//!     12     4  element type (u32 LE): 0 = f32
-//!     16     4  dimension (u32 LE)
-//!     20     4  reserved, 0
-//!     24     8  entry count (u64 LE)
-//!     32     8  meta section offset      40  8  meta section length
-//!     48     8  vector section offset    56  8  vector section length
-//!     64     4  CRC-32 of the meta section
-//!     68     4  CRC-32 of the vector section
-//!     72     4  CRC-32 of bytes 0..72
-//!     76    52  zero
-//!    128     …  meta section: postcard-encoded [`IndexMeta`]
-//!      …     …  zero padding to a multiple of 64
-//!      …     …  vector section: count × dimension f32 LE, row-major, 64-byte aligned
-//! ```
+//! On-disk layout of format version 1 (see `FORMAT.md` beside this crate for the full specification).
 
 use serde::{Deserialize, Serialize};
 
 pub const MAGIC: &[u8; 8] = b"FAILRAGX";
-pub const FORMAT_MAJOR: u16 = 0;
-pub const FORMAT_MINOR: u16 = 1;
-pub const HEADER_LEN: usize = 128;
-pub const VECTOR_ALIGN: usize = 64;
-pub const ELEMENT_F32: u32 = 0;
+pub const FORMAT_MAJOR: u16 = 1;
+pub const FORMAT_MINOR: u16 = 0;
+/// Fixed header; the section table follows at [`HEADER_LEN`].
+pub const HEADER_LEN: usize = 64;
+pub const SECTION_ENTRY_LEN: usize = 32;
+pub const MAX_SECTIONS: u32 = 64;
+/// Every section starts at a multiple of this.
+pub const SECTION_ALIGN: usize = 64;
+pub const MAX_DIMENSION: u32 = 65_536;
+
+/// Header field offsets.
+pub(crate) mod at {
+    pub const MAJOR: usize = 8;
+    pub const MINOR: usize = 10;
+    pub const ELEMENT: usize = 12;
+    pub const DIMENSION: usize = 16;
+    pub const SECTIONS: usize = 20;
+    pub const COUNT: usize = 24;
+    pub const TABLE_OFFSET: usize = 32;
+    pub const TABLE_CRC: usize = 40;
+    pub const HEADER_CRC: usize = 60;
+}
+
+/// How vector components are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ElementType {
+    F32,
+    /// IEEE binary16: half the bytes; queries stay f32, entries are widened while scanning.
+    F16,
+}
+
+impl ElementType {
+    pub fn code(self) -> u32 {
+        match self {
+            Self::F32 => 0,
+            Self::F16 => 1,
+        }
+    }
+    pub fn from_code(code: u32) -> Option<Self> {
+        match code {
+            0 => Some(Self::F32),
+            1 => Some(Self::F16),
+            _ => None,
+        }
+    }
+    pub fn size(self) -> usize {
+        match self {
+            Self::F32 => 4,
+            Self::F16 => 2,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::F16 => "f16",
+        }
+    }
+}
+
+/// Section kinds. Unknown kinds are skipped unless their entry carries [`FLAG_REQUIRED`].
+pub mod kind {
+    /// postcard [`super::IndexMeta`]: model identity and per-operation settings.
+    pub const META: u32 = 1;
+    /// postcard `Vec<EntryRecord>`, one per vector.
+    pub const RECORDS: u32 = 2;
+    /// count × dimension elements, row-major.
+    pub const VECTORS: u32 = 3;
+    /// count f32: the L2 norm of each stored vector (after f16 rounding, if any).
+    pub const NORMS: u32 = 4;
+    /// Optional: a JPEG thumbnail per entry, the examples the VLM stage sends.
+    pub const THUMBNAILS: u32 = 5;
+
+    pub fn name(kind: u32) -> &'static str {
+        match kind {
+            META => "meta",
+            RECORDS => "records",
+            VECTORS => "vectors",
+            NORMS => "norms",
+            THUMBNAILS => "thumbnails",
+            _ => "unknown",
+        }
+    }
+}
+
+/// A section a reader must understand to use the file.
+pub const FLAG_REQUIRED: u32 = 1;
 
 /// The embedding model the vectors came from. Queries must come from the same model: the agent compares the
 /// digest of the model file it loads with this one and refuses a mismatch.
@@ -80,13 +141,11 @@ pub struct EntryRecord {
     pub ground_truth_json: String,
 }
 
-/// Everything in the meta section.
+/// The meta section.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct IndexMeta {
     pub model: ModelIdentity,
     pub operations: Vec<OperationSettings>,
-    /// One per vector, in vector order.
-    pub entries: Vec<EntryRecord>,
 }
 
 impl IndexMeta {
@@ -95,6 +154,7 @@ impl IndexMeta {
     }
 }
 
-pub(crate) fn align_up(value: usize, align: usize) -> Option<usize> {
-    value.checked_add(align - 1).map(|v| v / align * align)
+pub(crate) fn align_up(value: u64) -> Option<u64> {
+    let a = SECTION_ALIGN as u64;
+    value.checked_add(a - 1).map(|v| v / a * a)
 }

@@ -1,19 +1,26 @@
 //! `.fidx`: the memory-mapped binary embedding index of labelled failure scenarios.
 //!
 //! One file holds, for every labelled instance (operation / scenario / sampling rate / instance), its L2-normalised
-//! embedding and a record with its ground-truth JSON; plus the identity of the embedding model that made the
-//! vectors and the exact composition settings of each operation, so that live windows are composed and embedded
-//! exactly as the index entries were. Layout: see `FORMAT.md` beside this crate.
+//! embedding (f32 or f16), a record with its ground-truth JSON and optionally a JPEG thumbnail; plus the identity of
+//! the embedding model that made the vectors and the exact composition settings of each operation, so that live
+//! windows are composed and embedded exactly as the index entries were. Layout: `FORMAT.md` beside this crate.
 //!
 //! The reader validates every offset, length and checksum before it hands out a slice, and never panics on any
 //! bytes: a corrupt file is an [`IndexError`], never a crash.
 
 mod format;
+mod kernels;
 pub(crate) mod reader;
 mod search;
 mod writer;
 
-pub use format::{CompositionSettings, EntryRecord, IndexMeta, ModelIdentity, OperationSettings, FORMAT_MAJOR, FORMAT_MINOR, MAGIC};
-pub use reader::{Index, IndexError};
+#[cfg(test)]
+mod tests;
+
+pub use format::{
+    kind, CompositionSettings, ElementType, EntryRecord, IndexMeta, ModelIdentity, OperationSettings, FLAG_REQUIRED,
+    FORMAT_MAJOR, FORMAT_MINOR, MAGIC,
+};
+pub use reader::{Index, IndexError, Vectors};
 pub use search::{Hit, Metric, SearchFilter};
 pub use writer::{IndexWriter, WriteError};

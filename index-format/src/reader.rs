@@ -3,6 +3,7 @@
 use crate::format::*;
 use memmap2::Mmap;
 use std::fs::File;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 /// What is wrong with an index file. Every variant names the field or section at fault.
@@ -18,30 +19,55 @@ pub enum IndexError {
     HeaderChecksum,
     #[error("format major version {found}; this build reads major version {FORMAT_MAJOR}")]
     MajorVersion { found: u16 },
-    #[error("element type {0} is not supported (0 = f32)")]
+    #[error("element type code {0} is not supported (0 = f32, 1 = f16)")]
     ElementType(u32),
-    #[error("dimension {0} is out of range 1..=65536")]
+    #[error("dimension {0} is out of range 1..={MAX_DIMENSION}")]
     Dimension(u32),
+    #[error("section count {0} is out of range 1..={MAX_SECTIONS}")]
+    SectionCount(u32),
+    #[error("section table [{offset}, +{len}) lies outside the {file_len}-byte file")]
+    TableBounds { offset: u64, len: u64, file_len: usize },
+    #[error("section table checksum mismatch: the table is corrupt")]
+    TableChecksum,
     #[error("{section} section [{offset}, +{len}) lies outside the {file_len}-byte file or overlaps the header")]
     SectionBounds { section: &'static str, offset: u64, len: u64, file_len: usize },
-    #[error("meta and vector sections overlap")]
-    SectionsOverlap,
-    #[error("vector section offset {0} is not 64-byte aligned")]
-    Misaligned(u64),
-    #[error("vector section is {len} bytes, but {count} entries x {dim} dims x 4 bytes = {expected:?}")]
-    VectorLength { len: u64, count: u64, dim: u32, expected: Option<u64> },
+    #[error("{first} and {second} sections overlap")]
+    SectionsOverlap { first: &'static str, second: &'static str },
+    #[error("{0} section appears twice")]
+    DuplicateSection(&'static str),
+    #[error("required section of unknown kind {0}: written by a newer version")]
+    UnknownRequiredSection(u32),
+    #[error("{0} section is missing")]
+    MissingSection(&'static str),
+    #[error("{section} section offset {offset} is not 64-byte aligned")]
+    Misaligned { section: &'static str, offset: u64 },
+    #[error("{section} section is {len} bytes, but {count} entries need {expected:?}")]
+    SectionLength { section: &'static str, len: u64, count: u64, expected: Option<u64> },
     #[error("{0} section checksum mismatch: the file is corrupt")]
     Checksum(&'static str),
-    #[error("meta section cannot be decoded: {0}")]
-    Meta(postcard::Error),
-    #[error("meta section lists {records} entry records, header says {count}")]
+    #[error("{section} section cannot be decoded: {source}")]
+    Decode { section: &'static str, source: postcard::Error },
+    #[error("records section lists {records} entries, header says {count}")]
     RecordCount { records: usize, count: u64 },
     #[error("meta section says embedding size {meta}, header says {header}")]
     MetaDimension { meta: u32, header: u32 },
     #[error("entry {entry} names operation {operation:?}, which has no settings")]
     UnknownOperation { entry: usize, operation: String },
+    #[error("entry {entry} has a non-finite norm")]
+    BadNorm { entry: usize },
+    #[error("thumbnail table is inconsistent at entry {entry}")]
+    ThumbnailTable { entry: usize },
+    #[error("index was built with model {index_model} (sha256 {index_sha256}), the query model has sha256 {query_sha256}")]
+    ModelMismatch { index_model: String, index_sha256: String, query_sha256: String },
     #[error("this build reads little-endian files on little-endian hosts only")]
     Endianness,
+}
+
+/// The vectors, typed by their storage.
+#[derive(Debug, Clone, Copy)]
+pub enum Vectors<'a> {
+    F32(&'a [f32]),
+    F16(&'a [half::f16]),
 }
 
 /// An open, validated index. Cheap to share behind an `Arc`; the mapping stays valid even when the file is
@@ -50,33 +76,38 @@ pub struct Index {
     path: PathBuf,
     map: Mmap,
     meta: IndexMeta,
+    records: Vec<EntryRecord>,
+    element: ElementType,
     dim: usize,
     count: usize,
-    vec_offset: usize,
-    vec_crc: u32,
     minor: u16,
+    vectors: Range<usize>,
+    norms: Range<usize>,
+    /// Offsets range and blob range of the thumbnail section, if present.
+    thumbnails: Option<(Range<usize>, Range<usize>)>,
+    vec_crc: u32,
+    /// Per entry, the position of its operation in `meta.operations` (filters compare integers, not strings).
+    pub(crate) entry_operation: Vec<u32>,
+    pub(crate) entry_rate: Vec<f32>,
 }
 
-fn read_u16(b: &[u8], at: usize) -> u16 {
+pub(crate) fn u16_at(b: &[u8], at: usize) -> u16 {
     u16::from_le_bytes([b[at], b[at + 1]])
 }
-fn read_u32(b: &[u8], at: usize) -> u32 {
+pub(crate) fn u32_at(b: &[u8], at: usize) -> u32 {
     u32::from_le_bytes([b[at], b[at + 1], b[at + 2], b[at + 3]])
 }
-fn read_u64(b: &[u8], at: usize) -> u64 {
+pub(crate) fn u64_at(b: &[u8], at: usize) -> u64 {
     let mut a = [0u8; 8];
     a.copy_from_slice(&b[at..at + 8]);
     u64::from_le_bytes(a)
 }
 
-/// Checks `[offset, offset+len)` lies inside the file, after the header; returns it as a usize range.
-fn section(name: &'static str, offset: u64, len: u64, file_len: usize) -> Result<std::ops::Range<usize>, IndexError> {
-    let err = || IndexError::SectionBounds { section: name, offset, len, file_len };
-    let end = offset.checked_add(len).ok_or_else(err)?;
-    if offset < HEADER_LEN as u64 || end > file_len as u64 {
-        return Err(err());
-    }
-    Ok(offset as usize..end as usize)
+struct Entry {
+    kind: u32,
+    len: u64,
+    crc: u32,
+    range: Range<usize>,
 }
 
 impl Index {
@@ -90,7 +121,8 @@ impl Index {
         Self::from_map(path.to_path_buf(), map)
     }
 
-    fn from_map(path: PathBuf, map: Mmap) -> Result<Self, IndexError> {
+    /// Validates a mapping. Public for the fuzz target, which maps anonymous memory.
+    pub fn from_map(path: PathBuf, map: Mmap) -> Result<Self, IndexError> {
         if cfg!(target_endian = "big") {
             return Err(IndexError::Endianness);
         }
@@ -101,87 +133,222 @@ impl Index {
         if &b[0..8] != MAGIC {
             return Err(IndexError::Magic);
         }
-        if crc32fast::hash(&b[0..72]) != read_u32(b, 72) {
+        if crc32fast::hash(&b[..at::HEADER_CRC]) != u32_at(b, at::HEADER_CRC) {
             return Err(IndexError::HeaderChecksum);
         }
-        let major = read_u16(b, 8);
+        let major = u16_at(b, at::MAJOR);
         if major != FORMAT_MAJOR {
             return Err(IndexError::MajorVersion { found: major });
         }
-        let minor = read_u16(b, 10);
-        let elem = read_u32(b, 12);
-        if elem != ELEMENT_F32 {
-            return Err(IndexError::ElementType(elem));
-        }
-        let dim = read_u32(b, 16);
-        if dim == 0 || dim > 65536 {
+        let minor = u16_at(b, at::MINOR);
+        let code = u32_at(b, at::ELEMENT);
+        let element = ElementType::from_code(code).ok_or(IndexError::ElementType(code))?;
+        let dim = u32_at(b, at::DIMENSION);
+        if dim == 0 || dim > MAX_DIMENSION {
             return Err(IndexError::Dimension(dim));
         }
-        let count = read_u64(b, 24);
-        let meta = section("meta", read_u64(b, 32), read_u64(b, 40), b.len())?;
-        let (vec_off, vec_len) = (read_u64(b, 48), read_u64(b, 56));
-        let vectors = section("vector", vec_off, vec_len, b.len())?;
-        if meta.start < vectors.end && vectors.start < meta.end {
-            return Err(IndexError::SectionsOverlap);
+        let n_sections = u32_at(b, at::SECTIONS);
+        if n_sections == 0 || n_sections > MAX_SECTIONS {
+            return Err(IndexError::SectionCount(n_sections));
         }
-        if vec_off % VECTOR_ALIGN as u64 != 0 {
-            return Err(IndexError::Misaligned(vec_off));
+        let count = u64_at(b, at::COUNT);
+        let table_off = u64_at(b, at::TABLE_OFFSET);
+        let table_len = n_sections as u64 * SECTION_ENTRY_LEN as u64;
+        let table_end = table_off.checked_add(table_len);
+        let table = match table_end {
+            Some(end) if table_off >= HEADER_LEN as u64 && end <= b.len() as u64 => table_off as usize..end as usize,
+            _ => return Err(IndexError::TableBounds { offset: table_off, len: table_len, file_len: b.len() }),
+        };
+        if crc32fast::hash(&b[table.clone()]) != u32_at(b, at::TABLE_CRC) {
+            return Err(IndexError::TableChecksum);
         }
-        let expected = count.checked_mul(dim as u64).and_then(|n| n.checked_mul(4));
-        if expected != Some(vec_len) {
-            return Err(IndexError::VectorLength { len: vec_len, count, dim, expected });
+
+        let mut known: Vec<Entry> = Vec::new();
+        for i in 0..n_sections as usize {
+            let e = table.start + i * SECTION_ENTRY_LEN;
+            let (kind_code, flags) = (u32_at(b, e), u32_at(b, e + 4));
+            let (offset, len, crc) = (u64_at(b, e + 8), u64_at(b, e + 16), u32_at(b, e + 24));
+            let name = kind::name(kind_code);
+            let end = offset.checked_add(len);
+            let range = match end {
+                Some(end) if offset >= table.end as u64 && end <= b.len() as u64 => offset as usize..end as usize,
+                _ => return Err(IndexError::SectionBounds { section: name, offset, len, file_len: b.len() }),
+            };
+            if name == "unknown" {
+                if flags & FLAG_REQUIRED != 0 {
+                    return Err(IndexError::UnknownRequiredSection(kind_code));
+                }
+                continue; // optional and unknown: skipped, as the compatibility rules say
+            }
+            if known.iter().any(|k| k.kind == kind_code) {
+                return Err(IndexError::DuplicateSection(name));
+            }
+            if let Some(other) = known.iter().find(|k| k.range.start < range.end && range.start < k.range.end) {
+                return Err(IndexError::SectionsOverlap { first: kind::name(other.kind), second: name });
+            }
+            if offset % SECTION_ALIGN as u64 != 0 {
+                return Err(IndexError::Misaligned { section: name, offset });
+            }
+            known.push(Entry { kind: kind_code, len, crc, range });
         }
-        if crc32fast::hash(&b[meta.clone()]) != read_u32(b, 64) {
-            return Err(IndexError::Checksum("meta"));
+        let find = |k: u32| known.iter().find(|e| e.kind == k);
+        let need = |k: u32| find(k).ok_or(IndexError::MissingSection(kind::name(k)));
+        let (vec_e, norm_e, rec_e, meta_e) = (need(kind::VECTORS)?, need(kind::NORMS)?, need(kind::RECORDS)?, need(kind::META)?);
+
+        let expected_vec = count.checked_mul(dim as u64).and_then(|n| n.checked_mul(element.size() as u64));
+        if expected_vec != Some(vec_e.len) {
+            return Err(IndexError::SectionLength { section: "vectors", len: vec_e.len, count, expected: expected_vec });
         }
-        let vec_crc = crc32fast::hash(&b[vectors.clone()]);
-        if vec_crc != read_u32(b, 68) {
-            return Err(IndexError::Checksum("vector"));
+        let expected_norms = count.checked_mul(4);
+        if expected_norms != Some(norm_e.len) {
+            return Err(IndexError::SectionLength { section: "norms", len: norm_e.len, count, expected: expected_norms });
         }
-        let decoded: IndexMeta = postcard::from_bytes(&b[meta]).map_err(IndexError::Meta)?;
-        if decoded.entries.len() as u64 != count {
-            return Err(IndexError::RecordCount { records: decoded.entries.len(), count });
+        for e in &known {
+            if crc32fast::hash(&b[e.range.clone()]) != e.crc {
+                return Err(IndexError::Checksum(kind::name(e.kind)));
+            }
         }
-        if decoded.model.embedding_dim != dim {
-            return Err(IndexError::MetaDimension { meta: decoded.model.embedding_dim, header: dim });
+        let meta: IndexMeta = postcard::from_bytes(&b[meta_e.range.clone()])
+            .map_err(|source| IndexError::Decode { section: "meta", source })?;
+        let records: Vec<EntryRecord> = postcard::from_bytes(&b[rec_e.range.clone()])
+            .map_err(|source| IndexError::Decode { section: "records", source })?;
+        if records.len() as u64 != count {
+            return Err(IndexError::RecordCount { records: records.len(), count });
         }
-        if let Some((entry, e)) =
-            decoded.entries.iter().enumerate().find(|(_, e)| decoded.operation(&e.operation).is_none())
-        {
-            return Err(IndexError::UnknownOperation { entry, operation: e.operation.clone() });
+        if meta.model.embedding_dim != dim {
+            return Err(IndexError::MetaDimension { meta: meta.model.embedding_dim, header: dim });
         }
+        let mut entry_operation = Vec::with_capacity(records.len());
+        let mut entry_rate = Vec::with_capacity(records.len());
+        for (entry, r) in records.iter().enumerate() {
+            let op = meta
+                .operations
+                .iter()
+                .position(|o| o.name == r.operation)
+                .ok_or_else(|| IndexError::UnknownOperation { entry, operation: r.operation.clone() })?;
+            entry_operation.push(op as u32);
+            entry_rate.push(r.rate_hz);
+        }
+        let thumbnails = match find(kind::THUMBNAILS) {
+            Some(t) => Some(Self::thumbnail_ranges(b, t.range.clone(), count)?),
+            None => None,
+        };
+        let vec_crc = vec_e.crc;
+        let (vectors, norms) = (vec_e.range.clone(), norm_e.range.clone());
         let index = Self {
             path,
             map,
-            meta: decoded,
+            meta,
+            records,
+            element,
             dim: dim as usize,
             count: count as usize,
-            vec_offset: vectors.start,
-            vec_crc,
             minor,
+            vectors,
+            norms,
+            thumbnails,
+            vec_crc,
+            entry_operation,
+            entry_rate,
         };
-        // The vector section is 64-byte aligned in a page-aligned mapping, so this cast cannot fail; checked anyway.
-        bytemuck::try_cast_slice::<u8, f32>(index.vector_bytes()).map_err(|_| IndexError::Misaligned(vec_off))?;
+        // Sections are 64-byte aligned in a page-aligned mapping, so these casts cannot fail; checked anyway.
+        let aligned = match index.element {
+            ElementType::F32 => bytemuck::try_cast_slice::<u8, f32>(&index.map[index.vectors.clone()]).is_ok(),
+            ElementType::F16 => bytemuck::try_cast_slice::<u8, half::f16>(&index.map[index.vectors.clone()]).is_ok(),
+        };
+        if !aligned || bytemuck::try_cast_slice::<u8, f32>(&index.map[index.norms.clone()]).is_err() {
+            return Err(IndexError::Misaligned { section: "vectors", offset: index.vectors.start as u64 });
+        }
+        if let Some(entry) = index.norms().iter().position(|n| !n.is_finite()) {
+            return Err(IndexError::BadNorm { entry });
+        }
         Ok(index)
     }
 
-    fn vector_bytes(&self) -> &[u8] {
-        &self.map[self.vec_offset..self.vec_offset + self.count * self.dim * 4]
+    /// Validates the thumbnail table: count matches, offsets start at 0, never decrease, end inside the blob.
+    fn thumbnail_ranges(b: &[u8], section: Range<usize>, count: u64) -> Result<(Range<usize>, Range<usize>), IndexError> {
+        let bad = |entry| IndexError::ThumbnailTable { entry };
+        let s = &b[section.clone()];
+        if s.len() < 8 || u64_at(s, 0) != count {
+            return Err(bad(0));
+        }
+        let table_len = count.checked_add(1).and_then(|n| n.checked_mul(8)).and_then(|n| n.checked_add(8)).ok_or(bad(0))?;
+        if table_len > s.len() as u64 {
+            return Err(bad(0));
+        }
+        let blob_len = s.len() as u64 - table_len;
+        let mut prev = 0u64;
+        for i in 0..=count as usize {
+            let off = u64_at(s, 8 + i * 8);
+            if (i == 0 && off != 0) || off < prev || off > blob_len {
+                return Err(bad(i));
+            }
+            prev = off;
+        }
+        if prev != blob_len {
+            return Err(bad(count as usize));
+        }
+        let offsets = section.start + 8..section.start + table_len as usize;
+        Ok((offsets, section.start + table_len as usize..section.end))
     }
 
-    /// All vectors, row-major, `len() * dimension()` floats.
-    pub fn vectors(&self) -> &[f32] {
+    /// All vectors, row-major.
+    pub fn vectors(&self) -> Vectors<'_> {
         // Validated in `from_map`; an empty slice is the impossible fallback, never a panic.
-        bytemuck::try_cast_slice(self.vector_bytes()).unwrap_or(&[])
+        let bytes = &self.map[self.vectors.clone()];
+        match self.element {
+            ElementType::F32 => Vectors::F32(bytemuck::try_cast_slice(bytes).unwrap_or(&[])),
+            ElementType::F16 => Vectors::F16(bytemuck::try_cast_slice(bytes).unwrap_or(&[])),
+        }
     }
 
-    /// The vector of entry `i`, if it exists.
-    pub fn vector(&self, i: usize) -> Option<&[f32]> {
-        self.vectors().get(i * self.dim..(i + 1) * self.dim)
+    /// Entry `i`'s vector widened to f32.
+    pub fn vector(&self, i: usize) -> Option<Vec<f32>> {
+        let r = i.checked_mul(self.dim)?..(i + 1).checked_mul(self.dim)?;
+        match self.vectors() {
+            Vectors::F32(v) => v.get(r).map(<[f32]>::to_vec),
+            Vectors::F16(v) => v.get(r).map(|s| s.iter().map(|h| h.to_f32()).collect()),
+        }
+    }
+
+    /// The stored L2 norm of every vector.
+    pub fn norms(&self) -> &[f32] {
+        bytemuck::try_cast_slice(&self.map[self.norms.clone()]).unwrap_or(&[])
+    }
+
+    /// Entry `i`'s JPEG thumbnail, if the index has one for it.
+    pub fn thumbnail(&self, i: usize) -> Option<&[u8]> {
+        let (offsets, blob) = self.thumbnails.as_ref()?;
+        let o = &self.map[offsets.clone()];
+        if i >= self.count {
+            return None;
+        }
+        let (start, end) = (u64_at(o, i * 8) as usize, u64_at(o, i * 8 + 8) as usize);
+        let bytes = self.map.get(blob.start + start..blob.start + end)?;
+        (!bytes.is_empty()).then_some(bytes)
+    }
+
+    pub fn has_thumbnails(&self) -> bool {
+        self.thumbnails.is_some()
+    }
+
+    /// Refuses queries from another model than the one the index was built with.
+    pub fn check_model(&self, query_sha256: &str) -> Result<(), IndexError> {
+        if self.meta.model.sha256 != query_sha256 {
+            return Err(IndexError::ModelMismatch {
+                index_model: self.meta.model.name.clone(),
+                index_sha256: self.meta.model.sha256.clone(),
+                query_sha256: query_sha256.to_string(),
+            });
+        }
+        Ok(())
     }
 
     pub fn meta(&self) -> &IndexMeta {
         &self.meta
+    }
+    pub fn records(&self) -> &[EntryRecord] {
+        &self.records
     }
     pub fn len(&self) -> usize {
         self.count
@@ -191,6 +358,9 @@ impl Index {
     }
     pub fn dimension(&self) -> usize {
         self.dim
+    }
+    pub fn element_type(&self) -> ElementType {
+        self.element
     }
     pub fn path(&self) -> &Path {
         &self.path
@@ -204,114 +374,5 @@ impl Index {
     /// CRC-32 of the vector section as 8 hex digits: identifies the index content in verdicts.
     pub fn content_id(&self) -> String {
         format!("{:08x}", self.vec_crc)
-    }
-}
-
-#[cfg(test)]
-pub(crate) mod tests {
-    use super::*;
-    use crate::writer::IndexWriter;
-
-    pub(crate) fn small_writer() -> IndexWriter {
-        let model = ModelIdentity { name: "m.onnx".into(), sha256: "ab".repeat(32), input_size: 224, embedding_dim: 4 };
-        let comp = CompositionSettings {
-            frames_per_window: 4,
-            columns: 2,
-            rows: 2,
-            tile_width: 160,
-            tile_height: 120,
-            canvas_side: 320,
-            background: [0, 0, 0],
-        };
-        let ops = vec![OperationSettings { name: "pick".into(), template_json: "{}".into(), composition: comp }];
-        let mut w = IndexWriter::new(model, ops);
-        for (i, s) in ["normal", "dropped", "flipped"].iter().enumerate() {
-            let mut v = [0.0f32; 4];
-            v[i] = 1.0;
-            let rec = EntryRecord {
-                operation: "pick".into(),
-                scenario: s.to_string(),
-                rate_hz: 2.0,
-                instance: "i0".into(),
-                ground_truth_json: "{}".into(),
-            };
-            w.push(rec, &v).expect("valid entry");
-        }
-        w
-    }
-
-    fn open_bytes(bytes: &[u8]) -> Result<Index, IndexError> {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let p = dir.path().join("x.fidx");
-        std::fs::write(&p, bytes).expect("write");
-        Index::open(&p)
-    }
-
-    #[test]
-    fn round_trip() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let p = dir.path().join("a.fidx");
-        let w = small_writer();
-        w.write(&p).expect("write");
-        let idx = Index::open(&p).expect("open");
-        assert_eq!(idx.len(), 3);
-        assert_eq!(idx.dimension(), 4);
-        assert_eq!(idx.vector(1), Some(&[0.0, 1.0, 0.0, 0.0][..]));
-        assert_eq!(idx.vector(3), None);
-        assert_eq!(idx.meta().entries[2].scenario, "flipped");
-        // deterministic bytes
-        assert_eq!(std::fs::read(&p).expect("read"), w.to_bytes().expect("bytes"));
-        // no temporary file left behind
-        assert_eq!(std::fs::read_dir(dir.path()).expect("ls").count(), 1);
-    }
-
-    #[test]
-    fn every_truncation_is_an_error() {
-        let bytes = small_writer().to_bytes().expect("bytes");
-        for len in 0..bytes.len() {
-            assert!(open_bytes(&bytes[..len]).is_err(), "truncation to {len} bytes accepted");
-        }
-    }
-
-    #[test]
-    fn every_bit_flip_is_an_error() {
-        let bytes = small_writer().to_bytes().expect("bytes");
-        for pos in 0..bytes.len() {
-            let mut b = bytes.clone();
-            b[pos] ^= 0x10;
-            // Flips in padding bytes (zero, not covered by a checksum) are harmless; all others must be caught.
-            let in_padding = (76..128).contains(&pos) || {
-                let meta_end = 128 + read_u64(&bytes, 40) as usize;
-                (meta_end..read_u64(&bytes, 48) as usize).contains(&pos)
-            };
-            let r = open_bytes(&b);
-            if !in_padding {
-                assert!(r.is_err(), "bit flip at byte {pos} accepted");
-            }
-        }
-    }
-
-    #[test]
-    fn hostile_headers_are_named() {
-        let bytes = small_writer().to_bytes().expect("bytes");
-        let reseal = |mut b: Vec<u8>| {
-            let crc = crc32fast::hash(&b[0..72]);
-            b[72..76].copy_from_slice(&crc.to_le_bytes());
-            b
-        };
-        let mut huge = bytes.clone();
-        huge[24..32].copy_from_slice(&u64::MAX.to_le_bytes());
-        assert!(matches!(open_bytes(&reseal(huge)), Err(IndexError::VectorLength { expected: None, .. })));
-        let mut far = bytes.clone();
-        far[48..56].copy_from_slice(&(u64::MAX - 4).to_le_bytes());
-        assert!(matches!(open_bytes(&reseal(far)), Err(IndexError::SectionBounds { section: "vector", .. })));
-        let mut overlap = bytes.clone();
-        overlap[48..56].copy_from_slice(&128u64.to_le_bytes());
-        assert!(matches!(open_bytes(&reseal(overlap)), Err(IndexError::SectionsOverlap)));
-        let mut major = bytes.clone();
-        major[8..10].copy_from_slice(&7u16.to_le_bytes());
-        assert!(matches!(open_bytes(&reseal(major)), Err(IndexError::MajorVersion { found: 7 })));
-        assert!(matches!(open_bytes(&[b'x'; 200]), Err(IndexError::Magic)));
-        assert!(matches!(open_bytes(b"FAILRAGX"), Err(IndexError::TooShort { len: 8 })));
     }
 }

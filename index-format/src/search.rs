@@ -1,14 +1,16 @@
 //! Exact top-k search over an [`Index`], with the paper's three metrics.
 
-use crate::reader::Index;
+use crate::kernels::{self, Kernel};
+use crate::reader::{Index, Vectors};
 use std::cmp::Ordering;
+use std::collections::BinaryHeap;
 
 /// How query and entry are compared. Every metric is turned into a distance (smaller is nearer) so results sort
 /// the same way whatever the metric.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Metric {
-    /// `1 - cos(q, e)`.
+    /// `1 - cos(q, e)`: 0 for the same direction, 1 for orthogonal, 2 for opposite.
     Cosine,
     /// Euclidean distance `|q - e|`.
     L2,
@@ -17,6 +19,8 @@ pub enum Metric {
 }
 
 impl Metric {
+    pub const ALL: [Metric; 3] = [Metric::Cosine, Metric::L2, Metric::Dot];
+
     pub fn name(self) -> &'static str {
         match self {
             Self::Cosine => "cosine",
@@ -34,17 +38,23 @@ impl Metric {
         }
     }
 
-    /// Distance between `q` (with precomputed norm `q_norm`) and `e`.
-    pub fn distance(self, q: &[f32], q_norm: f32, e: &[f32]) -> f32 {
+    /// Distance between `q` and `e` (plain code, for callers outside the index scan).
+    pub fn distance(self, q: &[f32], e: &[f32]) -> f32 {
+        let norm = |v: &[f32]| kernels::dot(v, v).sqrt();
         match self {
-            Self::Cosine => {
-                let (dot, e_norm2) = q.iter().zip(e).fold((0.0f32, 0.0f32), |(d, n), (a, b)| (d + a * b, n + b * b));
-                let denom = q_norm * e_norm2.sqrt();
-                if denom > 0.0 { 1.0 - dot / denom } else { 1.0 }
-            }
+            Self::Cosine => cosine_distance(kernels::dot(q, e), norm(q), norm(e)),
             Self::L2 => q.iter().zip(e).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt(),
-            Self::Dot => -q.iter().zip(e).map(|(a, b)| a * b).sum::<f32>(),
+            Self::Dot => -kernels::dot(q, e),
         }
+    }
+}
+
+fn cosine_distance(dot: f32, q_norm: f32, e_norm: f32) -> f32 {
+    let denom = q_norm * e_norm;
+    if denom > 0.0 {
+        1.0 - dot / denom
+    } else {
+        1.0
     }
 }
 
@@ -62,6 +72,26 @@ pub struct SearchFilter<'a> {
     pub rate_hz: Option<f32>,
 }
 
+/// Orders hits by distance, then entry (so ties are deterministic); a max-heap of these keeps the k nearest.
+struct ByDistance(Hit);
+
+impl PartialEq for ByDistance {
+    fn eq(&self, other: &Self) -> bool {
+        self.cmp(other) == Ordering::Equal
+    }
+}
+impl Eq for ByDistance {}
+impl PartialOrd for ByDistance {
+    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+        Some(self.cmp(other))
+    }
+}
+impl Ord for ByDistance {
+    fn cmp(&self, other: &Self) -> Ordering {
+        self.0.distance.total_cmp(&other.0.distance).then(self.0.entry.cmp(&other.0.entry))
+    }
+}
+
 impl Index {
     /// The `k` nearest entries to `query` that pass `filter`, nearest first; ties keep index order. A query of
     /// the wrong dimension, or one with non-finite values, finds nothing.
@@ -69,63 +99,42 @@ impl Index {
         if query.len() != self.dimension() || query.iter().any(|v| !v.is_finite()) || k == 0 {
             return Vec::new();
         }
-        let q_norm = query.iter().map(|v| v * v).sum::<f32>().sqrt();
-        let entries = &self.meta().entries;
-        let mut hits: Vec<Hit> = self
-            .vectors()
-            .chunks_exact(self.dimension())
-            .enumerate()
-            .filter(|(i, _)| {
-                let rec = &entries[*i];
-                filter.operation.is_none_or(|op| rec.operation == op)
-                    && filter.rate_hz.is_none_or(|r| (rec.rate_hz - r).abs() <= 1e-4 * r.abs().max(1.0))
-            })
-            .map(|(entry, e)| Hit { entry, distance: metric.distance(query, q_norm, e) })
-            .collect();
-        hits.sort_by(|a, b| a.distance.partial_cmp(&b.distance).unwrap_or(Ordering::Equal).then(a.entry.cmp(&b.entry)));
-        hits.truncate(k);
-        hits
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn index() -> (tempfile::TempDir, Index) {
-        let dir = tempfile::tempdir().expect("tempdir");
-        let p = dir.path().join("a.fidx");
-        crate::reader::tests::small_writer().write(&p).expect("write");
-        let idx = Index::open(&p).expect("open");
-        (dir, idx)
-    }
-
-    #[test]
-    fn nearest_first_for_every_metric() {
-        let (_d, idx) = index();
-        let q = [0.1, 0.9, 0.05, 0.0];
-        for m in [Metric::Cosine, Metric::L2, Metric::Dot] {
-            let hits = idx.search(&q, 2, m, &SearchFilter::default());
-            assert_eq!(hits.len(), 2);
-            assert_eq!(hits[0].entry, 1, "{m:?}");
-            assert_eq!(hits[1].entry, 0, "{m:?}");
-            assert!(hits[0].distance <= hits[1].distance);
+        let op = match filter.operation {
+            Some(name) => match self.meta().operations.iter().position(|o| o.name == name) {
+                Some(i) => Some(i as u32),
+                None => return Vec::new(),
+            },
+            None => None,
+        };
+        let rate = filter.rate_hz;
+        let (ops, rates) = (&self.entry_operation, &self.entry_rate);
+        let keep = |i: usize| {
+            op.is_none_or(|o| ops[i] == o) && rate.is_none_or(|r| (rates[i] - r).abs() <= 1e-4 * r.abs().max(1.0))
+        };
+        let q_norm = kernels::dot(query, query).sqrt();
+        let norms = self.norms();
+        let kernel = if metric == Metric::L2 { Kernel::L2Squared } else { Kernel::Dot };
+        let mut heap: BinaryHeap<ByDistance> = BinaryHeap::with_capacity(k + 1);
+        let mut visit = |entry: usize, v: f32| {
+            let distance = match metric {
+                Metric::Cosine => cosine_distance(v, q_norm, norms[entry]),
+                Metric::L2 => v.max(0.0).sqrt(),
+                Metric::Dot => -v,
+            };
+            let hit = ByDistance(Hit { entry, distance });
+            if heap.len() < k {
+                heap.push(hit);
+            } else if heap.peek().is_some_and(|worst| hit < *worst) {
+                heap.pop();
+                heap.push(hit);
+            }
+        };
+        match self.vectors() {
+            Vectors::F32(rows) => kernels::scan_f32(query, rows, self.dimension(), kernel, &keep, &mut visit),
+            Vectors::F16(rows) => kernels::scan_f16(query, rows, self.dimension(), kernel, &keep, &mut visit),
         }
-    }
-
-    #[test]
-    fn filters_and_bad_queries() {
-        let (_d, idx) = index();
-        let q = [1.0, 0.0, 0.0, 0.0];
-        let none = SearchFilter { operation: Some("other"), rate_hz: None };
-        assert!(idx.search(&q, 3, Metric::Cosine, &none).is_empty());
-        let wrong_rate = SearchFilter { operation: Some("pick"), rate_hz: Some(1.0) };
-        assert!(idx.search(&q, 3, Metric::Cosine, &wrong_rate).is_empty());
-        let right = SearchFilter { operation: Some("pick"), rate_hz: Some(2.0) };
-        assert_eq!(idx.search(&q, 3, Metric::Cosine, &right).len(), 3);
-        assert!(idx.search(&[1.0, 0.0], 3, Metric::Cosine, &right).is_empty());
-        assert!(idx.search(&[f32::NAN, 0.0, 0.0, 0.0], 3, Metric::Cosine, &right).is_empty());
-        let exact = idx.search(&q, 1, Metric::Cosine, &right);
-        assert!(exact[0].distance.abs() < 1e-6);
+        let mut hits: Vec<Hit> = heap.into_iter().map(|h| h.0).collect();
+        hits.sort_by(|a, b| ByDistance(*a).cmp(&ByDistance(*b)));
+        hits
     }
 }

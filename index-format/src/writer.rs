@@ -1,10 +1,13 @@
-//! Writing an index: deterministic bytes for the same input, and atomic (temporary file in the target's directory,
-//! fsync, rename), so the target path holds either the old index or the complete new one, never half of one.
+//! Writing an index, streaming: vectors go to disk as they are pushed (only records, norms and thumbnail offsets
+//! stay in memory). The file is built under a temporary name in the target's directory, fsynced and renamed, so the
+//! target path holds either the old index or the complete new one, never half of one. The same entries in the same
+//! order give the same bytes.
 
 use crate::format::*;
 use std::fs::{self, File};
-use std::io::{self, Write};
+use std::io::{self, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 #[derive(Debug, thiserror::Error)]
 pub enum WriteError {
@@ -14,107 +17,272 @@ pub enum WriteError {
     NonFinite { entry: usize },
     #[error("entry {entry} names operation {operation:?}, which has no settings in the index")]
     UnknownOperation { entry: usize, operation: String },
+    #[error("embedding dimension {0} is out of range 1..={MAX_DIMENSION}")]
+    BadDimension(u32),
     #[error("the index has no entries")]
     Empty,
-    #[error("cannot encode the meta section: {0}")]
+    #[error("cannot encode a section: {0}")]
     Encode(#[from] postcard::Error),
     #[error("writing {path}: {source}")]
     Io { path: PathBuf, source: io::Error },
 }
 
-/// Collects entries, then writes the file in one go.
+/// Where the vector section starts: after the header and a table with room for every section this writer emits.
+const WRITER_SECTIONS: usize = 5;
+const VECTORS_OFFSET: u64 = {
+    let end = (HEADER_LEN + WRITER_SECTIONS * SECTION_ENTRY_LEN) as u64;
+    end.div_ceil(SECTION_ALIGN as u64) * SECTION_ALIGN as u64
+};
+
+static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+struct Section {
+    kind: u32,
+    flags: u32,
+    offset: u64,
+    len: u64,
+    crc: u32,
+}
+
+/// Streams entries into a new index file; [`IndexWriter::finish`] makes it appear at the target path.
 pub struct IndexWriter {
-    model: ModelIdentity,
-    operations: Vec<OperationSettings>,
-    entries: Vec<EntryRecord>,
-    vectors: Vec<f32>,
+    target: PathBuf,
+    tmp: PathBuf,
+    spool_path: PathBuf,
+    file: BufWriter<File>,
+    spool: BufWriter<File>,
+    meta: IndexMeta,
+    element: ElementType,
+    dim: usize,
+    records: Vec<EntryRecord>,
+    norms: Vec<f32>,
+    thumb_ends: Vec<u64>,
+    vec_crc: crc32fast::Hasher,
+    vec_len: u64,
+    finished: bool,
+}
+
+fn io_at(path: &Path) -> impl Fn(io::Error) -> WriteError + '_ {
+    move |source| WriteError::Io { path: path.to_path_buf(), source }
 }
 
 impl IndexWriter {
-    pub fn new(model: ModelIdentity, operations: Vec<OperationSettings>) -> Self {
-        Self { model, operations, entries: Vec::new(), vectors: Vec::new() }
+    /// Starts a new index that will replace `target` when finished.
+    pub fn create(target: &Path, model: ModelIdentity, operations: Vec<OperationSettings>, element: ElementType) -> Result<Self, WriteError> {
+        if model.embedding_dim == 0 || model.embedding_dim > MAX_DIMENSION {
+            return Err(WriteError::BadDimension(model.embedding_dim));
+        }
+        let dir = match target.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "index".into());
+        let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+        let tmp = dir.join(format!(".{name}.tmp-{}-{n}", std::process::id()));
+        let spool_path = dir.join(format!(".{name}.thumbs-{}-{n}", std::process::id()));
+        let mut file = BufWriter::new(File::create(&tmp).map_err(io_at(&tmp))?);
+        file.write_all(&vec![0u8; VECTORS_OFFSET as usize]).map_err(io_at(&tmp))?;
+        let spool = match File::create(&spool_path) {
+            Ok(f) => BufWriter::new(f),
+            Err(e) => {
+                let _ = fs::remove_file(&tmp);
+                return Err(WriteError::Io { path: spool_path, source: e });
+            }
+        };
+        Ok(Self {
+            target: target.to_path_buf(),
+            tmp,
+            spool_path,
+            file,
+            spool,
+            dim: model.embedding_dim as usize,
+            meta: IndexMeta { model, operations },
+            element,
+            records: Vec::new(),
+            norms: Vec::new(),
+            thumb_ends: Vec::new(),
+            vec_crc: crc32fast::Hasher::new(),
+            vec_len: 0,
+            finished: false,
+        })
     }
 
     pub fn dimension(&self) -> usize {
-        self.model.embedding_dim as usize
+        self.dim
     }
 
-    /// Adds one entry. The vector is stored as given; callers store L2-normalised embeddings.
-    pub fn push(&mut self, record: EntryRecord, vector: &[f32]) -> Result<(), WriteError> {
-        let entry = self.entries.len();
-        if vector.len() != self.dimension() {
-            return Err(WriteError::Dimension { entry, got: vector.len(), expected: self.dimension() });
+    pub fn len(&self) -> usize {
+        self.records.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.records.is_empty()
+    }
+
+    /// Appends one entry: its record, its vector (stored as given in the writer's element type; callers store
+    /// L2-normalised embeddings), and optionally a JPEG thumbnail.
+    pub fn push(&mut self, record: EntryRecord, vector: &[f32], thumbnail: Option<&[u8]>) -> Result<(), WriteError> {
+        let entry = self.records.len();
+        if vector.len() != self.dim {
+            return Err(WriteError::Dimension { entry, got: vector.len(), expected: self.dim });
         }
         if vector.iter().any(|v| !v.is_finite()) {
             return Err(WriteError::NonFinite { entry });
         }
-        if !self.operations.iter().any(|o| o.name == record.operation) {
+        if self.meta.operation(&record.operation).is_none() {
             return Err(WriteError::UnknownOperation { entry, operation: record.operation });
         }
-        self.entries.push(record);
-        self.vectors.extend_from_slice(vector);
+        let mut bytes = Vec::with_capacity(self.dim * self.element.size());
+        let mut norm2 = 0.0f64;
+        match self.element {
+            ElementType::F32 => {
+                for v in vector {
+                    bytes.extend_from_slice(&v.to_le_bytes());
+                    norm2 += (*v as f64) * (*v as f64);
+                }
+            }
+            ElementType::F16 => {
+                for v in vector {
+                    let h = half::f16::from_f32(*v);
+                    if !h.is_finite() {
+                        return Err(WriteError::NonFinite { entry });
+                    }
+                    bytes.extend_from_slice(&h.to_le_bytes());
+                    norm2 += (h.to_f32() as f64).powi(2);
+                }
+            }
+        }
+        self.file.write_all(&bytes).map_err(io_at(&self.tmp))?;
+        self.vec_crc.update(&bytes);
+        self.vec_len += bytes.len() as u64;
+        self.norms.push(norm2.sqrt() as f32);
+        let thumb = thumbnail.unwrap_or(&[]);
+        self.spool.write_all(thumb).map_err(io_at(&self.spool_path))?;
+        let prev = self.thumb_ends.last().copied().unwrap_or(0);
+        self.thumb_ends.push(prev + thumb.len() as u64);
+        self.records.push(record);
         Ok(())
     }
 
-    /// The complete file contents.
-    pub fn to_bytes(&self) -> Result<Vec<u8>, WriteError> {
-        if self.entries.is_empty() {
-            return Err(WriteError::Empty);
-        }
-        let meta = IndexMeta { model: self.model.clone(), operations: self.operations.clone(), entries: self.entries.clone() };
-        let meta_bytes = postcard::to_allocvec(&meta)?;
-        let meta_offset = HEADER_LEN;
-        let vec_offset = align_up(meta_offset + meta_bytes.len(), VECTOR_ALIGN).unwrap_or(usize::MAX);
-        let vec_len = self.vectors.len() * 4;
-
-        let mut out = vec![0u8; vec_offset + vec_len];
-        out[meta_offset..meta_offset + meta_bytes.len()].copy_from_slice(&meta_bytes);
-        for (chunk, v) in out[vec_offset..].chunks_exact_mut(4).zip(&self.vectors) {
-            chunk.copy_from_slice(&v.to_le_bytes());
-        }
-        let meta_crc = crc32fast::hash(&meta_bytes);
-        let vec_crc = crc32fast::hash(&out[vec_offset..]);
-
-        let h = &mut out[..HEADER_LEN];
-        h[0..8].copy_from_slice(MAGIC);
-        h[8..10].copy_from_slice(&FORMAT_MAJOR.to_le_bytes());
-        h[10..12].copy_from_slice(&FORMAT_MINOR.to_le_bytes());
-        h[12..16].copy_from_slice(&ELEMENT_F32.to_le_bytes());
-        h[16..20].copy_from_slice(&(self.dimension() as u32).to_le_bytes());
-        h[24..32].copy_from_slice(&(self.entries.len() as u64).to_le_bytes());
-        h[32..40].copy_from_slice(&(meta_offset as u64).to_le_bytes());
-        h[40..48].copy_from_slice(&(meta_bytes.len() as u64).to_le_bytes());
-        h[48..56].copy_from_slice(&(vec_offset as u64).to_le_bytes());
-        h[56..64].copy_from_slice(&(vec_len as u64).to_le_bytes());
-        h[64..68].copy_from_slice(&meta_crc.to_le_bytes());
-        h[68..72].copy_from_slice(&vec_crc.to_le_bytes());
-        let header_crc = crc32fast::hash(&h[0..72]);
-        h[72..76].copy_from_slice(&header_crc.to_le_bytes());
-        Ok(out)
+    fn pad_to_alignment(&mut self, pos: &mut u64) -> Result<(), WriteError> {
+        let aligned = align_up(*pos).unwrap_or(*pos);
+        self.file.write_all(&vec![0u8; (aligned - *pos) as usize]).map_err(io_at(&self.tmp))?;
+        *pos = aligned;
+        Ok(())
     }
 
-    /// Writes the index to `path` atomically.
-    pub fn write(&self, path: &Path) -> Result<(), WriteError> {
-        let bytes = self.to_bytes()?;
-        let io_err = |source| WriteError::Io { path: path.to_path_buf(), source };
-        let dir = match path.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
-        let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "index".into());
-        let tmp = dir.join(format!(".{file_name}.tmp-{}", std::process::id()));
-        let result = (|| {
-            let mut file = File::create(&tmp)?;
-            file.write_all(&bytes)?;
-            file.sync_all()?;
-            drop(file);
-            fs::rename(&tmp, path)?;
-            // Make the rename itself durable.
-            File::open(&dir)?.sync_all()
-        })();
-        if result.is_err() {
-            let _ = fs::remove_file(&tmp);
+    fn section(&mut self, pos: &mut u64, kind: u32, flags: u32, bytes: &[u8]) -> Result<Section, WriteError> {
+        self.pad_to_alignment(pos)?;
+        self.file.write_all(bytes).map_err(io_at(&self.tmp))?;
+        let s = Section { kind, flags, offset: *pos, len: bytes.len() as u64, crc: crc32fast::hash(bytes) };
+        *pos += bytes.len() as u64;
+        Ok(s)
+    }
+
+    /// Writes the remaining sections, the table and the header, then atomically replaces the target.
+    pub fn finish(mut self) -> Result<(), WriteError> {
+        if self.records.is_empty() {
+            return Err(WriteError::Empty);
         }
-        result.map_err(io_err)
+        let mut sections = vec![Section {
+            kind: kind::VECTORS,
+            flags: FLAG_REQUIRED,
+            offset: VECTORS_OFFSET,
+            len: self.vec_len,
+            crc: std::mem::take(&mut self.vec_crc).finalize(),
+        }];
+        let mut pos = VECTORS_OFFSET + self.vec_len;
+        let norms: Vec<u8> = self.norms.iter().flat_map(|n| n.to_le_bytes()).collect();
+        sections.push(self.section(&mut pos, kind::NORMS, FLAG_REQUIRED, &norms)?);
+        let records = postcard::to_allocvec(&self.records)?;
+        sections.push(self.section(&mut pos, kind::RECORDS, FLAG_REQUIRED, &records)?);
+        let meta = postcard::to_allocvec(&self.meta)?;
+        sections.push(self.section(&mut pos, kind::META, FLAG_REQUIRED, &meta)?);
+        if self.thumb_ends.last().copied().unwrap_or(0) > 0 {
+            sections.push(self.thumbnail_section(&mut pos)?);
+        }
+
+        let mut table = Vec::with_capacity(sections.len() * SECTION_ENTRY_LEN);
+        for s in &sections {
+            table.extend_from_slice(&s.kind.to_le_bytes());
+            table.extend_from_slice(&s.flags.to_le_bytes());
+            table.extend_from_slice(&s.offset.to_le_bytes());
+            table.extend_from_slice(&s.len.to_le_bytes());
+            table.extend_from_slice(&s.crc.to_le_bytes());
+            table.extend_from_slice(&0u32.to_le_bytes());
+        }
+        let mut header = [0u8; HEADER_LEN];
+        header[0..8].copy_from_slice(MAGIC);
+        header[at::MAJOR..at::MAJOR + 2].copy_from_slice(&FORMAT_MAJOR.to_le_bytes());
+        header[at::MINOR..at::MINOR + 2].copy_from_slice(&FORMAT_MINOR.to_le_bytes());
+        header[at::ELEMENT..at::ELEMENT + 4].copy_from_slice(&self.element.code().to_le_bytes());
+        header[at::DIMENSION..at::DIMENSION + 4].copy_from_slice(&(self.dim as u32).to_le_bytes());
+        header[at::SECTIONS..at::SECTIONS + 4].copy_from_slice(&(sections.len() as u32).to_le_bytes());
+        header[at::COUNT..at::COUNT + 8].copy_from_slice(&(self.records.len() as u64).to_le_bytes());
+        header[at::TABLE_OFFSET..at::TABLE_OFFSET + 8].copy_from_slice(&(HEADER_LEN as u64).to_le_bytes());
+        header[at::TABLE_CRC..at::TABLE_CRC + 4].copy_from_slice(&crc32fast::hash(&table).to_le_bytes());
+        let crc = crc32fast::hash(&header[..at::HEADER_CRC]);
+        header[at::HEADER_CRC..].copy_from_slice(&crc.to_le_bytes());
+
+        let tmp = self.tmp.clone();
+        let result = (|| -> io::Result<()> {
+            self.file.flush()?;
+            let file = self.file.get_mut();
+            file.seek(SeekFrom::Start(0))?;
+            file.write_all(&header)?;
+            file.write_all(&table)?;
+            file.sync_all()?;
+            fs::rename(&tmp, &self.target)?;
+            let dir = match self.target.parent() {
+                Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+                _ => PathBuf::from("."),
+            };
+            // Make the rename itself durable.
+            File::open(dir)?.sync_all()
+        })();
+        result.map_err(io_at(&tmp))?;
+        self.finished = true;
+        Ok(())
+    }
+
+    /// Thumbnails: u64 count, (count + 1) u64 offsets into the blob, the blob (JPEG bytes, entry after entry).
+    fn thumbnail_section(&mut self, pos: &mut u64) -> Result<Section, WriteError> {
+        self.spool.flush().map_err(io_at(&self.spool_path))?;
+        let mut head = Vec::with_capacity(8 * (self.thumb_ends.len() + 2));
+        head.extend_from_slice(&(self.thumb_ends.len() as u64).to_le_bytes());
+        head.extend_from_slice(&0u64.to_le_bytes());
+        for end in &self.thumb_ends {
+            head.extend_from_slice(&end.to_le_bytes());
+        }
+        self.pad_to_alignment(pos)?;
+        let offset = *pos;
+        let mut crc = crc32fast::Hasher::new();
+        self.file.write_all(&head).map_err(io_at(&self.tmp))?;
+        crc.update(&head);
+        let mut spool = File::open(&self.spool_path).map_err(io_at(&self.spool_path))?;
+        let mut buf = vec![0u8; 1 << 16];
+        let mut copied = 0u64;
+        loop {
+            let n = spool.read(&mut buf).map_err(io_at(&self.spool_path))?;
+            if n == 0 {
+                break;
+            }
+            self.file.write_all(&buf[..n]).map_err(io_at(&self.tmp))?;
+            crc.update(&buf[..n]);
+            copied += n as u64;
+        }
+        let len = head.len() as u64 + copied;
+        *pos += len;
+        Ok(Section { kind: kind::THUMBNAILS, flags: 0, offset, len, crc: crc.finalize() })
+    }
+}
+
+impl Drop for IndexWriter {
+    fn drop(&mut self) {
+        // An unfinished writer leaves nothing behind; the target is untouched.
+        if !self.finished {
+            let _ = fs::remove_file(&self.tmp);
+        }
+        let _ = fs::remove_file(&self.spool_path);
     }
 }

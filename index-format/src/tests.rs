@@ -1,0 +1,322 @@
+//! Format, reader and search tests. Hostile files are made by editing a valid file and resealing its checksums, so
+//! each test reaches the check it is about instead of stopping at the first checksum.
+
+use crate::format::*;
+use crate::reader::{u32_at, u64_at};
+use crate::*;
+use proptest::prelude::*;
+use std::path::{Path, PathBuf};
+
+fn model(dim: u32) -> ModelIdentity {
+    ModelIdentity { name: "m.onnx".into(), sha256: "ab".repeat(32), input_size: 224, embedding_dim: dim }
+}
+
+fn operations() -> Vec<OperationSettings> {
+    let comp = CompositionSettings {
+        frames_per_window: 4,
+        columns: 2,
+        rows: 2,
+        tile_width: 160,
+        tile_height: 120,
+        canvas_side: 320,
+        background: [0, 0, 0],
+    };
+    ["pick", "place"]
+        .iter()
+        .map(|n| OperationSettings { name: n.to_string(), template_json: "{}".into(), composition: comp.clone() })
+        .collect()
+}
+
+fn record(op: &str, scenario: &str, rate: f32) -> EntryRecord {
+    EntryRecord { operation: op.into(), scenario: scenario.into(), rate_hz: rate, instance: "i0".into(), ground_truth_json: "{}".into() }
+}
+
+/// Three unit vectors of dimension 4 in "pick" (thumbnails on entries 0 and 2), one in "place".
+fn write_small(path: &Path, element: ElementType) {
+    let mut w = IndexWriter::create(path, model(4), operations(), element).expect("create");
+    for (i, s) in ["normal", "dropped", "flipped"].iter().enumerate() {
+        let mut v = [0.0f32; 4];
+        v[i] = 1.0;
+        let thumb = (i != 1).then(|| vec![0xFF, 0xD8, i as u8, 0xFF, 0xD9]);
+        w.push(record("pick", s, 2.0), &v, thumb.as_deref()).expect("push");
+    }
+    w.push(record("place", "normal", 0.5), &[0.5, 0.5, 0.5, 0.5], None).expect("push");
+    w.finish().expect("finish");
+}
+
+fn small_bytes(element: ElementType) -> Vec<u8> {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("a.fidx");
+    write_small(&p, element);
+    std::fs::read(&p).expect("read")
+}
+
+fn open_bytes(bytes: &[u8]) -> Result<Index, IndexError> {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("x.fidx");
+    std::fs::write(&p, bytes).expect("write");
+    Index::open(&p)
+}
+
+/// Recomputes the table and header checksums after an edit.
+fn reseal(mut b: Vec<u8>) -> Vec<u8> {
+    let n = u32_at(&b, 20) as usize;
+    let table = 64..64 + n * 32;
+    let crc = crc32fast::hash(&b[table]);
+    b[40..44].copy_from_slice(&crc.to_le_bytes());
+    let crc = crc32fast::hash(&b[..60]);
+    b[60..64].copy_from_slice(&crc.to_le_bytes());
+    b
+}
+
+/// Position of the table entry of section `kind`.
+fn entry_of(b: &[u8], kind: u32) -> usize {
+    let n = u32_at(b, 20) as usize;
+    (0..n).map(|i| 64 + i * 32).find(|&e| u32_at(b, e) == kind).expect("section present")
+}
+
+#[test]
+fn round_trip_f32_and_f16() {
+    for element in [ElementType::F32, ElementType::F16] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("a.fidx");
+        write_small(&p, element);
+        let idx = Index::open(&p).expect("open");
+        assert_eq!(idx.len(), 4);
+        assert_eq!(idx.dimension(), 4);
+        assert_eq!(idx.element_type(), element);
+        assert_eq!(idx.vector(1), Some(vec![0.0, 1.0, 0.0, 0.0]));
+        assert_eq!(idx.vector(4), None);
+        assert_eq!(idx.records()[2].scenario, "flipped");
+        assert_eq!(idx.thumbnail(0), Some(&[0xFF, 0xD8, 0, 0xFF, 0xD9][..]));
+        assert_eq!(idx.thumbnail(1), None);
+        assert_eq!(idx.thumbnail(2).map(|t| t[2]), Some(2));
+        assert_eq!(idx.thumbnail(99), None);
+        assert!((idx.norms()[3] - 1.0).abs() < 1e-6);
+        assert_eq!(std::fs::read_dir(dir.path()).expect("ls").count(), 1, "no temporary file left behind");
+    }
+    assert_eq!(small_bytes(ElementType::F32), small_bytes(ElementType::F32), "deterministic bytes");
+    let vec_len = |b: &[u8]| u64_at(b, entry_of(b, kind::VECTORS) + 16);
+    assert_eq!(vec_len(&small_bytes(ElementType::F16)) * 2, vec_len(&small_bytes(ElementType::F32)), "f16 halves the vectors");
+}
+
+#[test]
+fn an_unfinished_writer_leaves_the_target_alone() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("a.fidx");
+    write_small(&p, ElementType::F32);
+    let before = std::fs::read(&p).expect("read");
+    {
+        let mut w = IndexWriter::create(&p, model(4), operations(), ElementType::F32).expect("create");
+        w.push(record("pick", "x", 2.0), &[1.0, 0.0, 0.0, 0.0], None).expect("push");
+        // dropped without finish: a crash or an error half-way
+    }
+    assert_eq!(std::fs::read(&p).expect("read"), before);
+    assert_eq!(std::fs::read_dir(dir.path()).expect("ls").count(), 1);
+    let w = IndexWriter::create(&p, model(4), operations(), ElementType::F32).expect("create");
+    assert!(matches!(w.finish(), Err(WriteError::Empty)));
+    assert_eq!(std::fs::read(&p).expect("read"), before);
+}
+
+#[test]
+fn the_writer_refuses_bad_entries() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut w = IndexWriter::create(&dir.path().join("a.fidx"), model(4), operations(), ElementType::F16).expect("create");
+    assert!(matches!(w.push(record("pick", "x", 1.0), &[1.0; 3], None), Err(WriteError::Dimension { got: 3, .. })));
+    assert!(matches!(w.push(record("pick", "x", 1.0), &[f32::NAN; 4], None), Err(WriteError::NonFinite { .. })));
+    assert!(matches!(w.push(record("pick", "x", 1.0), &[1e6; 4], None), Err(WriteError::NonFinite { .. })), "f16 overflow");
+    assert!(matches!(w.push(record("weld", "x", 1.0), &[1.0; 4], None), Err(WriteError::UnknownOperation { .. })));
+}
+
+#[test]
+fn every_truncation_is_an_error() {
+    let bytes = small_bytes(ElementType::F32);
+    for len in 0..bytes.len() {
+        assert!(open_bytes(&bytes[..len]).is_err(), "truncation to {len} bytes accepted");
+    }
+}
+
+#[test]
+fn every_bit_flip_outside_padding_is_an_error() {
+    let bytes = small_bytes(ElementType::F16);
+    let n = u32_at(&bytes, 20) as usize;
+    let mut covered = vec![false; bytes.len()];
+    covered[..64 + n * 32].iter_mut().for_each(|c| *c = true);
+    for i in 0..n {
+        let e = 64 + i * 32;
+        let (off, len) = (u64_at(&bytes, e + 8) as usize, u64_at(&bytes, e + 16) as usize);
+        covered[off..off + len].iter_mut().for_each(|c| *c = true);
+    }
+    // Reserved header bytes 44..60 are covered by the header checksum too.
+    let mut flipped = 0;
+    for pos in (0..bytes.len()).filter(|&p| covered[p]) {
+        let mut b = bytes.clone();
+        b[pos] ^= 0x08;
+        assert!(open_bytes(&b).is_err(), "bit flip at byte {pos} accepted");
+        flipped += 1;
+    }
+    assert!(flipped > 300);
+}
+
+#[test]
+fn hostile_headers_and_tables_are_named() {
+    let bytes = small_bytes(ElementType::F32);
+    let mut huge = bytes.clone();
+    huge[24..32].copy_from_slice(&u64::MAX.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(huge)), Err(IndexError::SectionLength { section: "vectors", expected: None, .. })));
+
+    let mut far = bytes.clone();
+    let e = entry_of(&far, kind::VECTORS);
+    far[e + 8..e + 16].copy_from_slice(&(u64::MAX - 4).to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(far)), Err(IndexError::SectionBounds { section: "vectors", .. })));
+
+    let mut overlap = bytes.clone();
+    let (v, n) = (entry_of(&overlap, kind::VECTORS), entry_of(&overlap, kind::NORMS));
+    let vec_off = overlap[v + 8..v + 16].to_vec();
+    overlap[n + 8..n + 16].copy_from_slice(&vec_off);
+    assert!(matches!(open_bytes(&reseal(overlap)), Err(IndexError::SectionsOverlap { .. })));
+
+    let mut dup = bytes.clone();
+    let n = entry_of(&dup, kind::NORMS);
+    dup[n..n + 4].copy_from_slice(&kind::VECTORS.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(dup)), Err(IndexError::DuplicateSection("vectors") | IndexError::SectionsOverlap { .. })));
+
+    let mut major = bytes.clone();
+    major[8..10].copy_from_slice(&7u16.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(major)), Err(IndexError::MajorVersion { found: 7 })));
+
+    let mut sections = bytes.clone();
+    sections[20..24].copy_from_slice(&1000u32.to_le_bytes());
+    let crc = crc32fast::hash(&sections[..60]);
+    sections[60..64].copy_from_slice(&crc.to_le_bytes());
+    assert!(matches!(open_bytes(&sections), Err(IndexError::SectionCount(1000))));
+
+    let mut elem = bytes.clone();
+    elem[12..16].copy_from_slice(&9u32.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(elem)), Err(IndexError::ElementType(9))));
+
+    let mut table = bytes.clone();
+    table[70] ^= 1;
+    assert!(matches!(open_bytes(&table), Err(IndexError::TableChecksum)));
+
+    assert!(matches!(open_bytes(&[b'x'; 200]), Err(IndexError::Magic)));
+    assert!(matches!(open_bytes(b"FAILRAGX"), Err(IndexError::TooShort { len: 8 })));
+}
+
+#[test]
+fn unknown_sections_optional_skipped_required_refused() {
+    let bytes = small_bytes(ElementType::F32);
+    // Turn the (optional) thumbnail section into an unknown optional kind: the file still opens.
+    let mut optional = bytes.clone();
+    let t = entry_of(&optional, kind::THUMBNAILS);
+    optional[t..t + 4].copy_from_slice(&900u32.to_le_bytes());
+    let idx = open_bytes(&reseal(optional.clone())).expect("unknown optional section is skipped");
+    assert!(!idx.has_thumbnails());
+    // The same section marked required: refused, with its kind named.
+    optional[t + 4..t + 8].copy_from_slice(&FLAG_REQUIRED.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(optional)), Err(IndexError::UnknownRequiredSection(900))));
+    // A required section missing.
+    let mut missing = bytes.clone();
+    let n = entry_of(&missing, kind::NORMS);
+    missing[n..n + 4].copy_from_slice(&901u32.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(missing)), Err(IndexError::UnknownRequiredSection(901))));
+}
+
+#[test]
+fn a_wrong_model_digest_is_refused() {
+    let idx = open_bytes(&small_bytes(ElementType::F32)).expect("open");
+    assert!(idx.check_model(&"ab".repeat(32)).is_ok());
+    let err = idx.check_model(&"cd".repeat(32)).expect_err("other model");
+    assert!(err.to_string().contains("m.onnx"), "{err}");
+}
+
+#[test]
+fn search_every_metric_and_filters() {
+    for element in [ElementType::F32, ElementType::F16] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("a.fidx");
+        write_small(&p, element);
+        let idx = Index::open(&p).expect("open");
+        let pick = SearchFilter { operation: Some("pick"), rate_hz: None };
+        let q = [0.1, 0.9, 0.05, 0.0];
+        for m in Metric::ALL {
+            let hits = idx.search(&q, 2, m, &pick);
+            assert_eq!(hits.iter().map(|h| h.entry).collect::<Vec<_>>(), vec![1, 0], "{m:?} {element:?}");
+        }
+        assert!(idx.search(&q, 3, Metric::Cosine, &SearchFilter { operation: Some("weld"), rate_hz: None }).is_empty());
+        assert!(idx.search(&q, 3, Metric::Cosine, &SearchFilter { operation: Some("pick"), rate_hz: Some(1.0) }).is_empty());
+        let place = idx.search(&q, 3, Metric::Cosine, &SearchFilter { operation: Some("place"), rate_hz: Some(0.5) });
+        assert_eq!(place.len(), 1);
+        assert!(idx.search(&[1.0, 0.0], 3, Metric::Cosine, &pick).is_empty());
+        assert!(idx.search(&[f32::NAN, 0.0, 0.0, 0.0], 3, Metric::Cosine, &pick).is_empty());
+        assert!(idx.search(&[1.0, 0.0, 0.0, 0.0], 1, Metric::Cosine, &pick)[0].distance.abs() < 1e-6);
+    }
+}
+
+/// The reference: every distance in f64, sorted, no tricks.
+fn naive(rows: &[Vec<f32>], q: &[f32], metric: Metric) -> Vec<(usize, f64)> {
+    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum::<f64>();
+    let mut d: Vec<(usize, f64)> = rows
+        .iter()
+        .enumerate()
+        .map(|(i, e)| {
+            let v = match metric {
+                Metric::Cosine => {
+                    let n = (dot(q, q) * dot(e, e)).sqrt();
+                    if n > 0.0 { 1.0 - dot(q, e) / n } else { 1.0 }
+                }
+                Metric::L2 => q.iter().zip(e).map(|(a, b)| (*a as f64 - *b as f64).powi(2)).sum::<f64>().sqrt(),
+                Metric::Dot => -dot(q, e),
+            };
+            (i, v)
+        })
+        .collect();
+    d.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    d
+}
+
+fn build(dir: &Path, rows: &[Vec<f32>], element: ElementType) -> PathBuf {
+    let p = dir.join("p.fidx");
+    let dim = rows[0].len() as u32;
+    let mut w = IndexWriter::create(&p, model(dim), operations(), element).expect("create");
+    for r in rows {
+        w.push(record("pick", "s", 1.0), r, None).expect("push");
+    }
+    w.finish().expect("finish");
+    p
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+    #[test]
+    fn search_equals_the_naive_reference(
+        dim in 1usize..70,
+        n in 1usize..60,
+        k in 1usize..8,
+        seed in any::<u64>(),
+        metric_ix in 0usize..3,
+        f16 in any::<bool>(),
+    ) {
+        let mut state = seed | 1;
+        let mut next = || { state ^= state << 13; state ^= state >> 7; state ^= state << 17; ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0 };
+        let rows: Vec<Vec<f32>> = (0..n).map(|_| (0..dim).map(|_| next()).collect()).collect();
+        let q: Vec<f32> = (0..dim).map(|_| next()).collect();
+        let element = if f16 { ElementType::F16 } else { ElementType::F32 };
+        let metric = Metric::ALL[metric_ix];
+        let dir = tempfile::tempdir().expect("tempdir");
+        let idx = Index::open(&build(dir.path(), &rows, element)).expect("open");
+        // The reference sees what is stored (f16-rounded rows when stored as f16).
+        let stored: Vec<Vec<f32>> = (0..n).map(|i| idx.vector(i).expect("row")).collect();
+        let want = naive(&stored, &q, metric);
+        let got = idx.search(&q, k, metric, &SearchFilter::default());
+        prop_assert_eq!(got.len(), k.min(n));
+        let tol = 1e-4 * (1.0 + dim as f64).sqrt();
+        let kth = want[got.len() - 1].1;
+        for (rank, hit) in got.iter().enumerate() {
+            let reference = want.iter().find(|(i, _)| *i == hit.entry).map(|(_, d)| *d).expect("entry exists");
+            prop_assert!((hit.distance as f64 - reference).abs() <= tol, "distance {} vs {}", hit.distance, reference);
+            prop_assert!(reference <= kth + tol, "entry {} ranked {} is not among the true top-k", hit.entry, rank);
+            prop_assert!((want[rank].1 - hit.distance as f64).abs() <= tol, "rank {} distance", rank);
+        }
+    }
+}
