@@ -17,6 +17,7 @@ pub mod pipeline;
 pub mod planner;
 pub mod preprocess;
 pub mod publish;
+pub mod reload;
 pub mod retrieve;
 pub mod template;
 pub mod watch;

@@ -158,18 +158,22 @@ fn run(config_path: &Path) -> Result<()> {
     let stop = failrag_camera_bridge::process::install_stop_flag()?;
     let embedder = load_model(&cfg.model, cfg.threads)?;
     let index = Index::open(&cfg.index).with_context(|| format!("index {}", cfg.index.display()))?;
-    let (im, mm) = (&index.meta().model, embedder.identity());
-    if im.sha256 != mm.sha256 {
-        bail!(
-            "index {} was built with model {} (sha256 {}), but the config loads {} (sha256 {}); rebuild the index \
-             with this model or point the config at the index's model",
-            cfg.index.display(), im.name, im.sha256, mm.name, mm.sha256
-        );
-    }
+    index.check_model(&embedder.identity().sha256).with_context(|| {
+        format!(
+            "{} cannot serve {}: rebuild the index with this model or point the config at the index's model",
+            cfg.index.display(),
+            cfg.model.display()
+        )
+    })?;
     tracing::info!(index = %cfg.index.display(), entries = index.len(), content_id = %index.content_id(), "index loaded");
+    let model_sha256 = embedder.identity().sha256.clone();
+    let slot = Arc::new(failrag_agent::reload::IndexSlot::new(index));
+    let mut reloader =
+        failrag_agent::reload::IndexReloader::new(&cfg.index, Arc::clone(&slot), cfg.cameras.clone(), model_sha256);
+    let reload = failrag_camera_bridge::process::install_reload_flag()?;
     let shared = pipeline::Shared {
         embedder: Arc::new(embedder),
-        index: Arc::new(index),
+        index: slot,
         ipc: failrag_ipc::services::ipc_config(cfg.ipc_prefix.as_deref())?,
         stop: Arc::clone(&stop),
     };
@@ -187,8 +191,14 @@ fn run(config_path: &Path) -> Result<()> {
     tracing::info!(cameras = pipelines.len(), "agent running");
     let stats_every = Duration::from_secs_f64(cfg.stats_every_s.max(1.0));
     let mut last = Instant::now();
+    let mut last_check = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(100));
+        let forced = reload.swap(false, Ordering::Relaxed);
+        if forced || last_check.elapsed() >= Duration::from_secs(1) {
+            last_check = Instant::now();
+            reloader.poll(forced);
+        }
         if last.elapsed() >= stats_every {
             last = Instant::now();
             pipelines.iter().for_each(pipeline::CameraPipeline::log_counters);

@@ -14,6 +14,7 @@ use crate::embed::Embedder;
 use crate::intake::{self, IntakeCounters};
 use crate::planner::{Frame, Window, WindowAssembler};
 use crate::publish::VerdictPublisher;
+use crate::reload::IndexSlot;
 use crate::retrieve::{nearest_ground_truth, retrieve};
 use crate::template::overall_status;
 use anyhow::{bail, Context, Result};
@@ -92,7 +93,7 @@ impl CameraPipeline {
 /// Everything a pipeline shares with others.
 pub struct Shared {
     pub embedder: Arc<dyn Embedder>,
-    pub index: Arc<Index>,
+    pub index: Arc<IndexSlot>,
     pub ipc: iceoryx2::config::Config,
     pub stop: Arc<AtomicBool>,
 }
@@ -129,7 +130,7 @@ pub fn composition_for(index: &Index, camera: &CameraConfig) -> Result<Compositi
 
 /// Starts the six stage threads of one camera.
 pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
-    let composition = composition_for(&shared.index, &camera)?;
+    let composition = composition_for(&shared.index.current(), &camera)?;
     let n = composition.frames_per_window as usize;
     let (frames_tx, frames_rx, dropped_frames) = drop_oldest::<Frame>(2 * n);
     let (windows_tx, windows_rx, dropped_windows) = drop_oldest::<Window>(1);
@@ -212,6 +213,8 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
         let model = shared.embedder.identity().clone();
         threads.push(spawn("retriever", &name, move || {
             for embedded in emb_rx.iter() {
+                // One index per window: a replacement takes effect between windows, never inside one.
+                let index = index.current();
                 let t = Instant::now();
                 let references = retrieve(&index, &embedded.embedding, &cam.operation, cam.rate_hz, cam.top_k, cam.metric);
                 let retrieve_ms = ms_since(t);

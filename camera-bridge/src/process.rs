@@ -26,3 +26,10 @@ pub fn install_stop_flag() -> Result<Arc<AtomicBool>> {
     }
     Ok(flag)
 }
+
+/// A flag set by SIGHUP (the agent reloads its index on it); the caller clears it after acting.
+pub fn install_reload_flag() -> Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, Arc::clone(&flag)).context("SIGHUP handler")?;
+    Ok(flag)
+}

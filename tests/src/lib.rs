@@ -20,23 +20,45 @@ pub fn fixture_model() -> PathBuf {
 /// Builds the bundled dataset into `dir/fixture.fidx` with the real `failrag-agent index build`, and checks it
 /// with `index verify`.
 pub fn build_fixture_index(dir: &Path) -> Result<PathBuf> {
-    let agent = binary("failrag-agent")?;
     let out = dir.join("fixture.fidx");
+    build_fixture_index_at(&out, &[])?;
+    Ok(out)
+}
+
+/// Like [`build_fixture_index`], to a given path and with extra `index build` flags (e.g. `--f16`).
+pub fn build_fixture_index_at(out: &Path, extra: &[&str]) -> Result<()> {
+    let agent = binary("failrag-agent")?;
     let status = Command::new(&agent)
         .args(["index", "build", "--dataset"])
         .arg(workspace_root().join("tests/fixtures/dataset"))
         .arg("--model")
         .arg(fixture_model())
         .arg("--out")
-        .arg(&out)
+        .arg(out)
+        .args(extra)
         .status()?;
     if !status.success() {
         bail!("index build failed: {status}");
     }
-    if !Command::new(&agent).args(["index", "verify"]).arg(&out).status()?.success() {
+    if !Command::new(&agent).args(["index", "verify"]).arg(out).status()?.success() {
         bail!("a freshly built index does not verify");
     }
-    Ok(out)
+    Ok(())
+}
+
+/// The content id `failrag-agent index inspect --json` reports for an index.
+pub fn content_id(index: &Path) -> Result<String> {
+    let out = Command::new(binary("failrag-agent")?).args(["index", "inspect", "--json"]).arg(index).output()?;
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    v["content_id"].as_str().map(str::to_string).context("inspect --json has no content_id")
+}
+
+/// Sends `signal` (e.g. "HUP") to a process.
+pub fn signal(pid: u32, signal: &str) -> Result<()> {
+    if !Command::new("kill").arg(format!("-{signal}")).arg(pid.to_string()).status()?.success() {
+        bail!("kill -{signal} {pid} failed");
+    }
+    Ok(())
 }
 
 /// A workspace binary next to the test executable (`target/<profile>/NAME`). The test command builds them first:
@@ -83,23 +105,27 @@ impl Process {
 
     /// Waits until a stderr line contains `needle`.
     pub fn wait_for_log(&mut self, needle: &str, timeout: Duration) -> Result<()> {
+        self.wait_for_logged(needle, 1, timeout)
+    }
+
+    /// Waits until `times` stderr lines contain `needle`.
+    pub fn wait_for_logged(&mut self, needle: &str, times: usize, timeout: Duration) -> Result<()> {
         let until = Instant::now() + timeout;
-        if self.seen.iter().any(|l| l.contains(needle)) {
-            return Ok(());
-        }
-        while let Some(left) = until.checked_duration_since(Instant::now()) {
+        let mut count = self.count_logged(needle);
+        while count < times {
+            let Some(left) = until.checked_duration_since(Instant::now()) else { break };
             match self.lines.recv_timeout(left) {
                 Ok(line) => {
-                    let hit = line.contains(needle);
+                    count += usize::from(line.contains(needle));
                     self.seen.push(line);
-                    if hit {
-                        return Ok(());
-                    }
                 }
                 Err(_) => break,
             }
         }
-        bail!("{} did not log {needle:?} within {timeout:?}", self.name)
+        if count < times {
+            bail!("{} logged {needle:?} {count} times, not {times}, within {timeout:?}", self.name);
+        }
+        Ok(())
     }
 
     /// Every stderr line, after the process has exited (waits until its stderr closes).
@@ -112,11 +138,12 @@ impl Process {
 
     /// Sends SIGTERM.
     pub fn terminate(&self) -> Result<()> {
-        let status = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status()?;
-        if !status.success() {
-            bail!("kill -TERM {} failed", self.child.id());
-        }
-        Ok(())
+        signal(self.child.id(), "TERM")
+    }
+
+    /// How many stderr lines seen so far contain `needle`.
+    pub fn count_logged(&self, needle: &str) -> usize {
+        self.seen.iter().filter(|l| l.contains(needle)).count()
     }
 
     /// Waits for the process to exit, killing it after `timeout`.
