@@ -7,6 +7,7 @@
 //! Each stage runs on its own thread; stages are joined by bounded channels that drop the oldest item when full
 //! ([`channel`]). The modules follow the same order; `ARCHITECTURE.md` walks one frame through them.
 
+pub mod analysis;
 pub mod channel;
 pub mod compose;
 pub mod config;

@@ -86,6 +86,39 @@ enum IndexCommand {
     },
     /// Check every checksum, offset and record of an index; exit status 0 only when the file is sound.
     Verify { file: PathBuf },
+    /// Top-k entries for an image (used as the composed window) or a folder of frames (composed like a live window).
+    Query {
+        file: PathBuf,
+        /// The model the index was built with.
+        #[arg(long)]
+        model: PathBuf,
+        /// An image, or a folder holding one window's frames.
+        input: PathBuf,
+        /// Restrict to this operation (needed to compose a folder when the index has several).
+        #[arg(long)]
+        operation: Option<String>,
+        /// Restrict to this sampling rate.
+        #[arg(long)]
+        rate: Option<f32>,
+        #[arg(long, default_value_t = 5)]
+        k: usize,
+        /// cosine, l2 or dot.
+        #[arg(long, default_value = "cosine")]
+        metric: String,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+    /// The paper's embedding analysis: per operation a PNG heatmap of cosine distances between all entries, the mean
+    /// distance, and a warning for every scenario whose entries are nearest to another scenario.
+    Separability {
+        file: PathBuf,
+        /// Folder for the heatmaps (<operation>.png).
+        #[arg(long, default_value = ".")]
+        out: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -298,6 +331,57 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
                 bail!("entry {i} has a non-finite vector");
             }
             println!("{}: ok ({} entries, all checksums and records valid)", file.display(), idx.len());
+            Ok(())
+        }
+        IndexCommand::Query { file, model, input, operation, rate, k, metric, threads } => {
+            let idx = Index::open(&file)?;
+            let metric = failrag_index::Metric::parse(&metric).with_context(|| format!("unknown metric {metric:?}; use cosine, l2 or dot"))?;
+            let m = load_model(&model, threads)?;
+            idx.check_model(&m.identity().sha256)?;
+            let image = if input.is_dir() {
+                let op = match (&operation, idx.meta().operations.as_slice()) {
+                    (Some(name), _) => idx.meta().operation(name).with_context(|| format!("operation {name:?} is not in the index"))?,
+                    (None, [only]) => only,
+                    (None, _) => bail!("the index has several operations; say which with --operation"),
+                };
+                let frames = failrag_camera_bridge::source::list_images(&input)?;
+                let n = op.composition.frames_per_window as usize;
+                if frames.len() < n {
+                    bail!("{} holds {} frames; a {} window has {n}", input.display(), frames.len(), op.name);
+                }
+                let decoded = frames.iter().take(n).map(|p| Ok(image::open(p).with_context(|| format!("decoding {}", p.display()))?.to_rgb8())).collect::<Result<Vec<_>>>()?;
+                let refs: Vec<&image::RgbImage> = decoded.iter().collect();
+                failrag_agent::compose::compose(&refs, &op.composition)
+            } else {
+                image::open(&input).with_context(|| format!("decoding {}", input.display()))?.to_rgb8()
+            };
+            let q = m.embed(&image)?;
+            let filter = failrag_index::SearchFilter { operation: operation.as_deref(), rate_hz: rate };
+            for (rank, hit) in idx.search(&q, k, metric, &filter).iter().enumerate() {
+                let r = &idx.records()[hit.entry];
+                println!("{}", serde_json::json!({"rank": rank, "entry": hit.entry, "distance": hit.distance, "metric": metric.name(),
+                    "operation": r.operation, "scenario": r.scenario, "rate_hz": r.rate_hz, "instance": r.instance}));
+            }
+            Ok(())
+        }
+        IndexCommand::Separability { file, out, json } => {
+            let idx = Index::open(&file)?;
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let analyses = failrag_agent::analysis::separability(&idx);
+            for s in &analyses {
+                let png = out.join(format!("{}.png", s.operation));
+                failrag_agent::analysis::draw_heatmap(s, &png)?;
+                if !json {
+                    println!("{}: {} entries, {} scenarios, mean cosine distance {:.5} (heatmap {})",
+                        s.operation, s.entries.len(), s.scenarios.len(), s.mean_distance, png.display());
+                }
+                for (from, to, count) in &s.confusions {
+                    tracing::warn!(operation = %s.operation, "{count} {from} entries are nearer to a {to} entry than to their own scenario: retrieval will mix up {from} and {to}");
+                }
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&analyses)?);
+            }
             Ok(())
         }
     }

@@ -1,0 +1,150 @@
+//! The paper's embedding analysis (`failrag-agent index separability`): per operation, the matrix of cosine
+//! distances between all entries as a PNG heatmap, the mean distance, and the scenarios retrieval will confuse.
+//!
+//! A confusion is an entry whose nearest other entry (by cosine distance) belongs to another scenario: a live
+//! window resembling that entry would be labelled with the wrong scenario. The paper found retrieval quality rises
+//! with the mean cosine distance between entries; confusions name the failure modes at risk before deployment.
+
+use anyhow::{Context, Result};
+use failrag_index::{Index, Metric};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// The analysis of one operation.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Separability {
+    pub operation: String,
+    /// Entries in matrix order (sorted by scenario, rate, instance).
+    pub entries: Vec<usize>,
+    pub labels: Vec<String>,
+    pub scenarios: Vec<String>,
+    /// Row-major `entries.len()²` cosine distances.
+    #[serde(skip)]
+    pub distances: Vec<f32>,
+    /// Mean over all pairs i ≠ j.
+    pub mean_distance: f32,
+    /// (scenario, scenario its entries are nearest to, how many of its entries).
+    pub confusions: Vec<(String, String, usize)>,
+}
+
+/// Computes the analysis for every operation of the index.
+pub fn separability(index: &Index) -> Vec<Separability> {
+    let records = index.records();
+    index
+        .meta()
+        .operations
+        .iter()
+        .map(|op| {
+            let mut entries: Vec<usize> = (0..records.len()).filter(|&i| records[i].operation == op.name).collect();
+            entries.sort_by(|&a, &b| {
+                let (ra, rb) = (&records[a], &records[b]);
+                ra.scenario.cmp(&rb.scenario).then(ra.rate_hz.total_cmp(&rb.rate_hz)).then(ra.instance.cmp(&rb.instance))
+            });
+            let vectors: Vec<Vec<f32>> = entries.iter().map(|&i| index.vector(i).unwrap_or_default()).collect();
+            let n = entries.len();
+            let mut distances = vec![0f32; n * n];
+            for i in 0..n {
+                for j in 0..n {
+                    distances[i * n + j] = if i == j { 0.0 } else { Metric::Cosine.distance(&vectors[i], &vectors[j]) };
+                }
+            }
+            let pairs = n * n.saturating_sub(1);
+            let mean_distance = if pairs == 0 { 0.0 } else { distances.iter().sum::<f32>() / pairs as f32 };
+            let scenario_of = |k: usize| records[entries[k]].scenario.clone();
+            let mut confused: BTreeMap<(String, String), usize> = BTreeMap::new();
+            for i in 0..n {
+                let nearest = (0..n).filter(|&j| j != i).min_by(|&a, &b| distances[i * n + a].total_cmp(&distances[i * n + b]));
+                if let Some(j) = nearest {
+                    if scenario_of(j) != scenario_of(i) {
+                        *confused.entry((scenario_of(i), scenario_of(j))).or_default() += 1;
+                    }
+                }
+            }
+            let mut scenarios: Vec<String> = entries.iter().map(|&i| records[i].scenario.clone()).collect();
+            scenarios.dedup();
+            Separability {
+                operation: op.name.clone(),
+                labels: entries
+                    .iter()
+                    .map(|&i| format!("{}/{}hz/{}", records[i].scenario, records[i].rate_hz, records[i].instance))
+                    .collect(),
+                entries,
+                scenarios,
+                distances,
+                mean_distance,
+                confusions: confused.into_iter().map(|((a, b), c)| (a, b, c)).collect(),
+            }
+        })
+        .collect()
+}
+
+const FONT_PATHS: [&str; 2] = ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
+
+/// Registers a system font for plot labels; false when none is installed (plots are then drawn without text).
+fn register_font() -> bool {
+    static DONE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *DONE.get_or_init(|| {
+        for p in FONT_PATHS {
+            if let Ok(bytes) = std::fs::read(p) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, bytes).is_ok() {
+                    return true;
+                }
+            }
+        }
+        false
+    })
+}
+
+/// Draws the distance matrix of one operation as a PNG heatmap (viridis: dark = similar, yellow = distinct).
+pub fn draw_heatmap(s: &Separability, out: &Path) -> Result<()> {
+    use plotters::prelude::*;
+    let n = s.entries.len().max(1);
+    let (cell, margin_left, margin_top, legend) = ((560 / n).clamp(4, 40) as u32, 170u32, 60u32, 90u32);
+    let side = cell * n as u32;
+    let (w, h) = (margin_left + side + legend, margin_top + side + 20);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    let text = register_font();
+    let max = s.distances.iter().copied().fold(f32::MIN_POSITIVE, f32::max);
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+        let colour = |v: f32| ViridisRGB::get_color_normalized(v, 0.0, max);
+        for i in 0..s.entries.len() {
+            for j in 0..s.entries.len() {
+                let (x, y) = ((margin_left + j as u32 * cell) as i32, (margin_top + i as u32 * cell) as i32);
+                root.draw(&Rectangle::new([(x, y), (x + cell as i32, y + cell as i32)], colour(s.distances[i * n + j]).filled()))
+                    .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            }
+        }
+        // Legend: the colour scale from 0 to the largest distance.
+        for k in 0..side {
+            let v = max * (1.0 - k as f32 / side as f32);
+            let (x, y) = ((margin_left + side + 20) as i32, (margin_top + k) as i32);
+            root.draw(&Rectangle::new([(x, y), (x + 20, y + 1)], colour(v).filled())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+        }
+        if text {
+            let style = ("sans-serif", 14).into_font().color(&BLACK);
+            let title = format!("{}: cosine distance, mean {:.4} over {} entries", s.operation, s.mean_distance, s.entries.len());
+            root.draw(&Text::new(title, (10, 15), style.clone())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            // One label per scenario band, at the band's first row.
+            let mut prev = None;
+            for (i, label) in s.labels.iter().enumerate() {
+                let scenario = label.split('/').next().unwrap_or("");
+                if prev != Some(scenario) {
+                    let y = (margin_top + i as u32 * cell) as i32;
+                    root.draw(&Text::new(scenario.to_string(), (5, y), style.clone())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+                    prev = Some(scenario);
+                }
+            }
+            let small = ("sans-serif", 12).into_font().color(&BLACK);
+            let lx = (margin_left + side + 44) as i32;
+            root.draw(&Text::new(format!("{max:.3}"), (lx, margin_top as i32), small.clone())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            root.draw(&Text::new("0", (lx, (margin_top + side) as i32 - 12), small)).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+        }
+        root.present().map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
+    img.save(out).with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
