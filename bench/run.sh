@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Runs the benchmarks. `--smoke` (CI): the bundled tiny encoder, few runs; the figures only show the programs work.
-# Without it: a generated full-size random-init ViT-B/32 tower (~350 MB, made once in ~/.cache/failrag-bench).
+# Without it: a generated full-size random-init ViT-B/32 tower (~350 MB, made once in ~/.cache/failrag-bench), and
+# index search over 10^4, 10^5 and 10^6 random 512-d vectors.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
@@ -8,9 +9,17 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/failrag-target}"
 cargo build --workspace --bins -q
 agent="$CARGO_TARGET_DIR/debug/failrag-agent"
 # The peer (onnxruntime) and the model generator (onnx, numpy) come from PyPI.
-python3 -c "import onnxruntime, onnx, numpy" 2>/dev/null || python3 -m pip install -q --disable-pip-version-check onnxruntime onnx numpy
+cargo build -q -p failrag-index --example search_bench
+search="$CARGO_TARGET_DIR/debug/examples/search_bench"
+# The peers (onnxruntime, faiss-cpu, numpy) and the model generator (onnx) come from PyPI.
+python3 -c "import onnxruntime, onnx, numpy, faiss, threadpoolctl" 2>/dev/null ||
+  python3 -m pip install -q --disable-pip-version-check onnxruntime onnx numpy faiss-cpu threadpoolctl
+# OPENBLAS_CORETYPE/OPENBLAS_L2_SIZE work around old OpenBLAS bugs and slow a current numpy: unset for the peers.
+peer_env=(env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE)
 if [ "${1:-}" = "--smoke" ]; then
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx --rounds 2 --runs 2
+  "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 2000 --queries 5
 else
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --preset vit-b-32 --rounds 5 --runs 4
+  "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 10000,100000,1000000
 fi

@@ -1,37 +1,9 @@
-//! The inner loops of search, written so the compiler vectorises them: 16 independent accumulators (floating-point
-//! sums are not reassociated automatically), compiled once for the baseline target and once with AVX2 enabled,
-//! chosen at run time. f16 rows are widened to f32 block by block (F16C where the CPU has it, through `half`).
+//! The inner loops of search. On x86-64 CPUs with AVX2 and FMA (checked once per search) explicit 256-bit
+//! intrinsics: four independent accumulators of 8 lanes, f16 rows widened in registers with F16C. Elsewhere a
+//! portable loop. The compiler does not vectorise a float reduction by itself (it may not reassociate the sum),
+//! which is why this is written out; `bench/search_vs_faiss.py` measures the result against faiss and numpy.
 
 use half::f16;
-
-const LANES: usize = 16;
-
-#[inline(always)]
-fn dot_body(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
-    for (x, y) in ca.zip(cb) {
-        for i in 0..LANES {
-            acc[i] += x[i] * y[i];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
-
-#[inline(always)]
-fn l2sq_body(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| (x - y) * (x - y)).sum();
-    for (x, y) in ca.zip(cb) {
-        for i in 0..LANES {
-            let d = x[i] - y[i];
-            acc[i] += d * d;
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
 
 /// What to compute per row.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -40,67 +12,230 @@ pub enum Kernel {
     L2Squared,
 }
 
+fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn l2sq_portable(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use half::f16;
+    use std::arch::x86_64::*;
+
+    #[inline(always)]
+    unsafe fn hsum(v: __m256) -> f32 {
+        let mut lanes = [0f32; 8];
+        _mm256_storeu_ps(lanes.as_mut_ptr(), v);
+        lanes.iter().sum()
+    }
+
+    /// Loads 8 entry components as f32: plain for f32 rows, widened by F16C for f16 rows.
+    trait Load8: Copy {
+        unsafe fn load8(p: *const Self) -> __m256;
+        fn widen(self) -> f32;
+    }
+    impl Load8 for f32 {
+        #[inline(always)]
+        unsafe fn load8(p: *const f32) -> __m256 {
+            _mm256_loadu_ps(p)
+        }
+        #[inline(always)]
+        fn widen(self) -> f32 {
+            self
+        }
+    }
+    impl Load8 for f16 {
+        #[inline(always)]
+        unsafe fn load8(p: *const f16) -> __m256 {
+            _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i))
+        }
+        #[inline(always)]
+        fn widen(self) -> f32 {
+            self.to_f32()
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn reduce<T: Load8, const L2: bool>(q: &[f32], e: &[T]) -> f32 {
+        let n = q.len().min(e.len());
+        let (pq, pe) = (q.as_ptr(), e.as_ptr());
+        let mut acc = [_mm256_setzero_ps(); 4];
+        let mut i = 0;
+        let step = |acc: __m256, i: usize| {
+            let (x, y) = (_mm256_loadu_ps(pq.add(i)), T::load8(pe.add(i)));
+            if L2 {
+                let d = _mm256_sub_ps(x, y);
+                _mm256_fmadd_ps(d, d, acc)
+            } else {
+                _mm256_fmadd_ps(x, y, acc)
+            }
+        };
+        while i + 32 <= n {
+            acc[0] = step(acc[0], i);
+            acc[1] = step(acc[1], i + 8);
+            acc[2] = step(acc[2], i + 16);
+            acc[3] = step(acc[3], i + 24);
+            i += 32;
+        }
+        while i + 8 <= n {
+            acc[0] = step(acc[0], i);
+            i += 8;
+        }
+        let mut s = hsum(_mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3])));
+        while i < n {
+            let (x, y) = (q[i], e[i].widen());
+            s += if L2 { (x - y) * (x - y) } else { x * y };
+            i += 1;
+        }
+        s
+    }
+
+    /// Four rows at once: four memory streams in flight instead of one, which is what lets a memory-bound scan
+    /// approach the machine's bandwidth; the query is loaded once for all four.
+    #[inline(always)]
+    unsafe fn reduce4<T: Load8, const L2: bool>(q: &[f32], rows: [&[T]; 4]) -> [f32; 4] {
+        let n = rows.iter().fold(q.len(), |n, r| n.min(r.len()));
+        let pq = q.as_ptr();
+        let p = rows.map(|r| r.as_ptr());
+        let mut acc = [_mm256_setzero_ps(); 8];
+        let mut i = 0;
+        while i + 16 <= n {
+            let (x0, x1) = (_mm256_loadu_ps(pq.add(i)), _mm256_loadu_ps(pq.add(i + 8)));
+            for r in 0..4 {
+                let (y0, y1) = (T::load8(p[r].add(i)), T::load8(p[r].add(i + 8)));
+                if L2 {
+                    let (d0, d1) = (_mm256_sub_ps(x0, y0), _mm256_sub_ps(x1, y1));
+                    acc[2 * r] = _mm256_fmadd_ps(d0, d0, acc[2 * r]);
+                    acc[2 * r + 1] = _mm256_fmadd_ps(d1, d1, acc[2 * r + 1]);
+                } else {
+                    acc[2 * r] = _mm256_fmadd_ps(x0, y0, acc[2 * r]);
+                    acc[2 * r + 1] = _mm256_fmadd_ps(x1, y1, acc[2 * r + 1]);
+                }
+            }
+            i += 16;
+        }
+        let mut out = [0f32; 4];
+        for r in 0..4 {
+            let mut s = hsum(_mm256_add_ps(acc[2 * r], acc[2 * r + 1]));
+            for j in i..n {
+                let (x, y) = (q[j], rows[r][j].widen());
+                s += if L2 { (x - y) * (x - y) } else { x * y };
+            }
+            out[r] = s;
+        }
+        out
+    }
+
+    #[inline(always)]
+    unsafe fn scan<T: Load8>(q: &[f32], rows: &[T], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+        let count = rows.len() / dim.max(1);
+        let row = |r: usize| &rows[r * dim..(r + 1) * dim];
+        let mut i = 0;
+        while i + 4 <= count {
+            if (i..i + 4).all(|r| keep(r)) {
+                let block = [row(i), row(i + 1), row(i + 2), row(i + 3)];
+                let v = if l2 { reduce4::<T, true>(q, block) } else { reduce4::<T, false>(q, block) };
+                for (r, v) in v.into_iter().enumerate() {
+                    visit(i + r, v);
+                }
+            } else {
+                for r in i..i + 4 {
+                    if keep(r) {
+                        visit(r, if l2 { reduce::<T, true>(q, row(r)) } else { reduce::<T, false>(q, row(r)) });
+                    }
+                }
+            }
+            i += 4;
+        }
+        for r in i..count {
+            if keep(r) {
+                visit(r, if l2 { reduce::<T, true>(q, row(r)) } else { reduce::<T, false>(q, row(r)) });
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn scan_f32(q: &[f32], rows: &[f32], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+        scan(q, rows, dim, l2, keep, visit)
+    }
+
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn scan_f16(q: &[f32], rows: &[f16], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+        scan(q, rows, dim, l2, keep, visit)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+}
+
 /// Calls `visit(row, value)` for every row `i` of `rows` (row-major, `dim` wide) with `keep(i)`.
-#[inline(always)]
-fn scan_f32_body(q: &[f32], rows: &[f32], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+pub fn scan_f32(q: &[f32], rows: &[f32], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked just above); loads stay inside the slices.
+        return unsafe { avx2::scan_f32(q, rows, dim, kernel == Kernel::L2Squared, keep, visit) };
+    }
     for (i, row) in rows.chunks_exact(dim).enumerate() {
         if keep(i) {
-            let v = match kernel {
-                Kernel::Dot => dot_body(q, row),
-                Kernel::L2Squared => l2sq_body(q, row),
-            };
-            visit(i, v);
+            visit(i, if kernel == Kernel::L2Squared { l2sq_portable(q, row) } else { dot_portable(q, row) });
         }
     }
 }
 
-#[inline(always)]
-fn scan_f16_body(q: &[f32], rows: &[f16], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
-    use half::slice::HalfFloatSliceExt;
+/// Like [`scan_f32`] for f16 rows.
+pub fn scan_f16(q: &[f32], rows: &[f16], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2_fma() && std::is_x86_feature_detected!("f16c") {
+        // SAFETY: the CPU supports AVX2, FMA and F16C (checked just above); loads stay inside the slices.
+        return unsafe { avx2::scan_f16(q, rows, dim, kernel == Kernel::L2Squared, keep, visit) };
+    }
     let mut wide = vec![0f32; dim];
     for (i, row) in rows.chunks_exact(dim).enumerate() {
         if keep(i) {
-            row.convert_to_f32_slice(&mut wide);
-            let v = match kernel {
-                Kernel::Dot => dot_body(q, &wide),
-                Kernel::L2Squared => l2sq_body(q, &wide),
-            };
-            visit(i, v);
+            wide.iter_mut().zip(row).for_each(|(w, h)| *w = h.to_f32());
+            visit(i, if kernel == Kernel::L2Squared { l2sq_portable(q, &wide) } else { dot_portable(q, &wide) });
         }
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn scan_f32_avx2(q: &[f32], rows: &[f32], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
-    scan_f32_body(q, rows, dim, kernel, keep, visit)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,f16c")]
-unsafe fn scan_f16_avx2(q: &[f32], rows: &[f16], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
-    scan_f16_body(q, rows, dim, kernel, keep, visit)
-}
-
-pub fn scan_f32(q: &[f32], rows: &[f32], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above).
-        return unsafe { scan_f32_avx2(q, rows, dim, kernel, keep, visit) };
-    }
-    scan_f32_body(q, rows, dim, kernel, keep, visit)
-}
-
-pub fn scan_f16(q: &[f32], rows: &[f16], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("f16c") {
-        // SAFETY: the CPU supports AVX2 and F16C (checked just above).
-        return unsafe { scan_f16_avx2(q, rows, dim, kernel, keep, visit) };
-    }
-    scan_f16_body(q, rows, dim, kernel, keep, visit)
-}
-
-/// Plain dot product (baseline code), for callers outside the scan.
+/// Plain dot product, for callers outside the scan.
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-    dot_body(a, b)
+    dot_portable(a, b)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn collect(f: impl Fn(&mut dyn FnMut(usize, f32))) -> Vec<f32> {
+        let mut out = Vec::new();
+        f(&mut |_, v| out.push(v));
+        out
+    }
+
+    #[test]
+    fn vector_and_portable_kernels_agree_at_every_length() {
+        for dim in [1usize, 7, 8, 9, 31, 32, 33, 64, 100, 512] {
+            let rows: Vec<f32> = (0..3 * dim).map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0).collect();
+            let q: Vec<f32> = (0..dim).map(|i| ((i * 11 % 13) as f32 - 6.0) / 3.0).collect();
+            let halves: Vec<f16> = rows.iter().map(|v| f16::from_f32(*v)).collect();
+            let widened: Vec<f32> = halves.iter().map(|h| h.to_f32()).collect();
+            for kernel in [Kernel::Dot, Kernel::L2Squared] {
+                let fast = collect(|v| scan_f32(&q, &rows, dim, kernel, &|_| true, v));
+                let fast16 = collect(|v| scan_f16(&q, &halves, dim, kernel, &|_| true, v));
+                for (r, row) in rows.chunks_exact(dim).enumerate() {
+                    let want = if kernel == Kernel::Dot { dot_portable(&q, row) } else { l2sq_portable(&q, row) };
+                    assert!((fast[r] - want).abs() <= 1e-3 * (1.0 + want.abs()), "dim {dim} {kernel:?}: {} vs {want}", fast[r]);
+                    let w16 = &widened[r * dim..(r + 1) * dim];
+                    let want16 = if kernel == Kernel::Dot { dot_portable(&q, w16) } else { l2sq_portable(&q, w16) };
+                    assert!((fast16[r] - want16).abs() <= 1e-3 * (1.0 + want16.abs()), "f16 dim {dim} {kernel:?}");
+                }
+            }
+        }
+    }
 }
