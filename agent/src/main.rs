@@ -330,6 +330,12 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
             if let Some(i) = (0..idx.len()).find(|&i| idx.vector(i).is_none_or(|v| v.iter().any(|x| !x.is_finite()))) {
                 bail!("entry {i} has a non-finite vector");
             }
+            for i in 0..idx.len() {
+                if let Some(jpeg) = idx.thumbnail(i) {
+                    image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)
+                        .with_context(|| format!("entry {i}: thumbnail is not a decodable JPEG"))?;
+                }
+            }
             println!("{}: ok ({} entries, all checksums and records valid)", file.display(), idx.len());
             Ok(())
         }
