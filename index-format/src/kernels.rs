@@ -105,6 +105,10 @@ mod avx2 {
         while i + 16 <= n {
             let (x0, x1) = (_mm256_loadu_ps(pq.add(i)), _mm256_loadu_ps(pq.add(i + 8)));
             for r in 0..4 {
+                // Ask for the data eight rows ahead (two blocks on) while this one is summed: a single
+                // query is memory-bound, and the hardware prefetcher alone does not keep enough lines in flight.
+                // (wrapping_add: the address may lie past the mapping; a prefetch never faults.)
+                _mm_prefetch::<_MM_HINT_T0>(p[r].wrapping_add(i + 8 * n) as *const i8);
                 let (y0, y1) = (T::load8(p[r].add(i)), T::load8(p[r].add(i + 8)));
                 if L2 {
                     let (d0, d1) = (_mm256_sub_ps(x0, y0), _mm256_sub_ps(x1, y1));
