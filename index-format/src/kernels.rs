@@ -94,41 +94,55 @@ mod avx2 {
     }
 
     /// Four rows at once: four memory streams in flight instead of one, which is what lets a memory-bound scan
-    /// approach the machine's bandwidth; the query is loaded once for all four.
+    /// approach the machine's bandwidth; the query is loaded once for all four. Written out by hand (named
+    /// accumulators, no arrays) so that everything stays in the 16 ymm registers instead of spilling to the stack.
     #[inline(always)]
     unsafe fn reduce4<T: Load8, const L2: bool>(q: &[f32], rows: [&[T]; 4]) -> [f32; 4] {
         let n = rows.iter().fold(q.len(), |n, r| n.min(r.len()));
         let pq = q.as_ptr();
-        let p = rows.map(|r| r.as_ptr());
-        let mut acc = [_mm256_setzero_ps(); 8];
+        let (p0, p1, p2, p3) = (rows[0].as_ptr(), rows[1].as_ptr(), rows[2].as_ptr(), rows[3].as_ptr());
+        let z = _mm256_setzero_ps();
+        let (mut a0, mut b0, mut a1, mut b1, mut a2, mut b2, mut a3, mut b3) = (z, z, z, z, z, z, z, z);
+        let term = |x: __m256, y: __m256, acc: __m256| {
+            if L2 {
+                let d = _mm256_sub_ps(x, y);
+                _mm256_fmadd_ps(d, d, acc)
+            } else {
+                _mm256_fmadd_ps(x, y, acc)
+            }
+        };
+        // Ask for the data eight rows ahead (two blocks on) while this one is summed: a single query is
+        // memory-bound, and the hardware prefetcher alone does not keep enough lines in flight. (wrapping_add:
+        // the address may lie past the mapping; a prefetch never faults.)
+        let ahead = 8 * n;
         let mut i = 0;
         while i + 16 <= n {
             let (x0, x1) = (_mm256_loadu_ps(pq.add(i)), _mm256_loadu_ps(pq.add(i + 8)));
-            for r in 0..4 {
-                // Ask for the data eight rows ahead (two blocks on) while this one is summed: a single
-                // query is memory-bound, and the hardware prefetcher alone does not keep enough lines in flight.
-                // (wrapping_add: the address may lie past the mapping; a prefetch never faults.)
-                _mm_prefetch::<_MM_HINT_T0>(p[r].wrapping_add(i + 8 * n) as *const i8);
-                let (y0, y1) = (T::load8(p[r].add(i)), T::load8(p[r].add(i + 8)));
-                if L2 {
-                    let (d0, d1) = (_mm256_sub_ps(x0, y0), _mm256_sub_ps(x1, y1));
-                    acc[2 * r] = _mm256_fmadd_ps(d0, d0, acc[2 * r]);
-                    acc[2 * r + 1] = _mm256_fmadd_ps(d1, d1, acc[2 * r + 1]);
-                } else {
-                    acc[2 * r] = _mm256_fmadd_ps(x0, y0, acc[2 * r]);
-                    acc[2 * r + 1] = _mm256_fmadd_ps(x1, y1, acc[2 * r + 1]);
-                }
-            }
+            _mm_prefetch::<_MM_HINT_T0>(p0.wrapping_add(i + ahead) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(p1.wrapping_add(i + ahead) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(p2.wrapping_add(i + ahead) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(p3.wrapping_add(i + ahead) as *const i8);
+            a0 = term(x0, T::load8(p0.add(i)), a0);
+            b0 = term(x1, T::load8(p0.add(i + 8)), b0);
+            a1 = term(x0, T::load8(p1.add(i)), a1);
+            b1 = term(x1, T::load8(p1.add(i + 8)), b1);
+            a2 = term(x0, T::load8(p2.add(i)), a2);
+            b2 = term(x1, T::load8(p2.add(i + 8)), b2);
+            a3 = term(x0, T::load8(p3.add(i)), a3);
+            b3 = term(x1, T::load8(p3.add(i + 8)), b3);
             i += 16;
         }
-        let mut out = [0f32; 4];
-        for r in 0..4 {
-            let mut s = hsum(_mm256_add_ps(acc[2 * r], acc[2 * r + 1]));
+        let mut out = [
+            hsum(_mm256_add_ps(a0, b0)),
+            hsum(_mm256_add_ps(a1, b1)),
+            hsum(_mm256_add_ps(a2, b2)),
+            hsum(_mm256_add_ps(a3, b3)),
+        ];
+        for (r, o) in out.iter_mut().enumerate() {
             for j in i..n {
                 let (x, y) = (q[j], rows[r][j].widen());
-                s += if L2 { (x - y) * (x - y) } else { x * y };
+                *o += if L2 { (x - y) * (x - y) } else { x * y };
             }
-            out[r] = s;
         }
         out
     }
