@@ -53,10 +53,17 @@ pub fn content_id(index: &Path) -> Result<String> {
     v["content_id"].as_str().map(str::to_string).context("inspect --json has no content_id")
 }
 
-/// Sends `signal` (e.g. "HUP") to a process.
+/// Sends `signal` ("TERM", "INT" or "HUP") to a process.
 pub fn signal(pid: u32, signal: &str) -> Result<()> {
-    if !Command::new("kill").arg(format!("-{signal}")).arg(pid.to_string()).status()?.success() {
-        bail!("kill -{signal} {pid} failed");
+    let number = match signal {
+        "TERM" => libc::SIGTERM,
+        "INT" => libc::SIGINT,
+        "HUP" => libc::SIGHUP,
+        other => bail!("signal {other} is not used by these tests"),
+    };
+    // SAFETY: kill(2) with a pid of a child we spawned and a valid signal number.
+    if unsafe { libc::kill(pid as libc::pid_t, number) } != 0 {
+        bail!("kill -{signal} {pid}: {}", std::io::Error::last_os_error());
     }
     Ok(())
 }
