@@ -206,3 +206,78 @@ pub fn unique_prefix(tag: &str) -> String {
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
     format!("frt{tag}{}x{nanos:x}_", std::process::id())
 }
+
+/// One test deployment: a unique iceoryx2 prefix and camera id, an agent config, and the processes of the product.
+pub struct Deployment {
+    pub dir: PathBuf,
+    pub prefix: String,
+    pub camera: String,
+    pub config: PathBuf,
+}
+
+impl Deployment {
+    /// Writes `dir/agent.toml` for the bundled fixture model, `index`, and one camera watching `pick_place` at
+    /// 2.5 Hz; `extra` is appended to the top-level keys (e.g. `"stats_every_s = 1\n"`).
+    pub fn new(dir: &Path, tag: &str, index: &Path, extra: &str) -> Result<Self> {
+        let prefix = unique_prefix(tag);
+        let camera = format!("{tag}{}", std::process::id());
+        let config = dir.join("agent.toml");
+        std::fs::write(
+            &config,
+            format!(
+                "model = {:?}\nindex = {index:?}\nipc_prefix = {prefix:?}\n{extra}[[camera]]\nname = {camera:?}\noperation = \"pick_place\"\nrate_hz = 2.5\ntop_k = 3\n",
+                fixture_model()
+            ),
+        )?;
+        Ok(Self { dir: dir.to_path_buf(), prefix, camera, config })
+    }
+
+    /// Starts `failrag-agent run` and waits until it runs.
+    pub fn agent(&self) -> Result<Process> {
+        let mut agent = Process::spawn("agent", Command::new(binary("failrag-agent")?).args(["run", "--config"]).arg(&self.config))?;
+        agent.wait_for_log("agent running", Duration::from_secs(30))?;
+        Ok(agent)
+    }
+
+    /// Starts `failrag-agent watch --count COUNT` writing verdict lines to `out`, and waits until it listens.
+    pub fn watch(&self, count: u32, timeout_s: u32, out: &Path) -> Result<Process> {
+        let mut watch = Process::spawn(
+            "watch",
+            Command::new(binary("failrag-agent")?)
+                .args(["watch", "--camera", &self.camera, "--ipc-prefix", &self.prefix])
+                .args(["--count", &count.to_string(), "--timeout", &timeout_s.to_string()])
+                .stdout(std::fs::File::create(out)?),
+        )?;
+        watch.wait_for_log("watching verdicts", Duration::from_secs(10))?;
+        Ok(watch)
+    }
+
+    /// Starts the bridge replaying the bundled sequence (one window per scenario) at 2.5 fps, looping.
+    pub fn replay_bridge(&self) -> Result<Process> {
+        let replay = workspace_root().join("tests/fixtures/replay/pick_place");
+        Process::spawn(
+            "bridge",
+            Command::new(binary("failrag-camera-bridge")?)
+                .args(["--camera", &self.camera, "--fps", "2.5", "--loop", "--wait-for-subscriber", "10"])
+                .args(["--ipc-prefix", &self.prefix])
+                .arg("--source")
+                .arg(format!("dir:{}", replay.display())),
+        )
+    }
+
+    /// Shared-memory objects of this deployment other than iceoryx2's persistent per-prefix node counter.
+    pub fn leftover_shm(&self) -> Vec<String> {
+        shm_objects(&self.prefix).into_iter().filter(|n| !n.ends_with("global_mgmt")).collect()
+    }
+}
+
+impl Drop for Deployment {
+    fn drop(&mut self) {
+        remove_global_mgmt(&self.prefix);
+    }
+}
+
+/// Reads a `watch` output file: one JSON verdict per line.
+pub fn read_verdicts(path: &Path) -> Result<Vec<serde_json::Value>> {
+    std::fs::read_to_string(path)?.lines().map(|l| Ok(serde_json::from_str(l)?)).collect()
+}

@@ -11,49 +11,18 @@ const SCENARIOS: [&str; 3] = ["normal", "box_dropped", "box_upside_down"];
 fn replayed_sequences_get_one_verdict_per_window_naming_the_scenario() {
     let dir = tempfile::tempdir().expect("tempdir");
     let index = build_fixture_index(dir.path()).expect("fixture index");
-    let prefix = unique_prefix("e2e");
-    let camera = format!("e2e{}", std::process::id());
-    let config = dir.path().join("agent.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "model = {:?}\nindex = {:?}\nipc_prefix = {prefix:?}\nthreads = 2\n[[camera]]\nname = {camera:?}\noperation = \"pick_place\"\nrate_hz = 2.5\ntop_k = 3\n",
-            fixture_model(),
-            index
-        ),
-    )
-    .expect("config");
-    let agent_bin = binary("failrag-agent").expect("agent binary");
-    let mut agent = Process::spawn("agent", Command::new(&agent_bin).args(["run", "--config"]).arg(&config)).expect("agent");
-    agent.wait_for_log("agent running", Duration::from_secs(30)).expect("agent starts");
-
+    let d = Deployment::new(dir.path(), "e2e", &index, "threads = 2\n").expect("deployment");
+    let camera = d.camera.clone();
+    let mut agent = d.agent().expect("agent starts");
     let watch_out = dir.path().join("watch.jsonl");
-    let mut watch = Process::spawn(
-        "watch",
-        Command::new(&agent_bin)
-            .args(["watch", "--camera", &camera, "--ipc-prefix", &prefix, "--count", "3", "--timeout", "60"])
-            .stdout(std::fs::File::create(&watch_out).expect("stdout file")),
-    )
-    .expect("watch");
-    watch.wait_for_log("watching verdicts", Duration::from_secs(10)).expect("watch starts");
-
-    // Loop the replay so the bridge is still running when it gets SIGTERM.
-    let replay = workspace_root().join("tests/fixtures/replay/pick_place");
-    let mut bridge = Process::spawn(
-        "bridge",
-        Command::new(binary("failrag-camera-bridge").expect("bridge binary"))
-            .args(["--camera", &camera, "--fps", "2.5", "--loop", "--wait-for-subscriber", "10", "--ipc-prefix", &prefix])
-            .arg("--source")
-            .arg(format!("dir:{}", replay.display())),
-    )
-    .expect("bridge");
+    let mut watch = d.watch(3, 60, &watch_out).expect("watch starts");
+    // The replay loops, so the bridge is still running when it gets SIGTERM.
+    let mut bridge = d.replay_bridge().expect("bridge");
 
     let watch_status = watch.wait(Duration::from_secs(70)).expect("watch exits");
     assert!(watch_status.success(), "watch failed: {watch_status}");
-    let text = std::fs::read_to_string(&watch_out).expect("watch output");
-    let verdicts: Vec<serde_json::Value> =
-        text.lines().map(|l| serde_json::from_str(l).expect("each line is one JSON verdict")).collect();
-    assert_eq!(verdicts.len(), 3, "{text}");
+    let verdicts = read_verdicts(&watch_out).expect("each line is one JSON verdict");
+    assert_eq!(verdicts.len(), 3, "{verdicts:?}");
     for (i, (v, scenario)) in verdicts.iter().zip(SCENARIOS).enumerate() {
         assert_eq!(v["window_id"], (i + 1) as u64, "windows are numbered in order");
         assert_eq!(v["revision"], 1);
@@ -80,9 +49,8 @@ fn replayed_sequences_get_one_verdict_per_window_naming_the_scenario() {
     assert!(agent_status.success(), "agent exit on SIGTERM: {agent_status}");
     agent.wait_for_log("agent stopped", Duration::from_secs(2)).expect("agent logs its stop");
 
-    let left: Vec<String> = shm_objects(&prefix).into_iter().filter(|n| !n.ends_with("global_mgmt")).collect();
+    let left = d.leftover_shm();
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
-    remove_global_mgmt(&prefix);
 }
 
 #[test]

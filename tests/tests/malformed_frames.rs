@@ -5,27 +5,15 @@ use failrag_ipc::{clock, event, limits, names, services, FixedStr, FrameGeometry
 use failrag_tests::*;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 #[test]
 fn the_agent_rejects_frames_that_lie_about_their_size() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let agent_bin = binary("failrag-agent").expect("agent binary");
     let index = build_fixture_index(dir.path()).expect("fixture index");
-    let prefix = unique_prefix("bad");
-    let camera = format!("bad{}", std::process::id());
-    let config = dir.path().join("agent.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "model = {:?}\nindex = {index:?}\nipc_prefix = {prefix:?}\nstats_every_s = 1\n[[camera]]\nname = {camera:?}\noperation = \"pick_place\"\nrate_hz = 2.5\n",
-            fixture_model()
-        ),
-    )
-    .expect("config");
-    let mut agent = Process::spawn("agent", Command::new(&agent_bin).args(["run", "--config"]).arg(&config)).expect("agent");
-    agent.wait_for_log("agent running", Duration::from_secs(30)).expect("agent starts");
+    let d = Deployment::new(dir.path(), "bad", &index, "stats_every_s = 1\n").expect("deployment");
+    let (prefix, camera) = (d.prefix.clone(), d.camera.clone());
+    let mut agent = d.agent().expect("agent starts");
 
     {
         let ipc = services::ipc_config(Some(&prefix)).expect("config");
@@ -62,7 +50,6 @@ fn the_agent_rejects_frames_that_lie_about_their_size() {
     agent.terminate().expect("SIGTERM");
     assert!(agent.wait(Duration::from_secs(15)).expect("exits").success());
     assert!(!agent.all_lines().iter().any(|l| l.contains(" verdict camera=")), "no verdict from rejected frames");
-    let left: Vec<String> = shm_objects(&prefix).into_iter().filter(|n| !n.ends_with("global_mgmt")).collect();
+    let left = d.leftover_shm();
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
-    remove_global_mgmt(&prefix);
 }
