@@ -3,7 +3,7 @@
 
 use failrag_agent::embed::{l2_normalise, Embedder, TractClipEmbedder};
 use failrag_agent::preprocess::to_clip_tensor;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 fn conformance_dir() -> Option<PathBuf> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/conformance/clip");
@@ -15,7 +15,7 @@ fn conformance_dir() -> Option<PathBuf> {
     }
 }
 
-fn golden(dir: &PathBuf) -> serde_json::Value {
+fn golden(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("golden.json")).expect("golden.json")).expect("json")
 }
 
@@ -29,7 +29,7 @@ fn golden_embedding(model: &serde_json::Value) -> Vec<f32> {
         .collect()
 }
 
-fn preprocessed(dir: &PathBuf) -> Vec<f32> {
+fn preprocessed(dir: &Path) -> Vec<f32> {
     let bytes = std::fs::read(dir.join("grid-640x240.preprocessed.f32le")).expect("f32le");
     bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }

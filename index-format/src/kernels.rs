@@ -153,7 +153,7 @@ mod avx2 {
         let row = |r: usize| &rows[r * dim..(r + 1) * dim];
         let mut i = 0;
         while i + 4 <= count {
-            if (i..i + 4).all(|r| keep(r)) {
+            if (i..i + 4).all(keep) {
                 let block = [row(i), row(i + 1), row(i + 2), row(i + 3)];
                 let v = if l2 { reduce4::<T, true>(q, block) } else { reduce4::<T, false>(q, block) };
                 for (r, v) in v.into_iter().enumerate() {

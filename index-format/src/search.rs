@@ -134,7 +134,7 @@ impl Index {
             Vectors::F16(rows) => kernels::scan_f16(query, rows, self.dimension(), kernel, &keep, &mut visit),
         }
         let mut hits: Vec<Hit> = heap.into_iter().map(|h| h.0).collect();
-        hits.sort_by(|a, b| ByDistance(*a).cmp(&ByDistance(*b)));
+        hits.sort_by_key(|h| ByDistance(*h));
         hits
     }
 }
