@@ -20,6 +20,8 @@ pub struct IntakeCounters {
     /// Header names another camera.
     pub rejected_camera: AtomicU64,
     pub receive_errors: AtomicU64,
+    /// CLOCK_MONOTONIC ns of the intake loop's last turn (at least every 100 ms while it runs).
+    pub heartbeat_mono_ns: AtomicU64,
 }
 
 /// Copies a validated RGB8 payload into a tightly packed image.
@@ -58,6 +60,7 @@ pub fn run(
     tracing::info!(camera, service = %names::frame_service(camera), rate_hz, "subscribed to frames");
 
     while !stop.load(Ordering::Relaxed) {
+        counters.heartbeat_mono_ns.store(failrag_ipc::clock::monotonic_ns(), Ordering::Relaxed);
         // Wake on the bridge's notification; the timeout only bounds how late a stop request is noticed.
         if let Err(e) = listener.timed_wait(|_| {}, Duration::from_millis(100)) {
             tracing::warn!(error = ?e, "frame listener wait failed");

@@ -6,6 +6,7 @@ use failrag_agent::config::AgentConfig;
 use failrag_agent::dataset::{build_index, Dataset};
 use failrag_agent::embed::{configure_threads, Embedder, TractClipEmbedder};
 use failrag_agent::{pipeline, template, watch};
+use failrag_camera_bridge::process::sd_notify;
 use failrag_index::Index;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -222,11 +223,31 @@ fn run(config_path: &Path) -> Result<()> {
         }
     }
     tracing::info!(cameras = pipelines.len(), "agent running");
+    let started = Instant::now();
+    let status = |pipelines: &[pipeline::CameraPipeline]| {
+        pipelines.iter().map(|p| p.status_line(started)).collect::<Vec<_>>().join("; ")
+    };
+    sd_notify::notify(&format!("READY=1\nSTATUS={}", status(&pipelines)));
+    let watchdog = sd_notify::watchdog_interval();
+    let mut progress: Vec<(u64, Instant)> = pipelines.iter().map(|_| (0, Instant::now())).collect();
     let stats_every = Duration::from_secs_f64(cfg.stats_every_s.max(1.0));
     let mut last = Instant::now();
     let mut last_check = Instant::now();
+    let mut last_status = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(100));
+        if let Some(interval) = watchdog {
+            // Only a pipeline that makes progress keeps systemd's watchdog fed; a wedged one gets the agent restarted.
+            let limit = interval.max(Duration::from_secs(2));
+            let healthy = pipelines.iter().zip(progress.iter_mut()).all(|(p, seen)| p.healthy(limit, seen));
+            if healthy {
+                sd_notify::watchdog_ping();
+            }
+        }
+        if last_status.elapsed() >= Duration::from_secs(5) {
+            last_status = Instant::now();
+            sd_notify::notify(&format!("STATUS={}", status(&pipelines)));
+        }
         let forced = reload.swap(false, Ordering::Relaxed);
         if forced || last_check.elapsed() >= Duration::from_secs(1) {
             last_check = Instant::now();
@@ -238,6 +259,7 @@ fn run(config_path: &Path) -> Result<()> {
         }
     }
     tracing::info!("stop requested; finishing windows in flight");
+    sd_notify::notify("STOPPING=1");
     for p in &pipelines {
         p.log_counters();
     }

@@ -71,6 +71,35 @@ impl CameraPipeline {
         }
     }
 
+    /// Whether the pipeline makes progress: the intake loop turned within `limit`, and no window has waited longer
+    /// than `limit` for its verdict (a wedged stage stops verdicts while windows keep arriving). `last_verdicts` is
+    /// the caller's memory of (verdict count, when it last changed).
+    pub fn healthy(&self, limit: std::time::Duration, last_verdicts: &mut (u64, Instant)) -> bool {
+        let c = &self.counters;
+        let r = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        let beat = r(&c.intake.heartbeat_mono_ns);
+        let intake_alive = beat == 0 || clock::monotonic_ns().saturating_sub(beat) <= limit.as_nanos() as u64;
+        let done = r(&c.verdicts)
+            + r(&c.stage_errors)
+            + r(&c.dropped_windows)
+            + r(&c.dropped_images)
+            + r(&c.dropped_embeddings)
+            + r(&c.dropped_verdicts);
+        if done != last_verdicts.0 {
+            *last_verdicts = (done, Instant::now());
+        }
+        let pending = r(&c.windows).saturating_sub(done);
+        intake_alive && (pending == 0 || last_verdicts.1.elapsed() <= limit)
+    }
+
+    /// One line for systemd's STATUS: frames/s is over the whole run.
+    pub fn status_line(&self, since: Instant) -> String {
+        let c = &self.counters;
+        let r = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        let fps = r(&c.intake.received) as f64 / since.elapsed().as_secs_f64().max(1e-3);
+        format!("{}: {fps:.1} frames/s, {} windows, {} verdicts", self.camera, r(&c.windows), r(&c.verdicts))
+    }
+
     pub fn log_counters(&self) {
         let c = &self.counters;
         let r = |a: &AtomicU64| a.load(Ordering::Relaxed);

@@ -36,6 +36,8 @@ pub struct Counters {
 /// Sleeps until `deadline` in slices, returning early (false) when `stop` is set.
 fn sleep_until(deadline: Instant, stop: &AtomicBool) -> bool {
     loop {
+        // The publish loop is alive while it paces: that is what the systemd watchdog vouches for.
+        crate::process::sd_notify::watchdog_ping();
         if stop.load(Ordering::Relaxed) {
             return false;
         }
@@ -88,6 +90,7 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
             if stop.load(Ordering::Relaxed) {
                 return Ok(counters);
             }
+            crate::process::sd_notify::watchdog_ping();
             std::thread::sleep(Duration::from_millis(20));
         }
         let n = service.dynamic_config().number_of_subscribers();
@@ -97,6 +100,7 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
         publisher.update_connections().map_err(|e| anyhow::anyhow!("update_connections: {e:?}"))?;
     }
 
+    crate::process::sd_notify::notify(&format!("READY=1\nSTATUS=publishing {} at {} fps", opts.camera, opts.fps));
     let period = Duration::from_secs_f64(1.0 / opts.fps);
     let start = Instant::now();
     let mut last_stats = Instant::now();

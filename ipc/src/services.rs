@@ -31,10 +31,21 @@ impl IpcError {
     }
 }
 
-/// iceoryx2 configuration with an optional `global.prefix`. Distinct prefixes isolate deployments (and tests) that
-/// share `/dev/shm`; every process of one deployment must use the same prefix.
+/// Environment variable naming an `iceoryx2.toml` both processes of a deployment load (the systemd units set it to
+/// `/etc/failrag/iceoryx2.toml`, which moves iceoryx2's root folder to a directory both units can write).
+pub const IPC_CONFIG_ENV: &str = "FAILRAG_IPC_CONFIG";
+
+/// iceoryx2 configuration: the file named by [`IPC_CONFIG_ENV`] if set, else iceoryx2's defaults; then an optional
+/// `global.prefix` on top. Distinct prefixes isolate deployments (and tests) that share `/dev/shm`; every process of
+/// one deployment must use the same file and prefix.
 pub fn ipc_config(prefix: Option<&str>) -> Result<Config, IpcError> {
-    let mut config = Config::default();
+    let mut config = match std::env::var(IPC_CONFIG_ENV) {
+        Ok(path) => {
+            let file = FilePath::new(path.as_bytes()).map_err(|e| IpcError::new("invalid config path", &path, e))?;
+            Config::from_file(&file).map_err(|e| IpcError::new("config file", &path, e))?
+        }
+        Err(_) => Config::default(),
+    };
     if let Some(prefix) = prefix {
         config.global.prefix = FileName::new(prefix.as_bytes())
             .map_err(|e| IpcError::new("invalid prefix", prefix, e))?;

@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# Installs the Fail-RAG agent and camera bridge on an industrial PC (Debian/Ubuntu with systemd). Idempotent: running
+# it again upgrades the binaries and units and keeps every config, model and index.
+#
+#   sudo deploy/install.sh                         # binaries from $CARGO_TARGET_DIR/release or target/release
+#   sudo BIN_DIR=/path/to/binaries deploy/install.sh
+#   DESTDIR=/tmp/root deploy/install.sh            # into a staging root (packaging, CI); no user, no systemctl
+set -euo pipefail
+here=$(cd "$(dirname "$0")" && pwd)
+root=$(cd "$here/.." && pwd)
+DESTDIR=${DESTDIR:-}
+BIN_DIR=${BIN_DIR:-${CARGO_TARGET_DIR:-$root/target}/release}
+USER_NAME=${FAILRAG_USER:-failrag}
+
+for b in failrag-agent failrag-camera-bridge; do
+  [ -x "$BIN_DIR/$b" ] || { echo "install.sh: $BIN_DIR/$b not found; build with 'cargo build --release' or set BIN_DIR" >&2; exit 1; }
+done
+
+if [ -z "$DESTDIR" ]; then
+  [ "$(id -u)" -eq 0 ] || { echo "install.sh: run as root (or set DESTDIR for a staging install)" >&2; exit 1; }
+  # One system user and group for both units: iceoryx2's shared memory is owner-only.
+  getent group "$USER_NAME" >/dev/null || groupadd --system "$USER_NAME"
+  getent passwd "$USER_NAME" >/dev/null ||
+    useradd --system --gid "$USER_NAME" --home-dir /var/lib/failrag --no-create-home --shell /usr/sbin/nologin "$USER_NAME"
+  owner=("$USER_NAME" "$USER_NAME")
+else
+  owner=()
+fi
+
+dir() { # dir MODE PATH: create with mode, owned by the service user on a real install
+  install -d -m "$1" "$DESTDIR$2"
+  if [ ${#owner[@]} -gt 0 ]; then chown "${owner[0]}:${owner[1]}" "$DESTDIR$2"; fi
+}
+
+install -d -m 0755 "$DESTDIR/usr/local/bin" "$DESTDIR/etc/systemd/system" "$DESTDIR/usr/local/share/doc/failrag"
+install -m 0755 "$BIN_DIR/failrag-agent" "$BIN_DIR/failrag-camera-bridge" "$DESTDIR/usr/local/bin/"
+install -m 0644 "$here/systemd/failrag-agent.service" "$here/systemd/failrag-camera-bridge@.service" "$DESTDIR/etc/systemd/system/"
+install -m 0644 "$root/README.md" "$root/ARCHITECTURE.md" "$DESTDIR/usr/local/share/doc/failrag/"
+install -d -m 0755 "$DESTDIR/etc/failrag"
+# Configuration is the operator's: installed once, never overwritten (the shipped version goes beside it).
+for f in agent.toml iceoryx2.toml; do
+  src="$here/agent.example.toml"; [ "$f" = iceoryx2.toml ] && src="$here/iceoryx2/iceoryx2.toml"
+  if [ -e "$DESTDIR/etc/failrag/$f" ]; then
+    install -m 0644 "$src" "$DESTDIR/etc/failrag/$f.dist"
+  else
+    install -m 0644 "$src" "$DESTDIR/etc/failrag/$f"
+  fi
+done
+dir 0750 /var/lib/failrag
+dir 0750 /var/lib/failrag/models
+dir 0750 /var/lib/failrag/index
+
+if [ -z "$DESTDIR" ] && [ -d /run/systemd/system ]; then
+  systemctl daemon-reload
+  echo "installed; next: put the model and index in /var/lib/failrag, edit /etc/failrag/agent.toml, then" >&2
+  echo "  systemctl enable --now failrag-agent failrag-camera-bridge@<camera>" >&2
+else
+  echo "installed into ${DESTDIR:-/} (systemd not reloaded)" >&2
+fi

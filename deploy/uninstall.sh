@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# Removes the Fail-RAG binaries and units. Models, indexes, configuration and logs stay unless --purge is given.
+#   sudo deploy/uninstall.sh [--purge]        DESTDIR=/tmp/root deploy/uninstall.sh
+set -euo pipefail
+DESTDIR=${DESTDIR:-}
+purge=no; [ "${1:-}" = "--purge" ] && purge=yes
+if [ -z "$DESTDIR" ] && [ -d /run/systemd/system ]; then
+  systemctl disable --now failrag-agent.service 'failrag-camera-bridge@*.service' 2>/dev/null || true
+fi
+rm -f "$DESTDIR/usr/local/bin/failrag-agent" "$DESTDIR/usr/local/bin/failrag-camera-bridge" \
+      "$DESTDIR/etc/systemd/system/failrag-agent.service" "$DESTDIR/etc/systemd/system/failrag-camera-bridge@.service"
+rm -rf "$DESTDIR/usr/local/share/doc/failrag"
+if [ "$purge" = yes ]; then
+  rm -rf "$DESTDIR/etc/failrag" "$DESTDIR/var/lib/failrag"
+  [ -z "$DESTDIR" ] && { userdel failrag 2>/dev/null || true; }
+fi
+[ -z "$DESTDIR" ] && [ -d /run/systemd/system ] && systemctl daemon-reload
+echo "uninstalled from ${DESTDIR:-/}$( [ $purge = yes ] && echo ', data purged' || echo '; /etc/failrag and /var/lib/failrag kept')" >&2
