@@ -57,6 +57,18 @@ enum Command {
     /// Inspect an ONNX CLIP image encoder and embed images with it.
     #[command(subcommand)]
     Model(ModelCommand),
+    /// Check a config file, or print a documented example.
+    #[command(subcommand)]
+    Config(ConfigCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum ConfigCommand {
+    /// Parse and validate a config: every key, the model and index files, and that the index serves every camera.
+    /// Exit status 0 only when the agent would start with it.
+    Check { file: PathBuf },
+    /// Print the documented example config (deploy/agent.example.toml).
+    Example,
 }
 
 #[derive(Subcommand, Debug)]
@@ -168,6 +180,11 @@ fn main() -> ExitCode {
             watch::run(&opts, &stop).map(|_| ())
         })(),
         Command::Model(cmd) => model_command(cmd),
+        Command::Config(ConfigCommand::Example) => {
+            print!("{}", include_str!("../../deploy/agent.example.toml"));
+            Ok(())
+        }
+        Command::Config(ConfigCommand::Check { file }) => config_check(&file),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -265,6 +282,19 @@ fn run(config_path: &Path) -> Result<()> {
     }
     pipelines.into_iter().for_each(pipeline::CameraPipeline::join);
     tracing::info!("agent stopped");
+    Ok(())
+}
+
+fn config_check(path: &Path) -> Result<()> {
+    let cfg = AgentConfig::load(path)?;
+    let sha = failrag_agent::embed::sha256_file(&cfg.model).with_context(|| format!("{}: key `model`", path.display()))?;
+    let index = Index::open(&cfg.index).with_context(|| format!("{}: key `index` ({})", path.display(), cfg.index.display()))?;
+    index.check_model(&sha).with_context(|| format!("{}: keys `model` and `index` do not belong together", path.display()))?;
+    for camera in &cfg.cameras {
+        pipeline::composition_for(&index, camera).with_context(|| format!("{}: [[camera]] {}", path.display(), camera.name))?;
+    }
+    println!("{}: ok ({} cameras, model {}, index {} with {} entries)", path.display(), cfg.cameras.len(),
+        cfg.model.display(), cfg.index.display(), index.len());
     Ok(())
 }
 

@@ -133,12 +133,14 @@ impl Index {
         if &b[0..8] != MAGIC {
             return Err(IndexError::Magic);
         }
-        if crc32fast::hash(&b[..at::HEADER_CRC]) != u32_at(b, at::HEADER_CRC) {
-            return Err(IndexError::HeaderChecksum);
-        }
+        // The major version comes before the checksum: another major version may place the checksum elsewhere,
+        // and "written by another version" is the more useful message for such a file.
         let major = u16_at(b, at::MAJOR);
         if major != FORMAT_MAJOR {
             return Err(IndexError::MajorVersion { found: major });
+        }
+        if crc32fast::hash(&b[..at::HEADER_CRC]) != u32_at(b, at::HEADER_CRC) {
+            return Err(IndexError::HeaderChecksum);
         }
         let minor = u16_at(b, at::MINOR);
         let code = u32_at(b, at::ELEMENT);

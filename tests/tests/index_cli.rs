@@ -63,3 +63,30 @@ fn separability_draws_a_heatmap_per_operation() {
     let png = image::open(plots.join("pick_place.png")).expect("heatmap PNG");
     assert!(png.width() >= 300);
 }
+
+#[test]
+fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "cfg", &index, "").expect("deployment");
+    let ok = agent().args(["config", "check"]).arg(&d.config).output().expect("runs");
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("ok (1 cameras"));
+
+    let text = std::fs::read_to_string(&d.config).expect("read");
+    let bad_rate = dir.path().join("bad-rate.toml");
+    std::fs::write(&bad_rate, text.replace("rate_hz = 2.5", "rate_hz = 1.0")).expect("write");
+    let out = agent().args(["config", "check"]).arg(&bad_rate).output().expect("runs");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no \"pick_place\" entries at 1 Hz"), "{}", String::from_utf8_lossy(&out.stderr));
+
+    let no_model = dir.path().join("no-model.toml");
+    std::fs::write(&no_model, text.replace(".onnx\"", ".missing.onnx\"")).expect("write");
+    let out = agent().args(["config", "check"]).arg(&no_model).output().expect("runs");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("key `model`"), "{}", String::from_utf8_lossy(&out.stderr));
+
+    let example = agent().args(["config", "example"]).output().expect("runs");
+    let example: toml::Value = toml::from_str(&String::from_utf8_lossy(&example.stdout)).expect("the example parses");
+    assert!(example.get("camera").is_some());
+}
