@@ -5,12 +5,26 @@
 #   sudo deploy/install.sh                         # binaries from $CARGO_TARGET_DIR/release or target/release
 #   sudo BIN_DIR=/path/to/binaries deploy/install.sh
 #   DESTDIR=/tmp/root deploy/install.sh            # into a staging root (packaging, CI); no user, no systemctl
+#   sudo deploy/install.sh --rollback              # put back the binaries the last upgrade replaced
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 root=$(cd "$here/.." && pwd)
 DESTDIR=${DESTDIR:-}
 BIN_DIR=${BIN_DIR:-${CARGO_TARGET_DIR:-$root/target}/release}
 USER_NAME=${FAILRAG_USER:-failrag}
+
+if [ "${1:-}" = "--rollback" ]; then
+  rolled=0
+  for b in failrag-agent failrag-camera-bridge; do
+    if [ -e "$DESTDIR/usr/local/bin/$b.prev" ]; then
+      mv "$DESTDIR/usr/local/bin/$b.prev" "$DESTDIR/usr/local/bin/$b"
+      rolled=$((rolled + 1))
+    fi
+  done
+  [ "$rolled" -gt 0 ] || { echo "install.sh: no previous binaries (*.prev) to roll back to" >&2; exit 1; }
+  echo "rolled back the binaries; restart the units: systemctl restart failrag-agent 'failrag-camera-bridge@*'" >&2
+  exit 0
+fi
 
 for b in failrag-agent failrag-camera-bridge; do
   [ -x "$BIN_DIR/$b" ] || { echo "install.sh: $BIN_DIR/$b not found; build with 'cargo build --release' or set BIN_DIR" >&2; exit 1; }
@@ -33,6 +47,12 @@ dir() { # dir MODE PATH: create with mode, owned by the service user on a real i
 }
 
 install -d -m 0755 "$DESTDIR/usr/local/bin" "$DESTDIR/etc/systemd/system" "$DESTDIR/usr/local/share/doc/failrag"
+# Keep the binaries being replaced as *.prev, for a rollback: deploy/install.sh --rollback puts them back.
+for b in failrag-agent failrag-camera-bridge; do
+  if [ -e "$DESTDIR/usr/local/bin/$b" ] && ! cmp -s "$BIN_DIR/$b" "$DESTDIR/usr/local/bin/$b"; then
+    cp -p "$DESTDIR/usr/local/bin/$b" "$DESTDIR/usr/local/bin/$b.prev"
+  fi
+done
 install -m 0755 "$BIN_DIR/failrag-agent" "$BIN_DIR/failrag-camera-bridge" "$DESTDIR/usr/local/bin/"
 install -m 0644 "$here/systemd/failrag-agent.service" "$here/systemd/failrag-camera-bridge@.service" "$DESTDIR/etc/systemd/system/"
 install -m 0644 "$root/README.md" "$root/ARCHITECTURE.md" "$DESTDIR/usr/local/share/doc/failrag/"

@@ -54,6 +54,15 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
     assert!(install(root).status.success());
     assert_eq!(std::fs::read_to_string(&cfg).expect("read"), "# edited by the operator\n");
     assert!(root.join("etc/failrag/agent.toml.dist").is_file());
+    // An upgrade with different binaries keeps the old ones for --rollback.
+    let agent_bin = root.join("usr/local/bin/failrag-agent");
+    std::fs::write(&agent_bin, b"#!/bin/sh\necho old\n").expect("pretend an older binary");
+    assert!(install(root).status.success());
+    assert_eq!(std::fs::read(root.join("usr/local/bin/failrag-agent.prev")).expect("prev"), b"#!/bin/sh\necho old\n");
+    let rollback = Command::new("bash").arg(workspace_root().join("deploy/install.sh")).arg("--rollback").env("DESTDIR", root).output().expect("runs");
+    assert!(rollback.status.success(), "{}", String::from_utf8_lossy(&rollback.stderr));
+    assert_eq!(std::fs::read(&agent_bin).expect("bin"), b"#!/bin/sh\necho old\n");
+    assert!(install(root).status.success());
     // Uninstall removes binaries and units, keeps configuration and data.
     std::fs::write(root.join("var/lib/failrag/index/cell.fidx"), b"index").expect("data");
     let out = Command::new("bash").arg(workspace_root().join("deploy/uninstall.sh")).env("DESTDIR", root).output().expect("runs");
