@@ -53,6 +53,8 @@ pub enum IndexError {
     MetaDimension { meta: u32, header: u32 },
     #[error("entry {entry} names operation {operation:?}, which has no settings")]
     UnknownOperation { entry: usize, operation: String },
+    #[error("operation {operation:?} has impossible composition settings: {why}")]
+    BadComposition { operation: String, why: &'static str },
     #[error("entry {entry} has a non-finite norm")]
     BadNorm { entry: usize },
     #[error("thumbnail table is inconsistent at entry {entry}")]
@@ -108,6 +110,24 @@ struct Entry {
     len: u64,
     crc: u32,
     range: Range<usize>,
+}
+
+/// Composition settings a compositor can use without dividing by zero or allocating without bound.
+fn check_composition(c: &CompositionSettings) -> Result<(), &'static str> {
+    const MAX_SIDE: u32 = 8192;
+    if c.frames_per_window == 0 || c.columns == 0 || c.rows == 0 || c.tile_width == 0 || c.tile_height == 0 {
+        return Err("a zero count or size");
+    }
+    if c.canvas_side == 0 || c.canvas_side > MAX_SIDE {
+        return Err("canvas side outside 1..=8192");
+    }
+    if (c.columns as u64 * c.rows as u64) < c.frames_per_window as u64 {
+        return Err("fewer grid cells than frames");
+    }
+    if c.columns as u64 * c.tile_width as u64 > c.canvas_side as u64 || c.rows as u64 * c.tile_height as u64 > c.canvas_side as u64 {
+        return Err("the grid does not fit the canvas");
+    }
+    Ok(())
 }
 
 impl Index {
@@ -219,6 +239,9 @@ impl Index {
         }
         if meta.model.embedding_dim != dim {
             return Err(IndexError::MetaDimension { meta: meta.model.embedding_dim, header: dim });
+        }
+        for op in &meta.operations {
+            check_composition(&op.composition).map_err(|why| IndexError::BadComposition { operation: op.name.clone(), why })?;
         }
         let mut entry_operation = Vec::with_capacity(records.len());
         let mut entry_rate = Vec::with_capacity(records.len());

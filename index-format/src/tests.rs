@@ -223,6 +223,24 @@ fn unknown_sections_optional_skipped_required_refused() {
 }
 
 #[test]
+fn impossible_composition_settings_are_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("c.fidx");
+    let mut ops = operations();
+    ops[0].composition.columns = 0; // a compositor would divide by zero
+    let mut w = IndexWriter::create(&p, model(4), ops, ElementType::F32).expect("create");
+    w.push(record("pick", "s", 1.0), &[1.0, 0.0, 0.0, 0.0], None).expect("push");
+    w.finish().expect("finish");
+    assert!(matches!(Index::open(&p), Err(IndexError::BadComposition { .. })));
+    let mut ops = operations();
+    ops[1].composition.canvas_side = u32::MAX; // an unbounded allocation
+    let mut w = IndexWriter::create(&p, model(4), ops, ElementType::F32).expect("create");
+    w.push(record("pick", "s", 1.0), &[1.0, 0.0, 0.0, 0.0], None).expect("push");
+    w.finish().expect("finish");
+    assert!(matches!(Index::open(&p), Err(IndexError::BadComposition { .. })));
+}
+
+#[test]
 fn a_wrong_model_digest_is_refused() {
     let idx = open_bytes(&small_bytes(ElementType::F32)).expect("open");
     assert!(idx.check_model(&"ab".repeat(32)).is_ok());
