@@ -328,6 +328,7 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
             for e in idx.records() {
                 *counts.entry((e.operation.clone(), e.scenario.clone(), format!("{}hz", e.rate_hz))).or_default() += 1;
             }
+            let thumbnails = (0..idx.len()).filter(|&i| idx.thumbnail(i).is_some()).count();
             let report = serde_json::json!({
                 "file": file.display().to_string(),
                 "format_version": format!("{}.{}", failrag_index::FORMAT_MAJOR, idx.minor_version()),
@@ -335,7 +336,7 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
                 "entries": idx.len(),
                 "dimension": idx.dimension(),
                 "element_type": idx.element_type().name(),
-                "thumbnails": (0..idx.len()).filter(|&i| idx.thumbnail(i).is_some()).count(),
+                "thumbnails": thumbnails,
                 "content_id": idx.content_id(),
                 "model": idx.meta().model,
                 "operations": idx.meta().operations.iter().map(|o| serde_json::json!({
@@ -355,7 +356,7 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
                 idx.len(),
                 idx.dimension(),
                 idx.element_type().name(),
-                (0..idx.len()).filter(|&i| idx.thumbnail(i).is_some()).count(),
+                thumbnails,
                 idx.content_id()
             );
             println!("  model {} (sha256 {}), input {} px, embedding {}", m.name, m.sha256, m.input_size, m.embedding_dim);
