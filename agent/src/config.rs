@@ -3,6 +3,7 @@
 use anyhow::{bail, Context, Result};
 use failrag_index::Metric;
 use serde::Deserialize;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, Clone, Deserialize)]
@@ -23,6 +24,81 @@ pub struct AgentConfig {
     pub stats_every_s: f64,
     #[serde(rename = "camera")]
     pub cameras: Vec<CameraConfig>,
+    /// The VLM host; without this section every verdict is retrieval-only.
+    #[serde(default)]
+    pub vlm: Option<VlmConfig>,
+    /// Per operation: the VLM prompt and, optionally, the answer template (else the index's).
+    #[serde(default, rename = "operation")]
+    pub operations: BTreeMap<String, OperationConfig>,
+}
+
+/// `[vlm]`: the remote Ollama host and how the agent talks to it.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlmConfig {
+    /// `http(s)://host[:port][/path]`; `host[:port]` means http and port 11434.
+    pub url: String,
+    /// A vision model pulled on the host, e.g. `qwen2.5vl:7b`.
+    pub model: String,
+    /// File holding the bearer token for a reverse proxy in front of Ollama. Without it, a systemd credential named
+    /// `ollama-token` (`LoadCredential=`) is used if the unit passes one.
+    #[serde(default)]
+    pub token_file: Option<PathBuf>,
+    /// Send the retrieved references as context (VLM-RAG, the paper's method) or not (plain VLM).
+    #[serde(default = "yes")]
+    pub with_context: bool,
+    /// Seconds from a window's retrieval-only verdict to its final revision.
+    #[serde(default = "default_deadline")]
+    pub deadline_s: f64,
+    #[serde(default = "default_connect")]
+    pub connect_timeout_s: f64,
+    /// Until Ollama's first chunk: it sends nothing while it queues, loads the model and reads the images.
+    #[serde(default = "default_first_byte")]
+    pub first_byte_timeout_s: f64,
+    #[serde(default = "default_between_chunks")]
+    pub chunk_timeout_s: f64,
+    /// Ollama `keep_alive`: how long the host keeps the model loaded after a request (`"30m"`, `"-1m"` = forever).
+    #[serde(default = "default_keep_alive")]
+    pub keep_alive: String,
+    /// Context window; 0 = sized from the images, text and answer of the largest camera's chat.
+    #[serde(default)]
+    pub num_ctx: u32,
+    /// Cap on answer tokens.
+    #[serde(default = "default_num_predict")]
+    pub num_predict: u32,
+    #[serde(default)]
+    pub temperature: f32,
+    /// Consecutive failed calls that open the circuit breaker.
+    #[serde(default = "default_failures_to_open")]
+    pub failures_to_open: u32,
+    /// Probe backoff after the circuit opens: doubles from the first to the second.
+    #[serde(default = "default_retry_initial")]
+    pub retry_initial_s: f64,
+    #[serde(default = "default_retry_max")]
+    pub retry_max_s: f64,
+    /// JPEG quality of the live window sent to the VLM.
+    #[serde(default = "default_jpeg_quality")]
+    pub jpeg_quality: u8,
+}
+
+/// `[operation.<name>]`: what the VLM is told about one operation.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OperationConfig {
+    /// What the cell does and what can go wrong, in a few sentences.
+    #[serde(default)]
+    pub prompt: String,
+    /// The answer template as a TOML table (same shape as the dataset's `template.json`); must name the same failure
+    /// objects as the index's template. Absent: the index's.
+    #[serde(default)]
+    pub template: Option<toml::Table>,
+}
+
+impl OperationConfig {
+    /// The template as JSON text, if given.
+    pub fn template_json(&self) -> Option<String> {
+        self.template.as_ref().map(|t| serde_json::to_string(t).unwrap_or_default())
+    }
 }
 
 /// One camera and the operation it watches.
@@ -40,8 +116,51 @@ pub struct CameraConfig {
     pub top_k: usize,
     #[serde(default = "default_metric")]
     pub metric: Metric,
+    /// The retrieval vote says `unknown` for objects on which the two best scenarios disagree when their distance
+    /// margin is below this (in the metric's units).
+    #[serde(default = "default_unknown_margin")]
+    pub unknown_margin: f32,
+    /// Ask the VLM about this camera's windows (when `[vlm]` is configured).
+    #[serde(default = "yes")]
+    pub vlm: bool,
 }
 
+fn yes() -> bool {
+    true
+}
+fn default_unknown_margin() -> f32 {
+    0.01
+}
+fn default_deadline() -> f64 {
+    120.0
+}
+fn default_connect() -> f64 {
+    5.0
+}
+fn default_first_byte() -> f64 {
+    100.0
+}
+fn default_between_chunks() -> f64 {
+    60.0
+}
+fn default_keep_alive() -> String {
+    "30m".into()
+}
+fn default_num_predict() -> u32 {
+    1024
+}
+fn default_failures_to_open() -> u32 {
+    3
+}
+fn default_retry_initial() -> f64 {
+    1.0
+}
+fn default_retry_max() -> f64 {
+    60.0
+}
+fn default_jpeg_quality() -> u8 {
+    90
+}
 fn default_threads() -> usize {
     2
 }
@@ -62,7 +181,12 @@ impl AgentConfig {
         let base = path.parent().unwrap_or(Path::new("."));
         cfg.model = base.join(&cfg.model);
         cfg.index = base.join(&cfg.index);
-        cfg.validate()?;
+        if let Some(v) = cfg.vlm.as_mut() {
+            if let Some(t) = v.token_file.as_mut() {
+                *t = base.join(&*t);
+            }
+        }
+        cfg.validate().with_context(|| format!("config {}", path.display()))?;
         Ok(cfg)
     }
 
@@ -84,8 +208,60 @@ impl AgentConfig {
             if !(1..=50).contains(&c.top_k) {
                 bail!("camera {:?}: top_k must be 1..=50, got {}", c.name, c.top_k);
             }
+            if !(c.unknown_margin.is_finite() && c.unknown_margin >= 0.0) {
+                bail!("camera {:?}: unknown_margin must be ≥ 0, got {}", c.name, c.unknown_margin);
+            }
+        }
+        for (name, op) in &self.operations {
+            if let Some(json) = op.template_json() {
+                crate::vlm::schema::AnswerTemplate::parse(&json).map_err(|e| anyhow::anyhow!("operation.{name}.template: {e}"))?;
+            }
+        }
+        if let Some(v) = &self.vlm {
+            let positive = |key: &str, value: f64| -> Result<()> {
+                if !(value.is_finite() && value > 0.0) {
+                    bail!("vlm.{key} must be a positive number of seconds, got {value}");
+                }
+                Ok(())
+            };
+            positive("deadline_s", v.deadline_s)?;
+            positive("connect_timeout_s", v.connect_timeout_s)?;
+            positive("first_byte_timeout_s", v.first_byte_timeout_s)?;
+            positive("chunk_timeout_s", v.chunk_timeout_s)?;
+            positive("retry_initial_s", v.retry_initial_s)?;
+            positive("retry_max_s", v.retry_max_s)?;
+            if v.model.trim().is_empty() {
+                bail!("vlm.model is empty");
+            }
+            crate::vlm::client::normalise_url(&v.url).map_err(|e| anyhow::anyhow!("vlm.url: {e}"))?;
+            if v.failures_to_open == 0 {
+                bail!("vlm.failures_to_open must be at least 1");
+            }
+            if !(1..=100).contains(&v.jpeg_quality) {
+                bail!("vlm.jpeg_quality must be 1..=100, got {}", v.jpeg_quality);
+            }
+            if v.num_predict == 0 {
+                bail!("vlm.num_predict must be at least 1 (Ollama's -1, no limit, is not allowed: always cap the answer)");
+            }
+            if v.keep_alive.trim().is_empty() {
+                bail!("vlm.keep_alive is empty (use e.g. \"30m\")");
+            }
         }
         Ok(())
+    }
+}
+
+impl AgentConfig {
+    /// The VLM host's timeouts, if a `[vlm]` section is present.
+    pub fn vlm_timeouts(&self) -> Option<crate::vlm::client::Timeouts> {
+        let v = self.vlm.as_ref()?;
+        let s = |x: f64| std::time::Duration::from_secs_f64(x.clamp(0.001, 1e6));
+        Some(crate::vlm::client::Timeouts {
+            connect: s(v.connect_timeout_s),
+            first_byte: s(v.first_byte_timeout_s),
+            between_chunks: s(v.chunk_timeout_s),
+            metadata: s(v.connect_timeout_s * 2.0 + 5.0),
+        })
     }
 }
 

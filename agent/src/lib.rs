@@ -21,4 +21,5 @@ pub mod publish;
 pub mod reload;
 pub mod retrieve;
 pub mod template;
+pub mod vlm;
 pub mod watch;

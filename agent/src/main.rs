@@ -222,11 +222,17 @@ fn run(config_path: &Path) -> Result<()> {
     let mut reloader =
         failrag_agent::reload::IndexReloader::new(&cfg.index, Arc::clone(&slot), cfg.cameras.clone(), model_sha256);
     let reload = failrag_camera_bridge::process::install_reload_flag()?;
+    let vlm = vlm_shared(&cfg, &slot.current())?;
+    if let Some(v) = &vlm {
+        failrag_agent::vlm::host::spawn_monitor(Arc::clone(&v.host), Arc::clone(&stop)).context("starting the VLM monitor")?;
+    }
+    let host = vlm.as_ref().map(|v| Arc::clone(&v.host));
     let shared = pipeline::Shared {
         embedder: Arc::new(embedder),
         index: slot,
         ipc: failrag_ipc::services::ipc_config(cfg.ipc_prefix.as_deref())?,
         stop: Arc::clone(&stop),
+        vlm,
     };
     let mut pipelines = Vec::new();
     for camera in &cfg.cameras {
@@ -242,7 +248,13 @@ fn run(config_path: &Path) -> Result<()> {
     tracing::info!(cameras = pipelines.len(), "agent running");
     let started = Instant::now();
     let status = |pipelines: &[pipeline::CameraPipeline]| {
-        pipelines.iter().map(|p| p.status_line(started)).collect::<Vec<_>>().join("; ")
+        let cams = pipelines.iter().map(|p| p.status_line(started)).collect::<Vec<_>>().join("; ");
+        match host.as_ref().map(|h| h.summary()) {
+            None => format!("{cams}; VLM off"),
+            Some(failrag_agent::vlm::host::HostSummary::Ready) => format!("{cams}; VLM ready"),
+            Some(failrag_agent::vlm::host::HostSummary::Unverified) => format!("{cams}; VLM connecting"),
+            Some(failrag_agent::vlm::host::HostSummary::Open(why)) => format!("{cams}; VLM down ({why}), retrieval-only"),
+        }
     };
     sd_notify::notify(&format!("READY=1\nSTATUS={}", status(&pipelines)));
     let watchdog = sd_notify::watchdog_interval();
@@ -285,6 +297,45 @@ fn run(config_path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// The VLM host of a config with a `[vlm]` section: the client, its token, and the context budget of the largest
+/// camera's chat.
+fn vlm_shared(cfg: &AgentConfig, index: &Index) -> Result<Option<pipeline::VlmShared>> {
+    use failrag_agent::vlm::{client::OllamaClient, host, prompt::ContextBudget, secret::Secret};
+    let (Some(v), Some(timeouts)) = (cfg.vlm.as_ref(), cfg.vlm_timeouts()) else { return Ok(None) };
+    let token = match &v.token_file {
+        Some(path) => Some(Secret::from_file(path).map_err(anyhow::Error::msg)?),
+        None => Secret::from_credentials().transpose().map_err(anyhow::Error::msg)?,
+    };
+    let client = OllamaClient::new(&v.url, token.clone(), timeouts).map_err(|e| anyhow::anyhow!("vlm.url: {e}"))?;
+    let mut budget = ContextBudget::default();
+    for cam in cfg.cameras.iter().filter(|c| c.vlm) {
+        let settings = pipeline::composition_for(index, cam)?;
+        let op = cfg.operations.get(&cam.operation);
+        let template = pipeline::vlm_template(index, &cam.operation, op)?;
+        let longest_answer = index.records().iter().filter(|r| r.operation == cam.operation).map(|r| r.ground_truth_json.len()).max().unwrap_or(0);
+        let references = if v.with_context { cam.top_k } else { 0 };
+        let prompt_chars = op.map(|o| o.prompt.len()).unwrap_or(0);
+        // System text ~1 kB + the template twice (as given and as schema) + per reference its answer and a line.
+        let text_chars = 1200 + prompt_chars + 3 * template.text.len() + references * (longest_answer + 250);
+        let side = settings.canvas_side.max(if v.with_context { 336 } else { 0 });
+        budget = budget.max(ContextBudget {
+            image_size: (side, side),
+            images: references as u32 + 1,
+            text_chars,
+            num_predict: v.num_predict,
+        });
+    }
+    let breaker = host::BreakerSettings {
+        failures_to_open: v.failures_to_open,
+        retry_initial: Duration::from_secs_f64(v.retry_initial_s),
+        retry_max: Duration::from_secs_f64(v.retry_max_s.max(v.retry_initial_s)),
+    };
+    tracing::info!(url = %client.base_url(), model = %v.model, token = token.is_some(), with_context = v.with_context,
+        deadline_s = v.deadline_s, "VLM stage configured; probing the host");
+    let host = host::VlmHost::new(client, v.model.clone(), v.keep_alive.clone(), v.num_ctx, budget, breaker);
+    Ok(Some(pipeline::VlmShared { host: Arc::new(host), config: v.clone(), operations: cfg.operations.clone() }))
+}
+
 fn config_check(path: &Path) -> Result<()> {
     let cfg = AgentConfig::load(path)?;
     let sha = failrag_agent::embed::sha256_file(&cfg.model).with_context(|| format!("{}: key `model`", path.display()))?;
@@ -292,6 +343,13 @@ fn config_check(path: &Path) -> Result<()> {
     index.check_model(&sha).with_context(|| format!("{}: keys `model` and `index` do not belong together", path.display()))?;
     for camera in &cfg.cameras {
         pipeline::composition_for(&index, camera).with_context(|| format!("{}: [[camera]] {}", path.display(), camera.name))?;
+        pipeline::vlm_template(&index, &camera.operation, cfg.operations.get(&camera.operation))
+            .with_context(|| format!("{}: [operation.{}]", path.display(), camera.operation))?;
+    }
+    if let Some(v) = &cfg.vlm {
+        if let Some(t) = &v.token_file {
+            failrag_agent::vlm::secret::Secret::from_file(t).map_err(anyhow::Error::msg).with_context(|| format!("{}: key `vlm.token_file`", path.display()))?;
+        }
     }
     println!("{}: ok ({} cameras, model {}, index {} with {} entries)", path.display(), cfg.cameras.len(),
         cfg.model.display(), cfg.index.display(), index.len());

@@ -1,7 +1,8 @@
-//! One camera's pipeline: six threads joined by drop-oldest channels.
+//! One camera's pipeline: six threads joined by drop-oldest channels, and a seventh for the VLM when configured.
 //!
 //! ```text
-//! intake ─frames→ planner ─windows→ compositor ─images→ embedder ─embeddings→ retriever ─verdicts→ publisher
+//! intake ─frames→ planner ─windows→ compositor ─images→ embedder ─embeddings→ retriever ─verdicts (rev 1)→ publisher
+//!                                                                                 └─jobs→ VLM stage ─rev 2→ ┘
 //! ```
 //!
 //! Shutdown flows downstream: when `stop` is set the intake returns, dropping its sender; each later stage drains
@@ -15,12 +16,15 @@ use crate::intake::{self, IntakeCounters};
 use crate::planner::{Frame, Window, WindowAssembler};
 use crate::publish::VerdictPublisher;
 use crate::reload::IndexSlot;
-use crate::retrieve::{nearest_ground_truth, retrieve};
+use crate::retrieve::{retrieve, vote};
+use crate::vlm::prompt::ReferenceExample;
+use crate::vlm::schema::AnswerTemplate;
+use crate::vlm::stage::{CameraVlm, VlmJob};
 use crate::template::overall_status;
 use anyhow::{bail, Context, Result};
 use failrag_index::{CompositionSettings, Index};
 use failrag_ipc::verdict::VERDICT_SCHEMA_VERSION;
-use failrag_ipc::{clock, IndexIdentity, Mode, StageLatencies, Status, Verdict, WindowSpan};
+use failrag_ipc::{clock, IndexIdentity, Mode, StageLatencies, Status, Verdict, VlmOutcome, VlmState, WindowSpan};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -125,6 +129,53 @@ pub struct Shared {
     pub index: Arc<IndexSlot>,
     pub ipc: iceoryx2::config::Config,
     pub stop: Arc<AtomicBool>,
+    /// The VLM host and its settings, when the config has a `[vlm]` section.
+    pub vlm: Option<VlmShared>,
+}
+
+/// What every camera's VLM stage shares.
+#[derive(Clone)]
+pub struct VlmShared {
+    pub host: Arc<crate::vlm::host::VlmHost>,
+    pub config: crate::config::VlmConfig,
+    pub operations: std::collections::BTreeMap<String, crate::config::OperationConfig>,
+}
+
+/// The answer template the VLM fills for `operation`: the config's, else the index's. A config template must name
+/// the same failure objects as the index's, whose ground truths are the references' answers.
+pub fn vlm_template(index: &Index, operation: &str, configured: Option<&crate::config::OperationConfig>) -> Result<AnswerTemplate> {
+    let op = index.meta().operation(operation).with_context(|| format!("operation {operation:?} is not in the index"))?;
+    let from_index = AnswerTemplate::parse(&op.template_json).map_err(|e| anyhow::anyhow!("index template of {operation}: {e}"))?;
+    let Some(json) = configured.and_then(|c| c.template_json()) else { return Ok(from_index) };
+    let from_config = AnswerTemplate::parse(&json).map_err(|e| anyhow::anyhow!("operation.{operation}.template: {e}"))?;
+    if from_config.names() != from_index.names() {
+        bail!(
+            "operation.{operation}.template names the failure objects {:?}, the index's template {:?}: they must be the same",
+            from_config.names(),
+            from_index.names()
+        );
+    }
+    Ok(from_config)
+}
+
+/// This camera's VLM stage settings, if the VLM is configured and enabled for it.
+fn camera_vlm(shared: &Shared, index: &Index, camera: &CameraConfig) -> Result<Option<CameraVlm>> {
+    let Some(v) = shared.vlm.as_ref().filter(|_| camera.vlm) else { return Ok(None) };
+    let op = v.operations.get(&camera.operation);
+    Ok(Some(CameraVlm {
+        host: Arc::clone(&v.host),
+        template: vlm_template(index, &camera.operation, op)?,
+        prompt: op.map(|o| o.prompt.clone()).unwrap_or_default(),
+        with_context: v.config.with_context,
+        deadline: std::time::Duration::from_secs_f64(v.config.deadline_s),
+        options: crate::vlm::client::ChatOptions {
+            temperature: v.config.temperature,
+            num_ctx: 0,
+            num_predict: v.config.num_predict,
+            keep_alive: v.config.keep_alive.clone(),
+        },
+        jpeg_quality: v.config.jpeg_quality,
+    }))
 }
 
 fn spawn(name: &'static str, camera: &str, f: impl FnOnce() + Send + 'static) -> Result<(&'static str, JoinHandle<()>)> {
@@ -160,12 +211,17 @@ pub fn composition_for(index: &Index, camera: &CameraConfig) -> Result<Compositi
 /// Starts the six stage threads of one camera.
 pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     let composition = composition_for(&shared.index.current(), &camera)?;
+    let vlm = camera_vlm(shared, &shared.index.current(), &camera)?;
     let n = composition.frames_per_window as usize;
     let (frames_tx, frames_rx, dropped_frames) = drop_oldest::<Frame>(2 * n);
     let (windows_tx, windows_rx, dropped_windows) = drop_oldest::<Window>(1);
     let (images_tx, images_rx, dropped_images) = drop_oldest::<Composed>(1);
     let (emb_tx, emb_rx, dropped_embeddings) = drop_oldest::<Embedded>(2);
     let (verdicts_tx, verdicts_rx, dropped_verdicts) = drop_oldest::<(Verdict, u64)>(4);
+    let verdicts_tx = Arc::new(verdicts_tx);
+    // The VLM stage takes each job at once and keeps one waiting window itself; this bound is only reached when the
+    // stage is wedged, and then the window is closed as superseded.
+    let (jobs_tx, jobs_rx) = crossbeam_channel::bounded::<VlmJob>(2);
     let counters = Arc::new(PipelineCounters {
         dropped_frames,
         dropped_windows,
@@ -240,6 +296,8 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     {
         let (index, c, cam) = (Arc::clone(&shared.index), Arc::clone(&counters), camera.clone());
         let model = shared.embedder.identity().clone();
+        let (verdicts_tx, vlm) = (Arc::clone(&verdicts_tx), vlm.clone());
+        let grid = (composition.columns, composition.rows);
         threads.push(spawn("retriever", &name, move || {
             for embedded in emb_rx.iter() {
                 // One index per window: a replacement takes effect between windows, never inside one.
@@ -248,16 +306,62 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
                 let references = retrieve(&index, &embedded.embedding, &cam.operation, cam.rate_hz, cam.top_k, cam.metric);
                 let retrieve_ms = ms_since(t);
                 let last_capture_mono_ns = embedded.composed.window.frames.last().map(|f| f.capture_mono_ns).unwrap_or(0);
-                match retrieval_verdict(&index, &cam, &model, embedded, references, retrieve_ms) {
-                    Ok(verdict) => verdicts_tx.send((verdict, last_capture_mono_ns)),
+                let mut verdict = match retrieval_verdict(&index, &cam, &model, &embedded, references, retrieve_ms) {
+                    Ok(v) => v,
                     Err(e) => {
                         c.stage_errors.fetch_add(1, Ordering::Relaxed);
                         tracing::error!(camera = %cam.name, "building verdict failed: {e:#}");
+                        continue;
                     }
+                };
+                let Some(vlm) = vlm.as_ref() else {
+                    verdicts_tx.send((verdict, last_capture_mono_ns));
+                    continue;
+                };
+                let model_name = vlm.host.model.clone();
+                let outcome = |state: VlmState, detail: String| VlmOutcome {
+                    state, detail, model: model_name.clone(), with_context: vlm.with_context, requests: 0,
+                };
+                if let Err((state, detail)) = vlm.host.admit() {
+                    // The circuit is open: this window's retrieval-only verdict is final, no call is made.
+                    verdict.vlm = Some(outcome(state, detail));
+                    verdicts_tx.send((verdict, last_capture_mono_ns));
+                    continue;
+                }
+                verdict.is_final = false;
+                verdict.vlm = Some(outcome(VlmState::Pending, String::new()));
+                let job = VlmJob {
+                    verdict: verdict.clone(),
+                    image: embedded.composed.image,
+                    grid,
+                    references: reference_examples(&index, &verdict.references),
+                    deadline: t + vlm.deadline,
+                    started: t,
+                    last_capture_mono_ns,
+                };
+                verdicts_tx.send((verdict, last_capture_mono_ns));
+                if let Err(crossbeam_channel::TrySendError::Full(job) | crossbeam_channel::TrySendError::Disconnected(job)) =
+                    jobs_tx.try_send(job)
+                {
+                    let mut closing = job.verdict;
+                    closing.revision = 2;
+                    closing.is_final = true;
+                    closing.vlm = Some(outcome(VlmState::Superseded, "the VLM stage is not taking windows".into()));
+                    verdicts_tx.send((closing, last_capture_mono_ns));
                 }
             }
         })?);
     }
+    // 5b. VLM stage
+    if let Some(vlm) = vlm.clone() {
+        let (verdicts_tx, cam) = (Arc::clone(&verdicts_tx), name.clone());
+        threads.push(spawn("vlm", &name, move || {
+            crate::vlm::stage::run(&cam, &vlm, jobs_rx, Box::new(move |v, mono| verdicts_tx.send((v, mono))));
+        })?);
+    } else {
+        drop(jobs_rx);
+    }
+    drop(verdicts_tx);
     // 6. verdict publisher
     {
         let (ipc, c, cam, stop) = (shared.ipc.clone(), Arc::clone(&counters), name.clone(), Arc::clone(&shared.stop));
@@ -277,7 +381,8 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
                 match publisher.publish(&verdict) {
                     Ok(_) => {
                         c.verdicts.fetch_add(1, Ordering::Relaxed);
-                        tracing::info!(camera = %cam, window = verdict.window_id, status = ?verdict.overall_status,
+                        tracing::info!(camera = %cam, window = verdict.window_id, revision = verdict.revision,
+                            mode = ?verdict.mode, status = ?verdict.overall_status,
                             nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-"),
                             distance = verdict.references.first().map(|r| r.distance).unwrap_or(f32::NAN),
                             total_ms = verdict.latency.total_ms, "verdict");
@@ -295,11 +400,28 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     Ok(CameraPipeline { camera: name, counters, threads })
 }
 
+/// The references' thumbnails and answers, copied out of the index so that a replaced index cannot change them
+/// under a VLM call.
+fn reference_examples(index: &Index, references: &[failrag_ipc::Reference]) -> Vec<ReferenceExample> {
+    references
+        .iter()
+        .filter_map(|r| {
+            let rec = index.records().get(r.entry as usize)?;
+            Some(ReferenceExample {
+                scenario: r.scenario.clone(),
+                distance: r.distance,
+                ground_truth_json: rec.ground_truth_json.clone(),
+                thumbnail: index.thumbnail(r.entry as usize).map(<[u8]>::to_vec),
+            })
+        })
+        .collect()
+}
+
 fn retrieval_verdict(
     index: &Index,
     cam: &CameraConfig,
     model: &failrag_index::ModelIdentity,
-    embedded: Embedded,
+    embedded: &Embedded,
     references: Vec<failrag_ipc::Reference>,
     retrieve_ms: f32,
 ) -> Result<Verdict> {
@@ -308,7 +430,7 @@ fn retrieval_verdict(
         (Some(f), Some(l)) => (f, l),
         _ => bail!("empty window"),
     };
-    let objects = nearest_ground_truth(index, &references)?.unwrap_or_default();
+    let (objects, retrieval) = vote(index, &references, cam.unknown_margin)?;
     let overall = if objects.is_empty() { Status::Unknown } else { overall_status(&objects) };
     Ok(Verdict {
         schema_version: VERDICT_SCHEMA_VERSION,
@@ -342,5 +464,14 @@ fn retrieval_verdict(
             entries: index.len() as u32,
             metric: cam.metric.name().to_string(),
         },
+        is_final: true,
+        retrieval,
+        vlm: Some(VlmOutcome {
+            state: VlmState::Disabled,
+            detail: String::new(),
+            model: String::new(),
+            with_context: false,
+            requests: 0,
+        }),
     })
 }

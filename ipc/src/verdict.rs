@@ -71,6 +71,9 @@ impl Mode {
     }
 }
 
+/// [`VerdictHeader::flags`] bit: no later revision of this window will follow.
+pub const VERDICT_FLAG_FINAL: u32 = 1;
+
 /// Fixed header of a verdict sample; the payload is the UTF-8 JSON of [`Verdict`].
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[type_name("failrag::VerdictHeader/v1")]
@@ -91,7 +94,8 @@ pub struct VerdictHeader {
     pub overall_status: u32,
     /// [`Mode`] code.
     pub mode: u32,
-    pub _reserved: u32,
+    /// Bit set of `VERDICT_FLAG_*`. Unknown bits are reserved and must be ignored by readers.
+    pub flags: u32,
     pub camera_id: FixedStr<32>,
     pub operation: FixedStr<32>,
     pub nearest_scenario: FixedStr<64>,
@@ -110,7 +114,7 @@ impl VerdictHeader {
             nearest_distance: nearest.map(|r| r.distance).unwrap_or(f32::NAN),
             overall_status: verdict.overall_status as u32,
             mode: verdict.mode as u32,
-            _reserved: 0,
+            flags: if verdict.is_final { VERDICT_FLAG_FINAL } else { 0 },
             camera_id: FixedStr::truncated(&verdict.camera),
             operation: FixedStr::truncated(&verdict.operation),
             nearest_scenario: FixedStr::truncated(nearest.map(|r| r.scenario.as_str()).unwrap_or("")),
@@ -178,6 +182,85 @@ pub struct IndexIdentity {
     pub metric: String,
 }
 
+/// What became of a window's VLM stage, as recorded in its verdicts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VlmState {
+    /// A VLM call will follow (revision 1 only).
+    Pending,
+    /// The VLM answered with a valid filled template: the verdict is the VLM's (mode `vlm`).
+    Answered,
+    /// No VLM is configured for this camera.
+    Disabled,
+    /// The call did not finish before the window's deadline, or the host stopped sending.
+    Timeout,
+    /// The host refused the request (4xx, a model without vision, a token it does not accept).
+    Refused,
+    /// The answer did not fill the template, also after one repair request.
+    InvalidAnswer,
+    /// The host failed the request (5xx, busy, an error line in the stream, a dropped connection).
+    ServerError,
+    /// The host could not be reached.
+    Unreachable,
+    /// The circuit breaker is open: the host failed repeatedly and is being probed with backoff; no call was made.
+    CircuitOpen,
+    /// A newer window took this one's place in the VLM queue before its call started.
+    Superseded,
+}
+
+impl VlmState {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Pending => "pending",
+            Self::Answered => "answered",
+            Self::Disabled => "disabled",
+            Self::Timeout => "timeout",
+            Self::Refused => "refused",
+            Self::InvalidAnswer => "invalid_answer",
+            Self::ServerError => "server_error",
+            Self::Unreachable => "unreachable",
+            Self::CircuitOpen => "circuit_open",
+            Self::Superseded => "superseded",
+        }
+    }
+}
+
+/// The VLM stage's record for one window.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VlmOutcome {
+    pub state: VlmState,
+    /// Why, in words (the validation error, the HTTP status and message, the timeout that fired).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub detail: String,
+    /// The VLM model asked, as named on the host.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub model: String,
+    /// Whether the retrieved references were sent as context (VLM-RAG) or not (plain VLM).
+    #[serde(default)]
+    pub with_context: bool,
+    /// Chat requests made for this window (1, or 2 after a repair request).
+    #[serde(default)]
+    pub requests: u32,
+}
+
+/// How the retrieval-only answer was chosen: a vote over the top-k references.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RetrievalVote {
+    /// Scenario that won the vote (its ground truth is the answer), empty when nothing was retrieved.
+    pub winner: String,
+    /// References among the top-k that voted for the winner.
+    pub votes: u32,
+    /// The best other scenario among the top-k, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub runner_up: Option<String>,
+    /// Distance of the runner-up's nearest reference minus the winner's nearest (≥ 0 means the winner is nearer). With
+    /// no runner-up in the top-k, the k-th distance minus the winner's: a lower bound.
+    pub margin: f32,
+    /// Failure objects set to `unknown` because winner and runner-up disagree on them within the configured margin.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub contested: Vec<String>,
+}
+
 /// The whole verdict: the JSON body of a verdict sample, and what `failrag-agent watch` prints.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Verdict {
@@ -196,6 +279,15 @@ pub struct Verdict {
     pub latency: StageLatencies,
     pub model: ModelIdentity,
     pub index: IndexIdentity,
+    /// No later revision of this window will follow (also [`VERDICT_FLAG_FINAL`] in the header).
+    #[serde(rename = "final", default)]
+    pub is_final: bool,
+    /// The retrieval vote behind the retrieval-only answer.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retrieval: Option<RetrievalVote>,
+    /// The VLM stage's record; absent from agents without a VLM stage.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vlm: Option<VlmOutcome>,
 }
 
 /// Why a received verdict sample could not be read.
@@ -264,6 +356,9 @@ mod tests {
             latency: StageLatencies::default(),
             model: ModelIdentity { name: "m".into(), sha256: "00".into(), input_size: 224, embedding_dim: 32 },
             index: IndexIdentity { path: "x.fidx".into(), content_id: "abcd".into(), entries: 6, metric: "cosine".into() },
+            is_final: true,
+            retrieval: Some(RetrievalVote { winner: "box_dropped".into(), votes: 1, runner_up: None, margin: 0.0, contested: vec![] }),
+            vlm: Some(VlmOutcome { state: VlmState::Timeout, detail: "no first byte".into(), model: "qwen2.5vl:7b".into(), with_context: true, requests: 1 }),
         }
     }
 
@@ -275,6 +370,7 @@ mod tests {
         assert_eq!(h.nearest_scenario.as_str(), Some("box_dropped"));
         assert_eq!(Status::from_code(h.overall_status), Some(Status::Anomalous));
         assert_eq!(Mode::from_code(h.mode), Some(Mode::RetrievalOnly));
+        assert_eq!(h.flags & VERDICT_FLAG_FINAL, VERDICT_FLAG_FINAL);
         let body = v.to_body().expect("small");
         assert_eq!(Verdict::decode(&h, &body).expect("decodes"), v);
     }
