@@ -88,3 +88,70 @@ fn ground_truth(index: &Index, reference: &Reference) -> Result<BTreeMap<String,
     let op = index.meta().operation(&rec.operation).context("entry of an unknown operation")?;
     parse_ground_truth(&op.template_json, &rec.ground_truth_json)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use failrag_index::{CompositionSettings, ElementType, EntryRecord, IndexWriter, ModelIdentity, OperationSettings};
+
+    const TEMPLATE: &str = r#"{"payload": {"status": "", "sub_failure": "", "reason": ""}, "overall_operation": {"status": ""}}"#;
+
+    fn gt(payload: &str, overall: &str) -> String {
+        format!(r#"{{"payload": {{"status": "{payload}", "sub_failure": "x", "reason": "r"}}, "overall_operation": {{"status": "{overall}"}}}}"#)
+    }
+
+    /// Entries: two `normal`, one `dropped`, one `tilted` (payload anomalous but overall normal).
+    fn index(dir: &std::path::Path) -> Index {
+        let path = dir.join("v.fidx");
+        let model = ModelIdentity { name: "m".into(), sha256: "ab".repeat(32), input_size: 224, embedding_dim: 2 };
+        let comp = CompositionSettings { frames_per_window: 4, columns: 2, rows: 2, tile_width: 8, tile_height: 8, canvas_side: 16, background: [0; 3] };
+        let ops = vec![OperationSettings { name: "op".into(), template_json: TEMPLATE.into(), composition: comp }];
+        let mut w = IndexWriter::create(&path, model, ops, ElementType::F32).expect("create");
+        for (scenario, g) in [("normal", gt("normal", "normal")), ("normal", gt("normal", "normal")), ("dropped", gt("anomalous", "anomalous")), ("tilted", gt("anomalous", "normal"))] {
+            let rec = EntryRecord { operation: "op".into(), scenario: scenario.into(), rate_hz: 1.0, instance: "i".into(), ground_truth_json: g };
+            w.push(rec, &[1.0, 0.0], None).expect("push");
+        }
+        w.finish().expect("finish");
+        Index::open(&path).expect("open")
+    }
+
+    fn r(rank: u32, entry: u32, scenario: &str, distance: f32) -> Reference {
+        Reference { rank, entry, operation: "op".into(), scenario: scenario.into(), rate_hz: 1.0, instance: "i".into(), distance }
+    }
+
+    #[test]
+    fn the_majority_wins_and_a_close_disagreement_is_unknown() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let idx = index(dir.path());
+        // Two normal votes beat one nearer dropped; the margin is negative, so the objects they disagree on are unknown.
+        let refs = [r(0, 2, "dropped", 0.10), r(1, 0, "normal", 0.11), r(2, 1, "normal", 0.12)];
+        let (objects, v) = vote(&idx, &refs, 0.01).expect("vote");
+        let v = v.expect("vote record");
+        assert_eq!((v.winner.as_str(), v.votes, v.runner_up.as_deref()), ("normal", 2, Some("dropped")));
+        assert!((v.margin - (0.10 - 0.11)).abs() < 1e-6);
+        assert_eq!(v.contested, vec!["overall_operation".to_string(), "payload".to_string()]);
+        assert_eq!(objects["payload"].status, Status::Unknown);
+        assert!(objects["payload"].reason.contains("neighbours disagree"));
+
+        // A clear margin: the winner's answer stands.
+        let refs = [r(0, 0, "normal", 0.01), r(1, 1, "normal", 0.02), r(2, 2, "dropped", 0.30)];
+        let (objects, v) = vote(&idx, &refs, 0.01).expect("vote");
+        assert!(v.expect("vote").contested.is_empty());
+        assert_eq!(objects["payload"].status, Status::Normal);
+
+        // Within the margin, only the objects the two scenarios disagree on become unknown.
+        let refs = [r(0, 0, "normal", 0.010), r(1, 3, "tilted", 0.015)];
+        let (objects, v) = vote(&idx, &refs, 0.01).expect("vote");
+        let v = v.expect("vote");
+        assert_eq!(v.winner, "normal", "a tie goes to the nearer scenario");
+        assert_eq!(v.contested, vec!["payload".to_string()]);
+        assert_eq!(objects["overall_operation"].status, Status::Normal);
+
+        // All neighbours agree: no runner-up, the margin is a lower bound from the k-th distance.
+        let refs = [r(0, 0, "normal", 0.01), r(1, 1, "normal", 0.05)];
+        let (_, v) = vote(&idx, &refs, 0.01).expect("vote");
+        let v = v.expect("vote");
+        assert!(v.runner_up.is_none() && (v.margin - 0.04).abs() < 1e-6);
+        assert!(vote(&idx, &[], 0.01).expect("empty").1.is_none());
+    }
+}

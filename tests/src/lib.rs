@@ -217,7 +217,9 @@ pub struct Deployment {
 
 impl Deployment {
     /// Writes `dir/agent.toml` for the bundled fixture model, `index`, and one camera watching `pick_place` at
-    /// 2.5 Hz; `extra` is appended to the top-level keys (e.g. `"stats_every_s = 1\n"`).
+    /// 2.5 Hz; `extra` is appended to the top-level keys (e.g. `"stats_every_s = 1\n"`) and may end with a `[vlm]`
+    /// section. The camera's `unknown_margin` is 5e-5: the untrained encoder puts all fixture windows within ~1e-3
+    /// cosine distance of each other (a real CLIP spreads them ~100× wider, which the default 0.01 is meant for).
     pub fn new(dir: &Path, tag: &str, index: &Path, extra: &str) -> Result<Self> {
         let prefix = unique_prefix(tag);
         let camera = format!("{tag}{}", std::process::id());
@@ -225,7 +227,7 @@ impl Deployment {
         std::fs::write(
             &config,
             format!(
-                "model = {:?}\nindex = {index:?}\nipc_prefix = {prefix:?}\n{extra}[[camera]]\nname = {camera:?}\noperation = \"pick_place\"\nrate_hz = 2.5\ntop_k = 3\n",
+                "model = {:?}\nindex = {index:?}\nipc_prefix = {prefix:?}\n{extra}[[camera]]\nname = {camera:?}\noperation = \"pick_place\"\nrate_hz = 2.5\ntop_k = 3\nunknown_margin = 0.00005\n",
                 fixture_model()
             ),
         )?;
@@ -280,4 +282,133 @@ impl Drop for Deployment {
 /// Reads a `watch` output file: one JSON verdict per line.
 pub fn read_verdicts(path: &Path) -> Result<Vec<serde_json::Value>> {
     std::fs::read_to_string(path)?.lines().map(|l| Ok(serde_json::from_str(l)?)).collect()
+}
+
+/// A free TCP port on 127.0.0.1 (bound and released; good enough for a test that starts a server on it next).
+pub fn free_port() -> Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// One HTTP/1.1 request with `Connection: close`; returns the status and the body (for the emulator's control
+/// endpoints, which answer with Content-Length).
+pub fn http(addr: &str, method: &str, path: &str, body: &str) -> Result<(u16, String)> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr)?;
+    s.set_read_timeout(Some(Duration::from_secs(10)))?;
+    write!(s, "{method} {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len())?;
+    let mut text = String::new();
+    s.read_to_string(&mut text)?;
+    let status = text.split_whitespace().nth(1).and_then(|c| c.parse().ok()).context("no HTTP status")?;
+    let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default();
+    Ok((status, body))
+}
+
+/// A running `failrag-ollama-emulator`.
+pub struct OllamaEmulator {
+    pub addr: String,
+    pub process: Process,
+}
+
+impl OllamaEmulator {
+    /// Starts the emulator on `127.0.0.1:port` (0 = any) with extra flags, and waits until it listens.
+    pub fn start(port: u16, args: &[&str]) -> Result<Self> {
+        let mut process = Process::spawn(
+            "ollama-emulator",
+            Command::new(binary("failrag-ollama-emulator")?).args(["--listen", &format!("127.0.0.1:{port}")]).args(args),
+        )?;
+        process.wait_for_log("listening on", Duration::from_secs(10))?;
+        let line = process.seen.iter().find(|l| l.contains("listening on")).cloned().unwrap_or_default();
+        let addr = line.split_whitespace().nth(2).context("no address in the emulator's first line")?.to_string();
+        Ok(Self { addr, process })
+    }
+
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Switches the fault of every later chat request.
+    pub fn set_fault(&self, fault: &str) -> Result<()> {
+        let (status, body) = http(&self.addr, "POST", "/emulator/fault", &format!("{{\"fault\": {fault:?}}}"))?;
+        if status != 200 {
+            bail!("setting fault {fault}: {status} {body}");
+        }
+        Ok(())
+    }
+
+    /// What the emulator was asked so far (`GET /emulator/stats`).
+    pub fn stats(&self) -> Result<serde_json::Value> {
+        let (_, body) = http(&self.addr, "GET", "/emulator/stats", "")?;
+        Ok(serde_json::from_str(&body)?)
+    }
+}
+
+/// Verdicts as `failrag-agent watch` prints them, read while it runs, each with the time it was read.
+pub struct VerdictTail {
+    pub process: Process,
+    lines: mpsc::Receiver<(Instant, serde_json::Value)>,
+    /// Every verdict read so far.
+    pub seen: Vec<(Instant, serde_json::Value)>,
+}
+
+impl VerdictTail {
+    /// Starts `failrag-agent watch` for the deployment's camera and waits until it listens.
+    pub fn start(d: &Deployment) -> Result<Self> {
+        let mut cmd = Command::new(binary("failrag-agent")?);
+        cmd.args(["watch", "--camera", &d.camera, "--ipc-prefix", &d.prefix]).stdout(Stdio::piped());
+        let mut process = Process::spawn("watch", &mut cmd)?;
+        let stdout = process.child.stdout.take().context("no stdout")?;
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                match serde_json::from_str(&line) {
+                    Ok(v) => {
+                        if tx.send((Instant::now(), v)).is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => eprintln!("[watch] not a verdict line ({e}): {line}"),
+                }
+            }
+        });
+        process.wait_for_log("watching verdicts", Duration::from_secs(10))?;
+        Ok(Self { process, lines: rx, seen: Vec::new() })
+    }
+
+    /// The next verdict, or an error after `timeout`.
+    pub fn next(&mut self, timeout: Duration) -> Result<(Instant, serde_json::Value)> {
+        let v = self.lines.recv_timeout(timeout).map_err(|_| anyhow::anyhow!("no verdict within {timeout:?}"))?;
+        self.seen.push(v.clone());
+        Ok(v)
+    }
+
+    /// The first window whose revision 1 is read after now, with its final revision: (rev 1, final, seconds between).
+    /// Windows closed as superseded are skipped.
+    pub fn next_window(&mut self, timeout: Duration) -> Result<(serde_json::Value, serde_json::Value, f64)> {
+        let until = Instant::now() + timeout;
+        // Drop what is already queued: those windows started before the caller's change.
+        while let Ok(v) = self.lines.try_recv() {
+            self.seen.push(v);
+        }
+        let mut first: Option<(Instant, serde_json::Value)> = None;
+        loop {
+            let left = until.checked_duration_since(Instant::now()).context("no complete window in time")?;
+            let (at, v) = self.next(left)?;
+            match &first {
+                None if v["revision"] == 1 => {
+                    if v["final"] == true {
+                        return Ok((v.clone(), v, 0.0));
+                    }
+                    first = Some((at, v));
+                }
+                Some((t1, r1)) if v["window_id"] == r1["window_id"] && v["final"] == true => {
+                    if v["vlm"]["state"] == "superseded" {
+                        first = None;
+                        continue;
+                    }
+                    return Ok((r1.clone(), v, at.duration_since(*t1).as_secs_f64()));
+                }
+                _ => {}
+            }
+        }
+    }
 }

@@ -15,7 +15,8 @@
 //! `drop-before-response`, `drop-mid-stream`, `malformed-json` (the answer is not JSON), `malformed-stream` (a line
 //! that is not JSON), `schema-violation` (JSON outside the schema), `invalid-once` (invalid, then valid when asked
 //! again). `llama3.2:3b` is a model without vision; unknown models get 404; `--require-token` puts a bearer-token
-//! proxy in front (401). `GET /emulator/stats` reports what it was asked.
+//! proxy in front (401). `POST /emulator/fault {"fault": NAME}` changes the fault while it runs, and
+//! `GET /emulator/stats` reports what it was asked.
 
 use base64::Engine;
 use clap::Parser;
@@ -88,6 +89,8 @@ struct Stats {
 struct Emulator {
     cli: Cli,
     stats: Mutex<Stats>,
+    /// The fault for models named without one; `--fault`, changed by `POST /emulator/fault`.
+    fault: Mutex<String>,
 }
 
 fn main() {
@@ -105,7 +108,8 @@ fn main() {
     };
     let addr = listener.local_addr().map(|a| a.to_string()).unwrap_or_default();
     eprintln!("listening on {addr} (Ollama {}, fault {})", cli.ollama_version, cli.fault);
-    let emu = Arc::new(Emulator { cli, stats: Mutex::new(Stats::default()) });
+    let fault = Mutex::new(cli.fault.clone());
+    let emu = Arc::new(Emulator { cli, stats: Mutex::new(Stats::default()), fault });
     for stream in listener.incoming() {
         let Ok(stream) = stream else { continue };
         let emu = Arc::clone(&emu);
@@ -236,6 +240,19 @@ fn handle(emu: &Emulator, req: &Request, out: &mut TcpStream) -> std::io::Result
         }
         ("POST", "/api/show") => show(req, out)?,
         ("POST", "/api/chat") => return chat(emu, req, out),
+        ("POST", "/emulator/fault") => {
+            let v: Value = serde_json::from_slice(&req.body).unwrap_or_default();
+            let f = v["fault"].as_str().unwrap_or("");
+            if FAULTS.contains(&f) {
+                if let Ok(mut cur) = emu.fault.lock() {
+                    *cur = f.to_string();
+                }
+                eprintln!("fault set to {f}");
+                json_response(out, 200, &json!({"fault": f}))?
+            } else {
+                error(out, 400, &format!("unknown fault {f:?}"))?
+            }
+        }
         ("GET", "/emulator/stats") => {
             let s = emu.stats.lock().map_err(|_| std::io::Error::other("poisoned"))?;
             let v = json!({
@@ -358,7 +375,8 @@ fn parse_chat(emu: &Emulator, body: &[u8]) -> Result<ChatInput, (u16, String)> {
     if model.is_empty() {
         return Err((400, "model is required".into()));
     }
-    let (base, fault) = resolve_model(&model, &emu.cli.fault).ok_or_else(|| (404, format!("model '{model}' not found")))?;
+    let current = emu.fault.lock().map(|f| f.clone()).unwrap_or_default();
+    let (base, fault) = resolve_model(&model, &current).ok_or_else(|| (404, format!("model '{model}' not found")))?;
     let (base, fault) = (base.to_string(), fault.to_string());
     match &v["think"] {
         Value::Null | Value::Bool(false) => {}
