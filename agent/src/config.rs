@@ -298,3 +298,55 @@ mod tests {
         assert!(format!("{:#}", AgentConfig::load(&p).expect_err("unknown key")).contains("bogus"));
     }
 }
+
+#[cfg(test)]
+mod shipped_examples {
+    use super::*;
+
+    fn load(rel: &str) -> AgentConfig {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel);
+        AgentConfig::load(&p).unwrap_or_else(|e| panic!("{rel}: {e:#}"))
+    }
+
+    #[test]
+    fn the_documented_example_is_valid_and_configures_the_vlm() {
+        let cfg = load("deploy/agent.example.toml");
+        let v = cfg.vlm.as_ref().expect("[vlm]");
+        assert_eq!(v.model, "qwen2.5vl:7b");
+        assert_eq!(v.temperature, 0.0);
+        assert!(cfg.operations["pick_place"].template_json().expect("template").contains("gripper_slip"));
+    }
+
+    #[test]
+    fn the_papers_five_operations_each_have_a_prompt_and_a_template() {
+        let cfg = load("deploy/examples/paper-operations.toml");
+        let ops = ["palletizing", "moma_transport", "depalletizing", "moma_traverse", "assembly"];
+        assert_eq!(cfg.cameras.iter().map(|c| c.operation.as_str()).collect::<Vec<_>>(), ops);
+        for op in ops {
+            let o = &cfg.operations[op];
+            assert!(!o.prompt.is_empty(), "{op}");
+            let t = crate::vlm::schema::AnswerTemplate::parse(&o.template_json().expect("template")).expect("valid");
+            assert!(t.names().contains(&"overall_operation"), "{op}");
+        }
+        let palletizing = crate::vlm::schema::AnswerTemplate::parse(&cfg.operations["palletizing"].template_json().expect("t")).expect("t");
+        assert_eq!(palletizing.names(), ["flipping_station", "overall_operation", "pallet", "payload", "robot_arm"]);
+    }
+
+    #[test]
+    fn vlm_keys_are_validated_by_name() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("agent.toml");
+        let base = "model = \"m\"\nindex = \"i\"\n[[camera]]\nname = \"a\"\noperation = \"x\"\nrate_hz = 2.0\n";
+        for (bad, key) in [
+            ("[vlm]\nurl = \"ftp://x\"\nmodel = \"m\"\n", "vlm.url"),
+            ("[vlm]\nurl = \"h\"\nmodel = \"m\"\ndeadline_s = 0\n", "vlm.deadline_s"),
+            ("[vlm]\nurl = \"h\"\nmodel = \"m\"\nnum_predict = 0\n", "vlm.num_predict"),
+            ("[vlm]\nurl = \"h\"\nmodel = \"m\"\nsecret = \"x\"\n", "secret"),
+            ("[operation.x]\nprompt = \"p\"\n[operation.x.template]\n", "operation.x.template"),
+        ] {
+            std::fs::write(&p, format!("{base}{bad}")).expect("write");
+            let err = format!("{:#}", AgentConfig::load(&p).expect_err(bad));
+            assert!(err.contains(key) && err.contains("agent.toml"), "{bad}: {err}");
+        }
+    }
+}

@@ -354,9 +354,9 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     }
     // 5b. VLM stage
     if let Some(vlm) = vlm.clone() {
-        let (verdicts_tx, cam) = (Arc::clone(&verdicts_tx), name.clone());
+        let (verdicts_tx, cam, stop) = (Arc::clone(&verdicts_tx), name.clone(), Arc::clone(&shared.stop));
         threads.push(spawn("vlm", &name, move || {
-            crate::vlm::stage::run(&cam, &vlm, jobs_rx, Box::new(move |v, mono| verdicts_tx.send((v, mono))));
+            crate::vlm::stage::run(&cam, &vlm, jobs_rx, Box::new(move |v, mono| verdicts_tx.send((v, mono))), stop);
         })?);
     } else {
         drop(jobs_rx);

@@ -297,3 +297,23 @@ print("ok", json.dumps(answer))
     assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.starts_with("ok "), "{stdout}");
 }
+
+/// SIGTERM while a call hangs: the agent closes the window with its retrieval-only answer and exits at once, well
+/// inside systemd's TimeoutStopSec, instead of waiting for the window's deadline.
+#[test]
+fn stopping_never_waits_for_a_hung_host() {
+    let emu = OllamaEmulator::start(0, &["--fault", "hang"]).expect("emulator");
+    let mut c = cell("vstop", &vlm_section(&emu.url(), "deadline_s = 300\nfirst_byte_timeout_s = 300\n"));
+    c.agent.wait_for_log("VLM host ready", Duration::from_secs(20)).expect("ready");
+    let (_, first) = c.tail.next(Duration::from_secs(30)).expect("revision 1");
+    assert_eq!(first["vlm"]["state"], "pending");
+    std::thread::sleep(Duration::from_millis(500));
+    let t = std::time::Instant::now();
+    c.agent.terminate().expect("SIGTERM");
+    assert!(c.agent.wait(Duration::from_secs(10)).expect("exits").success());
+    assert!(t.elapsed() < Duration::from_secs(5), "stopped in {:?}", t.elapsed());
+    let (_, closing) = c.tail.next(Duration::from_secs(5)).expect("the window is closed");
+    assert_eq!((closing["window_id"].clone(), closing["final"].clone()), (first["window_id"].clone(), true.into()));
+    assert_eq!(closing["mode"], "retrieval_only");
+    assert!(closing["vlm"]["detail"].as_str().unwrap_or("").contains("stopped"), "{}", closing["vlm"]);
+}

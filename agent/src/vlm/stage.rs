@@ -16,6 +16,7 @@ use crate::vlm::schema::AnswerTemplate;
 use crate::template::overall_status;
 use crossbeam_channel::{Receiver, Sender};
 use failrag_ipc::{Mode, Verdict, VlmOutcome, VlmState};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -47,7 +48,9 @@ pub struct CameraVlm {
 pub type VerdictSink = Box<dyn Fn(Verdict, u64) + Send>;
 
 /// Runs until `jobs` closes.
-pub fn run(camera: &str, vlm: &CameraVlm, jobs: Receiver<VlmJob>, publish: VerdictSink) {
+/// When `stop` is set, a call in flight is abandoned so that shutdown never waits for a slow host: its window is
+/// closed at once with the retrieval-only answer.
+pub fn run(camera: &str, vlm: &CameraVlm, jobs: Receiver<VlmJob>, publish: VerdictSink, stop: Arc<AtomicBool>) {
     let mut waiting: Option<VlmJob> = None;
     loop {
         let job = match waiting.take() {
@@ -57,7 +60,7 @@ pub fn run(camera: &str, vlm: &CameraVlm, jobs: Receiver<VlmJob>, publish: Verdi
                 Err(_) => return,
             },
         };
-        let outcome = refine(camera, vlm, &job, &jobs, &mut waiting, &publish);
+        let outcome = refine(camera, vlm, &job, &jobs, &mut waiting, &publish, &stop);
         finish(camera, vlm, job, outcome, &publish);
     }
 }
@@ -75,6 +78,7 @@ fn refine(
     jobs: &Receiver<VlmJob>,
     waiting: &mut Option<VlmJob>,
     publish: &VerdictSink,
+    stop: &AtomicBool,
 ) -> Outcome {
     if Instant::now() >= job.deadline {
         let detail = "the window's deadline passed before its VLM call could start".to_string();
@@ -102,7 +106,7 @@ fn refine(
     let schema = vlm.template.json_schema();
     for attempt in 1..=2u32 {
         let body = chat_body(&vlm.host.model, &chat, &schema, &options);
-        match call(vlm, body, job.deadline, jobs, waiting, publish, camera) {
+        match call(vlm, body, job.deadline, jobs, waiting, publish, camera, stop) {
             Ok(answer) => {
                 vlm.host.report_success();
                 match vlm.template.validate(&answer.content) {
@@ -116,7 +120,11 @@ fn refine(
                     }
                 }
             }
-            Err(e) => {
+            Err(CallError::Stopping) => {
+                let detail = "the agent stopped before the VLM answered".to_string();
+                return Outcome::NoAnswer { state: VlmState::Timeout, detail, requests: attempt };
+            }
+            Err(CallError::Vlm(e)) => {
                 vlm.host.report_failure(&e);
                 return Outcome::NoAnswer { state: e.state(), detail: e.to_string(), requests: attempt };
             }
@@ -136,7 +144,8 @@ fn call(
     waiting: &mut Option<VlmJob>,
     publish: &VerdictSink,
     camera: &str,
-) -> Result<ChatAnswer, VlmError> {
+    stop: &AtomicBool,
+) -> Result<ChatAnswer, CallError> {
     let (tx, rx): (Sender<ChatEvent>, Receiver<ChatEvent>) = crossbeam_channel::unbounded();
     let client = vlm.host.client.clone();
     let spawned = std::thread::Builder::new().name(format!("vlm-call-{camera}")).spawn(move || {
@@ -147,28 +156,32 @@ fn call(
         send(ChatEvent::Done(result));
     });
     if let Err(e) = spawned {
-        return Err(VlmError::Unreachable(format!("cannot start the call thread: {e}")));
+        return Err(VlmError::Unreachable(format!("cannot start the call thread: {e}")).into());
     }
     let timeouts = vlm.host.client.timeouts;
     let mut first_byte = false;
     let mut last_progress = Instant::now();
     loop {
+        if stop.load(Ordering::Relaxed) {
+            return Err(CallError::Stopping);
+        }
         let now = Instant::now();
         if now >= deadline {
-            return Err(VlmError::Timeout(format!("no answer within the window's deadline of {:.0} s", vlm.deadline.as_secs_f64())));
+            let d = vlm.deadline.as_secs_f64();
+            return Err(VlmError::Timeout(format!("no answer within the window's deadline of {d:.1} s")).into());
         }
         let idle_limit = if first_byte { timeouts.between_chunks } else { timeouts.first_byte };
         if now.duration_since(last_progress) >= idle_limit {
             let what = if first_byte { "between two chunks" } else { "before the first byte" };
-            return Err(VlmError::Timeout(format!("nothing received for {:.0} s {what}", idle_limit.as_secs_f64())));
+            return Err(VlmError::Timeout(format!("nothing received for {:.1} s {what}", idle_limit.as_secs_f64())).into());
         }
         let wait = (last_progress + idle_limit).min(deadline).saturating_duration_since(now).min(Duration::from_millis(250));
         crossbeam_channel::select! {
             recv(rx) -> event => match event {
                 Ok(ChatEvent::FirstByte) => { first_byte = true; last_progress = Instant::now(); }
                 Ok(ChatEvent::Chunk) => last_progress = Instant::now(),
-                Ok(ChatEvent::Done(result)) => return result,
-                Err(_) => return Err(VlmError::Stream("the call thread ended without a result".into())),
+                Ok(ChatEvent::Done(result)) => return result.map_err(CallError::Vlm),
+                Err(_) => return Err(VlmError::Stream("the call thread ended without a result".into()).into()),
             },
             recv(jobs) -> newer => {
                 if let Ok(newer) = newer {
@@ -183,6 +196,17 @@ fn call(
             },
             default(wait) => {}
         }
+    }
+}
+
+enum CallError {
+    Vlm(VlmError),
+    Stopping,
+}
+
+impl From<VlmError> for CallError {
+    fn from(e: VlmError) -> Self {
+        Self::Vlm(e)
     }
 }
 
