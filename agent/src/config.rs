@@ -44,6 +44,9 @@ pub struct VlmConfig {
     /// `ollama-token` (`LoadCredential=`) is used if the unit passes one.
     #[serde(default)]
     pub token_file: Option<PathBuf>,
+    /// PEM certificates to trust for an `https://` url (a proxy with a plant-internal CA); default: the public roots.
+    #[serde(default)]
+    pub ca_file: Option<PathBuf>,
     /// Send the retrieved references as context (VLM-RAG, the paper's method) or not (plain VLM).
     #[serde(default = "yes")]
     pub with_context: bool,
@@ -182,8 +185,8 @@ impl AgentConfig {
         cfg.model = base.join(&cfg.model);
         cfg.index = base.join(&cfg.index);
         if let Some(v) = cfg.vlm.as_mut() {
-            if let Some(t) = v.token_file.as_mut() {
-                *t = base.join(&*t);
+            for p in [v.token_file.as_mut(), v.ca_file.as_mut()].into_iter().flatten() {
+                *p = base.join(&*p);
             }
         }
         cfg.validate().with_context(|| format!("config {}", path.display()))?;

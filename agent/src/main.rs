@@ -306,7 +306,11 @@ fn vlm_shared(cfg: &AgentConfig, index: &Index) -> Result<Option<pipeline::VlmSh
         Some(path) => Some(Secret::from_file(path).map_err(anyhow::Error::msg)?),
         None => Secret::from_credentials().transpose().map_err(anyhow::Error::msg)?,
     };
-    let client = OllamaClient::new(&v.url, token.clone(), timeouts).map_err(|e| anyhow::anyhow!("vlm.url: {e}"))?;
+    let ca = match &v.ca_file {
+        Some(p) => Some(std::fs::read(p).with_context(|| format!("vlm.ca_file {}", p.display()))?),
+        None => None,
+    };
+    let client = OllamaClient::new(&v.url, token.clone(), timeouts, ca.as_deref()).map_err(|e| anyhow::anyhow!("vlm: {e}"))?;
     let mut budget = ContextBudget::default();
     for cam in cfg.cameras.iter().filter(|c| c.vlm) {
         let settings = pipeline::composition_for(index, cam)?;

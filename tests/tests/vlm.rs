@@ -189,13 +189,18 @@ fn the_agent_resumes_by_itself_when_the_host_comes_back() {
 fn refused(tag: &str, emulator_args: &[&str], vlm_extra: &str, reason: &str) {
     let emu = OllamaEmulator::start(0, emulator_args).expect("emulator");
     let section = format!("[vlm]\nurl = {:?}\n{vlm_extra}", emu.url());
-    let mut c = cell(tag, &section);
+    refused_with(tag, &section, reason);
+    assert_eq!(emu.stats().expect("stats")["chat_requests"], 0, "no chat with a host that failed its probe");
+}
+
+fn refused_with(tag: &str, section: &str, reason: &str) -> Cell {
+    let mut c = cell(tag, section);
     c.agent.wait_for_log(reason, Duration::from_secs(15)).expect("the refusal is logged");
     let (first, _, _) = c.tail.next_window(Duration::from_secs(30)).expect("window");
     assert_eq!(first["final"], true, "{first}");
     assert_eq!(first["vlm"]["state"], "circuit_open", "{first}");
     assert!(first["vlm"]["detail"].as_str().unwrap_or("").contains(reason), "{}", first["vlm"]);
-    assert_eq!(emu.stats().expect("stats")["chat_requests"], 0, "no chat with a host that failed its probe");
+    c
 }
 
 #[test]
@@ -316,4 +321,39 @@ fn stopping_never_waits_for_a_hung_host() {
     assert_eq!((closing["window_id"].clone(), closing["final"].clone()), (first["window_id"].clone(), true.into()));
     assert_eq!(closing["mode"], "retrieval_only");
     assert!(closing["vlm"]["detail"].as_str().unwrap_or("").contains("stopped"), "{}", closing["vlm"]);
+}
+
+/// HTTPS through rustls, as to a TLS-terminating proxy with a plant-internal CA: trusted through `vlm.ca_file`,
+/// refused without it.
+#[test]
+fn https_with_a_plant_ca_is_trusted_only_through_ca_file() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = |name: &str| dir.path().join(name);
+    std::fs::write(p("ext.cnf"), "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth\n")
+        .expect("ext");
+    let ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"];
+    let steps: [Vec<&str>; 3] = [
+        [&["req", "-x509"][..], &ec, &["-keyout", "ca.key", "-out", "ca.pem", "-days", "2", "-subj", "/CN=failrag test CA"]].concat(),
+        [&["req"][..], &ec, &["-keyout", "key.pem", "-out", "req.csr", "-subj", "/CN=localhost"]].concat(),
+        vec!["x509", "-req", "-in", "req.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "cert.pem", "-days", "2", "-extfile", "ext.cnf"],
+    ];
+    for args in steps {
+        let out = Command::new("openssl").args(&args).current_dir(dir.path()).output().expect("openssl");
+        assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let cert = p("cert.pem").display().to_string();
+    let key = p("key.pem").display().to_string();
+    let emu = OllamaEmulator::start(0, &["--tls-cert", &cert, "--tls-key", &key]).expect("https emulator");
+    let port = emu.addr.rsplit(':').next().expect("port").to_string();
+    let url = format!("https://localhost:{port}");
+
+    let untrusted = refused_with("vtlsno", &format!("[vlm]\nurl = {url:?}\nmodel = \"qwen2.5vl:7b\"\n"), "UnknownIssuer");
+    assert!(untrusted.agent.count_logged("vlm.ca_file") > 0, "the probe's error names the fix");
+    drop(untrusted);
+
+
+    let mut c = cell("vtls", &vlm_section(&url, &format!("ca_file = {:?}\n", p("ca.pem"))));
+    c.agent.wait_for_log("VLM host ready", Duration::from_secs(15)).expect("ready over https");
+    let (_, last, _) = c.tail.next_window(Duration::from_secs(30)).expect("window");
+    assert_eq!(last["mode"], "vlm", "{last}");
 }

@@ -133,9 +133,25 @@ const MAX_LINE_BYTES: usize = 1 << 20;
 
 impl OllamaClient {
     /// `url` is `http(s)://host[:port][/path]`, or `host[:port]` (then http, port 11434 as Ollama's own default).
-    pub fn new(url: &str, token: Option<Secret>, timeouts: Timeouts) -> Result<Self, String> {
+    /// `ca_pem`: extra trusted certificates (PEM) for an HTTPS proxy with a plant-internal CA; without it the
+    /// Mozilla roots (webpki-roots) are trusted.
+    pub fn new(url: &str, token: Option<Secret>, timeouts: Timeouts, ca_pem: Option<&[u8]>) -> Result<Self, String> {
         let base = normalise_url(url)?;
+        let mut tls = ureq::tls::TlsConfig::builder().provider(ureq::tls::TlsProvider::Rustls);
+        if let Some(pem) = ca_pem {
+            let mut certs = Vec::new();
+            for item in ureq::tls::parse_pem(pem) {
+                if let ureq::tls::PemItem::Certificate(c) = item.map_err(|e| format!("CA file: {e}"))? {
+                    certs.push(c);
+                }
+            }
+            if certs.is_empty() {
+                return Err("the CA file holds no PEM certificate".into());
+            }
+            tls = tls.root_certs(ureq::tls::RootCerts::new_with_certs(&certs));
+        }
         let config = ureq::Agent::config_builder()
+            .tls_config(tls.build())
             .http_status_as_error(false)
             .timeout_connect(Some(timeouts.connect))
             .user_agent(concat!("failrag-agent/", env!("CARGO_PKG_VERSION")))
@@ -318,6 +334,7 @@ fn transport_error(e: ureq::Error) -> VlmError {
         ureq::Error::Timeout(t) => VlmError::Timeout(format!("{t:?} timeout")),
         ureq::Error::Io(io) => io_error(&io),
         ureq::Error::HostNotFound | ureq::Error::ConnectionFailed => VlmError::Unreachable(e.to_string()),
+        ureq::Error::Tls(_) | ureq::Error::Rustls(_) => VlmError::Unreachable(format!("TLS: {e}")),
         ureq::Error::StatusCode(s) => status_error(s, ""),
         other => VlmError::Unreachable(other.to_string()),
     }
@@ -331,8 +348,13 @@ fn io_error(e: &std::io::Error) -> VlmError {
             VlmError::Unreachable(e.to_string())
         }
         _ => {
-            // ureq wraps its own timeouts into io errors when reading a body.
+            // ureq wraps its own timeouts, and rustls its handshake errors, into io errors.
             let text = e.to_string();
+            if text.contains("certificate") || text.contains("handshake") {
+                return VlmError::Unreachable(format!(
+                    "TLS: {text} (for a certificate of a private CA, name its PEM file in vlm.ca_file)"
+                ));
+            }
             if text.contains("timeout") || text.contains("Timeout") {
                 VlmError::Timeout(text)
             } else {

@@ -23,6 +23,7 @@ use clap::Parser;
 use serde_json::{json, Map, Value};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream};
+
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -51,6 +52,46 @@ struct Cli {
     /// Refuse requests without `Authorization: Bearer TOKEN` with 401, as a reverse proxy in front of Ollama does.
     #[arg(long)]
     require_token: Option<String>,
+    /// Serve HTTPS with this PEM certificate chain (and --tls-key), as a TLS-terminating proxy does.
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<std::path::PathBuf>,
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<std::path::PathBuf>,
+}
+
+/// A connection, plain or TLS: what the handlers write to.
+trait Conn: Read + Write {
+    /// Closes the connection without a response (the drop faults).
+    fn drop_now(&mut self);
+}
+
+impl Conn for TcpStream {
+    fn drop_now(&mut self) {
+        let _ = self.shutdown(std::net::Shutdown::Both);
+    }
+}
+
+impl Conn for rustls::StreamOwned<rustls::ServerConnection, TcpStream> {
+    fn drop_now(&mut self) {
+        let _ = self.sock.shutdown(std::net::Shutdown::Both);
+    }
+}
+
+fn tls_config(cert: &std::path::Path, key: &std::path::Path) -> Result<Arc<rustls::ServerConfig>, String> {
+    use rustls_pki_types::pem::PemObject;
+    use rustls_pki_types::{CertificateDer, PrivateKeyDer};
+    let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(cert)
+        .map_err(|e| format!("{}: {e}", cert.display()))?
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("{}: {e}", cert.display()))?;
+    let key = PrivateKeyDer::from_pem_file(key).map_err(|e| format!("{}: {e}", key.display()))?;
+    let config = rustls::ServerConfig::builder_with_provider(Arc::new(rustls::crypto::aws_lc_rs::default_provider()))
+        .with_safe_default_protocol_versions()
+        .map_err(|e| e.to_string())?
+        .with_no_client_auth()
+        .with_single_cert(certs, key)
+        .map_err(|e| e.to_string())?;
+    Ok(Arc::new(config))
 }
 
 const VISION_MODELS: [&str; 2] = ["qwen2.5vl:7b", "qwen2.5vl:3b"];
@@ -106,15 +147,33 @@ fn main() {
             std::process::exit(1);
         }
     };
+    let tls = match (&cli.tls_cert, &cli.tls_key) {
+        (Some(c), Some(k)) => match tls_config(c, k) {
+            Ok(t) => Some(t),
+            Err(e) => {
+                eprintln!("TLS: {e}");
+                std::process::exit(1);
+            }
+        },
+        _ => None,
+    };
     let addr = listener.local_addr().map(|a| a.to_string()).unwrap_or_default();
-    eprintln!("listening on {addr} (Ollama {}, fault {})", cli.ollama_version, cli.fault);
+    let scheme = if tls.is_some() { "https" } else { "http" };
+    eprintln!("listening on {addr} ({scheme}, Ollama {}, fault {})", cli.ollama_version, cli.fault);
     let fault = Mutex::new(cli.fault.clone());
     let emu = Arc::new(Emulator { cli, stats: Mutex::new(Stats::default()), fault });
     for stream in listener.incoming() {
         let Ok(stream) = stream else { continue };
         let emu = Arc::clone(&emu);
+        let tls = tls.clone();
         std::thread::spawn(move || {
-            let _ = serve_connection(&emu, stream);
+            let _ = match tls {
+                Some(config) => match rustls::ServerConnection::new(config) {
+                    Ok(conn) => serve_connection(&emu, rustls::StreamOwned::new(conn, stream)),
+                    Err(_) => Ok(()),
+                },
+                None => serve_connection(&emu, stream),
+            };
         });
     }
 }
@@ -133,7 +192,7 @@ impl Request {
 }
 
 /// Reads one HTTP/1.1 request; `None` when the client closed the connection.
-fn read_request(reader: &mut BufReader<TcpStream>) -> std::io::Result<Option<Request>> {
+fn read_request<S: Read>(reader: &mut BufReader<S>) -> std::io::Result<Option<Request>> {
     let mut line = String::new();
     if reader.read_line(&mut line)? == 0 {
         return Ok(None);
@@ -164,19 +223,21 @@ fn read_request(reader: &mut BufReader<TcpStream>) -> std::io::Result<Option<Req
     Ok(Some(req))
 }
 
-fn serve_connection(emu: &Emulator, stream: TcpStream) -> std::io::Result<()> {
-    let mut reader = BufReader::new(stream.try_clone()?);
-    let mut out = stream;
-    while let Some(req) = read_request(&mut reader)? {
+fn serve_connection<S: Conn>(emu: &Emulator, stream: S) -> std::io::Result<()> {
+    // Requests and responses alternate, so one buffered stream serves both: reads go through the buffer, writes
+    // straight to the stream.
+    let mut conn = BufReader::new(stream);
+    while let Some(req) = read_request(&mut conn)? {
         let close = req.header("connection").is_some_and(|v| v.eq_ignore_ascii_case("close"));
-        if !handle(emu, &req, &mut out)? || close {
+        if !handle(emu, &req, conn.get_mut())? || close {
+            conn.get_mut().flush()?;
             return Ok(());
         }
     }
     Ok(())
 }
 
-fn write_response(out: &mut TcpStream, status: u16, content_type: &str, body: &[u8]) -> std::io::Result<()> {
+fn write_response(out: &mut dyn Conn, status: u16, content_type: &str, body: &[u8]) -> std::io::Result<()> {
     let reason = match status {
         200 => "OK",
         400 => "Bad Request",
@@ -198,16 +259,16 @@ fn write_response(out: &mut TcpStream, status: u16, content_type: &str, body: &[
     out.flush()
 }
 
-fn json_response(out: &mut TcpStream, status: u16, value: &Value) -> std::io::Result<()> {
+fn json_response(out: &mut dyn Conn, status: u16, value: &Value) -> std::io::Result<()> {
     write_response(out, status, "application/json; charset=utf-8", value.to_string().as_bytes())
 }
 
-fn error(out: &mut TcpStream, status: u16, message: &str) -> std::io::Result<()> {
+fn error(out: &mut dyn Conn, status: u16, message: &str) -> std::io::Result<()> {
     json_response(out, status, &json!({"error": message}))
 }
 
 /// Handles one request; returns whether the connection stays usable.
-fn handle(emu: &Emulator, req: &Request, out: &mut TcpStream) -> std::io::Result<bool> {
+fn handle(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bool> {
     emu.stats.lock().map(|mut s| s.requests += 1).ok();
     if let Some(token) = &emu.cli.require_token {
         let expected = format!("Bearer {token}");
@@ -292,7 +353,7 @@ fn model_entry(name: &str) -> Value {
     })
 }
 
-fn show(req: &Request, out: &mut TcpStream) -> std::io::Result<()> {
+fn show(req: &Request, out: &mut dyn Conn) -> std::io::Result<()> {
     let body: Value = match serde_json::from_slice(&req.body) {
         Ok(v) => v,
         Err(e) => return error(out, 400, &e.to_string()),
@@ -444,7 +505,7 @@ fn image_tokens(bytes: &[u8], floor: u64) -> u64 {
     t.max(floor) + 8
 }
 
-fn chat(emu: &Emulator, req: &Request, out: &mut TcpStream) -> std::io::Result<bool> {
+fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bool> {
     let started = Instant::now();
     let mut input = match parse_chat(emu, &req.body) {
         Ok(i) => i,
@@ -513,7 +574,7 @@ fn chat(emu: &Emulator, req: &Request, out: &mut TcpStream) -> std::io::Result<b
             std::thread::sleep(Duration::from_secs(3600));
         },
         "drop-before-response" => {
-            let _ = out.shutdown(std::net::Shutdown::Both);
+            out.drop_now();
             return Ok(false);
         }
         "slow-first-byte" => std::thread::sleep(Duration::from_secs_f64(emu.cli.delay_first_byte)),
@@ -561,7 +622,7 @@ fn chat(emu: &Emulator, req: &Request, out: &mut TcpStream) -> std::io::Result<b
                     return Ok(true);
                 }
                 "drop-mid-stream" => {
-                    let _ = out.shutdown(std::net::Shutdown::Both);
+                    out.drop_now();
                     return Ok(false);
                 }
                 "malformed-stream" => write_chunk(out, b"{\"model\": \"qwen2.5vl\", \"message\": {\"content\": \n")?,
@@ -574,14 +635,14 @@ fn chat(emu: &Emulator, req: &Request, out: &mut TcpStream) -> std::io::Result<b
     Ok(true)
 }
 
-fn write_chunk(out: &mut TcpStream, data: &[u8]) -> std::io::Result<()> {
+fn write_chunk(out: &mut dyn Conn, data: &[u8]) -> std::io::Result<()> {
     out.write_all(format!("{:x}\r\n", data.len()).as_bytes())?;
     out.write_all(data)?;
     out.write_all(b"\r\n")?;
     out.flush()
 }
 
-fn send_single_or_stream(out: &mut TcpStream, stream: bool, _chunks: &[String], done: Value) -> std::io::Result<bool> {
+fn send_single_or_stream(out: &mut dyn Conn, stream: bool, _chunks: &[String], done: Value) -> std::io::Result<bool> {
     if stream {
         let line = format!("{done}\n");
         out.write_all(
