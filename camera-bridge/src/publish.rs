@@ -6,6 +6,7 @@ use failrag_ipc::{clock, event, limits, services, FixedStr, FrameGeometry, Frame
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 /// How the bridge publishes.
@@ -26,7 +27,14 @@ pub struct PublishOptions {
 /// What the loop did.
 #[derive(Debug, Default, Clone)]
 pub struct Counters {
+    /// Frames the source delivered.
+    pub received: u64,
     pub published: u64,
+    /// Live frames dropped to hold the target rate.
+    pub dropped_rate: u64,
+    /// Live frames the source dropped because the loop was busy (see [`FrameSource::dropped`]).
+    pub dropped_backlog: u64,
+    pub reconnects: u64,
     pub skipped_by_source: u64,
     /// `send` reached no subscriber (nobody listening yet).
     pub unheard: u64,
@@ -49,6 +57,74 @@ fn sleep_until(deadline: Instant, stop: &AtomicBool) -> bool {
     }
 }
 
+/// Loans, fills, sends and announces one frame.
+fn publish_one(
+    publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, [u8], FrameHeader>,
+    notifier: &iceoryx2::port::notifier::Notifier<ipc::Service>,
+    camera_id: FixedStr<32>,
+    sequence: u64,
+    geometry: FrameGeometry,
+    frame: &crate::source::Frame,
+    counters: &mut Counters,
+) {
+    let header = FrameHeader::new(camera_id, sequence, geometry, clock::wall_ns(), clock::monotonic_ns());
+    match publisher.loan_slice_uninit(geometry.payload_len()) {
+        Ok(mut sample) => {
+            *sample.user_header_mut() = header;
+            let sample = sample.write_from_slice(frame.as_raw());
+            match sample.send() {
+                Ok(0) => counters.unheard += 1,
+                Ok(_) => {}
+                Err(e) => {
+                    counters.send_errors += 1;
+                    tracing::warn!(error = ?e, sequence, "frame send failed");
+                }
+            }
+            if let Err(e) = notifier.notify_with_custom_event_id(EventId::new(event::FRAME)) {
+                tracing::warn!(error = ?e, "frame notify failed");
+            }
+            counters.published += 1;
+        }
+        Err(e) => {
+            counters.send_errors += 1;
+            tracing::warn!(error = ?e, sequence, "frame loan failed");
+        }
+    }
+}
+
+/// Refuses to start when the shared-memory filesystem cannot hold the frame publisher's segment: iceoryx2 maps the
+/// segment sparsely, so a `/dev/shm` that is too small would not fail at creation but with SIGBUS at the first
+/// frame that touches a missing page — hours later, in the middle of a shift.
+pub fn check_shm_budget(dir: &Path, budget: usize, width: u32, height: u32) -> Result<()> {
+    let free = free_bytes(dir)?;
+    // iceoryx2's management segments and the verdict services need a little more than the frames.
+    let need = budget as u64 + (budget as u64) / 10 + (4 << 20);
+    if free < need {
+        anyhow::bail!(
+            "{} has {:.1} MB free; frames of {width}x{height} need {:.1} MB of shared memory ({} frames in flight): \
+             enlarge it (e.g. `mount -o remount,size=512M /dev/shm`, or `--shm-size` for a container) or publish a \
+             smaller frame with --resize-width",
+            dir.display(),
+            free as f64 / 1e6,
+            need as f64 / 1e6,
+            limits::frame_segment_samples()
+        );
+    }
+    Ok(())
+}
+
+/// Free bytes of the filesystem holding `dir`.
+pub fn free_bytes(dir: &Path) -> Result<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(dir.as_os_str().as_bytes())?;
+    // SAFETY: statvfs(3) with a NUL-terminated path and a zeroed out-parameter it fills.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    if unsafe { libc::statvfs(c.as_ptr(), &mut st) } != 0 {
+        anyhow::bail!("statvfs {}: {}", dir.display(), std::io::Error::last_os_error());
+    }
+    Ok(st.f_bavail as u64 * st.f_frsize as u64)
+}
+
 /// Publishes frames from `source` until it ends, `max_frames` is reached or `stop` is set.
 pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBool) -> Result<Counters> {
     failrag_ipc::names::validate_camera_id(&opts.camera).map_err(anyhow::Error::msg)?;
@@ -63,6 +139,9 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
     let geometry = FrameGeometry::rgb8(frame.width(), frame.height());
     let frame_bytes = geometry.payload_len();
 
+    counters.received += 1;
+    let budget = limits::frame_segment_bytes(frame_bytes);
+    check_shm_budget(Path::new("/dev/shm"), budget, geometry.width, geometry.height)?;
     let config = services::ipc_config(opts.ipc_prefix.as_deref())?;
     let node = services::create_node(&config, &format!("failrag-camera-bridge-{}", opts.camera))?;
     let service = services::frame_service(&node, &opts.camera)?;
@@ -78,7 +157,7 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
         width = geometry.width,
         height = geometry.height,
         fps = opts.fps,
-        shm_budget_bytes = limits::frame_segment_bytes(frame_bytes),
+        shm_budget_bytes = budget,
         shm_budget_frames = limits::frame_segment_samples(),
         service = %failrag_ipc::names::frame_service(&opts.camera),
         "publishing frames"
@@ -102,43 +181,55 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
 
     crate::process::sd_notify::notify(&format!("READY=1\nSTATUS=publishing {} at {} fps", opts.camera, opts.fps));
     let period = Duration::from_secs_f64(1.0 / opts.fps);
+    let live = source.is_live();
     let start = Instant::now();
+    let mut next_due = start;
     let mut last_stats = Instant::now();
     let mut sequence: u64 = 0;
     loop {
-        // Pace on an absolute schedule, so per-frame work does not make the rate drift.
-        let deadline = start + period.mul_f64(sequence as f64);
-        if !sleep_until(deadline, stop) {
-            break;
-        }
-        let header = FrameHeader::new(camera_id, sequence, geometry, clock::wall_ns(), clock::monotonic_ns());
-        match publisher.loan_slice_uninit(frame_bytes) {
-            Ok(mut sample) => {
-                *sample.user_header_mut() = header;
-                let sample = sample.write_from_slice(frame.as_raw());
-                match sample.send() {
-                    Ok(0) => counters.unheard += 1,
-                    Ok(_) => {}
-                    Err(e) => {
-                        counters.send_errors += 1;
-                        tracing::warn!(error = ?e, sequence, "frame send failed");
-                    }
-                }
-                if let Err(e) = notifier.notify_with_custom_event_id(EventId::new(event::FRAME)) {
-                    tracing::warn!(error = ?e, "frame notify failed");
-                }
-                counters.published += 1;
+        if live {
+            // A live source sets its own pace: publish the first frame at or after each due time, drop the others.
+            // Never duplicate a frame to fill a gap.
+            crate::process::sd_notify::watchdog_ping();
+            if stop.load(Ordering::Relaxed) {
+                break;
             }
-            Err(e) => {
-                counters.send_errors += 1;
-                tracing::warn!(error = ?e, sequence, "frame loan failed");
+            let now = Instant::now();
+            // A quarter period of tolerance absorbs the source's jitter: at equal rates in and out, a frame that
+            // comes a few ms early is not dropped. The schedule advances by whole periods, so the mean rate holds.
+            if now + period / 4 < next_due {
+                counters.dropped_rate += 1;
+            } else {
+                next_due += period;
+                if next_due + period / 4 <= now {
+                    // Behind by more than a period (the stream stalled): restart the schedule instead of bursting.
+                    next_due = now + period;
+                }
+                publish_one(&publisher, &notifier, camera_id, sequence, geometry, &frame, &mut counters);
+                sequence += 1;
             }
+        } else {
+            // Pace a replay on an absolute schedule, so per-frame work does not make the rate drift.
+            let deadline = start + period.mul_f64(sequence as f64);
+            if !sleep_until(deadline, stop) {
+                break;
+            }
+            publish_one(&publisher, &notifier, camera_id, sequence, geometry, &frame, &mut counters);
+            sequence += 1;
         }
-        sequence += 1;
         if last_stats.elapsed() >= opts.stats_every {
             last_stats = Instant::now();
-            tracing::info!(published = counters.published, unheard = counters.unheard, skipped = source.skipped(),
+            counters.reconnects = source.reconnects();
+            counters.dropped_backlog = source.dropped();
+            tracing::info!(camera = %opts.camera, received = counters.received, published = counters.published,
+                dropped_rate = counters.dropped_rate, dropped_backlog = counters.dropped_backlog,
+                reconnects = counters.reconnects, unheard = counters.unheard, skipped = source.skipped(),
                 send_errors = counters.send_errors, "bridge counters");
+            crate::process::sd_notify::notify(&format!(
+                "STATUS={}: {}x{} at {} fps; {} published, {} dropped, {} reconnects",
+                opts.camera, geometry.width, geometry.height, opts.fps, counters.published,
+                counters.dropped_rate + counters.dropped_backlog, counters.reconnects
+            ));
         }
         if opts.max_frames.is_some_and(|m| sequence >= m) {
             break;
@@ -147,13 +238,34 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
             Next::Frame(f) => f,
             Next::End => break,
         };
+        counters.received += 1;
         if frame.dimensions() != (geometry.width, geometry.height) {
             anyhow::bail!("source changed frame size to {:?}", frame.dimensions());
         }
     }
+    counters.reconnects = source.reconnects();
+    counters.dropped_backlog = source.dropped();
     counters.skipped_by_source = source.skipped();
     drop(notifier);
     drop(publisher);
     node.try_cleanup_dead_nodes();
     Ok(counters)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shm_budget_is_checked_against_free_space() {
+        let free = free_bytes(Path::new("/dev/shm")).expect("statvfs /dev/shm");
+        assert!(free > 0);
+        let full_hd = limits::frame_segment_bytes(1920 * 1080 * 3);
+        assert!(check_shm_budget(Path::new("/dev/shm"), 1024, 16, 16).is_ok());
+        let err = check_shm_budget(Path::new("/dev/shm"), free as usize * 2, 1920, 1080).expect_err("too small");
+        let text = format!("{err}");
+        assert!(text.contains("/dev/shm has") && text.contains("1920x1080") && text.contains("--resize-width"), "{text}");
+        assert!(full_hd < 50_000_000);
+        assert!(free_bytes(Path::new("/nonexistent/dir")).is_err());
+    }
 }

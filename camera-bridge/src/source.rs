@@ -18,8 +18,10 @@ pub enum Next {
 /// source itself.
 #[derive(Debug, thiserror::Error)]
 pub enum SourceError {
-    #[error("unknown source {0:?}; expected dir:PATH or synthetic:SEED")]
+    #[error("unknown source {0:?}; expected file:PATH, rtsp://…, http(s)://…, v4l2:/dev/videoN, dir:PATH or synthetic:SEED")]
     Unknown(String),
+    #[error("{0}")]
+    Ffmpeg(String),
     #[error("cannot read directory {path}: {source}")]
     Dir { path: PathBuf, source: std::io::Error },
     #[error("directory {0} holds no .png/.jpg/.jpeg frames")]
@@ -39,10 +41,32 @@ pub trait FrameSource: Send {
     fn skipped(&self) -> u64 {
         0
     }
+    /// A live source delivers frames at its own rate (the publish loop then drops to the target rate instead of
+    /// pacing); a replay is paced by the publish loop.
+    fn is_live(&self) -> bool {
+        false
+    }
+    /// Times the source reconnected after its stream stopped.
+    fn reconnects(&self) -> u64 {
+        0
+    }
+    /// Frames the source dropped because the publish loop was still busy with earlier ones.
+    fn dropped(&self) -> u64 {
+        0
+    }
 }
 
-/// Parses `dir:PATH` or `synthetic:SEED`.
-pub fn open_source(spec: &str, looping: bool) -> Result<Box<dyn FrameSource>, SourceError> {
+/// Parses a source spec: `file:PATH`, `rtsp://…`, `http(s)://…`, `v4l2:/dev/videoN` (through ffmpeg), `dir:PATH` or
+/// `synthetic:SEED`. `stop` ends a live source's reconnect waits.
+pub fn open_source(
+    spec: &str,
+    looping: bool,
+    ffmpeg: &crate::ffmpeg::FfmpegOptions,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> Result<Box<dyn FrameSource>, SourceError> {
+    if let Some(input) = crate::ffmpeg::Input::parse(spec, looping) {
+        return Ok(Box::new(crate::ffmpeg::FfmpegSource::open(input, ffmpeg.clone(), stop)?));
+    }
     if let Some(path) = spec.strip_prefix("dir:") {
         return Ok(Box::new(DirSource::open(Path::new(path), looping)?));
     }
@@ -192,8 +216,9 @@ mod tests {
 
     #[test]
     fn bad_specs_are_explained() {
-        assert!(matches!(open_source("webcam", false), Err(SourceError::Unknown(_))));
-        assert!(matches!(open_source("synthetic:abc", false), Err(SourceError::Seed(_))));
-        assert!(matches!(open_source("dir:/nonexistent/x", false), Err(SourceError::Dir { .. })));
+        let open = |spec: &str| open_source(spec, false, &Default::default(), Default::default());
+        assert!(matches!(open("webcam"), Err(SourceError::Unknown(_))));
+        assert!(matches!(open("synthetic:abc"), Err(SourceError::Seed(_))));
+        assert!(matches!(open("dir:/nonexistent/x"), Err(SourceError::Dir { .. })));
     }
 }

@@ -46,6 +46,11 @@ pub fn ipc_config(prefix: Option<&str>) -> Result<Config, IpcError> {
         }
         Err(_) => Config::default(),
     };
+    // A process killed with SIGKILL leaves its node, ports and segments behind; the next node created (a restarted
+    // bridge or agent) removes them, so stale ports never count against a service's limits. iceoryx2's default,
+    // pinned here so that no config file can turn it off.
+    config.global.node.cleanup_dead_nodes_on_creation = true;
+    config.global.node.cleanup_dead_nodes_on_destruction = true;
     if let Some(prefix) = prefix {
         config.global.prefix = FileName::new(prefix.as_bytes())
             .map_err(|e| IpcError::new("invalid prefix", prefix, e))?;

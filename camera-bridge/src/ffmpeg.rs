@@ -1,0 +1,389 @@
+//! Video sources through ffmpeg: recorded files (`file:PATH`), network streams (`rtsp://…`, `http(s)://…`) and
+//! V4L2 devices (`v4l2:/dev/videoN`).
+//!
+//! ffmpeg runs as a child process that decodes, scales and writes raw RGB24 frames to a pipe; the bridge never links
+//! a codec. The stream's size comes from `ffprobe` before ffmpeg starts, and the output size is fixed then (the
+//! native size, or `--resize-width` keeping the aspect): ffmpeg scales every later connection to it, so the frame
+//! service's slice size never changes, even if a camera comes back at another resolution (then it is letterboxed).
+//!
+//! A live source that stops (the child exits, or no frame arrives for `stall_timeout`) is killed, reaped and
+//! restarted with a backoff doubling from 0.5 s to 10 s; a frame that arrives resets the backoff. V4L2 goes through
+//! ffmpeg's own `v4l2` input rather than a V4L2 crate: ffmpeg already negotiates the pixel format (YUYV, MJPEG, …)
+//! and converts it, which a crate would leave to us.
+
+use crate::source::{Frame, FrameSource, Next, SourceError};
+use std::io::{BufRead, BufReader, Read};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// What ffmpeg reads.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Input {
+    /// A recorded video, read at its native rate (`-re`), as a camera would deliver it.
+    File { path: String, looping: bool },
+    /// `rtsp://`, `http://`, `https://`.
+    Network { url: String },
+    /// A V4L2 capture device.
+    V4l2 { device: String },
+}
+
+impl Input {
+    /// Parses `file:PATH`, `rtsp://…`, `http(s)://…` or `v4l2:/dev/videoN`; `None` for other specs.
+    pub fn parse(spec: &str, looping: bool) -> Option<Self> {
+        if let Some(path) = spec.strip_prefix("file:") {
+            return Some(Self::File { path: path.to_string(), looping });
+        }
+        if let Some(device) = spec.strip_prefix("v4l2:") {
+            return Some(Self::V4l2 { device: device.to_string() });
+        }
+        if ["rtsp://", "rtsps://", "http://", "https://"].iter().any(|p| spec.starts_with(p)) {
+            return Some(Self::Network { url: spec.to_string() });
+        }
+        None
+    }
+
+    fn target(&self) -> &str {
+        match self {
+            Self::File { path, .. } => path,
+            Self::Network { url } => url,
+            Self::V4l2 { device } => device,
+        }
+    }
+
+    /// Options that go before `-i`.
+    fn input_args(&self) -> Vec<String> {
+        let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+        match self {
+            Self::File { looping, .. } => {
+                let mut a = s(&["-re"]);
+                if *looping {
+                    a.extend(s(&["-stream_loop", "-1"]));
+                }
+                a
+            }
+            // TCP interleaving survives NAT and lossy Wi-Fi better than UDP; 5 s socket timeout (µs).
+            Self::Network { url } if url.starts_with("rtsp") => s(&["-rtsp_transport", "tcp", "-timeout", "5000000"]),
+            Self::Network { .. } => s(&["-rw_timeout", "5000000"]),
+            Self::V4l2 { .. } => s(&["-f", "v4l2"]),
+        }
+    }
+
+    /// Whether the end of the stream means a reconnect (a camera, a looping file) rather than the end.
+    fn restarts_at_end(&self) -> bool {
+        !matches!(self, Self::File { looping: false, .. })
+    }
+}
+
+/// Settings of an ffmpeg source.
+#[derive(Debug, Clone)]
+pub struct FfmpegOptions {
+    /// Output width; the height follows the aspect (rounded to even). `None`: the native size.
+    pub resize_width: Option<u32>,
+    /// A live source that delivers no frame for this long is restarted.
+    pub stall_timeout: Duration,
+    /// How long ffprobe may take to read the stream's size.
+    pub probe_timeout: Duration,
+}
+
+impl Default for FfmpegOptions {
+    fn default() -> Self {
+        Self { resize_width: None, stall_timeout: Duration::from_secs(5), probe_timeout: Duration::from_secs(15) }
+    }
+}
+
+/// The stream's size as `ffprobe` reports it for the first video stream.
+pub fn probe_size(input: &Input, timeout: Duration) -> Result<(u32, u32), String> {
+    let mut cmd = Command::new("ffprobe");
+    cmd.args(["-v", "error", "-select_streams", "v:0", "-show_entries", "stream=width,height", "-of", "csv=p=0:s=x"]);
+    if let Input::V4l2 { .. } = input {
+        cmd.args(["-f", "v4l2"]);
+    }
+    if let Input::Network { url } = input {
+        if url.starts_with("rtsp") {
+            cmd.args(["-rtsp_transport", "tcp"]);
+        }
+    }
+    cmd.arg(input.target()).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+    let mut child = cmd.spawn().map_err(|e| format!("cannot run ffprobe (install ffmpeg): {e}"))?;
+    let until = Instant::now() + timeout;
+    loop {
+        match child.try_wait() {
+            Ok(Some(_)) => break,
+            Ok(None) if Instant::now() < until => std::thread::sleep(Duration::from_millis(20)),
+            Ok(None) => {
+                let _ = child.kill();
+                let _ = child.wait();
+                return Err(format!("ffprobe did not read {} within {:.0} s", input.target(), timeout.as_secs_f64()));
+            }
+            Err(e) => return Err(format!("ffprobe: {e}")),
+        }
+    }
+    let mut out = String::new();
+    let mut err = String::new();
+    if let Some(mut s) = child.stdout.take() {
+        let _ = s.read_to_string(&mut out);
+    }
+    if let Some(mut s) = child.stderr.take() {
+        let _ = s.read_to_string(&mut err);
+    }
+    let line = out.lines().find(|l| !l.trim().is_empty()).unwrap_or("").trim().trim_end_matches('x');
+    let parsed = line.split_once('x').and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)));
+    match parsed {
+        Some((w, h)) if w > 0 && h > 0 => Ok((w, h)),
+        _ => Err(format!("ffprobe found no video stream in {}: {}", input.target(), err.trim().lines().last().unwrap_or("no output"))),
+    }
+}
+
+/// The output size for a native size and an optional width: the aspect kept, both sides even (as RGB scaling and
+/// most encoders want), at least 2.
+pub fn output_size(native: (u32, u32), resize_width: Option<u32>) -> (u32, u32) {
+    let Some(w) = resize_width else { return native };
+    let w = (w.max(2) / 2) * 2;
+    let h = ((native.1 as f64 * w as f64 / native.0.max(1) as f64 / 2.0).round() as u32 * 2).max(2);
+    (w, h)
+}
+
+struct Running {
+    child: Child,
+    frames: crossbeam_channel::Receiver<Vec<u8>>,
+}
+
+/// A source fed by an ffmpeg child process.
+pub struct FfmpegSource {
+    input: Input,
+    opts: FfmpegOptions,
+    size: (u32, u32),
+    running: Option<Running>,
+    stop: Arc<AtomicBool>,
+    backoff: Duration,
+    reconnects: u64,
+    /// Frames the reader thread dropped because the publish loop had not taken the previous ones.
+    dropped_backlog: Arc<AtomicU64>,
+}
+
+const BACKOFF_MIN: Duration = Duration::from_millis(500);
+const BACKOFF_MAX: Duration = Duration::from_secs(10);
+
+impl FfmpegSource {
+    /// Probes the input and starts ffmpeg. `stop` ends a reconnect wait early.
+    pub fn open(input: Input, opts: FfmpegOptions, stop: Arc<AtomicBool>) -> Result<Self, SourceError> {
+        let native = probe_size(&input, opts.probe_timeout).map_err(SourceError::Ffmpeg)?;
+        let size = output_size(native, opts.resize_width);
+        tracing::info!(input = %input.target(), native_width = native.0, native_height = native.1, width = size.0,
+            height = size.1, "video source probed");
+        let mut src = Self {
+            input,
+            opts,
+            size,
+            running: None,
+            stop,
+            backoff: BACKOFF_MIN,
+            reconnects: 0,
+            dropped_backlog: Arc::new(AtomicU64::new(0)),
+        };
+        src.start().map_err(SourceError::Ffmpeg)?;
+        Ok(src)
+    }
+
+    /// The fixed output size.
+    pub fn size(&self) -> (u32, u32) {
+        self.size
+    }
+
+    fn start(&mut self) -> Result<(), String> {
+        let (w, h) = self.size;
+        // Scale into the fixed size, keeping the aspect; pad (letterbox) if a reconnected stream has another one.
+        let vf = format!("scale={w}:{h}:force_original_aspect_ratio=decrease,pad={w}:{h}:(ow-iw)/2:(oh-ih)/2,format=rgb24");
+        let mut cmd = Command::new("ffmpeg");
+        cmd.args(["-hide_banner", "-nostdin", "-loglevel", "error"])
+            .args(self.input.input_args())
+            .arg("-i")
+            .arg(self.input.target())
+            .args(["-an", "-sn", "-dn", "-vf", &vf, "-pix_fmt", "rgb24", "-f", "rawvideo", "pipe:1"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        let mut child = cmd.spawn().map_err(|e| format!("cannot run ffmpeg (install ffmpeg): {e}"))?;
+        let stdout = child.stdout.take().ok_or("ffmpeg has no stdout")?;
+        if let Some(stderr) = child.stderr.take() {
+            let target = self.input.target().to_string();
+            let _ = std::thread::Builder::new().name("ffmpeg-stderr".into()).spawn(move || {
+                for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                    tracing::warn!(input = %target, "ffmpeg: {line}");
+                }
+            });
+        }
+        let (tx, rx) = crossbeam_channel::bounded::<Vec<u8>>(2);
+        // The reader keeps the newest frames: when the publish loop lags, the oldest queued frame is dropped.
+        let evict = rx.clone();
+        let frame_len = w as usize * h as usize * 3;
+        let dropped = Arc::clone(&self.dropped_backlog);
+        std::thread::Builder::new()
+            .name("ffmpeg-frames".into())
+            .spawn(move || {
+                let mut pipe = stdout;
+                loop {
+                    let mut buf = vec![0u8; frame_len];
+                    if pipe.read_exact(&mut buf).is_err() {
+                        return; // EOF or a dead child: dropping `tx` tells the source.
+                    }
+                    let mut item = buf;
+                    loop {
+                        match tx.try_send(item) {
+                            Ok(()) => break,
+                            Err(crossbeam_channel::TrySendError::Full(back)) => {
+                                item = back;
+                                if evict.try_recv().is_ok() {
+                                    dropped.fetch_add(1, Ordering::Relaxed);
+                                }
+                            }
+                            Err(crossbeam_channel::TrySendError::Disconnected(_)) => return,
+                        }
+                    }
+                }
+            })
+            .map_err(|e| format!("cannot start the frame reader: {e}"))?;
+        tracing::info!(input = %self.input.target(), pid = child.id(), "ffmpeg started");
+        self.running = Some(Running { child, frames: rx });
+        Ok(())
+    }
+
+    /// Kills and reaps the child (a child that already exited is only reaped).
+    fn reap(&mut self, why: &str) {
+        if let Some(mut r) = self.running.take() {
+            let _ = r.child.kill();
+            match r.child.wait() {
+                Ok(status) if status.success() => tracing::info!(input = %self.input.target(), "ffmpeg finished: {why}"),
+                Ok(status) => tracing::warn!(input = %self.input.target(), %status, "ffmpeg stopped: {why}"),
+                Err(e) => tracing::warn!(input = %self.input.target(), error = %e, "ffmpeg could not be reaped: {why}"),
+            }
+        }
+    }
+
+    /// Waits out the backoff (returning false if asked to stop), then restarts ffmpeg.
+    fn reconnect(&mut self) -> bool {
+        let until = Instant::now() + self.backoff;
+        tracing::info!(input = %self.input.target(), retry_in_s = self.backoff.as_secs_f32(), "reconnecting the video source");
+        while Instant::now() < until {
+            if self.stop.load(Ordering::Relaxed) {
+                return false;
+            }
+            crate::process::sd_notify::watchdog_ping();
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        self.backoff = (self.backoff * 2).min(BACKOFF_MAX);
+        self.reconnects += 1;
+        if let Err(e) = self.start() {
+            tracing::warn!(input = %self.input.target(), "restarting ffmpeg failed: {e}");
+        }
+        true
+    }
+}
+
+impl FrameSource for FfmpegSource {
+    fn next(&mut self) -> Result<Next, SourceError> {
+        loop {
+            if self.stop.load(Ordering::Relaxed) {
+                self.reap("stop requested");
+                return Ok(Next::End);
+            }
+            let Some(running) = self.running.as_ref() else {
+                if !self.input.restarts_at_end() || !self.reconnect() {
+                    return Ok(Next::End);
+                }
+                continue;
+            };
+            // Short waits, so that a stop request and the watchdog are served while a camera is quiet.
+            let waited = Instant::now();
+            let mut got = None;
+            let mut closed = false;
+            while waited.elapsed() < self.opts.stall_timeout {
+                match running.frames.recv_timeout(Duration::from_millis(200)) {
+                    Ok(buf) => {
+                        got = Some(buf);
+                        break;
+                    }
+                    Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
+                        crate::process::sd_notify::watchdog_ping();
+                        if self.stop.load(Ordering::Relaxed) {
+                            break;
+                        }
+                    }
+                    Err(crossbeam_channel::RecvTimeoutError::Disconnected) => {
+                        closed = true;
+                        break;
+                    }
+                }
+            }
+            if let Some(buf) = got {
+                self.backoff = BACKOFF_MIN;
+                match Frame::from_raw(self.size.0, self.size.1, buf) {
+                    Some(f) => return Ok(Next::Frame(f)),
+                    None => continue, // cannot happen: the reader reads exactly w·h·3 bytes
+                }
+            }
+            if self.stop.load(Ordering::Relaxed) {
+                continue;
+            }
+            if closed {
+                self.reap("the stream ended");
+                if !self.input.restarts_at_end() {
+                    return Ok(Next::End);
+                }
+            } else {
+                let t = self.opts.stall_timeout.as_secs_f32();
+                self.reap(&format!("no frame for {t:.1} s"));
+            }
+        }
+    }
+
+    fn describe(&self) -> String {
+        let kind = match &self.input {
+            Input::File { looping: true, .. } => "file, looping",
+            Input::File { .. } => "file",
+            Input::Network { .. } => "network stream",
+            Input::V4l2 { .. } => "V4L2 device",
+        };
+        format!("{} ({kind}, {}x{} through ffmpeg)", self.input.target(), self.size.0, self.size.1)
+    }
+
+    fn is_live(&self) -> bool {
+        true
+    }
+
+    fn reconnects(&self) -> u64 {
+        self.reconnects
+    }
+
+    fn dropped(&self) -> u64 {
+        self.dropped_backlog.load(Ordering::Relaxed)
+    }
+}
+
+impl Drop for FfmpegSource {
+    fn drop(&mut self) {
+        if let Some(mut r) = self.running.take() {
+            let _ = r.child.kill();
+            let _ = r.child.wait();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn specs_and_sizes() {
+        assert_eq!(Input::parse("file:/x.mp4", true), Some(Input::File { path: "/x.mp4".into(), looping: true }));
+        assert_eq!(Input::parse("rtsp://cam/stream", false), Some(Input::Network { url: "rtsp://cam/stream".into() }));
+        assert_eq!(Input::parse("v4l2:/dev/video0", false), Some(Input::V4l2 { device: "/dev/video0".into() }));
+        assert_eq!(Input::parse("dir:/x", false), None);
+        assert!(Input::parse("rtsp://c", false).expect("rtsp").input_args().contains(&"tcp".to_string()));
+        assert_eq!(output_size((1920, 1080), None), (1920, 1080));
+        assert_eq!(output_size((1920, 1080), Some(640)), (640, 360));
+        assert_eq!(output_size((640, 480), Some(321)), (320, 240));
+    }
+}
