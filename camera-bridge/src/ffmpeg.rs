@@ -53,7 +53,7 @@ impl Input {
     }
 
     /// Options that go before `-i`.
-    fn input_args(&self) -> Vec<String> {
+    fn input_args(&self, opts: &FfmpegOptions) -> Vec<String> {
         let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
         match self {
             Self::File { looping, .. } => {
@@ -63,8 +63,14 @@ impl Input {
                 }
                 a
             }
-            // TCP interleaving survives NAT and lossy Wi-Fi better than UDP; 5 s socket timeout (µs).
-            Self::Network { url } if url.starts_with("rtsp") => s(&["-rtsp_transport", "tcp", "-timeout", "5000000"]),
+            Self::Network { url } if url.starts_with("rtsp") => {
+                // 5 s socket timeout (µs).
+                let mut a = s(&["-timeout", "5000000"]);
+                if let Some(t) = &opts.rtsp_transport {
+                    a.extend(["-rtsp_transport".to_string(), t.clone()]);
+                }
+                a
+            }
             Self::Network { .. } => s(&["-rw_timeout", "5000000"]),
             Self::V4l2 { .. } => s(&["-f", "v4l2"]),
         }
@@ -85,24 +91,33 @@ pub struct FfmpegOptions {
     pub stall_timeout: Duration,
     /// How long ffprobe may take to read the stream's size.
     pub probe_timeout: Duration,
+    /// RTSP transport: `tcp` (interleaved; crosses NAT and firewalls) or `udp`; `None`: ffmpeg's default (UDP,
+    /// falling back to TCP when no packet arrives).
+    pub rtsp_transport: Option<String>,
 }
 
 impl Default for FfmpegOptions {
     fn default() -> Self {
-        Self { resize_width: None, stall_timeout: Duration::from_secs(5), probe_timeout: Duration::from_secs(15) }
+        Self {
+            resize_width: None,
+            stall_timeout: Duration::from_secs(5),
+            probe_timeout: Duration::from_secs(15),
+            rtsp_transport: None,
+        }
     }
 }
 
 /// The stream's size as `ffprobe` reports it for the first video stream.
-pub fn probe_size(input: &Input, timeout: Duration) -> Result<(u32, u32), String> {
+pub fn probe_size(input: &Input, opts: &FfmpegOptions) -> Result<(u32, u32), String> {
+    let timeout = opts.probe_timeout;
     let mut cmd = Command::new("ffprobe");
     cmd.args(["-v", "error", "-select_streams", "v:0", "-show_entries", "stream=width,height", "-of", "csv=p=0:s=x"]);
     if let Input::V4l2 { .. } = input {
         cmd.args(["-f", "v4l2"]);
     }
-    if let Input::Network { url } = input {
+    if let (Input::Network { url }, Some(t)) = (input, &opts.rtsp_transport) {
         if url.starts_with("rtsp") {
-            cmd.args(["-rtsp_transport", "tcp"]);
+            cmd.args(["-rtsp_transport", t]);
         }
     }
     cmd.arg(input.target()).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
@@ -148,6 +163,9 @@ pub fn output_size(native: (u32, u32), resize_width: Option<u32>) -> (u32, u32) 
 struct Running {
     child: Child,
     frames: crossbeam_channel::Receiver<Vec<u8>>,
+    /// Whether a frame came yet: before the first, ffmpeg is still connecting, analysing the stream (up to 5 s)
+    /// and waiting for a key frame, so the first frame gets `probe_timeout` instead of `stall_timeout`.
+    delivered: bool,
 }
 
 /// A source fed by an ffmpeg child process.
@@ -169,7 +187,7 @@ const BACKOFF_MAX: Duration = Duration::from_secs(10);
 impl FfmpegSource {
     /// Probes the input and starts ffmpeg. `stop` ends a reconnect wait early.
     pub fn open(input: Input, opts: FfmpegOptions, stop: Arc<AtomicBool>) -> Result<Self, SourceError> {
-        let native = probe_size(&input, opts.probe_timeout).map_err(SourceError::Ffmpeg)?;
+        let native = probe_size(&input, &opts).map_err(SourceError::Ffmpeg)?;
         let size = output_size(native, opts.resize_width);
         tracing::info!(input = %input.target(), native_width = native.0, native_height = native.1, width = size.0,
             height = size.1, "video source probed");
@@ -198,7 +216,7 @@ impl FfmpegSource {
         let vf = format!("scale={w}:{h}:force_original_aspect_ratio=decrease,pad={w}:{h}:(ow-iw)/2:(oh-ih)/2,format=rgb24");
         let mut cmd = Command::new("ffmpeg");
         cmd.args(["-hide_banner", "-nostdin", "-loglevel", "error"])
-            .args(self.input.input_args())
+            .args(self.input.input_args(&self.opts))
             .arg("-i")
             .arg(self.input.target())
             .args(["-an", "-sn", "-dn", "-vf", &vf, "-pix_fmt", "rgb24", "-f", "rawvideo", "pipe:1"])
@@ -246,7 +264,7 @@ impl FfmpegSource {
             })
             .map_err(|e| format!("cannot start the frame reader: {e}"))?;
         tracing::info!(input = %self.input.target(), pid = child.id(), "ffmpeg started");
-        self.running = Some(Running { child, frames: rx });
+        self.running = Some(Running { child, frames: rx, delivered: false });
         Ok(())
     }
 
@@ -289,7 +307,7 @@ impl FrameSource for FfmpegSource {
                 self.reap("stop requested");
                 return Ok(Next::End);
             }
-            let Some(running) = self.running.as_ref() else {
+            let Some(running) = self.running.as_mut() else {
                 if !self.input.restarts_at_end() || !self.reconnect() {
                     return Ok(Next::End);
                 }
@@ -297,9 +315,10 @@ impl FrameSource for FfmpegSource {
             };
             // Short waits, so that a stop request and the watchdog are served while a camera is quiet.
             let waited = Instant::now();
+            let limit = if running.delivered { self.opts.stall_timeout } else { self.opts.probe_timeout.max(self.opts.stall_timeout) };
             let mut got = None;
             let mut closed = false;
-            while waited.elapsed() < self.opts.stall_timeout {
+            while waited.elapsed() < limit {
                 match running.frames.recv_timeout(Duration::from_millis(200)) {
                     Ok(buf) => {
                         got = Some(buf);
@@ -318,6 +337,7 @@ impl FrameSource for FfmpegSource {
                 }
             }
             if let Some(buf) = got {
+                running.delivered = true;
                 self.backoff = BACKOFF_MIN;
                 match Frame::from_raw(self.size.0, self.size.1, buf) {
                     Some(f) => return Ok(Next::Frame(f)),
@@ -333,8 +353,7 @@ impl FrameSource for FfmpegSource {
                     return Ok(Next::End);
                 }
             } else {
-                let t = self.opts.stall_timeout.as_secs_f32();
-                self.reap(&format!("no frame for {t:.1} s"));
+                self.reap(&format!("no frame for {:.1} s", limit.as_secs_f32()));
             }
         }
     }
@@ -381,7 +400,9 @@ mod tests {
         assert_eq!(Input::parse("rtsp://cam/stream", false), Some(Input::Network { url: "rtsp://cam/stream".into() }));
         assert_eq!(Input::parse("v4l2:/dev/video0", false), Some(Input::V4l2 { device: "/dev/video0".into() }));
         assert_eq!(Input::parse("dir:/x", false), None);
-        assert!(Input::parse("rtsp://c", false).expect("rtsp").input_args().contains(&"tcp".to_string()));
+        let tcp = FfmpegOptions { rtsp_transport: Some("tcp".into()), ..Default::default() };
+        assert!(Input::parse("rtsp://c", false).expect("rtsp").input_args(&tcp).contains(&"tcp".to_string()));
+        assert!(!Input::parse("rtsp://c", false).expect("rtsp").input_args(&Default::default()).contains(&"tcp".to_string()));
         assert_eq!(output_size((1920, 1080), None), (1920, 1080));
         assert_eq!(output_size((1920, 1080), Some(640)), (640, 360));
         assert_eq!(output_size((640, 480), Some(321)), (320, 240));

@@ -29,6 +29,10 @@ struct Cli {
     /// Scale ffmpeg sources to this width, keeping the aspect (height rounded to even). Default: native size.
     #[arg(long, value_name = "PIXELS")]
     resize_width: Option<u32>,
+    /// RTSP transport: `tcp` (crosses NAT and firewalls) or `udp`. Default: ffmpeg's (UDP, then TCP when no packet
+    /// arrives).
+    #[arg(long, value_parser = ["tcp", "udp"])]
+    rtsp_transport: Option<String>,
     /// Restart an ffmpeg source that delivers no frame for this long.
     #[arg(long, value_name = "SECONDS", default_value_t = 5.0)]
     stall_timeout: f64,
@@ -54,6 +58,7 @@ fn main() -> ExitCode {
         let ffmpeg = failrag_camera_bridge::ffmpeg::FfmpegOptions {
             resize_width: cli.resize_width,
             stall_timeout: Duration::from_secs_f64(cli.stall_timeout.max(0.5)),
+            rtsp_transport: cli.rtsp_transport.clone(),
             ..Default::default()
         };
         let mut src = source::open_source(&cli.source, cli.looping, &ffmpeg, std::sync::Arc::clone(&stop))?;

@@ -3,7 +3,6 @@
 
 use failrag_ipc::services;
 use failrag_tests::*;
-use iceoryx2::prelude::*;
 use std::io::Write;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
@@ -297,4 +296,64 @@ fn overload_is_dropped_and_counted_with_bounded_memory_and_latency() {
         p.terminate().expect("SIGTERM");
         assert!(p.wait(Duration::from_secs(15)).expect("exits").success());
     }
+}
+
+/// An RTSP camera: Debian's `rtsp-server-perl` re-broadcasts what an ffmpeg pushes into it (H.264 of the test
+/// video). The pusher dies and comes back, as a camera rebooting does; the bridge reconnects by itself.
+#[test]
+fn an_rtsp_camera_is_decoded_and_reconnected_after_it_reboots() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let video = encode_replay(dir.path());
+    let (client_port, source_port) = (free_port().expect("port"), free_port().expect("port"));
+    let serve = || {
+        let p = Process::spawn(
+            "rtsp-server",
+            Command::new("rtsp-server-perl").args(["-c", &client_port.to_string(), "-s", &source_port.to_string(), "-l", "2"]),
+        )
+        .expect("rtsp-server-perl (the CI installs Debian's package)");
+        std::thread::sleep(Duration::from_millis(800));
+        p
+    };
+    let mut server = serve();
+    let push = || {
+        Process::spawn(
+            "rtsp-push",
+            Command::new("ffmpeg")
+                .args(["-hide_banner", "-loglevel", "error", "-re", "-stream_loop", "-1", "-i"])
+                .arg(&video)
+                .args(["-c:v", "libx264", "-preset", "ultrafast", "-tune", "zerolatency", "-g", "5", "-pix_fmt", "yuv420p", "-f", "rtsp"])
+                .arg(format!("rtsp://127.0.0.1:{source_port}/live")),
+        )
+        .expect("ffmpeg pushes")
+    };
+    let mut pusher = push();
+    std::thread::sleep(Duration::from_millis(1500));
+
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "rtsp", &index, "").expect("deployment");
+    let url = format!("rtsp://127.0.0.1:{client_port}/live");
+    let mut b = bridge(&d, &url, &["--fps", "2.5", "--stats-every", "0.5", "--stall-timeout", "2"]);
+    b.wait_for_log("publishing frames", Duration::from_secs(20)).expect("probed and publishing");
+    assert!(b.seen.iter().any(|l| l.contains("native_width=320") && l.contains("native_height=240")), "{:?}", b.seen);
+    b.wait_for_logged("bridge counters", 3, Duration::from_secs(10)).expect("counters");
+    let before = published(&b);
+    assert!(before >= 2, "frames flow from the RTSP camera: {before}");
+
+    // The camera reboots: its RTSP server and stream go away and come back on the same address.
+    for p in [&mut pusher, &mut server] {
+        p.child.kill().expect("kill");
+        let _ = p.child.wait();
+    }
+    b.wait_for_log("reconnecting the video source", Duration::from_secs(15)).expect("the stall is noticed");
+    let mut server = serve();
+    let mut pusher = push();
+    let until = Instant::now() + Duration::from_secs(40);
+    while published(&b) < before + 5 && Instant::now() < until {
+        let _ = b.wait_for_logged("bridge counters", b.count_logged("bridge counters") + 1, Duration::from_secs(2));
+    }
+    assert!(published(&b) >= before + 5, "frames resumed after the camera came back: {before} then {}", published(&b));
+    b.terminate().expect("SIGTERM");
+    assert!(b.wait(Duration::from_secs(10)).expect("exits").success());
+    let _ = pusher.child.kill();
+    let _ = server.child.kill();
 }
