@@ -56,6 +56,8 @@ pub struct PipelineCounters {
     pub dropped_images: Arc<AtomicU64>,
     pub dropped_embeddings: Arc<AtomicU64>,
     pub dropped_verdicts: Arc<AtomicU64>,
+    /// The last verdict published, in a few words (for systemd's STATUS line).
+    pub last_verdict: std::sync::Mutex<String>,
 }
 
 /// A running pipeline.
@@ -101,7 +103,9 @@ impl CameraPipeline {
         let c = &self.counters;
         let r = |a: &AtomicU64| a.load(Ordering::Relaxed);
         let fps = r(&c.intake.received) as f64 / since.elapsed().as_secs_f64().max(1e-3);
-        format!("{}: {fps:.1} frames/s, {} windows, {} verdicts", self.camera, r(&c.windows), r(&c.verdicts))
+        let last = c.last_verdict.lock().map(|l| l.clone()).unwrap_or_default();
+        let last = if last.is_empty() { String::new() } else { format!(", last: {last}") };
+        format!("{}: {fps:.1} frames/s, {} windows, {} verdicts{last}", self.camera, r(&c.windows), r(&c.verdicts))
     }
 
     pub fn log_counters(&self) {
@@ -381,6 +385,11 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
                 match publisher.publish(&verdict) {
                     Ok(_) => {
                         c.verdicts.fetch_add(1, Ordering::Relaxed);
+                        if let Ok(mut last) = c.last_verdict.lock() {
+                            let nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-");
+                            *last = format!("window {} {:?} ({nearest}, {:?})", verdict.window_id, verdict.overall_status, verdict.mode)
+                                .to_lowercase();
+                        }
                         tracing::info!(camera = %cam, window = verdict.window_id, revision = verdict.revision,
                             mode = ?verdict.mode, status = ?verdict.overall_status,
                             nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-"),
