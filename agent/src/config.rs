@@ -13,6 +13,12 @@ pub struct AgentConfig {
     pub model: PathBuf,
     /// `.fidx` index built with the same model.
     pub index: PathBuf,
+    /// Where `failrag-agent model fetch --config` downloads `model` from (http or https).
+    #[serde(default)]
+    pub model_url: Option<String>,
+    /// SHA-256 of the model file; `model fetch` refuses a download that does not match.
+    #[serde(default)]
+    pub model_sha256: Option<String>,
     /// Threads for the CLIP forward pass.
     #[serde(default = "default_threads")]
     pub threads: usize,
@@ -213,6 +219,14 @@ impl AgentConfig {
             }
             if !(c.unknown_margin.is_finite() && c.unknown_margin >= 0.0) {
                 bail!("camera {:?}: unknown_margin must be ≥ 0, got {}", c.name, c.unknown_margin);
+            }
+        }
+        if let Some(sha) = &self.model_sha256 {
+            crate::fetch::normalise_sha256(sha).map_err(|e| anyhow::anyhow!("model_sha256: {e}"))?;
+        }
+        if let Some(url) = &self.model_url {
+            if !(url.starts_with("http://") || url.starts_with("https://")) {
+                bail!("model_url must be an http:// or https:// URL, got {url:?}");
             }
         }
         for (name, op) in &self.operations {

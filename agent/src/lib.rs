@@ -13,6 +13,7 @@ pub mod compose;
 pub mod config;
 pub mod dataset;
 pub mod embed;
+pub mod fetch;
 pub mod intake;
 pub mod pipeline;
 pub mod planner;

@@ -146,6 +146,23 @@ enum ModelCommand {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
+    /// Download a model: resumes an interrupted transfer, checks the SHA-256, moves the file into place atomically.
+    /// Takes the URL, checksum and target path from the config (`model_url`, `model_sha256`, `model`), or from the
+    /// flags, which override it.
+    Fetch {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        url: Option<String>,
+        #[arg(long)]
+        sha256: Option<String>,
+        /// Target path (default: the config's `model`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Further attempts after an interrupted transfer, each resuming where the last stopped.
+        #[arg(long, default_value_t = 3)]
+        retries: u32,
+    },
     /// Time the forward pass (for bench/embed_vs_onnxruntime.py): prints one JSON object with per-run times.
     Bench {
         model: PathBuf,
@@ -510,6 +527,31 @@ fn index_command(cmd: IndexCommand) -> Result<()> {
 
 fn model_command(cmd: ModelCommand) -> Result<()> {
     match cmd {
+        ModelCommand::Fetch { config, url, sha256, out, retries } => {
+            let cfg = config.as_deref().map(AgentConfig::load).transpose()?;
+            let from_cfg = |f: fn(&AgentConfig) -> Option<String>| cfg.as_ref().and_then(f);
+            let url = url.or_else(|| from_cfg(|c| c.model_url.clone())).context("no URL: give --url or model_url in the config")?;
+            let sha256 = sha256
+                .or_else(|| from_cfg(|c| c.model_sha256.clone()))
+                .context("no checksum: give --sha256 or model_sha256 in the config (a model is never installed unchecked)")?;
+            let target = out.or_else(|| cfg.as_ref().map(|c| c.model.clone())).context("no target: give --out or --config")?;
+            let req = failrag_agent::fetch::FetchRequest {
+                url,
+                sha256,
+                target: target.clone(),
+                retries,
+                show_progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            };
+            match failrag_agent::fetch::fetch(&req)? {
+                failrag_agent::fetch::Fetched::AlreadyPresent => {
+                    tracing::info!(model = %target.display(), "model already present with the expected checksum")
+                }
+                failrag_agent::fetch::Fetched::Downloaded { bytes, resumed_from, attempts } => {
+                    tracing::info!(model = %target.display(), bytes, resumed_from, attempts, "model downloaded and verified")
+                }
+            }
+            Ok(())
+        }
         ModelCommand::Info { model } => {
             let m = TractClipEmbedder::load(&model)?;
             println!("{}", serde_json::to_string_pretty(m.info())?);
