@@ -19,6 +19,13 @@ pub struct AgentConfig {
     /// SHA-256 of the model file; `model fetch` refuses a download that does not match.
     #[serde(default)]
     pub model_sha256: Option<String>,
+    /// NNEF cache of the decluttered model folder; default `<model's folder>/nnef-cache`.
+    #[serde(default)]
+    pub model_cache_dir: Option<PathBuf>,
+    /// Load the model through the NNEF cache (see `embed::TractClipEmbedder::load_cached`): lower peak memory, a copy
+    /// of the weights on disk. Off by default.
+    #[serde(default)]
+    pub model_cache: bool,
     /// Threads for the CLIP forward pass.
     #[serde(default = "default_threads")]
     pub threads: usize,
@@ -190,6 +197,9 @@ impl AgentConfig {
         let base = path.parent().unwrap_or(Path::new("."));
         cfg.model = base.join(&cfg.model);
         cfg.index = base.join(&cfg.index);
+        if let Some(d) = cfg.model_cache_dir.as_mut() {
+            *d = base.join(&*d);
+        }
         if let Some(v) = cfg.vlm.as_mut() {
             for p in [v.token_file.as_mut(), v.ca_file.as_mut()].into_iter().flatten() {
                 *p = base.join(&*p);
@@ -269,6 +279,17 @@ impl AgentConfig {
 }
 
 impl AgentConfig {
+    /// Where the NNEF cache lives, if enabled.
+    pub fn model_cache_dir(&self) -> Option<PathBuf> {
+        if !self.model_cache {
+            return None;
+        }
+        Some(match &self.model_cache_dir {
+            Some(d) => d.clone(),
+            None => self.model.parent().unwrap_or(Path::new(".")).join("nnef-cache"),
+        })
+    }
+
     /// The VLM host's timeouts, if a `[vlm]` section is present.
     pub fn vlm_timeouts(&self) -> Option<crate::vlm::client::Timeouts> {
         let v = self.vlm.as_ref()?;

@@ -22,7 +22,7 @@ pub trait Embedder: Send + Sync {
 }
 
 /// What the loader found in a model file (`failrag-agent model info`).
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct ModelInfo {
     pub path: String,
     pub sha256: String,
@@ -34,7 +34,7 @@ pub struct ModelInfo {
     pub embedding_dim: u32,
 }
 
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct TensorInfo {
     pub name: String,
     /// As declared in the graph; symbolic dimensions by name.
@@ -73,15 +73,63 @@ pub struct TractClipEmbedder {
 }
 
 impl TractClipEmbedder {
-    /// Loads, pins the input to 1×3×S×S, optimises.
+    /// Loads, pins the input to 1×3×S×S, optimises. No cache.
     pub fn load(path: &Path) -> Result<Self> {
-        let sha256 = sha256_file(path)?;
+        Self::load_cached(path, None)
+    }
+
+    /// Like [`load`](Self::load), with an NNEF cache of the decluttered model in `cache_dir`: parsing the ONNX
+    /// protobuf and decluttering it is most of the start-up, and the cache skips both. The cache entry is found by
+    /// the model file's size and modification time and then checked against its SHA-256 (computed anyway, in
+    /// parallel, because it ties the model to its index), so a changed model file is never served from a stale
+    /// entry. A cache that cannot be read or written is logged and ignored.
+    pub fn load_cached(path: &Path, cache_dir: Option<&Path>) -> Result<Self> {
+        let t = std::time::Instant::now();
+        // The digest is computed while tract reads the same file.
+        let hashing = {
+            let path = path.to_path_buf();
+            std::thread::spawn(move || sha256_file(&path))
+        };
+        let entry = cache_dir.and_then(|d| cache::Entry::for_model(d, path).ok());
+        let cached = entry.as_ref().and_then(|e| e.load());
+        let from_cache = cached.is_some();
+        let (mut model, mut info) = match cached {
+            Some(c) => c,
+            None => Self::decluttered_from_onnx(path)?,
+        };
+        let sha256 = hashing.join().map_err(|_| anyhow::anyhow!("the digest thread panicked"))??;
+        let mut store = entry.is_some() && !from_cache;
+        if from_cache && info.sha256 != sha256 {
+            // Same size and time, other bytes: never serve a stale entry.
+            tracing::info!(model = %path.display(), "the NNEF cache entry is for another version of the model file; rebuilding it");
+            (model, info) = Self::decluttered_from_onnx(path)?;
+            store = true;
+        }
+        let read_ms = t.elapsed().as_secs_f64() * 1e3;
+        info.sha256 = sha256.clone();
+        info.path = path.display().to_string();
+        if let (Some(e), true) = (&entry, store) {
+            e.store(&model, &info);
+        }
+        let plan = model
+            .into_optimized()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))
+            .context("tract cannot optimise the model")?
+            .into_runnable()?;
+        tracing::debug!(from_cache, read_and_digest_ms = read_ms, optimise_ms = t.elapsed().as_secs_f64() * 1e3 - read_ms,
+            "model load phases");
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let identity = ModelIdentity { name, sha256, input_size: info.input_size, embedding_dim: info.embedding_dim };
+        Ok(Self { plan, identity, info })
+    }
+
+    /// Parses the ONNX file, picks the embedding output, pins the input, types and declutters the graph.
+    fn decluttered_from_onnx(path: &Path) -> Result<(TypedModel, ModelInfo)> {
         let mut model = tract_onnx::onnx()
             .with_ignore_value_info(true)
             .model_for_path(path)
             .map_err(|e| anyhow::anyhow!("{e:?}"))
             .with_context(|| format!("cannot load ONNX model {}", path.display()))?;
-
         let inputs: Vec<TensorInfo> = model
             .input_outlets()?
             .iter()
@@ -133,24 +181,16 @@ impl TractClipEmbedder {
             [1, d] | [d] => *d,
             other => bail!("output {} has shape {other:?}; expected [1, D]", outputs[chosen].name),
         };
-        let plan = model
-            .into_optimized()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
-            .context("tract cannot optimise the model")?
-            .into_runnable()?;
-
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let identity = ModelIdentity { name, sha256: sha256.clone(), input_size, embedding_dim: embedding_dim as u32 };
         let info = ModelInfo {
             path: path.display().to_string(),
-            sha256,
+            sha256: String::new(),
             inputs,
             outputs: outputs.clone(),
             embedding_output: outputs[chosen].name.clone(),
             input_size,
             embedding_dim: embedding_dim as u32,
         };
-        Ok(Self { plan, identity, info })
+        Ok((model, info))
     }
 
     /// The square input side from the graph's input shape (N×3×H×W); 224 when the graph leaves it symbolic.
@@ -207,5 +247,77 @@ impl Embedder for TractClipEmbedder {
 
     fn identity(&self) -> &ModelIdentity {
         &self.identity
+    }
+}
+
+/// The NNEF cache of decluttered models.
+mod cache {
+    use super::ModelInfo;
+    use std::path::{Path, PathBuf};
+    use tract_onnx::prelude::*;
+    use tract_onnx::WithOnnx;
+    use tract_transformers::WithTractTransformers;
+
+    /// Bumped when what is cached changes meaning (the agent's version is part of the key too).
+    const CACHE_VERSION: u32 = 1;
+
+    fn nnef() -> tract_nnef::framework::Nnef {
+        tract_nnef::nnef().with_onnx().with_tract_transformers()
+    }
+
+    pub struct Entry {
+        tar: PathBuf,
+        info: PathBuf,
+    }
+
+    impl Entry {
+        /// The entry for `model` as it is on disk now (size and modification time in the name).
+        pub fn for_model(dir: &Path, model: &Path) -> std::io::Result<Self> {
+            let meta = std::fs::metadata(model)?;
+            let mtime = meta.modified()?.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+            let stem = model.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            // The agent's version stands for tract's: the workspace pins tract to one exact version per release.
+            let key = format!("{stem}.{}-{mtime}.v{CACHE_VERSION}-agent{}", meta.len(), env!("CARGO_PKG_VERSION"));
+            Ok(Self { tar: dir.join(format!("{key}.nnef.tar")), info: dir.join(format!("{key}.json")) })
+        }
+
+        pub fn load(&self) -> Option<(TypedModel, ModelInfo)> {
+            let info: ModelInfo = serde_json::from_slice(&std::fs::read(&self.info).ok()?).ok()?;
+            match nnef().model_for_path(&self.tar) {
+                Ok(model) => Some((model, info)),
+                Err(e) => {
+                    tracing::warn!(cache = %self.tar.display(), "ignoring an unreadable NNEF cache entry: {e:?}");
+                    self.remove();
+                    None
+                }
+            }
+        }
+
+        /// Writes the entry atomically (temporary files, then renames; the info file last, as the entry's commit).
+        pub fn store(&self, model: &TypedModel, info: &ModelInfo) {
+            let result = (|| -> anyhow::Result<()> {
+                if let Some(dir) = self.tar.parent() {
+                    std::fs::create_dir_all(dir)?;
+                }
+                let tmp = self.tar.with_extension("tar.tmp");
+                let file = std::fs::File::create(&tmp)?;
+                let w = nnef().write_to_tar(model, std::io::BufWriter::new(file)).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                w.into_inner().map_err(|e| anyhow::anyhow!("{e}"))?.sync_all()?;
+                std::fs::rename(&tmp, &self.tar)?;
+                let tmp = self.info.with_extension("json.tmp");
+                std::fs::write(&tmp, serde_json::to_vec(info)?)?;
+                std::fs::rename(&tmp, &self.info)?;
+                Ok(())
+            })();
+            match result {
+                Ok(()) => tracing::info!(cache = %self.tar.display(), "NNEF cache of the decluttered model written"),
+                Err(e) => tracing::warn!(cache = %self.tar.display(), "cannot write the NNEF cache (start-up stays slower): {e:#}"),
+            }
+        }
+
+        pub fn remove(&self) {
+            let _ = std::fs::remove_file(&self.info);
+            let _ = std::fs::remove_file(&self.tar);
+        }
     }
 }

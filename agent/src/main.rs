@@ -176,6 +176,9 @@ enum ModelCommand {
         warmup: usize,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// NNEF cache directory for the decluttered model (as the agent's `model_cache_dir`); default: no cache.
+        #[arg(long)]
+        cache_dir: Option<PathBuf>,
     },
 }
 
@@ -213,9 +216,13 @@ fn main() -> ExitCode {
 }
 
 fn load_model(path: &Path, threads: usize) -> Result<TractClipEmbedder> {
+    load_model_cached(path, threads, None)
+}
+
+fn load_model_cached(path: &Path, threads: usize, cache_dir: Option<&Path>) -> Result<TractClipEmbedder> {
     configure_threads(threads);
     let t = Instant::now();
-    let model = TractClipEmbedder::load(path)?;
+    let model = TractClipEmbedder::load_cached(path, cache_dir)?;
     tracing::info!(model = %path.display(), input_size = model.info().input_size,
         embedding_dim = model.info().embedding_dim, load_ms = t.elapsed().as_millis() as u64, "model loaded");
     Ok(model)
@@ -224,7 +231,7 @@ fn load_model(path: &Path, threads: usize) -> Result<TractClipEmbedder> {
 fn run(config_path: &Path) -> Result<()> {
     let cfg = AgentConfig::load(config_path)?;
     let stop = failrag_camera_bridge::process::install_stop_flag()?;
-    let embedder = load_model(&cfg.model, cfg.threads)?;
+    let embedder = load_model_cached(&cfg.model, cfg.threads, cfg.model_cache_dir().as_deref())?;
     let index = Index::open(&cfg.index).with_context(|| format!("index {}", cfg.index.display()))?;
     index.check_model(&embedder.identity().sha256).with_context(|| {
         format!(
@@ -566,9 +573,9 @@ fn model_command(cmd: ModelCommand) -> Result<()> {
             }
             Ok(())
         }
-        ModelCommand::Bench { model, input_f32le, runs, warmup, threads } => {
+        ModelCommand::Bench { model, input_f32le, runs, warmup, threads, cache_dir } => {
             let t = Instant::now();
-            let m = load_model(&model, threads)?;
+            let m = load_model_cached(&model, threads, cache_dir.as_deref())?;
             let load_ms = t.elapsed().as_secs_f64() * 1e3;
             let side = m.info().input_size;
             // Preprocessing cost of a full-HD composed grid, the largest image the agent resizes.
@@ -597,9 +604,18 @@ fn model_command(cmd: ModelCommand) -> Result<()> {
                 m.run_preprocessed(data)?;
                 runs_ms.push(t.elapsed().as_secs_f64() * 1e3);
             }
+            // Peak resident memory of this process with the model loaded and run (VmHWM), and the model file's size,
+            // for the "weights + 100 MB" budget.
+            let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+            let kb = |key: &str| -> Option<u64> {
+                status.lines().find(|l| l.starts_with(key))?.split_whitespace().nth(1)?.parse().ok()
+            };
+            let model_bytes = std::fs::metadata(&model).map(|m| m.len()).unwrap_or(0);
             println!("{}", serde_json::json!({
                 "engine": "failrag-agent (tract)", "threads": threads, "load_ms": load_ms,
                 "preprocess_1080p_ms": preprocess_1080p_ms, "runs_ms": runs_ms,
+                "peak_rss_mb": kb("VmHWM:").map(|k| k as f64 / 1024.0), "rss_mb": kb("VmRSS:").map(|k| k as f64 / 1024.0),
+                "model_file_mb": model_bytes as f64 / 1048576.0,
             }));
             Ok(())
         }
