@@ -215,6 +215,17 @@ fn main() -> ExitCode {
     }
 }
 
+/// Loading parses the whole ONNX protobuf next to the tensors made from it; once they are freed, glibc keeps the
+/// pages in its heap unless asked. Returning them keeps the agent's resident memory near the weights' size for the
+/// years it runs.
+fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only releases free heap memory back to the kernel; it touches no live allocation.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 fn load_model(path: &Path, threads: usize) -> Result<TractClipEmbedder> {
     load_model_cached(path, threads, None)
 }
@@ -223,6 +234,7 @@ fn load_model_cached(path: &Path, threads: usize, cache_dir: Option<&Path>) -> R
     configure_threads(threads);
     let t = Instant::now();
     let model = TractClipEmbedder::load_cached(path, cache_dir)?;
+    release_freed_memory();
     tracing::info!(model = %path.display(), input_size = model.info().input_size,
         embedding_dim = model.info().embedding_dim, load_ms = t.elapsed().as_millis() as u64, "model loaded");
     Ok(model)
