@@ -1,6 +1,6 @@
-//! The inner loops of search. On x86-64 CPUs with AVX2 and FMA (checked once per search) explicit 256-bit
-//! intrinsics: four independent accumulators of 8 lanes, f16 rows widened in registers with F16C. Elsewhere a
-//! portable loop. The compiler does not vectorise a float reduction by itself (it may not reassociate the sum),
+//! The inner loops of search. On x86-64 CPUs with AVX-512F explicit 512-bit intrinsics, else with AVX2 and FMA
+//! 256-bit ones (checked once per search; `FAILRAG_NO_AVX512=1` forces the AVX2 loop, to compare): four rows per
+//! pass, f16 rows widened in registers. Elsewhere a portable loop. The compiler does not vectorise a float reduction by itself (it may not reassociate the sum),
 //! which is why this is written out; `bench/search_vs_faiss.py` measures the result against faiss and numpy.
 
 use half::f16;
@@ -186,6 +186,160 @@ mod avx2 {
     }
 }
 
+
+/// The same loops with 512-bit registers, for CPUs with AVX-512F: 16 lanes per instruction, and f16 rows widened
+/// 16 at a time (`vcvtph2ps zmm`), which is what makes f16 storage pay off where widening, not memory, limits the
+/// AVX2 loop.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use half::f16;
+    use std::arch::x86_64::*;
+
+    trait Load16: Copy {
+        unsafe fn load16(p: *const Self) -> __m512;
+        fn widen(self) -> f32;
+    }
+    impl Load16 for f32 {
+        #[inline(always)]
+        unsafe fn load16(p: *const f32) -> __m512 {
+            _mm512_loadu_ps(p)
+        }
+        #[inline(always)]
+        fn widen(self) -> f32 {
+            self
+        }
+    }
+    impl Load16 for f16 {
+        #[inline(always)]
+        unsafe fn load16(p: *const f16) -> __m512 {
+            _mm512_cvtph_ps(_mm256_loadu_si256(p as *const __m256i))
+        }
+        #[inline(always)]
+        fn widen(self) -> f32 {
+            self.to_f32()
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn term<const L2: bool>(x: __m512, y: __m512, acc: __m512) -> __m512 {
+        if L2 {
+            let d = _mm512_sub_ps(x, y);
+            _mm512_fmadd_ps(d, d, acc)
+        } else {
+            _mm512_fmadd_ps(x, y, acc)
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn reduce<T: Load16, const L2: bool>(q: &[f32], e: &[T]) -> f32 {
+        let n = q.len().min(e.len());
+        let (pq, pe) = (q.as_ptr(), e.as_ptr());
+        let (mut a, mut b) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+        let mut i = 0;
+        while i + 32 <= n {
+            a = term::<L2>(_mm512_loadu_ps(pq.add(i)), T::load16(pe.add(i)), a);
+            b = term::<L2>(_mm512_loadu_ps(pq.add(i + 16)), T::load16(pe.add(i + 16)), b);
+            i += 32;
+        }
+        while i + 16 <= n {
+            a = term::<L2>(_mm512_loadu_ps(pq.add(i)), T::load16(pe.add(i)), a);
+            i += 16;
+        }
+        let mut s = _mm512_reduce_add_ps(_mm512_add_ps(a, b));
+        while i < n {
+            let (x, y) = (q[i], e[i].widen());
+            s += if L2 { (x - y) * (x - y) } else { x * y };
+            i += 1;
+        }
+        s
+    }
+
+    /// Four rows per pass, two 16-lane accumulators each (see the AVX2 version for why four rows and the prefetch).
+    #[inline(always)]
+    unsafe fn reduce4<T: Load16, const L2: bool>(q: &[f32], rows: [&[T]; 4]) -> [f32; 4] {
+        let n = rows.iter().fold(q.len(), |n, r| n.min(r.len()));
+        let pq = q.as_ptr();
+        let (p0, p1, p2, p3) = (rows[0].as_ptr(), rows[1].as_ptr(), rows[2].as_ptr(), rows[3].as_ptr());
+        let z = _mm512_setzero_ps();
+        let (mut a0, mut b0, mut a1, mut b1, mut a2, mut b2, mut a3, mut b3) = (z, z, z, z, z, z, z, z);
+        let ahead = 8 * n;
+        let mut i = 0;
+        while i + 32 <= n {
+            let (x0, x1) = (_mm512_loadu_ps(pq.add(i)), _mm512_loadu_ps(pq.add(i + 16)));
+            _mm_prefetch::<_MM_HINT_T0>(p0.wrapping_add(i + ahead) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(p1.wrapping_add(i + ahead) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(p2.wrapping_add(i + ahead) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(p3.wrapping_add(i + ahead) as *const i8);
+            a0 = term::<L2>(x0, T::load16(p0.add(i)), a0);
+            b0 = term::<L2>(x1, T::load16(p0.add(i + 16)), b0);
+            a1 = term::<L2>(x0, T::load16(p1.add(i)), a1);
+            b1 = term::<L2>(x1, T::load16(p1.add(i + 16)), b1);
+            a2 = term::<L2>(x0, T::load16(p2.add(i)), a2);
+            b2 = term::<L2>(x1, T::load16(p2.add(i + 16)), b2);
+            a3 = term::<L2>(x0, T::load16(p3.add(i)), a3);
+            b3 = term::<L2>(x1, T::load16(p3.add(i + 16)), b3);
+            i += 32;
+        }
+        let mut out = [
+            _mm512_reduce_add_ps(_mm512_add_ps(a0, b0)),
+            _mm512_reduce_add_ps(_mm512_add_ps(a1, b1)),
+            _mm512_reduce_add_ps(_mm512_add_ps(a2, b2)),
+            _mm512_reduce_add_ps(_mm512_add_ps(a3, b3)),
+        ];
+        for (r, o) in out.iter_mut().enumerate() {
+            for j in i..n {
+                let (x, y) = (q[j], rows[r][j].widen());
+                *o += if L2 { (x - y) * (x - y) } else { x * y };
+            }
+        }
+        out
+    }
+
+    #[inline(always)]
+    unsafe fn scan<T: Load16>(q: &[f32], rows: &[T], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+        let count = rows.len() / dim.max(1);
+        let row = |r: usize| &rows[r * dim..(r + 1) * dim];
+        let mut i = 0;
+        while i + 4 <= count {
+            if (i..i + 4).all(keep) {
+                let block = [row(i), row(i + 1), row(i + 2), row(i + 3)];
+                let v = if l2 { reduce4::<T, true>(q, block) } else { reduce4::<T, false>(q, block) };
+                for (r, v) in v.into_iter().enumerate() {
+                    visit(i + r, v);
+                }
+            } else {
+                for r in i..i + 4 {
+                    if keep(r) {
+                        visit(r, if l2 { reduce::<T, true>(q, row(r)) } else { reduce::<T, false>(q, row(r)) });
+                    }
+                }
+            }
+            i += 4;
+        }
+        for r in i..count {
+            if keep(r) {
+                visit(r, if l2 { reduce::<T, true>(q, row(r)) } else { reduce::<T, false>(q, row(r)) });
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn scan_f32(q: &[f32], rows: &[f32], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+        scan(q, rows, dim, l2, keep, visit)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn scan_f16(q: &[f32], rows: &[f16], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+        scan(q, rows, dim, l2, keep, visit)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx512f() -> bool {
+    static USE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *USE.get_or_init(|| std::is_x86_feature_detected!("avx512f") && std::env::var_os("FAILRAG_NO_AVX512").is_none())
+}
+
 #[cfg(target_arch = "x86_64")]
 fn has_avx2_fma() -> bool {
     std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
@@ -193,6 +347,11 @@ fn has_avx2_fma() -> bool {
 
 /// Calls `visit(row, value)` for every row `i` of `rows` (row-major, `dim` wide) with `keep(i)`.
 pub fn scan_f32(q: &[f32], rows: &[f32], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512f() {
+        // SAFETY: the CPU supports AVX-512F (checked just above); loads stay inside the slices.
+        return unsafe { avx512::scan_f32(q, rows, dim, kernel == Kernel::L2Squared, keep, visit) };
+    }
     #[cfg(target_arch = "x86_64")]
     if has_avx2_fma() {
         // SAFETY: the CPU supports AVX2 and FMA (checked just above); loads stay inside the slices.
@@ -207,6 +366,11 @@ pub fn scan_f32(q: &[f32], rows: &[f32], dim: usize, kernel: Kernel, keep: &dyn 
 
 /// Like [`scan_f32`] for f16 rows.
 pub fn scan_f16(q: &[f32], rows: &[f16], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512f() {
+        // SAFETY: the CPU supports AVX-512F (checked just above), which includes the 16-lane f16 conversion.
+        return unsafe { avx512::scan_f16(q, rows, dim, kernel == Kernel::L2Squared, keep, visit) };
+    }
     #[cfg(target_arch = "x86_64")]
     if has_avx2_fma() && std::is_x86_feature_detected!("f16c") {
         // SAFETY: the CPU supports AVX2, FMA and F16C (checked just above); loads stay inside the slices.
@@ -234,6 +398,45 @@ mod tests {
         let mut out = Vec::new();
         f(&mut |_, v| out.push(v));
         out
+    }
+
+    /// Both vector paths, whichever the dispatch picks on this CPU, against the portable loop.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_and_avx512_paths_agree_with_the_portable_loop() {
+        for dim in [1usize, 15, 16, 17, 31, 32, 33, 48, 100, 512] {
+            let rows: Vec<f32> = (0..9 * dim).map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0).collect();
+            let q: Vec<f32> = (0..dim).map(|i| ((i * 11 % 13) as f32 - 6.0) / 3.0).collect();
+            let halves: Vec<f16> = rows.iter().map(|v| f16::from_f32(*v)).collect();
+            for l2 in [false, true] {
+                let want: Vec<f32> = rows
+                    .chunks_exact(dim)
+                    .map(|r| if l2 { l2sq_portable(&q, r) } else { dot_portable(&q, r) })
+                    .collect();
+                let mut paths: Vec<(&str, Vec<f32>)> = Vec::new();
+                if has_avx2_fma() && std::is_x86_feature_detected!("f16c") {
+                    // SAFETY: features checked just above.
+                    paths.push(("avx2", collect(|v| unsafe { avx2::scan_f32(&q, &rows, dim, l2, &|_| true, v) })));
+                    let h = collect(|v| unsafe { avx2::scan_f16(&q, &halves, dim, l2, &|_| true, v) });
+                    assert_eq!(h.len(), want.len());
+                }
+                if std::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: feature checked just above.
+                    paths.push(("avx512", collect(|v| unsafe { avx512::scan_f32(&q, &rows, dim, l2, &|_| true, v) })));
+                    let h = collect(|v| unsafe { avx512::scan_f16(&q, &halves, dim, l2, &|_| true, v) });
+                    assert_eq!(h.len(), want.len());
+                    // Every third row filtered out: the one-row path.
+                    let mut seen = Vec::new();
+                    unsafe { avx512::scan_f32(&q, &rows, dim, l2, &|r| r % 3 != 0, &mut |r, v| seen.push((r, v))) };
+                    assert!(seen.iter().all(|(r, v)| r % 3 != 0 && (v - want[*r]).abs() <= 1e-3 * (1.0 + want[*r].abs())));
+                }
+                for (name, got) in paths {
+                    for (g, w) in got.iter().zip(&want) {
+                        assert!((g - w).abs() <= 1e-3 * (1.0 + w.abs()), "{name} dim {dim} l2 {l2}: {g} vs {w}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
