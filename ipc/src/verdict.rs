@@ -285,7 +285,7 @@ pub struct Verdict {
     /// The retrieval vote behind the retrieval-only answer.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub retrieval: Option<RetrievalVote>,
-    /// The VLM stage's record; absent from agents without a VLM stage.
+    /// The VLM stage's record (`disabled` when no VLM is configured); absent from bodies of older agents.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vlm: Option<VlmOutcome>,
 }

@@ -90,7 +90,8 @@ fn refine(
     };
     let jpeg = match encode_jpeg(&job.image, vlm.jpeg_quality) {
         Ok(j) => j,
-        Err(e) => return Outcome::NoAnswer { state: VlmState::InvalidAnswer, detail: format!("encoding the window: {e}"), requests: 0 },
+        // Cannot happen for an RGB image in memory; recorded rather than unwrapped.
+        Err(e) => return Outcome::NoAnswer { state: VlmState::Refused, detail: format!("encoding the window as JPEG: {e}"), requests: 0 },
     };
     let refs: &[ReferenceExample] = if vlm.with_context { &job.references } else { &[] };
     let desc = WindowDescription {
