@@ -292,10 +292,15 @@ pub fn free_port() -> Result<u16> {
 /// One HTTP/1.1 request with `Connection: close`; returns the status and the body (for the emulator's control
 /// endpoints, which answer with Content-Length).
 pub fn http(addr: &str, method: &str, path: &str, body: &str) -> Result<(u16, String)> {
+    http_with_host(addr, "localhost", method, path, body)
+}
+
+/// [`http`] with a given `Host` header.
+pub fn http_with_host(addr: &str, host: &str, method: &str, path: &str, body: &str) -> Result<(u16, String)> {
     use std::io::{Read, Write};
     let mut s = std::net::TcpStream::connect(addr)?;
     s.set_read_timeout(Some(Duration::from_secs(10)))?;
-    write!(s, "{method} {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len())?;
+    write!(s, "{method} {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len())?;
     let mut text = String::new();
     s.read_to_string(&mut text)?;
     let status = text.split_whitespace().nth(1).and_then(|c| c.parse().ok()).context("no HTTP status")?;

@@ -267,6 +267,21 @@ fn the_emulator_follows_ollamas_protocol() {
     assert_eq!(serde_json::from_str::<Value>(&b).expect("json")["capabilities"], serde_json::json!(["completion", "tools"]));
 }
 
+#[test]
+fn the_emulator_guards_the_host_header_like_a_loopback_ollama() {
+    let emu = OllamaEmulator::start(0, &["--host-guard"]).expect("emulator");
+    let a = emu.addr.as_str();
+    assert_eq!(http_with_host(a, "vlm.plant.example", "GET", "/api/version", "").expect("foreign"), (403, String::new()));
+    for ok in ["localhost:11434", "127.0.0.1:11434", "gpu.local", "10.1.2.3:11434", "[::1]:11434"] {
+        assert_eq!(http_with_host(a, ok, "GET", "/api/version", "").expect("allowed").0, 200, "{ok}");
+    }
+    // The agent sends its url's host (an IP here), which passes: the VLM stage works behind the guard.
+    let mut c = cell("vguard", &vlm_section(&emu.url(), ""));
+    c.agent.wait_for_log("VLM host ready", Duration::from_secs(15)).expect("ready");
+    let (_, last, _) = c.tail.next_window(Duration::from_secs(30)).expect("window");
+    assert_eq!(last["mode"], "vlm");
+}
+
 /// The official `ollama` Python client (`pip install ollama`) talks to the emulator: chat() with an image and a
 /// `format` schema, streamed and not.
 #[test]

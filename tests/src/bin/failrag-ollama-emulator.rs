@@ -15,7 +15,7 @@
 //! `drop-before-response`, `drop-mid-stream`, `malformed-json` (the answer is not JSON), `malformed-stream` (a line
 //! that is not JSON), `schema-violation` (JSON outside the schema), `invalid-once` (invalid, then valid when asked
 //! again). `llama3.2:3b` is a model without vision; unknown models get 404; `--require-token` puts a bearer-token
-//! proxy in front (401). `POST /emulator/fault {"fault": NAME}` changes the fault while it runs, and
+//! proxy in front (401), `--host-guard` Ollama's 403 for a foreign Host header. `POST /emulator/fault {"fault": NAME}` changes the fault while it runs, and
 //! `GET /emulator/stats` reports what it was asked.
 
 use base64::Engine;
@@ -52,6 +52,11 @@ struct Cli {
     /// Refuse requests without `Authorization: Bearer TOKEN` with 401, as a reverse proxy in front of Ollama does.
     #[arg(long)]
     require_token: Option<String>,
+    /// Ollama's DNS-rebinding guard for a server bound to loopback: a Host header that is not localhost, a
+    /// `*.localhost`/`*.local`/`*.internal` name or a loopback/private IP gets 403 with an empty body (why a proxy
+    /// must send `Host: localhost:11434`).
+    #[arg(long)]
+    host_guard: bool,
     /// Serve HTTPS with this PEM certificate chain (and --tls-key), as a TLS-terminating proxy does.
     #[arg(long, requires = "tls_key")]
     tls_cert: Option<std::path::PathBuf>,
@@ -278,6 +283,10 @@ fn handle(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<
             return Ok(true);
         }
     }
+    if emu.cli.host_guard && !req.path.starts_with("/emulator/") && !allowed_host(req.header("host").unwrap_or("")) {
+        write_response(out, 403, "", b"")?;
+        return Ok(true);
+    }
     match (req.method.as_str(), req.path.as_str()) {
         ("GET" | "HEAD", "/") => write_response(out, 200, "text/plain; charset=utf-8", b"Ollama is running")?,
         ("GET", "/api/version") => json_response(out, 200, &json!({"version": emu.cli.ollama_version}))?,
@@ -331,6 +340,24 @@ fn handle(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<
         _ => write_response(out, 404, "text/plain", b"404 page not found")?,
     }
     Ok(true)
+}
+
+/// Ollama's `allowedHostsMiddleware` rule for a loopback-bound server.
+fn allowed_host(host: &str) -> bool {
+    let name = if host.starts_with('[') {
+        host.split(']').next().unwrap_or("").trim_start_matches('[')
+    } else {
+        host.rsplit_once(':').map(|(h, _)| h).unwrap_or(host)
+    };
+    let name = name.to_ascii_lowercase();
+    if name == "localhost" || [".localhost", ".local", ".internal"].iter().any(|s| name.ends_with(s)) {
+        return true;
+    }
+    match name.parse::<std::net::IpAddr>() {
+        Ok(std::net::IpAddr::V4(ip)) => ip.is_loopback() || ip.is_private() || ip.is_unspecified(),
+        Ok(std::net::IpAddr::V6(ip)) => ip.is_loopback() || ip.is_unspecified(),
+        Err(_) => false,
+    }
 }
 
 /// (base model, fault) of a requested model name, or `None` for a model this host does not have.
