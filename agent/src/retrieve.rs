@@ -47,7 +47,7 @@ pub fn vote(
         }
     }
     // Stable sort: equal votes keep rank order, so the nearer scenario wins a tie.
-    tally.sort_by(|a, b| b.1.cmp(&a.1));
+    tally.sort_by_key(|t| std::cmp::Reverse(t.1));
     let (winner, votes, winner_distance, winner_ref) = tally[0];
     let runner = tally.get(1);
     let margin = match runner {

@@ -60,7 +60,8 @@ pub fn run(camera: &str, vlm: &CameraVlm, jobs: Receiver<VlmJob>, publish: Verdi
                 Err(_) => return,
             },
         };
-        let outcome = refine(camera, vlm, &job, &jobs, &mut waiting, &publish, &stop);
+        let mut queue = Queue { camera, jobs: &jobs, waiting: &mut waiting, publish: &publish, stop: &stop };
+        let outcome = refine(vlm, &job, &mut queue);
         finish(camera, vlm, job, outcome, &publish);
     }
 }
@@ -71,15 +72,17 @@ enum Outcome {
     NoAnswer { state: VlmState, detail: String, requests: u32 },
 }
 
-fn refine(
-    camera: &str,
-    vlm: &CameraVlm,
-    job: &VlmJob,
-    jobs: &Receiver<VlmJob>,
-    waiting: &mut Option<VlmJob>,
-    publish: &VerdictSink,
-    stop: &AtomicBool,
-) -> Outcome {
+/// What a call in flight keeps serving: newer windows arrive, a waiting one may be superseded, a stop requested.
+struct Queue<'a> {
+    camera: &'a str,
+    jobs: &'a Receiver<VlmJob>,
+    waiting: &'a mut Option<VlmJob>,
+    publish: &'a VerdictSink,
+    stop: &'a AtomicBool,
+}
+
+fn refine(vlm: &CameraVlm, job: &VlmJob, queue: &mut Queue<'_>) -> Outcome {
+    let camera = queue.camera;
     if Instant::now() >= job.deadline {
         let detail = "the window's deadline passed before its VLM call could start".to_string();
         return Outcome::NoAnswer { state: VlmState::Timeout, detail, requests: 0 };
@@ -107,7 +110,7 @@ fn refine(
     let schema = vlm.template.json_schema();
     for attempt in 1..=2u32 {
         let body = chat_body(&vlm.host.model, &chat, &schema, &options);
-        match call(vlm, body, job.deadline, jobs, waiting, publish, camera, stop) {
+        match call(vlm, body, job.deadline, queue) {
             Ok(answer) => {
                 vlm.host.report_success();
                 match vlm.template.validate(&answer.content) {
@@ -137,16 +140,8 @@ fn refine(
 /// One streamed call on its own thread. The stage thread enforces the window's deadline and the idle limit between
 /// chunks, and keeps taking new windows meanwhile. An abandoned call's thread ends by ureq's global timeout, which
 /// is the same deadline.
-fn call(
-    vlm: &CameraVlm,
-    body: Vec<u8>,
-    deadline: Instant,
-    jobs: &Receiver<VlmJob>,
-    waiting: &mut Option<VlmJob>,
-    publish: &VerdictSink,
-    camera: &str,
-    stop: &AtomicBool,
-) -> Result<ChatAnswer, CallError> {
+fn call(vlm: &CameraVlm, body: Vec<u8>, deadline: Instant, queue: &mut Queue<'_>) -> Result<ChatAnswer, CallError> {
+    let camera = queue.camera;
     let (tx, rx): (Sender<ChatEvent>, Receiver<ChatEvent>) = crossbeam_channel::unbounded();
     let client = vlm.host.client.clone();
     let spawned = std::thread::Builder::new().name(format!("vlm-call-{camera}")).spawn(move || {
@@ -163,7 +158,7 @@ fn call(
     let mut first_byte = false;
     let mut last_progress = Instant::now();
     loop {
-        if stop.load(Ordering::Relaxed) {
+        if queue.stop.load(Ordering::Relaxed) {
             return Err(CallError::Stopping);
         }
         let now = Instant::now();
@@ -184,14 +179,14 @@ fn call(
                 Ok(ChatEvent::Done(result)) => return result.map_err(CallError::Vlm),
                 Err(_) => return Err(VlmError::Stream("the call thread ended without a result".into()).into()),
             },
-            recv(jobs) -> newer => {
+            recv(queue.jobs) -> newer => {
                 if let Ok(newer) = newer {
-                    if let Some(old) = waiting.replace(newer) {
+                    if let Some(old) = queue.waiting.replace(newer) {
                         finish(camera, vlm, old, Outcome::NoAnswer {
                             state: VlmState::Superseded,
                             detail: "a newer window arrived while this one waited for the VLM".into(),
                             requests: 0,
-                        }, publish);
+                        }, queue.publish);
                     }
                 }
             },
