@@ -228,8 +228,24 @@ impl FfmpegSource {
         if let Some(stderr) = child.stderr.take() {
             let target = self.input.target().to_string();
             let _ = std::thread::Builder::new().name("ffmpeg-stderr".into()).spawn(move || {
+                // A broken stream can make ffmpeg print an error per frame; journald gets the first lines of each
+                // child and then one count a minute, not a flood.
+                const FIRST: u64 = 10;
+                let (mut lines, mut hidden, mut since) = (0u64, 0u64, Instant::now());
                 for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                    tracing::warn!(input = %target, "ffmpeg: {line}");
+                    lines += 1;
+                    if lines <= FIRST {
+                        tracing::warn!(input = %target, "ffmpeg: {line}");
+                        continue;
+                    }
+                    hidden += 1;
+                    if since.elapsed() >= Duration::from_secs(60) {
+                        tracing::warn!(input = %target, hidden, "ffmpeg keeps reporting errors; last: {line}");
+                        (hidden, since) = (0, Instant::now());
+                    }
+                }
+                if hidden > 0 {
+                    tracing::warn!(input = %target, hidden, "ffmpeg error lines not shown");
                 }
             });
         }

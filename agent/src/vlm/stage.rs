@@ -221,12 +221,14 @@ fn finish(camera: &str, vlm: &CameraVlm, job: VlmJob, outcome: Outcome, publish:
                 (Some(p), Some(e)) => format!("{p} prompt tokens, {e} answer tokens"),
                 _ => String::new(),
             };
-            tracing::info!(camera, window = v.window_id, status = ?v.overall_status, vlm_ms = v.latency.vlm_ms,
+            tracing::debug!(camera, window = v.window_id, status = ?v.overall_status, vlm_ms = v.latency.vlm_ms,
                 requests, "VLM verdict");
             v.vlm = Some(VlmOutcome { state: VlmState::Answered, detail, model, with_context: vlm.with_context, requests });
         }
         Outcome::NoAnswer { state, detail, requests } => {
-            tracing::info!(camera, window = v.window_id, vlm = state.name(), "no VLM verdict, retrieval-only stands: {detail}");
+            // Per window at debug: the publisher's verdict line carries the state, and a failing host is reported once
+            // by the breaker (warn), not once per window.
+            tracing::debug!(camera, window = v.window_id, vlm = state.name(), "no VLM verdict, retrieval-only stands: {detail}");
             v.vlm = Some(VlmOutcome { state, detail, model, with_context: vlm.with_context, requests });
         }
     }
