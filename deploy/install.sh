@@ -70,6 +70,11 @@ dir 0750 /var/lib/failrag
 dir 0750 /var/lib/failrag/models
 dir 0750 /var/lib/failrag/index
 
+if [ -z "$DESTDIR" ] && ! { command -v ffmpeg && command -v ffprobe; } >/dev/null 2>&1; then
+  echo "install.sh: ffmpeg/ffprobe not found: bridges on rtsp://, http(s)://, v4l2: and file: sources need them" >&2
+  echo "  (apt install --no-install-recommends ffmpeg); dir: and synthetic: sources work without" >&2
+fi
+
 if [ -z "$DESTDIR" ] && [ -d /run/systemd/system ]; then
   systemctl daemon-reload
   echo "installed; next: put the model and index in /var/lib/failrag, edit /etc/failrag/agent.toml, then" >&2
