@@ -419,6 +419,13 @@ mod tests {
         let tcp = FfmpegOptions { rtsp_transport: Some("tcp".into()), ..Default::default() };
         assert!(Input::parse("rtsp://c", false).expect("rtsp").input_args(&tcp).contains(&"tcp".to_string()));
         assert!(!Input::parse("rtsp://c", false).expect("rtsp").input_args(&Default::default()).contains(&"tcp".to_string()));
+        let v4l2 = Input::parse("v4l2:/dev/video0", false).expect("v4l2");
+        assert_eq!(v4l2.input_args(&Default::default()), vec!["-f".to_string(), "v4l2".to_string()]);
+        assert!(v4l2.restarts_at_end(), "a camera that stops is reconnected");
+        let file = Input::parse("file:/x.mp4", false).expect("file");
+        assert_eq!(file.input_args(&Default::default()), vec!["-re".to_string()], "a recording plays at its own rate");
+        assert!(!file.restarts_at_end());
+        assert!(Input::parse("file:/x.mp4", true).expect("loop").input_args(&Default::default()).contains(&"-stream_loop".to_string()));
         assert_eq!(output_size((1920, 1080), None), (1920, 1080));
         assert_eq!(output_size((1920, 1080), Some(640)), (640, 360));
         assert_eq!(output_size((640, 480), Some(321)), (320, 240));
