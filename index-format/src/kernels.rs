@@ -20,6 +20,38 @@ fn l2sq_portable(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }
 
+/// The row loop both vector paths share: four rows per pass through `four` when all four are kept, else row by row
+/// through `one`. Inlined into each path's `#[target_feature]` function, so the closures compile with its features.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn scan_rows<T>(
+    rows: &[T],
+    dim: usize,
+    keep: &dyn Fn(usize) -> bool,
+    visit: &mut dyn FnMut(usize, f32),
+    one: impl Fn(&[T]) -> f32,
+    four: impl Fn([&[T]; 4]) -> [f32; 4],
+) {
+    let count = rows.len() / dim.max(1);
+    let row = |r: usize| &rows[r * dim..(r + 1) * dim];
+    let mut i = 0;
+    while i + 4 <= count {
+        if (i..i + 4).all(keep) {
+            for (r, v) in four([row(i), row(i + 1), row(i + 2), row(i + 3)]).into_iter().enumerate() {
+                visit(i + r, v);
+            }
+        } else {
+            for r in (i..i + 4).filter(|&r| keep(r)) {
+                visit(r, one(row(r)));
+            }
+        }
+        i += 4;
+    }
+    for r in (i..count).filter(|&r| keep(r)) {
+        visit(r, one(row(r)));
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use half::f16;
@@ -149,29 +181,10 @@ mod avx2 {
 
     #[inline(always)]
     unsafe fn scan<T: Load8>(q: &[f32], rows: &[T], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
-        let count = rows.len() / dim.max(1);
-        let row = |r: usize| &rows[r * dim..(r + 1) * dim];
-        let mut i = 0;
-        while i + 4 <= count {
-            if (i..i + 4).all(keep) {
-                let block = [row(i), row(i + 1), row(i + 2), row(i + 3)];
-                let v = if l2 { reduce4::<T, true>(q, block) } else { reduce4::<T, false>(q, block) };
-                for (r, v) in v.into_iter().enumerate() {
-                    visit(i + r, v);
-                }
-            } else {
-                for r in i..i + 4 {
-                    if keep(r) {
-                        visit(r, if l2 { reduce::<T, true>(q, row(r)) } else { reduce::<T, false>(q, row(r)) });
-                    }
-                }
-            }
-            i += 4;
-        }
-        for r in i..count {
-            if keep(r) {
-                visit(r, if l2 { reduce::<T, true>(q, row(r)) } else { reduce::<T, false>(q, row(r)) });
-            }
+        if l2 {
+            super::scan_rows(rows, dim, keep, visit, |r| reduce::<T, true>(q, r), |b| reduce4::<T, true>(q, b))
+        } else {
+            super::scan_rows(rows, dim, keep, visit, |r| reduce::<T, false>(q, r), |b| reduce4::<T, false>(q, b))
         }
     }
 
@@ -304,29 +317,10 @@ mod avx512 {
 
     #[inline(always)]
     unsafe fn scan<T: Load16>(q: &[f32], rows: &[T], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
-        let count = rows.len() / dim.max(1);
-        let row = |r: usize| &rows[r * dim..(r + 1) * dim];
-        let mut i = 0;
-        while i + 4 <= count {
-            if (i..i + 4).all(keep) {
-                let block = [row(i), row(i + 1), row(i + 2), row(i + 3)];
-                let v = if l2 { reduce4::<T, true>(q, block) } else { reduce4::<T, false>(q, block) };
-                for (r, v) in v.into_iter().enumerate() {
-                    visit(i + r, v);
-                }
-            } else {
-                for r in i..i + 4 {
-                    if keep(r) {
-                        visit(r, if l2 { reduce::<T, true>(q, row(r)) } else { reduce::<T, false>(q, row(r)) });
-                    }
-                }
-            }
-            i += 4;
-        }
-        for r in i..count {
-            if keep(r) {
-                visit(r, if l2 { reduce::<T, true>(q, row(r)) } else { reduce::<T, false>(q, row(r)) });
-            }
+        if l2 {
+            super::scan_rows(rows, dim, keep, visit, |r| reduce::<T, true>(q, r), |b| reduce4::<T, true>(q, b))
+        } else {
+            super::scan_rows(rows, dim, keep, visit, |r| reduce::<T, false>(q, r), |b| reduce4::<T, false>(q, b))
         }
     }
 
