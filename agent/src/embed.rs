@@ -92,23 +92,27 @@ impl TractClipEmbedder {
         };
         let entry = cache_dir.and_then(|d| cache::Entry::for_model(d, path).ok());
         let cached = entry.as_ref().and_then(|e| e.load());
-        let from_cache = cached.is_some();
-        let (mut model, mut info) = match cached {
-            Some(c) => c,
-            None => Self::decluttered_from_onnx(path)?,
+        // Without a cache entry the ONNX parse runs while the digest is computed.
+        let (model, info, from_cache) = match cached {
+            Some((m, i)) => (m, i, true),
+            None => {
+                let (m, i) = Self::decluttered_from_onnx(path)?;
+                (m, i, false)
+            }
         };
         let sha256 = hashing.join().map_err(|_| anyhow::anyhow!("the digest thread panicked"))??;
-        let mut store = entry.is_some() && !from_cache;
-        if from_cache && info.sha256 != sha256 {
+        let (model, mut info, from_cache) = if from_cache && info.sha256 != sha256 {
             // Same size and time, other bytes: never serve a stale entry.
             tracing::info!(model = %path.display(), "the NNEF cache entry is for another version of the model file; rebuilding it");
-            (model, info) = Self::decluttered_from_onnx(path)?;
-            store = true;
-        }
+            let (m, i) = Self::decluttered_from_onnx(path)?;
+            (m, i, false)
+        } else {
+            (model, info, from_cache)
+        };
         let read_ms = t.elapsed().as_secs_f64() * 1e3;
         info.sha256 = sha256.clone();
         info.path = path.display().to_string();
-        if let (Some(e), true) = (&entry, store) {
+        if let (Some(e), false) = (&entry, from_cache) {
             e.store(&model, &info);
         }
         let plan = model

@@ -30,7 +30,7 @@ pub struct BreakerSettings {
 #[derive(Debug, Clone)]
 enum Health {
     Unverified,
-    Ready { version: String, num_ctx: u32 },
+    Ready { num_ctx: u32 },
     Open { until: Instant, backoff: Duration, state: VlmState, reason: String },
 }
 
@@ -38,7 +38,6 @@ enum Health {
 struct Inner {
     health: Health,
     consecutive_failures: u32,
-    probes: u64,
 }
 
 /// The shared host state.
@@ -77,7 +76,7 @@ impl VlmHost {
             num_ctx_override,
             budget,
             breaker,
-            inner: Mutex::new(Inner { health: Health::Unverified, consecutive_failures: 0, probes: 0 }),
+            inner: Mutex::new(Inner { health: Health::Unverified, consecutive_failures: 0 }),
         }
     }
 
@@ -145,12 +144,11 @@ impl VlmHost {
         }
         let result = self.probe();
         let mut inner = self.lock();
-        inner.probes += 1;
         match result {
             Ok((version, num_ctx)) => {
                 tracing::info!(model = %self.model, host = %self.client.base_url(), version = %version, num_ctx,
                     "VLM host ready");
-                inner.health = Health::Ready { version, num_ctx };
+                inner.health = Health::Ready { num_ctx };
                 inner.consecutive_failures = 0;
             }
             Err(e) => {
@@ -188,14 +186,6 @@ impl VlmHost {
             tracing::debug!(done_reason = %done_reason, "warm-up answered without done_reason load");
         }
         Ok((version, num_ctx))
-    }
-
-    /// The server version of the last good probe.
-    pub fn version(&self) -> Option<String> {
-        match &self.lock().health {
-            Health::Ready { version, .. } => Some(version.clone()),
-            _ => None,
-        }
     }
 }
 
