@@ -138,6 +138,11 @@ impl Index {
         // SAFETY: the mapping is read-only. Modifying the file in place while mapped is outside the contract
         // (writers replace by rename); every byte read is validated, so content changes cannot cause UB in our code.
         let map = unsafe { Mmap::map(&file) }.map_err(io)?;
+        // A hint, so its failure changes nothing: page the file in as 2 MiB folios where the file system can, so
+        // the search's pass over every vector is not slowed by a TLB miss per 4 KiB page (see `HugeChunks` in the
+        // writer, which makes the folios that big when the file is written).
+        #[cfg(target_os = "linux")]
+        let _ = map.advise(memmap2::Advice::HugePage);
         Self::from_map(path.to_path_buf(), map)
     }
 

@@ -49,7 +49,7 @@ pub struct IndexWriter {
     target: PathBuf,
     tmp: PathBuf,
     spool_path: PathBuf,
-    file: BufWriter<File>,
+    file: HugeChunks,
     spool: BufWriter<File>,
     meta: IndexMeta,
     element: ElementType,
@@ -60,6 +60,43 @@ pub struct IndexWriter {
     vec_crc: crc32fast::Hasher,
     vec_len: u64,
     finished: bool,
+}
+
+/// The size and alignment of the writes to the index file: one huge page (2 MiB on x86-64).
+const HUGE_CHUNK: usize = 2 << 20;
+
+/// Buffers the index file and writes it in huge-page-sized writes at huge-page-aligned offsets. Why: Linux (ext4,
+/// XFS) sizes page-cache folios by the writes that create them, and only a whole 2 MiB folio can be mapped by one
+/// huge TLB entry. A search reads every vector, so 4 KiB pages cost it a TLB miss per page and stop the hardware
+/// prefetcher at every page boundary; `bench/search_vs_faiss.py` measures the difference.
+struct HugeChunks<W: Write = File> {
+    file: W,
+    buf: Vec<u8>,
+}
+
+impl<W: Write> HugeChunks<W> {
+    fn new(file: W) -> Self {
+        Self { file, buf: Vec::with_capacity(HUGE_CHUNK) }
+    }
+}
+
+impl<W: Write> Write for HugeChunks<W> {
+    fn write(&mut self, data: &[u8]) -> io::Result<usize> {
+        let take = data.len().min(HUGE_CHUNK - self.buf.len());
+        self.buf.extend_from_slice(&data[..take]);
+        if self.buf.len() == HUGE_CHUNK {
+            self.file.write_all(&self.buf)?;
+            self.buf.clear();
+        }
+        Ok(take)
+    }
+
+    /// Writes what is buffered (the file's tail, shorter than a chunk).
+    fn flush(&mut self) -> io::Result<()> {
+        self.file.write_all(&self.buf)?;
+        self.buf.clear();
+        self.file.flush()
+    }
 }
 
 fn io_at(path: &Path) -> impl Fn(io::Error) -> WriteError + '_ {
@@ -80,7 +117,7 @@ impl IndexWriter {
         let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
         let tmp = dir.join(format!(".{name}.tmp-{}-{n}", std::process::id()));
         let spool_path = dir.join(format!(".{name}.thumbs-{}-{n}", std::process::id()));
-        let mut file = BufWriter::new(File::create(&tmp).map_err(io_at(&tmp))?);
+        let mut file = HugeChunks::new(File::create(&tmp).map_err(io_at(&tmp))?);
         file.write_all(&vec![0u8; VECTORS_OFFSET as usize]).map_err(io_at(&tmp))?;
         let spool = match File::create(&spool_path) {
             Ok(f) => BufWriter::new(f),
@@ -227,7 +264,7 @@ impl IndexWriter {
         let tmp = self.tmp.clone();
         let result = (|| -> io::Result<()> {
             self.file.flush()?;
-            let file = self.file.get_mut();
+            let file = &mut self.file.file;
             file.seek(SeekFrom::Start(0))?;
             file.write_all(&header)?;
             file.write_all(&table)?;
@@ -284,5 +321,46 @@ impl Drop for IndexWriter {
             let _ = fs::remove_file(&self.tmp);
         }
         let _ = fs::remove_file(&self.spool_path);
+    }
+}
+
+#[cfg(test)]
+mod huge_chunk_tests {
+    use super::*;
+
+    /// Records the length of every write it receives.
+    #[derive(Default)]
+    struct Recorder {
+        bytes: Vec<u8>,
+        writes: Vec<usize>,
+    }
+
+    impl Write for Recorder {
+        fn write(&mut self, data: &[u8]) -> io::Result<usize> {
+            self.bytes.extend_from_slice(data);
+            self.writes.push(data.len());
+            Ok(data.len())
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn every_write_but_the_last_is_one_aligned_huge_chunk() {
+        let mut w = HugeChunks::new(Recorder::default());
+        let mut expected = Vec::new();
+        // Pieces of awkward sizes, one larger than a chunk, so writes straddle chunk boundaries.
+        for (i, len) in [4096usize, 2048, 3 * HUGE_CHUNK + 17, 1, 65_536, 999].into_iter().enumerate() {
+            let piece: Vec<u8> = (0..len).map(|j| (i * 31 + j) as u8).collect();
+            w.write_all(&piece).unwrap();
+            expected.extend_from_slice(&piece);
+        }
+        w.flush().unwrap();
+        let rec = w.file;
+        assert_eq!(rec.bytes, expected, "bytes pass through unchanged and in order");
+        let (last, full) = rec.writes.split_last().unwrap();
+        assert!(full.iter().all(|&n| n == HUGE_CHUNK), "writes before the tail: {full:?}");
+        assert_eq!(*last, expected.len() % HUGE_CHUNK);
     }
 }
