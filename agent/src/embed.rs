@@ -49,16 +49,32 @@ pub fn sha256_file(path: &Path) -> Result<String> {
     Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
+/// The pool tract's matmuls run on when more than one thread is configured.
+static INFERENCE_POOL: std::sync::Mutex<Option<Arc<rayon::ThreadPool>>> = std::sync::Mutex::new(None);
+
 /// Sets tract's executor for `threads` matmul threads (process-wide).
 pub fn configure_threads(threads: usize) {
     use tract_linalg::multithread::{set_default_executor, set_threading_panel_threshold, Executor};
-    if threads > 1 {
-        set_default_executor(Executor::multithread(threads));
-        // The default threshold (64 panels) keeps ViT-B/32's matmuls single-threaded; 0 lets every matmul split.
-        set_threading_panel_threshold(0);
+    let pool = if threads > 1 {
+        rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("embed-{i}")).build().ok().map(Arc::new)
     } else {
-        set_default_executor(Executor::SingleThread);
+        None
+    };
+    match &pool {
+        Some(pool) => {
+            set_default_executor(Executor::MultiThread(pool.clone()));
+            // The default threshold (64 panels) keeps ViT-B/32's matmuls single-threaded; 0 lets every matmul split.
+            set_threading_panel_threshold(0);
+        }
+        None => set_default_executor(Executor::SingleThread),
     }
+    if let Ok(mut slot) = INFERENCE_POOL.lock() {
+        *slot = pool;
+    }
+}
+
+fn inference_pool() -> Option<Arc<rayon::ThreadPool>> {
+    INFERENCE_POOL.lock().ok().and_then(|p| p.clone())
 }
 
 fn shape_text(fact: &InferenceFact) -> String {
@@ -224,7 +240,17 @@ impl TractClipEmbedder {
     pub fn run_preprocessed(&self, data: Vec<f32>) -> Result<Vec<f32>> {
         let side = self.identity.input_size as usize;
         let tensor = Tensor::from_shape(&[1, 3, side, side], &data)?;
-        let out = self.plan.run(tvec!(tensor.into())).map_err(|e| anyhow::anyhow!("inference failed: {e:?}"))?;
+        // The whole inference runs on a pool thread, not only its matmuls. Why: called from outside, the caller
+        // thread would do the ops between matmuls while the pool's N threads, done with the last matmul, still
+        // spin waiting for work, so N + 1 threads compete for N cores and the second core bought almost nothing
+        // (BENCHMARKS.md). Inside the pool, a matmul's split runs on the calling worker and one other.
+        let plan = &self.plan;
+        let run = move || plan.run(tvec!(tensor.into()));
+        let out = match inference_pool() {
+            Some(pool) => pool.install(run),
+            None => run(),
+        }
+        .map_err(|e| anyhow::anyhow!("inference failed: {e:?}"))?;
         let view = out[0].to_plain_array_view::<f32>()?;
         Ok(view.iter().copied().collect())
     }
