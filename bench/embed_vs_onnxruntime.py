@@ -1,9 +1,15 @@
 #!/usr/bin/env python3
 """CLIP forward pass: the agent's embedder (tract) against onnxruntime, same model, same input, same run.
 
-Rounds alternate the engines (agent 2 threads, onnxruntime 2 threads, onnxruntime 1 thread, agent 1 thread) so that
-machine noise hits all of them alike; medians over all runs; each comparison ends with the ratio
-agent / onnxruntime (below 1 means the agent is faster).
+Rounds alternate the engines (agent 2 threads, onnxruntime 2 threads, onnxruntime 1 thread, agent 1 thread, then the
+int8 pair) so that machine noise hits all of them alike; medians over all runs; each comparison ends with the ratio
+agent / onnxruntime (below 1 means the agent is faster), as one JSON line
+`{"bench", "ours", "peer", "peer_value", "unit", "ratio"}`.
+
+int8: the agent runs the file `failrag-agent model quantize` makes from the model; onnxruntime runs the file its own
+`quantize_dynamic` makes (int8 weights of every MatMul), each engine its own best int8 form. The script also reports
+how far the agent's int8 file moves the embedding: cosine between onnxruntime's outputs of the f32 and the int8 file
+on the same input (numerical agreement on random weights, not a retrieval-quality figure).
 
     python3 bench/embed_vs_onnxruntime.py --agent target/debug/failrag-agent --model M.onnx
     python3 bench/embed_vs_onnxruntime.py --agent ... --preset vit-b-32   # generates a random-init ViT-B/32 tower
@@ -90,8 +96,16 @@ def main():
         f.write(x.astype("<f4").tobytes())
         tensor_path = f.name
 
-    sessions = {1: ort_session(model, 1), 2: ort_session(model, 2)}
-    times = {"agent_2t": [], "ort_2t": [], "ort_1t": [], "agent_1t": []}
+    work = tempfile.mkdtemp(prefix="failrag-bench-")
+    agent_int8 = os.path.join(work, "agent-int8.onnx")
+    ort_int8 = os.path.join(work, "ort-int8.onnx")
+    subprocess.run([a.agent, "model", "quantize", model, "--output", agent_int8], check=True, capture_output=True,
+                   env={**os.environ, "FAILRAG_LOG": "warn"})
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+    quantize_dynamic(model, ort_int8, weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul"])
+
+    sessions = {1: ort_session(model, 1), 2: ort_session(model, 2), "int8": ort_session(ort_int8, 2)}
+    times = {"agent_2t": [], "ort_2t": [], "ort_1t": [], "agent_1t": [], "agent_int8_2t": [], "ort_int8_2t": []}
     meta = {}
     for _ in range(a.rounds):
         r = agent_runs(a.agent, model, tensor_path, a.runs, 2)
@@ -101,18 +115,44 @@ def main():
         times["ort_2t"] += ort_runs(sessions[2], x, a.runs)
         times["ort_1t"] += ort_runs(sessions[1], x, a.runs)
         times["agent_1t"] += agent_runs(a.agent, model, tensor_path, a.runs, 1)["runs_ms"]
+        r = agent_runs(a.agent, agent_int8, tensor_path, a.runs, 2)
+        times["agent_int8_2t"] += r["runs_ms"]
+        meta.setdefault("int8_rss_mb", []).append(r["rss_mb"])
+        meta.setdefault("f32_rss_mb", []).append(agent_runs(a.agent, model, tensor_path, 1, 2)["rss_mb"])
+        times["ort_int8_2t"] += ort_runs(sessions["int8"], x, a.runs)
     os.unlink(tensor_path)
+    name = sessions[2].get_inputs()[0].name
+    f32_out = sessions[2].run(None, {name: x})[0].ravel()
+    int8_out = ort_session(agent_int8, 2).run(None, {name: x})[0].ravel()
+    agreement = float(f32_out @ int8_out / np.linalg.norm(f32_out) / np.linalg.norm(int8_out))
+    for f in (agent_int8, ort_int8):
+        os.unlink(f)
+    os.rmdir(work)
 
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"model: {os.path.basename(model)} ({os.path.getsize(model) / 1e6:.1f} MB, input {side}px) - UNTRAINED weights")
     print(f"machine: {cpu_name()}, {os.cpu_count()} cores; onnxruntime {ort.__version__}")
     print(f"runs per engine: {len(times['agent_2t'])} in {a.rounds} alternating rounds; medians:")
-    for k in ("agent_1t", "ort_1t", "agent_2t", "ort_2t"):
-        print(f"  {k:9} {med[k]:9.2f} ms")
+    for k in times:
+        print(f"  {k:13} {med[k]:9.2f} ms")
     print(f"  ratio agent/onnxruntime, 1 thread:  {med['agent_1t'] / med['ort_1t']:.2f}")
     print(f"  ratio agent/onnxruntime, 2 threads: {med['agent_2t'] / med['ort_2t']:.2f}")
+    print(f"  ratio agent int8 / onnxruntime int8, 2 threads: {med['agent_int8_2t'] / med['ort_int8_2t']:.2f}")
+    print(f"  ratio agent int8 / onnxruntime f32, 2 threads:  {med['agent_int8_2t'] / med['ort_2t']:.2f}")
+    print(f"  agent int8 file vs f32: cosine {agreement:.6f} (onnxruntime running both, same input)")
+    print(f"  agent resident memory after load: f32 {statistics.median(meta['f32_rss_mb']):.0f} MB, "
+          f"int8 {statistics.median(meta['int8_rss_mb']):.0f} MB")
     print(f"  agent model load: {statistics.median(meta['load_ms']):.0f} ms; "
           f"preprocessing of a 1920x1080 image: {statistics.median(meta['preprocess_1080p_ms']):.1f} ms")
+    stem = {"vit-b-32": "clip-vitb32"}.get(a.preset, os.path.splitext(os.path.basename(model))[0])
+    for bench, ours, peer, peer_key in (
+            (f"{stem}-embed", "agent_2t", "onnxruntime-2t", "ort_2t"),
+            (f"{stem}-embed-1t", "agent_1t", "onnxruntime-1t", "ort_1t"),
+            (f"{stem}-embed-int8", "agent_int8_2t", "onnxruntime-int8-2t", "ort_int8_2t"),
+            (f"{stem}-embed-int8-vs-f32-peer", "agent_int8_2t", "onnxruntime-2t", "ort_2t")):
+        print(json.dumps({"bench": bench, "ours": round(med[ours], 3), "peer": peer,
+                          "peer_value": round(med[peer_key], 3), "unit": "ms",
+                          "ratio": round(med[ours] / med[peer_key], 3)}))
     if a.json_out:
         json.dump({"model": model, "medians_ms": med, "runs": times, "cpu": cpu_name()}, open(a.json_out, "w"), indent=1)
 

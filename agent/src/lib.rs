@@ -18,6 +18,7 @@ pub mod intake;
 pub mod pipeline;
 pub mod planner;
 pub mod preprocess;
+pub mod quantize;
 pub mod publish;
 pub mod reload;
 pub mod retrieve;

@@ -163,6 +163,17 @@ enum ModelCommand {
         #[arg(long, default_value_t = 3)]
         retries: u32,
     },
+    /// Write a copy of an ONNX image encoder with int8 weights: every MatMul whose weight is a 2-D f32 tensor in
+    /// the file runs as an int8 product (weights per output column, activations per tensor, both symmetric and the
+    /// activations' scale computed per run). Faster in tract and ~4x smaller, at a small numerical cost: compare
+    /// `model embed` of both files on your own images before deploying, and build the index with the quantized file
+    /// (it is a different model, with its own SHA-256).
+    Quantize {
+        model: PathBuf,
+        /// Where to write the quantized model (replaced atomically).
+        #[arg(long, short)]
+        output: PathBuf,
+    },
     /// Time the forward pass (for bench/embed_vs_onnxruntime.py): prints one JSON object with per-run times.
     Bench {
         model: PathBuf,
@@ -569,6 +580,25 @@ fn model_command(cmd: ModelCommand) -> Result<()> {
                     tracing::info!(model = %target.display(), bytes, resumed_from, attempts, "model downloaded and verified")
                 }
             }
+            Ok(())
+        }
+        ModelCommand::Quantize { model, output } => {
+            if model == output {
+                anyhow::bail!("the output would replace the model it is made from; give another path");
+            }
+            let summary = failrag_agent::quantize::quantize_file(&model, &output)?;
+            tracing::info!(
+                input = %model.display(),
+                output = %output.display(),
+                quantized = summary.quantized,
+                matmuls = summary.matmuls,
+                left_f32_dynamic = summary.dynamic_operand,
+                left_f32_unsupported = summary.unsupported_weight,
+                weight_mb_f32 = summary.weight_bytes_f32 as f64 / 1e6,
+                weight_mb_int8 = summary.weight_bytes_int8 as f64 / 1e6,
+                "model quantized"
+            );
+            println!("{}", serde_json::to_string(&summary)?);
             Ok(())
         }
         ModelCommand::Info { model } => {
