@@ -27,8 +27,8 @@ fn l2sq_portable(a: &[f32], b: &[f32]) -> f32 {
 fn scan_rows<T>(
     rows: &[T],
     dim: usize,
-    keep: &dyn Fn(usize) -> bool,
-    visit: &mut dyn FnMut(usize, f32),
+    keep: &impl Fn(usize) -> bool,
+    visit: &mut impl FnMut(usize, f32),
     one: impl Fn(&[T]) -> f32,
     four: impl Fn([&[T]; 4]) -> [f32; 4],
 ) {
@@ -180,7 +180,7 @@ mod avx2 {
     }
 
     #[inline(always)]
-    unsafe fn scan<T: Load8>(q: &[f32], rows: &[T], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+    unsafe fn scan<T: Load8>(q: &[f32], rows: &[T], dim: usize, l2: bool, keep: &impl Fn(usize) -> bool, visit: &mut impl FnMut(usize, f32)) {
         if l2 {
             super::scan_rows(rows, dim, keep, visit, |r| reduce::<T, true>(q, r), |b| reduce4::<T, true>(q, b))
         } else {
@@ -189,12 +189,12 @@ mod avx2 {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn scan_f32(q: &[f32], rows: &[f32], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+    pub unsafe fn scan_f32(q: &[f32], rows: &[f32], dim: usize, l2: bool, keep: &impl Fn(usize) -> bool, visit: &mut impl FnMut(usize, f32)) {
         scan(q, rows, dim, l2, keep, visit)
     }
 
     #[target_feature(enable = "avx2,fma,f16c")]
-    pub unsafe fn scan_f16(q: &[f32], rows: &[f16], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+    pub unsafe fn scan_f16(q: &[f32], rows: &[f16], dim: usize, l2: bool, keep: &impl Fn(usize) -> bool, visit: &mut impl FnMut(usize, f32)) {
         scan(q, rows, dim, l2, keep, visit)
     }
 }
@@ -316,7 +316,7 @@ mod avx512 {
     }
 
     #[inline(always)]
-    unsafe fn scan<T: Load16>(q: &[f32], rows: &[T], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+    unsafe fn scan<T: Load16>(q: &[f32], rows: &[T], dim: usize, l2: bool, keep: &impl Fn(usize) -> bool, visit: &mut impl FnMut(usize, f32)) {
         if l2 {
             super::scan_rows(rows, dim, keep, visit, |r| reduce::<T, true>(q, r), |b| reduce4::<T, true>(q, b))
         } else {
@@ -325,12 +325,12 @@ mod avx512 {
     }
 
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn scan_f32(q: &[f32], rows: &[f32], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+    pub unsafe fn scan_f32(q: &[f32], rows: &[f32], dim: usize, l2: bool, keep: &impl Fn(usize) -> bool, visit: &mut impl FnMut(usize, f32)) {
         scan(q, rows, dim, l2, keep, visit)
     }
 
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn scan_f16(q: &[f32], rows: &[f16], dim: usize, l2: bool, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+    pub unsafe fn scan_f16(q: &[f32], rows: &[f16], dim: usize, l2: bool, keep: &impl Fn(usize) -> bool, visit: &mut impl FnMut(usize, f32)) {
         scan(q, rows, dim, l2, keep, visit)
     }
 }
@@ -347,7 +347,7 @@ fn has_avx2_fma() -> bool {
 }
 
 /// Calls `visit(row, value)` for every row `i` of `rows` (row-major, `dim` wide) with `keep(i)`.
-pub fn scan_f32(q: &[f32], rows: &[f32], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+pub fn scan_f32(q: &[f32], rows: &[f32], dim: usize, kernel: Kernel, keep: &impl Fn(usize) -> bool, visit: &mut impl FnMut(usize, f32)) {
     #[cfg(target_arch = "x86_64")]
     if has_avx512f() {
         // SAFETY: the CPU supports AVX-512F (checked just above); loads stay inside the slices.
@@ -366,7 +366,7 @@ pub fn scan_f32(q: &[f32], rows: &[f32], dim: usize, kernel: Kernel, keep: &dyn 
 }
 
 /// Like [`scan_f32`] for f16 rows.
-pub fn scan_f16(q: &[f32], rows: &[f16], dim: usize, kernel: Kernel, keep: &dyn Fn(usize) -> bool, visit: &mut dyn FnMut(usize, f32)) {
+pub fn scan_f16(q: &[f32], rows: &[f16], dim: usize, kernel: Kernel, keep: &impl Fn(usize) -> bool, visit: &mut impl FnMut(usize, f32)) {
     #[cfg(target_arch = "x86_64")]
     if has_avx512f() {
         // SAFETY: the CPU supports AVX-512F (checked just above), which includes the 16-lane f16 conversion.
@@ -417,14 +417,14 @@ mod tests {
                 let mut paths: Vec<(&str, Vec<f32>)> = Vec::new();
                 if has_avx2_fma() && std::is_x86_feature_detected!("f16c") {
                     // SAFETY: features checked just above.
-                    paths.push(("avx2", collect(|v| unsafe { avx2::scan_f32(&q, &rows, dim, l2, &|_| true, v) })));
-                    let h = collect(|v| unsafe { avx2::scan_f16(&q, &halves, dim, l2, &|_| true, v) });
+                    paths.push(("avx2", collect(|mut v| unsafe { avx2::scan_f32(&q, &rows, dim, l2, &|_| true, &mut v) })));
+                    let h = collect(|mut v| unsafe { avx2::scan_f16(&q, &halves, dim, l2, &|_| true, &mut v) });
                     assert_eq!(h.len(), want.len());
                 }
                 if std::is_x86_feature_detected!("avx512f") {
                     // SAFETY: feature checked just above.
-                    paths.push(("avx512", collect(|v| unsafe { avx512::scan_f32(&q, &rows, dim, l2, &|_| true, v) })));
-                    let h = collect(|v| unsafe { avx512::scan_f16(&q, &halves, dim, l2, &|_| true, v) });
+                    paths.push(("avx512", collect(|mut v| unsafe { avx512::scan_f32(&q, &rows, dim, l2, &|_| true, &mut v) })));
+                    let h = collect(|mut v| unsafe { avx512::scan_f16(&q, &halves, dim, l2, &|_| true, &mut v) });
                     assert_eq!(h.len(), want.len());
                     // Every third row filtered out: the one-row path.
                     let mut seen = Vec::new();
@@ -448,8 +448,8 @@ mod tests {
             let halves: Vec<f16> = rows.iter().map(|v| f16::from_f32(*v)).collect();
             let widened: Vec<f32> = halves.iter().map(|h| h.to_f32()).collect();
             for kernel in [Kernel::Dot, Kernel::L2Squared] {
-                let fast = collect(|v| scan_f32(&q, &rows, dim, kernel, &|_| true, v));
-                let fast16 = collect(|v| scan_f16(&q, &halves, dim, kernel, &|_| true, v));
+                let fast = collect(|mut v| scan_f32(&q, &rows, dim, kernel, &|_| true, &mut v));
+                let fast16 = collect(|mut v| scan_f16(&q, &halves, dim, kernel, &|_| true, &mut v));
                 for (r, row) in rows.chunks_exact(dim).enumerate() {
                     let want = if kernel == Kernel::Dot { dot_portable(&q, row) } else { l2sq_portable(&q, row) };
                     assert!((fast[r] - want).abs() <= 1e-3 * (1.0 + want.abs()), "dim {dim} {kernel:?}: {} vs {want}", fast[r]);
