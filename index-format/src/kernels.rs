@@ -279,16 +279,18 @@ mod avx512 {
         let mut i = 0;
         while i + 32 <= n {
             let (x0, x1) = (_mm512_loadu_ps(pq.add(i)), _mm512_loadu_ps(pq.add(i + 16)));
-            // 32 components are one 64-byte line of f16 but two of f32: prefetch every line.
-            _mm_prefetch::<_MM_HINT_T0>(p0.wrapping_add(i + ahead) as *const i8);
-            _mm_prefetch::<_MM_HINT_T0>(p1.wrapping_add(i + ahead) as *const i8);
-            _mm_prefetch::<_MM_HINT_T0>(p2.wrapping_add(i + ahead) as *const i8);
-            _mm_prefetch::<_MM_HINT_T0>(p3.wrapping_add(i + ahead) as *const i8);
+            // 32 components are one 64-byte line of f16 but two of f32: prefetch every line. Into L2 (T1), not
+            // L1: an L2 prefetch does not hold one of the core's few L1 fill buffers, so more lines are in flight
+            // (f32 at 10^6 rows: ~140 instead of ~160 ms, bench/search_vs_faiss.py).
+            _mm_prefetch::<_MM_HINT_T1>(p0.wrapping_add(i + ahead) as *const i8);
+            _mm_prefetch::<_MM_HINT_T1>(p1.wrapping_add(i + ahead) as *const i8);
+            _mm_prefetch::<_MM_HINT_T1>(p2.wrapping_add(i + ahead) as *const i8);
+            _mm_prefetch::<_MM_HINT_T1>(p3.wrapping_add(i + ahead) as *const i8);
             if std::mem::size_of::<T>() == 4 {
-                _mm_prefetch::<_MM_HINT_T0>(p0.wrapping_add(i + ahead + 16) as *const i8);
-                _mm_prefetch::<_MM_HINT_T0>(p1.wrapping_add(i + ahead + 16) as *const i8);
-                _mm_prefetch::<_MM_HINT_T0>(p2.wrapping_add(i + ahead + 16) as *const i8);
-                _mm_prefetch::<_MM_HINT_T0>(p3.wrapping_add(i + ahead + 16) as *const i8);
+                _mm_prefetch::<_MM_HINT_T1>(p0.wrapping_add(i + ahead + 16) as *const i8);
+                _mm_prefetch::<_MM_HINT_T1>(p1.wrapping_add(i + ahead + 16) as *const i8);
+                _mm_prefetch::<_MM_HINT_T1>(p2.wrapping_add(i + ahead + 16) as *const i8);
+                _mm_prefetch::<_MM_HINT_T1>(p3.wrapping_add(i + ahead + 16) as *const i8);
             }
             a0 = term::<L2>(x0, T::load16(p0.add(i)), a0);
             b0 = term::<L2>(x1, T::load16(p0.add(i + 16)), b0);
