@@ -32,6 +32,9 @@ pub struct ModelInfo {
     pub embedding_output: String,
     pub input_size: u32,
     pub embedding_dim: u32,
+    /// Set for a file written by `failrag-agent model quantize` (what it did, from the model's metadata).
+    #[serde(default)]
+    pub quantization: Option<String>,
 }
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -145,11 +148,19 @@ impl TractClipEmbedder {
 
     /// Parses the ONNX file, picks the embedding output, pins the input, types and declutters the graph.
     fn decluttered_from_onnx(path: &Path) -> Result<(TypedModel, ModelInfo)> {
-        let mut model = tract_onnx::onnx()
-            .with_ignore_value_info(true)
-            .model_for_path(path)
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
-            .with_context(|| format!("cannot load ONNX model {}", path.display()))?;
+        // What `Onnx::model_for_path` does, in two steps, to read the metadata on the way.
+        let onnx = tract_onnx::onnx().with_ignore_value_info(true);
+        let cannot = || format!("cannot load ONNX model {}", path.display());
+        let proto = onnx.proto_model_for_path(path).map_err(|e| anyhow::anyhow!("{e:?}")).with_context(cannot)?;
+        let quantization =
+            proto.metadata_props.iter().find(|p| p.key == crate::quantize::METADATA_KEY).map(|p| p.value.clone());
+        // External tensor data is looked up beside the model file.
+        let parsed = onnx.parse(&proto, path.parent().and_then(|d| d.to_str())).map_err(|e| anyhow::anyhow!("{e:?}")).with_context(cannot)?;
+        if !parsed.unresolved_inputs.is_empty() {
+            bail!("{}: inputs that nothing defines: {:?}", cannot(), parsed.unresolved_inputs);
+        }
+        drop(proto);
+        let mut model = parsed.model;
         let inputs: Vec<TensorInfo> = model
             .input_outlets()?
             .iter()
@@ -209,6 +220,7 @@ impl TractClipEmbedder {
             embedding_output: outputs[chosen].name.clone(),
             input_size,
             embedding_dim: embedding_dim as u32,
+            quantization,
         };
         Ok((model, info))
     }

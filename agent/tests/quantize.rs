@@ -61,6 +61,8 @@ fn quantized_fixture_embeds_images_through_the_agent_path() {
     quantize_file(&fixture_model(), &out).expect("quantizes");
     let (f32_model, int8_model) = (TractClipEmbedder::load(&fixture_model()).expect("f32"), TractClipEmbedder::load(&out).expect("int8"));
     assert_ne!(f32_model.identity().sha256, int8_model.identity().sha256, "a quantized file is a different model");
+    assert_eq!(f32_model.info().quantization, None);
+    assert_eq!(int8_model.info().quantization.as_deref(), Some(failrag_agent::quantize::METADATA_VALUE), "`model info` tells");
     let img = image::RgbImage::from_fn(320, 240, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x + y) % 256) as u8]));
     let (a, b) = (f32_model.embed(&img).expect("f32 embeds"), int8_model.embed(&img).expect("int8 embeds"));
     let cos = cosine(&a, &b);
