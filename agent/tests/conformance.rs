@@ -87,3 +87,30 @@ fn end_to_end_embeddings_agree_with_the_reference() {
         assert!((norm - 1.0).abs() < 1e-5, "{file}: not L2-normalised ({norm})");
     }
 }
+
+/// `model quantize` on every exporter layout: the int8 copy loads and stays close to onnxruntime's f32 output.
+#[test]
+fn int8_conformance_graphs_load_and_agree_with_the_f32_reference() {
+    let Some(dir) = conformance_dir() else { return };
+    let golden = golden(&dir);
+    let input = preprocessed(&dir);
+    let tmp = tempfile::tempdir().expect("tmp");
+    for (file, m) in golden["models"].as_object().expect("models") {
+        let want = golden_embedding(m);
+        let out = tmp.path().join(file);
+        let summary = failrag_agent::quantize::quantize_file(&dir.join(file), &out).unwrap_or_else(|e| panic!("{file}: {e:#}"));
+        assert!(summary.quantized >= 7, "{file}: {summary:?}");
+        assert_eq!(summary.quantized + summary.dynamic_operand + summary.unsupported_weight, summary.matmuls, "{file}");
+        assert!(summary.weight_bytes_int8 * 3 < summary.weight_bytes_f32, "{file}: {summary:?}");
+        let q = TractClipEmbedder::load(&out).unwrap_or_else(|e| panic!("{file} (int8): {e:#}"));
+        assert_eq!(q.identity().embedding_dim as usize, want.len(), "{file}");
+        let got = q.run_preprocessed(input.clone()).expect("runs");
+        let cos = cosine(&got, &want);
+        let (gn, wn) = (l2_normalise(got), l2_normalise(want));
+        let max_err = gn.iter().zip(&wn).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        eprintln!("{file}: int8 {}/{} matmuls, cosine to f32 reference {cos:.6}, max abs error (unit vectors) {max_err:.5}", summary.quantized, summary.matmuls);
+        assert!(cos >= 0.995, "{file}: cosine {cos} to the f32 reference");
+        // The rewrite is not a no-op: int8 rounding moves the output.
+        assert!(max_err > 0.0, "{file}: identical to f32, so nothing was quantized");
+    }
+}

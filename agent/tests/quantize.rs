@@ -1,20 +1,10 @@
-//! `model quantize`: the int8 rewrite of every conformance graph loads and agrees numerically with onnxruntime's f32
-//! reference outputs; bad inputs are refused without writing anything. The weights are random, so the agreement
-//! figures are numerical ones, never a statement about retrieval quality.
+//! `model quantize` on the bundled fixture: the int8 copy embeds through the agent's path close to the f32 model, and
+//! bad inputs are refused without writing anything. (Its agreement on the exporters' graphs is in conformance.rs.)
+//! The weights are random, so agreement figures are numerical ones, never a statement about retrieval quality.
 
-use failrag_agent::embed::{l2_normalise, Embedder, TractClipEmbedder};
+use failrag_agent::embed::{Embedder, TractClipEmbedder};
 use failrag_agent::quantize::quantize_file;
 use std::path::{Path, PathBuf};
-
-fn conformance_dir() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/conformance/clip");
-    if dir.join("golden.json").is_file() {
-        Some(dir)
-    } else {
-        eprintln!("SKIPPED: {} is absent; conformance graphs not available", dir.display());
-        None
-    }
-}
 
 fn cosine(a: &[f32], b: &[f32]) -> f32 {
     let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
@@ -25,33 +15,6 @@ fn cosine(a: &[f32], b: &[f32]) -> f32 {
 
 fn fixture_model() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
-}
-
-#[test]
-fn int8_conformance_graphs_load_and_agree_with_the_f32_reference() {
-    let Some(dir) = conformance_dir() else { return };
-    let golden: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("golden.json")).expect("golden")).expect("json");
-    let bytes = std::fs::read(dir.join("grid-640x240.preprocessed.f32le")).expect("f32le");
-    let input: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    let tmp = tempfile::tempdir().expect("tmp");
-    for (file, m) in golden["models"].as_object().expect("models") {
-        let want: Vec<f32> = m["embedding_from_preprocessed"].as_array().expect("array").iter().map(|v| v.as_f64().expect("number") as f32).collect();
-        let out = tmp.path().join(file);
-        let summary = quantize_file(&dir.join(file), &out).unwrap_or_else(|e| panic!("{file}: {e:#}"));
-        assert!(summary.quantized >= 7, "{file}: {summary:?}");
-        assert_eq!(summary.quantized + summary.dynamic_operand + summary.unsupported_weight, summary.matmuls, "{file}");
-        assert!(summary.weight_bytes_int8 * 3 < summary.weight_bytes_f32, "{file}: {summary:?}");
-        let q = TractClipEmbedder::load(&out).unwrap_or_else(|e| panic!("{file} (int8): {e:#}"));
-        assert_eq!(q.identity().embedding_dim as usize, want.len(), "{file}");
-        let got = q.run_preprocessed(input.clone()).expect("runs");
-        let cos = cosine(&got, &want);
-        let (gn, wn) = (l2_normalise(got), l2_normalise(want));
-        let max_err = gn.iter().zip(&wn).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-        eprintln!("{file}: int8 {}/{} matmuls, cosine to f32 reference {cos:.6}, max abs error (unit vectors) {max_err:.5}", summary.quantized, summary.matmuls);
-        assert!(cos >= 0.995, "{file}: cosine {cos} to the f32 reference");
-        // The rewrite is not a no-op: int8 rounding moves the output.
-        assert!(max_err > 0.0, "{file}: identical to f32, so nothing was quantized");
-    }
 }
 
 #[test]
