@@ -49,9 +49,10 @@ fn f32_values(t: &TensorProto) -> Option<Vec<f32>> {
     if t.data_type != DataType::Float as i32 || t.data_location == Some(1) {
         return None;
     }
-    let n: usize = t.dims.iter().map(|&d| usize::try_from(d).ok()).product::<Option<usize>>()?;
+    // Checked: the dimensions come from the file.
+    let n = t.dims.iter().try_fold(1usize, |n, &d| n.checked_mul(usize::try_from(d).ok()?))?;
     if !t.raw_data.is_empty() {
-        if t.raw_data.len() != n * 4 {
+        if Some(t.raw_data.len()) != n.checked_mul(4) {
             return None;
         }
         return Some(t.raw_data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect());
@@ -178,7 +179,12 @@ pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
     graph.node = nodes;
     // Drop the f32 weights nothing reads any more.
     let used: HashSet<&str> = graph.node.iter().flat_map(|n| n.input.iter().map(String::as_str)).chain(graph.output.iter().map(|o| o.name.as_str())).collect();
-    let kept: Vec<TensorProto> = std::mem::take(&mut graph.initializer).into_iter().filter(|t| used.contains(t.name.as_str())).collect();
+    let (kept, dropped): (Vec<TensorProto>, Vec<TensorProto>) =
+        std::mem::take(&mut graph.initializer).into_iter().partition(|t| used.contains(t.name.as_str()));
+    // Files of IR version < 4 also list every initializer among the graph's inputs; a dropped one must go there too,
+    // or it would become an input the encoder asks for.
+    let dropped: HashSet<String> = dropped.into_iter().map(|t| t.name).collect();
+    graph.input.retain(|i| !dropped.contains(&i.name));
     graph.initializer = kept;
     graph.initializer.extend(new_initializers);
     model.metadata_props.push(StringStringEntryProto { key: METADATA_KEY.into(), value: METADATA_VALUE.into() });
@@ -242,6 +248,18 @@ mod tests {
         for j in 0..n {
             assert_eq!((0..k).map(|r| q[r * n + j].unsigned_abs()).max(), Some(127));
         }
+    }
+
+    #[test]
+    fn weights_whose_dimensions_lie_are_left_alone() {
+        let huge = TensorProto { dims: vec![1 << 40, 1 << 40], data_type: DataType::Float as i32, raw_data: vec![0; 16], ..Default::default() };
+        assert_eq!(f32_values(&huge), None);
+        let short = TensorProto { dims: vec![2, 3], data_type: DataType::Float as i32, raw_data: vec![0; 20], ..Default::default() };
+        assert_eq!(f32_values(&short), None);
+        let negative = TensorProto { dims: vec![-1, 4], data_type: DataType::Float as i32, float_data: vec![0.0; 4], ..Default::default() };
+        assert_eq!(f32_values(&negative), None);
+        let ok = TensorProto { dims: vec![1, 2], data_type: DataType::Float as i32, float_data: vec![1.5, -2.0], ..Default::default() };
+        assert_eq!(f32_values(&ok), Some(vec![1.5, -2.0]));
     }
 
     #[test]

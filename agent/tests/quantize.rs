@@ -56,3 +56,24 @@ fn refuses_bad_input_and_writes_nothing() {
     names.sort();
     assert_eq!(names, ["garbage.onnx", "once.onnx"]);
 }
+
+/// Files of ONNX IR version < 4 list every initializer among the graph inputs too; the rewrite must not leave the
+/// weights it replaced behind as inputs the encoder would then ask for.
+#[test]
+fn initializers_listed_as_inputs_are_dropped_with_their_weights() {
+    use prost::Message;
+    use tract_onnx::pb::{ModelProto, ValueInfoProto};
+    let bytes = std::fs::read(fixture_model()).expect("fixture");
+    let mut model = ModelProto::decode(bytes.as_slice()).expect("decodes");
+    let graph = model.graph.as_mut().expect("graph");
+    let names: Vec<String> = graph.initializer.iter().map(|t| t.name.clone()).collect();
+    graph.input.extend(names.into_iter().map(|name| ValueInfoProto { name, ..Default::default() }));
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (old_style, out) = (tmp.path().join("ir3.onnx"), tmp.path().join("ir3-int8.onnx"));
+    std::fs::write(&old_style, model.encode_to_vec()).expect("write");
+    quantize_file(&old_style, &out).expect("quantizes");
+    let q = TractClipEmbedder::load(&out).unwrap_or_else(|e| panic!("{e:#}"));
+    assert_eq!(q.info().inputs.len(), 1, "{:?}", q.info().inputs);
+    let img = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8, y as u8, 128]));
+    q.embed(&img).expect("embeds");
+}
