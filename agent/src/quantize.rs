@@ -13,8 +13,9 @@
 //! made onnxruntime's own `quantize_dynamic` output slower than f32 in tract (BENCHMARKS.md). Only standard ONNX
 //! operators are used (opset ≥ 13), so the file still loads anywhere.
 //!
-//! Weights that reach a matmul through other nodes (torch's dynamo exporter splits and transposes the attention
-//! projections at run time) and f16 or externally stored weights are left in f32; the summary counts them.
+//! A weight is traced back through the constant `Transpose` and row-`Split` nodes exporters put in front of it
+//! (torch's dynamo exporter splits one `in_proj_weight` into q, k and v and transposes each) and through `Constant`
+//! nodes; the nodes left unread then go. f16 or externally stored weights stay f32; the summary counts them.
 //! The result is a different model: its SHA-256 differs, so an index must be built with it.
 
 use anyhow::{bail, Context, Result};
@@ -98,6 +99,122 @@ fn quantize_columns(w: &[f32], k: usize, n: usize) -> (Vec<i8>, Vec<f32>) {
     (q, scales)
 }
 
+/// Where a MatMul's second operand comes from.
+enum Operand {
+    /// A constant `k × n` f32 matrix, row-major: an initializer, a `Constant` node, or one of those through the
+    /// 2-D `Transpose` and row `Split` nodes exporters put in front of weights.
+    Weight(Vec<f32>, usize, usize),
+    /// Computed at run time from the input (attention products).
+    Dynamic,
+    /// Constant, but not something the rewrite handles (not 2-D, not f32, stored outside the file).
+    Unsupported,
+}
+
+fn default_domain(n: &NodeProto) -> bool {
+    n.domain.is_empty() || n.domain == "ai.onnx"
+}
+
+fn attr<'a>(n: &'a NodeProto, name: &str) -> Option<&'a AttributeProto> {
+    n.attribute.iter().find(|a| a.name == name)
+}
+
+fn int64_values(t: &TensorProto) -> Option<Vec<i64>> {
+    if t.data_type != DataType::Int64 as i32 || t.data_location == Some(1) {
+        return None;
+    }
+    if !t.raw_data.is_empty() {
+        return t.raw_data.len().is_multiple_of(8).then(|| t.raw_data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect());
+    }
+    Some(t.int64_data.clone())
+}
+
+fn matrix(t: &TensorProto) -> Operand {
+    match (t.dims.as_slice(), f32_values(t)) {
+        ([k, c], Some(v)) if *k > 0 && *c > 0 => Operand::Weight(v, *k as usize, *c as usize),
+        _ => Operand::Unsupported,
+    }
+}
+
+/// The graph's constants and who produces each value, to trace a MatMul's weight back to its bytes.
+struct Constants<'a> {
+    initializers: HashMap<&'a str, &'a TensorProto>,
+    producers: HashMap<&'a str, (&'a NodeProto, usize)>,
+}
+
+impl<'a> Constants<'a> {
+    fn new(initializer: &'a [TensorProto], nodes: &'a [NodeProto]) -> Self {
+        let initializers = initializer.iter().map(|t| (t.name.as_str(), t)).collect();
+        let producers = nodes.iter().flat_map(|n| n.output.iter().enumerate().map(move |(i, o)| (o.as_str(), (n, i)))).collect();
+        Self { initializers, producers }
+    }
+
+    fn resolve(&self, name: &str, depth: usize) -> Operand {
+        if let Some(t) = self.initializers.get(name) {
+            return matrix(t);
+        }
+        let Some(&(node, output)) = self.producers.get(name) else { return Operand::Dynamic };
+        if depth > 4 || !default_domain(node) {
+            return Operand::Dynamic;
+        }
+        match node.op_type.as_str() {
+            "Constant" => match attr(node, "value").and_then(|a| a.t.as_ref()) {
+                Some(t) => matrix(t),
+                None => Operand::Unsupported,
+            },
+            "Transpose" if node.input.len() == 1 => {
+                let perm = attr(node, "perm").map(|a| a.ints.as_slice()).unwrap_or(&[]);
+                match self.resolve(&node.input[0], depth + 1) {
+                    Operand::Weight(..) if !(perm.is_empty() || perm == [1, 0]) => Operand::Unsupported,
+                    Operand::Weight(v, k, c) => {
+                        let mut t = vec![0f32; v.len()];
+                        for (r, row) in v.chunks_exact(c).enumerate() {
+                            for (j, x) in row.iter().enumerate() {
+                                t[j * k + r] = *x;
+                            }
+                        }
+                        Operand::Weight(t, c, k)
+                    }
+                    other => other,
+                }
+            }
+            "Split" if !node.input.is_empty() => {
+                let axis = attr(node, "axis").map(|a| a.i).unwrap_or(0);
+                let Operand::Weight(v, k, c) = self.resolve(&node.input[0], depth + 1) else {
+                    return Operand::Dynamic;
+                };
+                if axis != 0 && axis != -2 {
+                    return Operand::Unsupported;
+                }
+                // Row counts: the `split` input (opset ≥ 13), the `split` attribute (older), else equal parts
+                // (`num_outputs`, opset 18, where the last part may be shorter).
+                let sizes: Option<Vec<i64>> = match node.input.get(1).filter(|s| !s.is_empty()) {
+                    Some(s) => self.initializers.get(s.as_str()).and_then(|t| int64_values(t)),
+                    None => match attr(node, "split") {
+                        Some(a) => Some(a.ints.clone()),
+                        None => {
+                            let parts = node.output.len().max(1);
+                            let chunk = k.div_ceil(parts) as i64;
+                            Some((0..parts as i64).map(|i| chunk.min(k as i64 - i * chunk).max(0)).collect())
+                        }
+                    },
+                };
+                let Some(sizes) = sizes.filter(|s| s.iter().all(|&x| x >= 0) && s.iter().sum::<i64>() == k as i64) else {
+                    return Operand::Unsupported;
+                };
+                let (Some(&rows), start) = (sizes.get(output), sizes.iter().take(output).sum::<i64>() as usize) else {
+                    return Operand::Unsupported;
+                };
+                let rows = rows as usize;
+                if rows == 0 {
+                    return Operand::Unsupported;
+                }
+                Operand::Weight(v[start * c..(start + rows) * c].to_vec(), rows, c)
+            }
+            _ => Operand::Dynamic,
+        }
+    }
+}
+
 /// Rewrites `model` in place.
 pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
     if model.metadata_props.iter().any(|p| p.key == METADATA_KEY) {
@@ -108,9 +225,13 @@ pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
         bail!("the model's ONNX opset is {opset}; the int8 rewrite needs 13 or later");
     }
     let graph = model.graph.as_mut().context("the model has no graph")?;
-    let initializers: HashMap<String, usize> = graph.initializer.iter().enumerate().map(|(i, t)| (t.name.clone(), i)).collect();
+    let is_matmul = |n: &NodeProto| n.op_type == "MatMul" && default_domain(n) && n.input.len() == 2 && n.output.len() == 1;
+    let mut operands: Vec<Option<Operand>> = {
+        let constants = Constants::new(&graph.initializer, &graph.node);
+        graph.node.iter().map(|n| is_matmul(n).then(|| constants.resolve(&n.input[1], 0))).collect()
+    };
     let mut taken: HashSet<String> = graph.node.iter().flat_map(|n| n.output.iter().cloned()).collect();
-    taken.extend(initializers.keys().cloned());
+    taken.extend(graph.initializer.iter().map(|t| t.name.clone()));
     let mut fresh = |stem: &str| {
         let mut i = 0usize;
         loop {
@@ -129,27 +250,27 @@ pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
     let eps = fresh("eps");
     new_initializers.push(tensor(&c127, DataType::Float, vec![], 127f32.to_le_bytes().to_vec()));
     new_initializers.push(tensor(&eps, DataType::Float, vec![], 1e-12f32.to_le_bytes().to_vec()));
-    for n in std::mem::take(&mut graph.node) {
-        if n.op_type != "MatMul" || !(n.domain.is_empty() || n.domain == "ai.onnx") || n.input.len() != 2 || n.output.len() != 1 {
-            nodes.push(n);
-            continue;
-        }
-        summary.matmuls += 1;
-        let Some(&wi) = initializers.get(&n.input[1]) else {
-            summary.dynamic_operand += 1;
-            nodes.push(n);
-            continue;
-        };
-        let w = &graph.initializer[wi];
-        let values = match (w.dims.as_slice(), f32_values(w)) {
-            ([k, c], Some(v)) if *k > 0 && *c > 0 => v,
-            _ => {
+    for (n, operand) in std::mem::take(&mut graph.node).into_iter().zip(operands.iter_mut()) {
+        let (values, k, c) = match operand.take() {
+            None => {
+                nodes.push(n);
+                continue;
+            }
+            Some(Operand::Dynamic) => {
+                summary.matmuls += 1;
+                summary.dynamic_operand += 1;
+                nodes.push(n);
+                continue;
+            }
+            Some(Operand::Unsupported) => {
+                summary.matmuls += 1;
                 summary.unsupported_weight += 1;
                 nodes.push(n);
                 continue;
             }
+            Some(Operand::Weight(v, k, c)) => (v, k, c),
         };
-        let (k, c) = (w.dims[0] as usize, w.dims[1] as usize);
+        summary.matmuls += 1;
         let (q, scales) = quantize_columns(&values, k, c);
         summary.quantized += 1;
         summary.weight_bytes_f32 += (values.len() * 4) as u64;
@@ -177,7 +298,22 @@ pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
         ]);
     }
     graph.node = nodes;
-    // Drop the f32 weights nothing reads any more.
+    // Drop the nodes that only fed replaced weights (the exporters' Split and Transpose), then the f32 weights
+    // nothing reads any more. ONNX nodes have no side effects, so an unread one can go.
+    loop {
+        let read: HashSet<&str> =
+            graph.node.iter().flat_map(|n| n.input.iter().map(String::as_str)).chain(graph.output.iter().map(|o| o.name.as_str())).collect();
+        let dead: HashSet<usize> =
+            graph.node.iter().enumerate().filter(|(_, n)| !n.output.iter().any(|o| read.contains(o.as_str()))).map(|(i, _)| i).collect();
+        if dead.is_empty() {
+            break;
+        }
+        let mut i = 0;
+        graph.node.retain(|_| {
+            i += 1;
+            !dead.contains(&(i - 1))
+        });
+    }
     let used: HashSet<&str> = graph.node.iter().flat_map(|n| n.input.iter().map(String::as_str)).chain(graph.output.iter().map(|o| o.name.as_str())).collect();
     let (kept, dropped): (Vec<TensorProto>, Vec<TensorProto>) =
         std::mem::take(&mut graph.initializer).into_iter().partition(|t| used.contains(t.name.as_str()));
@@ -260,6 +396,59 @@ mod tests {
         assert_eq!(f32_values(&negative), None);
         let ok = TensorProto { dims: vec![1, 2], data_type: DataType::Float as i32, float_data: vec![1.5, -2.0], ..Default::default() };
         assert_eq!(f32_values(&ok), Some(vec![1.5, -2.0]));
+    }
+
+    fn f32_tensor(name: &str, dims: Vec<i64>, v: &[f32]) -> TensorProto {
+        tensor(name, DataType::Float, dims, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+    }
+
+    /// A weight the way torch's dynamo exporter hands it to attention: one `[3d, d]` tensor, split in rows, each
+    /// part transposed; and one in a `Constant` node, split by an explicit `split` input.
+    #[test]
+    fn weights_behind_split_transpose_and_constant_nodes_are_traced_and_their_nodes_dropped() {
+        let w: Vec<f32> = (0..12).map(|i| i as f32).collect(); // [6, 2]: rows (0,1) (2,3) … (10,11)
+        let mut g = tract_onnx::pb::GraphProto {
+            initializer: vec![
+                f32_tensor("w", vec![6, 2], &w),
+                tensor("sizes", DataType::Int64, vec![2], [4i64, 2].iter().flat_map(|x| x.to_le_bytes()).collect()),
+            ],
+            ..Default::default()
+        };
+        let mut split = node("Split", &["w"], "p0", vec![int_attr("axis", 0), int_attr("num_outputs", 3)]);
+        split.output = vec!["p0".into(), "p1".into(), "p2".into()];
+        let constant = NodeProto {
+            op_type: "Constant".into(),
+            output: vec!["c".into()],
+            attribute: vec![AttributeProto { name: "value".into(), r#type: AttributeType::Tensor as i32, t: Some(f32_tensor("", vec![6, 2], &w)), ..Default::default() }],
+            ..Default::default()
+        };
+        let mut split2 = node("Split", &["c", "sizes"], "s0", vec![]);
+        split2.output = vec!["s0".into(), "s1".into()];
+        g.node = vec![split, constant, split2];
+        for i in 0..3 {
+            g.node.push(node("Transpose", &[&format!("p{i}")], &format!("t{i}"), vec![]));
+            g.node.push(node("MatMul", &["x", &format!("t{i}")], &format!("y{i}"), vec![]));
+        }
+        g.node.push(node("MatMul", &["x4", "s0"], "y3", vec![]));
+        g.node.push(node("MatMul", &["x", "x"], "y4", vec![])); // both operands at run time
+        {
+            let c = Constants::new(&g.initializer, &g.node);
+            let Operand::Weight(v, k, n) = c.resolve("t1", 0) else { panic!("t1 not traced") };
+            assert_eq!((k, n, v), (2, 2, vec![4.0, 6.0, 5.0, 7.0]), "rows 2 and 3 of w, (4, 5) and (6, 7), transposed");
+            let Operand::Weight(v, k, n) = c.resolve("s0", 0) else { panic!("s0 not traced") };
+            assert_eq!((k, n), (4, 2));
+            assert_eq!(v, w[..8].to_vec());
+            assert!(matches!(c.resolve("x", 0), Operand::Dynamic));
+        }
+        g.output = (0..5).map(|i| tract_onnx::pb::ValueInfoProto { name: format!("y{i}"), ..Default::default() }).collect();
+        let mut m = ModelProto { graph: Some(g), opset_import: vec![tract_onnx::pb::OperatorSetIdProto { domain: String::new(), version: 18 }], ..Default::default() };
+        let summary = quantize_model(&mut m).expect("quantizes");
+        assert_eq!((summary.matmuls, summary.quantized, summary.dynamic_operand, summary.unsupported_weight), (5, 4, 1, 0));
+        let g = m.graph.expect("graph");
+        let ops: Vec<&str> = g.node.iter().map(|n| n.op_type.as_str()).collect();
+        assert!(!ops.iter().any(|o| matches!(*o, "Split" | "Transpose" | "Constant")), "dead nodes left: {ops:?}");
+        assert_eq!(ops.iter().filter(|o| **o == "MatMulInteger").count(), 4);
+        assert!(!g.initializer.iter().any(|t| t.name == "w" || t.name == "sizes"), "the f32 weight and the sizes are gone");
     }
 
     #[test]

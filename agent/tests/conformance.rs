@@ -95,11 +95,12 @@ fn int8_conformance_graphs_load_and_agree_with_the_f32_reference() {
     let golden = golden(&dir);
     let input = preprocessed(&dir);
     let tmp = tempfile::tempdir().expect("tmp");
+    let mut quantized = Vec::new();
     for (file, m) in golden["models"].as_object().expect("models") {
         let want = golden_embedding(m);
         let out = tmp.path().join(file);
         let summary = failrag_agent::quantize::quantize_file(&dir.join(file), &out).unwrap_or_else(|e| panic!("{file}: {e:#}"));
-        assert!(summary.quantized >= 7, "{file}: {summary:?}");
+        quantized.push((file.clone(), summary.quantized));
         assert_eq!(summary.quantized + summary.dynamic_operand + summary.unsupported_weight, summary.matmuls, "{file}");
         assert!(summary.weight_bytes_int8 * 3 < summary.weight_bytes_f32, "{file}: {summary:?}");
         let q = TractClipEmbedder::load(&out).unwrap_or_else(|e| panic!("{file} (int8): {e:#}"));
@@ -113,4 +114,7 @@ fn int8_conformance_graphs_load_and_agree_with_the_f32_reference() {
         // The rewrite is not a no-op: int8 rounding moves the output.
         assert!(max_err > 0.0, "{file}: identical to f32, so nothing was quantized");
     }
+    // The four files are one network exported four ways: each layout must give up the same weights, including
+    // dynamo's, whose attention weights reach their matmuls through Split and Transpose nodes.
+    assert!(quantized.iter().all(|(_, n)| *n == quantized[0].1 && *n > 0), "{quantized:?}");
 }
