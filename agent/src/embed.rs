@@ -52,32 +52,22 @@ pub fn sha256_file(path: &Path) -> Result<String> {
     Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
-/// The pool tract's matmuls run on when more than one thread is configured.
-static INFERENCE_POOL: std::sync::Mutex<Option<Arc<rayon::ThreadPool>>> = std::sync::Mutex::new(None);
-
 /// Sets tract's executor for `threads` matmul threads (process-wide).
 pub fn configure_threads(threads: usize) {
     use tract_linalg::multithread::{set_default_executor, set_threading_panel_threshold, Executor};
     let pool = if threads > 1 {
-        rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("embed-{i}")).build().ok().map(Arc::new)
+        rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("embed-{i}")).build().ok()
     } else {
         None
     };
-    match &pool {
+    match pool {
         Some(pool) => {
-            set_default_executor(Executor::MultiThread(pool.clone()));
+            set_default_executor(Executor::MultiThread(Arc::new(pool)));
             // The default threshold (64 panels) keeps ViT-B/32's matmuls single-threaded; 0 lets every matmul split.
             set_threading_panel_threshold(0);
         }
         None => set_default_executor(Executor::SingleThread),
     }
-    if let Ok(mut slot) = INFERENCE_POOL.lock() {
-        *slot = pool;
-    }
-}
-
-fn inference_pool() -> Option<Arc<rayon::ThreadPool>> {
-    INFERENCE_POOL.lock().ok().and_then(|p| p.clone())
 }
 
 fn shape_text(fact: &InferenceFact) -> String {
@@ -258,9 +248,9 @@ impl TractClipEmbedder {
         // (BENCHMARKS.md). Inside the pool, a matmul's split runs on the calling worker and one other.
         let plan = &self.plan;
         let run = move || plan.run(tvec!(tensor.into()));
-        let out = match inference_pool() {
-            Some(pool) => pool.install(run),
-            None => run(),
+        let out = match tract_linalg::multithread::current_tract_executor() {
+            tract_linalg::multithread::Executor::MultiThread(pool) => pool.install(run),
+            _ => run(),
         }
         .map_err(|e| anyhow::anyhow!("inference failed: {e:?}"))?;
         let view = out[0].to_plain_array_view::<f32>()?;
