@@ -24,6 +24,7 @@ use std::collections::{HashMap, HashSet};
 use std::path::Path;
 use tract_onnx::pb::{
     attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, ModelProto, NodeProto, StringStringEntryProto, TensorProto,
+    ValueInfoProto,
 };
 
 /// Written into the model's `metadata_props` so `model info` and people can tell a quantized file.
@@ -198,7 +199,9 @@ impl<'a> Constants<'a> {
                         }
                     },
                 };
-                let Some(sizes) = sizes.filter(|s| s.iter().all(|&x| x >= 0) && s.iter().sum::<i64>() == k as i64) else {
+                // Checked sum: the sizes come from the file.
+                let total = |s: &[i64]| s.iter().try_fold(0i64, |a, &x| if x < 0 { None } else { a.checked_add(x) });
+                let Some(sizes) = sizes.filter(|s| total(s) == Some(k as i64)) else {
                     return Operand::Unsupported;
                 };
                 let (Some(&rows), start) = (sizes.get(output), sizes.iter().take(output).sum::<i64>() as usize) else {
@@ -215,6 +218,11 @@ impl<'a> Constants<'a> {
     }
 }
 
+/// Every value some node reads or the graph outputs (fields apart, so the initializers can change meanwhile).
+fn read_names<'a>(nodes: &'a [NodeProto], outputs: &'a [ValueInfoProto]) -> HashSet<&'a str> {
+    nodes.iter().flat_map(|n| n.input.iter().map(String::as_str)).chain(outputs.iter().map(|o| o.name.as_str())).collect()
+}
+
 /// Rewrites `model` in place.
 pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
     if model.metadata_props.iter().any(|p| p.key == METADATA_KEY) {
@@ -226,7 +234,7 @@ pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
     }
     let graph = model.graph.as_mut().context("the model has no graph")?;
     let is_matmul = |n: &NodeProto| n.op_type == "MatMul" && default_domain(n) && n.input.len() == 2 && n.output.len() == 1;
-    let mut operands: Vec<Option<Operand>> = {
+    let operands: Vec<Option<Operand>> = {
         let constants = Constants::new(&graph.initializer, &graph.node);
         graph.node.iter().map(|n| is_matmul(n).then(|| constants.resolve(&n.input[1], 0))).collect()
     };
@@ -250,27 +258,24 @@ pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
     let eps = fresh("eps");
     new_initializers.push(tensor(&c127, DataType::Float, vec![], 127f32.to_le_bytes().to_vec()));
     new_initializers.push(tensor(&eps, DataType::Float, vec![], 1e-12f32.to_le_bytes().to_vec()));
-    for (n, operand) in std::mem::take(&mut graph.node).into_iter().zip(operands.iter_mut()) {
-        let (values, k, c) = match operand.take() {
-            None => {
-                nodes.push(n);
-                continue;
-            }
-            Some(Operand::Dynamic) => {
-                summary.matmuls += 1;
-                summary.dynamic_operand += 1;
-                nodes.push(n);
-                continue;
-            }
-            Some(Operand::Unsupported) => {
-                summary.matmuls += 1;
-                summary.unsupported_weight += 1;
-                nodes.push(n);
-                continue;
-            }
-            Some(Operand::Weight(v, k, c)) => (v, k, c),
+    for (n, operand) in std::mem::take(&mut graph.node).into_iter().zip(operands) {
+        let Some(operand) = operand else {
+            nodes.push(n);
+            continue;
         };
         summary.matmuls += 1;
+        let (values, k, c) = match operand {
+            Operand::Weight(v, k, c) => (v, k, c),
+            Operand::Dynamic | Operand::Unsupported => {
+                if matches!(operand, Operand::Dynamic) {
+                    summary.dynamic_operand += 1;
+                } else {
+                    summary.unsupported_weight += 1;
+                }
+                nodes.push(n);
+                continue;
+            }
+        };
         let (q, scales) = quantize_columns(&values, k, c);
         summary.quantized += 1;
         summary.weight_bytes_f32 += (values.len() * 4) as u64;
@@ -301,20 +306,14 @@ pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
     // Drop the nodes that only fed replaced weights (the exporters' Split and Transpose), then the f32 weights
     // nothing reads any more. ONNX nodes have no side effects, so an unread one can go.
     loop {
-        let read: HashSet<&str> =
-            graph.node.iter().flat_map(|n| n.input.iter().map(String::as_str)).chain(graph.output.iter().map(|o| o.name.as_str())).collect();
-        let dead: HashSet<usize> =
-            graph.node.iter().enumerate().filter(|(_, n)| !n.output.iter().any(|o| read.contains(o.as_str()))).map(|(i, _)| i).collect();
-        if dead.is_empty() {
+        let read: HashSet<String> = read_names(&graph.node, &graph.output).into_iter().map(str::to_owned).collect();
+        let before = graph.node.len();
+        graph.node.retain(|n| n.output.iter().any(|o| read.contains(o)));
+        if graph.node.len() == before {
             break;
         }
-        let mut i = 0;
-        graph.node.retain(|_| {
-            i += 1;
-            !dead.contains(&(i - 1))
-        });
     }
-    let used: HashSet<&str> = graph.node.iter().flat_map(|n| n.input.iter().map(String::as_str)).chain(graph.output.iter().map(|o| o.name.as_str())).collect();
+    let used = read_names(&graph.node, &graph.output);
     let (kept, dropped): (Vec<TensorProto>, Vec<TensorProto>) =
         std::mem::take(&mut graph.initializer).into_iter().partition(|t| used.contains(t.name.as_str()));
     // Files of IR version < 4 also list every initializer among the graph's inputs; a dropped one must go there too,
@@ -449,6 +448,19 @@ mod tests {
         assert!(!ops.iter().any(|o| matches!(*o, "Split" | "Transpose" | "Constant")), "dead nodes left: {ops:?}");
         assert_eq!(ops.iter().filter(|o| **o == "MatMulInteger").count(), 4);
         assert!(!g.initializer.iter().any(|t| t.name == "w" || t.name == "sizes"), "the f32 weight and the sizes are gone");
+    }
+
+    #[test]
+    fn split_sizes_that_overflow_or_go_negative_are_refused_not_a_panic() {
+        let w = f32_tensor("w", vec![4, 1], &[1.0, 2.0, 3.0, 4.0]);
+        for sizes in [[i64::MAX, i64::MAX], [-1, 5], [1, 2]] {
+            let sz = tensor("sizes", DataType::Int64, vec![2], sizes.iter().flat_map(|x| x.to_le_bytes()).collect());
+            let mut split = node("Split", &["w", "sizes"], "a", vec![]);
+            split.output = vec!["a".into(), "b".into()];
+            let (inits, nodes) = (vec![w.clone(), sz], vec![split]);
+            let c = Constants::new(&inits, &nodes);
+            assert!(matches!(c.resolve("b", 0), Operand::Unsupported), "sizes {sizes:?}");
+        }
     }
 
     #[test]
