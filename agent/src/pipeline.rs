@@ -385,15 +385,14 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
                 match publisher.publish(&verdict) {
                     Ok(_) => {
                         c.verdicts.fetch_add(1, Ordering::Relaxed);
+                        let nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-");
                         if let Ok(mut last) = c.last_verdict.lock() {
-                            let nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-");
                             *last = format!("window {} {:?} ({nearest}, {:?})", verdict.window_id, verdict.overall_status, verdict.mode)
                                 .to_lowercase();
                         }
                         let vlm = verdict.vlm.as_ref().map(|o| o.state.name()).unwrap_or("-");
                         tracing::info!(camera = %cam, window = verdict.window_id, revision = verdict.revision,
-                            mode = ?verdict.mode, status = ?verdict.overall_status, vlm,
-                            nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-"),
+                            mode = ?verdict.mode, status = ?verdict.overall_status, vlm, nearest,
                             distance = verdict.references.first().map(|r| r.distance).unwrap_or(f32::NAN),
                             total_ms = verdict.latency.total_ms, "verdict");
                     }
