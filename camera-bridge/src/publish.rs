@@ -57,17 +57,30 @@ fn sleep_until(deadline: Instant, stop: &AtomicBool) -> bool {
     }
 }
 
+/// When a frame was captured, as the header carries it.
+#[derive(Debug, Clone, Copy)]
+struct Captured {
+    at: Instant,
+    wall_ns: u64,
+    mono_ns: u64,
+}
+
+impl Captured {
+    fn now() -> Self {
+        Self { at: Instant::now(), wall_ns: clock::wall_ns(), mono_ns: clock::monotonic_ns() }
+    }
+}
+
 /// Loans, fills, sends and announces one frame.
 fn publish_one(
     publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, [u8], FrameHeader>,
     notifier: &iceoryx2::port::notifier::Notifier<ipc::Service>,
-    camera_id: FixedStr<32>,
-    sequence: u64,
+    header: FrameHeader,
     geometry: FrameGeometry,
     frame: &crate::source::Frame,
     counters: &mut Counters,
 ) {
-    let header = FrameHeader::new(camera_id, sequence, geometry, clock::wall_ns(), clock::monotonic_ns());
+    let sequence = header.sequence;
     match publisher.loan_slice_uninit(geometry.payload_len()) {
         Ok(mut sample) => {
             *sample.user_header_mut() = header;
@@ -136,6 +149,10 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
         Next::Frame(f) => f,
         Next::End => anyhow::bail!("source {} yielded no frame", source.describe()),
     };
+    // A live frame is stamped when it arrives, not when it is published: the first one waits for the setup below,
+    // and stamping it late would put it closer to the second than one period, so a rate gate (ours below, the
+    // agent's) would drop the second.
+    let mut arrived = Captured::now();
     let geometry = FrameGeometry::rgb8(frame.width(), frame.height());
     let frame_bytes = geometry.payload_len();
 
@@ -182,8 +199,9 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
     crate::process::sd_notify::notify(&format!("READY=1\nSTATUS=publishing {} at {} fps", opts.camera, opts.fps));
     let period = Duration::from_secs_f64(1.0 / opts.fps);
     let live = source.is_live();
+    let header = |sequence, c: Captured| FrameHeader::new(camera_id, sequence, geometry, c.wall_ns, c.mono_ns);
     let start = Instant::now();
-    let mut next_due = start;
+    let mut next_due = arrived.at;
     let mut last_stats = Instant::now();
     let mut sequence: u64 = 0;
     loop {
@@ -194,7 +212,7 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
             if stop.load(Ordering::Relaxed) {
                 break;
             }
-            let now = Instant::now();
+            let now = arrived.at;
             // A quarter period of tolerance absorbs the source's jitter: at equal rates in and out, a frame that
             // comes a few ms early is not dropped. The schedule advances by whole periods, so the mean rate holds.
             if now + period / 4 < next_due {
@@ -205,7 +223,7 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
                     // Behind by more than a period (the stream stalled): restart the schedule instead of bursting.
                     next_due = now + period;
                 }
-                publish_one(&publisher, &notifier, camera_id, sequence, geometry, &frame, &mut counters);
+                publish_one(&publisher, &notifier, header(sequence, arrived), geometry, &frame, &mut counters);
                 sequence += 1;
             }
         } else {
@@ -214,7 +232,8 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
             if !sleep_until(deadline, stop) {
                 break;
             }
-            publish_one(&publisher, &notifier, camera_id, sequence, geometry, &frame, &mut counters);
+            // A replayed frame is captured when its slot comes.
+            publish_one(&publisher, &notifier, header(sequence, Captured::now()), geometry, &frame, &mut counters);
             sequence += 1;
         }
         if last_stats.elapsed() >= opts.stats_every {
@@ -238,6 +257,7 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
             Next::Frame(f) => f,
             Next::End => break,
         };
+        arrived = Captured::now();
         counters.received += 1;
         if frame.dimensions() != (geometry.width, geometry.height) {
             anyhow::bail!("source changed frame size to {:?}", frame.dimensions());
