@@ -124,12 +124,11 @@ impl TractClipEmbedder {
         if let (Some(e), false) = (&entry, from_cache) {
             e.store(&model, &info);
         }
-        let plan = model
-            .into_optimized()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))
-            .context("tract cannot optimise the model")?
-            .into_runnable()?;
-        tracing::debug!(from_cache, read_and_digest_ms = read_ms, optimise_ms = t.elapsed().as_secs_f64() * 1e3 - read_ms,
+        let mut optimised =
+            model.into_optimized().map_err(|e| anyhow::anyhow!("{e:?}")).context("tract cannot optimise the model")?;
+        let row_softmaxes = crate::row_softmax::substitute(&mut optimised)?;
+        let plan = optimised.into_runnable()?;
+        tracing::debug!(from_cache, row_softmaxes, read_and_digest_ms = read_ms, optimise_ms = t.elapsed().as_secs_f64() * 1e3 - read_ms,
             "model load phases");
         let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let identity = ModelIdentity { name, sha256, input_size: info.input_size, embedding_dim: info.embedding_dim };
@@ -248,13 +247,51 @@ impl TractClipEmbedder {
         // (BENCHMARKS.md). Inside the pool, a matmul's split runs on the calling worker and one other.
         let plan = &self.plan;
         let run = move || plan.run(tvec!(tensor.into()));
-        let out = match tract_linalg::multithread::current_tract_executor() {
-            tract_linalg::multithread::Executor::MultiThread(pool) => pool.install(run),
-            _ => run(),
-        }
-        .map_err(|e| anyhow::anyhow!("inference failed: {e:?}"))?;
+        let out = in_pool(run).map_err(|e| anyhow::anyhow!("inference failed: {e:?}"))?;
         let view = out[0].to_plain_array_view::<f32>()?;
         Ok(view.iter().copied().collect())
+    }
+
+    /// Runs once like [`run_preprocessed`](Self::run_preprocessed), timing every node; returns the time per operator
+    /// kind, slowest first. Why: the forward pass is a few hundred nodes, and where the time goes decides what to
+    /// optimise.
+    pub fn profile_preprocessed(&self, data: Vec<f32>) -> Result<Vec<OpTime>> {
+        let side = self.identity.input_size as usize;
+        let tensor = Tensor::from_shape(&[1, 3, side, side], &data)?;
+        let plan = &self.plan;
+        let run = move || -> TractResult<Vec<OpTime>> {
+            let mut state = TypedSimpleState::new(plan)?;
+            let mut by_op: std::collections::BTreeMap<String, (usize, f64)> = Default::default();
+            state.run_plan_with_eval(tvec!(tensor.into()), |ctx, op_state, node, inputs| {
+                let t = std::time::Instant::now();
+                let out = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
+                let e = by_op.entry(node.op().name().into_owned()).or_default();
+                e.0 += 1;
+                e.1 += t.elapsed().as_secs_f64() * 1e3;
+                out
+            })?;
+            let mut times: Vec<OpTime> = by_op.into_iter().map(|(op, (nodes, ms))| OpTime { op, nodes, ms }).collect();
+            times.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+            Ok(times)
+        };
+        in_pool(run).map_err(|e| anyhow::anyhow!("inference failed: {e:?}"))
+    }
+}
+
+/// Time spent in one kind of operator during a profiled run (`failrag-agent model bench --profile`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct OpTime {
+    /// tract's name of the operator (after optimisation: fused and lowered ops have their own names).
+    pub op: String,
+    pub nodes: usize,
+    pub ms: f64,
+}
+
+/// Runs `work` on a worker of tract's pool (see [`TractClipEmbedder::run_preprocessed`] for why).
+fn in_pool<T: Send>(work: impl FnOnce() -> T + Send) -> T {
+    match tract_linalg::multithread::current_tract_executor() {
+        tract_linalg::multithread::Executor::MultiThread(pool) => pool.install(work),
+        _ => work(),
     }
 }
 

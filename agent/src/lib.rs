@@ -22,6 +22,7 @@ pub mod quantize;
 pub mod publish;
 pub mod reload;
 pub mod retrieve;
+pub mod row_softmax;
 pub mod template;
 pub mod vlm;
 pub mod watch;

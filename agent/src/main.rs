@@ -190,6 +190,9 @@ enum ModelCommand {
         /// NNEF cache directory for the decluttered model (as the agent's `model_cache_dir`); default: no cache.
         #[arg(long)]
         cache_dir: Option<PathBuf>,
+        /// After the timed runs, run once more timing every node and print the time per operator kind to stderr.
+        #[arg(long)]
+        profile: bool,
     },
 }
 
@@ -615,7 +618,7 @@ fn model_command(cmd: ModelCommand) -> Result<()> {
             }
             Ok(())
         }
-        ModelCommand::Bench { model, input_f32le, runs, warmup, threads, cache_dir } => {
+        ModelCommand::Bench { model, input_f32le, runs, warmup, threads, cache_dir, profile } => {
             let t = Instant::now();
             let m = load_model_cached(&model, threads, cache_dir.as_deref())?;
             let load_ms = t.elapsed().as_secs_f64() * 1e3;
@@ -645,6 +648,15 @@ fn model_command(cmd: ModelCommand) -> Result<()> {
                 let t = Instant::now();
                 m.run_preprocessed(data)?;
                 runs_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            if profile {
+                let ops = m.profile_preprocessed(input.clone())?;
+                let total: f64 = ops.iter().map(|o| o.ms).sum();
+                eprintln!("{:>9} {:>6} {:>6}  operator", "ms", "share", "nodes");
+                for o in &ops {
+                    eprintln!("{:>9.2} {:>5.1}% {:>6}  {}", o.ms, 100.0 * o.ms / total, o.nodes, o.op);
+                }
+                eprintln!("{total:>9.2} 100.0% {:>6}  (sum of nodes)", ops.iter().map(|o| o.nodes).sum::<usize>());
             }
             // Peak resident memory of this process with the model loaded and run (VmHWM), and the model file's size,
             // for the "weights + 100 MB" budget.

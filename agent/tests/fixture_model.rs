@@ -34,3 +34,17 @@ fn unloadable_files_get_a_clear_error() {
     let missing = format!("{:#}", TractClipEmbedder::load(&dir.path().join("none.onnx")).err().expect("must fail"));
     assert!(missing.contains("none.onnx"), "{missing}");
 }
+
+/// The plan runs the agent's row softmax in place of tract's, and the per-operator profile accounts for every node.
+#[test]
+fn the_profile_shows_where_the_forward_pass_goes() {
+    let m = TractClipEmbedder::load(&fixture()).expect("loads");
+    let side = m.info().input_size as usize;
+    let input: Vec<f32> = (0..3 * side * side).map(|i| ((i % 97) as f32 - 48.0) / 40.0).collect();
+    let ops = m.profile_preprocessed(input.clone()).expect("profiles");
+    let softmax = ops.iter().find(|o| o.op == "RowSoftmax").expect("the attention softmax is the agent's");
+    assert_eq!(softmax.nodes, 2, "one per layer of the fixture: {ops:?}");
+    assert!(ops.iter().all(|o| o.op != "Softmax"), "{ops:?}");
+    assert!(ops.iter().any(|o| o.op == "OptMatMul" && o.ms > 0.0), "{ops:?}");
+    assert!(ops.windows(2).all(|w| w[0].ms >= w[1].ms), "slowest first");
+}
