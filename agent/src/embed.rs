@@ -121,8 +121,13 @@ impl TractClipEmbedder {
         let read_ms = t.elapsed().as_secs_f64() * 1e3;
         info.sha256 = sha256.clone();
         info.path = path.display().to_string();
-        if let (Some(e), false) = (&entry, from_cache) {
-            e.store(&model, &info);
+        match (&entry, from_cache) {
+            // The fused int8 operators (int8_ops.rs) have no NNEF form.
+            (Some(_), false) if info.quantization.is_some() => {
+                tracing::info!(model = %path.display(), "int8 files are not cached; the model is read from its ONNX file")
+            }
+            (Some(e), false) => e.store(&model, &info),
+            _ => {}
         }
         let mut optimised =
             model.into_optimized().map_err(|e| anyhow::anyhow!("{e:?}")).context("tract cannot optimise the model")?;
@@ -138,11 +143,16 @@ impl TractClipEmbedder {
     /// Parses the ONNX file, picks the embedding output, pins the input, types and declutters the graph.
     fn decluttered_from_onnx(path: &Path) -> Result<(TypedModel, ModelInfo)> {
         // What `Onnx::model_for_path` does, in two steps, to read the metadata on the way.
-        let onnx = tract_onnx::onnx().with_ignore_value_info(true);
+        let mut onnx = tract_onnx::onnx().with_ignore_value_info(true);
+        crate::int8_ops::register(&mut onnx);
         let cannot = || format!("cannot load ONNX model {}", path.display());
-        let proto = onnx.proto_model_for_path(path).map_err(|e| anyhow::anyhow!("{e:?}")).with_context(cannot)?;
+        let mut proto = onnx.proto_model_for_path(path).map_err(|e| anyhow::anyhow!("{e:?}")).with_context(cannot)?;
         let quantization =
             proto.metadata_props.iter().find(|p| p.key == crate::quantize::METADATA_KEY).map(|p| p.value.clone());
+        if quantization.is_some() {
+            let fused = crate::int8_ops::fuse(&mut proto);
+            tracing::debug!(quantize = fused.quantize, dequantize = fused.dequantize, "int8 steps fused");
+        }
         // External tensor data is looked up beside the model file.
         let parsed = onnx.parse(&proto, path.parent().and_then(|d| d.to_str())).map_err(|e| anyhow::anyhow!("{e:?}")).with_context(cannot)?;
         if !parsed.unresolved_inputs.is_empty() {
@@ -328,7 +338,7 @@ mod cache {
     use tract_transformers::WithTractTransformers;
 
     /// Bumped when what is cached changes meaning (the agent's version is part of the key too).
-    const CACHE_VERSION: u32 = 1;
+    const CACHE_VERSION: u32 = 2;
 
     fn nnef() -> tract_nnef::framework::Nnef {
         tract_nnef::nnef().with_onnx().with_tract_transformers()

@@ -14,6 +14,7 @@ pub mod config;
 pub mod dataset;
 pub mod embed;
 pub mod fetch;
+pub mod int8_ops;
 pub mod intake;
 pub mod pipeline;
 pub mod planner;

@@ -47,7 +47,7 @@ pub struct QuantizeSummary {
     pub weight_bytes_int8: u64,
 }
 
-fn f32_values(t: &TensorProto) -> Option<Vec<f32>> {
+pub(crate) fn f32_values(t: &TensorProto) -> Option<Vec<f32>> {
     if t.data_type != DataType::Float as i32 || t.data_location == Some(1) {
         return None;
     }
@@ -111,7 +111,7 @@ enum Operand {
     Unsupported,
 }
 
-fn default_domain(n: &NodeProto) -> bool {
+pub(crate) fn default_domain(n: &NodeProto) -> bool {
     n.domain.is_empty() || n.domain == "ai.onnx"
 }
 

@@ -88,3 +88,17 @@ fn a_changed_model_file_is_never_served_from_a_stale_entry() {
     }
     assert!(TractClipEmbedder::load_cached(&model, Some(&cache)).is_ok());
 }
+
+/// An int8 file from `model quantize` runs with fused operators that have no NNEF form: it loads from its ONNX file
+/// every time and leaves nothing in the cache directory (no half-written entry either).
+#[test]
+fn int8_files_are_not_cached() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let q = tmp.path().join("q.onnx");
+    failrag_agent::quantize::quantize_file(&fixture_model(), &q).expect("quantizes");
+    let cache = tmp.path().join("cache");
+    let first = TractClipEmbedder::load_cached(&q, Some(&cache)).expect("loads");
+    let second = TractClipEmbedder::load_cached(&q, Some(&cache)).expect("loads again");
+    assert_eq!(entries(&cache), Vec::<String>::new());
+    assert_eq!(first.embed(&image()).expect("a"), second.embed(&image()).expect("b"));
+}

@@ -77,3 +77,49 @@ fn initializers_listed_as_inputs_are_dropped_with_their_weights() {
     let img = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8, y as u8, 128]));
     q.embed(&img).expect("embeds");
 }
+
+/// The agent runs an int8 file with its quantization steps fused (int8_ops.rs): the same result as tract running
+/// the file's standard ONNX nodes one by one, and every prologue and epilogue found.
+#[test]
+fn fused_int8_steps_compute_what_the_file_says() {
+    use tract_onnx::prelude::*;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let out = tmp.path().join("q.onnx");
+    let summary = quantize_file(&fixture_model(), &out).expect("quantizes");
+
+    let mut proto = tract_onnx::onnx().proto_model_for_path(&out).expect("reads");
+    let fused = failrag_agent::int8_ops::fuse(&mut proto);
+    assert_eq!((fused.quantize, fused.dequantize), (summary.quantized, summary.quantized), "every group fused");
+    let graph = proto.graph.as_ref().expect("graph");
+    for gone in ["Abs", "ReduceMax", "Round", "Cast"] {
+        assert!(graph.node.iter().all(|n| n.op_type != gone), "{gone} left after fusing");
+    }
+    assert_eq!(graph.node.iter().filter(|n| n.domain == failrag_agent::int8_ops::DOMAIN).count(), 2 * summary.quantized);
+
+    let agent = TractClipEmbedder::load(&out).expect("loads fused");
+    let side = agent.info().input_size as usize;
+    let input: Vec<f32> = (0..3 * side * side).map(|i| ((i * 31 % 211) as f32 - 105.0) / 60.0).collect();
+    let fused_out = agent.run_preprocessed(input.clone()).expect("runs");
+
+    let plain = tract_onnx::onnx()
+        .with_ignore_value_info(true)
+        .model_for_path(&out)
+        .expect("parses")
+        .with_input_fact(0, f32::fact([1, 3, side, side]).into())
+        .expect("input")
+        .into_optimized()
+        .expect("optimises")
+        .into_runnable()
+        .expect("plan");
+    let tensor = Tensor::from_shape(&[1, 3, side, side], &input).expect("tensor");
+    let unfused = plain.run(tvec!(tensor.into())).expect("runs unfused");
+    let unfused: Vec<f32> = unfused[0].to_plain_array_view::<f32>().expect("f32").iter().copied().collect();
+    assert_eq!(fused_out.len(), unfused.len());
+    let cos = cosine(&fused_out, &unfused);
+    let worst = fused_out.iter().zip(&unfused).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let scale = unfused.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    eprintln!("fused vs unfused: cosine {cos:.8}, max abs difference {worst:.3e} (largest value {scale:.3e})");
+    // tract turns x / s into x * (1 / s), which rounds a rare activation to the neighbouring int8 value.
+    assert!(cos > 0.99999, "cosine {cos}");
+    assert!(worst <= 1e-3 * scale, "max abs difference {worst}");
+}

@@ -1,0 +1,481 @@
+//! Fused operators for the int8 files `model quantize` writes, so that tract runs each quantization step in one pass.
+//!
+//! `model quantize` writes standard ONNX only (the file must load anywhere): per weight matmul a prologue of seven
+//! nodes that quantizes the activation (`Abs`, `ReduceMax`, `Max`, `Div`, `Div`, `Round`, `Cast`) and an epilogue of
+//! three that rescales the int32 product (`Cast`, `Mul`, `Mul`). tract runs every one of them as its own pass over
+//! the activations; on a ViT-B/32 that was about a quarter of the int8 forward pass (`model bench --profile`).
+//! When the agent loads a file that carries `model quantize`'s mark, [`fuse`] replaces each such group by one node
+//! of the agent's own domain, and [`register`] teaches tract-onnx those two operators. They do the same arithmetic
+//! in the same order as the nodes they replace (true division, round half to even, the scale product before the
+//! multiply), so the fused plan computes what the file says. A group that does not have exactly the shape
+//! `model quantize` writes is left as it is.
+
+use std::collections::HashMap;
+use tract_onnx::pb::{tensor_proto::DataType, ModelProto, NodeProto, TensorProto};
+use tract_onnx::tract_hir::internal::*;
+
+/// The ONNX domain of the fused nodes (never written to a file: they exist only between [`fuse`] and tract's parser).
+pub const DOMAIN: &str = "ai.failrag";
+const QUANTIZE: &str = "FailragSymmetricQuantizeI8";
+const DEQUANTIZE: &str = "FailragDequantizeI32";
+
+/// How many groups [`fuse`] replaced.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct Fused {
+    pub quantize: usize,
+    pub dequantize: usize,
+}
+
+/// Adds the two fused operators to a tract-onnx parser.
+pub fn register(onnx: &mut tract_onnx::Onnx) {
+    onnx.op_register.insert(QUANTIZE, |_, node| {
+        let eps = node.attribute.iter().find(|a| a.name == "eps").map(|a| a.f).unwrap_or(1e-12);
+        Ok((expand(SymmetricQuantize { eps_bits: eps.to_bits() }), vec![]))
+    });
+    onnx.op_register.insert(DEQUANTIZE, |_, _| Ok((expand(DequantizeI32), vec![])));
+}
+
+/// The graph's nodes with the names they produce and read.
+struct Wiring<'a> {
+    producer: HashMap<&'a str, usize>,
+    readers: HashMap<&'a str, usize>,
+    constants: HashMap<&'a str, &'a TensorProto>,
+}
+
+impl<'a> Wiring<'a> {
+    fn new(model: &'a ModelProto) -> Option<Self> {
+        let graph = model.graph.as_ref()?;
+        let mut producer = HashMap::new();
+        let mut readers: HashMap<&str, usize> = HashMap::new();
+        for (i, n) in graph.node.iter().enumerate() {
+            for o in &n.output {
+                producer.insert(o.as_str(), i);
+            }
+            for input in &n.input {
+                *readers.entry(input.as_str()).or_default() += 1;
+            }
+        }
+        for o in &graph.output {
+            *readers.entry(o.name.as_str()).or_default() += 1;
+        }
+        let constants = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
+        Some(Wiring { producer, readers, constants })
+    }
+
+    /// The node that makes `name`, if it has this operator type and its output is read only once.
+    fn sole(&self, nodes: &'a [NodeProto], name: &str, op: &str) -> Option<(usize, &'a NodeProto)> {
+        let i = *self.producer.get(name)?;
+        let n = &nodes[i];
+        (n.op_type == op && crate::quantize::default_domain(n) && self.readers.get(name) == Some(&1)).then_some((i, n))
+    }
+
+    fn scalar(&self, name: &str) -> Option<f32> {
+        match crate::quantize::f32_values(self.constants.get(name)?)?.as_slice() {
+            [v] => Some(*v),
+            _ => None,
+        }
+    }
+}
+
+fn int_attr(n: &NodeProto, name: &str) -> Option<i64> {
+    n.attribute.iter().find(|a| a.name == name).map(|a| a.i)
+}
+
+/// Replaces `model quantize`'s prologues and epilogues by fused nodes (see the module). Nodes keep their order: a
+/// fused node takes the place of the last node of its group, where all its inputs exist.
+pub fn fuse(model: &mut ModelProto) -> Fused {
+    let mut fused = Fused::default();
+    let (replace, remove) = {
+        let Some(wiring) = Wiring::new(model) else { return fused };
+        let Some(graph) = model.graph.as_ref() else { return fused };
+        let nodes = graph.node.as_slice();
+        let mut replace: HashMap<usize, NodeProto> = HashMap::new();
+        let mut remove = Vec::new();
+        for (last, node) in nodes.iter().enumerate() {
+            let cast = node;
+            // Prologue: x_q = Cast<i8>(Round(x / s)), s = Max(ReduceMax(Abs(x)), eps) / 127.
+            if cast.op_type == "Cast" && int_attr(cast, "to") == Some(DataType::Int8 as i64) && cast.input.len() == 1 {
+                let group = (|| {
+                    let (round_i, round) = wiring.sole(nodes, &cast.input[0], "Round")?;
+                    let (div_i, div) = wiring.sole(nodes, &round.input[0], "Div")?;
+                    let (x, s) = (div.input.first()?, div.input.get(1)?);
+                    // s is read here and by the epilogues: not `sole`.
+                    let scale_i = *wiring.producer.get(s.as_str())?;
+                    let scale = &nodes[scale_i];
+                    if scale.op_type != "Div" || wiring.scalar(scale.input.get(1)?) != Some(127.0) {
+                        return None;
+                    }
+                    let (max_i, max) = wiring.sole(nodes, &scale.input[0], "Max")?;
+                    let eps = wiring.scalar(max.input.get(1)?)?;
+                    let (reduce_i, reduce) = wiring.sole(nodes, &max.input[0], "ReduceMax")?;
+                    if int_attr(reduce, "keepdims") != Some(0) || reduce.input.len() != 1 || reduce.attribute.iter().any(|a| a.name == "axes") {
+                        return None;
+                    }
+                    let (abs_i, abs) = wiring.sole(nodes, &reduce.input[0], "Abs")?;
+                    if abs.input.first() != Some(x) {
+                        return None;
+                    }
+                    let node = NodeProto {
+                        op_type: QUANTIZE.into(),
+                        domain: DOMAIN.into(),
+                        name: format!("{}.fused", cast.output.first()?),
+                        input: vec![x.clone()],
+                        output: vec![cast.output.first()?.clone(), s.clone()],
+                        attribute: vec![tract_onnx::pb::AttributeProto {
+                            name: "eps".into(),
+                            r#type: tract_onnx::pb::attribute_proto::AttributeType::Float as i32,
+                            f: eps,
+                            ..Default::default()
+                        }],
+                        ..Default::default()
+                    };
+                    Some((node, [round_i, div_i, scale_i, max_i, reduce_i, abs_i]))
+                })();
+                if let Some((node, group)) = group {
+                    // Also make sure no other group already took one of these nodes.
+                    if group.iter().all(|i| !remove.contains(i) && !replace.contains_key(i)) {
+                        replace.insert(last, node);
+                        remove.extend(group);
+                        fused.quantize += 1;
+                    }
+                }
+            }
+            // Epilogue: y = Cast<f32>(acc) * (s * w_scale).
+            let mul = node;
+            if mul.op_type == "Mul" && crate::quantize::default_domain(mul) && mul.input.len() == 2 {
+                let group = (|| {
+                    let (yf_i, yf) = wiring.sole(nodes, &mul.input[0], "Cast")?;
+                    if int_attr(yf, "to") != Some(DataType::Float as i64) || yf.input.len() != 1 {
+                        return None;
+                    }
+                    let acc = yf.input.first()?;
+                    if nodes.get(*wiring.producer.get(acc.as_str())?)?.op_type != "MatMulInteger" {
+                        return None;
+                    }
+                    let (s_i, s) = wiring.sole(nodes, &mul.input[1], "Mul")?;
+                    let w_scale = wiring.constants.get(s.input.get(1)?.as_str())?;
+                    if w_scale.dims.len() != 1 || crate::quantize::f32_values(w_scale).is_none() {
+                        return None;
+                    }
+                    let node = NodeProto {
+                        op_type: DEQUANTIZE.into(),
+                        domain: DOMAIN.into(),
+                        name: format!("{}.fused", mul.output.first()?),
+                        input: vec![acc.clone(), s.input.first()?.clone(), s.input.get(1)?.clone()],
+                        output: mul.output.clone(),
+                        ..Default::default()
+                    };
+                    Some((node, [yf_i, s_i]))
+                })();
+                if let Some((node, group)) = group {
+                    if group.iter().all(|i| !remove.contains(i) && !replace.contains_key(i)) && !remove.contains(&last) {
+                        replace.insert(last, node);
+                        remove.extend(group);
+                        fused.dequantize += 1;
+                    }
+                }
+            }
+        }
+        (replace, remove)
+    };
+    let Some(graph) = model.graph.as_mut() else { return fused };
+    let remove: std::collections::HashSet<usize> = remove.into_iter().collect();
+    let mut replace = replace;
+    graph.node = std::mem::take(&mut graph.node)
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| !remove.contains(i))
+        .map(|(i, n)| replace.remove(&i).unwrap_or(n))
+        .collect();
+    fused
+}
+
+/// `x ↦ (Cast<i8>(Round(x / s)), s)` with `s = max(max|x|, eps) / 127`: the prologue as one inference-time op.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+struct SymmetricQuantize {
+    eps_bits: u32,
+}
+
+impl Expansion for SymmetricQuantize {
+    fn name(&self) -> StaticName {
+        QUANTIZE.into()
+    }
+
+    fn nboutputs(&self) -> TractResult<usize> {
+        Ok(2)
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
+        check_input_arity(inputs, 1)?;
+        check_output_arity(outputs, 2)?;
+        s.equals(&inputs[0].datum_type, f32::datum_type())?;
+        s.equals(&inputs[0].shape, &outputs[0].shape)?;
+        s.equals(&outputs[0].datum_type, i8::datum_type())?;
+        s.equals(&outputs[1].datum_type, f32::datum_type())?;
+        s.equals(&outputs[1].rank, 0)?;
+        Ok(())
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        model.wire_node(prefix, SymmetricQuantizeI8 { eps_bits: self.eps_bits }, &[inputs[0]])
+    }
+}
+
+/// The typed op of [`SymmetricQuantize`].
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct SymmetricQuantizeI8 {
+    eps_bits: u32,
+}
+
+/// One pass for the largest magnitude, one for the quantization (the arithmetic of the ONNX nodes it replaces).
+pub fn symmetric_quantize(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
+    const LANES: usize = 16;
+    let mut lanes = [0f32; LANES];
+    let mut nan = [false; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for ((m, n), v) in lanes.iter_mut().zip(&mut nan).zip(c) {
+            let a = v.abs();
+            *m = if a > *m { a } else { *m };
+            *n |= v.is_nan();
+        }
+    }
+    let mut amax = 0f32;
+    let mut any_nan = nan.contains(&true);
+    for v in chunks.remainder() {
+        amax = if v.abs() > amax { v.abs() } else { amax };
+        any_nan |= v.is_nan();
+    }
+    for m in lanes {
+        amax = if m > amax { m } else { amax };
+    }
+    // A NaN activation gives a NaN scale, so the product is NaN too (the comparisons above skip NaN).
+    let amax = if any_nan { f32::NAN } else { amax.max(eps) };
+    let scale = amax / 127.0;
+    if scale.is_nan() {
+        // What tract's Cast<i8> makes of NaN.
+        out.fill(0);
+        return scale;
+    }
+    // |x / scale| ≤ 127 here, so adding 1.5·2^23 rounds half to even in the float unit and leaves the integer in
+    // the low mantissa bits: no call to a rounding function, no saturating conversion, and the loop vectorises.
+    const ROUND: f32 = 12_582_912.0;
+    for (q, v) in out.iter_mut().zip(x) {
+        *q = ((v / scale + ROUND).to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32) as i8;
+    }
+    scale
+}
+
+impl Op for SymmetricQuantizeI8 {
+    fn name(&self) -> StaticName {
+        QUANTIZE.into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for SymmetricQuantizeI8 {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = args_1!(inputs);
+        let x = input.cast_to::<f32>()?;
+        let plain = x.try_as_plain_ram()?;
+        let x_values = plain.as_slice::<f32>()?;
+        let mut q = unsafe { Tensor::uninitialized_dt(i8::datum_type(), input.shape())? };
+        let scale = {
+            let mut q_plain = q.try_as_plain_ram_mut()?;
+            symmetric_quantize(x_values, f32::from_bits(self.eps_bits), q_plain.as_slice_mut::<i8>()?)
+        };
+        Ok(tvec!(q.into_tvalue(), tensor0(scale).into_tvalue()))
+    }
+}
+
+impl TypedOp for SymmetricQuantizeI8 {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 1 && inputs[0].datum_type == f32::datum_type(), "{QUANTIZE} takes one f32 tensor");
+        Ok(tvec!(i8::fact(inputs[0].shape.clone()), f32::fact([0usize; 0])))
+    }
+
+    as_op!();
+}
+
+/// `(acc, s, w_scale) ↦ Cast<f32>(acc) * (s * w_scale)` along the last axis: the epilogue as one op.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct DequantizeI32;
+
+impl Expansion for DequantizeI32 {
+    fn name(&self) -> StaticName {
+        DEQUANTIZE.into()
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
+        check_input_arity(inputs, 3)?;
+        check_output_arity(outputs, 1)?;
+        s.equals(&inputs[0].datum_type, i32::datum_type())?;
+        s.equals(&inputs[1].datum_type, f32::datum_type())?;
+        s.equals(&inputs[2].datum_type, f32::datum_type())?;
+        s.equals(&inputs[1].rank, 0)?;
+        s.equals(&inputs[2].rank, 1)?;
+        s.equals(&inputs[0].shape, &outputs[0].shape)?;
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        Ok(())
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        model.wire_node(prefix, DequantizeI32, inputs)
+    }
+}
+
+impl Op for DequantizeI32 {
+    fn name(&self) -> StaticName {
+        DEQUANTIZE.into()
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for DequantizeI32 {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let (acc, s, w_scale) = args_3!(inputs);
+        let acc = acc.cast_to::<i32>()?;
+        let s = *s.try_as_plain_ram()?.as_slice::<f32>()?.first().context("empty activation scale")?;
+        let w_plain = w_scale.try_as_plain_ram()?;
+        let w = w_plain.as_slice::<f32>()?;
+        let cols = *acc.shape().last().context("scalar accumulator")?;
+        ensure!(cols == w.len() && cols > 0, "{DEQUANTIZE}: {} column scales for {cols} columns", w.len());
+        // The product of the two scales first, as the file's Mul(s, w_scale) does.
+        let scales: Vec<f32> = w.iter().map(|w| s * w).collect();
+        let mut out = unsafe { Tensor::uninitialized_dt(f32::datum_type(), acc.shape())? };
+        {
+            let acc_plain = acc.try_as_plain_ram()?;
+            let mut out_plain = out.try_as_plain_ram_mut()?;
+            let rows = acc_plain.as_slice::<i32>()?.chunks_exact(cols);
+            for (o, a) in out_plain.as_slice_mut::<f32>()?.chunks_exact_mut(cols).zip(rows) {
+                for ((o, a), s) in o.iter_mut().zip(a).zip(&scales) {
+                    *o = *a as f32 * s;
+                }
+            }
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for DequantizeI32 {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 3 && inputs[0].datum_type == i32::datum_type(), "{DEQUANTIZE} takes an i32 product");
+        Ok(tvec!(f32::fact(inputs[0].shape.clone())))
+    }
+
+    as_op!();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tract_onnx::pb::{GraphProto, ValueInfoProto};
+
+    #[test]
+    fn quantization_matches_the_onnx_formula_ties_to_even_included() {
+        for len in [1usize, 15, 16, 17, 50, 768] {
+            let x: Vec<f32> = (0..len).map(|i| ((i * 41 % 97) as f32 - 48.0) * 0.173).collect();
+            let mut q = vec![0i8; len];
+            let s = symmetric_quantize(&x, 1e-12, &mut q);
+            let amax = x.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
+            assert_eq!(s, amax / 127.0);
+            for (v, q) in x.iter().zip(&q) {
+                assert_eq!(*q, (v / s).round_ties_even() as i8, "len {len}: {v}");
+            }
+            assert!(q.iter().any(|q| q.abs() == 127), "the largest magnitude maps to ±127");
+        }
+        // x / s = ±0.5, ±1.5, ±2.5 exactly: ties go to the even neighbour.
+        let x = [0.5f32, 1.5, 2.5, -0.5, -1.5, -2.5, 127.0];
+        let mut q = [0i8; 7];
+        assert_eq!(symmetric_quantize(&x, 1e-12, &mut q), 1.0);
+        assert_eq!(q, [0, 2, 2, 0, -2, -2, 127]);
+        // All zeros: the eps floor keeps the scale finite and everything 0.
+        let mut q = [5i8; 20];
+        assert_eq!(symmetric_quantize(&[0.0; 20], 1e-12, &mut q), 1e-12 / 127.0);
+        assert_eq!(q, [0; 20]);
+        let mut q = [5i8; 3];
+        assert!(symmetric_quantize(&[1.0, f32::NAN, 2.0], 1e-12, &mut q).is_nan());
+        assert_eq!(q, [0; 3]);
+    }
+
+    fn node(op: &str, inputs: &[&str], outputs: &[&str], attribute: Vec<tract_onnx::pb::AttributeProto>) -> NodeProto {
+        NodeProto {
+            op_type: op.into(),
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: outputs.iter().map(|s| s.to_string()).collect(),
+            attribute,
+            ..Default::default()
+        }
+    }
+
+    fn int(name: &str, i: i64) -> tract_onnx::pb::AttributeProto {
+        tract_onnx::pb::AttributeProto { name: name.into(), i, ..Default::default() }
+    }
+
+    fn scalar(name: &str, v: f32) -> TensorProto {
+        TensorProto { name: name.into(), data_type: DataType::Float as i32, raw_data: v.to_le_bytes().to_vec(), ..Default::default() }
+    }
+
+    /// The prologue and epilogue `model quantize` writes for one matmul, reading `x`, writing `y`.
+    fn written(extra_reader_of_abs: bool) -> ModelProto {
+        let mut nodes = vec![
+            node("Abs", &["x"], &["abs"], vec![]),
+            node("ReduceMax", &["abs"], &["amax"], vec![int("keepdims", 0)]),
+            node("Max", &["amax", "eps"], &["amax_eps"], vec![]),
+            node("Div", &["amax_eps", "c127"], &["xs"], vec![]),
+            node("Div", &["x", "xs"], &["xd"], vec![]),
+            node("Round", &["xd"], &["xr"], vec![]),
+            node("Cast", &["xr"], &["xq"], vec![int("to", DataType::Int8 as i64)]),
+            node("MatMulInteger", &["xq", "wq"], &["yi"], vec![]),
+            node("Cast", &["yi"], &["yf"], vec![int("to", DataType::Float as i64)]),
+            node("Mul", &["xs", "ws"], &["s"], vec![]),
+            node("Mul", &["yf", "s"], &["y"], vec![]),
+        ];
+        if extra_reader_of_abs {
+            nodes.push(node("Neg", &["abs"], &["other"], vec![]));
+        }
+        let ws = TensorProto { name: "ws".into(), data_type: DataType::Float as i32, dims: vec![2], raw_data: [1f32, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect(), ..Default::default() };
+        ModelProto {
+            graph: Some(GraphProto {
+                node: nodes,
+                initializer: vec![scalar("eps", 1e-12), scalar("c127", 127.0), ws],
+                output: vec![ValueInfoProto { name: "y".into(), ..Default::default() }],
+                ..Default::default()
+            }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_written_groups_become_one_node_each_and_anything_else_stays() {
+        let mut model = written(false);
+        assert_eq!(fuse(&mut model), Fused { quantize: 1, dequantize: 1 });
+        let ops: Vec<&str> = model.graph.as_ref().expect("graph").node.iter().map(|n| n.op_type.as_str()).collect();
+        assert_eq!(ops, [QUANTIZE, "MatMulInteger", DEQUANTIZE]);
+        let nodes = &model.graph.as_ref().expect("graph").node;
+        assert_eq!((nodes[0].input.as_slice(), nodes[0].output.as_slice()), (&["x".to_string()][..], &["xq".to_string(), "xs".to_string()][..]));
+        assert_eq!(nodes[2].input, ["yi", "xs", "ws"]);
+        assert_eq!(nodes[2].output, ["y"]);
+
+        // An intermediate value read by something else: that prologue is left as written (the epilogue still fuses).
+        let mut model = written(true);
+        assert_eq!(fuse(&mut model), Fused { quantize: 0, dequantize: 1 });
+        assert!(model.graph.as_ref().expect("graph").node.iter().any(|n| n.op_type == "Abs"));
+    }
+}
