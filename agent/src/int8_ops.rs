@@ -2,13 +2,13 @@
 //!
 //! `model quantize` writes standard ONNX only (the file must load anywhere): per weight matmul a prologue of seven
 //! nodes that quantizes the activation (`Abs`, `ReduceMax`, `Max`, `Div`, `Div`, `Round`, `Cast`) and an epilogue of
-//! three that rescales the int32 product (`Cast`, `Mul`, `Mul`). tract runs every one of them as its own pass over
-//! the activations; on a ViT-B/32 that was about a quarter of the int8 forward pass (`model bench --profile`).
-//! When the agent loads a file that carries `model quantize`'s mark, [`fuse`] replaces each such group by one node
-//! of the agent's own domain, and [`register`] teaches tract-onnx those two operators. They do the same arithmetic
-//! in the same order as the nodes they replace (true division, round half to even, the scale product before the
-//! multiply), so the fused plan computes what the file says. A group that does not have exactly the shape
-//! `model quantize` writes is left as it is.
+//! three that rescales the int32 product (`Cast`, `Mul`, `Mul`), which the exporter's bias `Add` follows. tract runs
+//! every one of them as its own pass over the activations; on a ViT-B/32 that was about a quarter of the int8 forward
+//! pass (`model bench --profile`). When the agent loads a file that carries `model quantize`'s mark, [`fuse`] replaces
+//! each such group by one node of the agent's own domain (the epilogue taking the bias in), and [`register`] teaches
+//! tract-onnx those two operators. They do the same arithmetic in the same order as the nodes they replace (true
+//! division, round half to even, the scale product before the multiply), so the fused plan computes what the file says.
+//! A group that does not have exactly the shape `model quantize` writes is left as it is.
 
 use std::collections::HashMap;
 use tract_onnx::pb::{tensor_proto::DataType, ModelProto, NodeProto, TensorProto};
@@ -38,7 +38,8 @@ pub fn register(onnx: &mut tract_onnx::Onnx) {
 /// The graph's nodes with the names they produce and read.
 struct Wiring<'a> {
     producer: HashMap<&'a str, usize>,
-    readers: HashMap<&'a str, usize>,
+    /// How many times a name is read, and the last node reading it (`usize::MAX` for a graph output).
+    readers: HashMap<&'a str, (usize, usize)>,
     constants: HashMap<&'a str, &'a TensorProto>,
 }
 
@@ -46,17 +47,21 @@ impl<'a> Wiring<'a> {
     fn new(model: &'a ModelProto) -> Option<Self> {
         let graph = model.graph.as_ref()?;
         let mut producer = HashMap::new();
-        let mut readers: HashMap<&str, usize> = HashMap::new();
+        let mut readers: HashMap<&str, (usize, usize)> = HashMap::new();
+        let mut read = |name: &'a str, by: usize| {
+            let r = readers.entry(name).or_default();
+            *r = (r.0 + 1, by);
+        };
         for (i, n) in graph.node.iter().enumerate() {
             for o in &n.output {
                 producer.insert(o.as_str(), i);
             }
             for input in &n.input {
-                *readers.entry(input.as_str()).or_default() += 1;
+                read(input.as_str(), i);
             }
         }
         for o in &graph.output {
-            *readers.entry(o.name.as_str()).or_default() += 1;
+            read(o.name.as_str(), usize::MAX);
         }
         let constants = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
         Some(Wiring { producer, readers, constants })
@@ -66,7 +71,18 @@ impl<'a> Wiring<'a> {
     fn sole(&self, nodes: &'a [NodeProto], name: &str, op: &str) -> Option<(usize, &'a NodeProto)> {
         let i = *self.producer.get(name)?;
         let n = &nodes[i];
-        (n.op_type == op && crate::quantize::default_domain(n) && self.readers.get(name) == Some(&1)).then_some((i, n))
+        (n.op_type == op && crate::quantize::default_domain(n) && self.read_once(name)).then_some((i, n))
+    }
+
+    fn read_once(&self, name: &str) -> bool {
+        self.readers.get(name).is_some_and(|r| r.0 == 1)
+    }
+
+    /// The one node reading `name`, if it is read once, by a node of this operator type.
+    fn sole_reader(&self, nodes: &'a [NodeProto], name: &str, op: &str) -> Option<(usize, &'a NodeProto)> {
+        let &(count, i) = self.readers.get(name)?;
+        let n = nodes.get(i)?;
+        (count == 1 && n.op_type == op && crate::quantize::default_domain(n)).then_some((i, n))
     }
 
     fn scalar(&self, name: &str) -> Option<f32> {
@@ -140,7 +156,7 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
                     }
                 }
             }
-            // Epilogue: y = Cast<f32>(acc) * (s * w_scale).
+            // Epilogue: y = Cast<f32>(acc) * (s * w_scale), and the bias the graph adds to y right after, if any.
             let mul = node;
             if mul.op_type == "Mul" && crate::quantize::default_domain(mul) && mul.input.len() == 2 {
                 let group = (|| {
@@ -157,19 +173,40 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
                     if w_scale.dims.len() != 1 || crate::quantize::f32_values(w_scale).is_none() {
                         return None;
                     }
+                    let y = mul.output.first()?;
+                    let mut input = vec![acc.clone(), s.input.first()?.clone(), s.input.get(1)?.clone()];
+                    let (at, output, mut removed) = (last, mul.output.clone(), vec![yf_i, s_i]);
+                    let bias = wiring.sole_reader(nodes, y, "Add").and_then(|(add_i, add)| {
+                        let other = match add.input.as_slice() {
+                            [a, b] if a == y => b,
+                            [a, b] if b == y => a,
+                            _ => return None,
+                        };
+                        let b = wiring.constants.get(other.as_str())?;
+                        (b.dims == w_scale.dims && crate::quantize::f32_values(b).is_some()).then(|| (add_i, add, other))
+                    });
+                    let (at, output) = match bias {
+                        Some((add_i, add, b)) => {
+                            input.push(b.clone());
+                            removed.push(last);
+                            (add_i, add.output.clone())
+                        }
+                        None => (at, output),
+                    };
                     let node = NodeProto {
                         op_type: DEQUANTIZE.into(),
                         domain: DOMAIN.into(),
-                        name: format!("{}.fused", mul.output.first()?),
-                        input: vec![acc.clone(), s.input.first()?.clone(), s.input.get(1)?.clone()],
-                        output: mul.output.clone(),
+                        name: format!("{}.fused", output.first()?),
+                        input,
+                        output,
                         ..Default::default()
                     };
-                    Some((node, [yf_i, s_i]))
+                    Some((node, at, removed))
                 })();
-                if let Some((node, group)) = group {
-                    if group.iter().all(|i| !remove.contains(i) && !replace.contains_key(i)) && !remove.contains(&last) {
-                        replace.insert(last, node);
+                if let Some((node, at, group)) = group {
+                    let free = |i: &usize| !remove.contains(i) && !replace.contains_key(i);
+                    if group.iter().all(free) && free(&at) && free(&last) {
+                        replace.insert(at, node);
                         remove.extend(group);
                         fused.dequantize += 1;
                     }
@@ -305,7 +342,7 @@ impl TypedOp for SymmetricQuantizeI8 {
     as_op!();
 }
 
-/// `(acc, s, w_scale) ↦ Cast<f32>(acc) * (s * w_scale)` along the last axis: the epilogue as one op.
+/// `(acc, s, w_scale[, bias]) ↦ Cast<f32>(acc) * (s * w_scale) [+ bias]` along the last axis: the epilogue as one op.
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
 pub struct DequantizeI32;
 
@@ -320,8 +357,14 @@ impl Expansion for DequantizeI32 {
         inputs: &'p [TensorProxy],
         outputs: &'p [TensorProxy],
     ) -> InferenceResult {
-        check_input_arity(inputs, 3)?;
+        if inputs.len() != 3 && inputs.len() != 4 {
+            bail!("{DEQUANTIZE} takes 3 or 4 inputs, got {}", inputs.len());
+        }
         check_output_arity(outputs, 1)?;
+        if let Some(bias) = inputs.get(3) {
+            s.equals(&bias.datum_type, f32::datum_type())?;
+            s.equals(&bias.rank, 1)?;
+        }
         s.equals(&inputs[0].datum_type, i32::datum_type())?;
         s.equals(&inputs[1].datum_type, f32::datum_type())?;
         s.equals(&inputs[2].datum_type, f32::datum_type())?;
@@ -349,7 +392,9 @@ impl EvalOp for DequantizeI32 {
     op_out_of_plan!();
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let (acc, s, w_scale) = args_3!(inputs);
+        ensure!(inputs.len() == 3 || inputs.len() == 4, "{DEQUANTIZE} takes 3 or 4 inputs");
+        let bias = inputs.get(3).cloned();
+        let (acc, s, w_scale) = (inputs[0].clone(), inputs[1].clone(), inputs[2].clone());
         let acc = acc.cast_to::<i32>()?;
         let s = *s.try_as_plain_ram()?.as_slice::<f32>()?.first().context("empty activation scale")?;
         let w_plain = w_scale.try_as_plain_ram()?;
@@ -358,14 +403,26 @@ impl EvalOp for DequantizeI32 {
         ensure!(cols == w.len() && cols > 0, "{DEQUANTIZE}: {} column scales for {cols} columns", w.len());
         // The product of the two scales first, as the file's Mul(s, w_scale) does.
         let scales: Vec<f32> = w.iter().map(|w| s * w).collect();
+        let bias_plain = bias.as_ref().map(|b| b.try_as_plain_ram()).transpose()?;
+        let bias = match &bias_plain {
+            Some(b) => b.as_slice::<f32>()?,
+            None => &[][..],
+        };
+        ensure!(bias.is_empty() || bias.len() == cols, "{DEQUANTIZE}: {} biases for {cols} columns", bias.len());
         let mut out = unsafe { Tensor::uninitialized_dt(f32::datum_type(), acc.shape())? };
         {
             let acc_plain = acc.try_as_plain_ram()?;
             let mut out_plain = out.try_as_plain_ram_mut()?;
             let rows = acc_plain.as_slice::<i32>()?.chunks_exact(cols);
             for (o, a) in out_plain.as_slice_mut::<f32>()?.chunks_exact_mut(cols).zip(rows) {
-                for ((o, a), s) in o.iter_mut().zip(a).zip(&scales) {
-                    *o = *a as f32 * s;
+                if bias.is_empty() {
+                    for ((o, a), s) in o.iter_mut().zip(a).zip(&scales) {
+                        *o = *a as f32 * s;
+                    }
+                } else {
+                    for (((o, a), s), b) in o.iter_mut().zip(a).zip(&scales).zip(bias) {
+                        *o = *a as f32 * s + b;
+                    }
                 }
             }
         }
@@ -375,7 +432,7 @@ impl EvalOp for DequantizeI32 {
 
 impl TypedOp for DequantizeI32 {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        ensure!(inputs.len() == 3 && inputs[0].datum_type == i32::datum_type(), "{DEQUANTIZE} takes an i32 product");
+        ensure!((3..=4).contains(&inputs.len()) && inputs[0].datum_type == i32::datum_type(), "{DEQUANTIZE} takes an i32 product");
         Ok(tvec!(f32::fact(inputs[0].shape.clone())))
     }
 
@@ -433,7 +490,7 @@ mod tests {
     }
 
     /// The prologue and epilogue `model quantize` writes for one matmul, reading `x`, writing `y`.
-    fn written(extra_reader_of_abs: bool) -> ModelProto {
+    fn written(extra_reader_of_abs: bool, bias: bool) -> ModelProto {
         let mut nodes = vec![
             node("Abs", &["x"], &["abs"], vec![]),
             node("ReduceMax", &["abs"], &["amax"], vec![int("keepdims", 0)]),
@@ -450,12 +507,16 @@ mod tests {
         if extra_reader_of_abs {
             nodes.push(node("Neg", &["abs"], &["other"], vec![]));
         }
-        let ws = TensorProto { name: "ws".into(), data_type: DataType::Float as i32, dims: vec![2], raw_data: [1f32, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect(), ..Default::default() };
+        let vector = |name: &str| TensorProto { name: name.into(), data_type: DataType::Float as i32, dims: vec![2], raw_data: [1f32, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect(), ..Default::default() };
+        let (ws, b) = (vector("ws"), vector("b"));
+        if bias {
+            nodes.push(node("Add", &["b", "y"], &["z"], vec![]));
+        }
         ModelProto {
             graph: Some(GraphProto {
                 node: nodes,
-                initializer: vec![scalar("eps", 1e-12), scalar("c127", 127.0), ws],
-                output: vec![ValueInfoProto { name: "y".into(), ..Default::default() }],
+                initializer: vec![scalar("eps", 1e-12), scalar("c127", 127.0), ws, b],
+                output: vec![ValueInfoProto { name: if bias { "z" } else { "y" }.into(), ..Default::default() }],
                 ..Default::default()
             }),
             ..Default::default()
@@ -464,7 +525,7 @@ mod tests {
 
     #[test]
     fn the_written_groups_become_one_node_each_and_anything_else_stays() {
-        let mut model = written(false);
+        let mut model = written(false, false);
         assert_eq!(fuse(&mut model), Fused { quantize: 1, dequantize: 1 });
         let ops: Vec<&str> = model.graph.as_ref().expect("graph").node.iter().map(|n| n.op_type.as_str()).collect();
         assert_eq!(ops, [QUANTIZE, "MatMulInteger", DEQUANTIZE]);
@@ -474,8 +535,16 @@ mod tests {
         assert_eq!(nodes[2].output, ["y"]);
 
         // An intermediate value read by something else: that prologue is left as written (the epilogue still fuses).
-        let mut model = written(true);
+        let mut model = written(true, false);
         assert_eq!(fuse(&mut model), Fused { quantize: 0, dequantize: 1 });
         assert!(model.graph.as_ref().expect("graph").node.iter().any(|n| n.op_type == "Abs"));
+
+        // The bias added right after goes into the epilogue, whichever side of the Add it is on.
+        let mut model = written(false, true);
+        assert_eq!(fuse(&mut model), Fused { quantize: 1, dequantize: 1 });
+        let nodes = &model.graph.as_ref().expect("graph").node;
+        assert_eq!(nodes.iter().map(|n| n.op_type.as_str()).collect::<Vec<_>>(), [QUANTIZE, "MatMulInteger", DEQUANTIZE]);
+        assert_eq!(nodes[2].input, ["yi", "xs", "ws", "b"]);
+        assert_eq!(nodes[2].output, ["z"]);
     }
 }
