@@ -183,7 +183,7 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
                             _ => return None,
                         };
                         let b = wiring.constants.get(other.as_str())?;
-                        (b.dims == w_scale.dims && crate::quantize::f32_values(b).is_some()).then(|| (add_i, add, other))
+                        (b.dims == w_scale.dims && crate::quantize::f32_values(b).is_some()).then_some((add_i, add, other))
                     });
                     let (at, output) = match bias {
                         Some((add_i, add, b)) => {
@@ -294,8 +294,8 @@ pub fn symmetric_quantize(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
     // A NaN activation gives a NaN scale, so the product is NaN too (the comparisons above skip NaN).
     let amax = if any_nan { f32::NAN } else { amax.max(eps) };
     let scale = amax / 127.0;
-    if scale.is_nan() {
-        // What tract's Cast<i8> makes of NaN.
+    if !scale.is_finite() {
+        // A NaN or an infinity in x: x / scale is 0 or NaN everywhere, which tract's Cast<i8> makes 0.
         out.fill(0);
         return scale;
     }
@@ -468,6 +468,9 @@ mod tests {
         assert_eq!(q, [0; 20]);
         let mut q = [5i8; 3];
         assert!(symmetric_quantize(&[1.0, f32::NAN, 2.0], 1e-12, &mut q).is_nan());
+        assert_eq!(q, [0; 3]);
+        let mut q = [5i8; 3];
+        assert_eq!(symmetric_quantize(&[1.0, f32::NEG_INFINITY, 2.0], 1e-12, &mut q), f32::INFINITY);
         assert_eq!(q, [0; 3]);
     }
 
