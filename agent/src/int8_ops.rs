@@ -113,7 +113,7 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
             if cast.op_type == "Cast" && int_attr(cast, "to") == Some(DataType::Int8 as i64) && cast.input.len() == 1 {
                 let group = (|| {
                     let (round_i, round) = wiring.sole(nodes, &cast.input[0], "Round")?;
-                    let (div_i, div) = wiring.sole(nodes, &round.input[0], "Div")?;
+                    let (div_i, div) = wiring.sole(nodes, round.input.first()?, "Div")?;
                     let (x, s) = (div.input.first()?, div.input.get(1)?);
                     // s is read here and by the epilogues: not `sole`.
                     let scale_i = *wiring.producer.get(s.as_str())?;
@@ -121,13 +121,13 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
                     if scale.op_type != "Div" || wiring.scalar(scale.input.get(1)?) != Some(127.0) {
                         return None;
                     }
-                    let (max_i, max) = wiring.sole(nodes, &scale.input[0], "Max")?;
+                    let (max_i, max) = wiring.sole(nodes, scale.input.first()?, "Max")?;
                     let eps = wiring.scalar(max.input.get(1)?)?;
-                    let (reduce_i, reduce) = wiring.sole(nodes, &max.input[0], "ReduceMax")?;
+                    let (reduce_i, reduce) = wiring.sole(nodes, max.input.first()?, "ReduceMax")?;
                     if int_attr(reduce, "keepdims") != Some(0) || reduce.input.len() != 1 || reduce.attribute.iter().any(|a| a.name == "axes") {
                         return None;
                     }
-                    let (abs_i, abs) = wiring.sole(nodes, &reduce.input[0], "Abs")?;
+                    let (abs_i, abs) = wiring.sole(nodes, reduce.input.first()?, "Abs")?;
                     if abs.input.first() != Some(x) {
                         return None;
                     }
@@ -541,6 +541,13 @@ mod tests {
         let mut model = written(true, false);
         assert_eq!(fuse(&mut model), Fused { quantize: 0, dequantize: 1 });
         assert!(model.graph.as_ref().expect("graph").node.iter().any(|n| n.op_type == "Abs"));
+
+        // Malformed nodes (a Round with no input, a Div with one) are not a pattern, and not a panic either.
+        let mut model = written(false, false);
+        let graph = model.graph.as_mut().expect("graph");
+        graph.node[5].input.clear();
+        graph.node[3].input.truncate(1);
+        assert_eq!(fuse(&mut model), Fused { quantize: 0, dequantize: 1 });
 
         // The bias added right after goes into the epilogue, whichever side of the Add it is on.
         let mut model = written(false, true);
