@@ -74,6 +74,9 @@ fn shape_text(fact: &InferenceFact) -> String {
     format!("{:?}", fact.shape)
 }
 
+/// The input side assumed where a graph leaves its spatial size symbolic (CLIP's own).
+const DEFAULT_INPUT_SIZE: u32 = 224;
+
 /// The tract CLIP image encoder.
 pub struct TractClipEmbedder {
     plan: Arc<TypedRunnableModel>,
@@ -149,6 +152,8 @@ impl TractClipEmbedder {
         let mut proto = onnx.proto_model_for_path(path).map_err(|e| anyhow::anyhow!("{e:?}")).with_context(cannot)?;
         let quantization =
             proto.metadata_props.iter().find(|p| p.key == crate::quantize::METADATA_KEY).map(|p| p.value.clone());
+        let patch_embeddings = crate::patchify::patchify(&mut proto, DEFAULT_INPUT_SIZE.into());
+        tracing::debug!(patch_embeddings, "patch-embedding convolutions as matmuls");
         if quantization.is_some() {
             let fused = crate::int8_ops::fuse(&mut proto);
             tracing::debug!(quantize = fused.quantize, dequantize = fused.dequantize, "int8 steps fused");
@@ -239,7 +244,7 @@ impl TractClipEmbedder {
         match (dims[2], dims[3]) {
             (Some(h), Some(w)) if h == w && (16..=2048).contains(&h) => Ok(h as u32),
             (Some(h), Some(w)) => bail!("input is {h}x{w}; only square inputs of 16..=2048 px are supported"),
-            _ => Ok(224),
+            _ => Ok(DEFAULT_INPUT_SIZE),
         }
     }
 
@@ -338,7 +343,7 @@ mod cache {
     use tract_transformers::WithTractTransformers;
 
     /// Bumped when what is cached changes meaning (the agent's version is part of the key too).
-    const CACHE_VERSION: u32 = 2;
+    const CACHE_VERSION: u32 = 3;
 
     fn nnef() -> tract_nnef::framework::Nnef {
         tract_nnef::nnef().with_onnx().with_tract_transformers()
