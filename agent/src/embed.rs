@@ -35,6 +35,21 @@ pub struct ModelInfo {
     /// Set for a file written by `failrag-agent model quantize` (what it did, from the model's metadata).
     #[serde(default)]
     pub quantization: Option<String>,
+    /// What the agent rewrote in the graph for speed (same function): a way to check an export takes the fast path.
+    #[serde(default)]
+    pub rewrites: Rewrites,
+}
+
+/// Counts of the loader's graph rewrites (patchify.rs, int8_ops.rs, row_softmax.rs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Rewrites {
+    /// Patch-embedding convolutions run as matmuls.
+    pub patch_embeddings: usize,
+    /// int8 quantization prologues and rescaling epilogues fused into one operator each (`model quantize` files).
+    pub int8_quantize_fused: usize,
+    pub int8_dequantize_fused: usize,
+    /// Softmaxes run by the agent's row softmax.
+    pub row_softmaxes: usize,
 }
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -134,9 +149,9 @@ impl TractClipEmbedder {
         }
         let mut optimised =
             model.into_optimized().map_err(|e| anyhow::anyhow!("{e:?}")).context("tract cannot optimise the model")?;
-        let row_softmaxes = crate::row_softmax::substitute(&mut optimised)?;
+        info.rewrites.row_softmaxes = crate::row_softmax::substitute(&mut optimised)?;
         let plan = optimised.into_runnable()?;
-        tracing::debug!(from_cache, row_softmaxes, read_and_digest_ms = read_ms, optimise_ms = t.elapsed().as_secs_f64() * 1e3 - read_ms,
+        tracing::debug!(from_cache, rewrites = ?info.rewrites, read_and_digest_ms = read_ms, optimise_ms = t.elapsed().as_secs_f64() * 1e3 - read_ms,
             "model load phases");
         let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let identity = ModelIdentity { name, sha256, input_size: info.input_size, embedding_dim: info.embedding_dim };
@@ -152,11 +167,11 @@ impl TractClipEmbedder {
         let mut proto = onnx.proto_model_for_path(path).map_err(|e| anyhow::anyhow!("{e:?}")).with_context(cannot)?;
         let quantization =
             proto.metadata_props.iter().find(|p| p.key == crate::quantize::METADATA_KEY).map(|p| p.value.clone());
-        let patch_embeddings = crate::patchify::patchify(&mut proto, DEFAULT_INPUT_SIZE.into());
-        tracing::debug!(patch_embeddings, "patch-embedding convolutions as matmuls");
+        let mut rewrites =
+            Rewrites { patch_embeddings: crate::patchify::patchify(&mut proto, DEFAULT_INPUT_SIZE.into()), ..Rewrites::default() };
         if quantization.is_some() {
             let fused = crate::int8_ops::fuse(&mut proto);
-            tracing::debug!(quantize = fused.quantize, dequantize = fused.dequantize, "int8 steps fused");
+            (rewrites.int8_quantize_fused, rewrites.int8_dequantize_fused) = (fused.quantize, fused.dequantize);
         }
         // External tensor data is looked up beside the model file.
         let parsed = onnx.parse(&proto, path.parent().and_then(|d| d.to_str())).map_err(|e| anyhow::anyhow!("{e:?}")).with_context(cannot)?;
@@ -225,6 +240,7 @@ impl TractClipEmbedder {
             input_size,
             embedding_dim: embedding_dim as u32,
             quantization,
+            rewrites,
         };
         Ok((model, info))
     }

@@ -58,6 +58,8 @@ fn every_exporter_layout_loads_and_matches_onnxruntime() {
         assert!(max_err <= 1e-4, "{file}: max abs error {max_err} > 1e-4");
         // The agent's rewrites reached every layout: the patch embedding runs as a matmul (patchify.rs), not through
         // tract's im2col, and the attention softmax is the agent's (row_softmax.rs).
+        let rewrites = embedder.info().rewrites;
+        assert_eq!((rewrites.patch_embeddings, rewrites.row_softmaxes), (1, 2), "{file}: `model info` counts them");
         let ops = embedder.profile_preprocessed(input.clone()).expect("profiles");
         assert!(ops.iter().all(|o| o.op != "LazyIm2col" && o.op != "Softmax"), "{file}: {ops:?}");
         assert!(ops.iter().any(|o| o.op == "RowSoftmax"), "{file}: {ops:?}");

@@ -97,6 +97,8 @@ fn fused_int8_steps_compute_what_the_file_says() {
     assert_eq!(graph.node.iter().filter(|n| n.domain == failrag_agent::int8_ops::DOMAIN).count(), 2 * summary.quantized);
 
     let agent = TractClipEmbedder::load(&out).expect("loads fused");
+    let rewrites = agent.info().rewrites;
+    assert_eq!((rewrites.int8_quantize_fused, rewrites.int8_dequantize_fused), (summary.quantized, summary.quantized), "`model info` says so");
     let side = agent.info().input_size as usize;
     let input: Vec<f32> = (0..3 * side * side).map(|i| ((i * 31 % 211) as f32 - 105.0) / 60.0).collect();
     let fused_out = agent.run_preprocessed(input.clone()).expect("runs");
