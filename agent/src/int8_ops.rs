@@ -10,6 +10,7 @@
 //! division, round half to even, the scale product before the multiply), so the fused plan computes what the file says.
 //! A group that does not have exactly the shape `model quantize` writes is left as it is.
 
+use crate::onnx_proto::{attr, default_domain, f32_values};
 use std::collections::HashMap;
 use tract_onnx::pb::{tensor_proto::DataType, ModelProto, NodeProto, TensorProto};
 use tract_onnx::tract_hir::internal::*;
@@ -71,7 +72,7 @@ impl<'a> Wiring<'a> {
     fn sole(&self, nodes: &'a [NodeProto], name: &str, op: &str) -> Option<(usize, &'a NodeProto)> {
         let i = *self.producer.get(name)?;
         let n = &nodes[i];
-        (n.op_type == op && crate::quantize::default_domain(n) && self.read_once(name)).then_some((i, n))
+        (n.op_type == op && default_domain(n) && self.read_once(name)).then_some((i, n))
     }
 
     fn read_once(&self, name: &str) -> bool {
@@ -82,19 +83,15 @@ impl<'a> Wiring<'a> {
     fn sole_reader(&self, nodes: &'a [NodeProto], name: &str, op: &str) -> Option<(usize, &'a NodeProto)> {
         let &(count, i) = self.readers.get(name)?;
         let n = nodes.get(i)?;
-        (count == 1 && n.op_type == op && crate::quantize::default_domain(n)).then_some((i, n))
+        (count == 1 && n.op_type == op && default_domain(n)).then_some((i, n))
     }
 
     fn scalar(&self, name: &str) -> Option<f32> {
-        match crate::quantize::f32_values(self.constants.get(name)?)?.as_slice() {
+        match f32_values(self.constants.get(name)?)?.as_slice() {
             [v] => Some(*v),
             _ => None,
         }
     }
-}
-
-fn int_attr(n: &NodeProto, name: &str) -> Option<i64> {
-    n.attribute.iter().find(|a| a.name == name).map(|a| a.i)
 }
 
 /// Replaces `model quantize`'s prologues and epilogues by fused nodes (see the module). Nodes keep their order: a
@@ -110,7 +107,7 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
         for (last, node) in nodes.iter().enumerate() {
             let cast = node;
             // Prologue: x_q = Cast<i8>(Round(x / s)), s = Max(ReduceMax(Abs(x)), eps) / 127.
-            if cast.op_type == "Cast" && int_attr(cast, "to") == Some(DataType::Int8 as i64) && cast.input.len() == 1 {
+            if cast.op_type == "Cast" && attr(cast, "to").map(|a| a.i) == Some(DataType::Int8 as i64) && cast.input.len() == 1 {
                 let group = (|| {
                     let (round_i, round) = wiring.sole(nodes, &cast.input[0], "Round")?;
                     let (div_i, div) = wiring.sole(nodes, round.input.first()?, "Div")?;
@@ -124,7 +121,7 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
                     let (max_i, max) = wiring.sole(nodes, scale.input.first()?, "Max")?;
                     let eps = wiring.scalar(max.input.get(1)?)?;
                     let (reduce_i, reduce) = wiring.sole(nodes, max.input.first()?, "ReduceMax")?;
-                    if int_attr(reduce, "keepdims") != Some(0) || reduce.input.len() != 1 || reduce.attribute.iter().any(|a| a.name == "axes") {
+                    if attr(reduce, "keepdims").map(|a| a.i) != Some(0) || reduce.input.len() != 1 || reduce.attribute.iter().any(|a| a.name == "axes") {
                         return None;
                     }
                     let (abs_i, abs) = wiring.sole(nodes, reduce.input.first()?, "Abs")?;
@@ -158,10 +155,10 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
             }
             // Epilogue: y = Cast<f32>(acc) * (s * w_scale), and the bias the graph adds to y right after, if any.
             let mul = node;
-            if mul.op_type == "Mul" && crate::quantize::default_domain(mul) && mul.input.len() == 2 {
+            if mul.op_type == "Mul" && default_domain(mul) && mul.input.len() == 2 {
                 let group = (|| {
                     let (yf_i, yf) = wiring.sole(nodes, &mul.input[0], "Cast")?;
-                    if int_attr(yf, "to") != Some(DataType::Float as i64) || yf.input.len() != 1 {
+                    if attr(yf, "to").map(|a| a.i) != Some(DataType::Float as i64) || yf.input.len() != 1 {
                         return None;
                     }
                     let acc = yf.input.first()?;
@@ -170,7 +167,7 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
                     }
                     let (s_i, s) = wiring.sole(nodes, &mul.input[1], "Mul")?;
                     let w_scale = wiring.constants.get(s.input.get(1)?.as_str())?;
-                    if w_scale.dims.len() != 1 || crate::quantize::f32_values(w_scale).is_none() {
+                    if w_scale.dims.len() != 1 || f32_values(w_scale).is_none() {
                         return None;
                     }
                     let y = mul.output.first()?;
@@ -183,7 +180,7 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
                             _ => return None,
                         };
                         let b = wiring.constants.get(other.as_str())?;
-                        (b.dims == w_scale.dims && crate::quantize::f32_values(b).is_some()).then_some((add_i, add, other))
+                        (b.dims == w_scale.dims && f32_values(b).is_some()).then_some((add_i, add, other))
                     });
                     let (at, output) = match bias {
                         Some((add_i, add, b)) => {

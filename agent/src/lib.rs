@@ -16,6 +16,7 @@ pub mod embed;
 pub mod fetch;
 pub mod int8_ops;
 pub mod intake;
+pub mod onnx_proto;
 pub mod patchify;
 pub mod pipeline;
 pub mod planner;

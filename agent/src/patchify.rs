@@ -8,44 +8,15 @@
 //! before tract parses it, so the NNEF cache and `model quantize` files get the same graph; the result is the same
 //! function (standard ONNX operators only).
 
-use tract_onnx::pb::{tensor_proto::DataType, type_proto, ModelProto, NodeProto, TensorProto};
+use crate::onnx_proto::{attr, default_domain, drop_unread_initializers, f32_values, ints_attribute, node, tensor};
+use tract_onnx::pb::{tensor_proto::DataType, type_proto, ModelProto, NodeProto};
 
 fn ints<'a>(n: &'a NodeProto, name: &str) -> Option<&'a [i64]> {
-    n.attribute.iter().find(|a| a.name == name).map(|a| a.ints.as_slice())
+    attr(n, name).map(|a| a.ints.as_slice())
 }
 
-fn int(n: &NodeProto, name: &str) -> Option<i64> {
-    n.attribute.iter().find(|a| a.name == name).map(|a| a.i)
-}
-
-fn shape_tensor(name: &str, dims: &[i64]) -> TensorProto {
-    TensorProto {
-        name: name.into(),
-        data_type: DataType::Int64 as i32,
-        dims: vec![dims.len() as i64],
-        raw_data: dims.iter().flat_map(|d| d.to_le_bytes()).collect(),
-        ..Default::default()
-    }
-}
-
-fn node(op: &str, inputs: &[&str], output: &str, perm: Option<&[i64]>) -> NodeProto {
-    NodeProto {
-        op_type: op.into(),
-        name: format!("{output}_node"),
-        input: inputs.iter().map(|s| s.to_string()).collect(),
-        output: vec![output.into()],
-        attribute: perm
-            .map(|p| {
-                vec![tract_onnx::pb::AttributeProto {
-                    name: "perm".into(),
-                    r#type: tract_onnx::pb::attribute_proto::AttributeType::Ints as i32,
-                    ints: p.to_vec(),
-                    ..Default::default()
-                }]
-            })
-            .unwrap_or_default(),
-        ..Default::default()
-    }
+fn shape_tensor(name: &str, dims: &[i64]) -> tract_onnx::pb::TensorProto {
+    tensor(name, DataType::Int64, vec![dims.len() as i64], dims.iter().flat_map(|d| d.to_le_bytes()).collect())
 }
 
 /// The image input's spatial size from the graph, `default` where the file leaves it symbolic (as the loader does).
@@ -88,7 +59,7 @@ pub fn patchify(model: &mut ModelProto, default_side: i64) -> usize {
     for (i, conv) in std::mem::take(&mut graph.node).into_iter().enumerate() {
         let plan = (|| {
             let input = conv.input.first()?;
-            if conv.op_type != "Conv" || !crate::quantize::default_domain(&conv) || !same_shape.contains(input) || conv.output.len() != 1 {
+            if conv.op_type != "Conv" || !default_domain(&conv) || !same_shape.contains(input) || conv.output.len() != 1 {
                 return None;
             }
             let weight = graph.initializer.iter().find(|t| Some(&t.name) == conv.input.get(1))?;
@@ -97,16 +68,16 @@ pub fn patchify(model: &mut ModelProto, default_side: i64) -> usize {
             let strides_ok = ints(&conv, "strides") == Some(&[kh, kw][..]);
             let pads_ok = ints(&conv, "pads").is_none_or(|p| p.iter().all(|&p| p == 0));
             let dilations_ok = ints(&conv, "dilations").is_none_or(|d| d.iter().all(|&d| d == 1));
-            let auto_pad_ok = conv.attribute.iter().find(|a| a.name == "auto_pad").is_none_or(|a| a.s.is_empty() || a.s == b"NOTSET");
-            let shape_ok = c == channels && kh > 0 && kw > 0 && h % kh == 0 && w % kw == 0 && int(&conv, "group").unwrap_or(1) == 1;
+            let auto_pad_ok = attr(&conv, "auto_pad").is_none_or(|a| a.s.is_empty() || a.s == b"NOTSET");
+            let shape_ok = c == channels && kh > 0 && kw > 0 && h % kh == 0 && w % kw == 0 && attr(&conv, "group").map_or(1, |a| a.i) == 1;
             if !(kernel_ok && strides_ok && pads_ok && dilations_ok && auto_pad_ok && shape_ok) {
                 return None;
             }
-            let values = crate::quantize::f32_values(weight)?;
+            let values = f32_values(weight)?;
             let bias = match conv.input.get(2).filter(|b| !b.is_empty()) {
                 Some(b) => {
                     let t = graph.initializer.iter().find(|t| &t.name == b)?;
-                    if t.dims != [o] || crate::quantize::f32_values(t).is_none() {
+                    if t.dims != [o] || f32_values(t).is_none() {
                         return None;
                     }
                     Some(b.clone())
@@ -130,36 +101,27 @@ pub fn patchify(model: &mut ModelProto, default_side: i64) -> usize {
                 wt[ki * o_us + oi] = *v;
             }
         }
-        new_initializers.push(TensorProto {
-            name: name("weight"),
-            data_type: DataType::Float as i32,
-            dims: vec![k, o],
-            raw_data: wt.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            ..Default::default()
-        });
+        new_initializers.push(tensor(&name("weight"), DataType::Float, vec![k, o], wt.iter().flat_map(|v| v.to_le_bytes()).collect()));
         new_initializers.push(shape_tensor(&name("patches_shape"), &[0, c, ph, kh, pw, kw]));
         new_initializers.push(shape_tensor(&name("tokens_shape"), &[0, ph * pw, k]));
         new_initializers.push(shape_tensor(&name("map_shape"), &[0, o, ph, pw]));
         let projected = if bias.is_some() { name("projected") } else { name("embedded") };
-        nodes.push(node("Reshape", &[&conv.input[0], &name("patches_shape")], &name("patches"), None));
-        nodes.push(node("Transpose", &[&name("patches")], &name("patches_t"), Some(&[0, 2, 4, 1, 3, 5])));
-        nodes.push(node("Reshape", &[&name("patches_t"), &name("tokens_shape")], &name("tokens"), None));
-        nodes.push(node("MatMul", &[&name("tokens"), &name("weight")], &projected, None));
+        nodes.push(node("Reshape", &[&conv.input[0], &name("patches_shape")], &name("patches"), vec![]));
+        nodes.push(node("Transpose", &[&name("patches")], &name("patches_t"), vec![ints_attribute("perm", &[0, 2, 4, 1, 3, 5])]));
+        nodes.push(node("Reshape", &[&name("patches_t"), &name("tokens_shape")], &name("tokens"), vec![]));
+        nodes.push(node("MatMul", &[&name("tokens"), &name("weight")], &projected, vec![]));
         if let Some(b) = &bias {
-            nodes.push(node("Add", &[&projected, b], &name("embedded"), None));
+            nodes.push(node("Add", &[&projected, b], &name("embedded"), vec![]));
         }
-        nodes.push(node("Transpose", &[&name("embedded")], &name("embedded_t"), Some(&[0, 2, 1])));
-        nodes.push(node("Reshape", &[&name("embedded_t"), &name("map_shape")], &conv.output[0], None));
+        nodes.push(node("Transpose", &[&name("embedded")], &name("embedded_t"), vec![ints_attribute("perm", &[0, 2, 1])]));
+        nodes.push(node("Reshape", &[&name("embedded_t"), &name("map_shape")], &conv.output[0], vec![]));
         rewritten += 1;
     }
     graph.node = nodes;
     graph.initializer.extend(new_initializers);
     if rewritten > 0 {
-        // The convolution weights nothing reads any more (and, in IR < 4 files, their entries among the inputs).
-        let read: std::collections::HashSet<String> = graph.node.iter().flat_map(|n| n.input.iter().cloned()).collect();
-        let unread: Vec<String> = graph.initializer.iter().filter(|t| !read.contains(&t.name)).map(|t| t.name.clone()).collect();
-        graph.initializer.retain(|t| read.contains(&t.name));
-        graph.input.retain(|i| !unread.contains(&i.name));
+        // The convolution weights nothing reads any more.
+        drop_unread_initializers(graph);
     }
     rewritten
 }
@@ -167,11 +129,7 @@ pub fn patchify(model: &mut ModelProto, default_side: i64) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tract_onnx::pb::{tensor_shape_proto, AttributeProto, GraphProto, TensorShapeProto, TypeProto, ValueInfoProto};
-
-    fn ints_attr(name: &str, v: &[i64]) -> AttributeProto {
-        AttributeProto { name: name.into(), ints: v.to_vec(), ..Default::default() }
-    }
+    use tract_onnx::pb::{tensor_shape_proto, GraphProto, TensorProto, TensorShapeProto, TypeProto, ValueInfoProto};
 
     fn model(strides: &[i64], pads: &[i64]) -> ModelProto {
         let dim = |v: i64| tensor_shape_proto::Dimension { value: Some(tensor_shape_proto::dimension::Value::DimValue(v)), ..Default::default() };
@@ -192,7 +150,7 @@ mod tests {
             op_type: "Conv".into(),
             input: vec!["pixels".into(), "w".into(), "b".into()],
             output: vec!["map".into()],
-            attribute: vec![ints_attr("kernel_shape", &[4, 4]), ints_attr("strides", strides), ints_attr("pads", pads)],
+            attribute: vec![ints_attribute("kernel_shape", &[4, 4]), ints_attribute("strides", strides), ints_attribute("pads", pads)],
             ..Default::default()
         };
         ModelProto {

@@ -22,10 +22,8 @@ use anyhow::{bail, Context, Result};
 use prost::Message;
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
-use tract_onnx::pb::{
-    attribute_proto::AttributeType, tensor_proto::DataType, AttributeProto, ModelProto, NodeProto, StringStringEntryProto, TensorProto,
-    ValueInfoProto,
-};
+use crate::onnx_proto::{attr, default_domain, drop_unread_initializers, f32_values, int_attribute, node, read_names, tensor};
+use tract_onnx::pb::{tensor_proto::DataType, ModelProto, NodeProto, StringStringEntryProto, TensorProto};
 
 /// Written into the model's `metadata_props` so `model info` and people can tell a quantized file.
 pub const METADATA_KEY: &str = "failrag.quantization";
@@ -45,40 +43,6 @@ pub struct QuantizeSummary {
     /// Weight bytes before and after.
     pub weight_bytes_f32: u64,
     pub weight_bytes_int8: u64,
-}
-
-pub(crate) fn f32_values(t: &TensorProto) -> Option<Vec<f32>> {
-    if t.data_type != DataType::Float as i32 || t.data_location == Some(1) {
-        return None;
-    }
-    // Checked: the dimensions come from the file.
-    let n = t.dims.iter().try_fold(1usize, |n, &d| n.checked_mul(usize::try_from(d).ok()?))?;
-    if !t.raw_data.is_empty() {
-        if Some(t.raw_data.len()) != n.checked_mul(4) {
-            return None;
-        }
-        return Some(t.raw_data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect());
-    }
-    (t.float_data.len() == n).then(|| t.float_data.clone())
-}
-
-fn tensor(name: &str, data_type: DataType, dims: Vec<i64>, raw: Vec<u8>) -> TensorProto {
-    TensorProto { name: name.to_string(), data_type: data_type as i32, dims, raw_data: raw, ..Default::default() }
-}
-
-fn node(op: &str, inputs: &[&str], output: &str, attribute: Vec<AttributeProto>) -> NodeProto {
-    NodeProto {
-        op_type: op.to_string(),
-        name: format!("{output}_node"),
-        input: inputs.iter().map(|s| s.to_string()).collect(),
-        output: vec![output.to_string()],
-        attribute,
-        ..Default::default()
-    }
-}
-
-fn int_attr(name: &str, value: i64) -> AttributeProto {
-    AttributeProto { name: name.to_string(), r#type: AttributeType::Int as i32, i: value, ..Default::default() }
 }
 
 /// Quantizes `W` (row-major `k × n`) per output column: returns the int8 values and the `n` scales.
@@ -109,14 +73,6 @@ enum Operand {
     Dynamic,
     /// Constant, but not something the rewrite handles (not 2-D, not f32, stored outside the file).
     Unsupported,
-}
-
-pub(crate) fn default_domain(n: &NodeProto) -> bool {
-    n.domain.is_empty() || n.domain == "ai.onnx"
-}
-
-fn attr<'a>(n: &'a NodeProto, name: &str) -> Option<&'a AttributeProto> {
-    n.attribute.iter().find(|a| a.name == name)
 }
 
 fn int64_values(t: &TensorProto) -> Option<Vec<i64>> {
@@ -219,10 +175,6 @@ impl<'a> Constants<'a> {
 }
 
 /// Every value some node reads or the graph outputs (fields apart, so the initializers can change meanwhile).
-fn read_names<'a>(nodes: &'a [NodeProto], outputs: &'a [ValueInfoProto]) -> HashSet<&'a str> {
-    nodes.iter().flat_map(|n| n.input.iter().map(String::as_str)).chain(outputs.iter().map(|o| o.name.as_str())).collect()
-}
-
 /// Rewrites `model` in place.
 pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
     if model.metadata_props.iter().any(|p| p.key == METADATA_KEY) {
@@ -290,14 +242,14 @@ pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
         nodes.extend([
             node("Abs", &[x], &abs, vec![]),
             // No axes: the maximum over the whole tensor, the same in every opset.
-            node("ReduceMax", &[&abs], &amax, vec![int_attr("keepdims", 0)]),
+            node("ReduceMax", &[&abs], &amax, vec![int_attribute("keepdims", 0)]),
             node("Max", &[&amax, &eps], &amax_eps, vec![]),
             node("Div", &[&amax_eps, &c127], &xs, vec![]),
             node("Div", &[x, &xs], &xd, vec![]),
             node("Round", &[&xd], &xr, vec![]),
-            node("Cast", &[&xr], &xq, vec![int_attr("to", DataType::Int8 as i64)]),
+            node("Cast", &[&xr], &xq, vec![int_attribute("to", DataType::Int8 as i64)]),
             node("MatMulInteger", &[&xq, &wq], &yi, vec![]),
-            node("Cast", &[&yi], &yf, vec![int_attr("to", DataType::Float as i64)]),
+            node("Cast", &[&yi], &yf, vec![int_attribute("to", DataType::Float as i64)]),
             node("Mul", &[&xs, &ws], &s, vec![]),
             NodeProto { op_type: "Mul".into(), name: n.name.clone(), input: vec![yf, s], output: n.output.clone(), ..Default::default() },
         ]);
@@ -313,14 +265,7 @@ pub fn quantize_model(model: &mut ModelProto) -> Result<QuantizeSummary> {
             break;
         }
     }
-    let used = read_names(&graph.node, &graph.output);
-    let (kept, dropped): (Vec<TensorProto>, Vec<TensorProto>) =
-        std::mem::take(&mut graph.initializer).into_iter().partition(|t| used.contains(t.name.as_str()));
-    // Files of IR version < 4 also list every initializer among the graph's inputs; a dropped one must go there too,
-    // or it would become an input the encoder asks for.
-    let dropped: HashSet<String> = dropped.into_iter().map(|t| t.name).collect();
-    graph.input.retain(|i| !dropped.contains(&i.name));
-    graph.initializer = kept;
+    drop_unread_initializers(graph);
     graph.initializer.extend(new_initializers);
     model.metadata_props.push(StringStringEntryProto { key: METADATA_KEY.into(), value: METADATA_VALUE.into() });
     Ok(summary)
@@ -369,6 +314,7 @@ fn write_atomically(target: &Path, bytes: &[u8]) -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tract_onnx::pb::{attribute_proto::AttributeType, AttributeProto};
 
     #[test]
     fn column_scales_bound_the_rounding_error() {
@@ -413,7 +359,7 @@ mod tests {
             ],
             ..Default::default()
         };
-        let mut split = node("Split", &["w"], "p0", vec![int_attr("axis", 0), int_attr("num_outputs", 3)]);
+        let mut split = node("Split", &["w"], "p0", vec![int_attribute("axis", 0), int_attribute("num_outputs", 3)]);
         split.output = vec!["p0".into(), "p1".into(), "p2".into()];
         let constant = NodeProto {
             op_type: "Constant".into(),
