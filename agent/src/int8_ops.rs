@@ -11,8 +11,8 @@
 //! A group that does not have exactly the shape `model quantize` writes is left as it is.
 
 use crate::onnx_proto::{attr, default_domain, f32_values};
-use std::collections::HashMap;
-use tract_onnx::pb::{tensor_proto::DataType, ModelProto, NodeProto, TensorProto};
+use std::collections::{HashMap, HashSet};
+use tract_onnx::pb::{tensor_proto::DataType, GraphProto, ModelProto, NodeProto, TensorProto};
 use tract_onnx::tract_hir::internal::*;
 
 /// The ONNX domain of the fused nodes (never written to a file: they exist only between [`fuse`] and tract's parser).
@@ -45,8 +45,7 @@ struct Wiring<'a> {
 }
 
 impl<'a> Wiring<'a> {
-    fn new(model: &'a ModelProto) -> Option<Self> {
-        let graph = model.graph.as_ref()?;
+    fn new(graph: &'a GraphProto) -> Self {
         let mut producer = HashMap::new();
         let mut readers: HashMap<&str, (usize, usize)> = HashMap::new();
         let mut read = |name: &'a str, by: usize| {
@@ -65,7 +64,7 @@ impl<'a> Wiring<'a> {
             read(o.name.as_str(), usize::MAX);
         }
         let constants = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
-        Some(Wiring { producer, readers, constants })
+        Wiring { producer, readers, constants }
     }
 
     /// The node that makes `name`, if it has this operator type and its output is read only once.
@@ -94,127 +93,40 @@ impl<'a> Wiring<'a> {
     }
 }
 
-/// Replaces `model quantize`'s prologues and epilogues by fused nodes (see the module). Nodes keep their order: a
-/// fused node takes the place of the last node of its group, where all its inputs exist.
+/// A group of nodes [`fuse`] replaces: the fused node, the position it takes (the group's last node, where all its
+/// inputs exist) and the other positions it empties.
+struct Group {
+    node: NodeProto,
+    at: usize,
+    removed: Vec<usize>,
+}
+
+/// Replaces `model quantize`'s prologues and epilogues by fused nodes (see the module). Nodes keep their order.
 pub fn fuse(model: &mut ModelProto) -> Fused {
     let mut fused = Fused::default();
-    let (replace, remove) = {
-        let Some(wiring) = Wiring::new(model) else { return fused };
-        let Some(graph) = model.graph.as_ref() else { return fused };
+    let Some(graph) = model.graph.as_mut() else { return fused };
+    let (mut replace, remove) = {
+        let wiring = Wiring::new(graph);
         let nodes = graph.node.as_slice();
         let mut replace: HashMap<usize, NodeProto> = HashMap::new();
-        let mut remove = Vec::new();
-        for (last, node) in nodes.iter().enumerate() {
-            let cast = node;
-            // Prologue: x_q = Cast<i8>(Round(x / s)), s = Max(ReduceMax(Abs(x)), eps) / 127.
-            if cast.op_type == "Cast" && attr(cast, "to").map(|a| a.i) == Some(DataType::Int8 as i64) && cast.input.len() == 1 {
-                let group = (|| {
-                    let (round_i, round) = wiring.sole(nodes, &cast.input[0], "Round")?;
-                    let (div_i, div) = wiring.sole(nodes, round.input.first()?, "Div")?;
-                    let (x, s) = (div.input.first()?, div.input.get(1)?);
-                    // s is read here and by the epilogues: not `sole`.
-                    let scale_i = *wiring.producer.get(s.as_str())?;
-                    let scale = &nodes[scale_i];
-                    if scale.op_type != "Div" || wiring.scalar(scale.input.get(1)?) != Some(127.0) {
-                        return None;
-                    }
-                    let (max_i, max) = wiring.sole(nodes, scale.input.first()?, "Max")?;
-                    let eps = wiring.scalar(max.input.get(1)?)?;
-                    let (reduce_i, reduce) = wiring.sole(nodes, max.input.first()?, "ReduceMax")?;
-                    if attr(reduce, "keepdims").map(|a| a.i) != Some(0) || reduce.input.len() != 1 || reduce.attribute.iter().any(|a| a.name == "axes") {
-                        return None;
-                    }
-                    let (abs_i, abs) = wiring.sole(nodes, reduce.input.first()?, "Abs")?;
-                    if abs.input.first() != Some(x) {
-                        return None;
-                    }
-                    let node = NodeProto {
-                        op_type: QUANTIZE.into(),
-                        domain: DOMAIN.into(),
-                        name: format!("{}.fused", cast.output.first()?),
-                        input: vec![x.clone()],
-                        output: vec![cast.output.first()?.clone(), s.clone()],
-                        attribute: vec![tract_onnx::pb::AttributeProto {
-                            name: "eps".into(),
-                            r#type: tract_onnx::pb::attribute_proto::AttributeType::Float as i32,
-                            f: eps,
-                            ..Default::default()
-                        }],
-                        ..Default::default()
-                    };
-                    Some((node, [round_i, div_i, scale_i, max_i, reduce_i, abs_i]))
-                })();
-                if let Some((node, group)) = group {
-                    // Also make sure no other group already took one of these nodes.
-                    if group.iter().all(|i| !remove.contains(i) && !replace.contains_key(i)) {
-                        replace.insert(last, node);
-                        remove.extend(group);
-                        fused.quantize += 1;
-                    }
-                }
+        let mut remove: HashSet<usize> = HashSet::new();
+        for i in 0..nodes.len() {
+            let Some(group) = prologue(&wiring, nodes, i).or_else(|| epilogue(&wiring, nodes, i)) else { continue };
+            // A node already taken by another group stays there.
+            let free = |j: &usize| !remove.contains(j) && !replace.contains_key(j);
+            if !free(&group.at) || !group.removed.iter().all(free) {
+                continue;
             }
-            // Epilogue: y = Cast<f32>(acc) * (s * w_scale), and the bias the graph adds to y right after, if any.
-            let mul = node;
-            if mul.op_type == "Mul" && default_domain(mul) && mul.input.len() == 2 {
-                let group = (|| {
-                    let (yf_i, yf) = wiring.sole(nodes, &mul.input[0], "Cast")?;
-                    if attr(yf, "to").map(|a| a.i) != Some(DataType::Float as i64) || yf.input.len() != 1 {
-                        return None;
-                    }
-                    let acc = yf.input.first()?;
-                    if nodes.get(*wiring.producer.get(acc.as_str())?)?.op_type != "MatMulInteger" {
-                        return None;
-                    }
-                    let (s_i, s) = wiring.sole(nodes, &mul.input[1], "Mul")?;
-                    let w_scale = wiring.constants.get(s.input.get(1)?.as_str())?;
-                    if w_scale.dims.len() != 1 || f32_values(w_scale).is_none() {
-                        return None;
-                    }
-                    let y = mul.output.first()?;
-                    let mut input = vec![acc.clone(), s.input.first()?.clone(), s.input.get(1)?.clone()];
-                    let (at, output, mut removed) = (last, mul.output.clone(), vec![yf_i, s_i]);
-                    let bias = wiring.sole_reader(nodes, y, "Add").and_then(|(add_i, add)| {
-                        let other = match add.input.as_slice() {
-                            [a, b] if a == y => b,
-                            [a, b] if b == y => a,
-                            _ => return None,
-                        };
-                        let b = wiring.constants.get(other.as_str())?;
-                        (b.dims == w_scale.dims && f32_values(b).is_some()).then_some((add_i, add, other))
-                    });
-                    let (at, output) = match bias {
-                        Some((add_i, add, b)) => {
-                            input.push(b.clone());
-                            removed.push(last);
-                            (add_i, add.output.clone())
-                        }
-                        None => (at, output),
-                    };
-                    let node = NodeProto {
-                        op_type: DEQUANTIZE.into(),
-                        domain: DOMAIN.into(),
-                        name: format!("{}.fused", output.first()?),
-                        input,
-                        output,
-                        ..Default::default()
-                    };
-                    Some((node, at, removed))
-                })();
-                if let Some((node, at, group)) = group {
-                    let free = |i: &usize| !remove.contains(i) && !replace.contains_key(i);
-                    if group.iter().all(free) && free(&at) && free(&last) {
-                        replace.insert(at, node);
-                        remove.extend(group);
-                        fused.dequantize += 1;
-                    }
-                }
+            if group.node.op_type == QUANTIZE {
+                fused.quantize += 1;
+            } else {
+                fused.dequantize += 1;
             }
+            remove.extend(group.removed);
+            replace.insert(group.at, group.node);
         }
         (replace, remove)
     };
-    let Some(graph) = model.graph.as_mut() else { return fused };
-    let remove: std::collections::HashSet<usize> = remove.into_iter().collect();
-    let mut replace = replace;
     graph.node = std::mem::take(&mut graph.node)
         .into_iter()
         .enumerate()
@@ -222,6 +134,98 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
         .map(|(i, n)| replace.remove(&i).unwrap_or(n))
         .collect();
     fused
+}
+
+/// The prologue ending at node `i`: `x_q = Cast<i8>(Round(x / s))`, `s = Max(ReduceMax(Abs(x)), eps) / 127`.
+fn prologue(wiring: &Wiring, nodes: &[NodeProto], i: usize) -> Option<Group> {
+    let cast = &nodes[i];
+    if cast.op_type != "Cast" || attr(cast, "to").map(|a| a.i) != Some(DataType::Int8 as i64) || cast.input.len() != 1 {
+        return None;
+    }
+    let (round_i, round) = wiring.sole(nodes, &cast.input[0], "Round")?;
+    let (div_i, div) = wiring.sole(nodes, round.input.first()?, "Div")?;
+    let (x, s) = (div.input.first()?, div.input.get(1)?);
+    // s is read here and by the epilogues: not `sole`.
+    let scale_i = *wiring.producer.get(s.as_str())?;
+    let scale = &nodes[scale_i];
+    if scale.op_type != "Div" || wiring.scalar(scale.input.get(1)?) != Some(127.0) {
+        return None;
+    }
+    let (max_i, max) = wiring.sole(nodes, scale.input.first()?, "Max")?;
+    let eps = wiring.scalar(max.input.get(1)?)?;
+    let (reduce_i, reduce) = wiring.sole(nodes, max.input.first()?, "ReduceMax")?;
+    if attr(reduce, "keepdims").map(|a| a.i) != Some(0) || reduce.input.len() != 1 || attr(reduce, "axes").is_some() {
+        return None;
+    }
+    let (abs_i, abs) = wiring.sole(nodes, reduce.input.first()?, "Abs")?;
+    if abs.input.first() != Some(x) {
+        return None;
+    }
+    let node = NodeProto {
+        op_type: QUANTIZE.into(),
+        domain: DOMAIN.into(),
+        name: format!("{}.fused", cast.output.first()?),
+        input: vec![x.clone()],
+        output: vec![cast.output.first()?.clone(), s.clone()],
+        attribute: vec![tract_onnx::pb::AttributeProto {
+            name: "eps".into(),
+            r#type: tract_onnx::pb::attribute_proto::AttributeType::Float as i32,
+            f: eps,
+            ..Default::default()
+        }],
+        ..Default::default()
+    };
+    Some(Group { node, at: i, removed: vec![round_i, div_i, scale_i, max_i, reduce_i, abs_i] })
+}
+
+/// The epilogue ending at node `i`: `y = Cast<f32>(acc) * (s * w_scale)`, and the bias the graph adds to y right
+/// after, if any (then the group ends at that `Add`).
+fn epilogue(wiring: &Wiring, nodes: &[NodeProto], i: usize) -> Option<Group> {
+    let mul = &nodes[i];
+    if mul.op_type != "Mul" || !default_domain(mul) || mul.input.len() != 2 {
+        return None;
+    }
+    let (yf_i, yf) = wiring.sole(nodes, &mul.input[0], "Cast")?;
+    if attr(yf, "to").map(|a| a.i) != Some(DataType::Float as i64) || yf.input.len() != 1 {
+        return None;
+    }
+    let acc = yf.input.first()?;
+    if nodes.get(*wiring.producer.get(acc.as_str())?)?.op_type != "MatMulInteger" {
+        return None;
+    }
+    let (s_i, s) = wiring.sole(nodes, &mul.input[1], "Mul")?;
+    let w_scale = wiring.constants.get(s.input.get(1)?.as_str())?;
+    if w_scale.dims.len() != 1 || f32_values(w_scale).is_none() {
+        return None;
+    }
+    let y = mul.output.first()?;
+    let bias = wiring.sole_reader(nodes, y, "Add").and_then(|(add_i, add)| {
+        let other = match add.input.as_slice() {
+            [a, b] if a == y => b,
+            [a, b] if b == y => a,
+            _ => return None,
+        };
+        let b = wiring.constants.get(other.as_str())?;
+        (b.dims == w_scale.dims && f32_values(b).is_some()).then_some((add_i, add, other))
+    });
+    let mut input = vec![acc.clone(), s.input.first()?.clone(), s.input.get(1)?.clone()];
+    let mut group = Group { node: NodeProto::default(), at: i, removed: vec![yf_i, s_i] };
+    let mut output = mul.output.clone();
+    if let Some((add_i, add, b)) = bias {
+        input.push(b.clone());
+        group.removed.push(i);
+        group.at = add_i;
+        output = add.output.clone();
+    }
+    group.node = NodeProto {
+        op_type: DEQUANTIZE.into(),
+        domain: DOMAIN.into(),
+        name: format!("{}.fused", output.first()?),
+        input,
+        output,
+        ..Default::default()
+    };
+    Some(group)
 }
 
 /// `x ↦ (Cast<i8>(Round(x / s)), s)` with `s = max(max|x|, eps) / 127`: the prologue as one inference-time op.
