@@ -270,8 +270,7 @@ impl TractClipEmbedder {
 
     /// Runs the model on an already preprocessed 1×3×S×S tensor and returns the raw (unnormalised) output.
     pub fn run_preprocessed(&self, data: Vec<f32>) -> Result<Vec<f32>> {
-        let side = self.identity.input_size as usize;
-        let tensor = Tensor::from_shape(&[1, 3, side, side], &data)?;
+        let tensor = self.input_tensor(data)?;
         // The whole inference runs on a pool thread, not only its matmuls. Why: called from outside, the caller
         // thread would do the ops between matmuls while the pool's N threads, done with the last matmul, still
         // spin waiting for work, so N + 1 threads compete for N cores and the second core bought almost nothing
@@ -283,12 +282,20 @@ impl TractClipEmbedder {
         Ok(view.iter().copied().collect())
     }
 
+    /// The 1×3×S×S input tensor, taking the preprocessed values without a copy.
+    fn input_tensor(&self, data: Vec<f32>) -> Result<Tensor> {
+        let side = self.identity.input_size as usize;
+        let len = data.len();
+        let array = tract_ndarray::Array4::from_shape_vec((1, 3, side, side), data)
+            .map_err(|_| anyhow::anyhow!("{len} input values for a 1x3x{side}x{side} tensor"))?;
+        Ok(array.into_tensor())
+    }
+
     /// Runs once like [`run_preprocessed`](Self::run_preprocessed), timing every node; returns the time per operator
     /// kind, slowest first. Why: the forward pass is a few hundred nodes, and where the time goes decides what to
     /// optimise.
     pub fn profile_preprocessed(&self, data: Vec<f32>) -> Result<Vec<OpTime>> {
-        let side = self.identity.input_size as usize;
-        let tensor = Tensor::from_shape(&[1, 3, side, side], &data)?;
+        let tensor = self.input_tensor(data)?;
         let plan = &self.plan;
         let run = move || -> TractResult<Vec<OpTime>> {
             let mut state = TypedSimpleState::new(plan)?;

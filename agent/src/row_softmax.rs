@@ -66,7 +66,7 @@ impl EvalOp for RowSoftmax {
         let mut output = input.into_tensor();
         if row_len > 0 {
             let mut plain = output.try_as_plain_ram_mut()?;
-            softmax_rows(plain.as_slice_mut::<f32>()?, row_len);
+            plain.as_slice_mut::<f32>()?.chunks_exact_mut(row_len).for_each(softmax_row);
         }
         Ok(tvec!(output.into_tvalue()))
     }
@@ -85,11 +85,6 @@ impl TypedOp for RowSoftmax {
 }
 
 const LANES: usize = 16;
-
-/// [`softmax_row`] over each row of `row_len` values.
-pub fn softmax_rows(data: &mut [f32], row_len: usize) {
-    data.chunks_exact_mut(row_len.max(1)).for_each(softmax_row);
-}
 
 /// In place: `row[i] = exp(row[i] - max) / Σ exp(row[j] - max)`. NaN in, NaN out (as a softmax should).
 #[inline(always)]
