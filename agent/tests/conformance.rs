@@ -4,6 +4,8 @@
 use failrag_agent::embed::{l2_normalise, Embedder, TractClipEmbedder};
 use failrag_agent::preprocess::to_clip_tensor;
 use std::path::{Path, PathBuf};
+mod common;
+use common::cosine;
 
 fn conformance_dir() -> Option<PathBuf> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/conformance/clip");
@@ -32,13 +34,6 @@ fn golden_embedding(model: &serde_json::Value) -> Vec<f32> {
 fn preprocessed(dir: &Path) -> Vec<f32> {
     let bytes = std::fs::read(dir.join("grid-640x240.preprocessed.f32le")).expect("f32le");
     bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
-}
-
-fn cosine(a: &[f32], b: &[f32]) -> f32 {
-    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
-    let na = a.iter().map(|x| x * x).sum::<f32>().sqrt();
-    let nb = b.iter().map(|x| x * x).sum::<f32>().sqrt();
-    dot / (na * nb)
 }
 
 #[test]

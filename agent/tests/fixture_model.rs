@@ -2,15 +2,13 @@
 //! deterministic, L2-normalised, and different images give different embeddings.
 
 use failrag_agent::embed::{Embedder, TractClipEmbedder};
-use std::path::PathBuf;
 
-fn fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
-}
+mod common;
+use common::fixture_model;
 
 #[test]
 fn fixture_encoder_embeds_deterministically() {
-    let m = TractClipEmbedder::load(&fixture()).expect("loads");
+    let m = TractClipEmbedder::load(&fixture_model()).expect("loads");
     assert_eq!(m.info().input_size, 224);
     assert_eq!(m.info().embedding_dim, 32);
     let a = image::RgbImage::from_fn(300, 200, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 90]));
@@ -38,7 +36,7 @@ fn unloadable_files_get_a_clear_error() {
 /// The plan runs the agent's row softmax in place of tract's, and the per-operator profile accounts for every node.
 #[test]
 fn the_profile_shows_where_the_forward_pass_goes() {
-    let m = TractClipEmbedder::load(&fixture()).expect("loads");
+    let m = TractClipEmbedder::load(&fixture_model()).expect("loads");
     let side = m.info().input_size as usize;
     let input: Vec<f32> = (0..3 * side * side).map(|i| ((i % 97) as f32 - 48.0) / 40.0).collect();
     let ops = m.profile_preprocessed(input.clone()).expect("profiles");

@@ -4,10 +4,8 @@
 
 use failrag_agent::embed::{Embedder, TractClipEmbedder};
 use std::path::{Path, PathBuf};
-
-fn fixture_model() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
-}
+mod common;
+use common::fixture_model;
 
 fn image() -> image::RgbImage {
     image::RgbImage::from_fn(320, 240, |x, y| image::Rgb([(x % 200) as u8, (y % 180) as u8, ((x * y) % 250) as u8]))

@@ -4,18 +4,9 @@
 
 use failrag_agent::embed::{Embedder, TractClipEmbedder};
 use failrag_agent::quantize::quantize_file;
-use std::path::{Path, PathBuf};
-
-fn cosine(a: &[f32], b: &[f32]) -> f32 {
-    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
-    let na = a.iter().map(|x| x * x).sum::<f32>().sqrt();
-    let nb = b.iter().map(|x| x * x).sum::<f32>().sqrt();
-    dot / (na * nb)
-}
-
-fn fixture_model() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
-}
+use std::path::Path;
+mod common;
+use common::{cosine, fixture_model};
 
 #[test]
 fn quantized_fixture_embeds_images_through_the_agent_path() {
