@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use failrag_index::ModelIdentity;
 use image::RgbImage;
 use sha2::{Digest, Sha256};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_hir::internal::{DimLike, Factoid};
@@ -40,7 +40,7 @@ pub struct ModelInfo {
     pub rewrites: Rewrites,
 }
 
-/// Counts of the loader's graph rewrites (patchify.rs, int8_ops.rs, row_softmax.rs).
+/// Counts of the loader's graph rewrites (patchify.rs, int8_ops.rs, row_softmax.rs, dense.rs).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Rewrites {
     /// Patch-embedding convolutions run as matmuls.
@@ -50,6 +50,19 @@ pub struct Rewrites {
     pub int8_dequantize_fused: usize,
     /// Softmaxes run by the agent's row softmax.
     pub row_softmaxes: usize,
+    /// f32 matmuls with a constant weight (every projection and MLP layer) run by the agent's AVX-512 kernel.
+    #[serde(default)]
+    pub agent_matmuls: usize,
+}
+
+/// How [`TractClipEmbedder::load_with`] builds the plan.
+#[derive(Debug, Clone, Default)]
+pub struct LoadOptions {
+    /// NNEF cache folder (see [`TractClipEmbedder::load_cached`]); `None`: no cache.
+    pub cache_dir: Option<PathBuf>,
+    /// Leave the constant-weight matmuls to tract's kernel instead of the agent's (dense.rs): config `tract_matmul`,
+    /// `model bench --tract-matmul`. The agent's kernel is used only where the CPU has AVX-512F either way.
+    pub tract_matmul: bool,
 }
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -111,6 +124,12 @@ impl TractClipEmbedder {
     /// parallel, because it ties the model to its index), so a changed model file is never served from a stale
     /// entry. A cache that cannot be read or written is logged and ignored.
     pub fn load_cached(path: &Path, cache_dir: Option<&Path>) -> Result<Self> {
+        Self::load_with(path, &LoadOptions { cache_dir: cache_dir.map(Path::to_path_buf), ..LoadOptions::default() })
+    }
+
+    /// Loads with the options given (cache, matmul kernel).
+    pub fn load_with(path: &Path, options: &LoadOptions) -> Result<Self> {
+        let cache_dir = options.cache_dir.as_deref();
         let t = std::time::Instant::now();
         // The digest is computed while tract reads the same file.
         let hashing = {
@@ -147,6 +166,10 @@ impl TractClipEmbedder {
             (Some(e), false) => e.store(&model, &info),
             _ => {}
         }
+        // After the cache store: the cache holds tract's graph, and the agent's operators (which have no NNEF form)
+        // are put in on every load.
+        let mut model = model;
+        info.rewrites.agent_matmuls = if options.tract_matmul { 0 } else { crate::dense::substitute(&mut model)? };
         let mut optimised =
             model.into_optimized().map_err(|e| anyhow::anyhow!("{e:?}")).context("tract cannot optimise the model")?;
         info.rewrites.row_softmaxes = crate::row_softmax::substitute(&mut optimised)?;
@@ -325,12 +348,59 @@ pub struct OpTime {
     pub ms: f64,
 }
 
-/// Runs `work` on a worker of tract's pool (see [`TractClipEmbedder::run_preprocessed`] for why).
+/// Runs `work` on a worker of tract's pool (see [`TractClipEmbedder::run_preprocessed`] for why), with the pool's
+/// other workers kept awake until it returns.
+///
+/// Why awake: between two matmuls the pass runs single-threaded ops (layer norms, attention) for a few hundred
+/// microseconds, long enough for an idle rayon worker to go to sleep, and waking a sleeping vCPU for each of the 74
+/// matmuls cost ViT-B/32 about 9 % (59.8 → 54.1 ms on 2 threads, BENCHMARKS.md). So each other worker runs a task
+/// that yields to pool work (the matmuls' panels) and spins in between, until the pass is over. The second core is
+/// busy for the length of a pass, as it would mostly be anyway; between passes it sleeps.
 fn in_pool<T: Send>(work: impl FnOnce() -> T + Send) -> T {
     match tract_linalg::multithread::current_tract_executor() {
-        tract_linalg::multithread::Executor::MultiThread(pool) => pool.install(work),
+        tract_linalg::multithread::Executor::MultiThread(pool) => with_workers_awake(&pool, &SPINNING, work),
         _ => work(),
     }
+}
+
+/// Workers spinning for [`in_pool`] now.
+static SPINNING: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// `pool.install(work)`, with the pool's other workers spinning (and running pool jobs) until `work` returns;
+/// `spinning` counts the workers doing so.
+fn with_workers_awake<T: Send>(pool: &rayon::ThreadPool, spinning: &'static std::sync::atomic::AtomicUsize, work: impl FnOnce() -> T + Send) -> T {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    /// Ends the spinning however `work` ends (a panic included).
+    struct Release(Arc<AtomicBool>);
+    impl Drop for Release {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::Release);
+        }
+    }
+    let done = Arc::new(AtomicBool::new(false));
+    pool.install(|| {
+        let _release = Release(done.clone());
+        let owner = rayon::current_thread_index();
+        for _ in 1..rayon::current_num_threads() {
+            let done = done.clone();
+            rayon::spawn(move || {
+                // This task sits in the queue of the worker running `work` until another worker steals it. Rayon's
+                // thieves take the oldest task first, so that worker should never run it while it waits inside
+                // `work`; if it ever did, spinning there would wait on itself.
+                if rayon::current_thread_index() == owner {
+                    return;
+                }
+                spinning.fetch_add(1, Ordering::Relaxed);
+                while !done.load(Ordering::Acquire) {
+                    if let Some(rayon::Yield::Idle) = rayon::yield_now() {
+                        std::hint::spin_loop();
+                    }
+                }
+                spinning.fetch_sub(1, Ordering::Relaxed);
+            });
+        }
+        work()
+    })
 }
 
 /// Scales `v` to unit length (a zero vector stays zero).
@@ -426,5 +496,74 @@ mod cache {
             let _ = std::fs::remove_file(&self.info);
             let _ = std::fs::remove_file(&self.tar);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rayon::prelude::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    static STRESS: AtomicUsize = AtomicUsize::new(0);
+    static PANICKING: AtomicUsize = AtomicUsize::new(0);
+
+    /// A forward pass's shape of pool use: shared-counter scopes (dense.rs) and rayon's own splits (tract's matmul),
+    /// many times over, with 2 to 4 workers. A worker spinning where it should be working would hang it.
+    #[test]
+    fn workers_kept_awake_never_block_the_work() {
+        for threads in [2usize, 3, 4] {
+            let pool = Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool"));
+            let (tx, rx) = std::sync::mpsc::channel();
+            let p = pool.clone();
+            std::thread::spawn(move || {
+                let totals: Vec<usize> = (0..300usize)
+                    .map(|round| {
+                        with_workers_awake(&p, &STRESS, || {
+                            let (next, sum) = (AtomicUsize::new(0), AtomicUsize::new(0));
+                            let take = || {
+                                while next.fetch_add(1, Ordering::Relaxed) < 64 {
+                                    sum.fetch_add(round, Ordering::Relaxed);
+                                }
+                            };
+                            rayon::in_place_scope(|s| {
+                                for _ in 1..threads {
+                                    s.spawn(|_| take());
+                                }
+                                take();
+                            });
+                            sum.load(Ordering::Relaxed) + (0..100usize).into_par_iter().map(|i| i * round).sum::<usize>()
+                        })
+                    })
+                    .collect();
+                let _ = tx.send(totals);
+            });
+            let totals = rx.recv_timeout(std::time::Duration::from_secs(60)).expect("the passes finish");
+            for (round, total) in totals.iter().enumerate() {
+                assert_eq!(*total, 64 * round + 4950 * round, "{threads} threads, round {round}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_panicking_pass_releases_the_workers() {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().expect("pool");
+        let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            with_workers_awake(&pool, &PANICKING, || {
+                // Until the other two workers spin.
+                let t = std::time::Instant::now();
+                while PANICKING.load(Ordering::Relaxed) < 2 && t.elapsed().as_secs() < 20 {
+                    std::hint::spin_loop();
+                }
+                assert_eq!(PANICKING.load(Ordering::Relaxed), 2, "both other workers spin during the pass");
+                panic!("boom")
+            })
+        }));
+        assert!(caught.is_err());
+        let t = std::time::Instant::now();
+        while PANICKING.load(Ordering::Relaxed) > 0 && t.elapsed().as_secs() < 20 {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        assert_eq!(PANICKING.load(Ordering::Relaxed), 0, "no worker spins after the pass");
     }
 }

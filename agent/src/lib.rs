@@ -12,6 +12,7 @@ pub mod channel;
 pub mod compose;
 pub mod config;
 pub mod dataset;
+pub mod dense;
 pub mod embed;
 pub mod fetch;
 pub mod int8_ops;

@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use failrag_agent::config::AgentConfig;
 use failrag_agent::dataset::{build_index, Dataset};
-use failrag_agent::embed::{configure_threads, Embedder, TractClipEmbedder};
+use failrag_agent::embed::{configure_threads, Embedder, LoadOptions, TractClipEmbedder};
 use failrag_agent::{pipeline, template, watch};
 use failrag_camera_bridge::process::sd_notify;
 use failrag_index::Index;
@@ -193,6 +193,10 @@ enum ModelCommand {
         /// After the timed runs, run once more timing every node and print the time per operator kind to stderr.
         #[arg(long)]
         profile: bool,
+        /// Run the constant-weight matmuls on tract's kernel instead of the agent's AVX-512 one (config
+        /// `tract_matmul`), e.g. to compare the two.
+        #[arg(long)]
+        tract_matmul: bool,
     },
 }
 
@@ -241,13 +245,13 @@ fn release_freed_memory() {
 }
 
 fn load_model(path: &Path, threads: usize) -> Result<TractClipEmbedder> {
-    load_model_cached(path, threads, None)
+    load_model_with(path, threads, &LoadOptions::default())
 }
 
-fn load_model_cached(path: &Path, threads: usize, cache_dir: Option<&Path>) -> Result<TractClipEmbedder> {
+fn load_model_with(path: &Path, threads: usize, options: &LoadOptions) -> Result<TractClipEmbedder> {
     configure_threads(threads);
     let t = Instant::now();
-    let model = TractClipEmbedder::load_cached(path, cache_dir)?;
+    let model = TractClipEmbedder::load_with(path, options)?;
     release_freed_memory();
     tracing::info!(model = %path.display(), input_size = model.info().input_size,
         embedding_dim = model.info().embedding_dim, load_ms = t.elapsed().as_millis() as u64, "model loaded");
@@ -257,7 +261,8 @@ fn load_model_cached(path: &Path, threads: usize, cache_dir: Option<&Path>) -> R
 fn run(config_path: &Path) -> Result<()> {
     let cfg = AgentConfig::load(config_path)?;
     let stop = failrag_camera_bridge::process::install_stop_flag()?;
-    let embedder = load_model_cached(&cfg.model, cfg.threads, cfg.model_cache_dir().as_deref())?;
+    let options = LoadOptions { cache_dir: cfg.model_cache_dir(), tract_matmul: cfg.tract_matmul };
+    let embedder = load_model_with(&cfg.model, cfg.threads, &options)?;
     let index = Index::open(&cfg.index).with_context(|| format!("index {}", cfg.index.display()))?;
     index.check_model(&embedder.identity().sha256).with_context(|| {
         format!(
@@ -618,9 +623,9 @@ fn model_command(cmd: ModelCommand) -> Result<()> {
             }
             Ok(())
         }
-        ModelCommand::Bench { model, input_f32le, runs, warmup, threads, cache_dir, profile } => {
+        ModelCommand::Bench { model, input_f32le, runs, warmup, threads, cache_dir, profile, tract_matmul } => {
             let t = Instant::now();
-            let m = load_model_cached(&model, threads, cache_dir.as_deref())?;
+            let m = load_model_with(&model, threads, &LoadOptions { cache_dir, tract_matmul })?;
             let load_ms = t.elapsed().as_secs_f64() * 1e3;
             let side = m.info().input_size;
             // Preprocessing cost of a full-HD composed grid, the largest image the agent resizes.

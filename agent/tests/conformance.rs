@@ -1,7 +1,7 @@
 //! The loader and preprocessing against graphs from the real CLIP exporters (`../shared/conformance/clip/`), with
 //! onnxruntime's reference outputs. Skipped, with a message, only when that folder is absent.
 
-use failrag_agent::embed::{l2_normalise, Embedder, TractClipEmbedder};
+use failrag_agent::embed::{l2_normalise, Embedder, LoadOptions, TractClipEmbedder};
 use failrag_agent::preprocess::to_clip_tensor;
 use std::path::{Path, PathBuf};
 mod common;
@@ -58,6 +58,21 @@ fn every_exporter_layout_loads_and_matches_onnxruntime() {
         let ops = embedder.profile_preprocessed(input.clone()).expect("profiles");
         assert!(ops.iter().all(|o| o.op != "LazyIm2col" && o.op != "Softmax"), "{file}: {ops:?}");
         assert!(ops.iter().any(|o| o.op == "RowSoftmax"), "{file}: {ops:?}");
+        // Where the CPU has AVX-512F, every constant-weight matmul is the agent's (dense.rs): tract's matmul is left
+        // with the attention products only, two per softmax.
+        if failrag_agent::dense::available() {
+            let nodes = |name: &str| ops.iter().filter(|o| o.op == name).map(|o| o.nodes).sum::<usize>();
+            assert_eq!(nodes("DenseF32"), rewrites.agent_matmuls, "{file}: {ops:?}");
+            assert!(rewrites.agent_matmuls > 0, "{file}: {rewrites:?}");
+            assert_eq!(nodes("OptMatMul"), 2 * rewrites.row_softmaxes, "{file}: {ops:?}");
+        }
+        // tract's kernel, when asked for, meets the same reference.
+        let options = LoadOptions { tract_matmul: true, ..LoadOptions::default() };
+        let tract = TractClipEmbedder::load_with(&dir.join(file), &options).unwrap_or_else(|e| panic!("{file}: {e:#}"));
+        assert_eq!(tract.info().rewrites.agent_matmuls, 0, "{file}");
+        let by_tract = tract.run_preprocessed(input.clone()).expect("runs");
+        let max_err = by_tract.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(max_err <= 1e-4, "{file} on tract's matmul: max abs error {max_err} > 1e-4");
     }
 }
 

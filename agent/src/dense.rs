@@ -1,0 +1,588 @@
+//! The f32 matmuls with a constant weight (every projection and MLP layer of a ViT), run by the agent's own kernel.
+//!
+//! Why: on the x86-64 machine measured (BENCHMARKS.md), tract's f32 matmul reached about half of what a core can do
+//! on these shapes (50 tokens × 768 or 3072), and the matmuls were the whole gap to onnxruntime: a graph of bare
+//! matmuls showed the same ratio as the full encoder. What this module does differently is how the data moves, not
+//! the arithmetic:
+//! - the weight is packed once, at load, into panels of 32 columns, k-major, so one panel row is two 64-byte loads;
+//! - the activations are repacked per call into blocks of 10 rows, k-major, so the kernel's ten broadcasts per k
+//!   step read one cache line;
+//! - k is cut into blocks of 64 so that a panel's block (8 KB) and the activation blocks stay in L1 while all row
+//!   blocks use them, and the next weight block is prefetched while the current one is in use (the weights of an
+//!   encoder, 335 MB for ViT-B/32, come from memory on every pass);
+//! - the kernel holds a 10 × 32 tile in 20 AVX-512 registers (two loads and ten broadcasts for twenty FMAs);
+//! - with more than one thread, tract's pool workers take panels one at a time from a shared counter, so each panel
+//!   of the weights is read once, by one worker, and a slower or late-waking worker takes fewer.
+//!
+//! It is used only where the CPU has AVX-512F; elsewhere tract's matmul stays. [`substitute`] finds the matmuls in
+//! the decluttered model (tract's `EinSum` with a constant operand, in whatever axis layout the exporter left), folds
+//! a bias `Add` that follows, and puts a [`DenseF32`] in their place. The summation order differs from tract's, so
+//! results differ in the last bits (the conformance tests hold both to the exporters' reference outputs).
+
+use std::sync::Arc;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::einsum::EinSum;
+
+/// Columns per weight panel (two AVX-512 registers).
+const NR: usize = 32;
+/// Rows per kernel call (twenty accumulators with NR = 32).
+const MR: usize = 10;
+/// k per block: a panel block is KB × NR × 4 = 8 KB.
+const KB: usize = 64;
+
+/// Whether this CPU runs the kernel (checked once; [`substitute`] does nothing without it).
+pub fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// A `k × n` weight in panels of [`NR`] columns (the last one zero-padded), each `k × NR`, k-major; and the bias,
+/// padded the same way.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PackedWeights {
+    pub k: usize,
+    pub n: usize,
+    panels: Vec<f32>,
+    bias: Option<Vec<f32>>,
+}
+
+impl PackedWeights {
+    /// Packs the weight whose element (kk, col) is `at(kk, col)`.
+    pub fn pack(k: usize, n: usize, at: impl Fn(usize, usize) -> f32, bias: Option<&[f32]>) -> Self {
+        let panel_count = n.div_ceil(NR);
+        let mut panels = vec![0f32; panel_count * k * NR];
+        for (j, panel) in panels.chunks_exact_mut(k * NR).enumerate() {
+            for (kk, row) in panel.chunks_exact_mut(NR).enumerate() {
+                for (c, v) in row.iter_mut().enumerate() {
+                    let col = j * NR + c;
+                    if col < n {
+                        *v = at(kk, col);
+                    }
+                }
+            }
+        }
+        let bias = bias.map(|b| {
+            let mut padded = vec![0f32; panel_count * NR];
+            let m = n.min(b.len());
+            padded[..m].copy_from_slice(&b[..m]);
+            padded
+        });
+        PackedWeights { k, n, panels, bias }
+    }
+
+    fn panel_count(&self) -> usize {
+        self.n.div_ceil(NR)
+    }
+}
+
+impl std::hash::Hash for PackedWeights {
+    fn hash<H: std::hash::Hasher>(&self, state: &mut H) {
+        (self.k, self.n, self.panels.len(), self.bias.is_some()).hash(state);
+    }
+}
+
+impl Eq for PackedWeights {}
+
+/// `out[rows × n] = x[rows × k] · W (+ bias)`, row-major, on `threads` of tract's pool (1: on this thread).
+pub fn matmul(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], threads: usize) -> TractResult<()> {
+    ensure!(x.len() == rows * w.k && out.len() == rows * w.n, "dense matmul: {} and {} values for {rows} rows", x.len(), out.len());
+    ensure!(available(), "dense matmul needs AVX-512F");
+    if rows == 0 || w.n == 0 {
+        return Ok(());
+    }
+    let packed = pack_rows(x, rows, w.k);
+    let panels = w.panel_count();
+    let out_ptr = SendPtr(out.as_mut_ptr());
+    // Panels are handed out one at a time from a shared counter, not split in fixed shares: the two vCPUs of the
+    // machines measured run at different speeds (one took 1.5x as long for the same panels), and a pool worker that
+    // wakes late finds the work that is left instead of a share the others wait for.
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let worker = || {
+        let mut tile = vec![0f32; rows * NR];
+        loop {
+            let j = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            if j >= panels {
+                break;
+            }
+            // SAFETY: the features were checked above; each panel is taken by one worker, which writes its columns only.
+            #[cfg(target_arch = "x86_64")]
+            unsafe {
+                x86::panels(&packed, rows, w, j..j + 1, out_ptr.get(), &mut tile)
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = (&packed, out_ptr, &mut tile);
+        }
+    };
+    match tract_linalg::multithread::current_tract_executor() {
+        tract_linalg::multithread::Executor::MultiThread(pool) if threads > 1 && panels > 1 => pool.install(|| {
+            rayon::in_place_scope(|s| {
+                for _ in 1..threads.min(panels) {
+                    s.spawn(|_| worker());
+                }
+                worker();
+            })
+        }),
+        _ => worker(),
+    }
+    Ok(())
+}
+
+/// The activations in blocks of [`MR`] rows (the last one shorter), each block k-major: element (r, p) of the block
+/// starting at row r0 with rr rows is at `r0 * k + p * rr + r`.
+fn pack_rows(x: &[f32], rows: usize, k: usize) -> Vec<f32> {
+    let mut packed = vec![0f32; rows * k];
+    let mut r0 = 0;
+    while r0 < rows {
+        let rr = MR.min(rows - r0);
+        let block = &mut packed[r0 * k..(r0 + rr) * k];
+        let src = &x[r0 * k..(r0 + rr) * k];
+        // Sequential writes, rr sequential read streams.
+        for (p, step) in block.chunks_exact_mut(rr).enumerate() {
+            for (r, v) in step.iter_mut().enumerate() {
+                *v = src[r * k + p];
+            }
+        }
+        r0 += rr;
+    }
+    packed
+}
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: the parts of a matmul write disjoint columns (see `matmul`).
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{PackedWeights, KB, MR, NR};
+    use std::arch::x86_64::*;
+
+    /// Where a kernel call's accumulators start.
+    #[derive(Clone, Copy)]
+    enum Start {
+        Zero,
+        Bias(*const f32),
+        Output,
+    }
+
+    const FULL: [u16; 2] = [u16::MAX; 2];
+
+    /// One tile: `R` rows × `NR` columns over `kc` steps of k. `x`: the row block at this k block (k-major, R per
+    /// step); `w`: the panel at this k block (NR per step); `c`: the output tile, row stride `ldc`; `mask`: the
+    /// columns of each half to load and store; `prefetch`: 64 bytes of it are fetched per k step.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn kernel<const R: usize>(kc: usize, x: *const f32, w: *const f32, c: *mut f32, ldc: usize, start: Start, mask: [u16; 2], prefetch: *const f32) {
+        unsafe {
+            let mut acc = [[_mm512_setzero_ps(); 2]; R];
+            match start {
+                Start::Zero => {}
+                Start::Bias(b) => {
+                    let b = [_mm512_loadu_ps(b), _mm512_loadu_ps(b.add(16))];
+                    acc.iter_mut().for_each(|a| *a = b);
+                }
+                Start::Output => {
+                    for (r, a) in acc.iter_mut().enumerate() {
+                        let row = c.add(r * ldc);
+                        *a = [_mm512_maskz_loadu_ps(mask[0], row), _mm512_maskz_loadu_ps(mask[1], row.add(16))];
+                    }
+                }
+            }
+            // Pointer bumps, not indices: the dev profile keeps overflow and pointer checks on, and checked index
+            // arithmetic in this loop halves its speed.
+            let (mut xp, mut wp, mut pf) = (x, w, prefetch);
+            for _ in 0..kc {
+                _mm_prefetch::<_MM_HINT_T0>(pf as *const i8);
+                let w0 = _mm512_loadu_ps(wp);
+                let w1 = _mm512_loadu_ps(wp.wrapping_add(16));
+                for (r, a) in acc.iter_mut().enumerate() {
+                    // An intrinsic load, not `*p`: the dev profile checks every raw-pointer dereference for null, which took a
+                    // third of this loop's instructions.
+                    let xv = _mm512_broadcastss_ps(_mm_load_ss(xp.wrapping_add(r)));
+                    a[0] = _mm512_fmadd_ps(xv, w0, a[0]);
+                    a[1] = _mm512_fmadd_ps(xv, w1, a[1]);
+                }
+                xp = xp.wrapping_add(R);
+                wp = wp.wrapping_add(NR);
+                pf = pf.wrapping_add(16);
+            }
+            for (r, a) in acc.iter().enumerate() {
+                let row = c.add(r * ldc);
+                _mm512_mask_storeu_ps(row, mask[0], a[0]);
+                _mm512_mask_storeu_ps(row.add(16), mask[1], a[1]);
+            }
+        }
+    }
+
+    /// The output columns of `panels` for all rows.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn panels(x: &[f32], rows: usize, w: &PackedWeights, panels: std::ops::Range<usize>, out: *mut f32, tile: &mut [f32]) {
+        let k = w.k;
+        // A panel's rows × NR outputs accumulate here, contiguous, and are copied out when the panel is done: written
+        // in place, rows n floats apart, the tiles' rows fall on the same 4 KiB offsets (n = 768 or 3072) and every
+        // load and store of them waits on the others.
+        let scratch = tile.as_mut_ptr();
+        for j in panels {
+            let panel = unsafe { w.panels.as_ptr().add(j * k * NR) };
+            let valid = (w.n - j * NR).min(NR);
+            let mut k0 = 0;
+            while k0 < k {
+                let kc = KB.min(k - k0);
+                let block = unsafe { panel.add(k0 * NR) };
+                // The next weight block in memory: this panel's next k block, or the next panel's first.
+                let next = block.wrapping_add(kc * NR);
+                let start = match (k0, &w.bias) {
+                    (0, Some(b)) => Start::Bias(unsafe { b.as_ptr().add(j * NR) }),
+                    (0, None) => Start::Zero,
+                    _ => Start::Output,
+                };
+                let mut r0 = 0;
+                let mut call = 0;
+                while r0 < rows {
+                    let rr = MR.min(rows - r0);
+                    // The first two calls fetch the next block (64 bytes per k step each); the others re-touch this one.
+                    let prefetch = if call < 2 { next.wrapping_add(call * kc * 16) } else { block };
+                    call += 1;
+                    unsafe {
+                        let xb = x.as_ptr().add(r0 * k + k0 * rr);
+                        let c = scratch.add(r0 * NR);
+                        macro_rules! tile {
+                            ($r:literal) => {
+                                kernel::<$r>(kc, xb, block, c, NR, start, FULL, prefetch)
+                            };
+                        }
+                        match rr {
+                            10 => tile!(10),
+                            9 => tile!(9),
+                            8 => tile!(8),
+                            7 => tile!(7),
+                            6 => tile!(6),
+                            5 => tile!(5),
+                            4 => tile!(4),
+                            3 => tile!(3),
+                            2 => tile!(2),
+                            _ => tile!(1),
+                        }
+                    }
+                    r0 += rr;
+                }
+                k0 += kc;
+            }
+            for (r, row) in tile.chunks_exact(NR).enumerate() {
+                unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), out.add(r * w.n + j * NR), valid) };
+            }
+        }
+    }
+}
+
+/// A matmul with a constant weight (and maybe a bias) in the forward pass: `input[…, k…] → output[…, n…]`, both
+/// row-major, computed as `rows × K` times `K × N`.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct DenseF32 {
+    weights: Arc<PackedWeights>,
+    output_shape: TVec<usize>,
+    gather: Option<Arc<Gather>>,
+}
+
+impl Op for DenseF32 {
+    fn name(&self) -> StaticName {
+        "DenseF32".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!("k={} n={} bias={}", self.weights.k, self.weights.n, self.weights.bias.is_some())])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for DenseF32 {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = args_1!(inputs);
+        let plain = input.try_as_plain_ram()?;
+        let gathered;
+        let x = match &self.gather {
+            Some(g) => {
+                gathered = g.rows_by_k(plain.as_slice::<f32>()?)?;
+                gathered.as_slice()
+            }
+            None => plain.as_slice::<f32>()?,
+        };
+        let k = self.weights.k;
+        ensure!(k > 0 && x.len() % k == 0, "DenseF32: {} input values for k = {k}", x.len());
+        let rows = x.len() / k;
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
+        ensure!(out.len() == rows * self.weights.n, "DenseF32: output {:?} for {rows} rows", self.output_shape);
+        let threads = match tract_linalg::multithread::current_tract_executor() {
+            tract_linalg::multithread::Executor::MultiThread(pool) => pool.current_num_threads(),
+            _ => 1,
+        };
+        {
+            let mut out_plain = out.try_as_plain_ram_mut()?;
+            matmul(x, rows, &self.weights, out_plain.as_slice_mut::<f32>()?, threads)?;
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for DenseF32 {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 1 && inputs[0].datum_type == f32::datum_type(), "DenseF32 takes one f32 tensor");
+        Ok(tvec!(f32::fact(&*self.output_shape)))
+    }
+
+    as_op!();
+}
+
+/// The GEMM an `EinSum` node is, if it is one with a constant f32 operand: which input is the activation, and the
+/// weight packed (bias not yet folded).
+struct Gemm {
+    activation: OutletId,
+    k: usize,
+    n: usize,
+    /// Element (kk, col) of the weight is at `k_offsets[kk] + n_offsets[col]` in the constant's data.
+    k_offsets: Vec<usize>,
+    n_offsets: Vec<usize>,
+    weight: Arc<Tensor>,
+    /// Where the activation is not rows × K row-major (a patch embedding whose transposes tract folded into the
+    /// matmul): where each of its rows and k steps is.
+    gather: Option<Arc<Gather>>,
+}
+
+/// An activation read as rows × K: element (row, kk) is at `rows[row] + ks[kk]`.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct Gather {
+    rows: Vec<usize>,
+    ks: Vec<usize>,
+}
+
+impl Gather {
+    fn rows_by_k(&self, x: &[f32]) -> TractResult<Vec<f32>> {
+        let last = self.rows.iter().max().copied().unwrap_or(0) + self.ks.iter().max().copied().unwrap_or(0);
+        ensure!(last < x.len() || self.rows.is_empty() || self.ks.is_empty(), "DenseF32: the input has {} values", x.len());
+        Ok(self.rows.iter().flat_map(|&r| self.ks.iter().map(move |&kk| x[r + kk])).collect())
+    }
+}
+
+fn as_gemm(model: &TypedModel, node: &TypedNode) -> TractResult<Option<Gemm>> {
+    let Some(op) = node.op_as::<EinSum>() else { return Ok(None) };
+    if op.q_params.is_some() || op.operating_dt != f32::datum_type() || node.inputs.len() != 2 {
+        return Ok(None);
+    }
+    let facts = model.node_input_facts(node.id)?;
+    let (wi, weight) = match (&facts[0].konst, &facts[1].konst) {
+        (None, Some(w)) => (1, w.clone()),
+        (Some(w), None) => (0, w.clone()),
+        _ => return Ok(None),
+    };
+    let ai = 1 - wi;
+    if weight.datum_type() != f32::datum_type() || facts[ai].datum_type != f32::datum_type() {
+        return Ok(None);
+    }
+    let Some(act_shape) = facts[ai].shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
+    let out_fact = model.outlet_fact(node.id.into())?;
+    let Some(out_shape) = out_fact.shape.as_concrete().map(|s| s.to_vec()) else { return Ok(None) };
+    let w_shape = weight.shape().to_vec();
+    // Every axis with a size above 1 is m (activation and output), k (activation and weight) or n (weight and
+    // output), each once per tensor.
+    let mut m_axes = vec![]; // (position in act, position in out, size)
+    let mut k_axes = vec![]; // (position in act, position in w, size)
+    let mut n_axes = vec![]; // (position in w, position in out, size)
+    for axis in op.axes.iter_all_axes() {
+        let (a, w, o) = (&axis.inputs[ai], &axis.inputs[wi], &axis.outputs[0]);
+        if a.len() > 1 || w.len() > 1 || o.len() > 1 {
+            return Ok(None);
+        }
+        let size = a.first().map(|&p| act_shape[p]).or(w.first().map(|&p| w_shape[p])).or(o.first().map(|&p| out_shape[p])).unwrap_or(1);
+        if size == 1 {
+            continue;
+        }
+        match (a.first(), w.first(), o.first()) {
+            (Some(&pa), None, Some(&po)) => m_axes.push((pa, po, size)),
+            (Some(&pa), Some(&pw), None) => k_axes.push((pa, pw, size)),
+            (None, Some(&pw), Some(&po)) => n_axes.push((pw, po, size)),
+            _ => return Ok(None),
+        }
+    }
+    if k_axes.is_empty() || n_axes.is_empty() {
+        return Ok(None);
+    }
+    // The output must be rows × N row-major: its m axes before its n axes. Rows are numbered in the output's order,
+    // k steps in the activation's; the activation itself may be in any layout (read through a `Gather` if it is not
+    // rows × K row-major).
+    let by = |v: &mut Vec<(usize, usize, usize)>, f: fn(&(usize, usize, usize)) -> usize| v.sort_by_key(f);
+    by(&mut k_axes, |a| a.0);
+    by(&mut n_axes, |a| a.1);
+    by(&mut m_axes, |a| a.1);
+    let last_m_out = m_axes.iter().map(|a| a.1).max();
+    let first_n_out = n_axes.iter().map(|a| a.1).min().unwrap_or(0);
+    if last_m_out.is_some_and(|m| m > first_n_out) {
+        return Ok(None);
+    }
+    let k: usize = k_axes.iter().map(|a| a.2).product();
+    let n: usize = n_axes.iter().map(|a| a.2).product();
+    let w_strides = Tensor::natural_strides(&w_shape);
+    // Offset of (kk, col): kk split row-major over the k axes in activation order, col over the n axes in output order.
+    let offset_of = |axes: &[(usize, usize, usize)], pos_in_w: fn(&(usize, usize, usize)) -> usize, mut idx: usize| {
+        let mut off = 0usize;
+        for a in axes.iter().rev() {
+            off += (idx % a.2) * w_strides[pos_in_w(a)] as usize;
+            idx /= a.2;
+        }
+        off
+    };
+    let k_off: Vec<usize> = (0..k).map(|kk| offset_of(&k_axes, |a| a.1, kk)).collect();
+    let n_off: Vec<usize> = (0..n).map(|c| offset_of(&n_axes, |a| a.0, c)).collect();
+    let act_strides = Tensor::natural_strides(&act_shape);
+    let act_offset = |axes: &[(usize, usize, usize)], mut idx: usize| {
+        let mut off = 0usize;
+        for a in axes.iter().rev() {
+            off += (idx % a.2) * act_strides[a.0] as usize;
+            idx /= a.2;
+        }
+        off
+    };
+    let rows: usize = m_axes.iter().map(|a| a.2).product();
+    let gather = Gather { rows: (0..rows).map(|r| act_offset(&m_axes, r)).collect(), ks: (0..k).map(|kk| act_offset(&k_axes, kk)).collect() };
+    let row_major = gather.rows.iter().enumerate().all(|(r, &o)| o == r * k) && gather.ks.iter().enumerate().all(|(kk, &o)| o == kk);
+    let gather = (!row_major).then(|| Arc::new(gather));
+    Ok(Some(Gemm { activation: node.inputs[ai], k, n, k_offsets: k_off, n_offsets: n_off, weight, gather }))
+}
+
+/// The bias added to `node`'s output by its only reader, if that is an `Add` of a constant along the last output axis.
+fn folded_bias(model: &TypedModel, node: &TypedNode, n: usize) -> TractResult<Option<(usize, Vec<f32>)>> {
+    let out = OutletId::new(node.id, 0);
+    let readers = &node.outputs[0].successors;
+    if readers.len() != 1 || model.output_outlets()?.contains(&out) {
+        return Ok(None);
+    }
+    let add = model.node(readers[0].node);
+    if add.op().name() != "Add" || add.inputs.len() != 2 {
+        return Ok(None);
+    }
+    let other = add.inputs[1 - readers[0].slot];
+    let Some(b) = model.outlet_fact(other)?.konst.clone() else { return Ok(None) };
+    let out_fact = model.outlet_fact(out)?;
+    if b.datum_type() != f32::datum_type()
+        || b.len() != n
+        || *b.shape().last().unwrap_or(&0) != n
+        || b.rank() > out_fact.rank()
+        || model.outlet_fact(add.id.into())?.shape != out_fact.shape
+        || out_fact.shape.last().and_then(|d| d.to_usize().ok()) != Some(n)
+    {
+        return Ok(None);
+    }
+    let values = b.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+    Ok(Some((add.id, values)))
+}
+
+/// Puts a [`DenseF32`] in place of every f32 matmul with a constant operand (and of the bias `Add` after it) in a
+/// decluttered model; returns how many. Does nothing where the CPU lacks AVX-512F.
+pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
+    if !available() {
+        return Ok(0);
+    }
+    let mut done = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(gemm) = as_gemm(model, node)? else {
+            if let Some(op) = node.op_as::<EinSum>() {
+                let facts = model.node_input_facts(id)?;
+                if facts.iter().any(|f| f.konst.is_some()) {
+                    tracing::debug!(node = %node.name, axes = %op.axes, "matmul left to tract (its layout is not rows × k)");
+                }
+            }
+            continue;
+        };
+        let bias = folded_bias(model, node, gemm.n)?;
+        let plain = gemm.weight.try_as_plain_ram()?;
+        let w = plain.as_slice::<f32>()?;
+        let weights = PackedWeights::pack(gemm.k, gemm.n, |kk, col| w[gemm.k_offsets[kk] + gemm.n_offsets[col]], bias.as_ref().map(|b| b.1.as_slice()));
+        let last = bias.as_ref().map(|b| b.0).unwrap_or(id);
+        let output_shape: TVec<usize> = model
+            .outlet_fact(OutletId::new(last, 0))?
+            .shape
+            .as_concrete()
+            .map(|s| s.into())
+            .context("dense output shape")?;
+        let mut patch = TypedModelPatch::default();
+        let x = patch.tap_model(model, gemm.activation)?;
+        let name = format!("{}.dense", model.node(last).name);
+        let y = patch.wire_node(name, DenseF32 { weights: Arc::new(weights), output_shape, gather: gemm.gather.clone() }, &[x])?[0];
+        patch.shunt_outside(model, OutletId::new(last, 0), y)?;
+        patch.apply(model)?;
+        done += 1;
+    }
+    Ok(done)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize, bias: Option<&[f32]>) -> Vec<f32> {
+        let mut out = vec![0f32; rows * n];
+        for r in 0..rows {
+            for c in 0..n {
+                let mut s = bias.map(|b| b[c] as f64).unwrap_or(0.0);
+                for p in 0..k {
+                    s += x[r * k + p] as f64 * w[p * n + c] as f64;
+                }
+                out[r * n + c] = s as f32;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn every_shape_edge_matches_a_plain_product() {
+        if !available() {
+            eprintln!("no AVX-512F here: the kernel is not used, nothing to test");
+            return;
+        }
+        // Rows across the 10-row blocks, k across the 64 blocks, n across the 32-column panels (partial ones too).
+        for &(rows, k, n) in &[(1, 1, 1), (10, 64, 32), (11, 65, 33), (50, 768, 96), (7, 130, 17), (23, 3, 70)] {
+            let x: Vec<f32> = (0..rows * k).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.05).collect();
+            let w: Vec<f32> = (0..k * n).map(|i| ((i * 13 % 29) as f32 - 14.0) * 0.01).collect();
+            let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - 1.0).collect();
+            for with_bias in [false, true] {
+                let b = with_bias.then_some(bias.as_slice());
+                let packed = PackedWeights::pack(k, n, |p, c| w[p * n + c], b);
+                let want = reference(&x, rows, k, &w, n, b);
+                for threads in [1, 3] {
+                    let mut got = vec![f32::NAN; rows * n];
+                    matmul(&x, rows, &packed, &mut got, threads).expect("runs");
+                    for (g, e) in got.iter().zip(&want) {
+                        assert!((g - e).abs() <= 1e-4 * (1.0 + e.abs()), "{rows}x{k}x{n} bias={with_bias} threads={threads}: {g} vs {e}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn wrong_sizes_are_an_error() {
+        if !available() {
+            return;
+        }
+        let packed = PackedWeights::pack(4, 3, |_, _| 1.0, None);
+        let mut out = vec![0f32; 6];
+        assert!(matmul(&[0.0; 7], 2, &packed, &mut out, 1).is_err());
+        assert!(matmul(&[0.0; 8], 2, &packed, &mut out[..5], 1).is_err());
+    }
+}
