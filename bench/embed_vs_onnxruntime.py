@@ -39,10 +39,10 @@ def cpu_name():
     return platform.processor() or "unknown"
 
 
-def agent_runs(agent, model, tensor_path, runs, threads):
+def agent_runs(agent, model, tensor_path, runs, threads, extra=()):
     out = subprocess.run(
         [agent, "model", "bench", model, "--input-f32le", tensor_path, "--runs", str(runs), "--warmup", "1",
-         "--threads", str(threads)],
+         "--threads", str(threads), *extra],
         check=True, capture_output=True, text=True, env={**os.environ, "FAILRAG_LOG": "warn"})
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -105,7 +105,8 @@ def main():
     quantize_dynamic(model, ort_int8, weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul"])
 
     sessions = {1: ort_session(model, 1), 2: ort_session(model, 2), "int8": ort_session(ort_int8, 2)}
-    times = {"agent_2t": [], "ort_2t": [], "ort_1t": [], "agent_1t": [], "agent_int8_2t": [], "ort_int8_2t": []}
+    times = {"agent_2t": [], "ort_2t": [], "ort_1t": [], "agent_1t": [], "agent_int8_2t": [], "ort_int8_2t": [],
+             "agent_tract_mm_2t": []}
     meta = {}
     for _ in range(a.rounds):
         r = agent_runs(a.agent, model, tensor_path, a.runs, 2)
@@ -120,6 +121,8 @@ def main():
         meta.setdefault("int8_rss_mb", []).append(r["rss_mb"])
         meta.setdefault("f32_rss_mb", []).append(agent_runs(a.agent, model, tensor_path, 1, 2)["rss_mb"])
         times["ort_int8_2t"] += ort_runs(sessions["int8"], x, a.runs)
+        # The agent with its constant-weight matmuls left to tract's kernel (what the agent's own kernel gains).
+        times["agent_tract_mm_2t"] += agent_runs(a.agent, model, tensor_path, a.runs, 2, ["--tract-matmul"])["runs_ms"]
     os.unlink(tensor_path)
     name = sessions[2].get_inputs()[0].name
     f32_out = sessions[2].run(None, {name: x})[0].ravel()
@@ -139,6 +142,7 @@ def main():
     print(f"  ratio agent/onnxruntime, 2 threads: {med['agent_2t'] / med['ort_2t']:.2f}")
     print(f"  ratio agent int8 / onnxruntime int8, 2 threads: {med['agent_int8_2t'] / med['ort_int8_2t']:.2f}")
     print(f"  ratio agent int8 / onnxruntime f32, 2 threads:  {med['agent_int8_2t'] / med['ort_2t']:.2f}")
+    print(f"  ratio agent / agent on tract's matmul, 2 threads: {med['agent_2t'] / med['agent_tract_mm_2t']:.2f}")
     print(f"  agent int8 file vs f32: cosine {agreement:.6f} (onnxruntime running both, same input)")
     print(f"  agent resident memory after load: f32 {statistics.median(meta['f32_rss_mb']):.0f} MB, "
           f"int8 {statistics.median(meta['int8_rss_mb']):.0f} MB")
@@ -149,7 +153,8 @@ def main():
             (f"{stem}-embed", "agent_2t", "onnxruntime-2t", "ort_2t"),
             (f"{stem}-embed-1t", "agent_1t", "onnxruntime-1t", "ort_1t"),
             (f"{stem}-embed-int8", "agent_int8_2t", "onnxruntime-int8-2t", "ort_int8_2t"),
-            (f"{stem}-embed-int8-vs-f32-peer", "agent_int8_2t", "onnxruntime-2t", "ort_2t")):
+            (f"{stem}-embed-int8-vs-f32-peer", "agent_int8_2t", "onnxruntime-2t", "ort_2t"),
+            (f"{stem}-embed-vs-tract-matmul", "agent_2t", "failrag-agent-tract-matmul-2t", "agent_tract_mm_2t")):
         print(json.dumps({"bench": bench, "ours": round(med[ours], 3), "peer": peer,
                           "peer_value": round(med[peer_key], 3), "unit": "ms",
                           "ratio": round(med[ours] / med[peer_key], 3)}))

@@ -7,9 +7,13 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/failrag-target}"
-cargo build --workspace --bins -q
-agent="$CARGO_TARGET_DIR/debug/failrag-agent"
+# Full runs time the release build (what deploy/install.sh installs); the smoke run reuses the test build.
+profile=release
+[ "${1:-}" = "--smoke" ] && profile=debug
+cargo build --workspace --bins -q $([ $profile = release ] && echo --release)
+agent="$CARGO_TARGET_DIR/$profile/failrag-agent"
 # The peer (onnxruntime) and the model generator (onnx, numpy) come from PyPI.
+# The search figures in BENCHMARKS.md are from the test build (the index crate is at opt-level 3 in it too).
 cargo build -q -p failrag-index --example search_bench
 search="$CARGO_TARGET_DIR/debug/examples/search_bench"
 # The peers (onnxruntime, faiss-cpu, numpy) and the model generator (onnx) come from PyPI.
