@@ -97,7 +97,23 @@ pub fn matmul(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], thread
     if rows == 0 || w.n == 0 {
         return Ok(());
     }
-    let packed = pack_rows(x, rows, w.k);
+    // The packed activations go to a buffer kept per thread: a fresh 150–600 KB allocation per call is a fresh
+    // mapping to fault in and zero. (A thread that meets a second matmul while its first is still running, as a pool
+    // worker waiting inside one pass can when another pass is queued, takes a fresh one.)
+    thread_local! {
+        static PACKED: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+    PACKED.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buffer) => multiply_packed(x, rows, w, out, threads, &mut buffer),
+        Err(_) => multiply_packed(x, rows, w, out, threads, &mut Vec::new()),
+    });
+    Ok(())
+}
+
+/// [`matmul`] after its checks, with `buffer` for the packed activations.
+fn multiply_packed(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], threads: usize, buffer: &mut Vec<f32>) {
+    pack_rows(x, rows, w.k, buffer);
+    let packed = &buffer[..];
     let panels = w.panel_count();
     let out_ptr = SendPtr(out.as_mut_ptr());
     // Panels are handed out one at a time from a shared counter, not split in fixed shares: the two vCPUs of the
@@ -114,10 +130,10 @@ pub fn matmul(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], thread
             // SAFETY: the features were checked above; each panel is taken by one worker, which writes its columns only.
             #[cfg(target_arch = "x86_64")]
             unsafe {
-                x86::panels(&packed, rows, w, j..j + 1, out_ptr.get(), &mut tile)
+                x86::panels(packed, rows, w, j..j + 1, out_ptr.get(), &mut tile)
             };
             #[cfg(not(target_arch = "x86_64"))]
-            let _ = (&packed, out_ptr, &mut tile);
+            let _ = (packed, out_ptr, &mut tile);
         }
     };
     match tract_linalg::multithread::current_tract_executor() {
@@ -131,27 +147,37 @@ pub fn matmul(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], thread
         }),
         _ => worker(),
     }
-    Ok(())
 }
 
 /// The activations in blocks of [`MR`] rows (the last one shorter), each block k-major: element (r, p) of the block
-/// starting at row r0 with rr rows is at `r0 * k + p * rr + r`.
-fn pack_rows(x: &[f32], rows: usize, k: usize) -> Vec<f32> {
-    let mut packed = vec![0f32; rows * k];
+/// starting at row r0 with rr rows is at `r0 * k + p * rr + r`. Into `packed`, resized to `rows * k` (every value
+/// is written).
+fn pack_rows(x: &[f32], rows: usize, k: usize, packed: &mut Vec<f32>) {
+    packed.resize(rows * k, 0.0);
     let mut r0 = 0;
     while r0 < rows {
         let rr = MR.min(rows - r0);
         let block = &mut packed[r0 * k..(r0 + rr) * k];
         let src = &x[r0 * k..(r0 + rr) * k];
+        // The first 16·⌊k/16⌋ steps by AVX-512 gathers (this copy was 3.6 ms of a ViT-B/32 pass element by element,
+        // on the one thread that runs the pass between matmuls), the rest one by one.
+        #[cfg(target_arch = "x86_64")]
+        let done = if available() && k * rr < i32::MAX as usize {
+            // SAFETY: AVX-512F is present; both slices hold rr × k values (the function reads and writes no others).
+            unsafe { x86::transpose_block(src, block, rr, k) }
+        } else {
+            0
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let done = 0;
         // Sequential writes, rr sequential read streams.
-        for (p, step) in block.chunks_exact_mut(rr).enumerate() {
+        for (p, step) in block.chunks_exact_mut(rr).enumerate().skip(done) {
             for (r, v) in step.iter_mut().enumerate() {
                 *v = src[r * k + p];
             }
         }
         r0 += rr;
     }
-    packed
 }
 
 #[derive(Clone, Copy)]
@@ -168,6 +194,36 @@ impl SendPtr {
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{PackedWeights, KB, MR, NR};
+
+    /// `dst[p * rr + r] = src[r * k + p]` for the first `16 * (k / 16)` values of p (returned); `src` and `dst` hold
+    /// `rr * k` values, `rr <= MR`. Each 16 × rr group of outputs is rr gathers: output o of a group reads row
+    /// o % rr, step o / rr, so the same rr index vectors serve every group, 16 steps further along each time.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn transpose_block(src: &[f32], dst: &mut [f32], rr: usize, k: usize) -> usize {
+        debug_assert!(rr <= MR && src.len() == rr * k && dst.len() == rr * k);
+        let groups = k / 16;
+        let mut index = [_mm512_setzero_si512(); MR];
+        for (v, idx) in index.iter_mut().enumerate().take(rr) {
+            let mut lanes = [0i32; 16];
+            for (i, lane) in lanes.iter_mut().enumerate() {
+                let o = v * 16 + i;
+                *lane = ((o % rr) * k + o / rr) as i32;
+            }
+            *idx = unsafe { _mm512_loadu_si512(lanes.as_ptr().cast()) };
+        }
+        let (s, d) = (src.as_ptr(), dst.as_mut_ptr());
+        for g in 0..groups {
+            for (v, idx) in index.iter().enumerate().take(rr) {
+                // SAFETY: the largest index read is (rr - 1) · k + 16 · groups - 1 < rr · k; the store writes outputs
+                // 16 · (g · rr + v) .. + 16 ≤ 16 · groups · rr ≤ rr · k.
+                unsafe {
+                    let values = _mm512_i32gather_ps::<4>(*idx, s.wrapping_add(g * 16).cast());
+                    _mm512_storeu_ps(d.wrapping_add((g * rr + v) * 16), values);
+                }
+            }
+        }
+        groups * 16
+    }
     use std::arch::x86_64::*;
 
     /// Where a kernel call's accumulators start.
@@ -547,6 +603,22 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn packed_rows_hold_every_value_where_the_kernel_reads_it() {
+        for &(rows, k) in &[(1, 1), (1, 16), (10, 16), (9, 17), (50, 768), (49, 3072), (23, 45), (3, 200)] {
+            let x: Vec<f32> = (0..rows * k).map(|i| i as f32).collect();
+            let mut packed = vec![f32::NAN; 7];
+            pack_rows(&x, rows, k, &mut packed);
+            assert_eq!(packed.len(), rows * k);
+            for r in 0..rows {
+                let (r0, rr) = (r / MR * MR, MR.min(rows - r / MR * MR));
+                for p in 0..k {
+                    assert_eq!(packed[r0 * k + p * rr + (r - r0)], x[r * k + p], "rows={rows} k={k}: ({r}, {p})");
+                }
+            }
+        }
     }
 
     #[test]
