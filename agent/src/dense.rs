@@ -58,12 +58,14 @@ impl PackedWeights {
     pub fn pack(k: usize, n: usize, at: impl Fn(usize, usize) -> f32, bias: Option<&[f32]>) -> Self {
         let panel_count = n.div_ceil(NR);
         let mut panels = vec![0f32; panel_count * k * NR];
-        for (j, panel) in panels.chunks_exact_mut(k * NR).enumerate() {
-            for (kk, row) in panel.chunks_exact_mut(NR).enumerate() {
-                for (c, v) in row.iter_mut().enumerate() {
-                    let col = j * NR + c;
-                    if col < n {
-                        *v = at(kk, col);
+        if k > 0 {
+            for (j, panel) in panels.chunks_exact_mut(k * NR).enumerate() {
+                for (kk, row) in panel.chunks_exact_mut(NR).enumerate() {
+                    for (c, v) in row.iter_mut().enumerate() {
+                        let col = j * NR + c;
+                        if col < n {
+                            *v = at(kk, col);
+                        }
                     }
                 }
             }
@@ -553,7 +555,7 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
     if !available() {
         return Ok(0);
     }
-    let mut done = 0;
+    let (mut done, started, mut packing) = (0, std::time::Instant::now(), std::time::Duration::ZERO);
     for id in model.eval_order()? {
         let node = model.node(id);
         let Some(gemm) = as_gemm(model, node)? else {
@@ -568,7 +570,10 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
         let bias = folded_bias(model, node, gemm.n)?;
         let plain = gemm.weight.try_as_plain_ram()?;
         let w = plain.as_slice::<f32>()?;
-        let weights = PackedWeights::pack(gemm.k, gemm.n, |kk, col| w[gemm.k_offsets[kk] + gemm.n_offsets[col]], bias.as_ref().map(|b| b.1.as_slice()));
+        let t = std::time::Instant::now();
+        let at = |kk: usize, col: usize| w[gemm.k_offsets[kk] + gemm.n_offsets[col]];
+        let weights = PackedWeights::pack(gemm.k, gemm.n, at, bias.as_ref().map(|b| b.1.as_slice()));
+        packing += t.elapsed();
         let last = bias.as_ref().map(|b| b.0).unwrap_or(id);
         let output_shape: TVec<usize> = model
             .outlet_fact(OutletId::new(last, 0))?
@@ -584,6 +589,8 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
         patch.apply(model)?;
         done += 1;
     }
+    tracing::debug!(matmuls = done, packing_ms = packing.as_secs_f64() * 1e3, total_ms = started.elapsed().as_secs_f64() * 1e3,
+        "constant-weight matmuls moved to the agent's kernel");
     Ok(done)
 }
 
