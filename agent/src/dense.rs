@@ -92,8 +92,43 @@ impl std::hash::Hash for PackedWeights {
 
 impl Eq for PackedWeights {}
 
-/// `out[rows × n] = x[rows × k] · W (+ bias)`, row-major, on `threads` of tract's pool (1: on this thread).
+/// What is applied to each output value as it leaves the kernel.
+#[derive(Debug, Clone, Copy, Default, Hash, PartialEq, Eq)]
+pub enum Activation {
+    #[default]
+    None,
+    /// `y · sigmoid(α y)` (CLIP's QuickGELU, α = 1.702), α as its f32 bits. In the graph it is three nodes after the
+    /// MLP's first matmul, each a pass over 50 × 3072 values on one thread; here it is done on the tile while it is
+    /// in cache, on every worker.
+    QuickGelu { alpha_bits: u32 },
+}
+
+impl Activation {
+    #[inline(always)]
+    fn apply(self, y: f32) -> f32 {
+        match self {
+            Activation::None => y,
+            Activation::QuickGelu { alpha_bits } => y * sigmoid(f32::from_bits(alpha_bits) * y),
+        }
+    }
+}
+
+/// `1 / (1 + e^-z)` from `e^-|z|` (the exp of the softmax, for arguments ≤ 0), branch-free so that loops vectorise.
+#[inline(always)]
+fn sigmoid(z: f32) -> f32 {
+    let e = crate::row_softmax::exp(-z.abs());
+    let numerator = if z >= 0.0 { 1.0 } else { e };
+    numerator / (1.0 + e)
+}
+
+/// `out[rows × n] = activation(x[rows × k] · W (+ bias))`, row-major, on `threads` of tract's pool (1: on this
+/// thread).
 pub fn matmul(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], threads: usize) -> TractResult<()> {
+    matmul_then(x, rows, w, out, threads, Activation::None)
+}
+
+/// [`matmul`] with an activation applied to every output value.
+pub fn matmul_then(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], threads: usize, activation: Activation) -> TractResult<()> {
     ensure!(x.len() == rows * w.k && out.len() == rows * w.n, "dense matmul: {} and {} values for {rows} rows", x.len(), out.len());
     ensure!(available(), "dense matmul needs AVX-512F");
     if rows == 0 || w.n == 0 {
@@ -106,14 +141,14 @@ pub fn matmul(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], thread
         static PACKED: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
     PACKED.with(|cell| match cell.try_borrow_mut() {
-        Ok(mut buffer) => multiply_packed(x, rows, w, out, threads, &mut buffer),
-        Err(_) => multiply_packed(x, rows, w, out, threads, &mut Vec::new()),
+        Ok(mut buffer) => multiply_packed(x, rows, w, out, threads, activation, &mut buffer),
+        Err(_) => multiply_packed(x, rows, w, out, threads, activation, &mut Vec::new()),
     });
     Ok(())
 }
 
 /// [`matmul`] after its checks, with `buffer` for the packed activations.
-fn multiply_packed(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], threads: usize, buffer: &mut Vec<f32>) {
+fn multiply_packed(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], threads: usize, activation: Activation, buffer: &mut Vec<f32>) {
     pack_rows(x, rows, w.k, buffer);
     let packed = &buffer[..];
     let panels = w.panel_count();
@@ -132,7 +167,7 @@ fn multiply_packed(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], t
             // SAFETY: the features were checked above; each panel is taken by one worker, which writes its columns only.
             #[cfg(target_arch = "x86_64")]
             unsafe {
-                x86::panels(packed, rows, w, j..j + 1, out_ptr.get(), &mut tile)
+                x86::panels(packed, rows, w, j..j + 1, out_ptr.get(), &mut tile, activation)
             };
             #[cfg(not(target_arch = "x86_64"))]
             let _ = (packed, out_ptr, &mut tile);
@@ -287,7 +322,8 @@ mod x86 {
 
     /// The output columns of `panels` for all rows.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn panels(x: &[f32], rows: usize, w: &PackedWeights, panels: std::ops::Range<usize>, out: *mut f32, tile: &mut [f32]) {
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn panels(x: &[f32], rows: usize, w: &PackedWeights, panels: std::ops::Range<usize>, out: *mut f32, tile: &mut [f32], activation: super::Activation) {
         let k = w.k;
         // A panel's rows × NR outputs accumulate here, contiguous, and are copied out when the panel is done: written
         // in place, rows n floats apart, the tiles' rows fall on the same 4 KiB offsets (n = 768 or 3072) and every
@@ -340,7 +376,16 @@ mod x86 {
                 k0 += kc;
             }
             for (r, row) in tile.chunks_exact(NR).enumerate() {
-                unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), out.add(r * w.n + j * NR), valid) };
+                match activation {
+                    super::Activation::None => unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), out.add(r * w.n + j * NR), valid) },
+                    _ => {
+                        // SAFETY: this row's `valid` columns of this panel, which only this call writes.
+                        let dst = unsafe { std::slice::from_raw_parts_mut(out.add(r * w.n + j * NR), valid) };
+                        for (d, &y) in dst.iter_mut().zip(row) {
+                            *d = activation.apply(y);
+                        }
+                    }
+                }
             }
         }
     }
@@ -353,6 +398,7 @@ pub struct DenseF32 {
     weights: Arc<PackedWeights>,
     output_shape: TVec<usize>,
     gather: Option<Arc<Gather>>,
+    activation: Activation,
 }
 
 impl Op for DenseF32 {
@@ -361,7 +407,7 @@ impl Op for DenseF32 {
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!("k={} n={} bias={}", self.weights.k, self.weights.n, self.weights.bias.is_some())])
+        Ok(vec![format!("k={} n={} bias={} then {:?}", self.weights.k, self.weights.n, self.weights.bias.is_some(), self.activation)])
     }
 
     op_as_typed_op!();
@@ -392,7 +438,7 @@ impl EvalOp for DenseF32 {
         };
         {
             let mut out_plain = out.try_as_plain_ram_mut()?;
-            matmul(x, rows, &self.weights, out_plain.as_slice_mut::<f32>()?, threads)?;
+            matmul_then(x, rows, &self.weights, out_plain.as_slice_mut::<f32>()?, threads, self.activation)?;
         }
         Ok(tvec!(out.into_tvalue()))
     }
@@ -550,10 +596,11 @@ fn folded_bias(model: &TypedModel, node: &TypedNode, n: usize) -> TractResult<Op
 }
 
 /// Puts a [`DenseF32`] in place of every f32 matmul with a constant operand (and of the bias `Add` after it) in a
-/// decluttered model; returns how many. Does nothing where the CPU lacks AVX-512F.
-pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
+/// decluttered model, and folds a QuickGELU after one into it; returns how many of each. Does nothing where the CPU
+/// lacks AVX-512F.
+pub fn substitute(model: &mut TypedModel) -> TractResult<Substituted> {
     if !available() {
-        return Ok(0);
+        return Ok(Substituted::default());
     }
     let (mut done, started, mut packing) = (0, std::time::Instant::now(), std::time::Duration::ZERO);
     for id in model.eval_order()? {
@@ -584,14 +631,93 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
         let mut patch = TypedModelPatch::default();
         let x = patch.tap_model(model, gemm.activation)?;
         let name = format!("{}.dense", model.node(last).name);
-        let y = patch.wire_node(name, DenseF32 { weights: Arc::new(weights), output_shape, gather: gemm.gather.clone() }, &[x])?[0];
+        let y = patch.wire_node(name, DenseF32 { weights: Arc::new(weights), output_shape, gather: gemm.gather.clone(), activation: Activation::None }, &[x])?[0];
         patch.shunt_outside(model, OutletId::new(last, 0), y)?;
         patch.apply(model)?;
         done += 1;
     }
-    tracing::debug!(matmuls = done, packing_ms = packing.as_secs_f64() * 1e3, total_ms = started.elapsed().as_secs_f64() * 1e3,
-        "constant-weight matmuls moved to the agent's kernel");
-    Ok(done)
+    let quick_gelus = fuse_quick_gelus(model)?;
+    tracing::debug!(matmuls = done, quick_gelus, packing_ms = packing.as_secs_f64() * 1e3,
+        total_ms = started.elapsed().as_secs_f64() * 1e3, "constant-weight matmuls moved to the agent's kernel");
+    Ok(Substituted { matmuls: done, quick_gelus })
+}
+
+/// What [`substitute`] did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Substituted {
+    /// Matmuls now run by [`DenseF32`].
+    pub matmuls: usize,
+    /// QuickGELUs (`y · sigmoid(α y)`, three nodes) folded into the matmul before them.
+    pub quick_gelus: usize,
+}
+
+/// Folds `Mul(y, Sigmoid(Mul(y, α)))` after a [`DenseF32`] into it (the three nodes read nothing else and nothing
+/// else reads them but the last).
+fn fuse_quick_gelus(model: &mut TypedModel) -> TractResult<usize> {
+    let denses: Vec<usize> = model.nodes().iter().filter(|n| n.op_is::<DenseF32>()).map(|n| n.id).collect();
+    let mut fused = 0;
+    for id in denses {
+        let Some((alpha, last)) = quick_gelu_after(model, id)? else { continue };
+        let node = model.node(id);
+        let Some(op) = node.op_as::<DenseF32>() else { continue };
+        if op.activation != Activation::None {
+            continue;
+        }
+        let op = DenseF32 { activation: Activation::QuickGelu { alpha_bits: alpha.to_bits() }, ..op.clone() };
+        let mut patch = TypedModelPatch::default();
+        let x = patch.tap_model(model, node.inputs[0])?;
+        let y = patch.wire_node(format!("{}.quick_gelu", node.name), op, &[x])?[0];
+        patch.shunt_outside(model, OutletId::new(last, 0), y)?;
+        patch.apply(model)?;
+        fused += 1;
+    }
+    Ok(fused)
+}
+
+/// `(α, the last Mul)` if the output of node `id` goes only into a QuickGELU.
+fn quick_gelu_after(model: &TypedModel, id: usize) -> TractResult<Option<(f32, usize)>> {
+    let y = OutletId::new(id, 0);
+    let outputs = model.output_outlets()?;
+    let readers = &model.node(id).outputs[0].successors;
+    if readers.len() != 2 || outputs.contains(&y) {
+        return Ok(None);
+    }
+    let fact = model.outlet_fact(y)?;
+    let alike = |node: usize| -> TractResult<bool> {
+        let f = model.outlet_fact(OutletId::new(node, 0))?;
+        Ok(f.shape == fact.shape && f.datum_type == f32::datum_type() && !outputs.iter().any(|o| o.node == node))
+    };
+    for (scale, last) in [(readers[0].node, readers[1].node), (readers[1].node, readers[0].node)] {
+        let (scale, last) = (model.node(scale), model.node(last));
+        if scale.op().name() != "Mul" || last.op().name() != "Mul" || scale.inputs.len() != 2 || last.inputs.len() != 2 {
+            continue;
+        }
+        let Some(alpha) = scalar_beside(model, scale, y)? else { continue };
+        let [sigmoid] = scale.outputs[0].successors.as_slice() else { continue };
+        let sigmoid = model.node(sigmoid.node);
+        let to_last = matches!(sigmoid.outputs[0].successors.as_slice(), [only] if only.node == last.id);
+        if sigmoid.op().name() != "Sigmoid" || !to_last || !last.inputs.contains(&y) || !last.inputs.contains(&OutletId::new(sigmoid.id, 0)) {
+            continue;
+        }
+        if alike(scale.id)? && alike(sigmoid.id)? && alike(last.id)? {
+            return Ok(Some((alpha, last.id)));
+        }
+    }
+    Ok(None)
+}
+
+/// The f32 scalar constant that `node` (a binary op) takes beside `x`.
+fn scalar_beside(model: &TypedModel, node: &TypedNode, x: OutletId) -> TractResult<Option<f32>> {
+    let other = match (node.inputs[0] == x, node.inputs[1] == x) {
+        (true, false) => node.inputs[1],
+        (false, true) => node.inputs[0],
+        _ => return Ok(None),
+    };
+    let Some(k) = &model.outlet_fact(other)?.konst else { return Ok(None) };
+    if k.datum_type() != f32::datum_type() || k.len() != 1 {
+        return Ok(None);
+    }
+    Ok(k.try_as_plain_ram()?.as_slice::<f32>()?.first().copied())
 }
 
 #[cfg(test)]
@@ -651,6 +777,33 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn quick_gelu_matches_its_definition_and_runs_inside_the_product() {
+        let mut worst = 0f64;
+        let mut y = -30.0f32;
+        while y <= 30.0 {
+            let want = y as f64 / (1.0 + (-1.702 * y as f64).exp());
+            let got = Activation::QuickGelu { alpha_bits: 1.702f32.to_bits() }.apply(y) as f64;
+            worst = worst.max((got - want).abs() / want.abs().max(1e-3));
+            y += 0.0037;
+        }
+        assert!(worst < 1e-6, "worst relative error {worst}");
+        if !available() {
+            return;
+        }
+        let (rows, k, n) = (13, 70, 45);
+        let x: Vec<f32> = (0..rows * k).map(|i| ((i * 31 % 17) as f32 - 8.0) * 0.1).collect();
+        let w: Vec<f32> = (0..k * n).map(|i| ((i * 7 % 19) as f32 - 9.0) * 0.03).collect();
+        let packed = PackedWeights::pack(k, n, |p, c| w[p * n + c], None);
+        let gelu = Activation::QuickGelu { alpha_bits: 1.702f32.to_bits() };
+        let (mut plain, mut fused) = (vec![0f32; rows * n], vec![0f32; rows * n]);
+        matmul(&x, rows, &packed, &mut plain, 1).expect("runs");
+        matmul_then(&x, rows, &packed, &mut fused, 2, gelu).expect("runs");
+        for (p, f) in plain.iter().zip(&fused) {
+            assert_eq!(gelu.apply(*p).to_bits(), f.to_bits());
         }
     }
 

@@ -53,6 +53,9 @@ pub struct Rewrites {
     /// f32 matmuls with a constant weight (every projection and MLP layer) run by the agent's AVX-512 kernel.
     #[serde(default)]
     pub agent_matmuls: usize,
+    /// QuickGELUs computed by the agent's matmul before them, instead of by three tract ops.
+    #[serde(default)]
+    pub quick_gelus_fused: usize,
 }
 
 /// How [`TractClipEmbedder::load_with`] builds the plan.
@@ -169,7 +172,8 @@ impl TractClipEmbedder {
         // After the cache store: the cache holds tract's graph, and the agent's operators (which have no NNEF form)
         // are put in on every load.
         let mut model = model;
-        info.rewrites.agent_matmuls = if options.tract_matmul { 0 } else { crate::dense::substitute(&mut model)? };
+        let substituted = if options.tract_matmul { Default::default() } else { crate::dense::substitute(&mut model)? };
+        (info.rewrites.agent_matmuls, info.rewrites.quick_gelus_fused) = (substituted.matmuls, substituted.quick_gelus);
         let mut optimised =
             model.into_optimized().map_err(|e| anyhow::anyhow!("{e:?}")).context("tract cannot optimise the model")?;
         info.rewrites.row_softmaxes = crate::row_softmax::substitute(&mut optimised)?;

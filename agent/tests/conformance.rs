@@ -65,6 +65,9 @@ fn every_exporter_layout_loads_and_matches_onnxruntime() {
             assert_eq!(nodes("DenseF32"), rewrites.agent_matmuls, "{file}: {ops:?}");
             assert!(rewrites.agent_matmuls > 0, "{file}: {rewrites:?}");
             assert_eq!(nodes("OptMatMul"), 2 * rewrites.row_softmaxes, "{file}: {ops:?}");
+            // One activation per layer: a QuickGELU folded into the matmul before it, or tract's exact GELU.
+            assert_eq!(nodes("Sigmoid"), 0, "{file}: {ops:?}");
+            assert_eq!(rewrites.quick_gelus_fused + nodes("GeluExact"), rewrites.row_softmaxes, "{file}: {ops:?}");
         }
         // tract's kernel, when asked for, meets the same reference.
         let options = LoadOptions { tract_matmul: true, ..LoadOptions::default() };
