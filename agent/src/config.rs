@@ -29,8 +29,8 @@ pub struct AgentConfig {
     /// Threads for the CLIP forward pass.
     #[serde(default = "default_threads")]
     pub threads: usize,
-    /// Run the encoder's constant-weight matmuls on tract's kernel instead of the agent's AVX-512 one (used only
-    /// where the CPU has AVX-512F). Off by default; a way back if the agent's kernel is ever in doubt.
+    /// Run the encoder's constant-weight matmuls on tract's kernel instead of the agent's own (used where the CPU has
+    /// AVX-512F or AVX2 with FMA). Off by default; a way back if the agent's kernel is ever in doubt.
     #[serde(default)]
     pub tract_matmul: bool,
     /// iceoryx2 prefix isolating this deployment's shared memory (same value for the bridge).

@@ -10,11 +10,12 @@
 //! - k is cut into blocks of 64 so that a panel's block (8 KB) and the activation blocks stay in L1 while all row
 //!   blocks use them, and the next weight block is prefetched while the current one is in use (the weights of an
 //!   encoder, 335 MB for ViT-B/32, come from memory on every pass);
-//! - the kernel holds a 10 × 32 tile in 20 AVX-512 registers (two loads and ten broadcasts for twenty FMAs);
+//! - the kernel holds a 10 × 32 tile in 20 AVX-512 registers (two loads and ten broadcasts for twenty FMAs); on a
+//!   CPU with AVX2 and FMA but no AVX-512, each 10-row block is done as 3-row slices of 12 ymm accumulators;
 //! - with more than one thread, tract's pool workers take panels one at a time from a shared counter, so each panel
 //!   of the weights is read once, by one worker, and a slower or late-waking worker takes fewer.
 //!
-//! It is used only where the CPU has AVX-512F; elsewhere tract's matmul stays. [`substitute`] finds the matmuls in
+//! It is used only where the CPU has one of those; elsewhere tract's matmul stays. [`substitute`] finds the matmuls in
 //! the decluttered model (tract's `EinSum` with a constant operand, in whatever axis layout the exporter left), folds
 //! a bias `Add` that follows, and puts a [`DenseF32`] in their place. The summation order differs from tract's, so
 //! results differ in the last bits (the conformance tests hold both to the exporters' reference outputs).
@@ -33,13 +34,43 @@ const KB: usize = 64;
 
 /// Whether this CPU runs the kernel (checked once; [`substitute`] does nothing without it).
 pub fn available() -> bool {
+    isa().is_some()
+}
+
+/// The instruction sets the agent's kernel is written for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Isa {
+    /// A 10 × 32 tile in 20 of the 32 zmm registers.
+    Avx512,
+    /// 3 × 32 tiles in 12 of the 16 ymm registers (most industrial PCs: no AVX-512).
+    Avx2Fma,
+}
+
+/// The kernel this CPU runs: AVX-512F where present, else AVX2 with FMA, else none (tract's matmul stays).
+/// `FAILRAG_DENSE_ISA=avx2` picks the AVX2 kernel on an AVX-512 CPU, to measure what an AVX2 machine gets.
+pub fn isa() -> Option<Isa> {
+    static CHOSEN: std::sync::OnceLock<Option<Isa>> = std::sync::OnceLock::new();
+    *CHOSEN.get_or_init(|| {
+        let (avx512, avx2) = cpu_isas();
+        let want_avx2 = std::env::var("FAILRAG_DENSE_ISA").is_ok_and(|v| v.eq_ignore_ascii_case("avx2"));
+        match (avx512, avx2) {
+            (true, _) if !want_avx2 => Some(Isa::Avx512),
+            (_, true) => Some(Isa::Avx2Fma),
+            _ => None,
+        }
+    })
+}
+
+/// (AVX-512F, AVX2 + FMA) on this CPU.
+fn cpu_isas() -> (bool, bool) {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx512f")
+        use std::arch::is_x86_feature_detected as has;
+        (has!("avx512f"), has!("avx2") && has!("fma"))
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        false
+        (false, false)
     }
 }
 
@@ -129,8 +160,14 @@ pub fn matmul(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], thread
 
 /// [`matmul`] with an activation applied to every output value.
 pub fn matmul_then(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], threads: usize, activation: Activation) -> TractResult<()> {
+    matmul_on(isa().context("the agent's matmul needs AVX-512F or AVX2 with FMA")?, x, rows, w, out, threads, activation)
+}
+
+/// [`matmul_then`] on the kernel for `isa`, which this CPU must have.
+fn matmul_on(isa: Isa, x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], threads: usize, activation: Activation) -> TractResult<()> {
     ensure!(x.len() == rows * w.k && out.len() == rows * w.n, "dense matmul: {} and {} values for {rows} rows", x.len(), out.len());
-    ensure!(available(), "dense matmul needs AVX-512F");
+    let (avx512, avx2) = cpu_isas();
+    ensure!(if isa == Isa::Avx512 { avx512 } else { avx2 }, "this CPU has no {isa:?}");
     if rows == 0 || w.n == 0 {
         return Ok(());
     }
@@ -141,14 +178,15 @@ pub fn matmul_then(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], t
         static PACKED: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
     }
     PACKED.with(|cell| match cell.try_borrow_mut() {
-        Ok(mut buffer) => multiply_packed(x, rows, w, out, threads, activation, &mut buffer),
-        Err(_) => multiply_packed(x, rows, w, out, threads, activation, &mut Vec::new()),
+        Ok(mut buffer) => multiply_packed(isa, x, rows, w, out, threads, activation, &mut buffer),
+        Err(_) => multiply_packed(isa, x, rows, w, out, threads, activation, &mut Vec::new()),
     });
     Ok(())
 }
 
 /// [`matmul`] after its checks, with `buffer` for the packed activations.
-fn multiply_packed(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], threads: usize, activation: Activation, buffer: &mut Vec<f32>) {
+#[allow(clippy::too_many_arguments)]
+fn multiply_packed(isa: Isa, x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], threads: usize, activation: Activation, buffer: &mut Vec<f32>) {
     pack_rows(x, rows, w.k, buffer);
     let packed = &buffer[..];
     let panels = w.panel_count();
@@ -167,10 +205,13 @@ fn multiply_packed(x: &[f32], rows: usize, w: &PackedWeights, out: &mut [f32], t
             // SAFETY: the features were checked above; each panel is taken by one worker, which writes its columns only.
             #[cfg(target_arch = "x86_64")]
             unsafe {
-                x86::panels(packed, rows, w, j..j + 1, out_ptr.get(), &mut tile, activation)
+                match isa {
+                    Isa::Avx512 => x86::panels_avx512(packed, rows, w, j..j + 1, out_ptr.get(), &mut tile, activation),
+                    Isa::Avx2Fma => x86::panels_avx2(packed, rows, w, j..j + 1, out_ptr.get(), &mut tile, activation),
+                }
             };
             #[cfg(not(target_arch = "x86_64"))]
-            let _ = (packed, out_ptr, &mut tile);
+            let _ = (isa, packed, out_ptr, &mut tile);
         }
     };
     match tract_linalg::multithread::current_tract_executor() {
@@ -199,7 +240,7 @@ fn pack_rows(x: &[f32], rows: usize, k: usize, packed: &mut Vec<f32>) {
         // The first 16·⌊k/16⌋ steps by AVX-512 gathers (this copy was 3.6 ms of a ViT-B/32 pass element by element,
         // on the one thread that runs the pass between matmuls), the rest one by one.
         #[cfg(target_arch = "x86_64")]
-        let done = if available() && k * rr < i32::MAX as usize {
+        let done = if cpu_isas().0 && k * rr < i32::MAX as usize {
             // SAFETY: AVX-512F is present; both slices hold rr × k values (the function reads and writes no others).
             unsafe { x86::transpose_block(src, block, rr, k) }
         } else {
@@ -320,10 +361,115 @@ mod x86 {
         }
     }
 
-    /// The output columns of `panels` for all rows.
+    /// [`kernel`] for AVX2 with FMA: `R` ≤ 3 rows × `NR` columns, four ymm accumulators per row; `x` steps by
+    /// `x_step` per k step (the rows are a slice of a packed row block).
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn kernel_avx2<const R: usize>(kc: usize, x: *const f32, x_step: usize, w: *const f32, c: *mut f32, ldc: usize, start: Start, prefetch: *const f32) {
+        unsafe {
+            let mut acc = [[_mm256_setzero_ps(); 4]; R];
+            match start {
+                Start::Zero => {}
+                Start::Bias(b) => {
+                    let b = [_mm256_loadu_ps(b), _mm256_loadu_ps(b.add(8)), _mm256_loadu_ps(b.add(16)), _mm256_loadu_ps(b.add(24))];
+                    acc.iter_mut().for_each(|a| *a = b);
+                }
+                Start::Output => {
+                    for (r, a) in acc.iter_mut().enumerate() {
+                        for (q, v) in a.iter_mut().enumerate() {
+                            *v = _mm256_loadu_ps(c.add(r * ldc + 8 * q));
+                        }
+                    }
+                }
+            }
+            let (mut xp, mut wp, mut pf) = (x, w, prefetch);
+            for _ in 0..kc {
+                _mm_prefetch::<_MM_HINT_T0>(pf as *const i8);
+                let mut xs = [_mm256_setzero_ps(); R];
+                for (r, v) in xs.iter_mut().enumerate() {
+                    *v = _mm256_broadcastss_ps(_mm_load_ss(xp.wrapping_add(r)));
+                }
+                for q in 0..4 {
+                    let wv = _mm256_loadu_ps(wp.wrapping_add(8 * q));
+                    for (a, xv) in acc.iter_mut().zip(&xs) {
+                        a[q] = _mm256_fmadd_ps(*xv, wv, a[q]);
+                    }
+                }
+                xp = xp.wrapping_add(x_step);
+                wp = wp.wrapping_add(NR);
+                pf = pf.wrapping_add(16);
+            }
+            for (r, a) in acc.iter().enumerate() {
+                for (q, v) in a.iter().enumerate() {
+                    _mm256_storeu_ps(c.add(r * ldc + 8 * q), *v);
+                }
+            }
+        }
+    }
+
+    /// The output columns of `panels` for all rows, on the AVX-512 kernel.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn panels(x: &[f32], rows: usize, w: &PackedWeights, panels: std::ops::Range<usize>, out: *mut f32, tile: &mut [f32], activation: super::Activation) {
+    pub(super) unsafe fn panels_avx512(x: &[f32], rows: usize, w: &PackedWeights, panels: std::ops::Range<usize>, out: *mut f32, tile: &mut [f32], activation: super::Activation) {
+        let run = |kc: usize, xb: *const f32, rr: usize, block: *const f32, c: *mut f32, start: Start, prefetch: *const f32| {
+            macro_rules! tile {
+                ($r:literal) => {
+                    // SAFETY: as for `panel_loop`.
+                    unsafe { kernel::<$r>(kc, xb, block, c, NR, start, FULL, prefetch) }
+                };
+            }
+            match rr {
+                10 => tile!(10),
+                9 => tile!(9),
+                8 => tile!(8),
+                7 => tile!(7),
+                6 => tile!(6),
+                5 => tile!(5),
+                4 => tile!(4),
+                3 => tile!(3),
+                2 => tile!(2),
+                _ => tile!(1),
+            }
+        };
+        unsafe { panel_loop(x, rows, w, panels, out, tile, activation, run) }
+    }
+
+    /// The output columns of `panels` for all rows, on the AVX2 kernel: each row block in slices of 3 rows.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn panels_avx2(x: &[f32], rows: usize, w: &PackedWeights, panels: std::ops::Range<usize>, out: *mut f32, tile: &mut [f32], activation: super::Activation) {
+        let run = |kc: usize, xb: *const f32, rr: usize, block: *const f32, c: *mut f32, start: Start, prefetch: *const f32| {
+            let mut r = 0;
+            while r < rr {
+                let (xs, cs) = (xb.wrapping_add(r), c.wrapping_add(r * NR));
+                // SAFETY: as for `panel_loop`; rows r.. of the block, read with the block's step rr.
+                unsafe {
+                    match rr - r {
+                        1 => kernel_avx2::<1>(kc, xs, rr, block, cs, NR, start, prefetch),
+                        2 => kernel_avx2::<2>(kc, xs, rr, block, cs, NR, start, prefetch),
+                        _ => kernel_avx2::<3>(kc, xs, rr, block, cs, NR, start, prefetch),
+                    }
+                }
+                r += 3;
+            }
+        };
+        unsafe { panel_loop(x, rows, w, panels, out, tile, activation, run) }
+    }
+
+    /// The panel, k-block and row-block loops both kernels share; `run(kc, x block, rows in it, weight block, output
+    /// tile, start, prefetch)` computes one row block at one k block.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn panel_loop(
+        x: &[f32],
+        rows: usize,
+        w: &PackedWeights,
+        panels: std::ops::Range<usize>,
+        out: *mut f32,
+        tile: &mut [f32],
+        activation: super::Activation,
+        run: impl Fn(usize, *const f32, usize, *const f32, *mut f32, Start, *const f32),
+    ) {
         let k = w.k;
         // A panel's rows × NR outputs accumulate here, contiguous, and are copied out when the panel is done: written
         // in place, rows n floats apart, the tiles' rows fall on the same 4 KiB offsets (n = 768 or 3072) and every
@@ -350,27 +496,8 @@ mod x86 {
                     // The first two calls fetch the next block (64 bytes per k step each); the others re-touch this one.
                     let prefetch = if call < 2 { next.wrapping_add(call * kc * 16) } else { block };
                     call += 1;
-                    unsafe {
-                        let xb = x.as_ptr().add(r0 * k + k0 * rr);
-                        let c = scratch.add(r0 * NR);
-                        macro_rules! tile {
-                            ($r:literal) => {
-                                kernel::<$r>(kc, xb, block, c, NR, start, FULL, prefetch)
-                            };
-                        }
-                        match rr {
-                            10 => tile!(10),
-                            9 => tile!(9),
-                            8 => tile!(8),
-                            7 => tile!(7),
-                            6 => tile!(6),
-                            5 => tile!(5),
-                            4 => tile!(4),
-                            3 => tile!(3),
-                            2 => tile!(2),
-                            _ => tile!(1),
-                        }
-                    }
+                    let (xb, c) = unsafe { (x.as_ptr().add(r0 * k + k0 * rr), scratch.add(r0 * NR)) };
+                    run(kc, xb, rr, block, c, start, prefetch);
                     r0 += rr;
                 }
                 k0 += kc;
@@ -597,7 +724,7 @@ fn folded_bias(model: &TypedModel, node: &TypedNode, n: usize) -> TractResult<Op
 
 /// Puts a [`DenseF32`] in place of every f32 matmul with a constant operand (and of the bias `Add` after it) in a
 /// decluttered model, and folds a QuickGELU after one into it; returns how many of each. Does nothing where the CPU
-/// lacks AVX-512F.
+/// has neither AVX-512F nor AVX2 with FMA.
 pub fn substitute(model: &mut TypedModel) -> TractResult<Substituted> {
     if !available() {
         return Ok(Substituted::default());
@@ -754,10 +881,16 @@ mod tests {
         }
     }
 
+    /// Every kernel this CPU can run (an AVX-512 machine tests the AVX2 one too).
+    fn isas_here() -> Vec<Isa> {
+        let (avx512, avx2) = cpu_isas();
+        [(avx512, Isa::Avx512), (avx2, Isa::Avx2Fma)].into_iter().filter(|(has, _)| *has).map(|(_, i)| i).collect()
+    }
+
     #[test]
     fn every_shape_edge_matches_a_plain_product() {
         if !available() {
-            eprintln!("no AVX-512F here: the kernel is not used, nothing to test");
+            eprintln!("no AVX-512F or AVX2 here: the kernel is not used, nothing to test");
             return;
         }
         // Rows across the 10-row blocks, k across the 64 blocks, n across the 32-column panels (partial ones too).
@@ -769,11 +902,11 @@ mod tests {
                 let b = with_bias.then_some(bias.as_slice());
                 let packed = PackedWeights::pack(k, n, |p, c| w[p * n + c], b);
                 let want = reference(&x, rows, k, &w, n, b);
-                for threads in [1, 3] {
+                for (isa, threads) in isas_here().into_iter().flat_map(|i| [(i, 1), (i, 3)]) {
                     let mut got = vec![f32::NAN; rows * n];
-                    matmul(&x, rows, &packed, &mut got, threads).expect("runs");
+                    matmul_on(isa, &x, rows, &packed, &mut got, threads, Activation::None).expect("runs");
                     for (g, e) in got.iter().zip(&want) {
-                        assert!((g - e).abs() <= 1e-4 * (1.0 + e.abs()), "{rows}x{k}x{n} bias={with_bias} threads={threads}: {g} vs {e}");
+                        assert!((g - e).abs() <= 1e-4 * (1.0 + e.abs()), "{isa:?} {rows}x{k}x{n} bias={with_bias} threads={threads}: {g} vs {e}");
                     }
                 }
             }
@@ -800,10 +933,12 @@ mod tests {
         let packed = PackedWeights::pack(k, n, |p, c| w[p * n + c], None);
         let gelu = Activation::QuickGelu { alpha_bits: 1.702f32.to_bits() };
         let (mut plain, mut fused) = (vec![0f32; rows * n], vec![0f32; rows * n]);
-        matmul(&x, rows, &packed, &mut plain, 1).expect("runs");
-        matmul_then(&x, rows, &packed, &mut fused, 2, gelu).expect("runs");
-        for (p, f) in plain.iter().zip(&fused) {
-            assert_eq!(gelu.apply(*p).to_bits(), f.to_bits());
+        for isa in isas_here() {
+            matmul_on(isa, &x, rows, &packed, &mut plain, 1, Activation::None).expect("runs");
+            matmul_on(isa, &x, rows, &packed, &mut fused, 2, gelu).expect("runs");
+            for (p, f) in plain.iter().zip(&fused) {
+                assert_eq!(gelu.apply(*p).to_bits(), f.to_bits(), "{isa:?}");
+            }
         }
     }
 

@@ -50,7 +50,7 @@ pub struct Rewrites {
     pub int8_dequantize_fused: usize,
     /// Softmaxes run by the agent's row softmax.
     pub row_softmaxes: usize,
-    /// f32 matmuls with a constant weight (every projection and MLP layer) run by the agent's AVX-512 kernel.
+    /// f32 matmuls with a constant weight (every projection and MLP layer) run by the agent's own kernel (dense.rs).
     #[serde(default)]
     pub agent_matmuls: usize,
     /// QuickGELUs computed by the agent's matmul before them, instead of by three tract ops.
@@ -64,7 +64,7 @@ pub struct LoadOptions {
     /// NNEF cache folder (see [`TractClipEmbedder::load_cached`]); `None`: no cache.
     pub cache_dir: Option<PathBuf>,
     /// Leave the constant-weight matmuls to tract's kernel instead of the agent's (dense.rs): config `tract_matmul`,
-    /// `model bench --tract-matmul`. The agent's kernel is used only where the CPU has AVX-512F either way.
+    /// `model bench --tract-matmul`. The agent's kernel needs AVX-512F or AVX2 with FMA either way.
     pub tract_matmul: bool,
 }
 

@@ -193,7 +193,7 @@ enum ModelCommand {
         /// After the timed runs, run once more timing every node and print the time per operator kind to stderr.
         #[arg(long)]
         profile: bool,
-        /// Run the constant-weight matmuls on tract's kernel instead of the agent's AVX-512 one (config
+        /// Run the constant-weight matmuls on tract's kernel instead of the agent's own (config
         /// `tract_matmul`), e.g. to compare the two.
         #[arg(long)]
         tract_matmul: bool,

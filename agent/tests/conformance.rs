@@ -58,7 +58,7 @@ fn every_exporter_layout_loads_and_matches_onnxruntime() {
         let ops = embedder.profile_preprocessed(input.clone()).expect("profiles");
         assert!(ops.iter().all(|o| o.op != "LazyIm2col" && o.op != "Softmax"), "{file}: {ops:?}");
         assert!(ops.iter().any(|o| o.op == "RowSoftmax"), "{file}: {ops:?}");
-        // Where the CPU has AVX-512F, every constant-weight matmul is the agent's (dense.rs): tract's matmul is left
+        // Where the CPU has AVX-512F or AVX2, every constant-weight matmul is the agent's (dense.rs): tract's matmul is left
         // with the attention products only, two per softmax.
         if failrag_agent::dense::available() {
             let nodes = |name: &str| ops.iter().filter(|o| o.op == name).map(|o| o.nodes).sum::<usize>();
