@@ -12,7 +12,6 @@ profile=release
 [ "${1:-}" = "--smoke" ] && profile=debug
 cargo build --workspace --bins -q $([ $profile = release ] && echo --release)
 agent="$CARGO_TARGET_DIR/$profile/failrag-agent"
-# The peer (onnxruntime) and the model generator (onnx, numpy) come from PyPI.
 # The search figures in BENCHMARKS.md are from the test build (the index crate is at opt-level 3 in it too).
 cargo build -q -p failrag-index --example search_bench
 search="$CARGO_TARGET_DIR/debug/examples/search_bench"

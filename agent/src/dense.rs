@@ -206,8 +206,8 @@ fn multiply_packed(isa: Isa, x: &[f32], rows: usize, w: &PackedWeights, out: &mu
             #[cfg(target_arch = "x86_64")]
             unsafe {
                 match isa {
-                    Isa::Avx512 => x86::panels_avx512(packed, rows, w, j..j + 1, out_ptr.get(), &mut tile, activation),
-                    Isa::Avx2Fma => x86::panels_avx2(packed, rows, w, j..j + 1, out_ptr.get(), &mut tile, activation),
+                    Isa::Avx512 => x86::panel_avx512(packed, rows, w, j, out_ptr.get(), &mut tile, activation),
+                    Isa::Avx2Fma => x86::panel_avx2(packed, rows, w, j, out_ptr.get(), &mut tile, activation),
                 }
             };
             #[cfg(not(target_arch = "x86_64"))]
@@ -312,14 +312,11 @@ mod x86 {
         Output,
     }
 
-    const FULL: [u16; 2] = [u16::MAX; 2];
-
     /// One tile: `R` rows × `NR` columns over `kc` steps of k. `x`: the row block at this k block (k-major, R per
-    /// step); `w`: the panel at this k block (NR per step); `c`: the output tile, row stride `ldc`; `mask`: the
-    /// columns of each half to load and store; `prefetch`: 64 bytes of it are fetched per k step.
+    /// step); `w`: the panel at this k block (NR per step); `c`: the panel's output tile (rows of NR);
+    /// `prefetch`: 64 bytes of it are fetched per k step.
     #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn kernel<const R: usize>(kc: usize, x: *const f32, w: *const f32, c: *mut f32, ldc: usize, start: Start, mask: [u16; 2], prefetch: *const f32) {
+    unsafe fn kernel<const R: usize>(kc: usize, x: *const f32, w: *const f32, c: *mut f32, start: Start, prefetch: *const f32) {
         unsafe {
             let mut acc = [[_mm512_setzero_ps(); 2]; R];
             match start {
@@ -330,8 +327,8 @@ mod x86 {
                 }
                 Start::Output => {
                     for (r, a) in acc.iter_mut().enumerate() {
-                        let row = c.add(r * ldc);
-                        *a = [_mm512_maskz_loadu_ps(mask[0], row), _mm512_maskz_loadu_ps(mask[1], row.add(16))];
+                        let row = c.add(r * NR);
+                        *a = [_mm512_loadu_ps(row), _mm512_loadu_ps(row.add(16))];
                     }
                 }
             }
@@ -354,9 +351,9 @@ mod x86 {
                 pf = pf.wrapping_add(16);
             }
             for (r, a) in acc.iter().enumerate() {
-                let row = c.add(r * ldc);
-                _mm512_mask_storeu_ps(row, mask[0], a[0]);
-                _mm512_mask_storeu_ps(row.add(16), mask[1], a[1]);
+                let row = c.add(r * NR);
+                _mm512_storeu_ps(row, a[0]);
+                _mm512_storeu_ps(row.add(16), a[1]);
             }
         }
     }
@@ -364,8 +361,7 @@ mod x86 {
     /// [`kernel`] for AVX2 with FMA: `R` ≤ 3 rows × `NR` columns, four ymm accumulators per row; `x` steps by
     /// `x_step` per k step (the rows are a slice of a packed row block).
     #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn kernel_avx2<const R: usize>(kc: usize, x: *const f32, x_step: usize, w: *const f32, c: *mut f32, ldc: usize, start: Start, prefetch: *const f32) {
+    unsafe fn kernel_avx2<const R: usize>(kc: usize, x: *const f32, x_step: usize, w: *const f32, c: *mut f32, start: Start, prefetch: *const f32) {
         unsafe {
             let mut acc = [[_mm256_setzero_ps(); 4]; R];
             match start {
@@ -377,7 +373,7 @@ mod x86 {
                 Start::Output => {
                     for (r, a) in acc.iter_mut().enumerate() {
                         for (q, v) in a.iter_mut().enumerate() {
-                            *v = _mm256_loadu_ps(c.add(r * ldc + 8 * q));
+                            *v = _mm256_loadu_ps(c.add(r * NR + 8 * q));
                         }
                     }
                 }
@@ -401,21 +397,20 @@ mod x86 {
             }
             for (r, a) in acc.iter().enumerate() {
                 for (q, v) in a.iter().enumerate() {
-                    _mm256_storeu_ps(c.add(r * ldc + 8 * q), *v);
+                    _mm256_storeu_ps(c.add(r * NR + 8 * q), *v);
                 }
             }
         }
     }
 
-    /// The output columns of `panels` for all rows, on the AVX-512 kernel.
+    /// The output columns of panel `j` for all rows, on the AVX-512 kernel.
     #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn panels_avx512(x: &[f32], rows: usize, w: &PackedWeights, panels: std::ops::Range<usize>, out: *mut f32, tile: &mut [f32], activation: super::Activation) {
+    pub(super) unsafe fn panel_avx512(x: &[f32], rows: usize, w: &PackedWeights, j: usize, out: *mut f32, tile: &mut [f32], activation: super::Activation) {
         let run = |kc: usize, xb: *const f32, rr: usize, block: *const f32, c: *mut f32, start: Start, prefetch: *const f32| {
             macro_rules! tile {
                 ($r:literal) => {
                     // SAFETY: as for `panel_loop`.
-                    unsafe { kernel::<$r>(kc, xb, block, c, NR, start, FULL, prefetch) }
+                    unsafe { kernel::<$r>(kc, xb, block, c, start, prefetch) }
                 };
             }
             match rr {
@@ -431,13 +426,12 @@ mod x86 {
                 _ => tile!(1),
             }
         };
-        unsafe { panel_loop(x, rows, w, panels, out, tile, activation, run) }
+        unsafe { panel_loop(x, rows, w, j, out, tile, activation, run) }
     }
 
-    /// The output columns of `panels` for all rows, on the AVX2 kernel: each row block in slices of 3 rows.
+    /// The output columns of panel `j` for all rows, on the AVX2 kernel: each row block in slices of 3 rows.
     #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn panels_avx2(x: &[f32], rows: usize, w: &PackedWeights, panels: std::ops::Range<usize>, out: *mut f32, tile: &mut [f32], activation: super::Activation) {
+    pub(super) unsafe fn panel_avx2(x: &[f32], rows: usize, w: &PackedWeights, j: usize, out: *mut f32, tile: &mut [f32], activation: super::Activation) {
         let run = |kc: usize, xb: *const f32, rr: usize, block: *const f32, c: *mut f32, start: Start, prefetch: *const f32| {
             let mut r = 0;
             while r < rr {
@@ -445,26 +439,26 @@ mod x86 {
                 // SAFETY: as for `panel_loop`; rows r.. of the block, read with the block's step rr.
                 unsafe {
                     match rr - r {
-                        1 => kernel_avx2::<1>(kc, xs, rr, block, cs, NR, start, prefetch),
-                        2 => kernel_avx2::<2>(kc, xs, rr, block, cs, NR, start, prefetch),
-                        _ => kernel_avx2::<3>(kc, xs, rr, block, cs, NR, start, prefetch),
+                        1 => kernel_avx2::<1>(kc, xs, rr, block, cs, start, prefetch),
+                        2 => kernel_avx2::<2>(kc, xs, rr, block, cs, start, prefetch),
+                        _ => kernel_avx2::<3>(kc, xs, rr, block, cs, start, prefetch),
                     }
                 }
                 r += 3;
             }
         };
-        unsafe { panel_loop(x, rows, w, panels, out, tile, activation, run) }
+        unsafe { panel_loop(x, rows, w, j, out, tile, activation, run) }
     }
 
-    /// The panel, k-block and row-block loops both kernels share; `run(kc, x block, rows in it, weight block, output
-    /// tile, start, prefetch)` computes one row block at one k block.
+    /// The k-block and row-block loops over panel `j` both kernels share; `run(kc, x block, rows in it, weight block,
+    /// output tile, start, prefetch)` computes one row block at one k block.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     unsafe fn panel_loop(
         x: &[f32],
         rows: usize,
         w: &PackedWeights,
-        panels: std::ops::Range<usize>,
+        j: usize,
         out: *mut f32,
         tile: &mut [f32],
         activation: super::Activation,
@@ -475,42 +469,40 @@ mod x86 {
         // in place, rows n floats apart, the tiles' rows fall on the same 4 KiB offsets (n = 768 or 3072) and every
         // load and store of them waits on the others.
         let scratch = tile.as_mut_ptr();
-        for j in panels {
-            let panel = unsafe { w.panels.as_ptr().add(j * k * NR) };
-            let valid = (w.n - j * NR).min(NR);
-            let mut k0 = 0;
-            while k0 < k {
-                let kc = KB.min(k - k0);
-                let block = unsafe { panel.add(k0 * NR) };
-                // The next weight block in memory: this panel's next k block, or the next panel's first.
-                let next = block.wrapping_add(kc * NR);
-                let start = match (k0, &w.bias) {
-                    (0, Some(b)) => Start::Bias(unsafe { b.as_ptr().add(j * NR) }),
-                    (0, None) => Start::Zero,
-                    _ => Start::Output,
-                };
-                let mut r0 = 0;
-                let mut call = 0;
-                while r0 < rows {
-                    let rr = MR.min(rows - r0);
-                    // The first two calls fetch the next block (64 bytes per k step each); the others re-touch this one.
-                    let prefetch = if call < 2 { next.wrapping_add(call * kc * 16) } else { block };
-                    call += 1;
-                    let (xb, c) = unsafe { (x.as_ptr().add(r0 * k + k0 * rr), scratch.add(r0 * NR)) };
-                    run(kc, xb, rr, block, c, start, prefetch);
-                    r0 += rr;
-                }
-                k0 += kc;
+        let panel = unsafe { w.panels.as_ptr().add(j * k * NR) };
+        let valid = (w.n - j * NR).min(NR);
+        let mut k0 = 0;
+        while k0 < k {
+            let kc = KB.min(k - k0);
+            let block = unsafe { panel.add(k0 * NR) };
+            // The next weight block in memory: this panel's next k block, or the next panel's first.
+            let next = block.wrapping_add(kc * NR);
+            let start = match (k0, &w.bias) {
+                (0, Some(b)) => Start::Bias(unsafe { b.as_ptr().add(j * NR) }),
+                (0, None) => Start::Zero,
+                _ => Start::Output,
+            };
+            let mut r0 = 0;
+            let mut call = 0;
+            while r0 < rows {
+                let rr = MR.min(rows - r0);
+                // The first two calls fetch the next block (64 bytes per k step each); the others re-touch this one.
+                let prefetch = if call < 2 { next.wrapping_add(call * kc * 16) } else { block };
+                call += 1;
+                let (xb, c) = unsafe { (x.as_ptr().add(r0 * k + k0 * rr), scratch.add(r0 * NR)) };
+                run(kc, xb, rr, block, c, start, prefetch);
+                r0 += rr;
             }
-            for (r, row) in tile.chunks_exact(NR).enumerate() {
-                match activation {
-                    super::Activation::None => unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), out.add(r * w.n + j * NR), valid) },
-                    _ => {
-                        // SAFETY: this row's `valid` columns of this panel, which only this call writes.
-                        let dst = unsafe { std::slice::from_raw_parts_mut(out.add(r * w.n + j * NR), valid) };
-                        for (d, &y) in dst.iter_mut().zip(row) {
-                            *d = activation.apply(y);
-                        }
+            k0 += kc;
+        }
+        for (r, row) in tile.chunks_exact(NR).enumerate() {
+            match activation {
+                super::Activation::None => unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), out.add(r * w.n + j * NR), valid) },
+                _ => {
+                    // SAFETY: this row's `valid` columns of this panel, which only this call writes.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(out.add(r * w.n + j * NR), valid) };
+                    for (d, &y) in dst.iter_mut().zip(row) {
+                        *d = activation.apply(y);
                     }
                 }
             }
