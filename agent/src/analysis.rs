@@ -38,7 +38,10 @@ pub fn separability(index: &Index) -> Vec<Separability> {
             let mut entries: Vec<usize> = (0..records.len()).filter(|&i| records[i].operation == op.name).collect();
             entries.sort_by(|&a, &b| {
                 let (ra, rb) = (&records[a], &records[b]);
-                ra.scenario.cmp(&rb.scenario).then(ra.rate_hz.total_cmp(&rb.rate_hz)).then(ra.instance.cmp(&rb.instance))
+                ra.scenario
+                    .cmp(&rb.scenario)
+                    .then(ra.rate_hz.total_cmp(&rb.rate_hz))
+                    .then(ra.instance.cmp(&rb.instance))
             });
             let vectors: Vec<Vec<f32>> = entries.iter().map(|&i| index.vector(i).unwrap_or_default()).collect();
             let n = entries.len();
@@ -53,7 +56,8 @@ pub fn separability(index: &Index) -> Vec<Separability> {
             let scenario_of = |k: usize| records[entries[k]].scenario.clone();
             let mut confused: BTreeMap<(String, String), usize> = BTreeMap::new();
             for i in 0..n {
-                let nearest = (0..n).filter(|&j| j != i).min_by(|&a, &b| distances[i * n + a].total_cmp(&distances[i * n + b]));
+                let nearest =
+                    (0..n).filter(|&j| j != i).min_by(|&a, &b| distances[i * n + a].total_cmp(&distances[i * n + b]));
                 if let Some(j) = nearest {
                     if scenario_of(j) != scenario_of(i) {
                         *confused.entry((scenario_of(i), scenario_of(j))).or_default() += 1;
@@ -78,7 +82,8 @@ pub fn separability(index: &Index) -> Vec<Separability> {
         .collect()
 }
 
-const FONT_PATHS: [&str; 2] = ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
+const FONT_PATHS: [&str; 2] =
+    ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
 
 /// Registers a system font for plot labels; false when none is installed (plots are then drawn without text).
 fn register_font() -> bool {
@@ -113,19 +118,28 @@ pub fn draw_heatmap(s: &Separability, out: &Path) -> Result<()> {
         for i in 0..s.entries.len() {
             for j in 0..s.entries.len() {
                 let (x, y) = ((margin_left + j as u32 * cell) as i32, (margin_top + i as u32 * cell) as i32);
-                root.draw(&Rectangle::new([(x, y), (x + cell as i32, y + cell as i32)], colour(s.distances[i * n + j]).filled()))
-                    .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+                root.draw(&Rectangle::new(
+                    [(x, y), (x + cell as i32, y + cell as i32)],
+                    colour(s.distances[i * n + j]).filled(),
+                ))
+                .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
             }
         }
         // Legend: the colour scale from 0 to the largest distance.
         for k in 0..side {
             let v = max * (1.0 - k as f32 / side as f32);
             let (x, y) = ((margin_left + side + 20) as i32, (margin_top + k) as i32);
-            root.draw(&Rectangle::new([(x, y), (x + 20, y + 1)], colour(v).filled())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            root.draw(&Rectangle::new([(x, y), (x + 20, y + 1)], colour(v).filled()))
+                .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
         }
         if text {
             let style = ("sans-serif", 14).into_font().color(&BLACK);
-            let title = format!("{}: cosine distance, mean {:.4} over {} entries", s.operation, s.mean_distance, s.entries.len());
+            let title = format!(
+                "{}: cosine distance, mean {:.4} over {} entries",
+                s.operation,
+                s.mean_distance,
+                s.entries.len()
+            );
             root.draw(&Text::new(title, (10, 15), style.clone())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
             // One label per scenario band, at the band's first row.
             let mut prev = None;
@@ -133,14 +147,17 @@ pub fn draw_heatmap(s: &Separability, out: &Path) -> Result<()> {
                 let scenario = label.split('/').next().unwrap_or("");
                 if prev != Some(scenario) {
                     let y = (margin_top + i as u32 * cell) as i32;
-                    root.draw(&Text::new(scenario.to_string(), (5, y), style.clone())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+                    root.draw(&Text::new(scenario.to_string(), (5, y), style.clone()))
+                        .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
                     prev = Some(scenario);
                 }
             }
             let small = ("sans-serif", 12).into_font().color(&BLACK);
             let lx = (margin_left + side + 44) as i32;
-            root.draw(&Text::new(format!("{max:.3}"), (lx, margin_top as i32), small.clone())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
-            root.draw(&Text::new("0", (lx, (margin_top + side) as i32 - 12), small)).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            root.draw(&Text::new(format!("{max:.3}"), (lx, margin_top as i32), small.clone()))
+                .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            root.draw(&Text::new("0", (lx, (margin_top + side) as i32 - 12), small))
+                .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
         }
         root.present().map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
     }

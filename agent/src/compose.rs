@@ -105,7 +105,8 @@ mod tests {
         assert_eq!(img.dimensions(), (100, 100));
         let (gx, gy) = ((100 - 2 * s.tile_width) / 2, (100 - 2 * s.tile_height) / 2);
         for i in 0..4u32 {
-            let (cx, cy) = (gx + (i % 2) * s.tile_width + s.tile_width / 2, gy + (i / 2) * s.tile_height + s.tile_height / 2);
+            let (cx, cy) =
+                (gx + (i % 2) * s.tile_width + s.tile_width / 2, gy + (i / 2) * s.tile_height + s.tile_height / 2);
             assert_eq!(img.get_pixel(cx, cy)[0], (i * 60) as u8, "frame {i}");
         }
         assert_eq!(img.get_pixel(0, 0).0, CLIP_MEAN_RGB);

@@ -22,7 +22,7 @@ pub struct AgentConfig {
     /// NNEF cache of the decluttered model folder; default `<model's folder>/nnef-cache`.
     #[serde(default)]
     pub model_cache_dir: Option<PathBuf>,
-    /// Load the model through the NNEF cache (see `embed::TractClipEmbedder::load_cached`): lower peak memory, a copy
+    /// Load the model through the NNEF cache (see `failrag_clip::ClipEncoder::load_cached`): lower peak memory, a copy
     /// of the weights on disk. Off by default.
     #[serde(default)]
     pub model_cache: bool,
@@ -197,7 +197,8 @@ fn default_metric() -> Metric {
 impl AgentConfig {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
-        let mut cfg: AgentConfig = toml::from_str(&text).with_context(|| format!("parsing config {}", path.display()))?;
+        let mut cfg: AgentConfig =
+            toml::from_str(&text).with_context(|| format!("parsing config {}", path.display()))?;
         let base = path.parent().unwrap_or(Path::new("."));
         cfg.model = base.join(&cfg.model);
         cfg.index = base.join(&cfg.index);
@@ -245,7 +246,8 @@ impl AgentConfig {
         }
         for (name, op) in &self.operations {
             if let Some(json) = op.template_json() {
-                crate::vlm::schema::AnswerTemplate::parse(&json).map_err(|e| anyhow::anyhow!("operation.{name}.template: {e}"))?;
+                failrag_vlm::AnswerTemplate::parse(&json)
+                    .map_err(|e| anyhow::anyhow!("operation.{name}.template: {e}"))?;
             }
         }
         if let Some(v) = &self.vlm {
@@ -264,7 +266,7 @@ impl AgentConfig {
             if v.model.trim().is_empty() {
                 bail!("vlm.model is empty");
             }
-            crate::vlm::client::normalise_url(&v.url).map_err(|e| anyhow::anyhow!("vlm.url: {e}"))?;
+            failrag_vlm::client::normalise_url(&v.url).map_err(|e| anyhow::anyhow!("vlm.url: {e}"))?;
             if v.failures_to_open == 0 {
                 bail!("vlm.failures_to_open must be at least 1");
             }
@@ -272,7 +274,9 @@ impl AgentConfig {
                 bail!("vlm.jpeg_quality must be 1..=100, got {}", v.jpeg_quality);
             }
             if v.num_predict == 0 {
-                bail!("vlm.num_predict must be at least 1 (Ollama's -1, no limit, is not allowed: always cap the answer)");
+                bail!(
+                    "vlm.num_predict must be at least 1 (Ollama's -1, no limit, is not allowed: always cap the answer)"
+                );
             }
             if v.keep_alive.trim().is_empty() {
                 bail!("vlm.keep_alive is empty (use e.g. \"30m\")");
@@ -295,10 +299,10 @@ impl AgentConfig {
     }
 
     /// The VLM host's timeouts, if a `[vlm]` section is present.
-    pub fn vlm_timeouts(&self) -> Option<crate::vlm::client::Timeouts> {
+    pub fn vlm_timeouts(&self) -> Option<failrag_vlm::client::Timeouts> {
         let v = self.vlm.as_ref()?;
         let s = |x: f64| std::time::Duration::from_secs_f64(x.clamp(0.001, 1e6));
-        Some(crate::vlm::client::Timeouts {
+        Some(failrag_vlm::client::Timeouts {
             connect: s(v.connect_timeout_s),
             first_byte: s(v.first_byte_timeout_s),
             between_chunks: s(v.chunk_timeout_s),
@@ -331,12 +335,18 @@ mod tests {
     fn rejects_bad_values_with_a_reason() {
         let dir = tempfile::tempdir().expect("tempdir");
         let p = dir.path().join("agent.toml");
-        std::fs::write(&p, "model = \"m\"\nindex = \"i\"\n[[camera]]\nname = \"a/b\"\noperation = \"x\"\nrate_hz = 2.0\n")
-            .expect("write");
+        std::fs::write(
+            &p,
+            "model = \"m\"\nindex = \"i\"\n[[camera]]\nname = \"a/b\"\noperation = \"x\"\nrate_hz = 2.0\n",
+        )
+        .expect("write");
         let err = format!("{:#}", AgentConfig::load(&p).expect_err("bad camera id"));
         assert!(err.contains("a/b"), "{err}");
-        std::fs::write(&p, "model = \"m\"\nindex = \"i\"\nbogus = 1\n[[camera]]\nname = \"a\"\noperation = \"x\"\nrate_hz = 2.0\n")
-            .expect("write");
+        std::fs::write(
+            &p,
+            "model = \"m\"\nindex = \"i\"\nbogus = 1\n[[camera]]\nname = \"a\"\noperation = \"x\"\nrate_hz = 2.0\n",
+        )
+        .expect("write");
         assert!(format!("{:#}", AgentConfig::load(&p).expect_err("unknown key")).contains("bogus"));
     }
 }
@@ -367,10 +377,11 @@ mod shipped_examples {
         for op in ops {
             let o = &cfg.operations[op];
             assert!(!o.prompt.is_empty(), "{op}");
-            let t = crate::vlm::schema::AnswerTemplate::parse(&o.template_json().expect("template")).expect("valid");
+            let t = failrag_vlm::AnswerTemplate::parse(&o.template_json().expect("template")).expect("valid");
             assert!(t.names().contains(&"overall_operation"), "{op}");
         }
-        let palletizing = crate::vlm::schema::AnswerTemplate::parse(&cfg.operations["palletizing"].template_json().expect("t")).expect("t");
+        let palletizing =
+            failrag_vlm::AnswerTemplate::parse(&cfg.operations["palletizing"].template_json().expect("t")).expect("t");
         assert_eq!(palletizing.names(), ["flipping_station", "overall_operation", "pallet", "payload", "robot_arm"]);
     }
 

@@ -13,10 +13,10 @@
 //! ```
 
 use crate::compose::{compose, plan_composition, DEFAULT_CANVAS_SIDE};
-use crate::embed::Embedder;
-use crate::template::{parse_ground_truth, template_objects};
+use crate::embedder::Embedder;
 use anyhow::{bail, Context, Result};
 use failrag_index::{CompositionSettings, ElementType, EntryRecord, IndexWriter, OperationSettings};
+use failrag_vlm::AnswerTemplate;
 use image::RgbImage;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -91,7 +91,9 @@ impl Dataset {
             }
             let template_json = std::fs::read_to_string(op_dir.join("template.json"))
                 .with_context(|| format!("operation {op}: reading template.json"))?;
-            template_objects(&template_json).with_context(|| format!("operation {op}: template.json"))?;
+            let template = AnswerTemplate::parse(&template_json)
+                .map_err(anyhow::Error::msg)
+                .with_context(|| format!("operation {op}: template.json"))?;
             let n = op_file.frames_per_window as usize;
             let mut first_frame: Option<PathBuf> = None;
             for sc_dir in sorted_dirs(&op_dir)? {
@@ -99,22 +101,29 @@ impl Dataset {
                 let gt_path = sc_dir.join("ground_truth.json");
                 let ground_truth_json = std::fs::read_to_string(&gt_path)
                     .with_context(|| format!("{op}/{scenario}: reading ground_truth.json"))?;
-                parse_ground_truth(&template_json, &ground_truth_json)
+                template
+                    .parse_ground_truth(&ground_truth_json)
+                    .map_err(anyhow::Error::msg)
                     .with_context(|| format!("{op}/{scenario}/ground_truth.json"))?;
                 for rate_dir in sorted_dirs(&sc_dir)? {
                     let rate_name = name_of(&rate_dir);
-                    let rate_hz = parse_rate(&rate_name)
-                        .with_context(|| format!("{op}/{scenario}/{rate_name}: rate folders are named like 2hz or 0.5hz"))?;
-                    let mut entries: Vec<PathBuf> = std::fs::read_dir(&rate_dir)?
-                        .filter_map(|e| e.ok().map(|e| e.path()))
-                        .collect();
+                    let rate_hz = parse_rate(&rate_name).with_context(|| {
+                        format!("{op}/{scenario}/{rate_name}: rate folders are named like 2hz or 0.5hz")
+                    })?;
+                    let mut entries: Vec<PathBuf> =
+                        std::fs::read_dir(&rate_dir)?.filter_map(|e| e.ok().map(|e| e.path())).collect();
                     entries.sort();
                     for inst in entries {
                         let instance = inst.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
                         let kind = if inst.is_dir() {
-                            let frames = failrag_camera_bridge::source::list_images(&inst)?;
+                            let frames = failrag_process::list_images(&inst)
+                                .with_context(|| format!("listing {}", inst.display()))?;
                             if frames.len() < n {
-                                bail!("{}: {} frames, the operation needs {n} per window", inst.display(), frames.len());
+                                bail!(
+                                    "{}: {} frames, the operation needs {n} per window",
+                                    inst.display(),
+                                    frames.len()
+                                );
                             }
                             if frames.len() > n {
                                 tracing::warn!(instance = %inst.display(), frames = frames.len(), used = n,
@@ -123,7 +132,7 @@ impl Dataset {
                             let frames: Vec<PathBuf> = frames.into_iter().take(n).collect();
                             first_frame.get_or_insert_with(|| frames[0].clone());
                             InstanceKind::Frames(frames)
-                        } else if failrag_camera_bridge::source::is_image(&inst) {
+                        } else if failrag_process::is_image(&inst) {
                             InstanceKind::Composed(inst.clone())
                         } else {
                             continue;
@@ -191,15 +200,14 @@ pub fn build_index(
     element: ElementType,
     mut progress: impl FnMut(&EntryRecord),
 ) -> Result<()> {
-    let mut writer = IndexWriter::create(out, embedder.identity().clone(), dataset.operations.clone(), element)?;
+    let mut writer = IndexWriter::create(out, embedder.identity(), dataset.operations.clone(), element)?;
     for inst in &dataset.instances {
-        let settings = dataset
-            .composition(&inst.record.operation)
-            .context("instance of an operation without settings")?;
+        let settings =
+            dataset.composition(&inst.record.operation).context("instance of an operation without settings")?;
         let img = instance_image(inst, settings)?;
-        let v = embedder
-            .embed(&img)
-            .with_context(|| format!("embedding {}/{}/{}", inst.record.operation, inst.record.scenario, inst.record.instance))?;
+        let v = embedder.embed(&img).with_context(|| {
+            format!("embedding {}/{}/{}", inst.record.operation, inst.record.scenario, inst.record.instance)
+        })?;
         writer.push(inst.record.clone(), &v, Some(&thumbnail_jpeg(&img)?))?;
         progress(&inst.record);
     }
@@ -227,8 +235,11 @@ mod tests {
         std::fs::write(op.join("operation.toml"), "frames_per_window = 2\n").expect("write");
         let err = format!("{:#}", Dataset::scan(dir.path()).expect_err("no template"));
         assert!(err.contains("template.json"), "{err}");
-        std::fs::write(op.join("template.json"), r#"{"overall_operation": {"status": "normal | anomalous | unknown"}}"#)
-            .expect("write");
+        std::fs::write(
+            op.join("template.json"),
+            r#"{"overall_operation": {"status": "normal | anomalous | unknown"}}"#,
+        )
+        .expect("write");
         std::fs::write(op.join("normal/ground_truth.json"), r#"{"overall_operation": {"status": "normal"}}"#)
             .expect("write");
         RgbImage::new(8, 6).save(op.join("normal/2hz/i0/f0.png")).expect("save");

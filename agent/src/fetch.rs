@@ -28,7 +28,11 @@ pub struct FetchRequest {
 pub enum Fetched {
     /// The target already holds the file with this checksum; nothing was downloaded.
     AlreadyPresent,
-    Downloaded { bytes: u64, resumed_from: u64, attempts: u32 },
+    Downloaded {
+        bytes: u64,
+        resumed_from: u64,
+        attempts: u32,
+    },
 }
 
 /// A SHA-256 as given by a user: 64 hex digits, any case.
@@ -49,7 +53,9 @@ fn part_path(target: &Path) -> PathBuf {
 /// Downloads `req.url` to `req.target` (see the module docs).
 pub fn fetch(req: &FetchRequest) -> Result<Fetched> {
     let want = normalise_sha256(&req.sha256)?;
-    if req.target.is_file() && crate::embed::sha256_file(&req.target)? == want {
+    if req.target.is_file()
+        && failrag_clip::sha256_file(&req.target).with_context(|| format!("reading {}", req.target.display()))? == want
+    {
         return Ok(Fetched::AlreadyPresent);
     }
     if let Some(dir) = req.target.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -70,7 +76,7 @@ pub fn fetch(req: &FetchRequest) -> Result<Fetched> {
         match attempt_once(&agent, req, &part) {
             Ok((bytes, offset)) => {
                 let resumed_from = first_offset.unwrap_or(offset);
-                let got = crate::embed::sha256_file(&part)?;
+                let got = failrag_clip::sha256_file(&part).with_context(|| format!("reading {}", part.display()))?;
                 if got != want {
                     let _ = std::fs::remove_file(&part);
                     bail!(
@@ -121,7 +127,10 @@ fn attempt_once(agent: &ureq::Agent, req: &FetchRequest, part: &Path) -> Result<
     let status = resp.status().as_u16();
     let (mut file, offset) = match status {
         206 if have > 0 => {
-            let f = std::fs::OpenOptions::new().append(true).open(part).with_context(|| format!("opening {}", part.display()))?;
+            let f = std::fs::OpenOptions::new()
+                .append(true)
+                .open(part)
+                .with_context(|| format!("opening {}", part.display()))?;
             (f, have)
         }
         200 => {
@@ -134,13 +143,16 @@ fn attempt_once(agent: &ureq::Agent, req: &FetchRequest, part: &Path) -> Result<
         416 if have > 0 => return Ok((have, have)),
         other => bail!("GET {}: HTTP {other}", req.url),
     };
-    let length: Option<u64> = resp.headers().get("content-length").and_then(|v| v.to_str().ok()).and_then(|v| v.parse().ok());
+    let length: Option<u64> =
+        resp.headers().get("content-length").and_then(|v| v.to_str().ok()).and_then(|v| v.parse().ok());
     let bar = if req.show_progress {
         let bar = indicatif::ProgressBar::new(length.map(|l| l + offset).unwrap_or(0));
         bar.set_style(
-            indicatif::ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {bytes}/{total_bytes} ({bytes_per_sec}, {eta})")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                .progress_chars("=> "),
+            indicatif::ProgressStyle::with_template(
+                "{spinner} {msg} [{bar:30}] {bytes}/{total_bytes} ({bytes_per_sec}, {eta})",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
         );
         bar.set_message(req.target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
         bar.set_position(offset);

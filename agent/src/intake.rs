@@ -118,7 +118,7 @@ pub fn run(
 }
 
 fn log_rejection(camera: &str, sequence: u64, e: &FrameError) {
-    tracing::warn!(camera, sequence, error = %e, "malformed frame rejected");
+    tracing::warn!(camera, sequence, error = %e, "{}", failrag_process::log_events::FRAME_REJECTED);
 }
 
 #[cfg(test)]

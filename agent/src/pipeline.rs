@@ -8,23 +8,24 @@
 //! Shutdown flows downstream: when `stop` is set the intake returns, dropping its sender; each later stage drains
 //! what it holds, then returns when its input closes. Windows already in flight are finished and published.
 
-use crate::channel::drop_oldest;
+use crate::channel::{drop_oldest, DropOldestSender};
 use crate::compose::compose;
 use crate::config::CameraConfig;
-use crate::embed::Embedder;
+use crate::embedder::{verdict_identity, Embedder};
 use crate::intake::{self, IntakeCounters};
 use crate::planner::{Frame, Window, WindowAssembler};
+use crate::preflight::{answer_template, composition_for};
 use crate::publish::VerdictPublisher;
 use crate::reload::IndexSlot;
 use crate::retrieve::{retrieve, vote};
-use crate::vlm::prompt::ReferenceExample;
-use crate::vlm::schema::AnswerTemplate;
-use crate::vlm::stage::{CameraVlm, VlmJob};
-use crate::template::overall_status;
+use crate::vlm_stage::{CameraVlm, VlmJob};
 use anyhow::{bail, Context, Result};
+use crossbeam_channel::Receiver as DropOldestReceiver;
 use failrag_index::{CompositionSettings, Index};
 use failrag_ipc::verdict::VERDICT_SCHEMA_VERSION;
 use failrag_ipc::{clock, IndexIdentity, Mode, StageLatencies, Status, Verdict, VlmOutcome, VlmState, WindowSpan};
+use failrag_vlm::overall_status;
+use failrag_vlm::prompt::ReferenceExample;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -122,7 +123,8 @@ impl CameraPipeline {
             dropped_frames = r(&c.dropped_frames),
             dropped_windows = r(&c.dropped_windows) + r(&c.dropped_images) + r(&c.dropped_embeddings) + r(&c.dropped_verdicts),
             stage_errors = r(&c.stage_errors),
-            "pipeline counters"
+            "{}",
+            failrag_process::log_events::PIPELINE_COUNTERS
         );
     }
 }
@@ -140,26 +142,9 @@ pub struct Shared {
 /// What every camera's VLM stage shares.
 #[derive(Clone)]
 pub struct VlmShared {
-    pub host: Arc<crate::vlm::host::VlmHost>,
+    pub host: Arc<failrag_vlm::host::VlmHost>,
     pub config: crate::config::VlmConfig,
     pub operations: std::collections::BTreeMap<String, crate::config::OperationConfig>,
-}
-
-/// The answer template the VLM fills for `operation`: the config's, else the index's. A config template must name
-/// the same failure objects as the index's, whose ground truths are the references' answers.
-pub fn vlm_template(index: &Index, operation: &str, configured: Option<&crate::config::OperationConfig>) -> Result<AnswerTemplate> {
-    let op = index.meta().operation(operation).with_context(|| format!("operation {operation:?} is not in the index"))?;
-    let from_index = AnswerTemplate::parse(&op.template_json).map_err(|e| anyhow::anyhow!("index template of {operation}: {e}"))?;
-    let Some(json) = configured.and_then(|c| c.template_json()) else { return Ok(from_index) };
-    let from_config = AnswerTemplate::parse(&json).map_err(|e| anyhow::anyhow!("operation.{operation}.template: {e}"))?;
-    if from_config.names() != from_index.names() {
-        bail!(
-            "operation.{operation}.template names the failure objects {:?}, the index's template {:?}: they must be the same",
-            from_config.names(),
-            from_index.names()
-        );
-    }
-    Ok(from_config)
 }
 
 /// This camera's VLM stage settings, if the VLM is configured and enabled for it.
@@ -168,11 +153,11 @@ fn camera_vlm(shared: &Shared, index: &Index, camera: &CameraConfig) -> Result<O
     let op = v.operations.get(&camera.operation);
     Ok(Some(CameraVlm {
         host: Arc::clone(&v.host),
-        template: vlm_template(index, &camera.operation, op)?,
+        template: answer_template(index, &camera.operation, op)?,
         prompt: op.map(|o| o.prompt.clone()).unwrap_or_default(),
         with_context: v.config.with_context,
         deadline: std::time::Duration::from_secs_f64(v.config.deadline_s),
-        options: crate::vlm::client::ChatOptions {
+        options: failrag_vlm::client::ChatOptions {
             temperature: v.config.temperature,
             num_ctx: 0,
             num_predict: v.config.num_predict,
@@ -182,7 +167,11 @@ fn camera_vlm(shared: &Shared, index: &Index, camera: &CameraConfig) -> Result<O
     }))
 }
 
-fn spawn(name: &'static str, camera: &str, f: impl FnOnce() + Send + 'static) -> Result<(&'static str, JoinHandle<()>)> {
+fn spawn(
+    name: &'static str,
+    camera: &str,
+    f: impl FnOnce() + Send + 'static,
+) -> Result<(&'static str, JoinHandle<()>)> {
     let handle = std::thread::Builder::new()
         .name(format!("{name}-{camera}"))
         .spawn(f)
@@ -194,34 +183,22 @@ fn ms_since(t: Instant) -> f32 {
     t.elapsed().as_secs_f32() * 1000.0
 }
 
-/// Checks that the index can serve `camera` and returns the operation's composition.
-pub fn composition_for(index: &Index, camera: &CameraConfig) -> Result<CompositionSettings> {
-    let op = index.meta().operation(&camera.operation).with_context(|| {
-        let known: Vec<&str> = index.meta().operations.iter().map(|o| o.name.as_str()).collect();
-        format!("camera {}: operation {:?} is not in the index (it has: {})", camera.name, camera.operation, known.join(", "))
-    })?;
-    let rates: Vec<f32> = index
-        .records()
-        .iter()
-        .filter(|e| e.operation == camera.operation)
-        .map(|e| e.rate_hz)
-        .collect();
-    if !rates.iter().any(|r| (r - camera.rate_hz).abs() <= 1e-4 * r.max(1.0)) {
-        bail!("camera {}: the index has no {:?} entries at {} Hz (it has {:?})", camera.name, camera.operation, camera.rate_hz, rates);
-    }
-    Ok(op.composition.clone())
-}
+/// A verdict on its way to the publisher, with the capture time of its window's last frame (total latency runs from
+/// there to the publish call).
+type Outgoing = (Verdict, u64);
 
-/// Starts the six stage threads of one camera.
+/// Starts the stage threads of one camera, upstream last so that no stage sends into a channel nobody reads yet.
 pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
-    let composition = composition_for(&shared.index.current(), &camera)?;
-    let vlm = camera_vlm(shared, &shared.index.current(), &camera)?;
+    let index = shared.index.current();
+    let composition = composition_for(&index, &camera)?;
+    let vlm = camera_vlm(shared, &index, &camera)?;
+    drop(index);
     let n = composition.frames_per_window as usize;
     let (frames_tx, frames_rx, dropped_frames) = drop_oldest::<Frame>(2 * n);
     let (windows_tx, windows_rx, dropped_windows) = drop_oldest::<Window>(1);
     let (images_tx, images_rx, dropped_images) = drop_oldest::<Composed>(1);
     let (emb_tx, emb_rx, dropped_embeddings) = drop_oldest::<Embedded>(2);
-    let (verdicts_tx, verdicts_rx, dropped_verdicts) = drop_oldest::<(Verdict, u64)>(4);
+    let (verdicts_tx, verdicts_rx, dropped_verdicts) = drop_oldest::<Outgoing>(4);
     let verdicts_tx = Arc::new(verdicts_tx);
     // The VLM stage takes each job at once and keeps one waiting window itself; this bound is only reached when the
     // stage is wedged, and then the window is closed as superseded.
@@ -234,179 +211,254 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
         dropped_verdicts,
         ..Default::default()
     });
-    let mut threads = Vec::new();
     let name = camera.name.clone();
-
-    // 1. intake
-    {
-        let (cam, ipc, stop, c) = (name.clone(), shared.ipc.clone(), Arc::clone(&shared.stop), Arc::clone(&counters));
-        let rate = camera.rate_hz;
-        threads.push(spawn("intake", &name, move || {
-            if let Err(e) = intake::run(&cam, &ipc, rate, frames_tx, Arc::clone(&stop), Arc::clone(&c.intake)) {
-                tracing::error!(camera = %cam, "frame intake failed: {e:#}");
-                stop.store(true, Ordering::Relaxed);
-            }
-        })?);
-    }
-    // 2. planner
-    {
-        let c = Arc::clone(&counters);
-        let cam = name.clone();
-        let period_ns = crate::planner::RateGate::new(camera.rate_hz).period_ns();
-        threads.push(spawn("planner", &name, move || {
-            let mut asm = WindowAssembler::new(n, period_ns);
-            for frame in frames_rx.iter() {
-                let (window, brk) = asm.push(frame);
-                if let Some(b) = brk {
-                    c.windows_discarded.fetch_add(1, Ordering::Relaxed);
-                    tracing::info!(camera = %cam, reason = ?b, "stream break: window in progress discarded");
-                }
-                if let Some(w) = window {
-                    c.windows.fetch_add(1, Ordering::Relaxed);
-                    windows_tx.send(w);
-                }
-            }
-        })?);
-    }
-    // 3. compositor
-    {
-        let settings = composition.clone();
-        threads.push(spawn("compositor", &name, move || {
-            for window in windows_rx.iter() {
-                let t = Instant::now();
-                let frames: Vec<&image::RgbImage> = window.frames.iter().map(|f| f.image.as_ref()).collect();
-                let image = compose(&frames, &settings);
-                images_tx.send(Composed { window, image, compose_ms: ms_since(t) });
-            }
-        })?);
-    }
-    // 4. embedder
-    {
-        let (embedder, c, cam) = (Arc::clone(&shared.embedder), Arc::clone(&counters), name.clone());
-        threads.push(spawn("embedder", &name, move || {
-            for composed in images_rx.iter() {
-                let t = Instant::now();
-                match embedder.embed(&composed.image) {
-                    Ok(embedding) => emb_tx.send(Embedded { composed, embedding, embed_ms: ms_since(t) }),
-                    Err(e) => {
-                        c.stage_errors.fetch_add(1, Ordering::Relaxed);
-                        tracing::error!(camera = %cam, window = composed.window.id, "embedding failed: {e:#}");
-                    }
-                }
-            }
-        })?);
-    }
-    // 5. retriever and retrieval-only verdict
-    {
-        let (index, c, cam) = (Arc::clone(&shared.index), Arc::clone(&counters), camera.clone());
-        let model = shared.embedder.identity().clone();
-        let (verdicts_tx, vlm) = (Arc::clone(&verdicts_tx), vlm.clone());
-        let grid = (composition.columns, composition.rows);
-        threads.push(spawn("retriever", &name, move || {
-            for embedded in emb_rx.iter() {
-                // One index per window: a replacement takes effect between windows, never inside one.
-                let index = index.current();
-                let t = Instant::now();
-                let references = retrieve(&index, &embedded.embedding, &cam.operation, cam.rate_hz, cam.top_k, cam.metric);
-                let retrieve_ms = ms_since(t);
-                let last_capture_mono_ns = embedded.composed.window.frames.last().map(|f| f.capture_mono_ns).unwrap_or(0);
-                let mut verdict = match retrieval_verdict(&index, &cam, &model, &embedded, references, retrieve_ms) {
-                    Ok(v) => v,
-                    Err(e) => {
-                        c.stage_errors.fetch_add(1, Ordering::Relaxed);
-                        tracing::error!(camera = %cam.name, "building verdict failed: {e:#}");
-                        continue;
-                    }
-                };
-                let Some(vlm) = vlm.as_ref() else {
-                    verdicts_tx.send((verdict, last_capture_mono_ns));
-                    continue;
-                };
-                let model_name = vlm.host.model.clone();
-                let outcome = |state: VlmState, detail: String| VlmOutcome {
-                    state, detail, model: model_name.clone(), with_context: vlm.with_context, requests: 0,
-                };
-                if let Err((state, detail)) = vlm.host.admit() {
-                    // The circuit is open: this window's retrieval-only verdict is final, no call is made.
-                    verdict.vlm = Some(outcome(state, detail));
-                    verdicts_tx.send((verdict, last_capture_mono_ns));
-                    continue;
-                }
-                verdict.is_final = false;
-                verdict.vlm = Some(outcome(VlmState::Pending, String::new()));
-                let job = VlmJob {
-                    verdict: verdict.clone(),
-                    image: embedded.composed.image,
-                    grid,
-                    references: reference_examples(&index, &verdict.references),
-                    deadline: t + vlm.deadline,
-                    started: t,
-                    last_capture_mono_ns,
-                };
-                verdicts_tx.send((verdict, last_capture_mono_ns));
-                if let Err(crossbeam_channel::TrySendError::Full(job) | crossbeam_channel::TrySendError::Disconnected(job)) =
-                    jobs_tx.try_send(job)
-                {
-                    let mut closing = job.verdict;
-                    closing.revision = 2;
-                    closing.is_final = true;
-                    closing.vlm = Some(outcome(VlmState::Superseded, "the VLM stage is not taking windows".into()));
-                    verdicts_tx.send((closing, last_capture_mono_ns));
-                }
-            }
-        })?);
-    }
-    // 5b. VLM stage
+    let mut threads = vec![spawn_publisher(&name, shared, &counters, verdicts_rx)?];
     if let Some(vlm) = vlm.clone() {
-        let (verdicts_tx, cam, stop) = (Arc::clone(&verdicts_tx), name.clone(), Arc::clone(&shared.stop));
-        threads.push(spawn("vlm", &name, move || {
-            crate::vlm::stage::run(&cam, &vlm, jobs_rx, Box::new(move |v, mono| verdicts_tx.send((v, mono))), stop);
-        })?);
+        threads.push(spawn_vlm(&name, shared, vlm, jobs_rx, Arc::clone(&verdicts_tx))?);
     } else {
         drop(jobs_rx);
     }
-    drop(verdicts_tx);
-    // 6. verdict publisher
-    {
-        let (ipc, c, cam, stop) = (shared.ipc.clone(), Arc::clone(&counters), name.clone(), Arc::clone(&shared.stop));
-        threads.push(spawn("publisher", &name, move || {
-            // The ports live on this thread: iceoryx2 ipc::Service ports cannot move between threads.
-            let publisher = match VerdictPublisher::open(&ipc, &cam) {
-                Ok(p) => p,
-                Err(e) => {
-                    tracing::error!(camera = %cam, "cannot publish verdicts: {e:#}");
-                    stop.store(true, Ordering::Relaxed);
-                    return;
-                }
-            };
-            for (mut verdict, last_capture_mono_ns) in verdicts_rx.iter() {
-                // Total latency runs from the last frame's capture to the publish call, so it is taken here, last.
-                verdict.latency.total_ms = clock::monotonic_ns().saturating_sub(last_capture_mono_ns) as f32 / 1e6;
-                match publisher.publish(&verdict) {
-                    Ok(_) => {
-                        c.verdicts.fetch_add(1, Ordering::Relaxed);
-                        let nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-");
-                        if let Ok(mut last) = c.last_verdict.lock() {
-                            *last = format!("window {} {:?} ({nearest}, {:?})", verdict.window_id, verdict.overall_status, verdict.mode)
-                                .to_lowercase();
-                        }
-                        let vlm = verdict.vlm.as_ref().map(|o| o.state.name()).unwrap_or("-");
-                        tracing::info!(camera = %cam, window = verdict.window_id, revision = verdict.revision,
-                            mode = ?verdict.mode, status = ?verdict.overall_status, vlm, nearest,
-                            distance = verdict.references.first().map(|r| r.distance).unwrap_or(f32::NAN),
-                            total_ms = verdict.latency.total_ms, "verdict");
-                    }
-                    Err(e) => {
-                        c.stage_errors.fetch_add(1, Ordering::Relaxed);
-                        tracing::error!(camera = %cam, "publishing verdict failed: {e:#}");
-                    }
-                }
-            }
-        })?);
-    }
+    let retriever = Retriever {
+        camera: camera.clone(),
+        model: verdict_identity(&shared.embedder.identity()),
+        grid: (composition.columns, composition.rows),
+        vlm,
+    };
+    threads.push(spawn_retriever(retriever, shared, &counters, emb_rx, verdicts_tx, jobs_tx)?);
+    threads.push(spawn_embedder(&name, shared, &counters, images_rx, emb_tx)?);
+    threads.push(spawn_compositor(&name, composition.clone(), windows_rx, images_tx)?);
+    threads.push(spawn_planner(&name, n, camera.rate_hz, &counters, frames_rx, windows_tx)?);
+    threads.push(spawn_intake(&name, camera.rate_hz, shared, &counters, frames_tx)?);
     tracing::info!(camera = %name, operation = %camera.operation, rate_hz = camera.rate_hz,
         frames_per_window = n, grid = %format!("{}x{}", composition.columns, composition.rows), "pipeline started");
     Ok(CameraPipeline { camera: name, counters, threads })
+}
+
+type Stage = (&'static str, JoinHandle<()>);
+
+/// Stage 1: frames out of shared memory, sampled at the camera's rate. A failure stops the agent.
+fn spawn_intake(
+    camera: &str,
+    rate_hz: f32,
+    shared: &Shared,
+    counters: &Arc<PipelineCounters>,
+    frames_tx: DropOldestSender<Frame>,
+) -> Result<Stage> {
+    let (cam, ipc, stop, c) = (camera.to_string(), shared.ipc.clone(), Arc::clone(&shared.stop), Arc::clone(counters));
+    spawn("intake", camera, move || {
+        if let Err(e) = intake::run(&cam, &ipc, rate_hz, frames_tx, Arc::clone(&stop), Arc::clone(&c.intake)) {
+            tracing::error!(camera = %cam, "frame intake failed: {e:#}");
+            stop.store(true, Ordering::Relaxed);
+        }
+    })
+}
+
+/// Stage 2: sampled frames into tumbling windows of `n`; a stream break discards the window in progress.
+fn spawn_planner(
+    camera: &str,
+    n: usize,
+    rate_hz: f32,
+    counters: &Arc<PipelineCounters>,
+    frames_rx: DropOldestReceiver<Frame>,
+    windows_tx: DropOldestSender<Window>,
+) -> Result<Stage> {
+    let (c, cam) = (Arc::clone(counters), camera.to_string());
+    let period_ns = crate::planner::RateGate::new(rate_hz).period_ns();
+    spawn("planner", camera, move || {
+        let mut asm = WindowAssembler::new(n, period_ns);
+        for frame in frames_rx.iter() {
+            let (window, brk) = asm.push(frame);
+            if let Some(b) = brk {
+                c.windows_discarded.fetch_add(1, Ordering::Relaxed);
+                tracing::info!(camera = %cam, reason = ?b, "{}", failrag_process::log_events::STREAM_BREAK);
+            }
+            if let Some(w) = window {
+                c.windows.fetch_add(1, Ordering::Relaxed);
+                windows_tx.send(w);
+            }
+        }
+    })
+}
+
+/// Stage 3: a window's frames tiled into the time-sequence image.
+fn spawn_compositor(
+    camera: &str,
+    settings: CompositionSettings,
+    windows_rx: DropOldestReceiver<Window>,
+    images_tx: DropOldestSender<Composed>,
+) -> Result<Stage> {
+    spawn("compositor", camera, move || {
+        for window in windows_rx.iter() {
+            let t = Instant::now();
+            let frames: Vec<&image::RgbImage> = window.frames.iter().map(|f| f.image.as_ref()).collect();
+            let image = compose(&frames, &settings);
+            images_tx.send(Composed { window, image, compose_ms: ms_since(t) });
+        }
+    })
+}
+
+/// Stage 4: the composed image through the encoder.
+fn spawn_embedder(
+    camera: &str,
+    shared: &Shared,
+    counters: &Arc<PipelineCounters>,
+    images_rx: DropOldestReceiver<Composed>,
+    emb_tx: DropOldestSender<Embedded>,
+) -> Result<Stage> {
+    let (embedder, c, cam) = (Arc::clone(&shared.embedder), Arc::clone(counters), camera.to_string());
+    spawn("embedder", camera, move || {
+        for composed in images_rx.iter() {
+            let t = Instant::now();
+            match embedder.embed(&composed.image) {
+                Ok(embedding) => emb_tx.send(Embedded { composed, embedding, embed_ms: ms_since(t) }),
+                Err(e) => {
+                    c.stage_errors.fetch_add(1, Ordering::Relaxed);
+                    tracing::error!(camera = %cam, window = composed.window.id, "embedding failed: {e:#}");
+                }
+            }
+        }
+    })
+}
+
+/// What the retriever of one camera needs besides its channels.
+struct Retriever {
+    camera: CameraConfig,
+    model: failrag_ipc::ModelIdentity,
+    grid: (u32, u32),
+    vlm: Option<CameraVlm>,
+}
+
+/// Stage 5: the nearest references, the retrieval-only verdict (revision 1), and with a VLM the job for stage 5b.
+fn spawn_retriever(
+    r: Retriever,
+    shared: &Shared,
+    counters: &Arc<PipelineCounters>,
+    emb_rx: DropOldestReceiver<Embedded>,
+    verdicts_tx: Arc<DropOldestSender<Outgoing>>,
+    jobs_tx: crossbeam_channel::Sender<VlmJob>,
+) -> Result<Stage> {
+    let (index, c) = (Arc::clone(&shared.index), Arc::clone(counters));
+    let name = r.camera.name.clone();
+    spawn("retriever", &name, move || {
+        let cam = &r.camera;
+        for embedded in emb_rx.iter() {
+            // One index per window: a replacement takes effect between windows, never inside one.
+            let index = index.current();
+            let t = Instant::now();
+            let references = retrieve(&index, &embedded.embedding, &cam.operation, cam.rate_hz, cam.top_k, cam.metric);
+            let retrieve_ms = ms_since(t);
+            let last_capture_mono_ns = embedded.composed.window.frames.last().map(|f| f.capture_mono_ns).unwrap_or(0);
+            let mut verdict = match retrieval_verdict(&index, cam, &r.model, &embedded, references, retrieve_ms) {
+                Ok(v) => v,
+                Err(e) => {
+                    c.stage_errors.fetch_add(1, Ordering::Relaxed);
+                    tracing::error!(camera = %cam.name, "building verdict failed: {e:#}");
+                    continue;
+                }
+            };
+            let Some(vlm) = r.vlm.as_ref() else {
+                verdicts_tx.send((verdict, last_capture_mono_ns));
+                continue;
+            };
+            let model_name = vlm.host.model.clone();
+            let outcome = |state: VlmState, detail: String| VlmOutcome {
+                state,
+                detail,
+                model: model_name.clone(),
+                with_context: vlm.with_context,
+                requests: 0,
+            };
+            if let Err((state, detail)) = vlm.host.admit() {
+                // The circuit is open: this window's retrieval-only verdict is final, no call is made.
+                verdict.vlm = Some(outcome(state, detail));
+                verdicts_tx.send((verdict, last_capture_mono_ns));
+                continue;
+            }
+            verdict.is_final = false;
+            verdict.vlm = Some(outcome(VlmState::Pending, String::new()));
+            let job = VlmJob {
+                verdict: verdict.clone(),
+                image: embedded.composed.image,
+                grid: r.grid,
+                references: reference_examples(&index, &verdict.references),
+                deadline: t + vlm.deadline,
+                started: t,
+                last_capture_mono_ns,
+            };
+            verdicts_tx.send((verdict, last_capture_mono_ns));
+            if let Err(
+                crossbeam_channel::TrySendError::Full(job) | crossbeam_channel::TrySendError::Disconnected(job),
+            ) = jobs_tx.try_send(job)
+            {
+                let mut closing = job.verdict;
+                closing.revision = 2;
+                closing.is_final = true;
+                closing.vlm = Some(outcome(VlmState::Superseded, "the VLM stage is not taking windows".into()));
+                verdicts_tx.send((closing, last_capture_mono_ns));
+            }
+        }
+    })
+}
+
+/// Stage 5b: the VLM's answer (revision 2) by the window's deadline.
+fn spawn_vlm(
+    camera: &str,
+    shared: &Shared,
+    vlm: CameraVlm,
+    jobs_rx: crossbeam_channel::Receiver<VlmJob>,
+    verdicts_tx: Arc<DropOldestSender<Outgoing>>,
+) -> Result<Stage> {
+    let (cam, stop) = (camera.to_string(), Arc::clone(&shared.stop));
+    spawn("vlm", camera, move || {
+        crate::vlm_stage::run(&cam, &vlm, jobs_rx, Box::new(move |v, mono| verdicts_tx.send((v, mono))), stop);
+    })
+}
+
+/// Stage 6: every revision into shared memory. Its iceoryx2 ports live on this thread: they cannot move between
+/// threads.
+fn spawn_publisher(
+    camera: &str,
+    shared: &Shared,
+    counters: &Arc<PipelineCounters>,
+    verdicts_rx: DropOldestReceiver<Outgoing>,
+) -> Result<Stage> {
+    let (ipc, c, cam, stop) = (shared.ipc.clone(), Arc::clone(counters), camera.to_string(), Arc::clone(&shared.stop));
+    spawn("publisher", camera, move || {
+        let publisher = match VerdictPublisher::open(&ipc, &cam) {
+            Ok(p) => p,
+            Err(e) => {
+                tracing::error!(camera = %cam, "cannot publish verdicts: {e:#}");
+                stop.store(true, Ordering::Relaxed);
+                return;
+            }
+        };
+        for (mut verdict, last_capture_mono_ns) in verdicts_rx.iter() {
+            // Total latency runs from the last frame's capture to the publish call, so it is taken here, last.
+            verdict.latency.total_ms = clock::monotonic_ns().saturating_sub(last_capture_mono_ns) as f32 / 1e6;
+            match publisher.publish(&verdict) {
+                Ok(_) => {
+                    c.verdicts.fetch_add(1, Ordering::Relaxed);
+                    let nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-");
+                    if let Ok(mut last) = c.last_verdict.lock() {
+                        *last = format!(
+                            "window {} {:?} ({nearest}, {:?})",
+                            verdict.window_id, verdict.overall_status, verdict.mode
+                        )
+                        .to_lowercase();
+                    }
+                    let vlm = verdict.vlm.as_ref().map(|o| o.state.name()).unwrap_or("-");
+                    tracing::info!(camera = %cam, window = verdict.window_id, revision = verdict.revision,
+                        mode = ?verdict.mode, status = ?verdict.overall_status, vlm, nearest,
+                        distance = verdict.references.first().map(|r| r.distance).unwrap_or(f32::NAN),
+                        total_ms = verdict.latency.total_ms, "{}", failrag_process::log_events::VERDICT);
+                }
+                Err(e) => {
+                    c.stage_errors.fetch_add(1, Ordering::Relaxed);
+                    tracing::error!(camera = %cam, "publishing verdict failed: {e:#}");
+                }
+            }
+        }
+    })
 }
 
 /// The references' thumbnails and answers, copied out of the index so that a replaced index cannot change them
@@ -429,7 +481,7 @@ fn reference_examples(index: &Index, references: &[failrag_ipc::Reference]) -> V
 fn retrieval_verdict(
     index: &Index,
     cam: &CameraConfig,
-    model: &failrag_index::ModelIdentity,
+    model: &failrag_ipc::ModelIdentity,
     embedded: &Embedded,
     references: Vec<failrag_ipc::Reference>,
     retrieve_ms: f32,

@@ -134,7 +134,12 @@ mod tests {
     const MS: u64 = 1_000_000;
 
     fn frame(seq: u64, t_ms: u64) -> Frame {
-        Frame { sequence: seq, capture_wall_ns: t_ms * MS, capture_mono_ns: t_ms * MS, image: Arc::new(image::RgbImage::new(1, 1)) }
+        Frame {
+            sequence: seq,
+            capture_wall_ns: t_ms * MS,
+            capture_mono_ns: t_ms * MS,
+            image: Arc::new(image::RgbImage::new(1, 1)),
+        }
     }
 
     #[test]

@@ -5,7 +5,7 @@
 //! dropped; a file that fails any check is refused with an error in the log, and the old index stays in service.
 
 use crate::config::CameraConfig;
-use crate::pipeline::composition_for;
+use crate::preflight::composition_for;
 use anyhow::{bail, Context, Result};
 use failrag_index::Index;
 use std::os::unix::fs::MetadataExt;
@@ -50,7 +50,12 @@ struct FileIdentity {
 
 fn identity(path: &Path) -> Option<FileIdentity> {
     let m = std::fs::metadata(path).ok()?;
-    Some(FileIdentity { dev: m.dev(), ino: m.ino(), len: m.len(), mtime_ns: m.mtime() as i128 * 1_000_000_000 + m.mtime_nsec() as i128 })
+    Some(FileIdentity {
+        dev: m.dev(),
+        ino: m.ino(),
+        len: m.len(),
+        mtime_ns: m.mtime() as i128 * 1_000_000_000 + m.mtime_nsec() as i128,
+    })
 }
 
 /// Watches one index path and swaps the slot's index when a sound new file appears there.
@@ -80,12 +85,12 @@ impl IndexReloader {
             Ok(index) => {
                 let old = self.slot.current();
                 tracing::info!(index = %self.path.display(), old_content_id = %old.content_id(),
-                    new_content_id = %index.content_id(), entries = index.len(), trigger = %trigger, "index replaced");
+                    new_content_id = %index.content_id(), entries = index.len(), trigger = %trigger, "{}", failrag_process::log_events::INDEX_REPLACED);
                 self.slot.replace(index);
                 true
             }
             Err(e) => {
-                tracing::error!(index = %self.path.display(), trigger = %trigger, "new index refused, the old one stays in service: {e:#}");
+                tracing::error!(index = %self.path.display(), trigger = %trigger, "{}: {e:#}", failrag_process::log_events::INDEX_REFUSED);
                 false
             }
         }
@@ -99,7 +104,11 @@ impl IndexReloader {
             let now = composition_for(&new, camera)?;
             let before = composition_for(&old, camera)?;
             if now != before {
-                bail!("camera {}: the new index composes {:?} windows differently; that needs a restart", camera.name, camera.operation);
+                bail!(
+                    "camera {}: the new index composes {:?} windows differently; that needs a restart",
+                    camera.name,
+                    camera.operation
+                );
             }
         }
         Ok(new)

@@ -1,15 +1,27 @@
 //! The retriever and the retrieval-only verdict.
 
-use crate::template::parse_ground_truth;
 use anyhow::{Context, Result};
 use failrag_index::{Hit, Index, Metric, SearchFilter};
 use failrag_ipc::{ObjectVerdict, Reference, RetrievalVote, Status};
+use failrag_vlm::AnswerTemplate;
 use std::collections::BTreeMap;
 
 /// Top-k references for one query, restricted to the camera's operation and sampling rate.
-pub fn retrieve(index: &Index, query: &[f32], operation: &str, rate_hz: f32, k: usize, metric: Metric) -> Vec<Reference> {
+pub fn retrieve(
+    index: &Index,
+    query: &[f32],
+    operation: &str,
+    rate_hz: f32,
+    k: usize,
+    metric: Metric,
+) -> Vec<Reference> {
     let filter = SearchFilter { operation: Some(operation), rate_hz: Some(rate_hz) };
-    index.search(query, k, metric, &filter).iter().enumerate().filter_map(|(rank, hit)| reference(index, rank, hit)).collect()
+    index
+        .search(query, k, metric, &filter)
+        .iter()
+        .enumerate()
+        .filter_map(|(rank, hit)| reference(index, rank, hit))
+        .collect()
 }
 
 fn reference(index: &Index, rank: usize, hit: &Hit) -> Option<Reference> {
@@ -86,7 +98,8 @@ pub fn vote(
 fn ground_truth(index: &Index, reference: &Reference) -> Result<BTreeMap<String, ObjectVerdict>> {
     let rec = index.records().get(reference.entry as usize).context("reference outside the index")?;
     let op = index.meta().operation(&rec.operation).context("entry of an unknown operation")?;
-    parse_ground_truth(&op.template_json, &rec.ground_truth_json)
+    let template = AnswerTemplate::parse(&op.template_json).map_err(anyhow::Error::msg)?;
+    template.parse_ground_truth(&rec.ground_truth_json).map_err(anyhow::Error::msg)
 }
 
 #[cfg(test)]
@@ -94,21 +107,43 @@ mod tests {
     use super::*;
     use failrag_index::{CompositionSettings, ElementType, EntryRecord, IndexWriter, ModelIdentity, OperationSettings};
 
-    const TEMPLATE: &str = r#"{"payload": {"status": "", "sub_failure": "", "reason": ""}, "overall_operation": {"status": ""}}"#;
+    const TEMPLATE: &str =
+        r#"{"payload": {"status": "", "sub_failure": "", "reason": ""}, "overall_operation": {"status": ""}}"#;
 
     fn gt(payload: &str, overall: &str) -> String {
-        format!(r#"{{"payload": {{"status": "{payload}", "sub_failure": "x", "reason": "r"}}, "overall_operation": {{"status": "{overall}"}}}}"#)
+        format!(
+            r#"{{"payload": {{"status": "{payload}", "sub_failure": "x", "reason": "r"}}, "overall_operation": {{"status": "{overall}"}}}}"#
+        )
     }
 
     /// Entries: two `normal`, one `dropped`, one `tilted` (payload anomalous but overall normal).
     fn index(dir: &std::path::Path) -> Index {
         let path = dir.join("v.fidx");
         let model = ModelIdentity { name: "m".into(), sha256: "ab".repeat(32), input_size: 224, embedding_dim: 2 };
-        let comp = CompositionSettings { frames_per_window: 4, columns: 2, rows: 2, tile_width: 8, tile_height: 8, canvas_side: 16, background: [0; 3] };
+        let comp = CompositionSettings {
+            frames_per_window: 4,
+            columns: 2,
+            rows: 2,
+            tile_width: 8,
+            tile_height: 8,
+            canvas_side: 16,
+            background: [0; 3],
+        };
         let ops = vec![OperationSettings { name: "op".into(), template_json: TEMPLATE.into(), composition: comp }];
         let mut w = IndexWriter::create(&path, model, ops, ElementType::F32).expect("create");
-        for (scenario, g) in [("normal", gt("normal", "normal")), ("normal", gt("normal", "normal")), ("dropped", gt("anomalous", "anomalous")), ("tilted", gt("anomalous", "normal"))] {
-            let rec = EntryRecord { operation: "op".into(), scenario: scenario.into(), rate_hz: 1.0, instance: "i".into(), ground_truth_json: g };
+        for (scenario, g) in [
+            ("normal", gt("normal", "normal")),
+            ("normal", gt("normal", "normal")),
+            ("dropped", gt("anomalous", "anomalous")),
+            ("tilted", gt("anomalous", "normal")),
+        ] {
+            let rec = EntryRecord {
+                operation: "op".into(),
+                scenario: scenario.into(),
+                rate_hz: 1.0,
+                instance: "i".into(),
+                ground_truth_json: g,
+            };
             w.push(rec, &[1.0, 0.0], None).expect("push");
         }
         w.finish().expect("finish");
@@ -116,7 +151,15 @@ mod tests {
     }
 
     fn r(rank: u32, entry: u32, scenario: &str, distance: f32) -> Reference {
-        Reference { rank, entry, operation: "op".into(), scenario: scenario.into(), rate_hz: 1.0, instance: "i".into(), distance }
+        Reference {
+            rank,
+            entry,
+            operation: "op".into(),
+            scenario: scenario.into(),
+            rate_hz: 1.0,
+            instance: "i".into(),
+            distance,
+        }
     }
 
     #[test]

@@ -32,7 +32,7 @@ pub fn run(opts: &WatchOptions, stop: &AtomicBool) -> Result<u64> {
         .create()
         .map_err(|e| anyhow::anyhow!("verdict subscriber: {e:?}"))?;
     let listener = events.listener_builder().create().map_err(|e| anyhow::anyhow!("verdict listener: {e:?}"))?;
-    tracing::info!(service = %names::verdict_service(&opts.camera), "watching verdicts");
+    tracing::info!(service = %names::verdict_service(&opts.camera), "{}", failrag_process::log_events::WATCHING);
 
     let started = Instant::now();
     let mut printed = 0u64;

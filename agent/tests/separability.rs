@@ -8,11 +8,25 @@ fn index_with(points: &[(&str, [f32; 3])]) -> (tempfile::TempDir, Index) {
     let dir = tempfile::tempdir().expect("tempdir");
     let p = dir.path().join("s.fidx");
     let model = ModelIdentity { name: "m".into(), sha256: "00".into(), input_size: 224, embedding_dim: 3 };
-    let comp = CompositionSettings { frames_per_window: 1, columns: 1, rows: 1, tile_width: 8, tile_height: 8, canvas_side: 8, background: [0; 3] };
+    let comp = CompositionSettings {
+        frames_per_window: 1,
+        columns: 1,
+        rows: 1,
+        tile_width: 8,
+        tile_height: 8,
+        canvas_side: 8,
+        background: [0; 3],
+    };
     let ops = vec![OperationSettings { name: "op".into(), template_json: "{}".into(), composition: comp }];
     let mut w = IndexWriter::create(&p, model, ops, ElementType::F32).expect("create");
     for (i, (scenario, v)) in points.iter().enumerate() {
-        let rec = EntryRecord { operation: "op".into(), scenario: scenario.to_string(), rate_hz: 1.0, instance: format!("i{i}"), ground_truth_json: "{}".into() };
+        let rec = EntryRecord {
+            operation: "op".into(),
+            scenario: scenario.to_string(),
+            rate_hz: 1.0,
+            instance: format!("i{i}"),
+            ground_truth_json: "{}".into(),
+        };
         w.push(rec, v, None).expect("push");
     }
     w.finish().expect("finish");
@@ -22,7 +36,8 @@ fn index_with(points: &[(&str, [f32; 3])]) -> (tempfile::TempDir, Index) {
 
 #[test]
 fn separated_scenarios_have_no_confusion() {
-    let (_d, idx) = index_with(&[("a", [1.0, 0.0, 0.0]), ("a", [0.99, 0.1, 0.0]), ("b", [0.0, 1.0, 0.0]), ("b", [0.1, 0.99, 0.0])]);
+    let (_d, idx) =
+        index_with(&[("a", [1.0, 0.0, 0.0]), ("a", [0.99, 0.1, 0.0]), ("b", [0.0, 1.0, 0.0]), ("b", [0.1, 0.99, 0.0])]);
     let s = &separability(&idx)[0];
     assert!(s.confusions.is_empty(), "{:?}", s.confusions);
     assert_eq!(s.scenarios, vec!["a", "b"]);

@@ -147,7 +147,11 @@ pub fn probe_size(input: &Input, opts: &FfmpegOptions) -> Result<(u32, u32), Str
     let parsed = line.split_once('x').and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)));
     match parsed {
         Some((w, h)) if w > 0 && h > 0 => Ok((w, h)),
-        _ => Err(format!("ffprobe found no video stream in {}: {}", input.target(), err.trim().lines().last().unwrap_or("no output"))),
+        _ => Err(format!(
+            "ffprobe found no video stream in {}: {}",
+            input.target(),
+            err.trim().lines().last().unwrap_or("no output")
+        )),
     }
 }
 
@@ -190,7 +194,7 @@ impl FfmpegSource {
         let native = probe_size(&input, &opts).map_err(SourceError::Ffmpeg)?;
         let size = output_size(native, opts.resize_width);
         tracing::info!(input = %input.target(), native_width = native.0, native_height = native.1, width = size.0,
-            height = size.1, "video source probed");
+            height = size.1, "{}", failrag_process::log_events::SOURCE_PROBED);
         let mut src = Self {
             input,
             opts,
@@ -213,7 +217,8 @@ impl FfmpegSource {
     fn start(&mut self) -> Result<(), String> {
         let (w, h) = self.size;
         // Scale into the fixed size, keeping the aspect; pad (letterbox) if a reconnected stream has another one.
-        let vf = format!("scale={w}:{h}:force_original_aspect_ratio=decrease,pad={w}:{h}:(ow-iw)/2:(oh-ih)/2,format=rgb24");
+        let vf =
+            format!("scale={w}:{h}:force_original_aspect_ratio=decrease,pad={w}:{h}:(ow-iw)/2:(oh-ih)/2,format=rgb24");
         let mut cmd = Command::new("ffmpeg");
         cmd.args(["-hide_banner", "-nostdin", "-loglevel", "error"])
             .args(self.input.input_args(&self.opts))
@@ -289,7 +294,9 @@ impl FfmpegSource {
         if let Some(mut r) = self.running.take() {
             let _ = r.child.kill();
             match r.child.wait() {
-                Ok(status) if status.success() => tracing::info!(input = %self.input.target(), "ffmpeg finished: {why}"),
+                Ok(status) if status.success() => {
+                    tracing::info!(input = %self.input.target(), "ffmpeg finished: {why}")
+                }
                 Ok(status) => tracing::warn!(input = %self.input.target(), %status, "ffmpeg stopped: {why}"),
                 Err(e) => tracing::warn!(input = %self.input.target(), error = %e, "ffmpeg could not be reaped: {why}"),
             }
@@ -299,12 +306,12 @@ impl FfmpegSource {
     /// Waits out the backoff (returning false if asked to stop), then restarts ffmpeg.
     fn reconnect(&mut self) -> bool {
         let until = Instant::now() + self.backoff;
-        tracing::info!(input = %self.input.target(), retry_in_s = self.backoff.as_secs_f32(), "reconnecting the video source");
+        tracing::info!(input = %self.input.target(), retry_in_s = self.backoff.as_secs_f32(), "{}", failrag_process::log_events::RECONNECTING);
         while Instant::now() < until {
             if self.stop.load(Ordering::Relaxed) {
                 return false;
             }
-            crate::process::sd_notify::watchdog_ping();
+            failrag_process::sd_notify::watchdog_ping();
             std::thread::sleep(Duration::from_millis(50));
         }
         self.backoff = (self.backoff * 2).min(BACKOFF_MAX);
@@ -331,7 +338,11 @@ impl FrameSource for FfmpegSource {
             };
             // Short waits, so that a stop request and the watchdog are served while a camera is quiet.
             let waited = Instant::now();
-            let limit = if running.delivered { self.opts.stall_timeout } else { self.opts.probe_timeout.max(self.opts.stall_timeout) };
+            let limit = if running.delivered {
+                self.opts.stall_timeout
+            } else {
+                self.opts.probe_timeout.max(self.opts.stall_timeout)
+            };
             let mut got = None;
             let mut closed = false;
             while waited.elapsed() < limit {
@@ -341,7 +352,7 @@ impl FrameSource for FfmpegSource {
                         break;
                     }
                     Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
-                        crate::process::sd_notify::watchdog_ping();
+                        failrag_process::sd_notify::watchdog_ping();
                         if self.stop.load(Ordering::Relaxed) {
                             break;
                         }
@@ -418,14 +429,20 @@ mod tests {
         assert_eq!(Input::parse("dir:/x", false), None);
         let tcp = FfmpegOptions { rtsp_transport: Some("tcp".into()), ..Default::default() };
         assert!(Input::parse("rtsp://c", false).expect("rtsp").input_args(&tcp).contains(&"tcp".to_string()));
-        assert!(!Input::parse("rtsp://c", false).expect("rtsp").input_args(&Default::default()).contains(&"tcp".to_string()));
+        assert!(!Input::parse("rtsp://c", false)
+            .expect("rtsp")
+            .input_args(&Default::default())
+            .contains(&"tcp".to_string()));
         let v4l2 = Input::parse("v4l2:/dev/video0", false).expect("v4l2");
         assert_eq!(v4l2.input_args(&Default::default()), vec!["-f".to_string(), "v4l2".to_string()]);
         assert!(v4l2.restarts_at_end(), "a camera that stops is reconnected");
         let file = Input::parse("file:/x.mp4", false).expect("file");
         assert_eq!(file.input_args(&Default::default()), vec!["-re".to_string()], "a recording plays at its own rate");
         assert!(!file.restarts_at_end());
-        assert!(Input::parse("file:/x.mp4", true).expect("loop").input_args(&Default::default()).contains(&"-stream_loop".to_string()));
+        assert!(Input::parse("file:/x.mp4", true)
+            .expect("loop")
+            .input_args(&Default::default())
+            .contains(&"-stream_loop".to_string()));
         assert_eq!(output_size((1920, 1080), None), (1920, 1080));
         assert_eq!(output_size((1920, 1080), Some(640)), (640, 360));
         assert_eq!(output_size((640, 480), Some(321)), (320, 240));

@@ -10,7 +10,6 @@
 //! one camera's stalled stream, crash or restart then never touches another's frames.
 
 pub mod ffmpeg;
-pub mod process;
 pub mod publish;
 pub mod source;
 pub mod synthetic;

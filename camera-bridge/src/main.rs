@@ -1,14 +1,18 @@
 //! `failrag-camera-bridge`: one camera source in, zero-copy frames out.
 
 use clap::Parser;
-use failrag_camera_bridge::{process, publish, source};
+use failrag_camera_bridge::{publish, source};
+use failrag_process as process;
 use std::process::ExitCode;
 use std::time::Duration;
 
 /// Publishes the frames of one camera source into iceoryx2 shared memory (service `failrag/<CAMERA>/frames`),
 /// where `failrag-agent` picks them up. Runs until the source ends or SIGTERM/SIGINT.
 #[derive(Parser, Debug)]
-#[command(version, after_help = "Examples:\n  failrag-camera-bridge --camera cell1 --source rtsp://10.0.0.21/stream1 --fps 2.5 --resize-width 960\n  failrag-camera-bridge --camera cell1 --source v4l2:/dev/video0 --fps 5\n  failrag-camera-bridge --camera cell1 --source file:commissioning/shift1.mp4 --fps 2 --loop\n  failrag-camera-bridge --camera cell1 --source dir:recordings/shift1 --fps 2 --loop\n  failrag-camera-bridge --camera cell1 --source synthetic:7 --fps 5\n\nOne process per camera; run several for several cameras (systemd: failrag-camera-bridge@<camera>).")]
+#[command(
+    version,
+    after_help = "Examples:\n  failrag-camera-bridge --camera cell1 --source rtsp://10.0.0.21/stream1 --fps 2.5 --resize-width 960\n  failrag-camera-bridge --camera cell1 --source v4l2:/dev/video0 --fps 5\n  failrag-camera-bridge --camera cell1 --source file:commissioning/shift1.mp4 --fps 2 --loop\n  failrag-camera-bridge --camera cell1 --source dir:recordings/shift1 --fps 2 --loop\n  failrag-camera-bridge --camera cell1 --source synthetic:7 --fps 5\n\nOne process per camera; run several for several cameras (systemd: failrag-camera-bridge@<camera>)."
+)]
 struct Cli {
     /// Camera id to publish under: 1-32 of [A-Za-z0-9_.-]. The agent's config names the same id.
     #[arg(long)]
@@ -74,9 +78,17 @@ fn main() -> ExitCode {
     })();
     match result {
         Ok(c) => {
-            tracing::info!(received = c.received, published = c.published, dropped_rate = c.dropped_rate,
-                dropped_backlog = c.dropped_backlog, reconnects = c.reconnects, unheard = c.unheard,
-                skipped = c.skipped_by_source, send_errors = c.send_errors, "bridge stopped");
+            tracing::info!(
+                received = c.received,
+                published = c.published,
+                dropped_rate = c.dropped_rate,
+                dropped_backlog = c.dropped_backlog,
+                reconnects = c.reconnects,
+                unheard = c.unheard,
+                skipped = c.skipped_by_source,
+                send_errors = c.send_errors,
+                "bridge stopped"
+            );
             ExitCode::SUCCESS
         }
         Err(e) => {

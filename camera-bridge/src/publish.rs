@@ -5,8 +5,8 @@ use anyhow::Result;
 use failrag_ipc::{clock, event, limits, services, FixedStr, FrameGeometry, FrameHeader};
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 /// How the bridge publishes.
@@ -45,7 +45,7 @@ pub struct Counters {
 fn sleep_until(deadline: Instant, stop: &AtomicBool) -> bool {
     loop {
         // The publish loop is alive while it paces: that is what the systemd watchdog vouches for.
-        crate::process::sd_notify::watchdog_ping();
+        failrag_process::sd_notify::watchdog_ping();
         if stop.load(Ordering::Relaxed) {
             return false;
         }
@@ -130,8 +130,9 @@ pub fn check_shm_budget(dir: &Path, budget: usize, width: u32, height: u32) -> R
 pub fn free_bytes(dir: &Path) -> Result<u64> {
     use std::os::unix::ffi::OsStrExt;
     let c = std::ffi::CString::new(dir.as_os_str().as_bytes())?;
-    // SAFETY: statvfs(3) with a NUL-terminated path and a zeroed out-parameter it fills.
+    // SAFETY: statvfs is a plain C struct of integers, for which all-zero bytes are a valid value.
     let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: statvfs(3) with a NUL-terminated path that outlives the call and an out-parameter it fills.
     if unsafe { libc::statvfs(c.as_ptr(), &mut st) } != 0 {
         anyhow::bail!("statvfs {}: {}", dir.display(), std::io::Error::last_os_error());
     }
@@ -141,7 +142,11 @@ pub fn free_bytes(dir: &Path) -> Result<u64> {
 /// Publishes frames from `source` until it ends, `max_frames` is reached or `stop` is set.
 pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBool) -> Result<Counters> {
     failrag_ipc::names::validate_camera_id(&opts.camera).map_err(anyhow::Error::msg)?;
-    anyhow::ensure!(opts.fps.is_finite() && opts.fps > 0.0 && opts.fps <= 240.0, "--fps must be in (0, 240], got {}", opts.fps);
+    anyhow::ensure!(
+        opts.fps.is_finite() && opts.fps > 0.0 && opts.fps <= 240.0,
+        "--fps must be in (0, 240], got {}",
+        opts.fps
+    );
     let camera_id = FixedStr::<32>::new(&opts.camera).map_err(|e| anyhow::anyhow!("camera id: {e}"))?;
     let mut counters = Counters::default();
 
@@ -162,7 +167,8 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
     let config = services::ipc_config(opts.ipc_prefix.as_deref())?;
     let node = services::create_node(&config, &format!("failrag-camera-bridge-{}", opts.camera))?;
     let service = services::frame_service(&node, &opts.camera)?;
-    let events = services::event_service(&node, &failrag_ipc::names::frame_service(&opts.camera), limits::FRAME_MAX_NODES)?;
+    let events =
+        services::event_service(&node, &failrag_ipc::names::frame_service(&opts.camera), limits::FRAME_MAX_NODES)?;
     let publisher = services::frame_publisher(&service, frame_bytes)?;
     let notifier = events.notifier_builder().create().map_err(|e| anyhow::anyhow!("frame notifier: {e:?}"))?;
     // Connect to subscribers that already exist, so the first frame reaches them.
@@ -177,7 +183,8 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
         shm_budget_bytes = budget,
         shm_budget_frames = limits::frame_segment_samples(),
         service = %failrag_ipc::names::frame_service(&opts.camera),
-        "publishing frames"
+        "{}",
+        failrag_process::log_events::PUBLISHING_FRAMES
     );
 
     if let Some(limit) = opts.wait_for_subscriber {
@@ -186,7 +193,7 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
             if stop.load(Ordering::Relaxed) {
                 return Ok(counters);
             }
-            crate::process::sd_notify::watchdog_ping();
+            failrag_process::sd_notify::watchdog_ping();
             std::thread::sleep(Duration::from_millis(20));
         }
         let n = service.dynamic_config().number_of_subscribers();
@@ -196,7 +203,7 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
         publisher.update_connections().map_err(|e| anyhow::anyhow!("update_connections: {e:?}"))?;
     }
 
-    crate::process::sd_notify::notify(&format!("READY=1\nSTATUS=publishing {} at {} fps", opts.camera, opts.fps));
+    failrag_process::sd_notify::ready(&format!("publishing {} at {} fps", opts.camera, opts.fps));
     let period = Duration::from_secs_f64(1.0 / opts.fps);
     let live = source.is_live();
     let header = |sequence, c: Captured| FrameHeader::new(camera_id, sequence, geometry, c.wall_ns, c.mono_ns);
@@ -208,7 +215,7 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
         if live {
             // A live source sets its own pace: publish the first frame at or after each due time, drop the others.
             // Never duplicate a frame to fill a gap.
-            crate::process::sd_notify::watchdog_ping();
+            failrag_process::sd_notify::watchdog_ping();
             if stop.load(Ordering::Relaxed) {
                 break;
             }
@@ -243,11 +250,16 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
             tracing::info!(camera = %opts.camera, received = counters.received, published = counters.published,
                 dropped_rate = counters.dropped_rate, dropped_backlog = counters.dropped_backlog,
                 reconnects = counters.reconnects, unheard = counters.unheard, skipped = source.skipped(),
-                send_errors = counters.send_errors, "bridge counters");
-            crate::process::sd_notify::notify(&format!(
-                "STATUS={}: {}x{} at {} fps; {} published, {} dropped, {} reconnects",
-                opts.camera, geometry.width, geometry.height, opts.fps, counters.published,
-                counters.dropped_rate + counters.dropped_backlog, counters.reconnects
+                send_errors = counters.send_errors, "{}", failrag_process::log_events::BRIDGE_COUNTERS);
+            failrag_process::sd_notify::status(&format!(
+                "{}: {}x{} at {} fps; {} published, {} dropped, {} reconnects",
+                opts.camera,
+                geometry.width,
+                geometry.height,
+                opts.fps,
+                counters.published,
+                counters.dropped_rate + counters.dropped_backlog,
+                counters.reconnects
             ));
         }
         if opts.max_frames.is_some_and(|m| sequence >= m) {
@@ -284,7 +296,10 @@ mod tests {
         assert!(check_shm_budget(Path::new("/dev/shm"), 1024, 16, 16).is_ok());
         let err = check_shm_budget(Path::new("/dev/shm"), free as usize * 2, 1920, 1080).expect_err("too small");
         let text = format!("{err}");
-        assert!(text.contains("/dev/shm has") && text.contains("1920x1080") && text.contains("--resize-width"), "{text}");
+        assert!(
+            text.contains("/dev/shm has") && text.contains("1920x1080") && text.contains("--resize-width"),
+            "{text}"
+        );
         assert!(full_hd < 50_000_000);
         assert!(free_bytes(Path::new("/nonexistent/dir")).is_err());
     }

@@ -18,7 +18,9 @@ pub enum Next {
 /// source itself.
 #[derive(Debug, thiserror::Error)]
 pub enum SourceError {
-    #[error("unknown source {0:?}; expected file:PATH, rtsp://…, http(s)://…, v4l2:/dev/videoN, dir:PATH or synthetic:SEED")]
+    #[error(
+        "unknown source {0:?}; expected file:PATH, rtsp://…, http(s)://…, v4l2:/dev/videoN, dir:PATH or synthetic:SEED"
+    )]
     Unknown(String),
     #[error("{0}")]
     Ffmpeg(String),
@@ -77,22 +79,9 @@ pub fn open_source(
     Err(SourceError::Unknown(spec.to_string()))
 }
 
-/// Image files of a directory, in byte order of their names.
-pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>, SourceError> {
-    let entries = std::fs::read_dir(dir).map_err(|source| SourceError::Dir { path: dir.to_path_buf(), source })?;
-    let mut files: Vec<PathBuf> = entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_file() && is_image(p))
-        .collect();
-    files.sort();
-    Ok(files)
-}
-
-pub fn is_image(p: &Path) -> bool {
-    matches!(
-        p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
-        Some("png" | "jpg" | "jpeg")
-    )
+/// Image files of a directory, in byte order of their names ([`failrag_process::list_images`]).
+fn list_images(dir: &Path) -> Result<Vec<PathBuf>, SourceError> {
+    failrag_process::list_images(dir).map_err(|source| SourceError::Dir { path: dir.to_path_buf(), source })
 }
 
 /// Replays a folder of images in name order. All frames must have the size of the first decodable one; others are
@@ -157,7 +146,12 @@ impl FrameSource for DirSource {
     }
 
     fn describe(&self) -> String {
-        format!("dir:{} ({} images{})", self.dir.display(), self.files.len(), if self.looping { ", looping" } else { "" })
+        format!(
+            "dir:{} ({} images{})",
+            self.dir.display(),
+            self.files.len(),
+            if self.looping { ", looping" } else { "" }
+        )
     }
 
     fn skipped(&self) -> u64 {

@@ -27,11 +27,25 @@ fn main() {
     let queries = read_f32(&a[2]);
     let path = std::path::Path::new(&a[6]).join(format!("bench-{}.fidx", element.name()));
     let model = ModelIdentity { name: "bench".into(), sha256: "00".into(), input_size: 224, embedding_dim: dim as u32 };
-    let comp = CompositionSettings { frames_per_window: 1, columns: 1, rows: 1, tile_width: 1, tile_height: 1, canvas_side: 1, background: [0; 3] };
+    let comp = CompositionSettings {
+        frames_per_window: 1,
+        columns: 1,
+        rows: 1,
+        tile_width: 1,
+        tile_height: 1,
+        canvas_side: 1,
+        background: [0; 3],
+    };
     let ops = vec![OperationSettings { name: "op".into(), template_json: "{}".into(), composition: comp }];
     let mut w = IndexWriter::create(&path, model, ops, element).expect("create");
     for (i, v) in vectors.chunks_exact(dim).enumerate() {
-        let rec = EntryRecord { operation: "op".into(), scenario: "s".into(), rate_hz: 1.0, instance: i.to_string(), ground_truth_json: String::new() };
+        let rec = EntryRecord {
+            operation: "op".into(),
+            scenario: "s".into(),
+            rate_hz: 1.0,
+            instance: i.to_string(),
+            ground_truth_json: String::new(),
+        };
         w.push(rec, v, None).expect("push");
     }
     w.finish().expect("finish");

@@ -59,7 +59,9 @@ pub enum IndexError {
     BadNorm { entry: usize },
     #[error("thumbnail table is inconsistent at entry {entry}")]
     ThumbnailTable { entry: usize },
-    #[error("index was built with model {index_model} (sha256 {index_sha256}), the query model has sha256 {query_sha256}")]
+    #[error(
+        "index was built with model {index_model} (sha256 {index_sha256}), the query model has sha256 {query_sha256}"
+    )]
     ModelMismatch { index_model: String, index_sha256: String, query_sha256: String },
     #[error("this build reads little-endian files on little-endian hosts only")]
     Endianness,
@@ -124,7 +126,9 @@ fn check_composition(c: &CompositionSettings) -> Result<(), &'static str> {
     if (c.columns as u64 * c.rows as u64) < c.frames_per_window as u64 {
         return Err("fewer grid cells than frames");
     }
-    if c.columns as u64 * c.tile_width as u64 > c.canvas_side as u64 || c.rows as u64 * c.tile_height as u64 > c.canvas_side as u64 {
+    if c.columns as u64 * c.tile_width as u64 > c.canvas_side as u64
+        || c.rows as u64 * c.tile_height as u64 > c.canvas_side as u64
+    {
         return Err("the grid does not fit the canvas");
     }
     Ok(())
@@ -220,15 +224,26 @@ impl Index {
         }
         let find = |k: u32| known.iter().find(|e| e.kind == k);
         let need = |k: u32| find(k).ok_or(IndexError::MissingSection(kind::name(k)));
-        let (vec_e, norm_e, rec_e, meta_e) = (need(kind::VECTORS)?, need(kind::NORMS)?, need(kind::RECORDS)?, need(kind::META)?);
+        let (vec_e, norm_e, rec_e, meta_e) =
+            (need(kind::VECTORS)?, need(kind::NORMS)?, need(kind::RECORDS)?, need(kind::META)?);
 
         let expected_vec = count.checked_mul(dim as u64).and_then(|n| n.checked_mul(element.size() as u64));
         if expected_vec != Some(vec_e.len) {
-            return Err(IndexError::SectionLength { section: "vectors", len: vec_e.len, count, expected: expected_vec });
+            return Err(IndexError::SectionLength {
+                section: "vectors",
+                len: vec_e.len,
+                count,
+                expected: expected_vec,
+            });
         }
         let expected_norms = count.checked_mul(4);
         if expected_norms != Some(norm_e.len) {
-            return Err(IndexError::SectionLength { section: "norms", len: norm_e.len, count, expected: expected_norms });
+            return Err(IndexError::SectionLength {
+                section: "norms",
+                len: norm_e.len,
+                count,
+                expected: expected_norms,
+            });
         }
         for e in &known {
             if crc32fast::hash(&b[e.range.clone()]) != e.crc {
@@ -246,7 +261,8 @@ impl Index {
             return Err(IndexError::MetaDimension { meta: meta.model.embedding_dim, header: dim });
         }
         for op in &meta.operations {
-            check_composition(&op.composition).map_err(|why| IndexError::BadComposition { operation: op.name.clone(), why })?;
+            check_composition(&op.composition)
+                .map_err(|why| IndexError::BadComposition { operation: op.name.clone(), why })?;
         }
         let mut entry_operation = Vec::with_capacity(records.len());
         let mut entry_rate = Vec::with_capacity(records.len());
@@ -296,13 +312,18 @@ impl Index {
     }
 
     /// Validates the thumbnail table: count matches, offsets start at 0, never decrease, end inside the blob.
-    fn thumbnail_ranges(b: &[u8], section: Range<usize>, count: u64) -> Result<(Range<usize>, Range<usize>), IndexError> {
+    fn thumbnail_ranges(
+        b: &[u8],
+        section: Range<usize>,
+        count: u64,
+    ) -> Result<(Range<usize>, Range<usize>), IndexError> {
         let bad = |entry| IndexError::ThumbnailTable { entry };
         let s = &b[section.clone()];
         if s.len() < 8 || u64_at(s, 0) != count {
             return Err(bad(0));
         }
-        let table_len = count.checked_add(1).and_then(|n| n.checked_mul(8)).and_then(|n| n.checked_add(8)).ok_or(bad(0))?;
+        let table_len =
+            count.checked_add(1).and_then(|n| n.checked_mul(8)).and_then(|n| n.checked_add(8)).ok_or(bad(0))?;
         if table_len > s.len() as u64 {
             return Err(bad(0));
         }

@@ -28,7 +28,13 @@ fn operations() -> Vec<OperationSettings> {
 }
 
 fn record(op: &str, scenario: &str, rate: f32) -> EntryRecord {
-    EntryRecord { operation: op.into(), scenario: scenario.into(), rate_hz: rate, instance: "i0".into(), ground_truth_json: "{}".into() }
+    EntryRecord {
+        operation: op.into(),
+        scenario: scenario.into(),
+        rate_hz: rate,
+        instance: "i0".into(),
+        ground_truth_json: "{}".into(),
+    }
 }
 
 /// Three unit vectors of dimension 4 in "pick" (thumbnails on entries 0 and 2), one in "place".
@@ -97,7 +103,11 @@ fn round_trip_f32_and_f16() {
     }
     assert_eq!(small_bytes(ElementType::F32), small_bytes(ElementType::F32), "deterministic bytes");
     let vec_len = |b: &[u8]| u64_at(b, entry_of(b, kind::VECTORS) + 16);
-    assert_eq!(vec_len(&small_bytes(ElementType::F16)) * 2, vec_len(&small_bytes(ElementType::F32)), "f16 halves the vectors");
+    assert_eq!(
+        vec_len(&small_bytes(ElementType::F16)) * 2,
+        vec_len(&small_bytes(ElementType::F32)),
+        "f16 halves the vectors"
+    );
 }
 
 #[test]
@@ -121,10 +131,14 @@ fn an_unfinished_writer_leaves_the_target_alone() {
 #[test]
 fn the_writer_refuses_bad_entries() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let mut w = IndexWriter::create(&dir.path().join("a.fidx"), model(4), operations(), ElementType::F16).expect("create");
+    let mut w =
+        IndexWriter::create(&dir.path().join("a.fidx"), model(4), operations(), ElementType::F16).expect("create");
     assert!(matches!(w.push(record("pick", "x", 1.0), &[1.0; 3], None), Err(WriteError::Dimension { got: 3, .. })));
     assert!(matches!(w.push(record("pick", "x", 1.0), &[f32::NAN; 4], None), Err(WriteError::NonFinite { .. })));
-    assert!(matches!(w.push(record("pick", "x", 1.0), &[1e6; 4], None), Err(WriteError::NonFinite { .. })), "f16 overflow");
+    assert!(
+        matches!(w.push(record("pick", "x", 1.0), &[1e6; 4], None), Err(WriteError::NonFinite { .. })),
+        "f16 overflow"
+    );
     assert!(matches!(w.push(record("weld", "x", 1.0), &[1.0; 4], None), Err(WriteError::UnknownOperation { .. })));
 }
 
@@ -163,7 +177,10 @@ fn hostile_headers_and_tables_are_named() {
     let bytes = small_bytes(ElementType::F32);
     let mut huge = bytes.clone();
     huge[24..32].copy_from_slice(&u64::MAX.to_le_bytes());
-    assert!(matches!(open_bytes(&reseal(huge)), Err(IndexError::SectionLength { section: "vectors", expected: None, .. })));
+    assert!(matches!(
+        open_bytes(&reseal(huge)),
+        Err(IndexError::SectionLength { section: "vectors", expected: None, .. })
+    ));
 
     let mut far = bytes.clone();
     let e = entry_of(&far, kind::VECTORS);
@@ -179,7 +196,10 @@ fn hostile_headers_and_tables_are_named() {
     let mut dup = bytes.clone();
     let n = entry_of(&dup, kind::NORMS);
     dup[n..n + 4].copy_from_slice(&kind::VECTORS.to_le_bytes());
-    assert!(matches!(open_bytes(&reseal(dup)), Err(IndexError::DuplicateSection("vectors") | IndexError::SectionsOverlap { .. })));
+    assert!(matches!(
+        open_bytes(&reseal(dup)),
+        Err(IndexError::DuplicateSection("vectors") | IndexError::SectionsOverlap { .. })
+    ));
 
     let mut major = bytes.clone();
     major[8..10].copy_from_slice(&7u16.to_le_bytes());
@@ -262,7 +282,9 @@ fn search_every_metric_and_filters() {
             assert_eq!(hits.iter().map(|h| h.entry).collect::<Vec<_>>(), vec![1, 0], "{m:?} {element:?}");
         }
         assert!(idx.search(&q, 3, Metric::Cosine, &SearchFilter { operation: Some("weld"), rate_hz: None }).is_empty());
-        assert!(idx.search(&q, 3, Metric::Cosine, &SearchFilter { operation: Some("pick"), rate_hz: Some(1.0) }).is_empty());
+        assert!(idx
+            .search(&q, 3, Metric::Cosine, &SearchFilter { operation: Some("pick"), rate_hz: Some(1.0) })
+            .is_empty());
         let place = idx.search(&q, 3, Metric::Cosine, &SearchFilter { operation: Some("place"), rate_hz: Some(0.5) });
         assert_eq!(place.len(), 1);
         assert!(idx.search(&[1.0, 0.0], 3, Metric::Cosine, &pick).is_empty());
@@ -281,7 +303,11 @@ fn naive(rows: &[Vec<f32>], q: &[f32], metric: Metric) -> Vec<(usize, f64)> {
             let v = match metric {
                 Metric::Cosine => {
                     let n = (dot(q, q) * dot(e, e)).sqrt();
-                    if n > 0.0 { 1.0 - dot(q, e) / n } else { 1.0 }
+                    if n > 0.0 {
+                        1.0 - dot(q, e) / n
+                    } else {
+                        1.0
+                    }
                 }
                 Metric::L2 => q.iter().zip(e).map(|(a, b)| (*a as f64 - *b as f64).powi(2)).sum::<f64>().sqrt(),
                 Metric::Dot => -dot(q, e),

@@ -105,7 +105,12 @@ fn io_at(path: &Path) -> impl Fn(io::Error) -> WriteError + '_ {
 
 impl IndexWriter {
     /// Starts a new index that will replace `target` when finished.
-    pub fn create(target: &Path, model: ModelIdentity, operations: Vec<OperationSettings>, element: ElementType) -> Result<Self, WriteError> {
+    pub fn create(
+        target: &Path,
+        model: ModelIdentity,
+        operations: Vec<OperationSettings>,
+        element: ElementType,
+    ) -> Result<Self, WriteError> {
         if model.embedding_dim == 0 || model.embedding_dim > MAX_DIMENSION {
             return Err(WriteError::BadDimension(model.embedding_dim));
         }

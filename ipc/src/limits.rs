@@ -37,7 +37,9 @@ pub const EVENT_ID_MAX_VALUE: usize = 8;
 
 /// Samples preallocated in one frame publisher's data segment.
 pub const fn frame_segment_samples() -> usize {
-    FRAME_MAX_SUBSCRIBERS * (FRAME_SUBSCRIBER_BUFFER + FRAME_SUBSCRIBER_BORROWED) + FRAME_HISTORY + FRAME_PUBLISHER_LOANS
+    FRAME_MAX_SUBSCRIBERS * (FRAME_SUBSCRIBER_BUFFER + FRAME_SUBSCRIBER_BORROWED)
+        + FRAME_HISTORY
+        + FRAME_PUBLISHER_LOANS
 }
 
 /// Bytes of shared memory one frame publisher needs for frames of `frame_bytes` (payload only; iceoryx2 adds a

@@ -6,8 +6,14 @@ use crate::limits::*;
 use crate::names;
 use crate::verdict::{VerdictHeader, MAX_VERDICT_BODY_BYTES};
 use iceoryx2::config::Config;
+use iceoryx2::config::ConfigCreationError;
+use iceoryx2::node::NodeCreationFailure;
+use iceoryx2::port::publisher::PublisherCreateError;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 use iceoryx2::service::port_factory::{event as event_factory, publish_subscribe as pubsub_factory};
+use iceoryx2::service::service_name::ServiceNameError;
 
 /// The frame publish-subscribe service of one camera.
 pub type FrameService = pubsub_factory::PortFactory<ipc::Service, [u8], FrameHeader>;
@@ -16,18 +22,48 @@ pub type VerdictService = pubsub_factory::PortFactory<ipc::Service, [u8], Verdic
 /// An event service paired with one of the above.
 pub type EventService = event_factory::PortFactory<ipc::Service>;
 
-/// Errors while setting up IPC, with the service they concern.
+/// Errors while setting up IPC, with the service they concern and iceoryx2's own error, kept typed so a client can
+/// branch on it (for instance [`IpcError::is_incompatible_service`]: a service created by another contract version).
 #[derive(Debug, thiserror::Error)]
-#[error("iceoryx2 {what} for {service:?}: {detail}")]
+#[error("iceoryx2 {what} for {service:?}: {kind:?}")]
 pub struct IpcError {
     pub what: &'static str,
     pub service: String,
-    pub detail: String,
+    pub kind: IpcErrorKind,
+}
+
+/// iceoryx2's error, by the step that failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IpcErrorKind {
+    /// A service, node or file name iceoryx2 does not accept.
+    InvalidName(SemanticStringError),
+    InvalidServiceName(ServiceNameError),
+    Config(ConfigCreationError),
+    Node(NodeCreationFailure),
+    PublishSubscribe(PublishSubscribeOpenOrCreateError),
+    Event(EventOpenOrCreateError),
+    Publisher(PublisherCreateError),
 }
 
 impl IpcError {
-    pub fn new(what: &'static str, service: &str, detail: impl std::fmt::Debug) -> Self {
-        Self { what, service: service.to_string(), detail: format!("{detail:?}") }
+    fn new(what: &'static str, service: &str, kind: IpcErrorKind) -> Self {
+        Self { what, service: service.to_string(), kind }
+    }
+
+    /// The service exists with another header type, payload type or messaging pattern than this contract's: it was
+    /// created by a process built from another version of the contract (or another program using the name).
+    pub fn is_incompatible_service(&self) -> bool {
+        use iceoryx2::service::builder::event::EventOpenError as E;
+        use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as P;
+        match self.kind {
+            IpcErrorKind::PublishSubscribe(PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(e)) => {
+                matches!(e, P::IncompatibleTypes | P::IncompatibleMessagingPattern | P::IncompatibleAttributes)
+            }
+            IpcErrorKind::Event(EventOpenOrCreateError::EventOpenError(e)) => {
+                matches!(e, E::IncompatibleMessagingPattern | E::IncompatibleAttributes)
+            }
+            _ => false,
+        }
     }
 }
 
@@ -41,8 +77,9 @@ pub const IPC_CONFIG_ENV: &str = "FAILRAG_IPC_CONFIG";
 pub fn ipc_config(prefix: Option<&str>) -> Result<Config, IpcError> {
     let mut config = match std::env::var(IPC_CONFIG_ENV) {
         Ok(path) => {
-            let file = FilePath::new(path.as_bytes()).map_err(|e| IpcError::new("invalid config path", &path, e))?;
-            Config::from_file(&file).map_err(|e| IpcError::new("config file", &path, e))?
+            let file = FilePath::new(path.as_bytes())
+                .map_err(|e| IpcError::new("invalid config path", &path, IpcErrorKind::InvalidName(e)))?;
+            Config::from_file(&file).map_err(|e| IpcError::new("config file", &path, IpcErrorKind::Config(e)))?
         }
         Err(_) => Config::default(),
     };
@@ -53,7 +90,7 @@ pub fn ipc_config(prefix: Option<&str>) -> Result<Config, IpcError> {
     config.global.node.cleanup_dead_nodes_on_destruction = true;
     if let Some(prefix) = prefix {
         config.global.prefix = FileName::new(prefix.as_bytes())
-            .map_err(|e| IpcError::new("invalid prefix", prefix, e))?;
+            .map_err(|e| IpcError::new("invalid prefix", prefix, IpcErrorKind::InvalidName(e)))?;
     }
     Ok(config)
 }
@@ -61,17 +98,18 @@ pub fn ipc_config(prefix: Option<&str>) -> Result<Config, IpcError> {
 /// A node with iceoryx2's own signal handling disabled: the processes handle SIGTERM/SIGINT themselves, and
 /// iceoryx2's handler would compete with them for the signal.
 pub fn create_node(config: &Config, name: &str) -> Result<Node<ipc::Service>, IpcError> {
-    let node_name = NodeName::new(name).map_err(|e| IpcError::new("invalid node name", name, e))?;
+    let node_name =
+        NodeName::new(name).map_err(|e| IpcError::new("invalid node name", name, IpcErrorKind::InvalidName(e)))?;
     NodeBuilder::new()
         .name(&node_name)
         .config(config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
-        .map_err(|e| IpcError::new("node creation", name, e))
+        .map_err(|e| IpcError::new("node creation", name, IpcErrorKind::Node(e)))
 }
 
 fn service_name(name: &str) -> Result<ServiceName, IpcError> {
-    ServiceName::new(name).map_err(|e| IpcError::new("invalid service name", name, e))
+    ServiceName::new(name).map_err(|e| IpcError::new("invalid service name", name, IpcErrorKind::InvalidServiceName(e)))
 }
 
 /// Opens or creates `failrag/<camera>/frames`.
@@ -88,7 +126,7 @@ pub fn frame_service(node: &Node<ipc::Service>, camera: &str) -> Result<FrameSer
         .history_size(FRAME_HISTORY)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| IpcError::new("frame service", &name, e))
+        .map_err(|e| IpcError::new("frame service", &name, IpcErrorKind::PublishSubscribe(e)))
 }
 
 /// Opens or creates `failrag/<camera>/verdicts`.
@@ -105,7 +143,7 @@ pub fn verdict_service(node: &Node<ipc::Service>, camera: &str) -> Result<Verdic
         .history_size(VERDICT_HISTORY)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| IpcError::new("verdict service", &name, e))
+        .map_err(|e| IpcError::new("verdict service", &name, IpcErrorKind::PublishSubscribe(e)))
 }
 
 /// Opens or creates the event service that shares its name with a pub-sub service.
@@ -117,7 +155,7 @@ pub fn event_service(node: &Node<ipc::Service>, name: &str, max_nodes: usize) ->
         .max_nodes(max_nodes)
         .event_id_max_value(EVENT_ID_MAX_VALUE)
         .open_or_create()
-        .map_err(|e| IpcError::new("event service", name, e))
+        .map_err(|e| IpcError::new("event service", name, IpcErrorKind::Event(e)))
 }
 
 /// The frame publisher for frames of exactly `frame_bytes` payload bytes: static allocation of the true maximum, so
@@ -132,7 +170,7 @@ pub fn frame_publisher(
         .allocation_strategy(AllocationStrategy::Static)
         .max_loaned_samples(FRAME_PUBLISHER_LOANS)
         .create()
-        .map_err(|e| IpcError::new("frame publisher", service.name().as_str(), e))
+        .map_err(|e| IpcError::new("frame publisher", service.name().as_str(), IpcErrorKind::Publisher(e)))
 }
 
 /// The verdict publisher; bodies up to [`MAX_VERDICT_BODY_BYTES`].
@@ -145,5 +183,5 @@ pub fn verdict_publisher(
         .allocation_strategy(AllocationStrategy::Static)
         .max_loaned_samples(VERDICT_PUBLISHER_LOANS)
         .create()
-        .map_err(|e| IpcError::new("verdict publisher", service.name().as_str(), e))
+        .map_err(|e| IpcError::new("verdict publisher", service.name().as_str(), IpcErrorKind::Publisher(e)))
 }

@@ -169,8 +169,18 @@ pub struct StageLatencies {
     pub total_ms: f32,
 }
 
-/// Which embedding model produced the query: the identity stored in the index, defined once in `failrag-index`.
-pub use failrag_index::ModelIdentity;
+/// Which embedding model produced the query. The contract's own type, versioned with the verdict body (the agent
+/// fills it from the index's record of the model, which has its own versioning rules).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelIdentity {
+    /// File name of the model, for people.
+    pub name: String,
+    /// SHA-256 of the model file, lowercase hex.
+    pub sha256: String,
+    /// Square input side the model expects (224 for ViT-B/32).
+    pub input_size: u32,
+    pub embedding_dim: u32,
+}
 
 /// Which index answered.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -352,13 +362,37 @@ mod tests {
                 instance: "i1".into(),
                 distance: 0.01,
             }],
-            window: WindowSpan { start_wall_ns: 10, end_wall_ns: 20, first_sequence: 1, last_sequence: 8, frames: 8, rate_hz: 2.0 },
+            window: WindowSpan {
+                start_wall_ns: 10,
+                end_wall_ns: 20,
+                first_sequence: 1,
+                last_sequence: 8,
+                frames: 8,
+                rate_hz: 2.0,
+            },
             latency: StageLatencies::default(),
             model: ModelIdentity { name: "m".into(), sha256: "00".into(), input_size: 224, embedding_dim: 32 },
-            index: IndexIdentity { path: "x.fidx".into(), content_id: "abcd".into(), entries: 6, metric: "cosine".into() },
+            index: IndexIdentity {
+                path: "x.fidx".into(),
+                content_id: "abcd".into(),
+                entries: 6,
+                metric: "cosine".into(),
+            },
             is_final: true,
-            retrieval: Some(RetrievalVote { winner: "box_dropped".into(), votes: 1, runner_up: None, margin: 0.0, contested: vec![] }),
-            vlm: Some(VlmOutcome { state: VlmState::Timeout, detail: "no first byte".into(), model: "qwen2.5vl:7b".into(), with_context: true, requests: 1 }),
+            retrieval: Some(RetrievalVote {
+                winner: "box_dropped".into(),
+                votes: 1,
+                runner_up: None,
+                margin: 0.0,
+                contested: vec![],
+            }),
+            vlm: Some(VlmOutcome {
+                state: VlmState::Timeout,
+                detail: "no first byte".into(),
+                model: "qwen2.5vl:7b".into(),
+                with_context: true,
+                requests: 1,
+            }),
         }
     }
 

@@ -27,17 +27,20 @@ fn a_frame_round_trips_and_a_lying_header_is_caught() {
         let config = services::ipc_config(Some(&p)).expect("config");
         let node = services::create_node(&config, "roundtrip").expect("node");
         let service = services::frame_service(&node, "cam1").expect("service");
-        let events = services::event_service(&node, &names::frame_service("cam1"), limits::FRAME_MAX_NODES).expect("events");
+        let events =
+            services::event_service(&node, &names::frame_service("cam1"), limits::FRAME_MAX_NODES).expect("events");
         let geometry = FrameGeometry::rgb8(8, 4);
         let publisher = services::frame_publisher(&service, geometry.payload_len()).expect("publisher");
-        let subscriber = service.subscriber_builder().buffer_size(limits::FRAME_SUBSCRIBER_BUFFER).create().expect("sub");
+        let subscriber =
+            service.subscriber_builder().buffer_size(limits::FRAME_SUBSCRIBER_BUFFER).create().expect("sub");
         let notifier = events.notifier_builder().create().expect("notifier");
         let listener = events.listener_builder().create().expect("listener");
         publisher.update_connections().expect("connect");
 
         let pixels: Vec<u8> = (0..geometry.payload_len()).map(|i| i as u8).collect();
         let mut sample = publisher.loan_slice_uninit(pixels.len()).expect("loan");
-        *sample.user_header_mut() = FrameHeader::new(FixedStr::new("cam1").expect("id"), 42, geometry, 1, clock::monotonic_ns());
+        *sample.user_header_mut() =
+            FrameHeader::new(FixedStr::new("cam1").expect("id"), 42, geometry, 1, clock::monotonic_ns());
         assert_eq!(sample.write_from_slice(&pixels).send().expect("send"), 1);
         notifier.notify_with_custom_event_id(EventId::new(event::FRAME)).expect("notify");
 
@@ -103,6 +106,26 @@ fn a_verdict_round_trips() {
         assert_eq!(Verdict::decode(&h, got.payload()).expect("decodes"), verdict);
         // Bodies beyond the service's slice size cannot be loaned: the body limit is enforced before that.
         assert!(publisher.loan_slice_uninit(verdict::MAX_VERDICT_BODY_BYTES + 1).is_err());
+    }
+    remove_shm(&p);
+}
+
+/// A frame service created with another header type (another contract version, another program) is refused with an
+/// error a client can branch on, not a string to parse.
+#[test]
+fn a_service_of_another_contract_is_reported_as_incompatible() {
+    let p = prefix("incompat");
+    {
+        let config = services::ipc_config(Some(&p)).expect("config");
+        let node = services::create_node(&config, "incompat").expect("node");
+        let name = ServiceName::new(&names::frame_service("cam1")).expect("name");
+        let _other =
+            node.service_builder(&name).publish_subscribe::<[u8]>().user_header::<u64>().create().expect("other");
+        let err = services::frame_service(&node, "cam1").expect_err("the contract's open is refused");
+        assert!(err.is_incompatible_service(), "{err}");
+        assert!(matches!(err.kind, services::IpcErrorKind::PublishSubscribe(_)), "{err:?}");
+        let bad_name = services::create_node(&config, &"n".repeat(4096)).expect_err("a name too long for iceoryx2");
+        assert!(!bad_name.is_incompatible_service());
     }
     remove_shm(&p);
 }

@@ -203,7 +203,8 @@ pub fn remove_global_mgmt(prefix: &str) {
 
 /// A unique iceoryx2 prefix for one test, so parallel tests and other deployments never meet.
 pub fn unique_prefix(tag: &str) -> String {
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
+    let nanos =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
     format!("frt{tag}{}x{nanos:x}_", std::process::id())
 }
 
@@ -236,8 +237,11 @@ impl Deployment {
 
     /// Starts `failrag-agent run` and waits until it runs.
     pub fn agent(&self) -> Result<Process> {
-        let mut agent = Process::spawn("agent", Command::new(binary("failrag-agent")?).args(["run", "--config"]).arg(&self.config))?;
-        agent.wait_for_log("agent running", Duration::from_secs(30))?;
+        let mut agent = Process::spawn(
+            "agent",
+            Command::new(binary("failrag-agent")?).args(["run", "--config"]).arg(&self.config),
+        )?;
+        agent.wait_for_log(failrag_process::log_events::AGENT_RUNNING, Duration::from_secs(30))?;
         Ok(agent)
     }
 
@@ -250,7 +254,7 @@ impl Deployment {
                 .args(["--count", &count.to_string(), "--timeout", &timeout_s.to_string()])
                 .stdout(std::fs::File::create(out)?),
         )?;
-        watch.wait_for_log("watching verdicts", Duration::from_secs(10))?;
+        watch.wait_for_log(failrag_process::log_events::WATCHING, Duration::from_secs(10))?;
         Ok(watch)
     }
 
@@ -319,7 +323,9 @@ impl OllamaEmulator {
     pub fn start(port: u16, args: &[&str]) -> Result<Self> {
         let mut process = Process::spawn(
             "ollama-emulator",
-            Command::new(binary("failrag-ollama-emulator")?).args(["--listen", &format!("127.0.0.1:{port}")]).args(args),
+            Command::new(binary("failrag-ollama-emulator")?)
+                .args(["--listen", &format!("127.0.0.1:{port}")])
+                .args(args),
         )?;
         process.wait_for_log("listening on", Duration::from_secs(10))?;
         let line = process.seen.iter().find(|l| l.contains("listening on")).cloned().unwrap_or_default();
@@ -375,7 +381,7 @@ impl VerdictTail {
                 }
             }
         });
-        process.wait_for_log("watching verdicts", Duration::from_secs(10))?;
+        process.wait_for_log(failrag_process::log_events::WATCHING, Duration::from_secs(10))?;
         Ok(Self { process, lines: rx, seen: Vec::new() })
     }
 
@@ -416,4 +422,13 @@ impl VerdictTail {
             }
         }
     }
+}
+
+/// A test that cannot run here says so and returns; under CI (`CI` set), where `.ci/run` installs everything the tests
+/// need, a skip is a failure instead of a silent pass.
+pub fn skip(reason: &str) {
+    if std::env::var_os("CI").is_some() {
+        panic!("{reason}; CI must provide it, so this skip fails the test");
+    }
+    eprintln!("SKIPPED: {reason}");
 }

@@ -1,7 +1,7 @@
 """The verdict contract, as in ``docs/verdict-contract.md``: the fixed header (ctypes, byte for byte the Rust
 ``failrag_ipc::VerdictHeader``), the codes, the service names and the iceoryx2 settings of the verdict service.
 
-Nothing here is generated: ``tests/tests/clients.rs`` checks it against the Rust definition on every CI run.
+Nothing here is generated: ``tests/tests/system/clients.rs`` checks it against the Rust definition on every CI run.
 """
 
 import ctypes

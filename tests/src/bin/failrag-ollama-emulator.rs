@@ -28,7 +28,11 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 #[derive(Parser, Debug, Clone)]
-#[command(name = "failrag-ollama-emulator", version, about = "An Ollama emulator for tests and demos: Ollama's native API, deterministic answers, faults on demand.")]
+#[command(
+    name = "failrag-ollama-emulator",
+    version,
+    about = "An Ollama emulator for tests and demos: Ollama's native API, deterministic answers, faults on demand."
+)]
 struct Cli {
     /// Address to listen on; port 0 picks a free port (printed as `listening on ADDR`).
     #[arg(long, default_value = "127.0.0.1:11434")]
@@ -426,8 +430,20 @@ fn parse_keep_alive(v: &Value) -> Result<f64, String> {
 /// Typing rules of `api.Options` (wrong types fail with 500, as `opts.FromMap` does).
 fn check_options(options: &Value) -> Result<Option<u64>, String> {
     let Some(map) = options.as_object() else { return Ok(None) };
-    let ints = ["num_ctx", "num_predict", "seed", "top_k", "num_keep", "num_batch", "num_gpu", "main_gpu", "num_thread", "repeat_last_n"];
-    let floats = ["temperature", "top_p", "min_p", "typical_p", "repeat_penalty", "presence_penalty", "frequency_penalty"];
+    let ints = [
+        "num_ctx",
+        "num_predict",
+        "seed",
+        "top_k",
+        "num_keep",
+        "num_batch",
+        "num_gpu",
+        "main_gpu",
+        "num_thread",
+        "repeat_last_n",
+    ];
+    let floats =
+        ["temperature", "top_p", "min_p", "typical_p", "repeat_penalty", "presence_penalty", "frequency_penalty"];
     for (k, v) in map {
         if ints.contains(&k.as_str()) && !v.is_number() {
             return Err(format!("option \"{k}\" must be of type integer"));
@@ -481,7 +497,9 @@ fn parse_chat(emu: &Emulator, body: &[u8]) -> Result<ChatInput, (u16, String)> {
     match &format {
         Value::Null | Value::Object(_) => {}
         Value::String(s) if s.is_empty() || s == "json" => {}
-        other => return Err((500, format!("invalid format: {other}; expected \"json\" or a valid JSON Schema object"))),
+        other => {
+            return Err((500, format!("invalid format: {other}; expected \"json\" or a valid JSON Schema object")))
+        }
     }
     let num_ctx_opt = check_options(&v["options"]).map_err(|e| (500, e))?;
     let keep_alive = parse_keep_alive(&v["keep_alive"]).map_err(|e| (400, e))?;
@@ -526,7 +544,8 @@ fn parse_chat(emu: &Emulator, body: &[u8]) -> Result<ChatInput, (u16, String)> {
 }
 
 fn image_tokens(bytes: &[u8], floor: u64) -> u64 {
-    let (w, h) = image::load_from_memory(bytes).map(|i| (i.width() as f64, i.height() as f64)).unwrap_or((448.0, 448.0));
+    let (w, h) =
+        image::load_from_memory(bytes).map(|i| (i.width() as f64, i.height() as f64)).unwrap_or((448.0, 448.0));
     let scale = ((w * h) / (28.0 * 28.0 * 1280.0)).sqrt().max(1.0);
     let t = (((w / scale) / 28.0).round().max(1.0) * ((h / scale) / 28.0).round().max(1.0)) as u64;
     t.max(floor) + 8
@@ -543,7 +562,8 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
     };
     let version_head = !emu.cli.ollama_version.starts_with("0.12");
     // Loading: a different model or num_ctx reloads.
-    let reload = emu.stats.lock().map(|s| s.loaded.as_ref() != Some(&(input.base.clone(), input.num_ctx))).unwrap_or(true);
+    let reload =
+        emu.stats.lock().map(|s| s.loaded.as_ref() != Some(&(input.base.clone(), input.num_ctx))).unwrap_or(true);
     let load_ns: u64 = if reload { 41_000_000 } else { 0 };
     if input.messages.is_empty() {
         if let Ok(mut s) = emu.stats.lock() {
@@ -562,7 +582,8 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
     let count = |msgs: &[(String, String, Vec<Vec<u8>>)], per_image: Option<u64>| -> u64 {
         msgs.iter()
             .map(|(_, c, imgs)| {
-                (c.len() as u64).div_ceil(4) + imgs.iter().map(|i| per_image.unwrap_or_else(|| image_tokens(i, floor))).sum::<u64>()
+                (c.len() as u64).div_ceil(4)
+                    + imgs.iter().map(|i| per_image.unwrap_or_else(|| image_tokens(i, floor))).sum::<u64>()
             })
             .sum()
     };
@@ -630,8 +651,11 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
     }
     // Streaming: headers go out with the first chunk; chunked transfer encoding, one JSON object per line.
     out.write_all(
-        format!("HTTP/1.1 200 OK\r\nContent-Type: application/x-ndjson\r\nDate: {}\r\nTransfer-Encoding: chunked\r\n\r\n", http_date())
-            .as_bytes(),
+        format!(
+            "HTTP/1.1 200 OK\r\nContent-Type: application/x-ndjson\r\nDate: {}\r\nTransfer-Encoding: chunked\r\n\r\n",
+            http_date()
+        )
+        .as_bytes(),
     )?;
     let interval = Duration::from_secs_f64(if fault == "stall" { emu.cli.stall } else { emu.cli.chunk_interval });
     for (i, piece) in chunks.iter().enumerate() {
@@ -685,7 +709,15 @@ fn send_single_or_stream(out: &mut dyn Conn, stream: bool, _chunks: &[String], d
 }
 
 /// Metrics in nanoseconds; zero values are left out, as Ollama's `omitempty` does.
-fn add_metrics(v: &mut Value, started: Instant, load_ns: u64, prompt_count: u64, prompt_ns: u64, eval_count: u64, eval_ns: u64) {
+fn add_metrics(
+    v: &mut Value,
+    started: Instant,
+    load_ns: u64,
+    prompt_count: u64,
+    prompt_ns: u64,
+    eval_count: u64,
+    eval_ns: u64,
+) {
     let total = started.elapsed().as_nanos() as u64 + load_ns + prompt_ns + eval_ns;
     for (k, x) in [
         ("total_duration", total),
@@ -734,7 +766,13 @@ fn answer(input: &ChatInput, fault: &str, repair: bool) -> String {
             let sub = match sub_enum.as_array() {
                 Some(opts) if opts.iter().any(|o| o == status) => status.to_string(),
                 Some(opts) => opts.first().and_then(Value::as_str).unwrap_or("").to_string(),
-                None => if vision { "unknown".into() } else { "none".into() },
+                None => {
+                    if vision {
+                        "unknown".into()
+                    } else {
+                        "none".into()
+                    }
+                }
             };
             json!({"status": status, "sub_failure": sub, "reason": reason})
         });

@@ -24,27 +24,33 @@ const TEMPLATE: &str = r#"{
 
 fn ground_truth(s: Scenario) -> &'static str {
     match s {
-        Scenario::Normal => r#"{
+        Scenario::Normal => {
+            r#"{
   "robot_arm": {"status": "normal", "sub_failure": "none", "reason": "The arm carries the box along the conveyor to the pallet."},
   "payload": {"status": "normal", "sub_failure": "none", "reason": "The box stays in the gripper, open side down."},
   "pallet": {"status": "normal", "sub_failure": "none", "reason": "The box is placed on the pallet."},
   "overall_operation": {"status": "normal", "sub_failure": "none", "reason": "Pick and place completed as expected."}
 }
-"#,
-        Scenario::Dropped => r#"{
+"#
+        }
+        Scenario::Dropped => {
+            r#"{
   "robot_arm": {"status": "anomalous", "sub_failure": "gripper_slip", "reason": "The arm moves on to the pallet without the box."},
   "payload": {"status": "anomalous", "sub_failure": "dropped", "reason": "The box falls off the conveyor half-way."},
   "pallet": {"status": "normal", "sub_failure": "none", "reason": "The pallet is unchanged; nothing was placed."},
   "overall_operation": {"status": "anomalous", "sub_failure": "incomplete", "reason": "The box was dropped before reaching the pallet."}
 }
-"#,
-        Scenario::UpsideDown => r#"{
+"#
+        }
+        Scenario::UpsideDown => {
+            r#"{
   "robot_arm": {"status": "normal", "sub_failure": "none", "reason": "The arm carries the box to the pallet."},
   "payload": {"status": "anomalous", "sub_failure": "upside_down", "reason": "The box arrives with its open side up."},
   "pallet": {"status": "anomalous", "sub_failure": "misplaced_load", "reason": "The box lies on the pallet open side up."},
   "overall_operation": {"status": "anomalous", "sub_failure": "wrong_orientation", "reason": "The box should have been flipped before placing."}
 }
-"#,
+"#
+        }
     }
 }
 
@@ -61,7 +67,10 @@ fn main() -> Result<()> {
     let out = PathBuf::from(std::env::args().nth(1).unwrap_or_else(|| "tests/fixtures".into()));
     let op = out.join("dataset/pick_place");
     std::fs::create_dir_all(&op)?;
-    write(&op.join("operation.toml"), &format!("# Frames per window; the grid is planned from the frame size.\nframes_per_window = {FRAMES}\n"))?;
+    write(
+        &op.join("operation.toml"),
+        &format!("# Frames per window; the grid is planned from the frame size.\nframes_per_window = {FRAMES}\n"),
+    )?;
     write(&op.join("template.json"), TEMPLATE)?;
     let replay = out.join("replay/pick_place");
     std::fs::create_dir_all(&replay)?;

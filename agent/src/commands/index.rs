@@ -1,0 +1,253 @@
+//! `failrag-agent index build | inspect | verify | query | separability`: the `.fidx` embedding index.
+
+use anyhow::{bail, Context, Result};
+use failrag_agent::analysis;
+use failrag_agent::compose::compose;
+use failrag_agent::dataset::{build_index, Dataset};
+use failrag_agent::embedder::load_encoder;
+use failrag_clip::LoadOptions;
+use failrag_index::Index;
+use failrag_vlm::AnswerTemplate;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum IndexCommand {
+    /// Embed every instance of a labelled dataset folder into a new index (layout: README.md, "Dataset layout").
+    Build {
+        #[arg(long)]
+        dataset: PathBuf,
+        /// ONNX CLIP image encoder; live queries must use the same file.
+        #[arg(long)]
+        model: PathBuf,
+        /// Output file; written atomically.
+        #[arg(long)]
+        out: PathBuf,
+        /// Threads for the forward pass.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Store vectors as f16 (half the size; distances change by about 1e-3).
+        #[arg(long)]
+        f16: bool,
+    },
+    /// Print an index's header, model identity, sizes and entry counts per operation, scenario and rate.
+    Inspect {
+        file: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Check every checksum, offset and record of an index; exit status 0 only when the file is sound.
+    Verify { file: PathBuf },
+    /// Top-k entries for an image (used as the composed window) or a folder of frames (composed like a live window).
+    Query {
+        file: PathBuf,
+        /// The model the index was built with.
+        #[arg(long)]
+        model: PathBuf,
+        /// An image, or a folder holding one window's frames.
+        input: PathBuf,
+        /// Restrict to this operation (needed to compose a folder when the index has several).
+        #[arg(long)]
+        operation: Option<String>,
+        /// Restrict to this sampling rate.
+        #[arg(long)]
+        rate: Option<f32>,
+        #[arg(long, default_value_t = 5)]
+        k: usize,
+        /// cosine, l2 or dot.
+        #[arg(long, default_value = "cosine")]
+        metric: String,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+    /// The paper's embedding analysis: per operation a PNG heatmap of cosine distances between all entries, the mean
+    /// distance, and a warning for every scenario whose entries are nearest to another scenario.
+    Separability {
+        file: PathBuf,
+        /// Folder for the heatmaps (<operation>.png).
+        #[arg(long, default_value = ".")]
+        out: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn run(cmd: IndexCommand) -> Result<()> {
+    match cmd {
+        IndexCommand::Build { dataset, model, out, threads, f16 } => {
+            if out.extension().and_then(|e| e.to_str()) != Some("fidx") {
+                bail!("index files end in .fidx: {}", out.display());
+            }
+            let ds = Dataset::scan(&dataset)?;
+            let embedder = load_encoder(&model, threads, &LoadOptions::default())?;
+            let bar = indicatif::ProgressBar::new(ds.instances.len() as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("{spinner} embedding [{bar:30}] {pos}/{len} {msg} ({eta})")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+            );
+            let element = if f16 { failrag_index::ElementType::F16 } else { failrag_index::ElementType::F32 };
+            build_index(&ds, &embedder, &out, element, |rec| {
+                bar.set_message(format!("{}/{}/{}", rec.operation, rec.scenario, rec.instance));
+                bar.inc(1);
+            })?;
+            bar.finish_and_clear();
+            let idx = Index::open(&out)?;
+            tracing::info!(out = %out.display(), entries = idx.len(), bytes = idx.file_len(), "index written");
+            Ok(())
+        }
+        IndexCommand::Inspect { file, json } => {
+            let idx = Index::open(&file)?;
+            let mut counts: BTreeMap<(String, String, String), usize> = BTreeMap::new();
+            for e in idx.records() {
+                *counts.entry((e.operation.clone(), e.scenario.clone(), format!("{}hz", e.rate_hz))).or_default() += 1;
+            }
+            let thumbnails = (0..idx.len()).filter(|&i| idx.thumbnail(i).is_some()).count();
+            let report = serde_json::json!({
+                "file": file.display().to_string(),
+                "format_version": format!("{}.{}", failrag_index::FORMAT_MAJOR, idx.minor_version()),
+                "bytes": idx.file_len(),
+                "entries": idx.len(),
+                "dimension": idx.dimension(),
+                "element_type": idx.element_type().name(),
+                "thumbnails": thumbnails,
+                "content_id": idx.content_id(),
+                "model": idx.meta().model,
+                "operations": idx.meta().operations.iter().map(|o| serde_json::json!({
+                    "name": o.name, "composition": o.composition,
+                    "objects": AnswerTemplate::parse(&o.template_json).map(|t| t.names().iter().map(|n| n.to_string()).collect::<Vec<_>>()).unwrap_or_default(),
+                })).collect::<Vec<_>>(),
+                "counts": counts.iter().map(|((o, s, r), n)| serde_json::json!({"operation": o, "scenario": s, "rate": r, "entries": n})).collect::<Vec<_>>(),
+            });
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+                return Ok(());
+            }
+            let m = &idx.meta().model;
+            println!(
+                "{}: .fidx {}.{}, {} bytes",
+                file.display(),
+                failrag_index::FORMAT_MAJOR,
+                idx.minor_version(),
+                idx.file_len()
+            );
+            println!(
+                "  entries {}  dimension {} ({})  thumbnails {}  content id {}",
+                idx.len(),
+                idx.dimension(),
+                idx.element_type().name(),
+                thumbnails,
+                idx.content_id()
+            );
+            println!(
+                "  model {} (sha256 {}), input {} px, embedding {}",
+                m.name, m.sha256, m.input_size, m.embedding_dim
+            );
+            for o in &idx.meta().operations {
+                let c = &o.composition;
+                println!(
+                    "  operation {}: {} frames, grid {}x{} of {}x{} tiles on a {} px canvas",
+                    o.name, c.frames_per_window, c.columns, c.rows, c.tile_width, c.tile_height, c.canvas_side
+                );
+            }
+            println!("  {:<20} {:<24} {:>8} {:>7}", "operation", "scenario", "rate", "entries");
+            for ((o, s, r), n) in &counts {
+                println!("  {o:<20} {s:<24} {r:>8} {n:>7}");
+            }
+            Ok(())
+        }
+        IndexCommand::Verify { file } => {
+            let idx = Index::open(&file).with_context(|| format!("{} is not sound", file.display()))?;
+            for (i, e) in idx.records().iter().enumerate() {
+                let op = idx.meta().operation(&e.operation).context("entry of an unknown operation")?;
+                AnswerTemplate::parse(&op.template_json)
+                    .and_then(|t| t.parse_ground_truth(&e.ground_truth_json))
+                    .map_err(anyhow::Error::msg)
+                    .with_context(|| {
+                        format!("entry {i} ({}/{}/{}): ground truth", e.operation, e.scenario, e.instance)
+                    })?;
+            }
+            if let Some(i) = (0..idx.len()).find(|&i| idx.vector(i).is_none_or(|v| v.iter().any(|x| !x.is_finite()))) {
+                bail!("entry {i} has a non-finite vector");
+            }
+            for i in 0..idx.len() {
+                if let Some(jpeg) = idx.thumbnail(i) {
+                    image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)
+                        .with_context(|| format!("entry {i}: thumbnail is not a decodable JPEG"))?;
+                }
+            }
+            println!("{}: ok ({} entries, all checksums and records valid)", file.display(), idx.len());
+            Ok(())
+        }
+        IndexCommand::Query { file, model, input, operation, rate, k, metric, threads } => {
+            let idx = Index::open(&file)?;
+            let metric = failrag_index::Metric::parse(&metric)
+                .with_context(|| format!("unknown metric {metric:?}; use cosine, l2 or dot"))?;
+            let m = load_encoder(&model, threads, &LoadOptions::default())?;
+            idx.check_model(&m.identity().sha256)?;
+            let image = if input.is_dir() {
+                let op = match (&operation, idx.meta().operations.as_slice()) {
+                    (Some(name), _) => {
+                        idx.meta().operation(name).with_context(|| format!("operation {name:?} is not in the index"))?
+                    }
+                    (None, [only]) => only,
+                    (None, _) => bail!("the index has several operations; say which with --operation"),
+                };
+                let frames =
+                    failrag_process::list_images(&input).with_context(|| format!("listing {}", input.display()))?;
+                let n = op.composition.frames_per_window as usize;
+                if frames.len() < n {
+                    bail!("{} holds {} frames; a {} window has {n}", input.display(), frames.len(), op.name);
+                }
+                let decoded = frames
+                    .iter()
+                    .take(n)
+                    .map(|p| Ok(image::open(p).with_context(|| format!("decoding {}", p.display()))?.to_rgb8()))
+                    .collect::<Result<Vec<_>>>()?;
+                let refs: Vec<&image::RgbImage> = decoded.iter().collect();
+                compose(&refs, &op.composition)
+            } else {
+                image::open(&input).with_context(|| format!("decoding {}", input.display()))?.to_rgb8()
+            };
+            let q = m.embed(&image)?;
+            let filter = failrag_index::SearchFilter { operation: operation.as_deref(), rate_hz: rate };
+            for (rank, hit) in idx.search(&q, k, metric, &filter).iter().enumerate() {
+                let r = &idx.records()[hit.entry];
+                println!(
+                    "{}",
+                    serde_json::json!({"rank": rank, "entry": hit.entry, "distance": hit.distance, "metric": metric.name(),
+                    "operation": r.operation, "scenario": r.scenario, "rate_hz": r.rate_hz, "instance": r.instance})
+                );
+            }
+            Ok(())
+        }
+        IndexCommand::Separability { file, out, json } => {
+            let idx = Index::open(&file)?;
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let analyses = analysis::separability(&idx);
+            for s in &analyses {
+                let png = out.join(format!("{}.png", s.operation));
+                analysis::draw_heatmap(s, &png)?;
+                if !json {
+                    println!(
+                        "{}: {} entries, {} scenarios, mean cosine distance {:.5} (heatmap {})",
+                        s.operation,
+                        s.entries.len(),
+                        s.scenarios.len(),
+                        s.mean_distance,
+                        png.display()
+                    );
+                }
+                for (from, to, count) in &s.confusions {
+                    tracing::warn!(operation = %s.operation, "{count} {from} entries are nearer to a {to} entry than to their own scenario: retrieval will mix up {from} and {to}");
+                }
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&analyses)?);
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,7 @@
+//! The agent binary's subcommands, one file each: `run`, `index`, `model`, `config`, `watch`.
+
+pub mod config;
+pub mod index;
+pub mod model;
+pub mod run;
+pub mod watch;

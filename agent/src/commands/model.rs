@@ -1,0 +1,201 @@
+//! `failrag-agent model info | embed | fetch | quantize | bench`: the CLIP image encoder.
+
+use anyhow::{bail, Context, Result};
+use failrag_agent::config::AgentConfig;
+use failrag_agent::embedder::load_encoder;
+use failrag_agent::fetch;
+use failrag_clip::{ClipEncoder, LoadOptions};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum ModelCommand {
+    /// Print the model's inputs, outputs, chosen embedding output, input size and embedding size (JSON).
+    Info { model: PathBuf },
+    /// For each image, print the L2-normalised embedding after the agent's own preprocessing (one JSON array per line).
+    Embed {
+        model: PathBuf,
+        #[arg(required = true)]
+        images: Vec<PathBuf>,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+    /// Download a model: resumes an interrupted transfer, checks the SHA-256, moves the file into place atomically.
+    /// Takes the URL, checksum and target path from the config (`model_url`, `model_sha256`, `model`), or from the
+    /// flags, which override it.
+    Fetch {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        url: Option<String>,
+        #[arg(long)]
+        sha256: Option<String>,
+        /// Target path (default: the config's `model`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Further attempts after an interrupted transfer, each resuming where the last stopped.
+        #[arg(long, default_value_t = 3)]
+        retries: u32,
+    },
+    /// Write a copy of an ONNX image encoder with int8 weights: every MatMul whose weight is a 2-D f32 tensor in
+    /// the file runs as an int8 product (weights per output column, activations per tensor, both symmetric and the
+    /// activations' scale computed per run). Faster in tract and ~4x smaller, at a small numerical cost: compare
+    /// `model embed` of both files on your own images before deploying, and build the index with the quantized file
+    /// (it is a different model, with its own SHA-256).
+    Quantize {
+        model: PathBuf,
+        /// Where to write the quantized model (replaced atomically).
+        #[arg(long, short)]
+        output: PathBuf,
+    },
+    /// Time the forward pass (for bench/embed_vs_onnxruntime.py): prints one JSON object with per-run times.
+    Bench {
+        model: PathBuf,
+        /// Preprocessed input, 1x3xSxS float32 little-endian; default: a synthetic frame through the agent's
+        /// preprocessing.
+        #[arg(long)]
+        input_f32le: Option<PathBuf>,
+        #[arg(long, default_value_t = 10)]
+        runs: usize,
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// NNEF cache directory for the decluttered model (as the agent's `model_cache_dir`); default: no cache.
+        #[arg(long)]
+        cache_dir: Option<PathBuf>,
+        /// After the timed runs, run once more timing every node and print the time per operator kind to stderr.
+        #[arg(long)]
+        profile: bool,
+        /// Run the constant-weight matmuls on tract's kernel instead of the agent's own (config
+        /// `tract_matmul`), e.g. to compare the two.
+        #[arg(long)]
+        tract_matmul: bool,
+    },
+}
+
+pub fn run(cmd: ModelCommand) -> Result<()> {
+    match cmd {
+        ModelCommand::Fetch { config, url, sha256, out, retries } => {
+            let cfg = config.as_deref().map(AgentConfig::load).transpose()?;
+            let from_cfg = |f: fn(&AgentConfig) -> Option<String>| cfg.as_ref().and_then(f);
+            let url = url
+                .or_else(|| from_cfg(|c| c.model_url.clone()))
+                .context("no URL: give --url or model_url in the config")?;
+            let sha256 = sha256.or_else(|| from_cfg(|c| c.model_sha256.clone())).context(
+                "no checksum: give --sha256 or model_sha256 in the config (a model is never installed unchecked)",
+            )?;
+            let target =
+                out.or_else(|| cfg.as_ref().map(|c| c.model.clone())).context("no target: give --out or --config")?;
+            let req = fetch::FetchRequest {
+                url,
+                sha256,
+                target: target.clone(),
+                retries,
+                show_progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            };
+            match fetch::fetch(&req)? {
+                fetch::Fetched::AlreadyPresent => {
+                    tracing::info!(model = %target.display(), "model already present with the expected checksum")
+                }
+                fetch::Fetched::Downloaded { bytes, resumed_from, attempts } => {
+                    tracing::info!(model = %target.display(), bytes, resumed_from, attempts, "model downloaded and verified")
+                }
+            }
+            Ok(())
+        }
+        ModelCommand::Quantize { model, output } => {
+            if model == output {
+                anyhow::bail!("the output would replace the model it is made from; give another path");
+            }
+            let summary = failrag_clip::quantize_file(&model, &output)?;
+            tracing::info!(
+                input = %model.display(),
+                output = %output.display(),
+                quantized = summary.quantized,
+                matmuls = summary.matmuls,
+                left_f32_dynamic = summary.dynamic_operand,
+                left_f32_unsupported = summary.unsupported_weight,
+                weight_mb_f32 = summary.weight_bytes_f32 as f64 / 1e6,
+                weight_mb_int8 = summary.weight_bytes_int8 as f64 / 1e6,
+                "model quantized"
+            );
+            println!("{}", serde_json::to_string(&summary)?);
+            Ok(())
+        }
+        ModelCommand::Info { model } => {
+            let m = ClipEncoder::load(&model)?;
+            println!("{}", serde_json::to_string_pretty(m.info())?);
+            Ok(())
+        }
+        ModelCommand::Embed { model, images, threads } => {
+            let m = load_encoder(&model, threads, &LoadOptions::default())?;
+            for p in &images {
+                let img = image::open(p).with_context(|| format!("decoding {}", p.display()))?.to_rgb8();
+                let v = m.embed(&img).with_context(|| format!("embedding {}", p.display()))?;
+                println!("{}", serde_json::to_string(&v)?);
+            }
+            Ok(())
+        }
+        ModelCommand::Bench { model, input_f32le, runs, warmup, threads, cache_dir, profile, tract_matmul } => {
+            let t = Instant::now();
+            let m = load_encoder(&model, threads, &LoadOptions { cache_dir, tract_matmul })?;
+            let load_ms = t.elapsed().as_secs_f64() * 1e3;
+            let side = m.info().input_size;
+            // Preprocessing cost of a full-HD composed grid, the largest image the agent resizes.
+            let grid = image::RgbImage::from_fn(1920, 1080, |x, y| {
+                image::Rgb([(x % 251) as u8, (y % 241) as u8, ((x + y) % 239) as u8])
+            });
+            let t = Instant::now();
+            let synthetic = failrag_clip::to_clip_tensor(&grid, side);
+            let preprocess_1080p_ms = t.elapsed().as_secs_f64() * 1e3;
+            let input = match input_f32le {
+                Some(p) => {
+                    let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+                    let want = 3 * side as usize * side as usize * 4;
+                    if bytes.len() != want {
+                        bail!("{} has {} bytes; a 1x3x{side}x{side} f32 tensor has {want}", p.display(), bytes.len());
+                    }
+                    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+                }
+                None => synthetic,
+            };
+            for _ in 0..warmup {
+                m.run_preprocessed(input.clone())?;
+            }
+            let mut runs_ms = Vec::with_capacity(runs);
+            for _ in 0..runs.max(1) {
+                let data = input.clone();
+                let t = Instant::now();
+                m.run_preprocessed(data)?;
+                runs_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            if profile {
+                let ops = m.profile_preprocessed(input.clone())?;
+                let total: f64 = ops.iter().map(|o| o.ms).sum();
+                eprintln!("{:>9} {:>6} {:>6}  operator", "ms", "share", "nodes");
+                for o in &ops {
+                    eprintln!("{:>9.2} {:>5.1}% {:>6}  {}", o.ms, 100.0 * o.ms / total, o.nodes, o.op);
+                }
+                eprintln!("{total:>9.2} 100.0% {:>6}  (sum of nodes)", ops.iter().map(|o| o.nodes).sum::<usize>());
+            }
+            // Peak resident memory of this process with the model loaded and run (VmHWM), and the model file's size,
+            // for the "weights + 100 MB" budget.
+            let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+            let kb = |key: &str| -> Option<u64> {
+                status.lines().find(|l| l.starts_with(key))?.split_whitespace().nth(1)?.parse().ok()
+            };
+            let model_bytes = std::fs::metadata(&model).map(|m| m.len()).unwrap_or(0);
+            println!(
+                "{}",
+                serde_json::json!({
+                    "engine": "failrag-agent (tract)", "threads": threads, "load_ms": load_ms,
+                    "preprocess_1080p_ms": preprocess_1080p_ms, "runs_ms": runs_ms,
+                    "peak_rss_mb": kb("VmHWM:").map(|k| k as f64 / 1024.0), "rss_mb": kb("VmRSS:").map(|k| k as f64 / 1024.0),
+                    "model_file_mb": model_bytes as f64 / 1048576.0,
+                })
+            );
+            Ok(())
+        }
+    }
+}

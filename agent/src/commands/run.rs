@@ -1,0 +1,175 @@
+//! `failrag-agent run`: the agent itself. Loads the model and the index, checks them against the config, starts one
+//! pipeline per camera, and then keeps systemd informed (READY, STATUS, watchdog) and the index current until a stop
+//! signal.
+
+use anyhow::{Context, Result};
+use failrag_agent::config::AgentConfig;
+use failrag_agent::embedder::load_encoder;
+use failrag_agent::pipeline::{self, CameraPipeline};
+use failrag_agent::preflight::{self, answer_template, composition_for};
+use failrag_agent::reload::{IndexReloader, IndexSlot};
+use failrag_clip::LoadOptions;
+use failrag_index::Index;
+use failrag_process::sd_notify;
+use failrag_vlm::host::{self, HostSummary, VlmHost};
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Run the agent: subscribe to the cameras in the config, publish a verdict per window.
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// The agent's TOML config (see deploy/agent.example.toml).
+    #[arg(long)]
+    config: PathBuf,
+}
+
+pub fn run(args: RunArgs) -> Result<()> {
+    let config_path = args.config.as_path();
+    let cfg = AgentConfig::load(config_path)?;
+    let stop = failrag_process::install_stop_flag()?;
+    let options = LoadOptions { cache_dir: cfg.model_cache_dir(), tract_matmul: cfg.tract_matmul };
+    let embedder = load_encoder(&cfg.model, cfg.threads, &options)?;
+    let index = preflight::open_index(config_path, &cfg)?;
+    let model_sha256 = embedder.identity().sha256.clone();
+    preflight::check(config_path, &cfg, &model_sha256, &index)?;
+    tracing::info!(index = %cfg.index.display(), entries = index.len(), content_id = %index.content_id(), "index loaded");
+    let slot = Arc::new(IndexSlot::new(index));
+    let mut reloader = IndexReloader::new(&cfg.index, Arc::clone(&slot), cfg.cameras.clone(), model_sha256);
+    let reload = failrag_process::install_reload_flag()?;
+    let vlm = vlm_shared(&cfg, &slot.current())?;
+    if let Some(v) = &vlm {
+        host::spawn_monitor(Arc::clone(&v.host), Arc::clone(&stop)).context("starting the VLM monitor")?;
+    }
+    let host = vlm.as_ref().map(|v| Arc::clone(&v.host));
+    let shared = pipeline::Shared {
+        embedder: Arc::new(embedder),
+        index: slot,
+        ipc: failrag_ipc::services::ipc_config(cfg.ipc_prefix.as_deref())?,
+        stop: Arc::clone(&stop),
+        vlm,
+    };
+    let mut pipelines = Vec::new();
+    for camera in &cfg.cameras {
+        match pipeline::start(camera.clone(), &shared) {
+            Ok(p) => pipelines.push(p),
+            Err(e) => {
+                stop.store(true, Ordering::Relaxed);
+                pipelines.into_iter().for_each(CameraPipeline::join);
+                return Err(e);
+            }
+        }
+    }
+    tracing::info!(cameras = pipelines.len(), "{}", failrag_process::log_events::AGENT_RUNNING);
+    supervise(&cfg, &pipelines, host.as_deref(), &mut reloader, &stop, &reload);
+    tracing::info!("stop requested; finishing windows in flight");
+    sd_notify::stopping();
+    for p in &pipelines {
+        p.log_counters();
+    }
+    pipelines.into_iter().for_each(CameraPipeline::join);
+    tracing::info!("{}", failrag_process::log_events::AGENT_STOPPED);
+    Ok(())
+}
+
+/// The main loop while the pipelines run: the watchdog (fed only while every pipeline makes progress), the STATUS
+/// line, index replacement and the periodic counters.
+fn supervise(
+    cfg: &AgentConfig,
+    pipelines: &[CameraPipeline],
+    host: Option<&VlmHost>,
+    reloader: &mut IndexReloader,
+    stop: &std::sync::atomic::AtomicBool,
+    reload: &std::sync::atomic::AtomicBool,
+) {
+    let started = Instant::now();
+    let status = || {
+        let cams = pipelines.iter().map(|p| p.status_line(started)).collect::<Vec<_>>().join("; ");
+        match host.map(VlmHost::summary) {
+            None => format!("{cams}; VLM off"),
+            Some(HostSummary::Ready) => format!("{cams}; VLM ready"),
+            Some(HostSummary::Unverified) => format!("{cams}; VLM connecting"),
+            Some(HostSummary::Open(why)) => format!("{cams}; VLM down ({why}), retrieval-only"),
+        }
+    };
+    sd_notify::ready(&status());
+    let watchdog = sd_notify::watchdog_interval();
+    let mut progress: Vec<(u64, Instant)> = pipelines.iter().map(|_| (0, Instant::now())).collect();
+    let stats_every = Duration::from_secs_f64(cfg.stats_every_s.max(1.0));
+    let (mut last_stats, mut last_check, mut last_status) = (Instant::now(), Instant::now(), Instant::now());
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(100));
+        if let Some(interval) = watchdog {
+            // Only a pipeline that makes progress keeps systemd's watchdog fed; a wedged one gets the agent restarted.
+            let limit = interval.max(Duration::from_secs(2));
+            let healthy = pipelines.iter().zip(progress.iter_mut()).all(|(p, seen)| p.healthy(limit, seen));
+            if healthy {
+                sd_notify::watchdog_ping();
+            }
+        }
+        if last_status.elapsed() >= Duration::from_secs(5) {
+            last_status = Instant::now();
+            sd_notify::status(&status());
+        }
+        let forced = reload.swap(false, Ordering::Relaxed);
+        if forced || last_check.elapsed() >= Duration::from_secs(1) {
+            last_check = Instant::now();
+            reloader.poll(forced);
+        }
+        if last_stats.elapsed() >= stats_every {
+            last_stats = Instant::now();
+            pipelines.iter().for_each(CameraPipeline::log_counters);
+        }
+    }
+}
+
+/// The VLM host of a config with a `[vlm]` section: the client, its token, and the context budget of the largest
+/// camera's chat.
+fn vlm_shared(cfg: &AgentConfig, index: &Index) -> Result<Option<pipeline::VlmShared>> {
+    use failrag_vlm::{client::OllamaClient, prompt::ContextBudget, secret::Secret};
+    let (Some(v), Some(timeouts)) = (cfg.vlm.as_ref(), cfg.vlm_timeouts()) else { return Ok(None) };
+    let token = match &v.token_file {
+        Some(path) => Some(Secret::from_file(path).map_err(anyhow::Error::msg)?),
+        None => Secret::from_credentials().transpose().map_err(anyhow::Error::msg)?,
+    };
+    let ca = match &v.ca_file {
+        Some(p) => Some(std::fs::read(p).with_context(|| format!("vlm.ca_file {}", p.display()))?),
+        None => None,
+    };
+    let client =
+        OllamaClient::new(&v.url, token.clone(), timeouts, ca.as_deref()).map_err(|e| anyhow::anyhow!("vlm: {e}"))?;
+    let mut budget = ContextBudget::default();
+    for cam in cfg.cameras.iter().filter(|c| c.vlm) {
+        let settings = composition_for(index, cam)?;
+        let op = cfg.operations.get(&cam.operation);
+        let template = answer_template(index, &cam.operation, op)?;
+        let longest_answer = index
+            .records()
+            .iter()
+            .filter(|r| r.operation == cam.operation)
+            .map(|r| r.ground_truth_json.len())
+            .max()
+            .unwrap_or(0);
+        let references = if v.with_context { cam.top_k } else { 0 };
+        let prompt_chars = op.map(|o| o.prompt.len()).unwrap_or(0);
+        // System text ~1 kB + the template twice (as given and as schema) + per reference its answer and a line.
+        let text_chars = 1200 + prompt_chars + 3 * template.text.len() + references * (longest_answer + 250);
+        let side = settings.canvas_side.max(if v.with_context { 336 } else { 0 });
+        budget = budget.max(ContextBudget {
+            image_size: (side, side),
+            images: references as u32 + 1,
+            text_chars,
+            num_predict: v.num_predict,
+        });
+    }
+    let breaker = host::BreakerSettings {
+        failures_to_open: v.failures_to_open,
+        retry_initial: Duration::from_secs_f64(v.retry_initial_s),
+        retry_max: Duration::from_secs_f64(v.retry_max_s.max(v.retry_initial_s)),
+    };
+    tracing::info!(url = %client.base_url(), model = %v.model, token = token.is_some(), with_context = v.with_context,
+        deadline_s = v.deadline_s, "VLM stage configured; probing the host");
+    let host = VlmHost::new(client, v.model.clone(), v.keep_alive.clone(), v.num_ctx, budget, breaker);
+    Ok(Some(pipeline::VlmShared { host: Arc::new(host), config: v.clone(), operations: cfg.operations.clone() }))
+}

@@ -1,0 +1,84 @@
+//! What must hold before a camera is served, checked the same way by `run`, `config check` and the index reloader:
+//! the model and the index belong together, the index has every camera's operation and rate, and each operation's
+//! answer template is the index's (or a config template naming the same failure objects).
+
+use crate::config::{AgentConfig, CameraConfig, OperationConfig};
+use anyhow::{bail, Context, Result};
+use failrag_index::{CompositionSettings, Index};
+use failrag_vlm::AnswerTemplate;
+use std::path::Path;
+
+/// Checks that the index can serve `camera` and returns the operation's composition.
+pub fn composition_for(index: &Index, camera: &CameraConfig) -> Result<CompositionSettings> {
+    let op = index.meta().operation(&camera.operation).with_context(|| {
+        let known: Vec<&str> = index.meta().operations.iter().map(|o| o.name.as_str()).collect();
+        format!(
+            "camera {}: operation {:?} is not in the index (it has: {})",
+            camera.name,
+            camera.operation,
+            known.join(", ")
+        )
+    })?;
+    let rates: Vec<f32> =
+        index.records().iter().filter(|e| e.operation == camera.operation).map(|e| e.rate_hz).collect();
+    if !rates.iter().any(|r| (r - camera.rate_hz).abs() <= 1e-4 * r.max(1.0)) {
+        bail!(
+            "camera {}: the index has no {:?} entries at {} Hz (it has {:?})",
+            camera.name,
+            camera.operation,
+            camera.rate_hz,
+            rates
+        );
+    }
+    Ok(op.composition.clone())
+}
+
+/// The answer template of `operation`: the config's, else the index's. A config template must name the same failure
+/// objects as the index's, whose ground truths are the references' answers.
+pub fn answer_template(index: &Index, operation: &str, configured: Option<&OperationConfig>) -> Result<AnswerTemplate> {
+    let op =
+        index.meta().operation(operation).with_context(|| format!("operation {operation:?} is not in the index"))?;
+    let from_index =
+        AnswerTemplate::parse(&op.template_json).map_err(|e| anyhow::anyhow!("index template of {operation}: {e}"))?;
+    let Some(json) = configured.and_then(|c| c.template_json()) else { return Ok(from_index) };
+    let from_config =
+        AnswerTemplate::parse(&json).map_err(|e| anyhow::anyhow!("operation.{operation}.template: {e}"))?;
+    if from_config.names() != from_index.names() {
+        bail!(
+            "operation.{operation}.template names the failure objects {:?}, the index's template {:?}: they must be the same",
+            from_config.names(),
+            from_index.names()
+        );
+    }
+    Ok(from_config)
+}
+
+/// Everything `run` checks before it starts a camera, given the model's digest and the opened index; `config` is the
+/// file the keys come from, for the messages.
+pub fn check(config: &Path, cfg: &AgentConfig, model_sha256: &str, index: &Index) -> Result<()> {
+    let at = config.display();
+    index.check_model(model_sha256).with_context(|| {
+        format!(
+            "{at}: keys `model` and `index` do not belong together: {} cannot serve {}; rebuild the index with this model \
+             or point the config at the index's model",
+            cfg.index.display(),
+            cfg.model.display()
+        )
+    })?;
+    for camera in &cfg.cameras {
+        composition_for(index, camera).with_context(|| format!("{at}: [[camera]] {}", camera.name))?;
+        answer_template(index, &camera.operation, cfg.operations.get(&camera.operation))
+            .with_context(|| format!("{at}: [operation.{}]", camera.operation))?;
+    }
+    if let Some(t) = cfg.vlm.as_ref().and_then(|v| v.token_file.as_ref()) {
+        failrag_vlm::secret::Secret::from_file(t)
+            .map_err(anyhow::Error::msg)
+            .with_context(|| format!("{at}: key `vlm.token_file`"))?;
+    }
+    Ok(())
+}
+
+/// Opens the config's index, naming the key on failure.
+pub fn open_index(config: &Path, cfg: &AgentConfig) -> Result<Index> {
+    Index::open(&cfg.index).with_context(|| format!("{}: key `index` ({})", config.display(), cfg.index.display()))
+}

@@ -1,0 +1,613 @@
+//! The encoder: a CLIP image encoder in ONNX, run on the CPU by tract.
+//!
+//! The loader accepts the layouts real exporters produce: open_clip TorchScript exports (QuickGELU or exact GELU),
+//! torch ≥ 2.9 dynamo exports (whose `value_info` carries a symbolic batch that would not unify with a pinned
+//! batch of 1, so value_info is ignored: tract infers every intermediate shape itself), and Hugging Face
+//! `CLIPVisionModelWithProjection` exports with several outputs (`image_embeds` is picked). Input resolution and
+//! embedding size are read from the graph.
+
+use crate::error::{ClipError, Result};
+use image::RgbImage;
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_hir::internal::{DimLike, Factoid};
+
+/// What ties an embedding to the model that made it: the file's name and SHA-256, and the two sizes an index must
+/// agree with.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct EncoderIdentity {
+    pub name: String,
+    /// Of the model file, lowercase hex.
+    pub sha256: String,
+    /// The square input side, in pixels.
+    pub input_size: u32,
+    pub embedding_dim: u32,
+}
+
+/// What the loader found in a model file (`failrag-agent model info`).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct ModelInfo {
+    pub path: String,
+    pub sha256: String,
+    pub inputs: Vec<TensorInfo>,
+    pub outputs: Vec<TensorInfo>,
+    /// The output the agent uses.
+    pub embedding_output: String,
+    pub input_size: u32,
+    pub embedding_dim: u32,
+    /// Set for a file written by `failrag-agent model quantize` (what it did, from the model's metadata).
+    #[serde(default)]
+    pub quantization: Option<String>,
+    /// What the agent rewrote in the graph for speed (same function): a way to check an export takes the fast path.
+    #[serde(default)]
+    pub rewrites: Rewrites,
+}
+
+/// Counts of the loader's graph rewrites (patchify.rs, int8_ops.rs, row_softmax.rs, dense.rs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Rewrites {
+    /// Patch-embedding convolutions run as matmuls.
+    pub patch_embeddings: usize,
+    /// int8 quantization prologues and rescaling epilogues fused into one operator each (`model quantize` files).
+    pub int8_quantize_fused: usize,
+    pub int8_dequantize_fused: usize,
+    /// Softmaxes run by the agent's row softmax.
+    pub row_softmaxes: usize,
+    /// f32 matmuls with a constant weight (every projection and MLP layer) run by the agent's own kernel (dense.rs).
+    #[serde(default)]
+    pub agent_matmuls: usize,
+    /// QuickGELUs computed by the agent's matmul before them, instead of by three tract ops.
+    #[serde(default)]
+    pub quick_gelus_fused: usize,
+}
+
+/// How [`ClipEncoder::load_with`] builds the plan.
+#[derive(Debug, Clone, Default)]
+pub struct LoadOptions {
+    /// NNEF cache folder (see [`ClipEncoder::load_cached`]); `None`: no cache.
+    pub cache_dir: Option<PathBuf>,
+    /// Leave the constant-weight matmuls to tract's kernel instead of the agent's (dense.rs): config `tract_matmul`,
+    /// `model bench --tract-matmul`. The agent's kernel needs AVX-512F or AVX2 with FMA either way.
+    pub tract_matmul: bool,
+}
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct TensorInfo {
+    pub name: String,
+    /// As declared in the graph; symbolic dimensions by name.
+    pub shape: String,
+}
+
+/// SHA-256 of a file, lowercase hex.
+pub fn sha256_file(path: &Path) -> std::io::Result<String> {
+    let mut file = std::fs::File::open(path)?;
+    let mut hasher = Sha256::new();
+    std::io::copy(&mut file, &mut hasher)?;
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Sets tract's executor for `threads` matmul threads (process-wide).
+pub fn configure_threads(threads: usize) {
+    use tract_linalg::multithread::{set_default_executor, set_threading_panel_threshold, Executor};
+    let pool = if threads > 1 {
+        rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("embed-{i}")).build().ok()
+    } else {
+        None
+    };
+    match pool {
+        Some(pool) => {
+            set_default_executor(Executor::MultiThread(Arc::new(pool)));
+            // The default threshold (64 panels) keeps ViT-B/32's matmuls single-threaded; 0 lets every matmul split.
+            set_threading_panel_threshold(0);
+        }
+        None => set_default_executor(Executor::SingleThread),
+    }
+}
+
+fn shape_text(fact: &InferenceFact) -> String {
+    format!("{:?}", fact.shape)
+}
+
+/// The input side assumed where a graph leaves its spatial size symbolic (CLIP's own).
+const DEFAULT_INPUT_SIZE: u32 = 224;
+
+/// A CLIP image encoder loaded and optimised for this CPU; shared between threads (`&self` everywhere).
+pub struct ClipEncoder {
+    plan: Arc<TypedRunnableModel>,
+    identity: EncoderIdentity,
+    info: ModelInfo,
+}
+
+impl ClipEncoder {
+    /// Loads, pins the input to 1×3×S×S, optimises. No cache.
+    pub fn load(path: &Path) -> Result<Self> {
+        Self::load_cached(path, None)
+    }
+
+    /// Like [`load`](Self::load), with an NNEF cache of the decluttered model in `cache_dir`: parsing the ONNX
+    /// protobuf and decluttering it is most of the start-up, and the cache skips both. The cache entry is found by
+    /// the model file's size and modification time and then checked against its SHA-256 (computed anyway, in
+    /// parallel, because it ties the model to its index), so a changed model file is never served from a stale
+    /// entry. A cache that cannot be read or written is logged and ignored.
+    pub fn load_cached(path: &Path, cache_dir: Option<&Path>) -> Result<Self> {
+        Self::load_with(path, &LoadOptions { cache_dir: cache_dir.map(Path::to_path_buf), ..LoadOptions::default() })
+    }
+
+    /// Loads with the options given (cache, matmul kernel).
+    pub fn load_with(path: &Path, options: &LoadOptions) -> Result<Self> {
+        let cache_dir = options.cache_dir.as_deref();
+        let t = std::time::Instant::now();
+        // The digest is computed while tract reads the same file.
+        let hashing = {
+            let path = path.to_path_buf();
+            std::thread::spawn(move || sha256_file(&path))
+        };
+        let entry = cache_dir.and_then(|d| cache::Entry::for_model(d, path).ok());
+        let cached = entry.as_ref().and_then(|e| e.load());
+        // Without a cache entry the ONNX parse runs while the digest is computed.
+        let (model, info, from_cache) = match cached {
+            Some((m, i)) => (m, i, true),
+            None => {
+                let (m, i) = Self::decluttered_from_onnx(path)?;
+                (m, i, false)
+            }
+        };
+        let sha256 = hashing
+            .join()
+            .map_err(|_| ClipError::Inference("the digest thread panicked".into()))?
+            .map_err(ClipError::io(path))?;
+        let (model, mut info, from_cache) = if from_cache && info.sha256 != sha256 {
+            // Same size and time, other bytes: never serve a stale entry.
+            tracing::info!(model = %path.display(), "the NNEF cache entry is for another version of the model file; rebuilding it");
+            let (m, i) = Self::decluttered_from_onnx(path)?;
+            (m, i, false)
+        } else {
+            (model, info, from_cache)
+        };
+        let read_ms = t.elapsed().as_secs_f64() * 1e3;
+        info.sha256 = sha256.clone();
+        info.path = path.display().to_string();
+        match (&entry, from_cache) {
+            // The fused int8 operators (int8_ops.rs) have no NNEF form.
+            (Some(_), false) if info.quantization.is_some() => {
+                tracing::info!(model = %path.display(), "int8 files are not cached; the model is read from its ONNX file")
+            }
+            (Some(e), false) => e.store(&model, &info),
+            _ => {}
+        }
+        // After the cache store: the cache holds tract's graph, and the agent's operators (which have no NNEF form)
+        // are put in on every load.
+        let mut model = model;
+        let substituted = if options.tract_matmul {
+            Default::default()
+        } else {
+            crate::dense::substitute(&mut model).map_err(ClipError::onnx(path))?
+        };
+        (info.rewrites.agent_matmuls, info.rewrites.quick_gelus_fused) = (substituted.matmuls, substituted.quick_gelus);
+        let mut optimised = model.into_optimized().map_err(ClipError::onnx(path))?;
+        info.rewrites.row_softmaxes = crate::row_softmax::substitute(&mut optimised).map_err(ClipError::onnx(path))?;
+        let plan = optimised.into_runnable().map_err(ClipError::onnx(path))?;
+        tracing::debug!(from_cache, rewrites = ?info.rewrites, read_and_digest_ms = read_ms, optimise_ms = t.elapsed().as_secs_f64() * 1e3 - read_ms,
+            "model load phases");
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let identity = EncoderIdentity { name, sha256, input_size: info.input_size, embedding_dim: info.embedding_dim };
+        Ok(Self { plan, identity, info })
+    }
+
+    /// Parses the ONNX file, picks the embedding output, pins the input, types and declutters the graph.
+    fn decluttered_from_onnx(path: &Path) -> Result<(TypedModel, ModelInfo)> {
+        // What `Onnx::model_for_path` does, in two steps, to read the metadata on the way.
+        let mut onnx = tract_onnx::onnx().with_ignore_value_info(true);
+        crate::int8_ops::register(&mut onnx);
+        let tract_error = || ClipError::onnx(path);
+        let unsupported = |reason: String| ClipError::unsupported(path, reason);
+        let mut proto = match onnx.proto_model_for_path(path) {
+            Ok(proto) => proto,
+            // A file that is not there is an I/O error, not a bad model.
+            Err(_) if !path.is_file() => {
+                let source = std::fs::metadata(path).err().unwrap_or_else(|| std::io::ErrorKind::NotFound.into());
+                return Err(ClipError::Io { path: path.to_path_buf(), source });
+            }
+            Err(e) => return Err(tract_error()(e)),
+        };
+        let quantization =
+            proto.metadata_props.iter().find(|p| p.key == crate::quantize::METADATA_KEY).map(|p| p.value.clone());
+        let mut rewrites = Rewrites {
+            patch_embeddings: crate::patchify::patchify(&mut proto, DEFAULT_INPUT_SIZE.into()),
+            ..Rewrites::default()
+        };
+        if quantization.is_some() {
+            let fused = crate::int8_ops::fuse(&mut proto);
+            (rewrites.int8_quantize_fused, rewrites.int8_dequantize_fused) = (fused.quantize, fused.dequantize);
+        }
+        // External tensor data is looked up beside the model file.
+        let parsed = onnx.parse(&proto, path.parent().and_then(|d| d.to_str())).map_err(tract_error())?;
+        if !parsed.unresolved_inputs.is_empty() {
+            return Err(unsupported(format!("inputs that nothing defines: {:?}", parsed.unresolved_inputs)));
+        }
+        drop(proto);
+        let mut model = parsed.model;
+        let inputs: Vec<TensorInfo> = model
+            .input_outlets()
+            .map_err(tract_error())?
+            .iter()
+            .map(|o| {
+                let name = model.node(o.node).name.clone();
+                let shape = model.outlet_fact(*o).map(shape_text).unwrap_or_default();
+                TensorInfo { name, shape }
+            })
+            .collect();
+        if inputs.len() != 1 {
+            return Err(unsupported(format!(
+                "model has {} inputs ({:?}); a CLIP image encoder has one",
+                inputs.len(),
+                inputs
+            )));
+        }
+        let outlets = model.output_outlets().map_err(tract_error())?.to_vec();
+        let outputs: Vec<TensorInfo> = outlets
+            .iter()
+            .map(|o| TensorInfo {
+                name: model.outlet_label(*o).map(str::to_string).unwrap_or_else(|| model.node(o.node).name.clone()),
+                shape: model.outlet_fact(*o).map(shape_text).unwrap_or_default(),
+            })
+            .collect();
+        let chosen = match outputs.iter().position(|o| o.name == "image_embeds") {
+            Some(i) => i,
+            None if outputs.len() == 1 => 0,
+            None => {
+                return Err(unsupported(format!(
+                    "model has {} outputs ({}) and none is named image_embeds; export the projected image embedding",
+                    outputs.len(),
+                    outputs.iter().map(|o| o.name.as_str()).collect::<Vec<_>>().join(", ")
+                )))
+            }
+        };
+        model.select_output_outlets(&[outlets[chosen]]).map_err(tract_error())?;
+
+        let input_size = Self::declared_input_size(&model).map_err(unsupported)?;
+        let side = input_size as usize;
+        let model = model
+            .with_input_fact(0, f32::fact([1, 3, side, side]).into())
+            .and_then(|m| m.into_typed())
+            .map_err(|e| unsupported(format!("cannot infer the model's shapes for a 1x3x{side}x{side} input: {e:#}")))?
+            .into_decluttered()
+            .map_err(tract_error())?;
+        let out_fact = model.output_fact(0).map_err(tract_error())?.clone();
+        let dims: Vec<usize> = out_fact
+            .shape
+            .iter()
+            .map(|d| d.to_usize())
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| unsupported(format!("output shape {:?} is not concrete: {e}", out_fact.shape)))?;
+        let embedding_dim = match dims.as_slice() {
+            [1, d] | [d] => *d,
+            other => {
+                return Err(unsupported(format!(
+                    "output {} has shape {other:?}; expected [1, D]",
+                    outputs[chosen].name
+                )))
+            }
+        };
+        let info = ModelInfo {
+            path: path.display().to_string(),
+            sha256: String::new(),
+            inputs,
+            outputs: outputs.clone(),
+            embedding_output: outputs[chosen].name.clone(),
+            input_size,
+            embedding_dim: embedding_dim as u32,
+            quantization,
+            rewrites,
+        };
+        Ok((model, info))
+    }
+
+    /// The square input side from the graph's input shape (N×3×H×W); 224 when the graph leaves it symbolic.
+    fn declared_input_size(model: &InferenceModel) -> std::result::Result<u32, String> {
+        let fact = model.input_fact(0).map_err(|e| format!("{e:#}"))?;
+        let dims: Vec<Option<i64>> = fact.shape.dims().map(|d| d.concretize().and_then(|d| d.to_i64().ok())).collect();
+        if dims.len() != 4 {
+            return Err(format!("input has rank {}; a CLIP image encoder takes N x 3 x H x W", dims.len()));
+        }
+        if let Some(c) = dims[1] {
+            if c != 3 {
+                return Err(format!("input has {c} channels; expected 3 (RGB)"));
+            }
+        }
+        match (dims[2], dims[3]) {
+            (Some(h), Some(w)) if h == w && (16..=2048).contains(&h) => Ok(h as u32),
+            (Some(h), Some(w)) => Err(format!("input is {h}x{w}; only square inputs of 16..=2048 px are supported")),
+            _ => Ok(DEFAULT_INPUT_SIZE),
+        }
+    }
+
+    pub fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    /// The model file's name and digest, and its sizes.
+    pub fn identity(&self) -> &EncoderIdentity {
+        &self.identity
+    }
+
+    /// The L2-normalised embedding of `image` after CLIP's preprocessing ([`to_clip_tensor`](crate::to_clip_tensor)).
+    pub fn embed(&self, image: &RgbImage) -> Result<Vec<f32>> {
+        let data = crate::preprocess::to_clip_tensor(image, self.identity.input_size);
+        let raw = self.run_preprocessed(data)?;
+        if raw.iter().any(|v| !v.is_finite()) {
+            return Err(ClipError::Inference("the model produced a non-finite embedding".into()));
+        }
+        Ok(l2_normalise(raw))
+    }
+
+    /// Runs the model on an already preprocessed 1×3×S×S tensor and returns the raw (unnormalised) output.
+    pub fn run_preprocessed(&self, data: Vec<f32>) -> Result<Vec<f32>> {
+        let tensor = self.input_tensor(data)?;
+        // The whole inference runs on a pool thread, not only its matmuls. Why: called from outside, the caller
+        // thread would do the ops between matmuls while the pool's N threads, done with the last matmul, still
+        // spin waiting for work, so N + 1 threads compete for N cores and the second core bought almost nothing
+        // (BENCHMARKS.md). Inside the pool, a matmul's split runs on the calling worker and one other.
+        let plan = &self.plan;
+        let run = move || plan.run(tvec!(tensor.into()));
+        let out = in_pool(run).map_err(|e| ClipError::Inference(format!("{e:#}")))?;
+        let view = out[0].to_plain_array_view::<f32>().map_err(|e| ClipError::Inference(format!("{e:#}")))?;
+        Ok(view.iter().copied().collect())
+    }
+
+    /// The 1×3×S×S input tensor, taking the preprocessed values without a copy.
+    fn input_tensor(&self, data: Vec<f32>) -> Result<Tensor> {
+        let side = self.identity.input_size as usize;
+        let len = data.len();
+        let array = tract_ndarray::Array4::from_shape_vec((1, 3, side, side), data)
+            .map_err(|_| ClipError::Input(format!("{len} input values for a 1x3x{side}x{side} tensor")))?;
+        Ok(array.into_tensor())
+    }
+
+    /// Runs once like [`run_preprocessed`](Self::run_preprocessed), timing every node; returns the time per operator
+    /// kind, slowest first. Why: the forward pass is a few hundred nodes, and where the time goes decides what to
+    /// optimise.
+    pub fn profile_preprocessed(&self, data: Vec<f32>) -> Result<Vec<OpTime>> {
+        let tensor = self.input_tensor(data)?;
+        let plan = &self.plan;
+        let run = move || -> TractResult<Vec<OpTime>> {
+            let mut state = TypedSimpleState::new(plan)?;
+            let mut by_op: std::collections::BTreeMap<String, (usize, f64)> = Default::default();
+            state.run_plan_with_eval(tvec!(tensor.into()), |ctx, op_state, node, inputs| {
+                let t = std::time::Instant::now();
+                let out = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
+                let e = by_op.entry(node.op().name().into_owned()).or_default();
+                e.0 += 1;
+                e.1 += t.elapsed().as_secs_f64() * 1e3;
+                out
+            })?;
+            let mut times: Vec<OpTime> = by_op.into_iter().map(|(op, (nodes, ms))| OpTime { op, nodes, ms }).collect();
+            times.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+            Ok(times)
+        };
+        in_pool(run).map_err(|e| ClipError::Inference(format!("{e:#}")))
+    }
+}
+
+/// Time spent in one kind of operator during a profiled run (`failrag-agent model bench --profile`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct OpTime {
+    /// tract's name of the operator (after optimisation: fused and lowered ops have their own names).
+    pub op: String,
+    pub nodes: usize,
+    pub ms: f64,
+}
+
+/// Runs `work` on a worker of tract's pool (see [`ClipEncoder::run_preprocessed`] for why), with the pool's
+/// other workers kept awake until it returns.
+///
+/// Why awake: between two matmuls the pass runs single-threaded ops (layer norms, attention) for a few hundred
+/// microseconds, long enough for an idle rayon worker to go to sleep, and waking a sleeping vCPU for each of the 74
+/// matmuls cost ViT-B/32 about 9 % (59.8 → 54.1 ms on 2 threads, BENCHMARKS.md). So each other worker runs a task
+/// that yields to pool work (the matmuls' panels) and spins in between, until the pass is over. The second core is
+/// busy for the length of a pass, as it would mostly be anyway; between passes it sleeps.
+fn in_pool<T: Send>(work: impl FnOnce() -> T + Send) -> T {
+    match tract_linalg::multithread::current_tract_executor() {
+        tract_linalg::multithread::Executor::MultiThread(pool) => with_workers_awake(&pool, &SPINNING, work),
+        _ => work(),
+    }
+}
+
+/// Workers spinning for [`in_pool`] now.
+static SPINNING: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// `pool.install(work)`, with the pool's other workers spinning (and running pool jobs) until `work` returns;
+/// `spinning` counts the workers doing so.
+fn with_workers_awake<T: Send>(
+    pool: &rayon::ThreadPool,
+    spinning: &'static std::sync::atomic::AtomicUsize,
+    work: impl FnOnce() -> T + Send,
+) -> T {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    /// Ends the spinning however `work` ends (a panic included).
+    struct Release(Arc<AtomicBool>);
+    impl Drop for Release {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::Release);
+        }
+    }
+    let done = Arc::new(AtomicBool::new(false));
+    pool.install(|| {
+        let _release = Release(done.clone());
+        let owner = rayon::current_thread_index();
+        for _ in 1..rayon::current_num_threads() {
+            let done = done.clone();
+            rayon::spawn(move || {
+                // This task sits in the queue of the worker running `work` until another worker steals it. Rayon's
+                // thieves take the oldest task first, so that worker should never run it while it waits inside
+                // `work`; if it ever did, spinning there would wait on itself.
+                if rayon::current_thread_index() == owner {
+                    return;
+                }
+                spinning.fetch_add(1, Ordering::Relaxed);
+                while !done.load(Ordering::Acquire) {
+                    if let Some(rayon::Yield::Idle) = rayon::yield_now() {
+                        std::hint::spin_loop();
+                    }
+                }
+                spinning.fetch_sub(1, Ordering::Relaxed);
+            });
+        }
+        work()
+    })
+}
+
+/// Scales `v` to unit length (a zero vector stays zero).
+pub fn l2_normalise(mut v: Vec<f32>) -> Vec<f32> {
+    let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    if norm > 0.0 {
+        v.iter_mut().for_each(|x| *x /= norm);
+    }
+    v
+}
+
+/// The NNEF cache of decluttered models.
+mod cache {
+    use super::ModelInfo;
+    use std::path::{Path, PathBuf};
+    use tract_onnx::prelude::*;
+    use tract_onnx::WithOnnx;
+    use tract_transformers::WithTractTransformers;
+
+    /// Bumped when what is cached changes meaning (the agent's version is part of the key too).
+    const CACHE_VERSION: u32 = 3;
+
+    fn nnef() -> tract_nnef::framework::Nnef {
+        tract_nnef::nnef().with_onnx().with_tract_transformers()
+    }
+
+    pub struct Entry {
+        tar: PathBuf,
+        info: PathBuf,
+    }
+
+    impl Entry {
+        /// The entry for `model` as it is on disk now (size and modification time in the name).
+        pub fn for_model(dir: &Path, model: &Path) -> std::io::Result<Self> {
+            let meta = std::fs::metadata(model)?;
+            let mtime = meta.modified()?.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+            let stem = model.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            // The agent's version stands for tract's: the workspace pins tract to one exact version per release.
+            let key = format!("{stem}.{}-{mtime}.v{CACHE_VERSION}-agent{}", meta.len(), env!("CARGO_PKG_VERSION"));
+            Ok(Self { tar: dir.join(format!("{key}.nnef.tar")), info: dir.join(format!("{key}.json")) })
+        }
+
+        pub fn load(&self) -> Option<(TypedModel, ModelInfo)> {
+            let info: ModelInfo = serde_json::from_slice(&std::fs::read(&self.info).ok()?).ok()?;
+            match nnef().model_for_path(&self.tar) {
+                Ok(model) => Some((model, info)),
+                Err(e) => {
+                    tracing::warn!(cache = %self.tar.display(), "ignoring an unreadable NNEF cache entry: {e:?}");
+                    self.remove();
+                    None
+                }
+            }
+        }
+
+        /// Writes the entry atomically (temporary files, then renames; the info file last, as the entry's commit).
+        pub fn store(&self, model: &TypedModel, info: &ModelInfo) {
+            let result = (|| -> Result<(), Box<dyn std::error::Error>> {
+                if let Some(dir) = self.tar.parent() {
+                    std::fs::create_dir_all(dir)?;
+                }
+                let tmp = self.tar.with_extension("tar.tmp");
+                let file = std::fs::File::create(&tmp)?;
+                let w = nnef().write_to_tar(model, std::io::BufWriter::new(file)).map_err(|e| format!("{e:#}"))?;
+                w.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+                std::fs::rename(&tmp, &self.tar)?;
+                let tmp = self.info.with_extension("json.tmp");
+                std::fs::write(&tmp, serde_json::to_vec(info)?)?;
+                std::fs::rename(&tmp, &self.info)?;
+                Ok(())
+            })();
+            match result {
+                Ok(()) => tracing::info!(cache = %self.tar.display(), "NNEF cache of the decluttered model written"),
+                Err(e) => {
+                    tracing::warn!(cache = %self.tar.display(), "cannot write the NNEF cache (start-up stays slower): {e}")
+                }
+            }
+        }
+
+        pub fn remove(&self) {
+            let _ = std::fs::remove_file(&self.info);
+            let _ = std::fs::remove_file(&self.tar);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rayon::prelude::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    static STRESS: AtomicUsize = AtomicUsize::new(0);
+    static PANICKING: AtomicUsize = AtomicUsize::new(0);
+
+    /// A forward pass's shape of pool use: shared-counter scopes (dense.rs) and rayon's own splits (tract's matmul),
+    /// many times over, with 2 to 4 workers. A worker spinning where it should be working would hang it.
+    #[test]
+    fn workers_kept_awake_never_block_the_work() {
+        for threads in [2usize, 3, 4] {
+            let pool = Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool"));
+            let (tx, rx) = std::sync::mpsc::channel();
+            let p = pool.clone();
+            std::thread::spawn(move || {
+                let totals: Vec<usize> = (0..300usize)
+                    .map(|round| {
+                        with_workers_awake(&p, &STRESS, || {
+                            let (next, sum) = (AtomicUsize::new(0), AtomicUsize::new(0));
+                            let take = || {
+                                while next.fetch_add(1, Ordering::Relaxed) < 64 {
+                                    sum.fetch_add(round, Ordering::Relaxed);
+                                }
+                            };
+                            rayon::in_place_scope(|s| {
+                                for _ in 1..threads {
+                                    s.spawn(|_| take());
+                                }
+                                take();
+                            });
+                            sum.load(Ordering::Relaxed)
+                                + (0..100usize).into_par_iter().map(|i| i * round).sum::<usize>()
+                        })
+                    })
+                    .collect();
+                let _ = tx.send(totals);
+            });
+            let totals = rx.recv_timeout(std::time::Duration::from_secs(60)).expect("the passes finish");
+            for (round, total) in totals.iter().enumerate() {
+                assert_eq!(*total, 64 * round + 4950 * round, "{threads} threads, round {round}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_panicking_pass_releases_the_workers() {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().expect("pool");
+        let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            with_workers_awake(&pool, &PANICKING, || {
+                // Until the other two workers spin.
+                let t = std::time::Instant::now();
+                while PANICKING.load(Ordering::Relaxed) < 2 && t.elapsed().as_secs() < 20 {
+                    std::hint::spin_loop();
+                }
+                assert_eq!(PANICKING.load(Ordering::Relaxed), 2, "both other workers spin during the pass");
+                panic!("boom")
+            })
+        }));
+        assert!(caught.is_err());
+        let t = std::time::Instant::now();
+        while PANICKING.load(Ordering::Relaxed) > 0 && t.elapsed().as_secs() < 20 {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        assert_eq!(PANICKING.load(Ordering::Relaxed), 0, "no worker spins after the pass");
+    }
+}

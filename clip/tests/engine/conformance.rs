@@ -1,0 +1,141 @@
+//! The loader and preprocessing against graphs from the real CLIP exporters (`../shared/conformance/clip/`), with
+//! onnxruntime's reference outputs. Skipped, with a message, only when that folder is absent.
+
+use crate::cosine;
+use failrag_clip::{l2_normalise, to_clip_tensor, ClipEncoder, LoadOptions};
+use std::path::{Path, PathBuf};
+
+fn conformance_dir() -> Option<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/conformance/clip");
+    if dir.join("golden.json").is_file() {
+        Some(dir)
+    } else {
+        crate::skip(&format!("{} is absent; conformance graphs not available", dir.display()));
+        None
+    }
+}
+
+fn golden(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("golden.json")).expect("golden.json")).expect("json")
+}
+
+/// onnxruntime's embedding of the preprocessed picture, for one model of golden.json.
+fn golden_embedding(model: &serde_json::Value) -> Vec<f32> {
+    model["embedding_from_preprocessed"]
+        .as_array()
+        .expect("array")
+        .iter()
+        .map(|v| v.as_f64().expect("number") as f32)
+        .collect()
+}
+
+fn preprocessed(dir: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(dir.join("grid-640x240.preprocessed.f32le")).expect("f32le");
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+#[test]
+fn every_exporter_layout_loads_and_matches_onnxruntime() {
+    let Some(dir) = conformance_dir() else { return };
+    let g = golden(&dir);
+    let input = preprocessed(&dir);
+    let models = g["models"].as_object().expect("models");
+    assert_eq!(models.len(), 4, "expected the four conformance graphs");
+    for (file, m) in models {
+        let embedder = ClipEncoder::load(&dir.join(file)).unwrap_or_else(|e| panic!("{file}: {e:#}"));
+        let want = golden_embedding(m);
+        assert_eq!(embedder.identity().embedding_dim as usize, want.len(), "{file}: embedding size");
+        assert_eq!(embedder.info().embedding_output, m["output"].as_str().expect("output"), "{file}");
+        let got = embedder.run_preprocessed(input.clone()).expect("runs");
+        let max_err = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(max_err <= 1e-4, "{file}: max abs error {max_err} > 1e-4");
+        // The agent's rewrites reached every layout: the patch embedding runs as a matmul (patchify.rs), not through
+        // tract's im2col, and the attention softmax is the agent's (row_softmax.rs).
+        let rewrites = embedder.info().rewrites;
+        assert_eq!((rewrites.patch_embeddings, rewrites.row_softmaxes), (1, 2), "{file}: `model info` counts them");
+        let ops = embedder.profile_preprocessed(input.clone()).expect("profiles");
+        assert!(ops.iter().all(|o| o.op != "LazyIm2col" && o.op != "Softmax"), "{file}: {ops:?}");
+        assert!(ops.iter().any(|o| o.op == "RowSoftmax"), "{file}: {ops:?}");
+        // Where the CPU has AVX-512F or AVX2, every constant-weight matmul is the agent's (dense.rs): tract's matmul is left
+        // with the attention products only, two per softmax.
+        if failrag_clip::own_matmul_kernel_available() {
+            let nodes = |name: &str| ops.iter().filter(|o| o.op == name).map(|o| o.nodes).sum::<usize>();
+            assert_eq!(nodes("DenseF32"), rewrites.agent_matmuls, "{file}: {ops:?}");
+            assert!(rewrites.agent_matmuls > 0, "{file}: {rewrites:?}");
+            assert_eq!(nodes("OptMatMul"), 2 * rewrites.row_softmaxes, "{file}: {ops:?}");
+            // One activation per layer: a QuickGELU folded into the matmul before it, or tract's exact GELU.
+            assert_eq!(nodes("Sigmoid"), 0, "{file}: {ops:?}");
+            assert_eq!(rewrites.quick_gelus_fused + nodes("GeluExact"), rewrites.row_softmaxes, "{file}: {ops:?}");
+        }
+        // tract's kernel, when asked for, meets the same reference.
+        let options = LoadOptions { tract_matmul: true, ..LoadOptions::default() };
+        let tract = ClipEncoder::load_with(&dir.join(file), &options).unwrap_or_else(|e| panic!("{file}: {e:#}"));
+        assert_eq!(tract.info().rewrites.agent_matmuls, 0, "{file}");
+        let by_tract = tract.run_preprocessed(input.clone()).expect("runs");
+        let max_err = by_tract.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(max_err <= 1e-4, "{file} on tract's matmul: max abs error {max_err} > 1e-4");
+    }
+}
+
+#[test]
+fn preprocessing_matches_open_clip() {
+    let Some(dir) = conformance_dir() else { return };
+    let img = image::open(dir.join("grid-640x240.png")).expect("png").to_rgb8();
+    let ours = to_clip_tensor(&img, 224);
+    let reference = preprocessed(&dir);
+    assert_eq!(ours.len(), reference.len());
+    let max_err = ours.iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    // One 8-bit step divided by the smallest std is 0.0146; the PIL-exact resampler should stay far below it.
+    eprintln!("preprocessing max abs error vs open_clip: {max_err:e}");
+    assert!(max_err < 1e-5, "max abs error {max_err}");
+}
+
+#[test]
+fn end_to_end_embeddings_agree_with_the_reference() {
+    let Some(dir) = conformance_dir() else { return };
+    let g = golden(&dir);
+    let img = image::open(dir.join("grid-640x240.png")).expect("png").to_rgb8();
+    for (file, m) in g["models"].as_object().expect("models") {
+        let embedder = ClipEncoder::load(&dir.join(file)).expect("loads");
+        let want = golden_embedding(m);
+        let got = embedder.embed(&img).expect("embeds");
+        let c = cosine(&got, &l2_normalise(want));
+        assert!(c >= 0.999, "{file}: cosine {c}");
+        let norm = got.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-5, "{file}: not L2-normalised ({norm})");
+    }
+}
+
+/// `model quantize` on every exporter layout: the int8 copy loads and stays close to onnxruntime's f32 output.
+#[test]
+fn int8_conformance_graphs_load_and_agree_with_the_f32_reference() {
+    let Some(dir) = conformance_dir() else { return };
+    let golden = golden(&dir);
+    let input = preprocessed(&dir);
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut quantized = Vec::new();
+    for (file, m) in golden["models"].as_object().expect("models") {
+        let want = golden_embedding(m);
+        let out = tmp.path().join(file);
+        let summary = failrag_clip::quantize_file(&dir.join(file), &out).unwrap_or_else(|e| panic!("{file}: {e:#}"));
+        quantized.push((file.clone(), summary.quantized));
+        assert_eq!(summary.quantized + summary.dynamic_operand + summary.unsupported_weight, summary.matmuls, "{file}");
+        assert!(summary.weight_bytes_int8 * 3 < summary.weight_bytes_f32, "{file}: {summary:?}");
+        let q = ClipEncoder::load(&out).unwrap_or_else(|e| panic!("{file} (int8): {e:#}"));
+        assert_eq!(q.identity().embedding_dim as usize, want.len(), "{file}");
+        let got = q.run_preprocessed(input.clone()).expect("runs");
+        let cos = cosine(&got, &want);
+        let (gn, wn) = (l2_normalise(got), l2_normalise(want));
+        let max_err = gn.iter().zip(&wn).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        eprintln!(
+            "{file}: int8 {}/{} matmuls, cosine to f32 reference {cos:.6}, max abs error (unit vectors) {max_err:.5}",
+            summary.quantized, summary.matmuls
+        );
+        assert!(cos >= 0.995, "{file}: cosine {cos} to the f32 reference");
+        // The rewrite is not a no-op: int8 rounding moves the output.
+        assert!(max_err > 0.0, "{file}: identical to f32, so nothing was quantized");
+    }
+    // The four files are one network exported four ways: each layout must give up the same weights, including
+    // dynamo's, whose attention weights reach their matmuls through Split and Transpose nodes.
+    assert!(quantized.iter().all(|(_, n)| *n == quantized[0].1 && *n > 0), "{quantized:?}");
+}

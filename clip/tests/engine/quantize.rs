@@ -1,0 +1,73 @@
+//! `model quantize` on the bundled fixture: the int8 copy embeds through the agent's path close to the f32 model, and
+//! bad inputs are refused without writing anything. (Its agreement on the exporters' graphs is in conformance.rs.)
+//! The weights are random, so agreement figures are numerical ones, never a statement about retrieval quality.
+
+use crate::{cosine, fixture_model};
+use failrag_clip::quantize_file;
+use failrag_clip::ClipEncoder;
+use std::path::Path;
+
+#[test]
+fn quantized_fixture_embeds_images_through_the_agent_path() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let out = tmp.path().join("q.onnx");
+    quantize_file(&fixture_model(), &out).expect("quantizes");
+    let (f32_model, int8_model) =
+        (ClipEncoder::load(&fixture_model()).expect("f32"), ClipEncoder::load(&out).expect("int8"));
+    assert_ne!(f32_model.identity().sha256, int8_model.identity().sha256, "a quantized file is a different model");
+    assert_eq!(f32_model.info().quantization, None);
+    assert_eq!(int8_model.info().quantization.as_deref(), Some(failrag_clip::QUANTIZATION_MARK), "`model info` tells");
+    let img = image::RgbImage::from_fn(320, 240, |x, y| {
+        image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x + y) % 256) as u8])
+    });
+    let (a, b) = (f32_model.embed(&img).expect("f32 embeds"), int8_model.embed(&img).expect("int8 embeds"));
+    let cos = cosine(&a, &b);
+    eprintln!("fixture: cosine int8 vs f32 {cos:.6}");
+    assert!(cos >= 0.99, "cosine {cos}");
+}
+
+#[test]
+fn refuses_bad_input_and_writes_nothing() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let garbage = tmp.path().join("garbage.onnx");
+    std::fs::write(&garbage, b"\xff\xff\xff\xffnot a protobuf").expect("write");
+    let out = tmp.path().join("out.onnx");
+    let err = quantize_file(&garbage, &out).expect_err("garbage refused");
+    assert!(format!("{err:#}").contains("not an ONNX model"), "{err:#}");
+    assert!(!out.exists());
+
+    let once = tmp.path().join("once.onnx");
+    quantize_file(&fixture_model(), &once).expect("first time");
+    let twice = tmp.path().join("twice.onnx");
+    let err = quantize_file(&once, &twice).expect_err("second time refused");
+    assert!(format!("{err:#}").contains("already quantized"), "{err:#}");
+    assert!(!twice.exists());
+    let missing = quantize_file(Path::new("/nonexistent/model.onnx"), &out).expect_err("missing");
+    assert!(format!("{missing:#}").contains("/nonexistent/model.onnx"), "{missing:#}");
+    // Nothing but the two outputs asked for (no temporary files left behind).
+    let mut names: Vec<_> =
+        std::fs::read_dir(tmp.path()).expect("dir").map(|e| e.expect("entry").file_name()).collect();
+    names.sort();
+    assert_eq!(names, ["garbage.onnx", "once.onnx"]);
+}
+
+/// Files of ONNX IR version < 4 list every initializer among the graph inputs too; the rewrite must not leave the
+/// weights it replaced behind as inputs the encoder would then ask for.
+#[test]
+fn initializers_listed_as_inputs_are_dropped_with_their_weights() {
+    use prost::Message;
+    use tract_onnx::pb::{ModelProto, ValueInfoProto};
+    let bytes = std::fs::read(fixture_model()).expect("fixture");
+    let mut model = ModelProto::decode(bytes.as_slice()).expect("decodes");
+    let graph = model.graph.as_mut().expect("graph");
+    let names: Vec<String> = graph.initializer.iter().map(|t| t.name.clone()).collect();
+    graph.input.extend(names.into_iter().map(|name| ValueInfoProto { name, ..Default::default() }));
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (old_style, out) = (tmp.path().join("ir3.onnx"), tmp.path().join("ir3-int8.onnx"));
+    std::fs::write(&old_style, model.encode_to_vec()).expect("write");
+    quantize_file(&old_style, &out).expect("quantizes");
+    let q = ClipEncoder::load(&out).unwrap_or_else(|e| panic!("{e:#}"));
+    assert_eq!(q.info().inputs.len(), 1, "{:?}", q.info().inputs);
+    let img = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8, y as u8, 128]));
+    q.embed(&img).expect("embeds");
+}

@@ -1,0 +1,184 @@
+//! Process conventions shared by the bridge, the agent and the verdict clients built with them: how they log, how
+//! they stop and reload, how they talk to systemd, and how they list a folder of images.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use tracing_subscriber::EnvFilter;
+
+/// Logs to stderr at `FAILRAG_LOG` (default `info`). Under systemd (`JOURNAL_STREAM` set) journald adds its own
+/// timestamps, so none are printed, and no colours.
+pub fn init_logging() {
+    let under_journald = std::env::var_os("JOURNAL_STREAM").is_some();
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_from_env("FAILRAG_LOG").unwrap_or_else(|_| EnvFilter::new("info")))
+        .with_writer(std::io::stderr)
+        .with_ansi(!under_journald && std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_target(false);
+    let _ = if under_journald { builder.without_time().try_init() } else { builder.try_init() };
+}
+
+/// A flag set by SIGTERM or SIGINT; a second signal exits at once (for an operator whose process hangs).
+pub fn install_stop_flag() -> std::io::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register_conditional_shutdown(sig, 1, Arc::clone(&flag))?;
+        signal_hook::flag::register(sig, Arc::clone(&flag))?;
+    }
+    Ok(flag)
+}
+
+/// A flag set by SIGHUP (the agent reloads its index on it); the caller clears it after acting.
+pub fn install_reload_flag() -> std::io::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, Arc::clone(&flag))?;
+    Ok(flag)
+}
+
+/// Image files (`.png`, `.jpg`, `.jpeg`) of a directory, in byte order of their names: a replayed folder's frames,
+/// a dataset instance's window.
+pub fn list_images(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file() && is_image(p))
+        .collect();
+    files.sort();
+    Ok(files)
+}
+
+/// Whether a path names an image by its extension (case-insensitive).
+pub fn is_image(p: &Path) -> bool {
+    matches!(
+        p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
+        Some("png" | "jpg" | "jpeg")
+    )
+}
+
+/// systemd's notification protocol (sd_notify(3)) through the `sd-notify` crate: READY, STATUS, WATCHDOG and
+/// STOPPING on `$NOTIFY_SOCKET`. Each call does nothing when the process was not started by systemd with
+/// `Type=notify`; a failed send is logged at debug level, never an error (the service keeps working).
+pub mod sd_notify {
+    use sd_notify::NotifyState;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::time::{Duration, Instant};
+
+    fn send(states: &[NotifyState]) {
+        if let Err(e) = sd_notify::notify(states) {
+            tracing::debug!("sd_notify failed: {e}");
+        }
+    }
+
+    /// Start-up is done; `status` is the first STATUS line (`systemctl status`).
+    pub fn ready(status: &str) {
+        send(&[NotifyState::Ready, NotifyState::Status(status)]);
+    }
+
+    /// The STATUS line `systemctl status` shows.
+    pub fn status(status: &str) {
+        send(&[NotifyState::Status(status)]);
+    }
+
+    /// The process is stopping (systemd then waits for it instead of counting it as failed).
+    pub fn stopping() {
+        send(&[NotifyState::Stopping]);
+    }
+
+    /// The watchdog interval systemd expects pings within (`WatchdogSec=`), if it is on for this process.
+    pub fn watchdog_interval() -> Option<Duration> {
+        sd_notify::watchdog_enabled().filter(|d| !d.is_zero())
+    }
+
+    static LAST_PING_MS: AtomicU64 = AtomicU64::new(0);
+
+    /// Pings the watchdog at most every half interval. Call it from the loop whose progress it vouches for.
+    pub fn watchdog_ping() {
+        static START: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+        let Some(interval) = watchdog_interval() else { return };
+        let now = START.get_or_init(Instant::now).elapsed().as_millis() as u64;
+        if now.saturating_sub(LAST_PING_MS.load(Ordering::Relaxed)) >= interval.as_millis() as u64 / 2 {
+            LAST_PING_MS.store(now, Ordering::Relaxed);
+            send(&[NotifyState::Watchdog]);
+        }
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+        use std::os::unix::net::UnixDatagram;
+
+        #[test]
+        fn messages_reach_the_socket_named_by_notify_socket() {
+            let dir = tempfile::tempdir().expect("tempdir");
+            let path = dir.path().join("notify.sock");
+            let server = UnixDatagram::bind(&path).expect("bind");
+            server.set_read_timeout(Some(Duration::from_secs(5))).expect("timeout");
+            // SAFETY: this is the only test of this binary that touches the environment, so no other thread reads
+            // or writes it meanwhile.
+            unsafe { std::env::set_var("NOTIFY_SOCKET", &path) };
+            ready("testing");
+            let mut buf = [0u8; 64];
+            let n = server.recv(&mut buf).expect("recv");
+            assert_eq!(
+                std::str::from_utf8(&buf[..n]).expect("utf-8").lines().collect::<Vec<_>>(),
+                ["READY=1", "STATUS=testing"]
+            );
+            stopping();
+            let n = server.recv(&mut buf).expect("recv");
+            assert_eq!(&buf[..n], b"STOPPING=1\n");
+            // SAFETY: as above.
+            unsafe { std::env::remove_var("NOTIFY_SOCKET") };
+        }
+
+        #[test]
+        fn images_are_listed_in_name_order() {
+            let dir = tempfile::tempdir().expect("tempdir");
+            for name in ["b.PNG", "a.jpg", "c.txt", "d.jpeg"] {
+                std::fs::write(dir.path().join(name), b"x").expect("write");
+            }
+            std::fs::create_dir(dir.path().join("e.png")).expect("a folder named like an image");
+            let names: Vec<String> = crate::list_images(dir.path())
+                .expect("lists")
+                .iter()
+                .map(|p| p.file_name().expect("name").to_string_lossy().into_owned())
+                .collect();
+            assert_eq!(names, ["a.jpg", "b.PNG", "d.jpeg"]);
+            assert!(crate::list_images(&dir.path().join("missing")).is_err());
+        }
+    }
+}
+
+/// The log messages operators grep journald for and tests wait on, defined once so that neither copies them.
+pub mod log_events {
+    /// The agent started every camera's pipeline.
+    pub const AGENT_RUNNING: &str = "agent running";
+    /// The agent finished the windows in flight and stopped.
+    pub const AGENT_STOPPED: &str = "agent stopped";
+    /// One verdict published (fields: camera, window, revision, mode, status, …).
+    pub const VERDICT: &str = "verdict";
+    /// A new index file took over.
+    pub const INDEX_REPLACED: &str = "index replaced";
+    /// A new index file failed a check; the old one stays in service.
+    pub const INDEX_REFUSED: &str = "new index refused, the old one stays in service";
+    /// A frame failed its header check.
+    pub const FRAME_REJECTED: &str = "malformed frame rejected";
+    /// A gap or a restarted bridge discarded the window in progress.
+    pub const STREAM_BREAK: &str = "stream break: window in progress discarded";
+    /// The agent's periodic counters of one camera.
+    pub const PIPELINE_COUNTERS: &str = "pipeline counters";
+    /// The VLM host answered its probe and warm-up.
+    pub const VLM_HOST_READY: &str = "VLM host ready";
+    /// A probe of the VLM host failed.
+    pub const VLM_PROBE_FAILED: &str = "VLM host probe failed";
+    /// Consecutive failures or a refusal opened the VLM circuit: verdicts are retrieval-only until a probe succeeds.
+    pub const VLM_CIRCUIT_OPENED: &str = "VLM circuit opened";
+    /// The bridge publishes (fields: camera, geometry, fps).
+    pub const PUBLISHING_FRAMES: &str = "publishing frames";
+    /// The bridge's periodic counters.
+    pub const BRIDGE_COUNTERS: &str = "bridge counters";
+    /// ffprobe read a video source's size.
+    pub const SOURCE_PROBED: &str = "video source probed";
+    /// A video source dropped or stalled; the bridge restarts it with backoff.
+    pub const RECONNECTING: &str = "reconnecting the video source";
+    /// A verdict client subscribed.
+    pub const WATCHING: &str = "watching verdicts";
+}

@@ -1,0 +1,97 @@
+//! The whole product, as processes: the bridge replays labelled sequences, the agent windows, embeds, retrieves and
+//! publishes, and a client (`failrag-agent watch`) receives one verdict per window naming the right scenario.
+
+use failrag_process::log_events;
+use failrag_tests::*;
+use std::process::Command;
+use std::time::Duration;
+
+const SCENARIOS: [&str; 3] = ["normal", "box_dropped", "box_upside_down"];
+
+#[test]
+fn replayed_sequences_get_one_verdict_per_window_naming_the_scenario() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("fixture index");
+    let d = Deployment::new(dir.path(), "e2e", &index, "threads = 2\n").expect("deployment");
+    let camera = d.camera.clone();
+    let mut agent = d.agent().expect("agent starts");
+    let watch_out = dir.path().join("watch.jsonl");
+    let mut watch = d.watch(3, 60, &watch_out).expect("watch starts");
+    // The replay loops, so the bridge is still running when it gets SIGTERM.
+    let mut bridge = d.replay_bridge().expect("bridge");
+
+    let watch_status = watch.wait(Duration::from_secs(70)).expect("watch exits");
+    assert!(watch_status.success(), "watch failed: {watch_status}");
+    let verdicts = read_verdicts(&watch_out).expect("each line is one JSON verdict");
+    assert_eq!(verdicts.len(), 3, "{verdicts:?}");
+    for (i, (v, scenario)) in verdicts.iter().zip(SCENARIOS).enumerate() {
+        assert_eq!(v["window_id"], (i + 1) as u64, "windows are numbered in order");
+        assert_eq!(v["revision"], 1);
+        assert_eq!(v["mode"], "retrieval_only");
+        assert_eq!(v["camera"], camera.as_str());
+        assert_eq!(v["window"]["frames"], 6);
+        let nearest = &v["references"][0];
+        assert_eq!(
+            nearest["scenario"],
+            scenario,
+            "window {} names {} instead of {scenario}",
+            i + 1,
+            nearest["scenario"]
+        );
+        assert!(nearest["distance"].as_f64().expect("distance") < 1e-4, "replayed instance should match exactly");
+        assert_eq!(v["references"].as_array().expect("refs").len(), 3, "top-k");
+        let expected_status = if scenario == "normal" { "normal" } else { "anomalous" };
+        assert_eq!(v["overall_status"], expected_status);
+        assert_eq!(v["objects"]["overall_operation"]["status"], expected_status);
+        assert_eq!(v["model"]["embedding_dim"], 32);
+    }
+    assert_eq!(verdicts[1]["objects"]["payload"]["sub_failure"], "dropped");
+    assert_eq!(verdicts[2]["objects"]["payload"]["sub_failure"], "upside_down");
+
+    bridge.terminate().expect("SIGTERM bridge");
+    let bridge_status = bridge.wait(Duration::from_secs(10)).expect("bridge exits");
+    assert!(bridge_status.success(), "bridge exit on SIGTERM: {bridge_status}");
+    agent.terminate().expect("SIGTERM agent");
+    let agent_status = agent.wait(Duration::from_secs(15)).expect("agent exits");
+    assert!(agent_status.success(), "agent exit on SIGTERM: {agent_status}");
+    agent.wait_for_log(log_events::AGENT_STOPPED, Duration::from_secs(2)).expect("agent logs its stop");
+
+    let left = d.leftover_shm();
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
+
+#[test]
+fn a_frame_source_that_cannot_be_read_is_an_error_not_a_hang() {
+    let status = Command::new(binary("failrag-camera-bridge").expect("bridge binary"))
+        .args(["--camera", "cam", "--source", "dir:/nonexistent/frames"])
+        .output()
+        .expect("runs");
+    assert!(!status.status.success());
+    assert!(String::from_utf8_lossy(&status.stderr).contains("/nonexistent/frames"));
+}
+
+#[test]
+fn the_agent_refuses_an_index_built_with_another_model() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("fixture index");
+    let other_model = dir.path().join("other.onnx");
+    let mut bytes = std::fs::read(fixture_model()).expect("model");
+    // Same graph, different file: an unknown protobuf field (number 1000, varint 1) appended at the end is skipped
+    // by the ONNX parser but changes the file's digest.
+    bytes.extend_from_slice(&[0xC0, 0x3E, 0x01]);
+    std::fs::write(&other_model, bytes).expect("write");
+    let config = dir.path().join("agent.toml");
+    std::fs::write(
+        &config,
+        format!("model = {other_model:?}\nindex = {index:?}\n[[camera]]\nname = \"c\"\noperation = \"pick_place\"\nrate_hz = 2.5\n"),
+    )
+    .expect("config");
+    let out = Command::new(binary("failrag-agent").expect("agent"))
+        .args(["run", "--config"])
+        .arg(&config)
+        .output()
+        .expect("runs");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("was built with model"), "{err}");
+}

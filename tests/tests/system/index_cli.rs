@@ -1,0 +1,107 @@
+//! `failrag-agent index` as a user runs it: query, verify on a damaged file, separability.
+
+use failrag_tests::*;
+use std::process::Command;
+
+fn agent() -> Command {
+    Command::new(binary("failrag-agent").expect("agent binary"))
+}
+
+#[test]
+fn query_finds_the_window_it_was_built_from() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let window = workspace_root().join("tests/fixtures/dataset/pick_place/box_dropped/2.5hz/i1");
+    let out = agent()
+        .args(["index", "query"])
+        .arg(&index)
+        .arg("--model")
+        .arg(fixture_model())
+        .arg(&window)
+        .args(["--k", "3", "--metric", "l2"])
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let hits: Vec<serde_json::Value> =
+        String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).expect("JSON line")).collect();
+    assert_eq!(hits.len(), 3);
+    assert_eq!(hits[0]["scenario"], "box_dropped");
+    assert_eq!(hits[0]["instance"], "i1");
+    assert_eq!(hits[0]["metric"], "l2");
+    assert!(hits[0]["distance"].as_f64().expect("distance") < 1e-3);
+    assert!(hits[1]["distance"].as_f64() >= hits[0]["distance"].as_f64());
+}
+
+#[test]
+fn verify_fails_on_a_damaged_index_and_names_the_problem() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let mut bytes = std::fs::read(&index).expect("read");
+    let last = bytes.len() - 10;
+    bytes[last] ^= 0xFF; // inside the thumbnail section
+    let damaged = dir.path().join("damaged.fidx");
+    std::fs::write(&damaged, &bytes).expect("write");
+    let out = agent().args(["index", "verify"]).arg(&damaged).output().expect("runs");
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("checksum mismatch"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let truncated = dir.path().join("truncated.fidx");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).expect("write");
+    assert!(!agent().args(["index", "verify"]).arg(&truncated).status().expect("runs").success());
+}
+
+#[test]
+fn separability_draws_a_heatmap_per_operation() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let plots = dir.path().join("plots");
+    let out = agent()
+        .args(["index", "separability"])
+        .arg(&index)
+        .arg("--out")
+        .arg(&plots)
+        .arg("--json")
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(report[0]["operation"], "pick_place");
+    assert_eq!(report[0]["entries"].as_array().expect("entries").len(), 9);
+    assert!(report[0]["mean_distance"].as_f64().expect("mean") > 0.0);
+    let png = image::open(plots.join("pick_place.png")).expect("heatmap PNG");
+    assert!(png.width() >= 300);
+}
+
+#[test]
+fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "cfg", &index, "").expect("deployment");
+    let ok = agent().args(["config", "check"]).arg(&d.config).output().expect("runs");
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("ok (1 cameras"));
+
+    let text = std::fs::read_to_string(&d.config).expect("read");
+    let bad_rate = dir.path().join("bad-rate.toml");
+    std::fs::write(&bad_rate, text.replace("rate_hz = 2.5", "rate_hz = 1.0")).expect("write");
+    let out = agent().args(["config", "check"]).arg(&bad_rate).output().expect("runs");
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("no \"pick_place\" entries at 1 Hz"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let no_model = dir.path().join("no-model.toml");
+    std::fs::write(&no_model, text.replace(".onnx\"", ".missing.onnx\"")).expect("write");
+    let out = agent().args(["config", "check"]).arg(&no_model).output().expect("runs");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("key `model`"), "{}", String::from_utf8_lossy(&out.stderr));
+
+    let example = agent().args(["config", "example"]).output().expect("runs");
+    let example: toml::Value = toml::from_str(&String::from_utf8_lossy(&example.stdout)).expect("the example parses");
+    assert!(example.get("camera").is_some());
+}

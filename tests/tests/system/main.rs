@@ -1,0 +1,13 @@
+//! The process-level tests, one binary: the real bridge and agent processes over real iceoryx2 shared memory, the
+//! CLI tools, the VLM stage against the Ollama emulator, video sources through ffmpeg, the verdict clients, and the
+//! deployment files. Helpers are in `failrag_tests` (tests/src/lib.rs).
+
+mod clients;
+mod end_to_end;
+mod hot_reload;
+mod index_cli;
+mod malformed_frames;
+mod model_fetch;
+mod systemd;
+mod video_sources;
+mod vlm;

@@ -1,0 +1,59 @@
+//! A frame whose header disagrees with its payload reaches the real agent: it is rejected, counted and logged, and
+//! the agent keeps running and exits cleanly.
+
+use failrag_ipc::{clock, event, limits, names, services, FixedStr, FrameGeometry, FrameHeader};
+use failrag_process::log_events;
+use failrag_tests::*;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use std::time::{Duration, Instant};
+
+#[test]
+fn the_agent_rejects_frames_that_lie_about_their_size() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("fixture index");
+    let d = Deployment::new(dir.path(), "bad", &index, "stats_every_s = 1\n").expect("deployment");
+    let (prefix, camera) = (d.prefix.clone(), d.camera.clone());
+    let mut agent = d.agent().expect("agent starts");
+
+    {
+        let ipc = services::ipc_config(Some(&prefix)).expect("config");
+        let node = services::create_node(&ipc, "liar").expect("node");
+        let service = services::frame_service(&node, &camera).expect("service");
+        let events =
+            services::event_service(&node, &names::frame_service(&camera), limits::FRAME_MAX_NODES).expect("events");
+        let geometry = FrameGeometry::rgb8(320, 240);
+        let publisher = services::frame_publisher(&service, geometry.payload_len()).expect("publisher");
+        let notifier = events.notifier_builder().create().expect("notifier");
+        let until = Instant::now() + Duration::from_secs(10);
+        while service.dynamic_config().number_of_subscribers() == 0 && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        publisher.update_connections().expect("connect");
+        // stride says 320*3 but the header claims 480 rows: payload of 240 rows does not match.
+        let mut h =
+            FrameHeader::new(FixedStr::new(&camera).expect("id"), 0, geometry, clock::wall_ns(), clock::monotonic_ns());
+        h.height = 480;
+        let sample = publisher.loan_slice_uninit(geometry.payload_len()).expect("loan");
+        let mut sample = sample;
+        *sample.user_header_mut() = h;
+        assert_eq!(sample.write_from_fn(|_| 0u8).send().expect("send"), 1, "the agent is subscribed");
+        notifier.notify_with_custom_event_id(EventId::new(event::FRAME)).expect("notify");
+        agent.wait_for_log(log_events::FRAME_REJECTED, Duration::from_secs(5)).expect("rejection is logged");
+        // An unknown pixel format is rejected too.
+        let mut h2 =
+            FrameHeader::new(FixedStr::new(&camera).expect("id"), 1, geometry, clock::wall_ns(), clock::monotonic_ns());
+        h2.pixel_format = 77;
+        let mut sample = publisher.loan_slice_uninit(geometry.payload_len()).expect("loan");
+        *sample.user_header_mut() = h2;
+        sample.write_from_fn(|_| 0u8).send().expect("send");
+        notifier.notify_with_custom_event_id(EventId::new(event::FRAME)).expect("notify");
+        agent.wait_for_log("unknown pixel format code 77", Duration::from_secs(5)).expect("named reason");
+    }
+    agent.wait_for_log("frames_rejected=2", Duration::from_secs(5)).expect("both counted");
+    agent.terminate().expect("SIGTERM");
+    assert!(agent.wait(Duration::from_secs(15)).expect("exits").success());
+    assert!(!agent.all_lines().iter().any(|l| l.contains(" verdict camera=")), "no verdict from rejected frames");
+    let left = d.leftover_shm();
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}

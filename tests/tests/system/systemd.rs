@@ -1,0 +1,149 @@
+//! Deployment as far as a machine without systemd as PID 1 allows: the installer into a staging root, the units
+//! checked by `systemd-analyze verify` and `security --offline`, and the agent's sd_notify protocol (READY, STATUS,
+//! WATCHDOG) on a socket of the test's own. Starting the units under a real systemd is not possible here.
+
+use failrag_tests::*;
+use std::os::unix::net::UnixDatagram;
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+const UNITS: [&str; 2] = ["failrag-agent.service", "failrag-camera-bridge@.service"];
+
+fn have_systemd_analyze() -> bool {
+    let ok = Command::new("systemd-analyze").arg("--version").output().is_ok_and(|o| o.status.success());
+    if !ok {
+        skip("systemd-analyze is not installed (Debian package systemd)");
+    }
+    ok
+}
+
+fn install(destdir: &Path) -> std::process::Output {
+    let bin_dir = binary("failrag-agent").expect("agent").parent().expect("dir").to_path_buf();
+    Command::new("bash")
+        .arg(workspace_root().join("deploy/install.sh"))
+        .env("DESTDIR", destdir)
+        .env("BIN_DIR", bin_dir)
+        .output()
+        .expect("install.sh runs")
+}
+
+#[test]
+fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path();
+    let out = install(root);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in [
+        "usr/local/bin/failrag-agent",
+        "usr/local/bin/failrag-camera-bridge",
+        "etc/systemd/system/failrag-agent.service",
+        "etc/systemd/system/failrag-camera-bridge@.service",
+        "etc/failrag/agent.toml",
+        "etc/failrag/iceoryx2.toml",
+        "usr/local/share/doc/failrag/README.md",
+    ] {
+        assert!(root.join(f).is_file(), "{f} missing");
+    }
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(root.join("var/lib/failrag")).expect("state dir").permissions().mode() & 0o777;
+    assert_eq!(mode, 0o750);
+    // An upgrade keeps what the operator edited and puts the shipped file beside it.
+    let cfg = root.join("etc/failrag/agent.toml");
+    std::fs::write(&cfg, "# edited by the operator\n").expect("edit");
+    assert!(install(root).status.success());
+    assert_eq!(std::fs::read_to_string(&cfg).expect("read"), "# edited by the operator\n");
+    assert!(root.join("etc/failrag/agent.toml.dist").is_file());
+    // An upgrade with different binaries keeps the old ones for --rollback.
+    let agent_bin = root.join("usr/local/bin/failrag-agent");
+    std::fs::write(&agent_bin, b"#!/bin/sh\necho old\n").expect("pretend an older binary");
+    assert!(install(root).status.success());
+    assert_eq!(std::fs::read(root.join("usr/local/bin/failrag-agent.prev")).expect("prev"), b"#!/bin/sh\necho old\n");
+    let rollback = Command::new("bash")
+        .arg(workspace_root().join("deploy/install.sh"))
+        .arg("--rollback")
+        .env("DESTDIR", root)
+        .output()
+        .expect("runs");
+    assert!(rollback.status.success(), "{}", String::from_utf8_lossy(&rollback.stderr));
+    assert_eq!(std::fs::read(&agent_bin).expect("bin"), b"#!/bin/sh\necho old\n");
+    assert!(install(root).status.success());
+    // Uninstall removes binaries and units, keeps configuration and data.
+    std::fs::write(root.join("var/lib/failrag/index/cell.fidx"), b"index").expect("data");
+    let out = Command::new("bash")
+        .arg(workspace_root().join("deploy/uninstall.sh"))
+        .env("DESTDIR", root)
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(!root.join("usr/local/bin/failrag-agent").exists());
+    assert!(!root.join("etc/systemd/system/failrag-agent.service").exists());
+    assert!(cfg.is_file() && root.join("var/lib/failrag/index/cell.fidx").is_file());
+}
+
+#[test]
+fn the_units_verify_and_their_exposure_is_ok() {
+    if !have_systemd_analyze() {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let bin_dir = binary("failrag-agent").expect("agent").parent().expect("dir").display().to_string();
+    for unit in UNITS {
+        // Point ExecStart at the built binaries, so verify can check they exist and are executable.
+        let text = std::fs::read_to_string(workspace_root().join("deploy/systemd").join(unit)).expect("unit");
+        let name = unit.replace("@.", "@cell1.");
+        std::fs::write(dir.path().join(&name), text.replace("/usr/local/bin", &bin_dir)).expect("write");
+        let out = Command::new("systemd-analyze").arg("verify").arg(dir.path().join(&name)).output().expect("runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success() && err.trim().is_empty(), "{unit}: {err}");
+
+        let out = Command::new("systemd-analyze")
+            .args(["security", "--offline=true", "--no-pager"])
+            .arg(workspace_root().join("deploy/systemd").join(unit))
+            .output()
+            .expect("runs");
+        let text = String::from_utf8_lossy(&out.stdout);
+        let score: f64 = text
+            .lines()
+            .find_map(|l| l.split("exposure level for").nth(1))
+            .and_then(|rest| rest.split(':').nth(1))
+            .and_then(|s| s.split_whitespace().next())
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| panic!("{unit}: no exposure level in {text}"));
+        eprintln!("{unit}: exposure {score}");
+        assert!(score <= 2.5, "{unit}: exposure {score} > 2.5");
+    }
+}
+
+#[test]
+fn the_agent_reports_ready_status_and_feeds_the_watchdog() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "sdn", &index, "").expect("deployment");
+    let socket_path = dir.path().join("notify.sock");
+    let socket = UnixDatagram::bind(&socket_path).expect("bind");
+    socket.set_read_timeout(Some(Duration::from_secs(1))).expect("timeout");
+    let mut cmd = Command::new(binary("failrag-agent").expect("agent"));
+    cmd.args(["run", "--config"]).arg(&d.config).env("NOTIFY_SOCKET", &socket_path).env("WATCHDOG_USEC", "1000000");
+    let mut agent = Process::spawn("agent", &mut cmd).expect("agent");
+    let mut got: Vec<String> = Vec::new();
+    let until = Instant::now() + Duration::from_secs(30);
+    let mut buf = [0u8; 4096];
+    while Instant::now() < until
+        && !(got.iter().any(|m| m.contains("READY=1")) && got.iter().any(|m| m.trim_end() == "WATCHDOG=1"))
+    {
+        if let Ok(n) = socket.recv(&mut buf) {
+            got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+        }
+    }
+    let ready = got.iter().find(|m| m.contains("READY=1")).unwrap_or_else(|| panic!("no READY in {got:?}"));
+    assert!(ready.contains("STATUS=") && ready.contains(&d.camera), "{ready}");
+    assert!(got.iter().any(|m| m.trim_end() == "WATCHDOG=1"), "{got:?}");
+    agent.terminate().expect("SIGTERM");
+    assert!(agent.wait(Duration::from_secs(15)).expect("exits").success());
+    let mut stopping = false;
+    while let Ok(n) = socket.recv(&mut buf) {
+        stopping |= String::from_utf8_lossy(&buf[..n]).contains("STOPPING=1");
+    }
+    assert!(stopping, "STOPPING=1 on SIGTERM");
+}

@@ -1,0 +1,407 @@
+//! The bridge with real video: a recorded video decoded by ffmpeg, a network camera (MJPEG over HTTP, as many IP
+//! cameras serve it) that drops and comes back, and the transport surviving SIGKILLs of either process and overload.
+
+use failrag_ipc::services;
+use failrag_process::log_events;
+use failrag_tests::*;
+use std::io::Write;
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+const SCENARIOS: [&str; 3] = ["normal", "box_dropped", "box_upside_down"];
+
+/// The labelled replay (18 frames, 3 scenarios × 6) as a lossless video at 2.5 fps.
+fn encode_replay(dir: &Path) -> PathBuf {
+    let out = dir.join("pick_place.mkv");
+    let frames = workspace_root().join("tests/fixtures/replay/pick_place/*.png");
+    let status = Command::new("ffmpeg")
+        .args(["-hide_banner", "-loglevel", "error", "-y", "-framerate", "2.5", "-pattern_type", "glob", "-i"])
+        .arg(&frames)
+        .args(["-c:v", "ffv1", "-pix_fmt", "bgr0"])
+        .arg(&out)
+        .status()
+        .expect("ffmpeg (the CI installs Debian's ffmpeg)");
+    assert!(status.success(), "encoding the test video");
+    out
+}
+
+fn bridge(d: &Deployment, source: &str, extra: &[&str]) -> Process {
+    Process::spawn(
+        "bridge",
+        Command::new(binary("failrag-camera-bridge").expect("bridge binary"))
+            .args(["--camera", &d.camera, "--ipc-prefix", &d.prefix, "--source", source])
+            .args(extra),
+    )
+    .expect("bridge starts")
+}
+
+#[test]
+fn a_recorded_video_through_ffmpeg_gets_the_verdicts_of_its_scenarios() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let video = encode_replay(dir.path());
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "vid", &index, "").expect("deployment");
+    let mut agent = d.agent().expect("agent");
+    let out = dir.path().join("watch.jsonl");
+    let mut watch = d.watch(3, 60, &out).expect("watch");
+    let source = format!("file:{}", video.display());
+    let mut b = bridge(&d, &source, &["--fps", "2.5", "--loop", "--wait-for-subscriber", "10"]);
+    b.wait_for_log(log_events::SOURCE_PROBED, Duration::from_secs(10)).expect("ffprobe read the size");
+    assert!(b.seen.iter().any(|l| l.contains("native_width=320") && l.contains("native_height=240")), "{:?}", b.seen);
+
+    assert!(watch.wait(Duration::from_secs(70)).expect("watch exits").success());
+    let verdicts = read_verdicts(&out).expect("verdicts");
+    assert_eq!(verdicts.len(), 3);
+    for (v, scenario) in verdicts.iter().zip(SCENARIOS) {
+        let nearest = &v["references"][0];
+        assert_eq!(nearest["scenario"], scenario, "{v}");
+        // Lossless video: the decoded frames are the indexed ones, bit for bit.
+        assert!(nearest["distance"].as_f64().expect("distance") < 1e-4, "{nearest}");
+    }
+    for p in [&mut b, &mut agent] {
+        p.terminate().expect("SIGTERM");
+        assert!(p.wait(Duration::from_secs(15)).expect("exits").success());
+    }
+    assert!(!b.seen.iter().any(|l| l.contains("ffmpeg stopped")), "ffmpeg was stopped cleanly, not killed by an error");
+}
+
+/// A camera that serves MJPEG over HTTP, like most IP cameras; `online` false drops every connection.
+struct MjpegCamera {
+    port: u16,
+    online: Arc<AtomicBool>,
+    served: Arc<AtomicU64>,
+}
+
+impl MjpegCamera {
+    fn start() -> Self {
+        let listener = TcpListener::bind("127.0.0.1:0").expect("bind");
+        let port = listener.local_addr().expect("addr").port();
+        let online = Arc::new(AtomicBool::new(true));
+        let served = Arc::new(AtomicU64::new(0));
+        let mut jpegs = Vec::new();
+        for f in std::fs::read_dir(workspace_root().join("tests/fixtures/replay/pick_place")).expect("replay").flatten()
+        {
+            let img = image::open(f.path()).expect("png").to_rgb8();
+            let mut buf = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, 90).encode_image(&img).expect("jpeg");
+            jpegs.push(buf);
+        }
+        let jpegs = Arc::new(jpegs);
+        let (on, count) = (Arc::clone(&online), Arc::clone(&served));
+        std::thread::spawn(move || {
+            for conn in listener.incoming().flatten() {
+                if !on.load(Ordering::Relaxed) {
+                    continue; // refused: dropped at once
+                }
+                let (on, count, jpegs) = (Arc::clone(&on), Arc::clone(&count), Arc::clone(&jpegs));
+                std::thread::spawn(move || {
+                    let mut conn = conn;
+                    let _ = conn.write_all(
+                        b"HTTP/1.0 200 OK\r\nContent-Type: multipart/x-mixed-replace;boundary=frame\r\n\r\n",
+                    );
+                    for jpeg in jpegs.iter().cycle() {
+                        if !on.load(Ordering::Relaxed) {
+                            return; // the camera goes away mid-stream
+                        }
+                        let head =
+                            format!("--frame\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n", jpeg.len());
+                        if conn
+                            .write_all(head.as_bytes())
+                            .and_then(|_| conn.write_all(jpeg))
+                            .and_then(|_| conn.write_all(b"\r\n"))
+                            .is_err()
+                        {
+                            return;
+                        }
+                        count.fetch_add(1, Ordering::Relaxed);
+                        std::thread::sleep(Duration::from_millis(100));
+                    }
+                });
+            }
+        });
+        Self { port, online, served }
+    }
+}
+
+fn published(p: &Process) -> u64 {
+    p.seen.iter().rev().find_map(|l| l.split("published=").nth(1)?.split_whitespace().next()?.parse().ok()).unwrap_or(0)
+}
+
+#[test]
+fn a_network_camera_that_drops_is_reconnected_with_backoff() {
+    let cam = MjpegCamera::start();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "net", &index, "").expect("deployment");
+    let url = format!("http://127.0.0.1:{}/stream.mjpg", cam.port);
+    let mut b = bridge(&d, &url, &["--fps", "5", "--stats-every", "0.5", "--stall-timeout", "1"]);
+    b.wait_for_log(log_events::PUBLISHING_FRAMES, Duration::from_secs(15)).expect("probed and publishing");
+    b.wait_for_logged(log_events::BRIDGE_COUNTERS, 3, Duration::from_secs(10)).expect("counters");
+    let before = published(&b);
+    assert!(before >= 3, "frames flow: {before}");
+
+    cam.online.store(false, Ordering::Relaxed);
+    b.wait_for_log(log_events::RECONNECTING, Duration::from_secs(10)).expect("the drop is noticed");
+    b.wait_for_logged(log_events::RECONNECTING, 2, Duration::from_secs(10)).expect("retried with backoff");
+    let served_while_down = cam.served.load(Ordering::Relaxed);
+
+    cam.online.store(true, Ordering::Relaxed);
+    let resumed = Instant::now();
+    let until = Instant::now() + Duration::from_secs(20);
+    while published(&b) < before + 5 && Instant::now() < until {
+        let _ = b.wait_for_logged(
+            log_events::BRIDGE_COUNTERS,
+            b.count_logged(log_events::BRIDGE_COUNTERS) + 1,
+            Duration::from_secs(2),
+        );
+    }
+    assert!(
+        published(&b) >= before + 5,
+        "frames resumed after the camera came back: {} then {}",
+        before,
+        published(&b)
+    );
+    assert!(cam.served.load(Ordering::Relaxed) > served_while_down);
+    assert!(resumed.elapsed() < Duration::from_secs(15));
+    b.terminate().expect("SIGTERM");
+    assert!(b.wait(Duration::from_secs(10)).expect("exits").success());
+    let lines = b.all_lines().to_vec();
+    let stopped = lines.iter().find(|l| l.contains("bridge stopped")).expect("final counters");
+    let reconnects: u64 =
+        stopped.split("reconnects=").nth(1).and_then(|s| s.split_whitespace().next()?.parse().ok()).unwrap_or(0);
+    assert!(reconnects >= 2, "{stopped}");
+    assert!(stopped.contains("dropped_rate="), "drops to the target rate are counted: {stopped}");
+    assert!(lines.iter().filter(|l| l.contains("ffmpeg stopped")).count() >= 1, "the dead child was reaped");
+}
+
+/// Subscribes to the camera's frames and reports when each frame arrives (sequence numbers restart with a bridge).
+fn frame_arrivals(d: &Deployment, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Vec<(Instant, u64)>> {
+    let (prefix, camera) = (d.prefix.clone(), d.camera.clone());
+    std::thread::spawn(move || {
+        let config = services::ipc_config(Some(&prefix)).expect("config");
+        let node = services::create_node(&config, "test-frame-probe").expect("node");
+        let service = services::frame_service(&node, &camera).expect("frame service");
+        let sub = service.subscriber_builder().create().expect("subscriber");
+        let mut seen = Vec::new();
+        while !stop.load(Ordering::Relaxed) {
+            while let Ok(Some(sample)) = sub.receive() {
+                seen.push((Instant::now(), sample.user_header().sequence));
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        seen
+    })
+}
+
+#[test]
+fn a_bridge_killed_and_restarted_resumes_within_two_seconds_and_the_agent_keeps_running() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "kb", &index, "stats_every_s = 1\n").expect("deployment");
+    let mut agent = d.agent().expect("agent");
+    let stop = Arc::new(AtomicBool::new(false));
+    let probe = frame_arrivals(&d, Arc::clone(&stop));
+    let replay = format!("dir:{}", workspace_root().join("tests/fixtures/replay/pick_place").display());
+    std::thread::sleep(Duration::from_millis(300));
+    let before_bridge = d.leftover_shm();
+    let mut first = bridge(&d, &replay, &["--fps", "10", "--loop"]);
+    first.wait_for_log(log_events::PUBLISHING_FRAMES, Duration::from_secs(10)).expect("first bridge");
+    std::thread::sleep(Duration::from_millis(1500));
+    // What the first bridge created: its node's and publisher's segments.
+    let stale: Vec<String> = d.leftover_shm().into_iter().filter(|n| !before_bridge.contains(n)).collect();
+    first.child.kill().expect("SIGKILL");
+    let _ = first.child.wait();
+    std::thread::sleep(Duration::from_millis(500));
+    // The dead bridge's segments (its publisher's frames among them) stay until a new node cleans them up.
+    let left = d.leftover_shm();
+    assert!(
+        stale.iter().any(|n| n.ends_with(".data") && left.contains(n)),
+        "a SIGKILLed publisher leaves its segment: {stale:?}"
+    );
+    assert!(agent.child.try_wait().expect("status").is_none(), "the agent survives the bridge's death");
+
+    let restarted = Instant::now();
+    let mut second = bridge(&d, &replay, &["--fps", "10", "--loop"]);
+    second.wait_for_log(log_events::PUBLISHING_FRAMES, Duration::from_secs(10)).expect("second bridge");
+    std::thread::sleep(Duration::from_millis(2500));
+    stop.store(true, Ordering::Relaxed);
+    let arrivals = probe.join().expect("probe");
+    // The second bridge starts again at sequence 0: its first frame is the first after the restart.
+    let resumed = arrivals.iter().find(|(t, _)| *t > restarted).expect("frames after the restart");
+    assert_eq!(resumed.1, 0, "a new bridge numbers from 0");
+    let after = resumed.0.duration_since(restarted);
+    assert!(after < Duration::from_secs(2), "frames resumed {after:?} after the restart");
+    let now = d.leftover_shm();
+    let kept: Vec<&String> = stale.iter().filter(|n| now.contains(n)).collect();
+    assert!(kept.is_empty(), "the dead bridge's segments were removed, but {kept:?} remain");
+    // The agent discards the window the dead bridge left half-done (sequence went back), and keeps windowing.
+    agent.wait_for_log(log_events::STREAM_BREAK, Duration::from_secs(5)).expect("rule applied");
+    let windows_before = agent.count_logged(&format!("{} camera=", log_events::VERDICT));
+    agent
+        .wait_for_logged(&format!("{} camera=", log_events::VERDICT), windows_before + 1, Duration::from_secs(10))
+        .expect("verdicts continue");
+
+    for p in [&mut second, &mut agent] {
+        p.terminate().expect("SIGTERM");
+        assert!(p.wait(Duration::from_secs(15)).expect("exits").success());
+    }
+    let left = d.leftover_shm();
+    assert!(left.is_empty(), "no stale shared memory after a SIGKILL: {left:?}");
+}
+
+#[test]
+fn an_agent_killed_and_restarted_never_blocks_the_bridge() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "ka", &index, "").expect("deployment");
+    let mut agent = d.agent().expect("agent");
+    let replay = format!("dir:{}", workspace_root().join("tests/fixtures/replay/pick_place").display());
+    let mut b = bridge(&d, &replay, &["--fps", "10", "--loop", "--stats-every", "0.5"]);
+    b.wait_for_logged(log_events::BRIDGE_COUNTERS, 2, Duration::from_secs(10)).expect("publishing");
+    agent.child.kill().expect("SIGKILL agent");
+    let _ = agent.child.wait();
+    let at_kill = published(&b);
+    let n = b.count_logged(log_events::BRIDGE_COUNTERS);
+    b.wait_for_logged(log_events::BRIDGE_COUNTERS, n + 4, Duration::from_secs(5)).expect("the bridge keeps logging");
+    let later = published(&b);
+    assert!(later >= at_kill + 15, "the bridge keeps publishing at 10 fps without its subscriber: {at_kill} → {later}");
+
+    let mut agent = d.agent().expect("agent restarts");
+    agent.wait_for_log(&format!("{} camera=", log_events::VERDICT), Duration::from_secs(15)).expect("verdicts again");
+    for p in [&mut b, &mut agent] {
+        p.terminate().expect("SIGTERM");
+        assert!(p.wait(Duration::from_secs(15)).expect("exits").success());
+    }
+    assert!(d.leftover_shm().is_empty(), "{:?}", d.leftover_shm());
+}
+
+fn rss_kb(pid: u32) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmRSS:"))?.split_whitespace().nth(1)?.parse().ok())
+        .unwrap_or(0)
+}
+
+/// 30 frames/s into an agent that samples 2.5 of them: the agent drops the rest (counted), its memory
+/// stays flat and its verdict latency bounded.
+#[test]
+fn overload_is_dropped_and_counted_with_bounded_memory_and_latency() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "ovl", &index, "stats_every_s = 1\n").expect("deployment");
+    let mut agent = d.agent().expect("agent");
+    let mut tail = VerdictTail::start(&d).expect("watch");
+    let mut b = bridge(&d, "synthetic:3", &["--fps", "30"]);
+    let _ = tail.next(Duration::from_secs(20)).expect("first verdict");
+    let rss_start = rss_kb(agent.child.id());
+    let mut worst = 0.0f64;
+    for _ in 0..6 {
+        let (_, v) = tail.next(Duration::from_secs(10)).expect("verdict");
+        worst = worst.max(v["latency"]["total_ms"].as_f64().expect("latency"));
+    }
+    let rss_end = rss_kb(agent.child.id());
+    let n = agent.count_logged(log_events::PIPELINE_COUNTERS);
+    agent.wait_for_logged(log_events::PIPELINE_COUNTERS, n + 1, Duration::from_secs(5)).expect("counters");
+    assert!(worst < 2000.0, "verdict latency stays bounded under overload: worst {worst:.0} ms");
+    assert!(rss_end < rss_start + 30_000, "agent memory stays bounded: {rss_start} kB → {rss_end} kB");
+    let counters = agent.seen.iter().rev().find(|l| l.contains("pipeline counters")).cloned().expect("counters");
+    let field = |k: &str| -> u64 {
+        counters.split(&format!("{k}=")).nth(1).and_then(|s| s.split_whitespace().next()?.parse().ok()).unwrap_or(0)
+    };
+    assert!(
+        field("frames_received") > 5 * field("frames_sampled"),
+        "frames beyond the sampling rate are dropped: {counters}"
+    );
+    for p in [&mut b, &mut agent] {
+        p.terminate().expect("SIGTERM");
+        assert!(p.wait(Duration::from_secs(15)).expect("exits").success());
+    }
+}
+
+/// An RTSP camera: Debian's `rtsp-server-perl` re-broadcasts what an ffmpeg pushes into it (H.264 of the test
+/// video). The pusher dies and comes back, as a camera rebooting does; the bridge reconnects by itself.
+#[test]
+fn an_rtsp_camera_is_decoded_and_reconnected_after_it_reboots() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let video = encode_replay(dir.path());
+    let (client_port, source_port) = (free_port().expect("port"), free_port().expect("port"));
+    let serve = || {
+        let p = Process::spawn(
+            "rtsp-server",
+            Command::new("rtsp-server-perl").args([
+                "-c",
+                &client_port.to_string(),
+                "-s",
+                &source_port.to_string(),
+                "-l",
+                "2",
+            ]),
+        )
+        .expect("rtsp-server-perl (the CI installs Debian's package)");
+        std::thread::sleep(Duration::from_millis(800));
+        p
+    };
+    let mut server = serve();
+    let push = || {
+        Process::spawn(
+            "rtsp-push",
+            Command::new("ffmpeg")
+                .args(["-hide_banner", "-loglevel", "error", "-re", "-stream_loop", "-1", "-i"])
+                .arg(&video)
+                .args([
+                    "-c:v",
+                    "libx264",
+                    "-preset",
+                    "ultrafast",
+                    "-tune",
+                    "zerolatency",
+                    "-g",
+                    "5",
+                    "-pix_fmt",
+                    "yuv420p",
+                    "-f",
+                    "rtsp",
+                ])
+                .arg(format!("rtsp://127.0.0.1:{source_port}/live")),
+        )
+        .expect("ffmpeg pushes")
+    };
+    let mut pusher = push();
+    std::thread::sleep(Duration::from_millis(1500));
+
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "rtsp", &index, "").expect("deployment");
+    let url = format!("rtsp://127.0.0.1:{client_port}/live");
+    let mut b = bridge(&d, &url, &["--fps", "2.5", "--stats-every", "0.5", "--stall-timeout", "2"]);
+    b.wait_for_log(log_events::PUBLISHING_FRAMES, Duration::from_secs(20)).expect("probed and publishing");
+    assert!(b.seen.iter().any(|l| l.contains("native_width=320") && l.contains("native_height=240")), "{:?}", b.seen);
+    b.wait_for_logged(log_events::BRIDGE_COUNTERS, 3, Duration::from_secs(10)).expect("counters");
+    let before = published(&b);
+    assert!(before >= 2, "frames flow from the RTSP camera: {before}");
+
+    // The camera reboots: its RTSP server and stream go away and come back on the same address.
+    for p in [&mut pusher, &mut server] {
+        p.child.kill().expect("kill");
+        let _ = p.child.wait();
+    }
+    b.wait_for_log(log_events::RECONNECTING, Duration::from_secs(15)).expect("the stall is noticed");
+    let mut server = serve();
+    let mut pusher = push();
+    let until = Instant::now() + Duration::from_secs(40);
+    while published(&b) < before + 5 && Instant::now() < until {
+        let _ = b.wait_for_logged(
+            log_events::BRIDGE_COUNTERS,
+            b.count_logged(log_events::BRIDGE_COUNTERS) + 1,
+            Duration::from_secs(2),
+        );
+    }
+    assert!(published(&b) >= before + 5, "frames resumed after the camera came back: {before} then {}", published(&b));
+    b.terminate().expect("SIGTERM");
+    assert!(b.wait(Duration::from_secs(10)).expect("exits").success());
+    let _ = pusher.child.kill();
+    let _ = server.child.kill();
+}

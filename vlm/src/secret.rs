@@ -1,0 +1,63 @@
+//! The VLM bearer token: read from a file or a systemd credential, never from the command line, never logged.
+
+use std::path::Path;
+
+/// A secret whose `Debug` and `Display` print `***`.
+#[derive(Clone)]
+pub struct Secret(String);
+
+impl Secret {
+    /// Reads the first line of `path` (surrounding whitespace removed).
+    pub fn from_file(path: &Path) -> Result<Self, String> {
+        let text =
+            std::fs::read_to_string(path).map_err(|e| format!("reading the VLM token file {}: {e}", path.display()))?;
+        let token = text.lines().next().unwrap_or("").trim().to_string();
+        if token.is_empty() {
+            return Err(format!("the VLM token file {} is empty", path.display()));
+        }
+        if token.bytes().any(|b| b.is_ascii_control() || b == b' ') {
+            return Err(format!("the VLM token in {} contains spaces or control characters", path.display()));
+        }
+        Ok(Self(token))
+    }
+
+    /// The token of systemd's `LoadCredential=ollama-token:…`, if the unit passes one.
+    pub fn from_credentials() -> Option<Result<Self, String>> {
+        let dir = std::env::var_os("CREDENTIALS_DIRECTORY")?;
+        let path = Path::new(&dir).join("ollama-token");
+        path.is_file().then(|| Self::from_file(&path))
+    }
+
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("***")
+    }
+}
+
+impl std::fmt::Display for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("***")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn never_printed_and_read_from_the_first_line() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("token");
+        std::fs::write(&p, "s3cret-token\n").expect("write");
+        let s = Secret::from_file(&p).expect("token");
+        assert_eq!(s.expose(), "s3cret-token");
+        assert_eq!(format!("{s:?} {s}"), "*** ***");
+        std::fs::write(&p, "\n").expect("write");
+        assert!(Secret::from_file(&p).expect_err("empty").contains("empty"));
+    }
+}
