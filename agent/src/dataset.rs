@@ -113,6 +113,7 @@ impl Dataset {
                     let mut entries: Vec<PathBuf> =
                         std::fs::read_dir(&rate_dir)?.filter_map(|e| e.ok().map(|e| e.path())).collect();
                     entries.sort();
+                    let mut in_rate = 0usize;
                     for inst in entries {
                         let instance = inst.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
                         let kind = if inst.is_dir() {
@@ -145,6 +146,13 @@ impl Dataset {
                             ground_truth_json: ground_truth_json.clone(),
                         };
                         instances.push(InstanceSource { record, kind });
+                        in_rate += 1;
+                    }
+                    if in_rate == 0 {
+                        bail!(
+                            "{}: a rate folder without instances (frame folders or composed images)",
+                            rate_dir.display()
+                        );
                     }
                 }
             }
@@ -158,7 +166,7 @@ impl Dataset {
             operations.push(OperationSettings { name: op, template_json, composition });
         }
         if instances.is_empty() {
-            bail!("dataset {} holds no instances (see the layout in README.md)", root.display());
+            bail!("dataset {} holds no instances (see 'Dataset layout' in docs/operator-manual.md)", root.display());
         }
         Ok(Self { operations, instances })
     }

@@ -16,6 +16,7 @@ pub mod compose;
 pub mod config;
 pub mod dataset;
 pub mod embedder;
+pub mod eval;
 pub mod fetch;
 pub mod intake;
 pub mod pipeline;

@@ -3,7 +3,9 @@
 mod commands;
 
 use clap::{Parser, Subcommand};
-use commands::{config::ConfigCommand, index::IndexCommand, model::ModelCommand, run::RunArgs, watch::WatchArgs};
+use commands::{
+    config::ConfigCommand, eval::EvalArgs, index::IndexCommand, model::ModelCommand, run::RunArgs, watch::WatchArgs,
+};
 use std::process::ExitCode;
 
 /// Watches robot cells through their cameras and says, per window of frames, whether the operation looks normal or
@@ -28,6 +30,8 @@ enum Command {
     /// Inspect an ONNX CLIP image encoder and embed images with it.
     #[command(subcommand)]
     Model(ModelCommand),
+    /// How well retrieval identifies the failures of a labelled dataset (the paper's protocol, with intervals).
+    Eval(EvalArgs),
     /// Check a config file, or print a documented example.
     #[command(subcommand)]
     Config(ConfigCommand),
@@ -42,6 +46,7 @@ fn main() -> ExitCode {
         Command::Watch(args) => commands::watch::run(args),
         Command::Model(cmd) => commands::model::run(cmd),
         Command::Config(cmd) => commands::config::run(cmd),
+        Command::Eval(args) => commands::eval::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -48,6 +48,15 @@ impl Status {
             _ => None,
         }
     }
+
+    /// The template's and the JSON body's spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Normal => "normal",
+            Self::Anomalous => "anomalous",
+            Self::Unknown => "unknown",
+        }
+    }
 }
 
 /// Which stage produced a verdict.
@@ -428,6 +437,10 @@ mod tests {
     fn status_spellings() {
         assert_eq!(Status::parse(" Anomalous "), Some(Status::Anomalous));
         assert_eq!(Status::parse("broken"), None);
+        for s in [Status::Normal, Status::Anomalous, Status::Unknown] {
+            assert_eq!(Status::parse(s.name()), Some(s));
+            assert_eq!(serde_json::to_value(s).expect("json"), s.name());
+        }
         assert_eq!(serde_json::to_string(&Status::Unknown).expect("serialises"), "\"unknown\"");
         assert_eq!(serde_json::to_string(&Mode::RetrievalOnly).expect("serialises"), "\"retrieval_only\"");
     }

@@ -1,0 +1,117 @@
+//! `failrag-agent eval`: how well retrieval identifies the failures of a labelled dataset.
+
+use anyhow::{Context, Result};
+use failrag_agent::dataset::Dataset;
+use failrag_agent::embedder::load_encoder;
+use failrag_agent::eval::{self, EvalOptions};
+use failrag_clip::LoadOptions;
+use failrag_index::Metric;
+use std::path::PathBuf;
+
+/// Evaluate retrieval on a labelled dataset (the layout `index build` reads), as the paper does: per operation,
+/// scenario and rate a seeded split into references and held-out instances; each held-out instance retrieved
+/// against the references per metric and k; top-1 and vote scenario accuracy, per-object status and sub-failure
+/// accuracy, confusion matrices, all with 95 % Wilson intervals. Writes split.json, results.csv, summary.json and
+/// manifest.json into --out; embeddings are cached there, so a rerun (other metrics, k, split) embeds nothing twice.
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    #[arg(long)]
+    dataset: PathBuf,
+    /// The encoder (ONNX).
+    #[arg(long)]
+    model: PathBuf,
+    /// Output folder (created; an earlier run's cache in it is reused).
+    #[arg(long)]
+    out: PathBuf,
+    /// Instances per {operation, scenario, rate} that become references; the rest are held out (the paper: 5 of 8).
+    #[arg(long, default_value_t = 5)]
+    references: usize,
+    /// Seed of the split.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Use the split of an earlier run (its split.json) instead of drawing one.
+    #[arg(long)]
+    split: Option<PathBuf>,
+    /// Values of k, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,3,5")]
+    k: Vec<usize>,
+    /// Metrics, comma-separated: cosine, l2, dot.
+    #[arg(long, value_delimiter = ',', default_value = "cosine,l2,dot")]
+    metric: Vec<String>,
+    /// As the agent's `unknown_margin`.
+    #[arg(long, default_value_t = 0.0)]
+    unknown_margin: f32,
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    let metrics = args
+        .metric
+        .iter()
+        .map(|m| Metric::parse(m).with_context(|| format!("unknown metric {m:?}; use cosine, l2 or dot")))
+        .collect::<Result<Vec<_>>>()?;
+    if !args.unknown_margin.is_finite() || args.unknown_margin < 0.0 {
+        anyhow::bail!("--unknown-margin {}: must be a finite distance ≥ 0", args.unknown_margin);
+    }
+    let dataset = Dataset::scan(&args.dataset)?;
+    let embedder = load_encoder(&args.model, args.threads, &LoadOptions::default())?;
+    let options = EvalOptions {
+        references: args.references,
+        seed: args.seed,
+        split_file: args.split.clone(),
+        metrics,
+        ks: args.k.clone(),
+        unknown_margin: args.unknown_margin,
+    };
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} embedding [{bar:30}] {pos}/{len} ({eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let result = eval::run(&dataset, &embedder, &options, &args.out, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    let identity = embedder.identity();
+    let manifest = serde_json::json!({
+        "command": std::env::args().collect::<Vec<_>>(),
+        "version": env!("CARGO_PKG_VERSION"),
+        "dataset": args.dataset.display().to_string(),
+        "model": identity.name, "model_sha256": identity.sha256,
+        "untrained": identity.name.contains("untrained"),
+        "seed": args.seed, "references_per_set": args.references,
+        "split": args.split.as_ref().map(|p| p.display().to_string()),
+        "k": args.k, "metrics": args.metric, "unknown_margin": args.unknown_margin,
+        "embeddings": result.summary.embeddings,
+        "embedded": result.embedded, "from_cache": result.from_cache,
+    });
+    std::fs::write(args.out.join("manifest.json"), serde_json::to_vec_pretty(&manifest)?)?;
+    let untrained = if identity.name.contains("untrained") { " (UNTRAINED model: a baseline, not CLIP)" } else { "" };
+    println!(
+        "{}: {} held-out instances against {} references, model {}{untrained}; {} embedded, {} from the cache",
+        args.out.display(),
+        result.summary.held_out,
+        result.summary.references,
+        identity.name,
+        result.embedded,
+        result.from_cache
+    );
+    println!("{:<8} {:>3}  {:>10}  {:>10}  {:>10}", "metric", "k", "top-1", "vote", "status");
+    for m in &result.summary.macro_averages {
+        println!(
+            "{:<8} {:>3}  {:>9.1}%  {:>9.1}%  {:>9.1}%",
+            m.metric,
+            m.k,
+            100.0 * m.top1_scenario,
+            100.0 * m.vote_scenario,
+            100.0 * m.status
+        );
+    }
+    for s in &result.summary.skipped {
+        println!("skipped {}/{}/{}hz: {}", s.operation, s.scenario, s.rate_hz, s.reason);
+    }
+    Ok(())
+}

@@ -1,0 +1,184 @@
+//! `eval` on a dataset built here, whose right answers are computable by hand: three scenarios of solid-colour
+//! windows, one of which ("lookalike") is held out with the colour of another ("normal"), so that it is retrieved as
+//! that other one. The bundled fixture encoder gives identical images identical embeddings and distinct colours
+//! distinct ones, which is all this needs.
+
+use failrag_agent::dataset::Dataset;
+use failrag_agent::eval::{self, draw_split, wilson, EvalOptions, Split, SplitSet};
+use failrag_clip::ClipEncoder;
+use failrag_index::Metric;
+use image::{Rgb, RgbImage};
+use std::path::{Path, PathBuf};
+
+fn fixture_model() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
+}
+
+const TEMPLATE: &str = r#"{"payload": {"status": "normal | anomalous | unknown", "sub_failure": "none | dropped | tilted", "reason": ""},
+  "overall_operation": {"status": "normal | anomalous | unknown", "sub_failure": "", "reason": ""}}"#;
+
+fn ground_truth(status: &str, sub: &str) -> String {
+    format!(
+        r#"{{"payload": {{"status": "{status}", "sub_failure": "{sub}", "reason": "r"}},
+            "overall_operation": {{"status": "{status}", "sub_failure": "", "reason": "r"}}}}"#
+    )
+}
+
+/// `pick` at 1 Hz: each scenario has 8 composed instances `i0`..`i7`; `colours(scenario, i)` paints each.
+fn make_dataset(root: &Path, colours: impl Fn(&str, usize) -> [u8; 3]) {
+    let op = root.join("pick");
+    std::fs::create_dir_all(&op).expect("mkdir");
+    std::fs::write(op.join("operation.toml"), "frames_per_window = 1\n").expect("write");
+    std::fs::write(op.join("template.json"), TEMPLATE).expect("write");
+    for (scenario, status, sub) in
+        [("normal", "normal", "none"), ("dropped", "anomalous", "dropped"), ("lookalike", "anomalous", "tilted")]
+    {
+        let dir = op.join(scenario).join("1hz");
+        std::fs::create_dir_all(&dir).expect("mkdir");
+        std::fs::write(op.join(scenario).join("ground_truth.json"), ground_truth(status, sub)).expect("write");
+        for i in 0..8 {
+            RgbImage::from_pixel(64, 64, Rgb(colours(scenario, i))).save(dir.join(format!("i{i}.png"))).expect("png");
+        }
+    }
+}
+
+const RED: [u8; 3] = [200, 30, 30];
+const BLUE: [u8; 3] = [30, 30, 200];
+const GREEN: [u8; 3] = [30, 200, 30];
+
+/// References i0..i4, held out i5..i7, in every set.
+fn fixed_split() -> Split {
+    let set = |scenario: &str| SplitSet {
+        operation: "pick".into(),
+        scenario: scenario.into(),
+        rate_hz: 1.0,
+        references: (0..5).map(|i| format!("i{i}")).collect(),
+        held_out: (5..8).map(|i| format!("i{i}")).collect(),
+    };
+    Split {
+        seed: 0,
+        references_per_set: 5,
+        sets: vec![set("dropped"), set("lookalike"), set("normal")],
+        skipped: vec![],
+    }
+}
+
+fn options(split: Option<PathBuf>) -> EvalOptions {
+    EvalOptions {
+        references: 5,
+        seed: 7,
+        split_file: split,
+        metrics: vec![Metric::Cosine, Metric::L2, Metric::Dot],
+        ks: vec![1, 3],
+        unknown_margin: 0.0,
+    }
+}
+
+#[test]
+fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    // The lookalike's references are green, its held-out instances red like every normal instance.
+    make_dataset(&data, |scenario, i| match (scenario, i) {
+        ("normal", _) => RED,
+        ("dropped", _) => BLUE,
+        (_, 0..=4) => GREEN,
+        _ => RED,
+    });
+    let split_path = tmp.path().join("split.json");
+    std::fs::write(&split_path, serde_json::to_vec(&fixed_split()).expect("json")).expect("write");
+    let dataset = Dataset::scan(&data).expect("scan");
+    let model = ClipEncoder::load(&fixture_model()).expect("model");
+    let out = tmp.path().join("out");
+    let mut calls = 0;
+    let run = eval::run(&dataset, &model, &options(Some(split_path.clone())), &out, |_, _| calls += 1).expect("eval");
+    // Identical images are one window to embed: red (normal and the held-out lookalikes), blue, green.
+    assert_eq!((run.embedded, run.from_cache, calls), (3, 21, 24));
+    assert_eq!((run.summary.held_out, run.summary.references), (9, 15));
+    // 9 held-out instances × 3 metrics × 2 values of k.
+    assert_eq!(run.results.len(), 54);
+    for m in &run.summary.macro_averages {
+        assert!((m.top1_scenario - 6.0 / 9.0).abs() < 1e-12, "{m:?}");
+        assert!((m.vote_scenario - 6.0 / 9.0).abs() < 1e-12, "{m:?}");
+        // payload 6/9 (the lookalike's "anomalous" read as "normal"), overall_operation 6/9 likewise.
+        assert!((m.status - 6.0 / 9.0).abs() < 1e-12, "{m:?}");
+    }
+    let (lo, hi) = wilson(6, 9);
+    for op in &run.summary.operations {
+        let a = op.all_rates.top1_scenario;
+        assert_eq!((a.hits, a.n), (6, 9), "{} k={}", op.metric, op.k);
+        assert_eq!((a.ci95_low, a.ci95_high), (lo, hi));
+        assert_eq!(op.confusion["lookalike"]["normal"], 3, "{:?}", op.confusion);
+        assert_eq!(op.confusion["normal"]["normal"], 3);
+        assert_eq!(op.confusion["dropped"]["dropped"], 3);
+        let sub = op.all_rates.sub_failure["payload"];
+        assert_eq!((sub.hits, sub.n), (6, 9));
+        assert_eq!(op.per_rate.len(), 1);
+    }
+    let csv = std::fs::read_to_string(out.join("results.csv")).expect("csv");
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 1 + 54 * 2, "a row per result and failure object");
+    let lookalike_payload = rows
+        .iter()
+        .find(|r| r.starts_with("pick,1,lookalike,i5,cosine,1,") && r.contains(",payload,"))
+        .expect("the lookalike's row");
+    let fields: Vec<&str> = lookalike_payload.split(',').collect();
+    assert_eq!(fields[6], "normal", "top-1 scenario");
+    assert_eq!(fields[8], "normal", "vote");
+    assert_eq!(&fields[9..], ["payload", "anomalous", "normal", "tilted", "none"]);
+    for f in ["split.json", "summary.json"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+
+    // A second run embeds nothing: every window comes from the cache.
+    let again = eval::run(&dataset, &model, &options(Some(split_path)), &out, |_, _| {}).expect("again");
+    assert_eq!((again.embedded, again.from_cache), (0, 24));
+    assert_eq!(again.summary.macro_averages.len(), run.summary.macro_averages.len());
+}
+
+#[test]
+fn the_split_is_determined_by_its_seed_and_small_sets_are_reported() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    make_dataset(tmp.path(), |_, i| [i as u8 * 20, 90, 90]);
+    // A set of 4 instances: 5 references leave none to hold out.
+    for i in 4..8 {
+        std::fs::remove_file(tmp.path().join(format!("pick/dropped/1hz/i{i}.png"))).expect("rm");
+    }
+    let dataset = Dataset::scan(tmp.path()).expect("scan");
+    let a = draw_split(&dataset, 5, 42);
+    assert_eq!(a, draw_split(&dataset, 5, 42), "same seed, same split");
+    assert_eq!(a.sets.len(), 2);
+    assert!(a.sets.iter().all(|s| s.references.len() == 5 && s.held_out.len() == 3));
+    assert_eq!(a.skipped.len(), 1);
+    assert_eq!((a.skipped[0].scenario.as_str(), a.skipped[0].instances), ("dropped", 4));
+    let seeds: std::collections::HashSet<Vec<String>> =
+        (0..8).map(|seed| draw_split(&dataset, 5, seed).sets[0].held_out.clone()).collect();
+    assert!(seeds.len() > 1, "the seed changes the split");
+}
+
+#[test]
+fn bad_datasets_name_the_file() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    make_dataset(tmp.path(), |_, _| RED);
+    let gt = tmp.path().join("pick/dropped/ground_truth.json");
+    std::fs::remove_file(&gt).expect("rm");
+    let err = format!("{:#}", Dataset::scan(tmp.path()).expect_err("no ground truth"));
+    assert!(err.contains("dropped") && err.contains("ground_truth.json"), "{err}");
+    std::fs::write(&gt, ground_truth("anomalous", "dropped")).expect("write");
+
+    let empty = tmp.path().join("pick/dropped/2hz");
+    std::fs::create_dir_all(&empty).expect("mkdir");
+    let err = format!("{:#}", Dataset::scan(tmp.path()).expect_err("empty rate folder"));
+    assert!(err.contains("2hz") && err.contains("without instances"), "{err}");
+    std::fs::remove_dir(&empty).expect("rmdir");
+
+    let broken = tmp.path().join("pick/normal/1hz/i3.png");
+    std::fs::write(&broken, b"not a png").expect("write");
+    let dataset = Dataset::scan(tmp.path()).expect("scan does not decode");
+    let model = ClipEncoder::load(&fixture_model()).expect("model");
+    let err = format!(
+        "{:#}",
+        eval::run(&dataset, &model, &options(None), &tmp.path().join("out"), |_, _| {}).err().expect("undecodable")
+    );
+    assert!(err.contains("i3.png"), "{err}");
+}
