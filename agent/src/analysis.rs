@@ -86,7 +86,7 @@ const FONT_PATHS: [&str; 2] =
     ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
 
 /// Registers a system font for plot labels; false when none is installed (plots are then drawn without text).
-fn register_font() -> bool {
+pub(crate) fn register_font() -> bool {
     static DONE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *DONE.get_or_init(|| {
         for p in FONT_PATHS {
@@ -103,6 +103,13 @@ fn register_font() -> bool {
 
 /// Draws the distance matrix of one operation as a PNG heatmap (viridis: dark = similar, yellow = distinct).
 pub fn draw_heatmap(s: &Separability, out: &Path) -> Result<()> {
+    let max = s.distances.iter().copied().fold(f32::MIN_POSITIVE, f32::max);
+    draw_heatmap_scaled(s, max, &format!("{}: cosine distance", s.operation), out)
+}
+
+/// [`draw_heatmap`] on a colour scale from 0 to `max` (shared by several heatmaps), titled `title` (the mean and the
+/// number of entries are added).
+pub fn draw_heatmap_scaled(s: &Separability, max: f32, title: &str, out: &Path) -> Result<()> {
     use plotters::prelude::*;
     let n = s.entries.len().max(1);
     let (cell, margin_left, margin_top, legend) = ((560 / n).clamp(4, 40) as u32, 170u32, 60u32, 90u32);
@@ -110,7 +117,7 @@ pub fn draw_heatmap(s: &Separability, out: &Path) -> Result<()> {
     let (w, h) = (margin_left + side + legend, margin_top + side + 20);
     let mut buf = vec![255u8; (w * h * 3) as usize];
     let text = register_font();
-    let max = s.distances.iter().copied().fold(f32::MIN_POSITIVE, f32::max);
+    let max = max.max(f32::MIN_POSITIVE);
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
@@ -134,13 +141,10 @@ pub fn draw_heatmap(s: &Separability, out: &Path) -> Result<()> {
         }
         if text {
             let style = ("sans-serif", 14).into_font().color(&BLACK);
-            let title = format!(
-                "{}: cosine distance, mean {:.4} over {} entries",
-                s.operation,
-                s.mean_distance,
-                s.entries.len()
-            );
-            root.draw(&Text::new(title, (10, 15), style.clone())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            root.draw(&Text::new(title.to_string(), (10, 8), style.clone()))
+                .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            let mean = format!("mean {:.4} over {} entries", s.mean_distance, s.entries.len());
+            root.draw(&Text::new(mean, (10, 28), style.clone())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
             // One label per scenario band, at the band's first row.
             let mut prev = None;
             for (i, label) in s.labels.iter().enumerate() {

@@ -272,6 +272,8 @@ pub struct Summary {
 /// What a run produced.
 pub struct EvalRun {
     pub split: Split,
+    /// Every window used, with whether it is a reference, and its embedding (for the report's figures).
+    pub windows: Vec<(EntryRecord, bool, Vec<f32>)>,
     pub results: Vec<InstanceResult>,
     pub summary: Summary,
     pub embedded: usize,
@@ -355,7 +357,7 @@ pub fn run(
     };
     if split.sets.is_empty() {
         bail!(
-            "no {{operation, scenario, rate}} set has more than {} instances: nothing to hold out",
+            "no {{operation, scenario, rate}} set has more than {} instances: nothing to hold out (lower --references)",
             options.references
         );
     }
@@ -464,7 +466,8 @@ pub fn run(
     let summary = summarise(&identity.name, &identity.sha256, &split, &results, &options.metrics, &options.ks);
     write_csv(&out.join("results.csv"), &results)?;
     std::fs::write(out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
-    Ok(EvalRun { split, results, summary, embedded, from_cache })
+    let windows = used.iter().zip(vectors).map(|((inst, is_ref), v)| (inst.record.clone(), *is_ref, v)).collect();
+    Ok(EvalRun { split, windows, results, summary, embedded, from_cache })
 }
 
 fn summarise(

@@ -17,6 +17,7 @@ pub mod config;
 pub mod dataset;
 pub mod embedder;
 pub mod eval;
+pub mod eval_report;
 pub mod fetch;
 pub mod intake;
 pub mod pipeline;

@@ -11,8 +11,8 @@ use std::path::PathBuf;
 /// Evaluate retrieval on a labelled dataset (the layout `index build` reads), as the paper does: per operation,
 /// scenario and rate a seeded split into references and held-out instances; each held-out instance retrieved
 /// against the references per metric and k; top-1 and vote scenario accuracy, per-object status and sub-failure
-/// accuracy, confusion matrices, all with 95 % Wilson intervals. Writes split.json, results.csv, summary.json and
-/// manifest.json into --out; embeddings are cached there, so a rerun (other metrics, k, split) embeds nothing twice.
+/// accuracy, confusion matrices, all with 95 % Wilson intervals. Writes split.json, results.csv, summary.json,
+/// manifest.json, the figures (figures/*.png) and report.html into --out; embeddings are cached there, so a rerun (other metrics, k, split) embeds nothing twice.
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
     #[arg(long)]
@@ -89,7 +89,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "embedded": result.embedded, "from_cache": result.from_cache,
     });
     std::fs::write(args.out.join("manifest.json"), serde_json::to_vec_pretty(&manifest)?)?;
-    let untrained = if identity.name.contains("untrained") { " (UNTRAINED model: a baseline, not CLIP)" } else { "" };
+    let is_untrained = identity.name.contains("untrained");
+    let report = failrag_agent::eval_report::write(&result, &identity.name, is_untrained, &args.out)?;
+    let untrained = if is_untrained { " (UNTRAINED model: a baseline, not CLIP)" } else { "" };
     println!(
         "{}: {} held-out instances against {} references, model {}{untrained}; {} embedded, {} from the cache",
         args.out.display(),
@@ -110,6 +112,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
             100.0 * m.status
         );
     }
+    println!(
+        "report: {} ({} figures in {})",
+        report.html.display(),
+        report.figures.len(),
+        args.out.join("figures").display()
+    );
     for s in &result.summary.skipped {
         println!("skipped {}/{}/{}hz: {}", s.operation, s.scenario, s.rate_hz, s.reason);
     }

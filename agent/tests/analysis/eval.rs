@@ -130,6 +130,21 @@ fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
         assert!(out.join(f).is_file(), "{f}");
     }
 
+    // The report: Fig. 4 for the operation, one heatmap per operation × rate, Fig. 7, and the page naming the
+    // untrained model.
+    let report = failrag_agent::eval_report::write(&run, "clip-vit-tiny-untrained-random-init.onnx", true, &out)
+        .expect("report");
+    assert_eq!(report.figures.len(), 3, "{:?}", report.figures);
+    for f in &report.figures {
+        let png = image::open(f).expect("a PNG");
+        assert!(png.width() > 100 && png.height() > 100);
+    }
+    assert_eq!(report.points.len(), 1);
+    assert!((report.points[0].top1.accuracy - 6.0 / 9.0).abs() < 1e-12);
+    let html = std::fs::read_to_string(&report.html).expect("html");
+    assert!(html.contains("UNTRAINED") && html.contains("data:image/png;base64,"), "self-contained, says untrained");
+    assert!(html.contains("66.7 %"), "the top-1 accuracy is in the tables");
+
     // A second run embeds nothing: every window comes from the cache.
     let again = eval::run(&dataset, &model, &options(Some(split_path)), &out, |_, _| {}).expect("again");
     assert_eq!((again.embedded, again.from_cache), (0, 24));

@@ -105,3 +105,43 @@ fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
     let example: toml::Value = toml::from_str(&String::from_utf8_lossy(&example.stdout)).expect("the example parses");
     assert!(example.get("camera").is_some());
 }
+
+/// `eval` as a user runs it on the bundled dataset: the report and its files appear, the untrained model is named
+/// so, a second run embeds nothing, and a dataset too small for the split is refused with what to change.
+#[test]
+fn eval_on_the_bundled_dataset_writes_the_report() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("eval");
+    let run = |references: &str| {
+        agent()
+            .arg("eval")
+            .arg("--dataset")
+            .arg(workspace_root().join("tests/fixtures/dataset"))
+            .arg("--model")
+            .arg(fixture_model())
+            .arg("--out")
+            .arg(&out)
+            .args(["--references", references, "--k", "1,3"])
+            .output()
+            .expect("runs")
+    };
+    let first = run("2");
+    let stdout = String::from_utf8_lossy(&first.stdout);
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    assert!(stdout.contains("3 held-out instances against 6 references") && stdout.contains("UNTRAINED"), "{stdout}");
+    assert!(stdout.contains("9 embedded, 0 from the cache"), "{stdout}");
+    for f in ["report.html", "results.csv", "summary.json", "split.json", "manifest.json"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let figures = std::fs::read_dir(out.join("figures")).expect("figures").count();
+    assert_eq!(figures, 3, "accuracy vs rate, one heatmap, distance vs accuracy");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).expect("manifest")).expect("json");
+    assert_eq!(manifest["untrained"], true);
+    assert_eq!(manifest["model_sha256"].as_str().map(str::len), Some(64));
+    let second = run("2");
+    assert!(String::from_utf8_lossy(&second.stdout).contains("0 embedded, 9 from the cache"));
+    let refused = run("5");
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("lower --references"));
+}
