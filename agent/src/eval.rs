@@ -176,7 +176,8 @@ pub struct Accuracy {
 }
 
 impl Accuracy {
-    fn of(hits: usize, n: usize) -> Self {
+    /// `hits` of `n`, with its Wilson interval.
+    pub fn of(hits: usize, n: usize) -> Self {
         let (ci95_low, ci95_high) = wilson(hits, n);
         Self { hits, n, accuracy: if n == 0 { 0.0 } else { hits as f64 / n as f64 }, ci95_low, ci95_high }
     }

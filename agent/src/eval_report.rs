@@ -210,6 +210,79 @@ fn draw_distance_vs_accuracy(points: &[SetPoint], title: &str, out: &Path) -> Re
     Ok(fit)
 }
 
+/// Fig. 5: per operation and failure object, status accuracy of plain VLM and VLM-RAG side by side, with intervals.
+fn draw_vlm_comparison(v: &crate::eval_vlm::VlmSummary, title: &str, out: &Path) -> Result<()> {
+    use plotters::prelude::*;
+    let groups: Vec<(String, Accuracy, Accuracy)> = v
+        .operations
+        .iter()
+        .flat_map(|o| {
+            o.plain.status.iter().filter_map(move |(object, plain)| {
+                o.rag.status.get(object).map(|rag| (format!("{}/{object}", o.operation), *plain, *rag))
+            })
+        })
+        .collect();
+    let (w, h) = (900u32, 460u32);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    let text = register_font();
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let mut builder = ChartBuilder::on(&root);
+        builder.margin(20);
+        if text {
+            builder.caption(title, ("sans-serif", 14)).x_label_area_size(50).y_label_area_size(50);
+        }
+        let n = groups.len().max(1) as f64;
+        let mut chart = builder.build_cartesian_2d(-0.5f64..n - 0.5, 0f64..1.05f64).map_err(plot_err)?;
+        if text {
+            let label = |x: &f64| {
+                let i = x.round();
+                if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < groups.len() {
+                    groups[i as usize].0.clone()
+                } else {
+                    String::new()
+                }
+            };
+            chart
+                .configure_mesh()
+                .x_labels(groups.len().max(1) * 2 + 1)
+                .x_label_formatter(&label)
+                .y_desc("status accuracy")
+                .draw()
+                .map_err(plot_err)?;
+        }
+        let plain_colour = RGBColor(150, 150, 150);
+        let rag_colour = RGBColor(31, 119, 180);
+        for (i, (_, plain, rag)) in groups.iter().enumerate() {
+            for (a, colour, x0) in [(plain, plain_colour, i as f64 - 0.35), (rag, rag_colour, i as f64 + 0.02)] {
+                chart
+                    .draw_series(std::iter::once(Rectangle::new([(x0, 0.0), (x0 + 0.33, a.accuracy)], colour.filled())))
+                    .map_err(plot_err)?;
+                let xm = x0 + 0.165;
+                chart
+                    .draw_series(std::iter::once(PathElement::new(
+                        vec![(xm, a.ci95_low), (xm, a.ci95_high)],
+                        BLACK.stroke_width(1),
+                    )))
+                    .map_err(plot_err)?;
+            }
+        }
+        if text {
+            let style = ("sans-serif", 13).into_font();
+            root.draw(&Rectangle::new([(w as i32 - 220, 40), (w as i32 - 205, 52)], plain_colour.filled()))
+                .map_err(plot_err)?;
+            root.draw(&Text::new("plain VLM", (w as i32 - 200, 40), style.clone())).map_err(plot_err)?;
+            root.draw(&Rectangle::new([(w as i32 - 220, 60), (w as i32 - 205, 72)], rag_colour.filled()))
+                .map_err(plot_err)?;
+            root.draw(&Text::new("VLM-RAG", (w as i32 - 200, 60), style)).map_err(plot_err)?;
+        }
+        root.present().map_err(plot_err)?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
+    img.save(out).with_context(|| format!("writing {}", out.display()))
+}
+
 /// What the report wrote.
 pub struct Report {
     pub figures: Vec<PathBuf>,
@@ -227,7 +300,13 @@ fn esc(s: &str) -> String {
 }
 
 /// Draws the figures into `out/figures/` and writes `out/report.html`. `untrained` names the model so in every title.
-pub fn write(run: &EvalRun, model_name: &str, untrained: bool, out: &Path) -> Result<Report> {
+pub fn write(
+    run: &EvalRun,
+    vlm: Option<&crate::eval_vlm::VlmSummary>,
+    model_name: &str,
+    untrained: bool,
+    out: &Path,
+) -> Result<Report> {
     let dir = out.join("figures");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let model_label =
@@ -286,9 +365,15 @@ pub fn write(run: &EvalRun, model_name: &str, untrained: bool, out: &Path) -> Re
     let fit_path = dir.join("distance-vs-accuracy.png");
     let fit = draw_distance_vs_accuracy(&points, &format!("Mean distance vs accuracy, {model_label}"), &fit_path)?;
     figures.push(fit_path);
+    if let Some(v) = vlm {
+        let path = dir.join("vlm-vs-vlm-rag.png");
+        let title = format!("Plain VLM vs VLM-RAG ({}, k = {}), retrieval by {model_label}", v.model, v.k);
+        draw_vlm_comparison(v, &title, &path)?;
+        figures.push(path);
+    }
 
     let html = out.join("report.html");
-    std::fs::write(&html, render_html(run, &model_label, untrained, &figures, &points, fit)?)
+    std::fs::write(&html, render_html(run, vlm, &model_label, untrained, &figures, &points, fit)?)
         .with_context(|| format!("writing {}", html.display()))?;
     Ok(Report { figures, html, points, fit })
 }
@@ -306,6 +391,7 @@ fn scores_row(label: &str, s: &Scores) -> String {
 
 fn render_html(
     run: &EvalRun,
+    vlm: Option<&crate::eval_vlm::VlmSummary>,
     model_label: &str,
     untrained: bool,
     figures: &[PathBuf],
@@ -408,6 +494,45 @@ fn render_html(
     let _ = write!(h, "</table>");
     if let Some((a, b, r)) = fit {
         let _ = write!(h, "<p>Least squares: accuracy = {a:.3} + {b:.3} × distance, r = {r:.3}.</p>");
+    }
+    if let Some(v) = vlm {
+        let _ = write!(
+            h,
+            "<h2>Plain VLM vs VLM-RAG ({}, {} references)</h2><p>{} requests asked, {} from the cache; a failed or invalid \
+             answer counts as wrong ({} of them).</p><table><tr><th>operation</th><th>object</th><th>plain VLM status</th>\
+             <th>VLM-RAG status</th><th>plain sub-failure</th><th>VLM-RAG sub-failure</th></tr>",
+            esc(&v.model),
+            v.k,
+            v.asked,
+            v.from_cache,
+            v.failures.len()
+        );
+        for o in &v.operations {
+            for (object, plain) in &o.plain.status {
+                let rag = o.rag.status.get(object);
+                let (ps, rs) = (o.plain.sub_failure.get(object), o.rag.sub_failure.get(object));
+                let _ = write!(
+                    h,
+                    "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                    esc(&o.operation),
+                    esc(object),
+                    pct(plain),
+                    rag.map(pct).unwrap_or_default(),
+                    ps.map(pct).unwrap_or_default(),
+                    rs.map(pct).unwrap_or_default()
+                );
+            }
+            let _ = write!(
+                h,
+                "<tr><th colspan=\"6\">{}: VLM-RAG {:+.1} percentage points over plain VLM (mean status accuracy)</th></tr>",
+                esc(&o.operation),
+                o.difference_pp
+            );
+        }
+        let _ = write!(h, "</table>");
+        for f in &v.failures {
+            let _ = write!(h, "<p>failed: {} ({}): {}</p>", esc(&f.instance), f.mode, esc(&f.error));
+        }
     }
     let _ = write!(h, "<h2>Figures</h2>");
     for f in figures {

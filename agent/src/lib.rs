@@ -18,6 +18,7 @@ pub mod dataset;
 pub mod embedder;
 pub mod eval;
 pub mod eval_report;
+pub mod eval_vlm;
 pub mod fetch;
 pub mod intake;
 pub mod pipeline;

@@ -4,9 +4,13 @@ use anyhow::{Context, Result};
 use failrag_agent::dataset::Dataset;
 use failrag_agent::embedder::load_encoder;
 use failrag_agent::eval::{self, EvalOptions};
+use failrag_agent::eval_vlm::VlmEval;
 use failrag_clip::LoadOptions;
 use failrag_index::Metric;
+use failrag_vlm::client::{OllamaClient, Timeouts};
+use failrag_vlm::secret::Secret;
 use std::path::PathBuf;
+use std::time::Duration;
 
 /// Evaluate retrieval on a labelled dataset (the layout `index build` reads), as the paper does: per operation,
 /// scenario and rate a seeded split into references and held-out instances; each held-out instance retrieved
@@ -43,6 +47,18 @@ pub struct EvalArgs {
     unknown_margin: f32,
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL.
+    #[arg(long, requires = "vlm_model")]
+    vlm: Option<String>,
+    /// The vision model on that host (e.g. qwen2.5vl:7b).
+    #[arg(long, requires = "vlm")]
+    vlm_model: Option<String>,
+    /// References sent to VLM-RAG.
+    #[arg(long, default_value_t = 3)]
+    vlm_k: usize,
+    /// Seconds one answer may take.
+    #[arg(long, default_value_t = 300.0)]
+    vlm_timeout: f64,
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -89,8 +105,43 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "embedded": result.embedded, "from_cache": result.from_cache,
     });
     std::fs::write(args.out.join("manifest.json"), serde_json::to_vec_pretty(&manifest)?)?;
+    let vlm = match (&args.vlm, &args.vlm_model) {
+        (Some(url), Some(model)) => {
+            let timeout = Duration::try_from_secs_f64(args.vlm_timeout)
+                .ok()
+                .filter(|d| !d.is_zero())
+                .with_context(|| format!("--vlm-timeout {}: not a positive number of seconds", args.vlm_timeout))?;
+            let timeouts = Timeouts {
+                connect: Duration::from_secs(5),
+                first_byte: timeout,
+                between_chunks: timeout,
+                metadata: Duration::from_secs(10),
+            };
+            let client = OllamaClient::new(
+                url,
+                Secret::from_credentials().transpose().map_err(anyhow::Error::msg)?,
+                timeouts,
+                None,
+            )
+            .map_err(|e| anyhow::anyhow!("--vlm: {e}"))?;
+            let v = VlmEval { client, model: model.clone(), k: args.vlm_k.max(1), timeout };
+            let bar = indicatif::ProgressBar::new(0);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("{spinner} asking the VLM [{bar:30}] {pos}/{len} ({eta})")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+            );
+            let summary = failrag_agent::eval_vlm::compare(&dataset, &result, &v, &args.out, |done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })?;
+            bar.finish_and_clear();
+            Some(summary)
+        }
+        _ => None,
+    };
     let is_untrained = identity.name.contains("untrained");
-    let report = failrag_agent::eval_report::write(&result, &identity.name, is_untrained, &args.out)?;
+    let report = failrag_agent::eval_report::write(&result, vlm.as_ref(), &identity.name, is_untrained, &args.out)?;
     let untrained = if is_untrained { " (UNTRAINED model: a baseline, not CLIP)" } else { "" };
     println!(
         "{}: {} held-out instances against {} references, model {}{untrained}; {} embedded, {} from the cache",
@@ -118,6 +169,25 @@ pub fn run(args: EvalArgs) -> Result<()> {
         report.figures.len(),
         args.out.join("figures").display()
     );
+    if let Some(v) = &vlm {
+        println!(
+            "VLM {} (k = {}): {} asked, {} from the cache, {} failed",
+            v.model,
+            v.k,
+            v.asked,
+            v.from_cache,
+            v.failures.len()
+        );
+        for o in &v.operations {
+            println!(
+                "  {}: status plain VLM {:.1} %, VLM-RAG {:.1} % ({:+.1} pp)",
+                o.operation,
+                100.0 * o.plain.status_mean,
+                100.0 * o.rag.status_mean,
+                o.difference_pp
+            );
+        }
+    }
     for s in &result.summary.skipped {
         println!("skipped {}/{}/{}hz: {}", s.operation, s.scenario, s.rate_hz, s.reason);
     }

@@ -132,7 +132,7 @@ fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
 
     // The report: Fig. 4 for the operation, one heatmap per operation × rate, Fig. 7, and the page naming the
     // untrained model.
-    let report = failrag_agent::eval_report::write(&run, "clip-vit-tiny-untrained-random-init.onnx", true, &out)
+    let report = failrag_agent::eval_report::write(&run, None, "clip-vit-tiny-untrained-random-init.onnx", true, &out)
         .expect("report");
     assert_eq!(report.figures.len(), 3, "{:?}", report.figures);
     for f in &report.figures {

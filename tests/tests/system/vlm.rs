@@ -426,3 +426,102 @@ fn https_with_a_plant_ca_is_trusted_only_through_ca_file() {
     let (_, last, _) = c.tail.next_window(Duration::from_secs(30)).expect("window");
     assert_eq!(last["mode"], "vlm", "{last}");
 }
+
+/// `eval --vlm` against the emulator, whose rule is known: without references it answers `unknown` everywhere, with
+/// them the ground truth of the pixel-nearest reference. On solid-colour windows where one scenario ("lookalike") is
+/// held out with another's colour, plain VLM gets every status wrong and VLM-RAG two scenarios of three; a second
+/// run asks nothing; a `schema-violation` host counts every answer as wrong and lists it.
+#[test]
+fn eval_compares_plain_vlm_with_vlm_rag() {
+    use image::{Rgb, RgbImage};
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let op = tmp.path().join("data/pick");
+    std::fs::create_dir_all(&op).expect("mkdir");
+    std::fs::write(op.join("operation.toml"), "frames_per_window = 1\n").expect("write");
+    std::fs::write(
+        op.join("template.json"),
+        r#"{"payload": {"status": "normal | anomalous | unknown", "sub_failure": "none | dropped | tilted", "reason": ""},
+            "overall_operation": {"status": "normal | anomalous | unknown", "sub_failure": "", "reason": ""}}"#,
+    )
+    .expect("write");
+    let (red, blue, green) = ([200, 30, 30], [30, 30, 200], [30, 200, 30]);
+    for (scenario, status, sub) in
+        [("normal", "normal", "none"), ("dropped", "anomalous", "dropped"), ("lookalike", "anomalous", "tilted")]
+    {
+        let dir = op.join(scenario).join("1hz");
+        std::fs::create_dir_all(&dir).expect("mkdir");
+        let gt = format!(
+            r#"{{"payload": {{"status": "{status}", "sub_failure": "{sub}", "reason": "r"}},
+                "overall_operation": {{"status": "{status}", "sub_failure": "", "reason": "r"}}}}"#
+        );
+        std::fs::write(op.join(scenario).join("ground_truth.json"), gt).expect("write");
+        for i in 0..8 {
+            let colour = match (scenario, i) {
+                ("normal", _) => red,
+                ("dropped", _) => blue,
+                (_, 0..=4) => green,
+                _ => red,
+            };
+            RgbImage::from_pixel(64, 64, Rgb(colour)).save(dir.join(format!("i{i}.png"))).expect("png");
+        }
+    }
+    let sets: Vec<Value> = ["dropped", "lookalike", "normal"]
+        .iter()
+        .map(|s| {
+            serde_json::json!({"operation": "pick", "scenario": s, "rate_hz": 1.0,
+                "references": ["i0", "i1", "i2", "i3", "i4"], "held_out": ["i5", "i6", "i7"]})
+        })
+        .collect();
+    let split = serde_json::json!({"seed": 0, "references_per_set": 5, "skipped": [], "sets": sets});
+    let split_path = tmp.path().join("split.json");
+    std::fs::write(&split_path, split.to_string()).expect("write");
+    let emu = OllamaEmulator::start(0, &[]).expect("emulator");
+    let eval = |out: &std::path::Path, model: &str| {
+        Command::new(binary("failrag-agent").expect("agent"))
+            .arg("eval")
+            .arg("--dataset")
+            .arg(tmp.path().join("data"))
+            .arg("--model")
+            .arg(fixture_model())
+            .arg("--out")
+            .arg(out)
+            .arg("--split")
+            .arg(&split_path)
+            .args(["--k", "1", "--metric", "cosine", "--vlm", &emu.url(), "--vlm-model", model, "--vlm-k", "3"])
+            .output()
+            .expect("runs")
+    };
+    let out = tmp.path().join("out");
+    let first = eval(&out, "qwen2.5vl:7b");
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    let stdout = String::from_utf8_lossy(&first.stdout);
+    // 18 requests (9 held-out windows, two modes), of which 4 differ: identical windows with identical references
+    // are one request, asked once.
+    assert!(stdout.contains("4 asked, 14 from the cache, 0 failed"), "{stdout}");
+    assert!(stdout.contains("plain VLM 0.0 %, VLM-RAG 66.7 % (+66.7 pp)"), "{stdout}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("vlm.json")).expect("vlm.json")).expect("json");
+    let op = &summary["operations"][0];
+    for object in ["payload", "overall_operation"] {
+        assert_eq!(op["plain"]["status"][object]["hits"], 0, "{object}");
+        assert_eq!(op["rag"]["status"][object]["hits"], 6, "{object}");
+        assert_eq!(op["rag"]["status"][object]["n"], 9, "{object}");
+    }
+    // The lookalikes answered as "normal": payload's sub-failure "none" instead of "tilted"; the overall object's
+    // empty sub-failure matches.
+    assert_eq!(op["rag"]["sub_failure"]["payload"]["hits"], 6);
+    assert_eq!(op["rag"]["sub_failure"]["overall_operation"]["hits"], 9);
+    let html = std::fs::read_to_string(out.join("report.html")).expect("report");
+    assert!(html.contains("Plain VLM vs VLM-RAG") && html.contains("+66.7 percentage points"));
+    assert!(out.join("figures/vlm-vs-vlm-rag.png").is_file(), "Fig. 5");
+
+    let again = eval(&out, "qwen2.5vl:7b");
+    assert!(String::from_utf8_lossy(&again.stdout).contains("0 asked, 18 from the cache"));
+
+    let bad_out = tmp.path().join("bad");
+    let bad = eval(&bad_out, "qwen2.5vl:schema-violation");
+    assert!(bad.status.success(), "{}", String::from_utf8_lossy(&bad.stderr));
+    assert!(String::from_utf8_lossy(&bad.stdout).contains("18 failed"), "{}", String::from_utf8_lossy(&bad.stdout));
+    let html = std::fs::read_to_string(bad_out.join("report.html")).expect("report");
+    assert!(html.contains("failed: pick/lookalike/1hz/i5 (rag)"), "failures are listed");
+}
