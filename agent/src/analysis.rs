@@ -45,14 +45,7 @@ pub fn separability(index: &Index) -> Vec<Separability> {
             });
             let vectors: Vec<Vec<f32>> = entries.iter().map(|&i| index.vector(i).unwrap_or_default()).collect();
             let n = entries.len();
-            let mut distances = vec![0f32; n * n];
-            for i in 0..n {
-                for j in 0..n {
-                    distances[i * n + j] = if i == j { 0.0 } else { Metric::Cosine.distance(&vectors[i], &vectors[j]) };
-                }
-            }
-            let pairs = n * n.saturating_sub(1);
-            let mean_distance = if pairs == 0 { 0.0 } else { distances.iter().sum::<f32>() / pairs as f32 };
+            let (distances, mean_distance) = cosine_matrix(&vectors);
             let scenario_of = |k: usize| records[entries[k]].scenario.clone();
             let mut confused: BTreeMap<(String, String), usize> = BTreeMap::new();
             for i in 0..n {
@@ -82,6 +75,23 @@ pub fn separability(index: &Index) -> Vec<Separability> {
         .collect()
 }
 
+/// The row-major matrix of cosine distances between all `vectors` (0 on the diagonal), and its mean over the pairs
+/// i ≠ j (0 with fewer than two vectors).
+pub fn cosine_matrix<V: AsRef<[f32]>>(vectors: &[V]) -> (Vec<f32>, f32) {
+    let n = vectors.len();
+    let mut distances = vec![0f32; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            if i != j {
+                distances[i * n + j] = Metric::Cosine.distance(vectors[i].as_ref(), vectors[j].as_ref());
+            }
+        }
+    }
+    let pairs = n * n.saturating_sub(1);
+    let mean = if pairs == 0 { 0.0 } else { distances.iter().sum::<f32>() / pairs as f32 };
+    (distances, mean)
+}
+
 const FONT_PATHS: [&str; 2] =
     ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
 
@@ -101,6 +111,31 @@ pub(crate) fn register_font() -> bool {
     })
 }
 
+/// The drawing area [`render_png`] hands its closure.
+pub(crate) type Canvas<'a> = plotters::drawing::DrawingArea<
+    plotters::backend::BitMapBackend<'a, plotters::backend::RGBPixel>,
+    plotters::coord::Shift,
+>;
+
+/// Draws a `w` × `h` picture on a white canvas with `draw` and writes it to `out` as PNG.
+pub(crate) fn render_png(w: u32, h: u32, out: &Path, draw: impl FnOnce(&Canvas<'_>) -> Result<()>) -> Result<()> {
+    use plotters::prelude::*;
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        draw(&root)?;
+        root.present().map_err(plot_err)?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
+    img.save(out).with_context(|| format!("writing {}", out.display()))
+}
+
+/// plotters' errors, as ours.
+pub(crate) fn plot_err(e: impl std::fmt::Debug) -> anyhow::Error {
+    anyhow::anyhow!("plot: {e:?}")
+}
+
 /// Draws the distance matrix of one operation as a PNG heatmap (viridis: dark = similar, yellow = distinct).
 pub fn draw_heatmap(s: &Separability, out: &Path) -> Result<()> {
     let max = s.distances.iter().copied().fold(f32::MIN_POSITIVE, f32::max);
@@ -115,12 +150,9 @@ pub fn draw_heatmap_scaled(s: &Separability, max: f32, title: &str, out: &Path) 
     let (cell, margin_left, margin_top, legend) = ((560 / n).clamp(4, 40) as u32, 170u32, 60u32, 90u32);
     let side = cell * n as u32;
     let (w, h) = (margin_left + side + legend, margin_top + side + 20);
-    let mut buf = vec![255u8; (w * h * 3) as usize];
     let text = register_font();
     let max = max.max(f32::MIN_POSITIVE);
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+    render_png(w, h, out, |root| {
         let colour = |v: f32| ViridisRGB::get_color_normalized(v, 0.0, max);
         for i in 0..s.entries.len() {
             for j in 0..s.entries.len() {
@@ -129,43 +161,35 @@ pub fn draw_heatmap_scaled(s: &Separability, max: f32, title: &str, out: &Path) 
                     [(x, y), (x + cell as i32, y + cell as i32)],
                     colour(s.distances[i * n + j]).filled(),
                 ))
-                .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+                .map_err(plot_err)?;
             }
         }
         // Legend: the colour scale from 0 to the largest distance.
         for k in 0..side {
             let v = max * (1.0 - k as f32 / side as f32);
             let (x, y) = ((margin_left + side + 20) as i32, (margin_top + k) as i32);
-            root.draw(&Rectangle::new([(x, y), (x + 20, y + 1)], colour(v).filled()))
-                .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            root.draw(&Rectangle::new([(x, y), (x + 20, y + 1)], colour(v).filled())).map_err(plot_err)?;
         }
         if text {
             let style = ("sans-serif", 14).into_font().color(&BLACK);
-            root.draw(&Text::new(title.to_string(), (10, 8), style.clone()))
-                .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            root.draw(&Text::new(title.to_string(), (10, 8), style.clone())).map_err(plot_err)?;
             let mean = format!("mean {:.4} over {} entries", s.mean_distance, s.entries.len());
-            root.draw(&Text::new(mean, (10, 28), style.clone())).map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            root.draw(&Text::new(mean, (10, 28), style.clone())).map_err(plot_err)?;
             // One label per scenario band, at the band's first row.
             let mut prev = None;
             for (i, label) in s.labels.iter().enumerate() {
                 let scenario = label.split('/').next().unwrap_or("");
                 if prev != Some(scenario) {
                     let y = (margin_top + i as u32 * cell) as i32;
-                    root.draw(&Text::new(scenario.to_string(), (5, y), style.clone()))
-                        .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+                    root.draw(&Text::new(scenario.to_string(), (5, y), style.clone())).map_err(plot_err)?;
                     prev = Some(scenario);
                 }
             }
             let small = ("sans-serif", 12).into_font().color(&BLACK);
             let lx = (margin_left + side + 44) as i32;
-            root.draw(&Text::new(format!("{max:.3}"), (lx, margin_top as i32), small.clone()))
-                .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
-            root.draw(&Text::new("0", (lx, (margin_top + side) as i32 - 12), small))
-                .map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
+            root.draw(&Text::new(format!("{max:.3}"), (lx, margin_top as i32), small.clone())).map_err(plot_err)?;
+            root.draw(&Text::new("0", (lx, (margin_top + side) as i32 - 12), small)).map_err(plot_err)?;
         }
-        root.present().map_err(|e| anyhow::anyhow!("plot: {e:?}"))?;
-    }
-    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
-    img.save(out).with_context(|| format!("writing {}", out.display()))?;
-    Ok(())
+        Ok(())
+    })
 }

@@ -194,8 +194,13 @@ pub const THUMBNAIL_SIDE: u32 = 336;
 /// The composed image as a JPEG thumbnail.
 pub fn thumbnail_jpeg(img: &RgbImage) -> Result<Vec<u8>> {
     let small = image::imageops::resize(img, THUMBNAIL_SIDE, THUMBNAIL_SIDE, image::imageops::FilterType::Triangle);
+    Ok(encode_jpeg(&small, 85)?)
+}
+
+/// An image as JPEG file bytes (what the index stores and the VLM is sent).
+pub fn encode_jpeg(image: &RgbImage, quality: u8) -> Result<Vec<u8>, image::ImageError> {
     let mut out = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85).encode_image(&small)?;
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality).encode_image(image)?;
     Ok(out)
 }
 

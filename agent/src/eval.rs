@@ -281,46 +281,61 @@ pub struct EvalRun {
     pub from_cache: usize,
 }
 
-/// The cache of embeddings in the output folder: one JSON line per composed window, appended as they are made.
-struct EmbeddingCache {
+/// A cache in the output folder: one JSON line per entry, appended as entries are made, so that an interrupted run
+/// keeps what it had. Used for the windows' embeddings and for the VLM's answers.
+pub(crate) struct JsonlCache<V> {
     path: PathBuf,
-    vectors: HashMap<String, Vec<f32>>,
+    entries: HashMap<String, V>,
 }
 
 #[derive(Serialize, Deserialize)]
-struct CacheLine {
+struct CacheLine<V> {
     key: String,
-    vector: Vec<f32>,
+    value: V,
 }
 
-impl EmbeddingCache {
-    fn open(path: PathBuf) -> Result<Self> {
-        let mut vectors = HashMap::new();
+impl<V: Serialize + serde::de::DeserializeOwned + Clone> JsonlCache<V> {
+    /// Reads the file if there is one; lines that do not parse (a line cut by an interrupted run) or that `keep`
+    /// refuses are dropped, and their entries made again.
+    pub(crate) fn open(path: PathBuf, keep: impl Fn(&V) -> bool) -> Result<Self> {
+        let mut entries = HashMap::new();
         if let Ok(file) = std::fs::File::open(&path) {
             for line in std::io::BufReader::new(file).lines() {
                 let line = line.with_context(|| format!("reading {}", path.display()))?;
-                // A line cut by an interrupted run is dropped; its window is embedded again.
-                if let Ok(l) = serde_json::from_str::<CacheLine>(&line) {
-                    if l.vector.iter().all(|v| v.is_finite()) {
-                        vectors.insert(l.key, l.vector);
+                if let Ok(l) = serde_json::from_str::<CacheLine<V>>(&line) {
+                    if keep(&l.value) {
+                        entries.insert(l.key, l.value);
                     }
                 }
             }
         }
-        Ok(Self { path, vectors })
+        Ok(Self { path, entries })
     }
 
-    fn store(&mut self, key: String, vector: &[f32]) -> Result<()> {
+    pub(crate) fn get(&self, key: &str) -> Option<&V> {
+        self.entries.get(key)
+    }
+
+    pub(crate) fn store(&mut self, key: String, value: V) -> Result<()> {
         let mut file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(&self.path)
             .with_context(|| format!("opening {}", self.path.display()))?;
-        let line = serde_json::to_string(&CacheLine { key: key.clone(), vector: vector.to_vec() })?;
+        let line = serde_json::to_string(&CacheLine { key: key.clone(), value: value.clone() })?;
         writeln!(file, "{line}").with_context(|| format!("writing {}", self.path.display()))?;
-        self.vectors.insert(key, vector.to_vec());
+        self.entries.insert(key, value);
         Ok(())
     }
+}
+
+/// Each operation's answer template, parsed once.
+pub(crate) fn templates(dataset: &Dataset) -> Result<HashMap<&str, AnswerTemplate>> {
+    dataset
+        .operations
+        .iter()
+        .map(|o| Ok((o.name.as_str(), AnswerTemplate::parse(&o.template_json).map_err(anyhow::Error::msg)?)))
+        .collect()
 }
 
 /// The cache key of an instance: the model, the composition, and the bytes of every image it is made of.
@@ -368,7 +383,8 @@ pub fn run(
     std::fs::write(out.join("split.json"), serde_json::to_vec_pretty(&split)?)?;
 
     let identity = embedder.identity();
-    let mut cache = EmbeddingCache::open(out.join("cache/embeddings.jsonl"))?;
+    let mut cache: JsonlCache<Vec<f32>> =
+        JsonlCache::open(out.join("cache/embeddings.jsonl"), |v: &Vec<f32>| v.iter().all(|x| x.is_finite()))?;
     let role = |r: &EntryRecord| -> Option<bool> {
         let set = split.sets.iter().find(|s| {
             s.operation == r.operation && s.scenario == r.scenario && s.rate_hz.to_bits() == r.rate_hz.to_bits()
@@ -389,7 +405,7 @@ pub fn run(
         let settings =
             dataset.composition(&inst.record.operation).context("instance of an operation without settings")?;
         let key = cache_key(&identity.sha256, settings, inst)?;
-        let v = match cache.vectors.get(&key) {
+        let v = match cache.get(&key) {
             Some(v) => {
                 from_cache += 1;
                 v.clone()
@@ -400,7 +416,7 @@ pub fn run(
                 let v = embedder.embed(&img).with_context(|| {
                     format!("embedding {}/{}/{}hz/{}", r.operation, r.scenario, r.rate_hz, r.instance)
                 })?;
-                cache.store(key, &v)?;
+                cache.store(key, v.clone())?;
                 embedded += 1;
                 v
             }
@@ -420,11 +436,7 @@ pub fn run(
     writer.finish()?;
     let index = Index::open(&index_path).with_context(|| format!("opening {}", index_path.display()))?;
 
-    let templates: HashMap<&str, AnswerTemplate> = dataset
-        .operations
-        .iter()
-        .map(|o| Ok((o.name.as_str(), AnswerTemplate::parse(&o.template_json).map_err(anyhow::Error::msg)?)))
-        .collect::<Result<_>>()?;
+    let templates = templates(dataset)?;
     let k_max = options.ks.iter().copied().max().unwrap_or(1);
     let mut results = Vec::new();
     for ((inst, is_ref), v) in used.iter().zip(&vectors) {

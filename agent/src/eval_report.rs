@@ -3,7 +3,7 @@
 //! colour scale (Fig. 6), and mean distance against accuracy with a least-squares line (Fig. 7); and `report.html`,
 //! one self-contained page (the PNGs inlined) with the tables.
 
-use crate::analysis::{draw_heatmap_scaled, register_font, Separability};
+use crate::analysis::{cosine_matrix, draw_heatmap_scaled, plot_err, register_font, render_png, Separability};
 use crate::eval::{Accuracy, EvalRun, Scores};
 use anyhow::{Context, Result};
 use base64::Engine;
@@ -11,10 +11,6 @@ use failrag_index::Metric;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-
-fn plot_err(e: impl std::fmt::Debug) -> anyhow::Error {
-    anyhow::anyhow!("plot: {e:?}")
-}
 
 /// One (operation, rate) group of windows: its mean pairwise cosine distance, and top-1 accuracy (cosine, smallest k).
 #[derive(Debug, Clone, serde::Serialize)]
@@ -36,17 +32,9 @@ fn distance_matrix(run: &EvalRun, operation: &str, rate_hz: f32) -> Separability
         })
         .collect();
     rows.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.cmp(&b.1)));
+    let vectors: Vec<&Vec<f32>> = rows.iter().map(|r| r.2).collect();
+    let (distances, mean_distance) = cosine_matrix(&vectors);
     let n = rows.len();
-    let mut distances = vec![0f32; n * n];
-    for i in 0..n {
-        for j in 0..n {
-            if i != j {
-                distances[i * n + j] = Metric::Cosine.distance(rows[i].2, rows[j].2);
-            }
-        }
-    }
-    let pairs = n * n.saturating_sub(1);
-    let mean_distance = if pairs == 0 { 0.0 } else { distances.iter().sum::<f32>() / pairs as f32 };
     let mut scenarios: Vec<String> = rows.iter().map(|r| r.0.clone()).collect();
     scenarios.dedup();
     Separability {
@@ -93,13 +81,10 @@ fn draw_accuracy_vs_rate(
         r
     };
     let (w, h) = (900u32, 440u32);
-    let mut buf = vec![255u8; (w * h * 3) as usize];
     let text = register_font();
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(plot_err)?;
+    render_png(w, h, out, |root| {
         let x_max = rates.len().max(1) as f64 - 0.5;
-        let mut builder = ChartBuilder::on(&root);
+        let mut builder = ChartBuilder::on(root);
         builder.margin(20);
         if text {
             builder
@@ -161,10 +146,8 @@ fn draw_accuracy_vs_rate(
                 .draw()
                 .map_err(plot_err)?;
         }
-        root.present().map_err(plot_err)?;
-    }
-    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
-    img.save(out).with_context(|| format!("writing {}", out.display()))
+        Ok(())
+    })
 }
 
 /// Fig. 7: mean cosine distance of each operation × rate against its top-1 accuracy, with the least-squares line.
@@ -174,12 +157,9 @@ fn draw_distance_vs_accuracy(points: &[SetPoint], title: &str, out: &Path) -> Re
     let fit = least_squares(&xy);
     let x_max = xy.iter().map(|p| p.0).fold(1e-6, f64::max) * 1.1;
     let (w, h) = (900u32, 440u32);
-    let mut buf = vec![255u8; (w * h * 3) as usize];
     let text = register_font();
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(plot_err)?;
-        let mut builder = ChartBuilder::on(&root);
+    render_png(w, h, out, |root| {
+        let mut builder = ChartBuilder::on(root);
         builder.margin(20);
         if text {
             let r = fit.map(|f| format!(", r = {:.2}", f.2)).unwrap_or_default();
@@ -203,10 +183,8 @@ fn draw_distance_vs_accuracy(points: &[SetPoint], title: &str, out: &Path) -> Re
                 )))
                 .map_err(plot_err)?;
         }
-        root.present().map_err(plot_err)?;
-    }
-    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
-    img.save(out).with_context(|| format!("writing {}", out.display()))?;
+        Ok(())
+    })?;
     Ok(fit)
 }
 
@@ -223,12 +201,9 @@ fn draw_vlm_comparison(v: &crate::eval_vlm::VlmSummary, title: &str, out: &Path)
         })
         .collect();
     let (w, h) = (900u32, 460u32);
-    let mut buf = vec![255u8; (w * h * 3) as usize];
     let text = register_font();
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(plot_err)?;
-        let mut builder = ChartBuilder::on(&root);
+    render_png(w, h, out, |root| {
+        let mut builder = ChartBuilder::on(root);
         builder.margin(20);
         if text {
             builder.caption(title, ("sans-serif", 14)).x_label_area_size(50).y_label_area_size(50);
@@ -277,10 +252,8 @@ fn draw_vlm_comparison(v: &crate::eval_vlm::VlmSummary, title: &str, out: &Path)
                 .map_err(plot_err)?;
             root.draw(&Text::new("VLM-RAG", (w as i32 - 200, 60), style)).map_err(plot_err)?;
         }
-        root.present().map_err(plot_err)?;
-    }
-    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
-    img.save(out).with_context(|| format!("writing {}", out.display()))
+        Ok(())
+    })
 }
 
 /// What the report wrote.

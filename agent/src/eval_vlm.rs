@@ -6,18 +6,16 @@
 //! invalid answer counts as wrong for every object and is listed. Answers are cached per request body in
 //! `OUT/cache/vlm.jsonl`, so a rerun or a resume asks nothing twice.
 
-use crate::dataset::{instance_image, thumbnail_jpeg, Dataset};
-use crate::eval::{Accuracy, EvalRun};
+use crate::dataset::{encode_jpeg, instance_image, thumbnail_jpeg, Dataset};
+use crate::eval::{templates, Accuracy, EvalRun, JsonlCache};
 use crate::retrieve::retrieve;
 use anyhow::{Context, Result};
 use failrag_index::{Index, Metric};
 use failrag_vlm::client::{chat_body, ChatOptions, OllamaClient};
 use failrag_vlm::prompt::{self, ReferenceExample, WindowDescription};
-use failrag_vlm::AnswerTemplate;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use sha2::{Digest, Sha256};
-use std::collections::{BTreeMap, HashMap};
-use std::io::{BufRead, Write};
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -68,43 +66,6 @@ pub struct VlmSummary {
     pub from_cache: usize,
 }
 
-#[derive(Serialize, Deserialize)]
-struct CachedAnswer {
-    key: String,
-    /// The answer's text, or the error.
-    answer: Result<String, String>,
-}
-
-struct AnswerCache {
-    path: std::path::PathBuf,
-    answers: HashMap<String, Result<String, String>>,
-}
-
-impl AnswerCache {
-    fn open(path: std::path::PathBuf) -> Self {
-        let mut answers = HashMap::new();
-        if let Ok(f) = std::fs::File::open(&path) {
-            for line in std::io::BufReader::new(f).lines().map_while(Result::ok) {
-                if let Ok(c) = serde_json::from_str::<CachedAnswer>(&line) {
-                    answers.insert(c.key, c.answer);
-                }
-            }
-        }
-        Self { path, answers }
-    }
-
-    fn store(&mut self, key: String, answer: Result<String, String>) -> Result<()> {
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&self.path)
-            .with_context(|| format!("opening {}", self.path.display()))?;
-        writeln!(f, "{}", serde_json::to_string(&CachedAnswer { key: key.clone(), answer: answer.clone() })?)?;
-        self.answers.insert(key, answer);
-        Ok(())
-    }
-}
-
 /// Per failure object: ((status hits, n), (sub-failure hits, n)).
 type Tally = BTreeMap<String, ((usize, usize), (usize, usize))>;
 
@@ -127,12 +88,9 @@ pub fn compare(
 ) -> Result<VlmSummary> {
     let index_path = out.join("cache/references.fidx");
     let index = Index::open(&index_path).with_context(|| format!("opening {}", index_path.display()))?;
-    let mut cache = AnswerCache::open(out.join("cache/vlm.jsonl"));
-    let templates: HashMap<&str, AnswerTemplate> = dataset
-        .operations
-        .iter()
-        .map(|o| Ok((o.name.as_str(), AnswerTemplate::parse(&o.template_json).map_err(anyhow::Error::msg)?)))
-        .collect::<Result<_>>()?;
+    // The answer's text, or why there is none.
+    let mut cache: JsonlCache<Result<String, String>> = JsonlCache::open(out.join("cache/vlm.jsonl"), |_| true)?;
+    let templates = templates(dataset)?;
     let options = ChatOptions { temperature: 0.0, num_ctx: 8192, num_predict: 512, keep_alive: "10m".into() };
     let mut tally: BTreeMap<(String, &'static str), Tally> = BTreeMap::new();
     let (mut failures, mut asked, mut from_cache) = (Vec::new(), 0, 0);
@@ -149,11 +107,7 @@ pub fn compare(
             .context("a held-out instance missing from the dataset")?;
         let settings = dataset.composition(&record.operation).context("operation without settings")?;
         let image = instance_image(inst, settings)?;
-        let jpeg = {
-            let mut out = Vec::new();
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85).encode_image(&image)?;
-            out
-        };
+        let jpeg = encode_jpeg(&image, 85)?;
         let refs = retrieve(&index, vector, &record.operation, record.rate_hz, vlm.k, Metric::Cosine);
         let mut examples = Vec::new();
         for r in &refs {
@@ -180,7 +134,7 @@ pub fn compare(
             let messages = prompt::messages("", template, &window, jpeg.clone(), context);
             let body = chat_body(&vlm.model, &messages, &template.json_schema(), &options);
             let key: String = Sha256::digest(&body).iter().map(|b| format!("{b:02x}")).collect();
-            let answer = match cache.answers.get(&key) {
+            let answer = match cache.get(&key) {
                 Some(a) => {
                     from_cache += 1;
                     a.clone()

@@ -98,7 +98,7 @@ fn refine(vlm: &CameraVlm, job: &VlmJob, queue: &mut Queue<'_>) -> Outcome {
         Ok(n) => n,
         Err((state, detail)) => return Outcome::NoAnswer { state, detail, requests: 0 },
     };
-    let jpeg = match encode_jpeg(&job.image, vlm.jpeg_quality) {
+    let jpeg = match crate::dataset::encode_jpeg(&job.image, vlm.jpeg_quality) {
         Ok(j) => j,
         // Cannot happen for an RGB image in memory; recorded rather than unwrapped.
         Err(e) => {
@@ -259,10 +259,4 @@ fn finish(camera: &str, vlm: &CameraVlm, job: VlmJob, outcome: Outcome, publish:
         }
     }
     publish(v, job.last_capture_mono_ns);
-}
-
-fn encode_jpeg(image: &image::RgbImage, quality: u8) -> Result<Vec<u8>, image::ImageError> {
-    let mut out = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality).encode_image(image)?;
-    Ok(out)
 }

@@ -80,12 +80,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         ks: args.k.clone(),
         unknown_margin: args.unknown_margin,
     };
-    let bar = indicatif::ProgressBar::new(0);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} embedding [{bar:30}] {pos}/{len} ({eta})")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
+    let bar = super::progress_bar(0, "embedding");
     let result = eval::run(&dataset, &embedder, &options, &args.out, |done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);
@@ -125,12 +120,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             )
             .map_err(|e| anyhow::anyhow!("--vlm: {e}"))?;
             let v = VlmEval { client, model: model.clone(), k: args.vlm_k.max(1), timeout };
-            let bar = indicatif::ProgressBar::new(0);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template("{spinner} asking the VLM [{bar:30}] {pos}/{len} ({eta})")
-                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                    .progress_chars("=> "),
-            );
+            let bar = super::progress_bar(0, "asking the VLM");
             let summary = failrag_agent::eval_vlm::compare(&dataset, &result, &v, &args.out, |done, total| {
                 bar.set_length(total as u64);
                 bar.set_position(done as u64);

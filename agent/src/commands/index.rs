@@ -82,12 +82,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             }
             let ds = Dataset::scan(&dataset)?;
             let embedder = load_encoder(&model, threads, &LoadOptions::default())?;
-            let bar = indicatif::ProgressBar::new(ds.instances.len() as u64);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template("{spinner} embedding [{bar:30}] {pos}/{len} {msg} ({eta})")
-                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                    .progress_chars("=> "),
-            );
+            let bar = super::progress_bar(ds.instances.len() as u64, "embedding");
             let element = if f16 { failrag_index::ElementType::F16 } else { failrag_index::ElementType::F32 };
             build_index(&ds, &embedder, &out, element, |rec| {
                 bar.set_message(format!("{}/{}/{}", rec.operation, rec.scenario, rec.instance));
