@@ -116,9 +116,8 @@ pub fn draw_split(dataset: &Dataset, references: usize, seed: u64) -> Split {
             let j = (rng.next() % (i as u64 + 1)) as usize;
             names.swap(i, j);
         }
-        let held_out = names.split_off(references);
+        let mut held_out = names.split_off(references);
         names.sort();
-        let mut held_out = held_out;
         held_out.sort();
         sets.push(SplitSet { operation, scenario, rate_hz, references: names, held_out });
     }
@@ -270,11 +269,23 @@ pub struct Summary {
     pub macro_averages: Vec<MacroSummary>,
 }
 
+/// One window of the evaluation.
+#[derive(Debug, Clone)]
+pub struct Window {
+    /// Its position in `Dataset::instances`.
+    pub instance: usize,
+    pub record: EntryRecord,
+    pub is_reference: bool,
+    pub vector: Vec<f32>,
+}
+
 /// What a run produced.
 pub struct EvalRun {
     pub split: Split,
-    /// Every window used, with whether it is a reference, and its embedding (for the report's figures).
-    pub windows: Vec<(EntryRecord, bool, Vec<f32>)>,
+    /// Every window used, in the dataset's order.
+    pub windows: Vec<Window>,
+    /// Entry i of `OUT/cache/references.fidx` is `dataset.instances[reference_instances[i]]`.
+    pub reference_instances: Vec<usize>,
     pub results: Vec<InstanceResult>,
     pub summary: Summary,
     pub embedded: usize,
@@ -385,23 +396,28 @@ pub fn run(
     let identity = embedder.identity();
     let mut cache: JsonlCache<Vec<f32>> =
         JsonlCache::open(out.join("cache/embeddings.jsonl"), |v: &Vec<f32>| v.iter().all(|x| x.is_finite()))?;
-    let role = |r: &EntryRecord| -> Option<bool> {
-        let set = split.sets.iter().find(|s| {
-            s.operation == r.operation && s.scenario == r.scenario && s.rate_hz.to_bits() == r.rate_hz.to_bits()
-        })?;
-        if set.references.contains(&r.instance) {
-            Some(true)
-        } else if set.held_out.contains(&r.instance) {
-            Some(false)
-        } else {
-            None
+    // (operation, scenario, rate, instance) -> whether it is a reference; instances the split does not name are unused.
+    let mut role: HashMap<(&str, &str, u32, &str), bool> = HashMap::new();
+    for s in &split.sets {
+        for (names, is_ref) in [(&s.references, true), (&s.held_out, false)] {
+            for name in names {
+                role.insert((&s.operation, &s.scenario, s.rate_hz.to_bits(), name), is_ref);
+            }
         }
-    };
-    let used: Vec<(&InstanceSource, bool)> =
-        dataset.instances.iter().filter_map(|i| role(&i.record).map(|is_ref| (i, is_ref))).collect();
+    }
+    let used: Vec<(usize, &InstanceSource, bool)> = dataset
+        .instances
+        .iter()
+        .enumerate()
+        .filter_map(|(n, i)| {
+            let r = &i.record;
+            role.get(&(r.operation.as_str(), r.scenario.as_str(), r.rate_hz.to_bits(), r.instance.as_str()))
+                .map(|&is_ref| (n, i, is_ref))
+        })
+        .collect();
     let (mut embedded, mut from_cache) = (0, 0);
     let mut vectors: Vec<Vec<f32>> = Vec::with_capacity(used.len());
-    for (done, (inst, _)) in used.iter().enumerate() {
+    for (done, (_, inst, _)) in used.iter().enumerate() {
         let settings =
             dataset.composition(&inst.record.operation).context("instance of an operation without settings")?;
         let key = cache_key(&identity.sha256, settings, inst)?;
@@ -428,9 +444,11 @@ pub fn run(
     // The references as an index file, searched exactly as the agent searches its index.
     let index_path = out.join("cache/references.fidx");
     let mut writer = IndexWriter::create(&index_path, identity.clone(), dataset.operations.clone(), ElementType::F32)?;
-    for ((inst, is_ref), v) in used.iter().zip(&vectors) {
+    let mut reference_instances = Vec::new();
+    for ((n, inst, is_ref), v) in used.iter().zip(&vectors) {
         if *is_ref {
             writer.push(inst.record.clone(), v, None)?;
+            reference_instances.push(*n);
         }
     }
     writer.finish()?;
@@ -439,7 +457,7 @@ pub fn run(
     let templates = templates(dataset)?;
     let k_max = options.ks.iter().copied().max().unwrap_or(1);
     let mut results = Vec::new();
-    for ((inst, is_ref), v) in used.iter().zip(&vectors) {
+    for ((_, inst, is_ref), v) in used.iter().zip(&vectors) {
         if *is_ref {
             continue;
         }
@@ -479,8 +497,17 @@ pub fn run(
     let summary = summarise(&identity.name, &identity.sha256, &split, &results, &options.metrics, &options.ks);
     write_csv(&out.join("results.csv"), &results)?;
     std::fs::write(out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
-    let windows = used.iter().zip(vectors).map(|((inst, is_ref), v)| (inst.record.clone(), *is_ref, v)).collect();
-    Ok(EvalRun { split, windows, results, summary, embedded, from_cache })
+    let windows = used
+        .iter()
+        .zip(vectors)
+        .map(|((n, inst, is_ref), vector)| Window {
+            instance: *n,
+            record: inst.record.clone(),
+            is_reference: *is_ref,
+            vector,
+        })
+        .collect();
+    Ok(EvalRun { split, windows, reference_instances, results, summary, embedded, from_cache })
 }
 
 fn summarise(

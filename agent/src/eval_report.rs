@@ -26,9 +26,10 @@ fn distance_matrix(run: &EvalRun, operation: &str, rate_hz: f32) -> Separability
     let mut rows: Vec<(String, String, &Vec<f32>)> = run
         .windows
         .iter()
-        .filter(|(r, _, _)| r.operation == operation && r.rate_hz == rate_hz)
-        .map(|(r, is_ref, v)| {
-            (r.scenario.clone(), format!("{}/{}", if *is_ref { "ref" } else { "held" }, r.instance), v)
+        .filter(|w| w.record.operation == operation && w.record.rate_hz == rate_hz)
+        .map(|w| {
+            let role = if w.is_reference { "ref" } else { "held" };
+            (w.record.scenario.clone(), format!("{role}/{}", w.record.instance), &w.vector)
         })
         .collect();
     rows.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.cmp(&b.1)));
@@ -307,7 +308,8 @@ pub fn write(
     }
     // Fig. 6: one heatmap per operation × rate on one colour scale.
     let mut matrices = Vec::new();
-    let mut sets: Vec<(String, f32)> = run.windows.iter().map(|(r, _, _)| (r.operation.clone(), r.rate_hz)).collect();
+    let mut sets: Vec<(String, f32)> =
+        run.windows.iter().map(|w| (w.record.operation.clone(), w.record.rate_hz)).collect();
     sets.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
     sets.dedup();
     for (op, rate) in &sets {

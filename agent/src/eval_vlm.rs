@@ -15,7 +15,7 @@ use failrag_vlm::client::{chat_body, ChatOptions, OllamaClient};
 use failrag_vlm::prompt::{self, ReferenceExample, WindowDescription};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -94,17 +94,16 @@ pub fn compare(
     let options = ChatOptions { temperature: 0.0, num_ctx: 8192, num_predict: 512, keep_alive: "10m".into() };
     let mut tally: BTreeMap<(String, &'static str), Tally> = BTreeMap::new();
     let (mut failures, mut asked, mut from_cache) = (Vec::new(), 0, 0);
-    let held: Vec<_> = run.windows.iter().filter(|(_, is_ref, _)| !is_ref).collect();
+    let held: Vec<_> = run.windows.iter().filter(|w| !w.is_reference).collect();
     let total = held.len() * 2;
     let mut done = 0;
-    for (record, _, vector) in held {
+    // A reference's thumbnail, made once however many held-out windows it serves.
+    let mut thumbnails: HashMap<u32, Vec<u8>> = HashMap::new();
+    for w in held {
+        let (record, vector) = (&w.record, &w.vector);
         let template = templates.get(record.operation.as_str()).context("instance of an unknown operation")?;
         let truth = template.parse_ground_truth(&record.ground_truth_json).map_err(anyhow::Error::msg)?;
-        let inst = dataset
-            .instances
-            .iter()
-            .find(|i| &i.record == record)
-            .context("a held-out instance missing from the dataset")?;
+        let inst = &dataset.instances[w.instance];
         let settings = dataset.composition(&record.operation).context("operation without settings")?;
         let image = instance_image(inst, settings)?;
         let jpeg = encode_jpeg(&image, 85)?;
@@ -112,9 +111,15 @@ pub fn compare(
         let mut examples = Vec::new();
         for r in &refs {
             let rec = &index.records()[r.entry as usize];
-            let ref_inst =
-                dataset.instances.iter().find(|i| &i.record == rec).context("reference not in the dataset")?;
-            let thumb = thumbnail_jpeg(&instance_image(ref_inst, settings)?)?;
+            let thumb = match thumbnails.get(&r.entry) {
+                Some(t) => t.clone(),
+                None => {
+                    let n = *run.reference_instances.get(r.entry as usize).context("reference outside the index")?;
+                    let t = thumbnail_jpeg(&instance_image(&dataset.instances[n], settings)?)?;
+                    thumbnails.insert(r.entry, t.clone());
+                    t
+                }
+            };
             examples.push(ReferenceExample {
                 scenario: r.scenario.clone(),
                 distance: r.distance,
