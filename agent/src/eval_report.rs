@@ -67,6 +67,18 @@ pub fn least_squares(points: &[(f64, f64)]) -> Option<(f64, f64, f64)> {
     Some((my - b * mx, b, r))
 }
 
+/// The x-axis labels of a chart whose categories sit at 0, 1, 2, …: `names[i]` at i, nothing between.
+fn category_label(names: &[String]) -> impl Fn(&f64) -> String + '_ {
+    move |x: &f64| {
+        let i = x.round();
+        if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < names.len() {
+            names[i as usize].clone()
+        } else {
+            String::new()
+        }
+    }
+}
+
 /// Fig. 4 of one operation: top-1 accuracy against rate, one line per metric, with 95 % intervals.
 fn draw_accuracy_vs_rate(
     operation: &str,
@@ -95,14 +107,8 @@ fn draw_accuracy_vs_rate(
         }
         let mut chart = builder.build_cartesian_2d(-0.5f64..x_max, 0f64..1.05f64).map_err(plot_err)?;
         if text {
-            let rate_label = |x: &f64| {
-                let i = x.round();
-                if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < rates.len() {
-                    format!("{} Hz", rates[i as usize])
-                } else {
-                    String::new()
-                }
-            };
+            let names: Vec<String> = rates.iter().map(|r| format!("{r} Hz")).collect();
+            let rate_label = category_label(&names);
             chart
                 .configure_mesh()
                 .x_labels(rates.len().max(1) * 2 + 1)
@@ -212,14 +218,8 @@ fn draw_vlm_comparison(v: &crate::eval_vlm::VlmSummary, title: &str, out: &Path)
         let n = groups.len().max(1) as f64;
         let mut chart = builder.build_cartesian_2d(-0.5f64..n - 0.5, 0f64..1.05f64).map_err(plot_err)?;
         if text {
-            let label = |x: &f64| {
-                let i = x.round();
-                if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < groups.len() {
-                    groups[i as usize].0.clone()
-                } else {
-                    String::new()
-                }
-            };
+            let names: Vec<String> = groups.iter().map(|g| g.0.clone()).collect();
+            let label = category_label(&names);
             chart
                 .configure_mesh()
                 .x_labels(groups.len().max(1) * 2 + 1)

@@ -87,12 +87,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
     })?;
     bar.finish_and_clear();
     let identity = embedder.identity();
+    // The fixtures' and the bench's random-weight encoders say so in their file names.
+    let is_untrained = identity.name.contains("untrained");
     let manifest = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>(),
         "version": env!("CARGO_PKG_VERSION"),
         "dataset": args.dataset.display().to_string(),
         "model": identity.name, "model_sha256": identity.sha256,
-        "untrained": identity.name.contains("untrained"),
+        "untrained": is_untrained,
         "seed": args.seed, "references_per_set": args.references,
         "split": args.split.as_ref().map(|p| p.display().to_string()),
         "k": args.k, "metrics": args.metric, "unknown_margin": args.unknown_margin,
@@ -130,7 +132,6 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         _ => None,
     };
-    let is_untrained = identity.name.contains("untrained");
     let report = failrag_agent::eval_report::write(&result, vlm.as_ref(), &identity.name, is_untrained, &args.out)?;
     let untrained = if is_untrained { " (UNTRAINED model: a baseline, not CLIP)" } else { "" };
     println!(
