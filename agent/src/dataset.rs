@@ -3,7 +3,8 @@
 //! ```text
 //! DATASET/
 //!   <operation>/
-//!     operation.toml          frames_per_window = 8   (optional: canvas_side = 448)
+//!     operation.toml          frames_per_window = 8   (optional: canvas_side = 448, and a
+//!                             [frames_per_rate] table, e.g. "2hz" = 25, for rates whose windows hold another N)
 //!     template.json           the operation's answer template
 //!     <scenario>/
 //!       ground_truth.json     the template filled for this scenario
@@ -15,7 +16,10 @@
 use crate::compose::{compose, plan_composition, DEFAULT_CANVAS_SIDE};
 use crate::embedder::Embedder;
 use anyhow::{bail, Context, Result};
-use failrag_index::{CompositionSettings, ElementType, EntryRecord, IndexWriter, OperationSettings};
+use failrag_index::{
+    same_rate, CompositionSettings, ElementType, Embeddings, EntryRecord, IndexSettings, IndexWriter,
+    OperationSettings, RateComposition,
+};
 use failrag_vlm::AnswerTemplate;
 use image::RgbImage;
 use serde::Deserialize;
@@ -27,6 +31,33 @@ struct OperationFile {
     frames_per_window: u32,
     #[serde(default)]
     canvas_side: Option<u32>,
+    /// N for the rates named here (rate folder names), `frames_per_window` for the others.
+    #[serde(default)]
+    frames_per_rate: std::collections::BTreeMap<String, u32>,
+}
+
+impl OperationFile {
+    /// The rates of `frames_per_rate`, parsed and checked.
+    fn per_rate(&self, op: &str) -> Result<Vec<(f32, u32)>> {
+        let mut out: Vec<(f32, u32)> = Vec::new();
+        for (name, &n) in &self.frames_per_rate {
+            let rate = parse_rate(name)
+                .with_context(|| format!("operation {op}: frames_per_rate key {name:?} is not a rate like 2hz"))?;
+            check_frames(op, n).with_context(|| format!("frames_per_rate.{name}"))?;
+            if out.iter().any(|(r, _)| same_rate(*r, rate)) {
+                bail!("operation {op}: frames_per_rate names {name} twice");
+            }
+            out.push((rate, n));
+        }
+        Ok(out)
+    }
+}
+
+fn check_frames(op: &str, n: u32) -> Result<()> {
+    if !(1..=crate::compose::MAX_FRAMES_PER_WINDOW as u32).contains(&n) {
+        bail!("operation {op}: frames per window must be 1..=25, got {n}");
+    }
+    Ok(())
 }
 
 /// One instance to embed.
@@ -45,7 +76,10 @@ pub enum InstanceKind {
 /// The dataset, read and checked, before any embedding.
 #[derive(Debug)]
 pub struct Dataset {
+    /// Each operation with the composition of its `frames_per_window`.
     pub operations: Vec<OperationSettings>,
+    /// The compositions of the rates that `frames_per_rate` gives another N.
+    pub rate_compositions: Vec<RateComposition>,
     pub instances: Vec<InstanceSource>,
 }
 
@@ -78,6 +112,7 @@ impl Dataset {
     /// Reads the layout and checks every template and ground truth, without decoding frames.
     pub fn scan(root: &Path) -> Result<Self> {
         let mut operations = Vec::new();
+        let mut rate_compositions = Vec::new();
         let mut instances = Vec::new();
         for op_dir in sorted_dirs(root)? {
             let op = name_of(&op_dir);
@@ -86,15 +121,17 @@ impl Dataset {
                     .with_context(|| format!("operation {op}: reading operation.toml"))?,
             )
             .with_context(|| format!("operation {op}: parsing operation.toml"))?;
-            if !(1..=crate::compose::MAX_FRAMES_PER_WINDOW as u32).contains(&op_file.frames_per_window) {
-                bail!("operation {op}: frames_per_window must be 1..=25, got {}", op_file.frames_per_window);
-            }
+            check_frames(&op, op_file.frames_per_window).context("frames_per_window")?;
+            let per_rate = op_file.per_rate(&op)?;
+            let frames_at = |rate: f32| {
+                per_rate.iter().find(|(r, _)| same_rate(*r, rate)).map_or(op_file.frames_per_window, |(_, n)| *n)
+            };
+            let mut rates_seen: Vec<f32> = Vec::new();
             let template_json = std::fs::read_to_string(op_dir.join("template.json"))
                 .with_context(|| format!("operation {op}: reading template.json"))?;
             let template = AnswerTemplate::parse(&template_json)
                 .map_err(anyhow::Error::msg)
                 .with_context(|| format!("operation {op}: template.json"))?;
-            let n = op_file.frames_per_window as usize;
             let mut first_frame: Option<PathBuf> = None;
             for sc_dir in sorted_dirs(&op_dir)? {
                 let scenario = name_of(&sc_dir);
@@ -110,6 +147,10 @@ impl Dataset {
                     let rate_hz = parse_rate(&rate_name).with_context(|| {
                         format!("{op}/{scenario}/{rate_name}: rate folders are named like 2hz or 0.5hz")
                     })?;
+                    let n = frames_at(rate_hz) as usize;
+                    if !rates_seen.iter().any(|r| same_rate(*r, rate_hz)) {
+                        rates_seen.push(rate_hz);
+                    }
                     let mut entries: Vec<PathBuf> =
                         std::fs::read_dir(&rate_dir)?.filter_map(|e| e.ok().map(|e| e.path())).collect();
                     entries.sort();
@@ -161,18 +202,37 @@ impl Dataset {
                 Some(p) => read_image(p)?.dimensions(),
                 None => (4, 3),
             };
-            let composition =
-                plan_composition(op_file.frames_per_window, w, h, op_file.canvas_side.unwrap_or(DEFAULT_CANVAS_SIDE));
+            let canvas_side = op_file.canvas_side.unwrap_or(DEFAULT_CANVAS_SIDE);
+            for &(rate_hz, n) in &per_rate {
+                if !rates_seen.iter().any(|r| same_rate(*r, rate_hz)) {
+                    bail!("operation {op}: operation.toml gives frames_per_rate for {rate_hz} Hz, but no scenario has that rate");
+                }
+                if n != op_file.frames_per_window {
+                    let composition = plan_composition(n, w, h, canvas_side);
+                    rate_compositions.push(RateComposition { operation: op.clone(), rate_hz, composition });
+                }
+            }
+            let composition = plan_composition(op_file.frames_per_window, w, h, canvas_side);
             operations.push(OperationSettings { name: op, template_json, composition });
         }
         if instances.is_empty() {
             bail!("dataset {} holds no instances (see 'Dataset layout' in docs/operator-manual.md)", root.display());
         }
-        Ok(Self { operations, instances })
+        Ok(Self { operations, rate_compositions, instances })
     }
 
-    pub fn composition(&self, operation: &str) -> Option<&CompositionSettings> {
-        self.operations.iter().find(|o| o.name == operation).map(|o| &o.composition)
+    /// How windows of `operation` at `rate_hz` are composed: as [`failrag_index::Index::composition`] will say.
+    pub fn composition(&self, operation: &str, rate_hz: f32) -> Option<&CompositionSettings> {
+        let per_rate =
+            self.rate_compositions.iter().find(|rc| rc.operation == operation && same_rate(rc.rate_hz, rate_hz));
+        per_rate
+            .map(|rc| &rc.composition)
+            .or_else(|| self.operations.iter().find(|o| o.name == operation).map(|o| &o.composition))
+    }
+
+    /// The composition of an instance's window.
+    pub fn composition_of(&self, record: &EntryRecord) -> Result<&CompositionSettings> {
+        self.composition(&record.operation, record.rate_hz).context("instance of an operation without settings")
     }
 }
 
@@ -211,14 +271,15 @@ pub fn build_index(
     embedder: &dyn Embedder,
     out: &Path,
     element: ElementType,
+    embeddings: Embeddings,
     mut progress: impl FnMut(&EntryRecord),
 ) -> Result<()> {
-    let mut writer = IndexWriter::create(out, embedder.identity(), dataset.operations.clone(), element)?;
+    let settings = IndexSettings { embeddings, rate_compositions: dataset.rate_compositions.clone() };
+    let mut writer =
+        IndexWriter::create(out, embedder.identity(), dataset.operations.clone(), element)?.with_settings(settings)?;
     for inst in &dataset.instances {
-        let settings =
-            dataset.composition(&inst.record.operation).context("instance of an operation without settings")?;
-        let img = instance_image(inst, settings)?;
-        let v = embedder.embed(&img).with_context(|| {
+        let img = instance_image(inst, dataset.composition_of(&inst.record)?)?;
+        let v = embedder.embed(&img, embeddings).with_context(|| {
             format!("embedding {}/{}/{}", inst.record.operation, inst.record.scenario, inst.record.instance)
         })?;
         writer.push(inst.record.clone(), &v, Some(&thumbnail_jpeg(&img)?))?;
@@ -262,6 +323,31 @@ mod tests {
         let ds = Dataset::scan(dir.path()).expect("valid");
         assert_eq!(ds.instances.len(), 1);
         assert_eq!(ds.instances[0].record.rate_hz, 2.0);
-        assert_eq!(ds.composition("pick").expect("settings").frames_per_window, 2);
+        assert_eq!(ds.composition("pick", 2.0).expect("settings").frames_per_window, 2);
+
+        // Another N at one rate: that rate's instances need that many frames, the others keep the default.
+        std::fs::create_dir_all(op.join("normal/0.5hz/i0")).expect("mkdir");
+        for f in 0..2 {
+            RgbImage::new(8, 6).save(op.join(format!("normal/0.5hz/i0/f{f}.png"))).expect("save");
+        }
+        std::fs::write(op.join("operation.toml"), "frames_per_window = 2\n[frames_per_rate]\n\"2hz\" = 3\n")
+            .expect("write");
+        let err = format!("{:#}", Dataset::scan(dir.path()).expect_err("2 Hz needs 3"));
+        assert!(err.contains("2hz/i0") && err.contains("needs 3"), "{err}");
+        RgbImage::new(8, 6).save(op.join("normal/2hz/i0/f2.png")).expect("save");
+        let ds = Dataset::scan(dir.path()).expect("valid");
+        assert_eq!(ds.composition("pick", 2.0).map(|c| c.frames_per_window), Some(3));
+        assert_eq!(ds.composition("pick", 0.5).map(|c| c.frames_per_window), Some(2));
+        assert_eq!(ds.rate_compositions.len(), 1);
+        for (toml, want) in [
+            ("frames_per_window = 2\n[frames_per_rate]\n\"3hz\" = 4\n", "no scenario has that rate"),
+            ("frames_per_window = 2\n[frames_per_rate]\n\"fast\" = 4\n", "not a rate"),
+            ("frames_per_window = 2\n[frames_per_rate]\n\"2hz\" = 40\n", "1..=25"),
+            ("frames_per_window = 2\n[frames_per_rate]\n\"2hz\" = 3\n\"2.0hz\" = 3\n", "twice"),
+        ] {
+            std::fs::write(op.join("operation.toml"), toml).expect("write");
+            let err = format!("{:#}", Dataset::scan(dir.path()).expect_err(toml));
+            assert!(err.contains(want), "{toml}: {err}");
+        }
     }
 }

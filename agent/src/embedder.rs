@@ -3,21 +3,26 @@
 
 use anyhow::{Context, Result};
 use failrag_clip::{ClipEncoder, EncoderIdentity, LoadOptions};
-use failrag_index::ModelIdentity;
+use failrag_index::{Embeddings, ModelIdentity};
 use image::RgbImage;
 use std::path::Path;
 use std::time::Instant;
 
-/// Turns one image into one L2-normalised embedding. Implementations are shared between camera pipelines.
+/// Turns one image into one embedding. Implementations are shared between camera pipelines.
 pub trait Embedder: Send + Sync {
-    fn embed(&self, image: &RgbImage) -> Result<Vec<f32>>;
+    /// The encoder's output, unscaled.
+    fn embed_raw(&self, image: &RgbImage) -> Result<Vec<f32>>;
     /// The model as the index records it.
     fn identity(&self) -> ModelIdentity;
+    /// The embedding prepared as an index with `embeddings` stores it (unit length, or raw).
+    fn embed(&self, image: &RgbImage, embeddings: Embeddings) -> Result<Vec<f32>> {
+        Ok(embeddings.prepare(self.embed_raw(image)?))
+    }
 }
 
 impl Embedder for ClipEncoder {
-    fn embed(&self, image: &RgbImage) -> Result<Vec<f32>> {
-        Ok(ClipEncoder::embed(self, image)?)
+    fn embed_raw(&self, image: &RgbImage) -> Result<Vec<f32>> {
+        Ok(ClipEncoder::embed_raw(self, image)?)
     }
 
     fn identity(&self) -> ModelIdentity {

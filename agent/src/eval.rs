@@ -6,15 +6,16 @@
 //! failure object its status and sub-failure. Every accuracy carries a 95 % Wilson interval: with 3 held-out
 //! instances per set a bare percentage says little.
 //!
-//! Each instance's composed window is embedded once per model and kept in `OUT/cache/embeddings.jsonl`, keyed by the
-//! model's digest, the composition and the image files' digests, so another metric, k or split costs no embedding and
-//! an interrupted run resumes where it stopped.
+//! Each instance's composed window (composed with the N of its rate) is embedded once per model and its raw output
+//! kept in `OUT/cache/embeddings.jsonl`, keyed by the model's digest, the composition and the image files' digests, so
+//! another metric, k, split or embeddings setting (unit or raw vectors) costs no embedding and an interrupted run
+//! resumes where it stopped.
 
 use crate::dataset::{instance_image, Dataset, InstanceKind, InstanceSource};
 use crate::embedder::Embedder;
 use crate::retrieve::{retrieve, vote};
 use anyhow::{bail, Context, Result};
-use failrag_index::{ElementType, EntryRecord, Index, IndexWriter, Metric};
+use failrag_index::{ElementType, Embeddings, EntryRecord, Index, IndexSettings, IndexWriter, Metric};
 use failrag_ipc::Status;
 use failrag_vlm::AnswerTemplate;
 use serde::{Deserialize, Serialize};
@@ -35,6 +36,8 @@ pub struct EvalOptions {
     pub ks: Vec<usize>,
     /// As the agent's `unknown_margin`: the vote's objects the runner-up disagrees on within it become `unknown`.
     pub unknown_margin: f32,
+    /// Unit-length vectors (as the agent's default index) or the encoder's raw output.
+    pub embeddings: Embeddings,
 }
 
 /// One {operation, scenario, rate} set of the split.
@@ -189,6 +192,8 @@ pub struct InstanceResult {
     pub rate_hz: f32,
     pub scenario: String,
     pub instance: String,
+    /// N, the frames of the window at this rate.
+    pub frames_per_window: u32,
     pub metric: String,
     pub k: usize,
     pub top1_scenario: String,
@@ -260,8 +265,10 @@ pub struct MacroSummary {
 pub struct Summary {
     pub model: String,
     pub model_sha256: String,
-    /// Vectors as the agent stores and queries them (L2-normalised): on unit vectors cosine, L2 and dot rank alike.
+    /// `unit` (L2-normalised, on which cosine, L2 and dot rank alike) or `raw` (the encoder's output).
     pub embeddings: &'static str,
+    /// The frames per window of each operation's rates.
+    pub frames_per_window: Vec<(String, f32, u32)>,
     pub held_out: usize,
     pub references: usize,
     pub skipped: Vec<SkippedSet>,
@@ -349,9 +356,11 @@ pub(crate) fn templates(dataset: &Dataset) -> Result<HashMap<&str, AnswerTemplat
         .collect()
 }
 
-/// The cache key of an instance: the model, the composition, and the bytes of every image it is made of.
+/// The cache key of an instance: the model, the composition, and the bytes of every image it is made of. The cache
+/// holds the encoder's raw output (the tag keeps lines of the earlier, normalised cache from matching).
 fn cache_key(model_sha256: &str, composition: &impl Serialize, inst: &InstanceSource) -> Result<String> {
     let mut h = Sha256::new();
+    h.update(b"raw encoder output\0");
     h.update(model_sha256.as_bytes());
     h.update(serde_json::to_vec(composition)?);
     let files: Vec<&PathBuf> = match &inst.kind {
@@ -418,10 +427,9 @@ pub fn run(
     let (mut embedded, mut from_cache) = (0, 0);
     let mut vectors: Vec<Vec<f32>> = Vec::with_capacity(used.len());
     for (done, (_, inst, _)) in used.iter().enumerate() {
-        let settings =
-            dataset.composition(&inst.record.operation).context("instance of an operation without settings")?;
+        let settings = dataset.composition_of(&inst.record)?;
         let key = cache_key(&identity.sha256, settings, inst)?;
-        let v = match cache.get(&key) {
+        let raw = match cache.get(&key) {
             Some(v) => {
                 from_cache += 1;
                 v.clone()
@@ -429,7 +437,7 @@ pub fn run(
             None => {
                 let r = &inst.record;
                 let img = instance_image(inst, settings)?;
-                let v = embedder.embed(&img).with_context(|| {
+                let v = embedder.embed_raw(&img).with_context(|| {
                     format!("embedding {}/{}/{}hz/{}", r.operation, r.scenario, r.rate_hz, r.instance)
                 })?;
                 cache.store(key, v.clone())?;
@@ -437,13 +445,16 @@ pub fn run(
                 v
             }
         };
-        vectors.push(v);
+        vectors.push(options.embeddings.prepare(raw));
         progress(done + 1, used.len());
     }
 
     // The references as an index file, searched exactly as the agent searches its index.
     let index_path = out.join("cache/references.fidx");
-    let mut writer = IndexWriter::create(&index_path, identity.clone(), dataset.operations.clone(), ElementType::F32)?;
+    let settings =
+        IndexSettings { embeddings: options.embeddings, rate_compositions: dataset.rate_compositions.clone() };
+    let mut writer = IndexWriter::create(&index_path, identity.clone(), dataset.operations.clone(), ElementType::F32)?
+        .with_settings(settings)?;
     let mut reference_instances = Vec::new();
     for ((n, inst, is_ref), v) in used.iter().zip(&vectors) {
         if *is_ref {
@@ -464,6 +475,7 @@ pub fn run(
         let r = &inst.record;
         let template = templates.get(r.operation.as_str()).context("instance of an unknown operation")?;
         let truth = template.parse_ground_truth(&r.ground_truth_json).map_err(anyhow::Error::msg)?;
+        let frames_per_window = dataset.composition_of(r)?.frames_per_window;
         for &metric in &options.metrics {
             let all = retrieve(&index, v, &r.operation, r.rate_hz, k_max, metric);
             for &k in &options.ks {
@@ -484,6 +496,7 @@ pub fn run(
                     rate_hz: r.rate_hz,
                     scenario: r.scenario.clone(),
                     instance: r.instance.clone(),
+                    frames_per_window,
                     metric: metric.name().to_string(),
                     k,
                     top1_scenario: top1.map(|t| t.scenario.clone()).unwrap_or_default(),
@@ -494,7 +507,17 @@ pub fn run(
             }
         }
     }
-    let summary = summarise(&identity.name, &identity.sha256, &split, &results, &options.metrics, &options.ks);
+    let mut summary = summarise(&identity.name, &identity.sha256, &split, &results, &options.metrics, &options.ks);
+    summary.embeddings = options.embeddings.name();
+    summary.frames_per_window = split
+        .sets
+        .iter()
+        .filter_map(|s| {
+            Some((s.operation.clone(), s.rate_hz, dataset.composition(&s.operation, s.rate_hz)?.frames_per_window))
+        })
+        .collect();
+    summary.frames_per_window.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    summary.frames_per_window.dedup();
     write_csv(&out.join("results.csv"), &results)?;
     std::fs::write(out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
     let windows = used
@@ -581,7 +604,8 @@ fn summarise(
     Summary {
         model: model.to_string(),
         model_sha256: sha.to_string(),
-        embeddings: "l2-normalised",
+        embeddings: Embeddings::Unit.name(),
+        frames_per_window: Vec::new(),
         held_out,
         references,
         skipped: split.skipped.clone(),
@@ -601,13 +625,14 @@ fn csv_field(s: &str) -> String {
 
 fn write_csv(path: &Path, results: &[InstanceResult]) -> Result<()> {
     let mut out = String::from(
-        "operation,rate_hz,scenario,instance,metric,k,top1_scenario,top1_distance,vote_scenario,object,true_status,predicted_status,true_sub_failure,predicted_sub_failure\n",
+        "operation,rate_hz,frames_per_window,scenario,instance,metric,k,top1_scenario,top1_distance,vote_scenario,object,true_status,predicted_status,true_sub_failure,predicted_sub_failure\n",
     );
     for r in results {
         for (name, (want, got, want_sub, got_sub)) in &r.objects {
             let row = [
                 r.operation.clone(),
                 r.rate_hz.to_string(),
+                r.frames_per_window.to_string(),
                 r.scenario.clone(),
                 r.instance.clone(),
                 r.metric.clone(),

@@ -353,6 +353,16 @@ pub fn write(
     Ok(Report { figures, html, points, fit })
 }
 
+/// What the report says about the vectors it ranked.
+fn embeddings_sentence(embeddings: &str) -> &'static str {
+    if embeddings == failrag_index::Embeddings::Raw.name() {
+        "embeddings <b>raw</b> (the encoder's output, unscaled): cosine, L2 and dot rank differently, as in the paper"
+    } else {
+        "embeddings <b>unit</b> (scaled to length 1, the agent's default): cosine, L2 and dot rank alike (L2² = 2 − 2·cos), \
+         so their rows agree by construction; run with <code>--embeddings raw</code> to compare the metrics"
+    }
+}
+
 fn scores_row(label: &str, s: &Scores) -> String {
     let status: Vec<String> = s.status.iter().map(|(o, a)| format!("{}: {}", esc(o), pct(a))).collect();
     format!(
@@ -392,13 +402,18 @@ fn render_html(
     }
     let _ = write!(
         h,
-        "<p>Model SHA-256 <code>{}</code>. {} held-out instances retrieved against {} references; embeddings {} (on unit \
-         vectors cosine, L2 and dot rank alike). Every accuracy is given with its 95&nbsp;% Wilson interval and hits/n.</p>",
+        "<p>Model SHA-256 <code>{}</code>. {} held-out instances retrieved against {} references; {}. Every accuracy \
+         is given with its 95&nbsp;% Wilson interval and hits/n.</p>",
         esc(&s.model_sha256),
         s.held_out,
         s.references,
-        s.embeddings
+        embeddings_sentence(s.embeddings)
     );
+    let n_per_rate: Vec<String> =
+        s.frames_per_window.iter().map(|(op, rate, n)| format!("{} at {rate} Hz: N = {n}", esc(op))).collect();
+    if !n_per_rate.is_empty() {
+        let _ = write!(h, "<p>Frames per window: {}.</p>", n_per_rate.join("; "));
+    }
     if !s.skipped.is_empty() {
         let _ = write!(h, "<p>Skipped sets:</p><ul>");
         for k in &s.skipped {

@@ -104,7 +104,7 @@ pub fn compare(
         let template = templates.get(record.operation.as_str()).context("instance of an unknown operation")?;
         let truth = template.parse_ground_truth(&record.ground_truth_json).map_err(anyhow::Error::msg)?;
         let inst = &dataset.instances[w.instance];
-        let settings = dataset.composition(&record.operation).context("operation without settings")?;
+        let settings = dataset.composition_of(record)?;
         let image = instance_image(inst, settings)?;
         let jpeg = encode_jpeg(&image, 85)?;
         let refs = retrieve(&index, vector, &record.operation, record.rate_hz, vlm.k, Metric::Cosine);

@@ -21,7 +21,7 @@ use crate::retrieve::{retrieve, vote};
 use crate::vlm_stage::{CameraVlm, VlmJob};
 use anyhow::{bail, Context, Result};
 use crossbeam_channel::Receiver as DropOldestReceiver;
-use failrag_index::{CompositionSettings, Index};
+use failrag_index::{CompositionSettings, Embeddings, Index};
 use failrag_ipc::verdict::VERDICT_SCHEMA_VERSION;
 use failrag_ipc::{clock, IndexIdentity, Mode, StageLatencies, Status, Verdict, VlmOutcome, VlmState, WindowSpan};
 use failrag_vlm::overall_status;
@@ -191,6 +191,7 @@ type Outgoing = (Verdict, u64);
 pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     let index = shared.index.current();
     let composition = composition_for(&index, &camera)?;
+    let embeddings = index.embeddings();
     let vlm = camera_vlm(shared, &index, &camera)?;
     drop(index);
     let n = composition.frames_per_window as usize;
@@ -225,12 +226,12 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
         vlm,
     };
     threads.push(spawn_retriever(retriever, shared, &counters, emb_rx, verdicts_tx, jobs_tx)?);
-    threads.push(spawn_embedder(&name, shared, &counters, images_rx, emb_tx)?);
+    threads.push(spawn_embedder(&name, shared, embeddings, &counters, images_rx, emb_tx)?);
     threads.push(spawn_compositor(&name, composition.clone(), windows_rx, images_tx)?);
     threads.push(spawn_planner(&name, n, camera.rate_hz, &counters, frames_rx, windows_tx)?);
     threads.push(spawn_intake(&name, camera.rate_hz, shared, &counters, frames_tx)?);
     tracing::info!(camera = %name, operation = %camera.operation, rate_hz = camera.rate_hz,
-        frames_per_window = n, grid = %format!("{}x{}", composition.columns, composition.rows), "pipeline started");
+        frames_per_window = n, embeddings = embeddings.name(), grid = %format!("{}x{}", composition.columns, composition.rows), "pipeline started");
     Ok(CameraPipeline { camera: name, counters, threads })
 }
 
@@ -297,10 +298,12 @@ fn spawn_compositor(
     })
 }
 
-/// Stage 4: the composed image through the encoder.
+/// Stage 4: the composed image through the encoder, prepared as the index's vectors are (the reloader refuses an
+/// index prepared otherwise).
 fn spawn_embedder(
     camera: &str,
     shared: &Shared,
+    embeddings: Embeddings,
     counters: &Arc<PipelineCounters>,
     images_rx: DropOldestReceiver<Composed>,
     emb_tx: DropOldestSender<Embedded>,
@@ -309,7 +312,7 @@ fn spawn_embedder(
     spawn("embedder", camera, move || {
         for composed in images_rx.iter() {
             let t = Instant::now();
-            match embedder.embed(&composed.image) {
+            match embedder.embed(&composed.image, embeddings) {
                 Ok(embedding) => emb_tx.send(Embedded { composed, embedding, embed_ms: ms_since(t) }),
                 Err(e) => {
                     c.stage_errors.fetch_add(1, Ordering::Relaxed);

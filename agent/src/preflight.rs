@@ -4,33 +4,42 @@
 
 use crate::config::{AgentConfig, CameraConfig, OperationConfig};
 use anyhow::{bail, Context, Result};
-use failrag_index::{CompositionSettings, Index};
+use failrag_index::{same_rate, CompositionSettings, Index};
 use failrag_vlm::AnswerTemplate;
 use std::path::Path;
 
-/// Checks that the index can serve `camera` and returns the operation's composition.
+/// Checks that the index can serve `camera` and returns the composition of its operation at its rate.
 pub fn composition_for(index: &Index, camera: &CameraConfig) -> Result<CompositionSettings> {
-    let op = index.meta().operation(&camera.operation).with_context(|| {
+    if index.meta().operation(&camera.operation).is_none() {
         let known: Vec<&str> = index.meta().operations.iter().map(|o| o.name.as_str()).collect();
-        format!(
+        bail!(
             "camera {}: operation {:?} is not in the index (it has: {})",
             camera.name,
             camera.operation,
             known.join(", ")
-        )
-    })?;
+        );
+    }
     let rates: Vec<f32> =
         index.records().iter().filter(|e| e.operation == camera.operation).map(|e| e.rate_hz).collect();
-    if !rates.iter().any(|r| (r - camera.rate_hz).abs() <= 1e-4 * r.max(1.0)) {
+    if !rates.iter().any(|r| same_rate(*r, camera.rate_hz)) {
+        let mut distinct: Vec<f32> = Vec::new();
+        rates.iter().for_each(|r| {
+            if !distinct.iter().any(|d| same_rate(*d, *r)) {
+                distinct.push(*r)
+            }
+        });
         bail!(
             "camera {}: the index has no {:?} entries at {} Hz (it has {:?})",
             camera.name,
             camera.operation,
             camera.rate_hz,
-            rates
+            distinct
         );
     }
-    Ok(op.composition.clone())
+    index
+        .composition(&camera.operation, camera.rate_hz)
+        .cloned()
+        .with_context(|| format!("camera {}: no composition for {:?}", camera.name, camera.operation))
 }
 
 /// The answer template of `operation`: the config's, else the index's. A config template must name the same failure

@@ -100,6 +100,13 @@ impl IndexReloader {
         let new = Index::open(&self.path).with_context(|| format!("opening {}", self.path.display()))?;
         new.check_model(&self.model_sha256)?;
         let old = self.slot.current();
+        if new.embeddings() != old.embeddings() {
+            bail!(
+                "the new index holds {} embeddings, the running one {}; that needs a restart",
+                new.embeddings().name(),
+                old.embeddings().name()
+            );
+        }
         for camera in &self.cameras {
             let now = composition_for(&new, camera)?;
             let before = composition_for(&old, camera)?;

@@ -335,12 +335,17 @@ impl ClipEncoder {
 
     /// The L2-normalised embedding of `image` after CLIP's preprocessing ([`to_clip_tensor`](crate::to_clip_tensor)).
     pub fn embed(&self, image: &RgbImage) -> Result<Vec<f32>> {
+        Ok(l2_normalise(self.embed_raw(image)?))
+    }
+
+    /// The model's output for `image` after CLIP's preprocessing, unscaled; an error if any value is not finite.
+    pub fn embed_raw(&self, image: &RgbImage) -> Result<Vec<f32>> {
         let data = crate::preprocess::to_clip_tensor(image, self.identity.input_size);
         let raw = self.run_preprocessed(data)?;
         if raw.iter().any(|v| !v.is_finite()) {
             return Err(ClipError::Inference("the model produced a non-finite embedding".into()));
         }
-        Ok(l2_normalise(raw))
+        Ok(raw)
     }
 
     /// Runs the model on an already preprocessed 1×3×S×S tensor and returns the raw (unnormalised) output.

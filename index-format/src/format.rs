@@ -4,7 +4,8 @@ use serde::{Deserialize, Serialize};
 
 pub const MAGIC: &[u8; 8] = b"FAILRAGX";
 pub const FORMAT_MAJOR: u16 = 1;
-pub const FORMAT_MINOR: u16 = 0;
+/// 1: the optional settings section (raw embeddings, per-rate compositions).
+pub const FORMAT_MINOR: u16 = 1;
 /// Fixed header; the section table follows at [`HEADER_LEN`].
 pub const HEADER_LEN: usize = 64;
 pub const SECTION_ENTRY_LEN: usize = 32;
@@ -74,6 +75,10 @@ pub mod kind {
     pub const NORMS: u32 = 4;
     /// Optional: a JPEG thumbnail per entry, the examples the VLM stage sends.
     pub const THUMBNAILS: u32 = 5;
+    /// postcard [`super::IndexSettings`] (since 1.1): how the vectors were prepared and the per-rate compositions.
+    /// Absent means the defaults; marked required when its content is not the default, so a 1.0 reader refuses a
+    /// file it would otherwise query wrongly.
+    pub const SETTINGS: u32 = 6;
 
     pub fn name(kind: u32) -> &'static str {
         match kind {
@@ -82,6 +87,7 @@ pub mod kind {
             VECTORS => "vectors",
             NORMS => "norms",
             THUMBNAILS => "thumbnails",
+            SETTINGS => "settings",
             _ => "unknown",
         }
     }
@@ -146,6 +152,70 @@ pub struct EntryRecord {
 pub struct IndexMeta {
     pub model: ModelIdentity,
     pub operations: Vec<OperationSettings>,
+}
+
+/// How the stored vectors relate to the encoder's output. Queries must be prepared the same way.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Embeddings {
+    /// Scaled to unit L2 norm (the default). On unit vectors cosine, L2 and dot rank identically (L2² = 2 − 2·cos).
+    #[default]
+    Unit,
+    /// The encoder's output as it is: the metrics differ, as in the method's paper.
+    Raw,
+}
+
+impl Embeddings {
+    pub const ALL: [Self; 2] = [Self::Unit, Self::Raw];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Unit => "unit",
+            Self::Raw => "raw",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|e| e.name() == text.trim().to_ascii_lowercase())
+    }
+
+    /// The encoder's output `raw` as this index stores it and must be queried with. A zero vector stays zero.
+    pub fn prepare(self, mut raw: Vec<f32>) -> Vec<f32> {
+        if self == Self::Unit {
+            let norm = raw.iter().map(|v| (*v as f64) * (*v as f64)).sum::<f64>().sqrt();
+            if norm > 0.0 {
+                raw.iter_mut().for_each(|v| *v = (*v as f64 / norm) as f32);
+            }
+        }
+        raw
+    }
+}
+
+/// The composition of one operation at one sampling rate, where it differs from the operation's own (the method's
+/// paper uses more frames per window at higher rates).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RateComposition {
+    pub operation: String,
+    pub rate_hz: f32,
+    pub composition: CompositionSettings,
+}
+
+/// The settings section.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct IndexSettings {
+    pub embeddings: Embeddings,
+    pub rate_compositions: Vec<RateComposition>,
+}
+
+impl IndexSettings {
+    /// A reader that ignores this section would use such a file wrongly.
+    pub fn is_default(&self) -> bool {
+        self.embeddings == Embeddings::Unit && self.rate_compositions.is_empty()
+    }
+}
+
+/// Whether two sampling rates are the same rate (rates are written in folder names and configs as decimals).
+pub fn same_rate(a: f32, b: f32) -> bool {
+    (a - b).abs() <= 1e-4 * a.abs().max(b.abs()).max(1.0)
 }
 
 impl IndexMeta {

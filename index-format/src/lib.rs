@@ -1,7 +1,7 @@
 //! `.fidx`: the memory-mapped binary embedding index of labelled failure scenarios.
 //!
-//! One file holds, for every labelled instance (operation / scenario / sampling rate / instance), its L2-normalised
-//! embedding (f32 or f16), a record with its ground-truth JSON and optionally a JPEG thumbnail; plus the identity of
+//! One file holds, for every labelled instance (operation / scenario / sampling rate / instance), its embedding
+//! (f32 or f16; L2-normalised unless built raw), a record with its ground-truth JSON and optionally a JPEG thumbnail; plus the identity of
 //! the embedding model that made the vectors and the exact composition settings of each operation, so that live
 //! windows are composed and embedded exactly as the index entries were. Layout: `FORMAT.md` beside this crate.
 //!
@@ -18,8 +18,8 @@ mod writer;
 mod tests;
 
 pub use format::{
-    kind, CompositionSettings, ElementType, EntryRecord, IndexMeta, ModelIdentity, OperationSettings, FLAG_REQUIRED,
-    FORMAT_MAJOR, FORMAT_MINOR, MAGIC,
+    kind, same_rate, CompositionSettings, ElementType, Embeddings, EntryRecord, IndexMeta, IndexSettings,
+    ModelIdentity, OperationSettings, RateComposition, FLAG_REQUIRED, FORMAT_MAJOR, FORMAT_MINOR, MAGIC,
 };
 pub use reader::{Index, IndexError, Vectors};
 pub use search::{Hit, Metric, SearchFilter};

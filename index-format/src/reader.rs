@@ -55,6 +55,10 @@ pub enum IndexError {
     UnknownOperation { entry: usize, operation: String },
     #[error("operation {operation:?} has impossible composition settings: {why}")]
     BadComposition { operation: String, why: &'static str },
+    #[error("the settings give a composition to operation {operation:?}, which has no settings")]
+    UnknownRateOperation { operation: String },
+    #[error("the settings give operation {operation:?} two compositions for {rate_hz} Hz")]
+    DuplicateRate { operation: String, rate_hz: f32 },
     #[error("entry {entry} has a non-finite norm")]
     BadNorm { entry: usize },
     #[error("thumbnail table is inconsistent at entry {entry}")]
@@ -80,6 +84,7 @@ pub struct Index {
     path: PathBuf,
     map: Mmap,
     meta: IndexMeta,
+    settings: IndexSettings,
     records: Vec<EntryRecord>,
     element: ElementType,
     dim: usize,
@@ -264,6 +269,25 @@ impl Index {
             check_composition(&op.composition)
                 .map_err(|why| IndexError::BadComposition { operation: op.name.clone(), why })?;
         }
+        let settings: IndexSettings = match find(kind::SETTINGS) {
+            Some(e) => postcard::from_bytes(&b[e.range.clone()])
+                .map_err(|source| IndexError::Decode { section: "settings", source })?,
+            None => IndexSettings::default(),
+        };
+        for (i, rc) in settings.rate_compositions.iter().enumerate() {
+            let operation = rc.operation.clone();
+            if meta.operation(&rc.operation).is_none() {
+                return Err(IndexError::UnknownRateOperation { operation });
+            }
+            if !rc.rate_hz.is_finite() || rc.rate_hz <= 0.0 {
+                return Err(IndexError::BadComposition { operation, why: "a per-rate composition at no valid rate" });
+            }
+            check_composition(&rc.composition).map_err(|why| IndexError::BadComposition { operation, why })?;
+            let earlier = &settings.rate_compositions[..i];
+            if earlier.iter().any(|e| e.operation == rc.operation && same_rate(e.rate_hz, rc.rate_hz)) {
+                return Err(IndexError::DuplicateRate { operation: rc.operation.clone(), rate_hz: rc.rate_hz });
+            }
+        }
         let mut entry_operation = Vec::with_capacity(records.len());
         let mut entry_rate = Vec::with_capacity(records.len());
         for (entry, r) in records.iter().enumerate() {
@@ -285,6 +309,7 @@ impl Index {
             path,
             map,
             meta,
+            settings,
             records,
             element,
             dim: dim as usize,
@@ -397,6 +422,24 @@ impl Index {
 
     pub fn meta(&self) -> &IndexMeta {
         &self.meta
+    }
+    /// The settings section (the defaults for a file without one).
+    pub fn settings(&self) -> &IndexSettings {
+        &self.settings
+    }
+    /// How queries must be prepared to be compared with the stored vectors.
+    pub fn embeddings(&self) -> Embeddings {
+        self.settings.embeddings
+    }
+    /// How windows of `operation` sampled at `rate_hz` are composed: the rate's own composition if the index has one,
+    /// else the operation's.
+    pub fn composition(&self, operation: &str, rate_hz: f32) -> Option<&CompositionSettings> {
+        let per_rate = self
+            .settings
+            .rate_compositions
+            .iter()
+            .find(|rc| rc.operation == operation && same_rate(rc.rate_hz, rate_hz));
+        per_rate.map(|rc| &rc.composition).or_else(|| self.meta.operation(operation).map(|o| &o.composition))
     }
     pub fn records(&self) -> &[EntryRecord] {
         &self.records

@@ -108,9 +108,8 @@ impl Index {
         };
         let rate = filter.rate_hz;
         let (ops, rates) = (&self.entry_operation, &self.entry_rate);
-        let keep = |i: usize| {
-            op.is_none_or(|o| ops[i] == o) && rate.is_none_or(|r| (rates[i] - r).abs() <= 1e-4 * r.abs().max(1.0))
-        };
+        let keep =
+            |i: usize| op.is_none_or(|o| ops[i] == o) && rate.is_none_or(|r| crate::format::same_rate(rates[i], r));
         let q_norm = kernels::dot(query, query).sqrt();
         let norms = self.norms();
         let kernel = if metric == Metric::L2 { Kernel::L2Squared } else { Kernel::Dot };

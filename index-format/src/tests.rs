@@ -260,6 +260,108 @@ fn impossible_composition_settings_are_refused() {
     assert!(matches!(Index::open(&p), Err(IndexError::BadComposition { .. })));
 }
 
+fn per_rate_settings() -> IndexSettings {
+    let mut comp = operations()[0].composition.clone();
+    comp.frames_per_window = 9;
+    comp.columns = 3;
+    comp.rows = 3;
+    comp.tile_width = 100;
+    comp.tile_height = 75;
+    IndexSettings {
+        embeddings: Embeddings::Raw,
+        rate_compositions: vec![RateComposition { operation: "pick".into(), rate_hz: 2.0, composition: comp }],
+    }
+}
+
+fn write_with_settings(path: &Path, settings: IndexSettings) -> Result<(), WriteError> {
+    let w = IndexWriter::create(path, model(4), operations(), ElementType::F32)?;
+    let mut w = w.with_settings(settings)?;
+    w.push(record("pick", "s", 2.0), &[3.0, 0.0, 0.0, 0.0], None)?;
+    w.push(record("pick", "s", 0.5), &[0.0, 2.0, 0.0, 0.0], None)?;
+    w.finish()
+}
+
+#[test]
+fn settings_round_trip_and_default_to_unit_vectors_and_one_composition() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("s.fidx");
+    write_with_settings(&p, per_rate_settings()).expect("write");
+    let idx = Index::open(&p).expect("open");
+    assert_eq!(idx.minor_version(), FORMAT_MINOR);
+    assert_eq!(idx.embeddings(), Embeddings::Raw);
+    assert_eq!(idx.settings(), &per_rate_settings());
+    assert_eq!(idx.composition("pick", 2.0).map(|c| c.frames_per_window), Some(9), "the rate's own");
+    assert_eq!(idx.composition("pick", 2.00001).map(|c| c.frames_per_window), Some(9), "same rate in decimals");
+    assert_eq!(idx.composition("pick", 0.5).map(|c| c.frames_per_window), Some(4), "the operation's");
+    assert_eq!(idx.composition("place", 2.0).map(|c| c.frames_per_window), Some(4));
+    assert_eq!(idx.composition("weld", 2.0), None);
+    assert!((idx.norms()[0] - 3.0).abs() < 1e-6, "raw vectors keep their norm");
+    let b = std::fs::read(&p).expect("read");
+    let e = entry_of(&b, kind::SETTINGS);
+    assert_eq!(u32_at(&b, e + 4), FLAG_REQUIRED, "non-default settings are required");
+
+    // A file with the default settings marks the section optional, so a 1.0 reader (which skips it) reads it
+    // right; and a file without the section (as 1.0 wrote them) means the defaults.
+    let small = small_bytes(ElementType::F32);
+    let e = entry_of(&small, kind::SETTINGS);
+    assert_eq!(u32_at(&small, e + 4), 0);
+    let mut old = small.clone();
+    old[e..e + 4].copy_from_slice(&902u32.to_le_bytes());
+    let idx = open_bytes(&reseal(old)).expect("no settings section");
+    assert_eq!(idx.settings(), &IndexSettings::default());
+    assert_eq!(idx.embeddings(), Embeddings::Unit);
+    assert_eq!(idx.composition("pick", 2.0), Some(&operations()[0].composition));
+    // What a 1.0 reader does with a raw or per-rate file: it does not know kind 6, and the section is required.
+    let mut newer = b.clone();
+    newer[e..e + 4].copy_from_slice(&902u32.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(newer)), Err(IndexError::UnknownRequiredSection(902))));
+}
+
+#[test]
+fn bad_settings_are_refused_by_the_writer_and_the_reader() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("s.fidx");
+    let mut unknown = per_rate_settings();
+    unknown.rate_compositions[0].operation = "weld".into();
+    assert!(matches!(write_with_settings(&p, unknown), Err(WriteError::UnknownRateOperation(_))));
+    let mut twice = per_rate_settings();
+    let mut again = twice.rate_compositions[0].clone();
+    again.rate_hz = 2.00001;
+    twice.rate_compositions.push(again);
+    assert!(matches!(write_with_settings(&p, twice), Err(WriteError::DuplicateRate { .. })));
+    assert!(!p.exists(), "nothing written");
+
+    // The reader checks what a writer in another language might get wrong.
+    let mut impossible = per_rate_settings();
+    impossible.rate_compositions[0].composition.rows = 1; // 3 cells for 9 frames
+    write_with_settings(&p, impossible).expect("this writer leaves composition checks to the reader");
+    assert!(matches!(Index::open(&p), Err(IndexError::BadComposition { operation, .. }) if operation == "pick"));
+    let mut no_rate = per_rate_settings();
+    no_rate.rate_compositions[0].rate_hz = f32::NAN;
+    write_with_settings(&p, no_rate).expect("write");
+    assert!(matches!(Index::open(&p), Err(IndexError::BadComposition { .. })));
+    // Undecodable settings bytes.
+    write_with_settings(&p, per_rate_settings()).expect("write");
+    let mut b = std::fs::read(&p).expect("read");
+    let e = entry_of(&b, kind::SETTINGS);
+    let (off, len) = (u64_at(&b, e + 8) as usize, u64_at(&b, e + 16) as usize);
+    b[off] = 7; // no such Embeddings variant
+    let crc = crc32fast::hash(&b[off..off + len]);
+    b[e + 24..e + 28].copy_from_slice(&crc.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(b)), Err(IndexError::Decode { section: "settings", .. })));
+}
+
+#[test]
+fn unit_preparation_scales_to_one_and_raw_leaves_the_vector() {
+    let v = Embeddings::Unit.prepare(vec![3.0, 4.0]);
+    assert!((v[0] - 0.6).abs() < 1e-7 && (v[1] - 0.8).abs() < 1e-7);
+    assert_eq!(Embeddings::Raw.prepare(vec![3.0, 4.0]), vec![3.0, 4.0]);
+    assert_eq!(Embeddings::Unit.prepare(vec![0.0, 0.0]), vec![0.0, 0.0]);
+    assert_eq!(Embeddings::parse(" Raw "), Some(Embeddings::Raw));
+    assert_eq!(Embeddings::parse("normalised"), None);
+    assert!(same_rate(0.05, 0.05000001) && !same_rate(0.05, 0.06) && !same_rate(2.0, 2.5));
+}
+
 #[test]
 fn a_wrong_model_digest_is_refused() {
     let idx = open_bytes(&small_bytes(ElementType::F32)).expect("open");

@@ -17,6 +17,10 @@ pub enum WriteError {
     NonFinite { entry: usize },
     #[error("entry {entry} names operation {operation:?}, which has no settings in the index")]
     UnknownOperation { entry: usize, operation: String },
+    #[error("a per-rate composition names operation {0:?}, which has no settings in the index")]
+    UnknownRateOperation(String),
+    #[error("operation {operation:?} has two compositions for {rate_hz} Hz")]
+    DuplicateRate { operation: String, rate_hz: f32 },
     #[error("embedding dimension {0} is out of range 1..={MAX_DIMENSION}")]
     BadDimension(u32),
     #[error("the index has no entries")]
@@ -28,7 +32,7 @@ pub enum WriteError {
 }
 
 /// Where the vector section starts: after the header and a table with room for every section this writer emits.
-const WRITER_SECTIONS: usize = 5;
+const WRITER_SECTIONS: usize = 6;
 const VECTORS_OFFSET: u64 = {
     let end = (HEADER_LEN + WRITER_SECTIONS * SECTION_ENTRY_LEN) as u64;
     end.div_ceil(SECTION_ALIGN as u64) * SECTION_ALIGN as u64
@@ -52,6 +56,7 @@ pub struct IndexWriter {
     file: HugeChunks,
     spool: BufWriter<File>,
     meta: IndexMeta,
+    settings: IndexSettings,
     element: ElementType,
     dim: usize,
     records: Vec<EntryRecord>,
@@ -139,6 +144,7 @@ impl IndexWriter {
             spool,
             dim: model.embedding_dim as usize,
             meta: IndexMeta { model, operations },
+            settings: IndexSettings::default(),
             element,
             records: Vec::new(),
             norms: Vec::new(),
@@ -147,6 +153,22 @@ impl IndexWriter {
             vec_len: 0,
             finished: false,
         })
+    }
+
+    /// Sets how the vectors were prepared and the compositions of rates that differ from their operation's. Entries
+    /// pushed must be prepared as `settings.embeddings` says.
+    pub fn with_settings(mut self, settings: IndexSettings) -> Result<Self, WriteError> {
+        for (i, rc) in settings.rate_compositions.iter().enumerate() {
+            if self.meta.operation(&rc.operation).is_none() {
+                return Err(WriteError::UnknownRateOperation(rc.operation.clone()));
+            }
+            let earlier = &settings.rate_compositions[..i];
+            if earlier.iter().any(|e| e.operation == rc.operation && same_rate(e.rate_hz, rc.rate_hz)) {
+                return Err(WriteError::DuplicateRate { operation: rc.operation.clone(), rate_hz: rc.rate_hz });
+            }
+        }
+        self.settings = settings;
+        Ok(self)
     }
 
     pub fn dimension(&self) -> usize {
@@ -161,8 +183,8 @@ impl IndexWriter {
         self.records.is_empty()
     }
 
-    /// Appends one entry: its record, its vector (stored as given in the writer's element type; callers store
-    /// L2-normalised embeddings), and optionally a JPEG thumbnail.
+    /// Appends one entry: its record, its vector (stored as given in the writer's element type, prepared by the
+    /// caller as the settings' [`Embeddings`] say), and optionally a JPEG thumbnail.
     pub fn push(&mut self, record: EntryRecord, vector: &[f32], thumbnail: Option<&[u8]>) -> Result<(), WriteError> {
         let entry = self.records.len();
         if vector.len() != self.dim {
@@ -240,6 +262,9 @@ impl IndexWriter {
         sections.push(self.section(&mut pos, kind::RECORDS, FLAG_REQUIRED, &records)?);
         let meta = postcard::to_allocvec(&self.meta)?;
         sections.push(self.section(&mut pos, kind::META, FLAG_REQUIRED, &meta)?);
+        let settings = postcard::to_allocvec(&self.settings)?;
+        let flags = if self.settings.is_default() { 0 } else { FLAG_REQUIRED };
+        sections.push(self.section(&mut pos, kind::SETTINGS, flags, &settings)?);
         if self.thumb_ends.last().copied().unwrap_or(0) > 0 {
             sections.push(self.thumbnail_section(&mut pos)?);
         }

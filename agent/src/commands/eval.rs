@@ -45,6 +45,8 @@ pub struct EvalArgs {
     /// As the agent's `unknown_margin`.
     #[arg(long, default_value_t = 0.0)]
     unknown_margin: f32,
+    #[arg(long, default_value = "unit", value_parser = super::parse_embeddings, help = super::EMBEDDINGS_HELP)]
+    embeddings: failrag_index::Embeddings,
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL.
@@ -79,6 +81,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         metrics,
         ks: args.k.clone(),
         unknown_margin: args.unknown_margin,
+        embeddings: args.embeddings,
     };
     let bar = super::progress_bar(0, "embedding");
     let result = eval::run(&dataset, &embedder, &options, &args.out, |done, total| {
@@ -99,6 +102,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "split": args.split.as_ref().map(|p| p.display().to_string()),
         "k": args.k, "metrics": args.metric, "unknown_margin": args.unknown_margin,
         "embeddings": result.summary.embeddings,
+        "frames_per_window": result.summary.frames_per_window,
         "embedded": result.embedded, "from_cache": result.from_cache,
     });
     std::fs::write(args.out.join("manifest.json"), serde_json::to_vec_pretty(&manifest)?)?;

@@ -29,6 +29,8 @@ pub enum IndexCommand {
         /// Store vectors as f16 (half the size; distances change by about 1e-3).
         #[arg(long)]
         f16: bool,
+        #[arg(long, default_value = "unit", value_parser = super::parse_embeddings, help = super::EMBEDDINGS_HELP)]
+        embeddings: failrag_index::Embeddings,
     },
     /// Print an index's header, model identity, sizes and entry counts per operation, scenario and rate.
     Inspect {
@@ -76,7 +78,7 @@ pub enum IndexCommand {
 
 pub fn run(cmd: IndexCommand) -> Result<()> {
     match cmd {
-        IndexCommand::Build { dataset, model, out, threads, f16 } => {
+        IndexCommand::Build { dataset, model, out, threads, f16, embeddings } => {
             if out.extension().and_then(|e| e.to_str()) != Some("fidx") {
                 bail!("index files end in .fidx: {}", out.display());
             }
@@ -84,13 +86,14 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             let embedder = load_encoder(&model, threads, &LoadOptions::default())?;
             let bar = super::progress_bar(ds.instances.len() as u64, "embedding");
             let element = if f16 { failrag_index::ElementType::F16 } else { failrag_index::ElementType::F32 };
-            build_index(&ds, &embedder, &out, element, |rec| {
+            build_index(&ds, &embedder, &out, element, embeddings, |rec| {
                 bar.set_message(format!("{}/{}/{}", rec.operation, rec.scenario, rec.instance));
                 bar.inc(1);
             })?;
             bar.finish_and_clear();
             let idx = Index::open(&out)?;
-            tracing::info!(out = %out.display(), entries = idx.len(), bytes = idx.file_len(), "index written");
+            tracing::info!(out = %out.display(), entries = idx.len(), bytes = idx.file_len(),
+                embeddings = idx.embeddings().name(), per_rate_compositions = idx.settings().rate_compositions.len(), "index written");
             Ok(())
         }
         IndexCommand::Inspect { file, json } => {
@@ -107,6 +110,8 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 "entries": idx.len(),
                 "dimension": idx.dimension(),
                 "element_type": idx.element_type().name(),
+                "embeddings": idx.embeddings().name(),
+                "rate_compositions": idx.settings().rate_compositions,
                 "thumbnails": thumbnails,
                 "content_id": idx.content_id(),
                 "model": idx.meta().model,
@@ -129,10 +134,11 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 idx.file_len()
             );
             println!(
-                "  entries {}  dimension {} ({})  thumbnails {}  content id {}",
+                "  entries {}  dimension {} ({}, {} vectors)  thumbnails {}  content id {}",
                 idx.len(),
                 idx.dimension(),
                 idx.element_type().name(),
+                idx.embeddings().name(),
                 thumbnails,
                 idx.content_id()
             );
@@ -146,6 +152,13 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                     "  operation {}: {} frames, grid {}x{} of {}x{} tiles on a {} px canvas",
                     o.name, c.frames_per_window, c.columns, c.rows, c.tile_width, c.tile_height, c.canvas_side
                 );
+                for rc in idx.settings().rate_compositions.iter().filter(|rc| rc.operation == o.name) {
+                    let c = &rc.composition;
+                    println!(
+                        "    at {} Hz: {} frames, grid {}x{} of {}x{} tiles",
+                        rc.rate_hz, c.frames_per_window, c.columns, c.rows, c.tile_width, c.tile_height
+                    );
+                }
             }
             println!("  {:<20} {:<24} {:>8} {:>7}", "operation", "scenario", "rate", "entries");
             for ((o, s, r), n) in &counts {
@@ -190,9 +203,17 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                     (None, [only]) => only,
                     (None, _) => bail!("the index has several operations; say which with --operation"),
                 };
+                let per_rate = idx.settings().rate_compositions.iter().any(|rc| rc.operation == op.name);
+                let composition = match rate {
+                    Some(r) => idx.composition(&op.name, r).unwrap_or(&op.composition),
+                    None if per_rate => {
+                        bail!("operation {} composes each rate its own way; say which rate with --rate", op.name)
+                    }
+                    None => &op.composition,
+                };
                 let frames =
                     failrag_process::list_images(&input).with_context(|| format!("listing {}", input.display()))?;
-                let n = op.composition.frames_per_window as usize;
+                let n = composition.frames_per_window as usize;
                 if frames.len() < n {
                     bail!("{} holds {} frames; a {} window has {n}", input.display(), frames.len(), op.name);
                 }
@@ -202,11 +223,11 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                     .map(|p| Ok(image::open(p).with_context(|| format!("decoding {}", p.display()))?.to_rgb8()))
                     .collect::<Result<Vec<_>>>()?;
                 let refs: Vec<&image::RgbImage> = decoded.iter().collect();
-                compose(&refs, &op.composition)
+                compose(&refs, composition)
             } else {
                 image::open(&input).with_context(|| format!("decoding {}", input.display()))?.to_rgb8()
             };
-            let q = m.embed(&image)?;
+            let q = idx.embeddings().prepare(m.embed_raw(&image)?);
             let filter = failrag_index::SearchFilter { operation: operation.as_deref(), rate_hz: rate };
             for (rank, hit) in idx.search(&q, k, metric, &filter).iter().enumerate() {
                 let r = &idx.records()[hit.entry];

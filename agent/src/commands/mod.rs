@@ -19,3 +19,14 @@ pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     );
     bar
 }
+
+/// `--embeddings unit|raw`, for clap.
+pub fn parse_embeddings(text: &str) -> Result<failrag_index::Embeddings, String> {
+    failrag_index::Embeddings::parse(text).ok_or_else(|| format!("{text:?}: use unit or raw"))
+}
+
+/// The help of `--embeddings`, shared by `index build` and `eval`.
+pub const EMBEDDINGS_HELP: &str =
+    "unit: vectors scaled to length 1 (the default; cosine, L2 and dot then rank alike). \
+raw: the encoder's output as it is, so the metrics differ as in the method's paper. The index records which; the agent \
+queries the same way";

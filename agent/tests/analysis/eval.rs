@@ -4,9 +4,10 @@
 //! distinct ones, which is all this needs.
 
 use failrag_agent::dataset::Dataset;
+use failrag_agent::embedder::Embedder;
 use failrag_agent::eval::{self, draw_split, wilson, EvalOptions, Split, SplitSet};
 use failrag_clip::ClipEncoder;
-use failrag_index::Metric;
+use failrag_index::{Embeddings, Metric, ModelIdentity};
 use image::{Rgb, RgbImage};
 use std::path::{Path, PathBuf};
 
@@ -71,6 +72,7 @@ fn options(split: Option<PathBuf>) -> EvalOptions {
         metrics: vec![Metric::Cosine, Metric::L2, Metric::Dot],
         ks: vec![1, 3],
         unknown_margin: 0.0,
+        embeddings: Embeddings::Unit,
     }
 }
 
@@ -120,12 +122,13 @@ fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
     assert_eq!(rows.len(), 1 + 54 * 2, "a row per result and failure object");
     let lookalike_payload = rows
         .iter()
-        .find(|r| r.starts_with("pick,1,lookalike,i5,cosine,1,") && r.contains(",payload,"))
+        .find(|r| r.starts_with("pick,1,1,lookalike,i5,cosine,1,") && r.contains(",payload,"))
         .expect("the lookalike's row");
     let fields: Vec<&str> = lookalike_payload.split(',').collect();
-    assert_eq!(fields[6], "normal", "top-1 scenario");
-    assert_eq!(fields[8], "normal", "vote");
-    assert_eq!(&fields[9..], ["payload", "anomalous", "normal", "tilted", "none"]);
+    assert_eq!(fields[2], "1", "frames per window");
+    assert_eq!(fields[7], "normal", "top-1 scenario");
+    assert_eq!(fields[9], "normal", "vote");
+    assert_eq!(&fields[10..], ["payload", "anomalous", "normal", "tilted", "none"]);
     for f in ["split.json", "summary.json"] {
         assert!(out.join(f).is_file(), "{f}");
     }
@@ -196,4 +199,127 @@ fn bad_datasets_name_the_file() {
         eval::run(&dataset, &model, &options(None), &tmp.path().join("out"), |_, _| {}).err().expect("undecodable")
     );
     assert!(err.contains("i3.png"), "{err}");
+}
+
+/// A test encoder whose raw output is known: the image's mean colour, each channel in 0..=1. Not a stand-in for the
+/// CLIP engine (whose own tests are in `clip/`): it lets these tests design vectors whose lengths differ, which is
+/// what the raw-embeddings setting is about.
+struct MeanColour;
+
+impl Embedder for MeanColour {
+    fn embed_raw(&self, image: &RgbImage) -> anyhow::Result<Vec<f32>> {
+        let n = (image.width() * image.height()).max(1) as f64;
+        let mut sum = [0f64; 3];
+        for p in image.pixels() {
+            (0..3).for_each(|c| sum[c] += p[c] as f64);
+        }
+        Ok(sum.iter().map(|s| (s / n / 255.0) as f32).collect())
+    }
+
+    fn identity(&self) -> ModelIdentity {
+        ModelIdentity { name: "mean-colour-test".into(), sha256: "0f".repeat(32), input_size: 224, embedding_dim: 3 }
+    }
+}
+
+#[test]
+fn raw_embeddings_make_the_metrics_differ_as_computed_by_hand() {
+    // "bright": references (240, 0, 0), held out (60, 0, 0): the same direction, a quarter of the length.
+    // "dim": every instance (40, 40, 0).
+    // Unit vectors: every metric ranks by angle, so all 6 held-out windows are right under each.
+    // Raw: cosine still 6/6; L2 puts the short red query nearer the short "dim" vector (3/6); dot prefers the long
+    // "bright" vector for the "dim" queries (3/6).
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    let op = data.join("pick");
+    std::fs::create_dir_all(&op).expect("mkdir");
+    std::fs::write(op.join("operation.toml"), "frames_per_window = 1\n").expect("write");
+    std::fs::write(op.join("template.json"), TEMPLATE).expect("write");
+    for (scenario, refs, held) in [("bright", [240, 0, 0], [60, 0, 0]), ("dim", [40, 40, 0], [40, 40, 0])] {
+        let dir = op.join(scenario).join("1hz");
+        std::fs::create_dir_all(&dir).expect("mkdir");
+        std::fs::write(op.join(scenario).join("ground_truth.json"), ground_truth("normal", "none")).expect("write");
+        for i in 0..8 {
+            let colour = if i < 5 { refs } else { held };
+            RgbImage::from_pixel(16, 16, Rgb(colour)).save(dir.join(format!("i{i}.png"))).expect("png");
+        }
+    }
+    let split = Split {
+        seed: 0,
+        references_per_set: 5,
+        sets: ["bright", "dim"]
+            .iter()
+            .map(|s| SplitSet {
+                operation: "pick".into(),
+                scenario: s.to_string(),
+                rate_hz: 1.0,
+                references: (0..5).map(|i| format!("i{i}")).collect(),
+                held_out: (5..8).map(|i| format!("i{i}")).collect(),
+            })
+            .collect(),
+        skipped: vec![],
+    };
+    let split_path = tmp.path().join("split.json");
+    std::fs::write(&split_path, serde_json::to_vec(&split).expect("json")).expect("write");
+    let dataset = Dataset::scan(&data).expect("scan");
+    let out = tmp.path().join("out");
+    let top1 = |run: &eval::EvalRun, metric: Metric| {
+        let o = run.summary.operations.iter().find(|o| o.metric == metric.name() && o.k == 1).expect("summary");
+        (o.all_rates.top1_scenario.hits, o.all_rates.top1_scenario.n)
+    };
+    let unit = eval::run(&dataset, &MeanColour, &options(Some(split_path.clone())), &out, |_, _| {}).expect("unit");
+    assert_eq!(unit.summary.embeddings, "unit");
+    for metric in Metric::ALL {
+        assert_eq!(top1(&unit, metric), (6, 6), "{metric:?} on unit vectors");
+    }
+    let raw_options = EvalOptions { embeddings: Embeddings::Raw, ..options(Some(split_path)) };
+    let raw = eval::run(&dataset, &MeanColour, &raw_options, &out, |_, _| {}).expect("raw");
+    assert_eq!(raw.summary.embeddings, "raw");
+    assert_eq!((raw.embedded, raw.from_cache), (0, 16), "the cache holds raw output: switching costs no embedding");
+    assert_eq!(top1(&raw, Metric::Cosine), (6, 6));
+    assert_eq!(top1(&raw, Metric::L2), (3, 6));
+    assert_eq!(top1(&raw, Metric::Dot), (3, 6));
+    let index = failrag_index::Index::open(&out.join("cache/references.fidx")).expect("references");
+    assert_eq!(index.embeddings(), Embeddings::Raw, "the references index records the setting");
+    assert!((index.norms()[0] - 240.0 / 255.0).abs() < 1e-6, "bright's raw length kept");
+    let report = failrag_agent::eval_report::write(&raw, None, "mean-colour-test", false, &out).expect("report");
+    let html = std::fs::read_to_string(&report.html).expect("html");
+    assert!(html.contains("embeddings <b>raw</b>"), "the report says which vectors it ranked");
+}
+
+#[test]
+fn each_rate_is_composed_with_its_own_frames_per_window() {
+    // "dropped" shows its failure only in the third frame. At 2 Hz the operation's windows hold 3 frames
+    // (frames_per_rate), so it is told apart from "normal"; at 1 Hz they hold 2 and its windows equal normal's.
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let op = tmp.path().join("pick");
+    std::fs::create_dir_all(&op).expect("mkdir");
+    std::fs::write(op.join("operation.toml"), "frames_per_window = 2\n[frames_per_rate]\n\"2hz\" = 3\n")
+        .expect("write");
+    std::fs::write(op.join("template.json"), TEMPLATE).expect("write");
+    for (scenario, third) in [("normal", RED), ("dropped", BLUE)] {
+        let (status, sub) = if scenario == "normal" { ("normal", "none") } else { ("anomalous", "dropped") };
+        for rate in ["1hz", "2hz"] {
+            for i in 0..8 {
+                let dir = op.join(scenario).join(rate).join(format!("i{i}"));
+                std::fs::create_dir_all(&dir).expect("mkdir");
+                for (f, colour) in [RED, RED, third].iter().enumerate() {
+                    RgbImage::from_pixel(16, 12, Rgb(*colour)).save(dir.join(format!("f{f}.png"))).expect("png");
+                }
+            }
+            std::fs::write(op.join(scenario).join("ground_truth.json"), ground_truth(status, sub)).expect("write");
+        }
+    }
+    let dataset = Dataset::scan(tmp.path()).expect("scan");
+    let run = eval::run(&dataset, &MeanColour, &options(None), &tmp.path().join("out"), |_, _| {}).expect("eval");
+    let cosine1 = run.summary.operations.iter().find(|o| o.metric == "cosine" && o.k == 1).expect("summary");
+    let at = |rate: f32| cosine1.per_rate.iter().find(|(r, _)| *r == rate).map(|(_, s)| s.vote_scenario).expect("rate");
+    assert_eq!((at(2.0).hits, at(2.0).n), (6, 6), "3 frames see the failure");
+    assert!(at(1.0).hits < 6, "2 frames cannot tell the scenarios apart: {:?}", at(1.0));
+    assert_eq!(run.summary.frames_per_window, vec![("pick".to_string(), 1.0, 2), ("pick".to_string(), 2.0, 3)]);
+    for r in &run.results {
+        assert_eq!(r.frames_per_window, if r.rate_hz == 2.0 { 3 } else { 2 }, "{r:?}");
+    }
+    let index = failrag_index::Index::open(&tmp.path().join("out/cache/references.fidx")).expect("references");
+    assert_eq!(index.composition("pick", 2.0).map(|c| c.frames_per_window), Some(3));
+    assert_eq!(index.composition("pick", 1.0).map(|c| c.frames_per_window), Some(2));
 }

@@ -67,9 +67,13 @@ fuzz_target!(|data: &[u8]| {
     if let Some(op) = index.meta().operations.first() {
         let _ = index.search(&q, 2, Metric::Cosine, &SearchFilter { operation: Some(&op.name), rate_hz: Some(1.0) });
     }
+    let _ = index.embeddings().prepare(q.clone());
     for i in 0..index.len().min(64) {
         let _ = index.vector(i);
         let _ = index.thumbnail(i);
+        if let Some(r) = index.records().get(i) {
+            let _ = index.composition(&r.operation, r.rate_hz);
+        }
     }
     let _ = index.content_id();
 });

@@ -60,6 +60,73 @@ fn replayed_sequences_get_one_verdict_per_window_naming_the_scenario() {
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
 
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) -> std::io::Result<()> {
+    std::fs::create_dir_all(to)?;
+    for entry in std::fs::read_dir(from)? {
+        let entry = entry?;
+        let target = to.join(entry.file_name());
+        if entry.file_type()?.is_dir() {
+            copy_dir(&entry.path(), &target)?;
+        } else {
+            std::fs::copy(entry.path(), target)?;
+        }
+    }
+    Ok(())
+}
+
+/// The index settings of format 1.1 reach the live pipeline: an index of raw vectors whose operation composes 2.5 Hz
+/// windows of 6 frames while its default is 3. The agent must compose 6 frames (a 3-frame window matches no
+/// reference) and query with raw vectors under L2 (unit queries would be far from every raw entry).
+#[test]
+fn raw_vectors_and_the_frames_of_the_camera_rate_reach_the_live_pipeline() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = dir.path().join("dataset");
+    copy_dir(&workspace_root().join("tests/fixtures/dataset"), &data).expect("copy the dataset");
+    std::fs::write(data.join("pick_place/operation.toml"), "frames_per_window = 3\n[frames_per_rate]\n\"2.5hz\" = 6\n")
+        .expect("operation.toml");
+    let index = dir.path().join("raw.fidx");
+    let status = Command::new(binary("failrag-agent").expect("agent"))
+        .args(["index", "build", "--embeddings", "raw", "--dataset"])
+        .arg(&data)
+        .arg("--model")
+        .arg(fixture_model())
+        .arg("--out")
+        .arg(&index)
+        .status()
+        .expect("index build runs");
+    assert!(status.success());
+    let inspect = Command::new(binary("failrag-agent").expect("agent"))
+        .args(["index", "inspect", "--json"])
+        .arg(&index)
+        .output()
+        .expect("inspect runs");
+    let report: serde_json::Value = serde_json::from_slice(&inspect.stdout).expect("inspect JSON");
+    assert_eq!(report["embeddings"], "raw");
+    assert_eq!(report["format_version"], "1.1");
+    assert_eq!(report["operations"][0]["composition"]["frames_per_window"], 3);
+    assert_eq!(report["rate_compositions"][0]["composition"]["frames_per_window"], 6);
+
+    let d = Deployment::new(dir.path(), "raw", &index, "threads = 2\n").expect("deployment");
+    let config = std::fs::read_to_string(&d.config).expect("config");
+    std::fs::write(&d.config, format!("{config}metric = \"l2\"\n")).expect("config");
+    let mut agent = d.agent().expect("agent starts");
+    let watch_out = dir.path().join("watch.jsonl");
+    let mut watch = d.watch(3, 60, &watch_out).expect("watch starts");
+    let mut bridge = d.replay_bridge().expect("bridge");
+    assert!(watch.wait(Duration::from_secs(70)).expect("watch exits").success());
+    let verdicts = read_verdicts(&watch_out).expect("verdicts");
+    assert_eq!(verdicts.len(), 3);
+    for (v, scenario) in verdicts.iter().zip(SCENARIOS) {
+        assert_eq!(v["window"]["frames"], 6, "the N of 2.5 Hz, not the operation's 3");
+        assert_eq!(v["references"][0]["scenario"], scenario);
+        assert!(v["references"][0]["distance"].as_f64().expect("distance") < 1e-3, "{v}");
+    }
+    bridge.terminate().expect("SIGTERM bridge");
+    let _ = bridge.wait(Duration::from_secs(10));
+    agent.terminate().expect("SIGTERM agent");
+    assert!(agent.wait(Duration::from_secs(15)).expect("agent exits").success());
+}
+
 #[test]
 fn a_frame_source_that_cannot_be_read_is_an_error_not_a_hang() {
     let status = Command::new(binary("failrag-camera-bridge").expect("bridge binary"))

@@ -1,5 +1,6 @@
 //! Replacing the index while the agent runs: a sound new file takes over between windows without a restart and
-//! without losing a window; a corrupt one is refused and the old index stays in service; SIGHUP forces a reload.
+//! without losing a window; a corrupt one, or one whose vectors are prepared otherwise (raw instead of unit), is
+//! refused and the old index stays in service; SIGHUP forces a reload.
 
 use failrag_process::log_events;
 use failrag_tests::*;
@@ -16,6 +17,8 @@ fn the_index_is_replaced_between_windows_and_a_bad_file_is_refused() {
     build_fixture_index_at(&replacement, &["--f16"]).expect("index B");
     let (id_a, id_b) = (content_id(&live).expect("A"), content_id(&replacement).expect("B"));
     assert_ne!(id_a, id_b, "f16 storage gives a different content id");
+    let raw = dir.path().join("raw.fidx");
+    build_fixture_index_at(&raw, &["--embeddings", "raw"]).expect("index C, raw vectors");
 
     let d = Deployment::new(dir.path(), "hot", &live, "").expect("deployment");
     let mut agent = d.agent().expect("agent starts");
@@ -39,6 +42,10 @@ fn the_index_is_replaced_between_windows_and_a_bad_file_is_refused() {
         agent.seen.iter().any(|l| l.contains("new index refused") && l.contains("trigger=SIGHUP")),
         "the second refusal was the SIGHUP's"
     );
+    // A sound index whose vectors are prepared otherwise than the running embedder's queries: refused too.
+    std::fs::rename(&raw, &live).expect("replace with the raw index");
+    agent.wait_for_logged(log_events::INDEX_REFUSED, 3, Duration::from_secs(5)).expect("raw index refused");
+    assert!(agent.seen.iter().any(|l| l.contains("holds raw embeddings")), "the refusal says why");
 
     assert!(watch.wait(Duration::from_secs(90)).expect("watch exits").success());
     let verdicts = read_verdicts(&watch_out).expect("JSON lines");

@@ -342,7 +342,12 @@ fn an_rtsp_camera_is_decoded_and_reconnected_after_it_reboots() {
             ]),
         )
         .expect("rtsp-server-perl (the CI installs Debian's package)");
-        std::thread::sleep(Duration::from_millis(800));
+        // Perl starts slowly on a loaded machine: a pusher started before the server listens fails for good.
+        let deadline = std::time::Instant::now() + Duration::from_secs(15);
+        while std::net::TcpStream::connect(("127.0.0.1", source_port)).is_err() {
+            assert!(std::time::Instant::now() < deadline, "rtsp-server-perl does not listen on {source_port}");
+            std::thread::sleep(Duration::from_millis(100));
+        }
         p
     };
     let mut server = serve();
