@@ -1,10 +1,11 @@
 //! The engine's integration tests, one binary: the bundled fixture encoder, its `model quantize` copy, the NNEF
-//! cache, and the real-exporter graphs of `../shared/conformance/clip/`.
+//! cache, the bundled trained (non-CLIP) encoder, and the real-exporter graphs of `../shared/conformance/clip/`.
 
 mod conformance;
 mod fixture_model;
 mod nnef_cache;
 mod quantize;
+mod trained_encoder;
 
 use std::path::PathBuf;
 
