@@ -27,5 +27,6 @@ pub mod preflight;
 pub mod publish;
 pub mod reload;
 pub mod retrieve;
+pub mod synth;
 pub mod vlm_stage;
 pub mod watch;

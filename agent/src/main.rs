@@ -4,7 +4,8 @@ mod commands;
 
 use clap::{Parser, Subcommand};
 use commands::{
-    config::ConfigCommand, eval::EvalArgs, index::IndexCommand, model::ModelCommand, run::RunArgs, watch::WatchArgs,
+    config::ConfigCommand, dataset::DatasetCommand, eval::EvalArgs, index::IndexCommand, model::ModelCommand,
+    run::RunArgs, watch::WatchArgs,
 };
 use std::process::ExitCode;
 
@@ -32,6 +33,9 @@ enum Command {
     Model(ModelCommand),
     /// How well retrieval identifies the failures of a labelled dataset (the paper's protocol, with intervals).
     Eval(EvalArgs),
+    /// Make datasets: `dataset synth` renders the paper's five operations as a synthetic robot-cell dataset.
+    #[command(subcommand)]
+    Dataset(DatasetCommand),
     /// Check a config file, or print a documented example.
     #[command(subcommand)]
     Config(ConfigCommand),
@@ -47,6 +51,7 @@ fn main() -> ExitCode {
         Command::Model(cmd) => commands::model::run(cmd),
         Command::Config(cmd) => commands::config::run(cmd),
         Command::Eval(args) => commands::eval::run(args),
+        Command::Dataset(cmd) => commands::dataset::run(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,6 +1,8 @@
-//! The agent binary's subcommands, one file each: `run`, `index`, `model`, `config`, `eval`, `watch`.
+//! The agent binary's subcommands, one file each: `run`, `index`, `model`, `config`, `eval`, `watch`,
+//! `dataset`.
 
 pub mod config;
+pub mod dataset;
 pub mod eval;
 pub mod index;
 pub mod model;

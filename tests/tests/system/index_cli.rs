@@ -1,4 +1,5 @@
-//! `failrag-agent index` as a user runs it: query, verify on a damaged file, separability.
+//! `failrag-agent index`, `eval` and `dataset synth` as a user runs them: query, verify on a damaged file, separability,
+//! the evaluation report, the synthetic dataset.
 
 use failrag_tests::*;
 use std::process::Command;
@@ -144,4 +145,73 @@ fn eval_on_the_bundled_dataset_writes_the_report() {
     let refused = run("5");
     assert!(!refused.status.success());
     assert!(String::from_utf8_lossy(&refused.stderr).contains("lower --references"));
+}
+
+/// The synthetic dataset as CI makes it (two operations, few instances, small frames): deterministic from its
+/// seed, readable by `index build` and `eval` with each gradation's N, and with replay windows for the bridge.
+#[test]
+fn a_small_synthetic_dataset_is_deterministic_and_feeds_index_build_and_eval() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let synth = |out: &std::path::Path, seed: &str| {
+        let status = agent()
+            .args(["dataset", "synth", "--operations", "moma_transport,assembly", "--instances", "3"])
+            .args(["--frame-size", "64x48", "--gradations", "2", "--seed", seed, "--out"])
+            .arg(out)
+            .status()
+            .expect("runs");
+        assert!(status.success());
+    };
+    let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
+    synth(&a, "3");
+    synth(&b, "3");
+    synth(&c, "4");
+    let frame = "dataset/moma_transport/stack_fallen/1hz/i2/frame-07.jpg";
+    let read = |root: &std::path::Path| std::fs::read(root.join(frame)).expect("frame");
+    assert_eq!(read(&a), read(&b), "same seed, same bytes");
+    assert_ne!(read(&a), read(&c), "another seed, another recording");
+    let op_toml = std::fs::read_to_string(a.join("dataset/moma_transport/operation.toml")).expect("operation.toml");
+    assert!(op_toml.contains("\"0.5hz\" = 5") && op_toml.contains("\"1hz\" = 10"), "{op_toml}");
+    let replay: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.join("replay/assembly/windows.json")).expect("windows.json"))
+            .expect("json");
+    assert_eq!(replay["windows"], serde_json::json!(["normal", "fixture_shifted"]));
+    assert_eq!(replay["frames_per_window"], 10);
+    let replay_frames = std::fs::read_dir(a.join("replay/assembly")).expect("replay").count();
+    assert_eq!(replay_frames, 2 * 10 + 1, "two windows of 10 frames and windows.json");
+
+    let index = dir.path().join("synth.fidx");
+    let build = agent()
+        .args(["index", "build", "--dataset"])
+        .arg(a.join("dataset"))
+        .arg("--model")
+        .arg(fixture_model())
+        .arg("--out")
+        .arg(&index)
+        .status()
+        .expect("index build runs");
+    assert!(build.success());
+    let inspect = agent().args(["index", "inspect", "--json"]).arg(&index).output().expect("inspect");
+    let report: serde_json::Value = serde_json::from_slice(&inspect.stdout).expect("json");
+    assert_eq!(report["entries"], (3 + 2) * 2 * 3, "5 scenarios x 2 rates x 3 instances");
+    assert_eq!(report["rate_compositions"].as_array().map(Vec::len), Some(2), "the 10-frame rate of each operation");
+
+    let out = dir.path().join("eval");
+    let eval = agent()
+        .arg("eval")
+        .arg("--dataset")
+        .arg(a.join("dataset"))
+        .arg("--model")
+        .arg(fixture_model())
+        .arg("--out")
+        .arg(&out)
+        .args(["--references", "2", "--k", "1"])
+        .output()
+        .expect("eval runs");
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).expect("summary")).expect("json");
+    assert_eq!(summary["held_out"], 10, "one held out per set");
+    let n: Vec<u64> =
+        summary["frames_per_window"].as_array().expect("N").iter().filter_map(|e| e[2].as_u64()).collect();
+    assert_eq!(n, [5, 10, 5, 10]);
 }

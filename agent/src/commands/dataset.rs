@@ -1,0 +1,56 @@
+//! `failrag-agent dataset synth`: the synthetic robot-cell dataset.
+
+use anyhow::{Context, Result};
+use failrag_agent::synth::{self, SynthOptions};
+use std::path::PathBuf;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum DatasetCommand {
+    /// Render the method paper's five operations (palletizing with its flipping station, mobile-manipulator
+    /// transport and traverse, depalletizing, assembly; 16 scenarios in all) as a labelled dataset, deterministic
+    /// from --seed: OUT/dataset/ in the layout `index build` and `eval` read (5 rate gradations with N = 5..25
+    /// frames, --instances recordings each, every recording varied in light, camera pose, colours, sizes, noise,
+    /// timing and occlusion), and OUT/replay/<operation>/ with fresh recordings, one window per scenario, for
+    /// `failrag-camera-bridge --source dir:...`. Synthetic scenes, not camera footage.
+    Synth {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Operations, comma-separated (default: all five): palletizing, moma_transport, depalletizing,
+        /// moma_traverse, assembly.
+        #[arg(long, value_delimiter = ',')]
+        operations: Vec<String>,
+        /// Recordings per operation, scenario and rate (the paper: 5 references + 3 held out).
+        #[arg(long, default_value_t = 8)]
+        instances: usize,
+        /// Frame size, WIDTHxHEIGHT.
+        #[arg(long, default_value = "160x120")]
+        frame_size: String,
+        /// Rate gradations to generate, from the slowest (1..=5).
+        #[arg(long, default_value_t = 5)]
+        gradations: usize,
+    },
+}
+
+pub fn run(cmd: DatasetCommand) -> Result<()> {
+    match cmd {
+        DatasetCommand::Synth { out, seed, operations, instances, frame_size, gradations } => {
+            let (w, h) = frame_size
+                .split_once('x')
+                .and_then(|(w, h)| Some((w.trim().parse().ok()?, h.trim().parse().ok()?)))
+                .with_context(|| format!("--frame-size {frame_size:?}: use WIDTHxHEIGHT, e.g. 160x120"))?;
+            let options = SynthOptions { seed, operations, instances, width: w, height: h, gradations };
+            let bar = super::progress_bar(0, "rendering");
+            let summary = synth::generate(&options, &out, |done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })?;
+            bar.finish_and_clear();
+            tracing::info!(out = %out.display(), operations = summary.operations, scenarios = summary.scenarios,
+                instances = summary.instances, frames = summary.frames, replay_windows = summary.replay_windows,
+                "synthetic dataset written");
+            Ok(())
+        }
+    }
+}
