@@ -80,4 +80,5 @@ for line in open(sys.argv[2]):
     right += named == replayed
     print(f"window {v['window_id']}: replayed {replayed}, retrieval named {named}", file=sys.stderr)
 print(f"== {right} of {total} windows named the scenario that was replayed", file=sys.stderr)
+sys.exit(0 if total else 1)  # no verdict at all: the demo did not work
 PY
