@@ -264,7 +264,8 @@ pub fn encode_jpeg(image: &RgbImage, quality: u8) -> Result<Vec<u8>, image::Imag
     Ok(out)
 }
 
-/// Embeds every instance and writes the index atomically (nothing appears at `out` unless every instance
+/// Embeds every instance (and, with `frame_vectors`, each of its frames, for retrieval frame by frame) and writes
+/// the index atomically (nothing appears at `out` unless every instance
 /// succeeded). `progress` is called after each instance.
 pub fn build_index(
     dataset: &Dataset,
@@ -272,6 +273,7 @@ pub fn build_index(
     out: &Path,
     element: ElementType,
     embeddings: Embeddings,
+    frame_vectors: bool,
     mut progress: impl FnMut(&EntryRecord),
 ) -> Result<()> {
     let settings = IndexSettings { embeddings, rate_compositions: dataset.rate_compositions.clone() };
@@ -282,7 +284,16 @@ pub fn build_index(
         let v = embedder.embed(&img, embeddings).with_context(|| {
             format!("embedding {}/{}/{}", inst.record.operation, inst.record.scenario, inst.record.instance)
         })?;
-        writer.push(inst.record.clone(), &v, Some(&thumbnail_jpeg(&img)?))?;
+        let mut frames = Vec::new();
+        if let (true, InstanceKind::Frames(paths)) = (frame_vectors, &inst.kind) {
+            for p in paths {
+                let v = embedder
+                    .embed(&read_image(p)?, embeddings)
+                    .with_context(|| format!("embedding {}", p.display()))?;
+                frames.push(v);
+            }
+        }
+        writer.push_with_frames(inst.record.clone(), &v, &frames, Some(&thumbnail_jpeg(&img)?))?;
         progress(&inst.record);
     }
     writer.finish()?;

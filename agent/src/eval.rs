@@ -13,7 +13,8 @@
 
 use crate::dataset::{instance_image, Dataset, InstanceKind, InstanceSource};
 use crate::embedder::Embedder;
-use crate::retrieve::{retrieve, vote};
+use crate::retrieve::{retrieve_window, vote, RetrievalMode, WindowQuery};
+use crate::splitmix::SplitMix64;
 use anyhow::{bail, Context, Result};
 use failrag_index::{ElementType, Embeddings, EntryRecord, Index, IndexSettings, IndexWriter, Metric};
 use failrag_ipc::Status;
@@ -38,6 +39,10 @@ pub struct EvalOptions {
     pub unknown_margin: f32,
     /// Unit-length vectors (as the agent's default index) or the encoder's raw output.
     pub embeddings: Embeddings,
+    /// The retrieval modes to score side by side; `frames` and `both` embed every frame of every window once.
+    pub modes: Vec<RetrievalMode>,
+    /// The frames' share of the distance in `both` mode.
+    pub frames_weight: f32,
 }
 
 /// One {operation, scenario, rate} set of the split.
@@ -67,19 +72,6 @@ pub struct Split {
     pub references_per_set: usize,
     pub sets: Vec<SplitSet>,
     pub skipped: Vec<SkippedSet>,
-}
-
-/// splitmix64: a tiny, fixed PRNG, so that a seed gives the same split on every machine and every version.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
 }
 
 type SetKey = (String, String, u32);
@@ -194,6 +186,8 @@ pub struct InstanceResult {
     pub instance: String,
     /// N, the frames of the window at this rate.
     pub frames_per_window: u32,
+    /// `composite`, `frames` or `both`.
+    pub mode: String,
     pub metric: String,
     pub k: usize,
     pub top1_scenario: String,
@@ -242,6 +236,7 @@ fn score(results: &[&InstanceResult]) -> Scores {
 #[derive(Debug, Clone, Serialize)]
 pub struct OperationSummary {
     pub operation: String,
+    pub mode: String,
     pub metric: String,
     pub k: usize,
     pub all_rates: Scores,
@@ -253,6 +248,7 @@ pub struct OperationSummary {
 /// Macro averages of one metric and k over the operations (each operation weighs the same).
 #[derive(Debug, Clone, Serialize)]
 pub struct MacroSummary {
+    pub mode: String,
     pub metric: String,
     pub k: usize,
     pub top1_scenario: f64,
@@ -269,6 +265,9 @@ pub struct Summary {
     pub embeddings: &'static str,
     /// The frames per window of each operation's rates.
     pub frames_per_window: Vec<(String, f32, u32)>,
+    /// With more than one mode: per operation the mode whose vote accuracy (best metric, smallest k) has the highest
+    /// lower 95 % bound, and that bound.
+    pub recommended_modes: Vec<(String, String, f64)>,
     pub held_out: usize,
     pub references: usize,
     pub skipped: Vec<SkippedSet>,
@@ -284,6 +283,8 @@ pub struct Window {
     pub record: EntryRecord,
     pub is_reference: bool,
     pub vector: Vec<f32>,
+    /// The frames' embeddings, when a mode needs them (none for a composed-image instance).
+    pub frames: Vec<Vec<f32>>,
 }
 
 /// What a run produced.
@@ -374,6 +375,16 @@ fn cache_key(model_sha256: &str, composition: &impl Serialize, inst: &InstanceSo
     Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
+/// The cache key of one frame's embedding: the model and the frame file's bytes.
+fn frame_key(model_sha256: &str, frame: &Path) -> Result<String> {
+    let bytes = std::fs::read(frame).with_context(|| format!("reading {}", frame.display()))?;
+    let mut h = Sha256::new();
+    h.update(b"raw encoder output of one frame\0");
+    h.update(model_sha256.as_bytes());
+    h.update(Sha256::digest(&bytes));
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
 /// Runs the evaluation; writes `split.json`, `results.csv`, `summary.json` and `manifest.json` into `out`.
 /// `progress(done, total)` is called after each instance's embedding.
 pub fn run(
@@ -426,6 +437,7 @@ pub fn run(
         .collect();
     let (mut embedded, mut from_cache) = (0, 0);
     let mut vectors: Vec<Vec<f32>> = Vec::with_capacity(used.len());
+    let mut frame_vectors: Vec<Vec<Vec<f32>>> = Vec::with_capacity(used.len());
     for (done, (_, inst, _)) in used.iter().enumerate() {
         let settings = dataset.composition_of(&inst.record)?;
         let key = cache_key(&identity.sha256, settings, inst)?;
@@ -446,6 +458,25 @@ pub fn run(
             }
         };
         vectors.push(options.embeddings.prepare(raw));
+        let mut frames = Vec::new();
+        if options.modes.iter().any(|m| m.needs_frames()) {
+            if let InstanceKind::Frames(paths) = &inst.kind {
+                for p in paths {
+                    let key = frame_key(&identity.sha256, p)?;
+                    let raw = match cache.get(&key) {
+                        Some(v) => v.clone(),
+                        None => {
+                            let img = image::open(p).with_context(|| format!("decoding {}", p.display()))?.to_rgb8();
+                            let v = embedder.embed_raw(&img).with_context(|| format!("embedding {}", p.display()))?;
+                            cache.store(key, v.clone())?;
+                            v
+                        }
+                    };
+                    frames.push(options.embeddings.prepare(raw));
+                }
+            }
+        }
+        frame_vectors.push(frames);
         progress(done + 1, used.len());
     }
 
@@ -456,9 +487,9 @@ pub fn run(
     let mut writer = IndexWriter::create(&index_path, identity.clone(), dataset.operations.clone(), ElementType::F32)?
         .with_settings(settings)?;
     let mut reference_instances = Vec::new();
-    for ((n, inst, is_ref), v) in used.iter().zip(&vectors) {
+    for (((n, inst, is_ref), v), frames) in used.iter().zip(&vectors).zip(&frame_vectors) {
         if *is_ref {
-            writer.push(inst.record.clone(), v, None)?;
+            writer.push_with_frames(inst.record.clone(), v, frames, None)?;
             reference_instances.push(*n);
         }
     }
@@ -468,7 +499,10 @@ pub fn run(
     let templates = templates(dataset)?;
     let k_max = options.ks.iter().copied().max().unwrap_or(1);
     let mut results = Vec::new();
-    for ((_, inst, is_ref), v) in used.iter().zip(&vectors) {
+    if options.modes.is_empty() {
+        bail!("no retrieval mode to evaluate");
+    }
+    for (((_, inst, is_ref), v), frames) in used.iter().zip(&vectors).zip(&frame_vectors) {
         if *is_ref {
             continue;
         }
@@ -476,8 +510,20 @@ pub fn run(
         let template = templates.get(r.operation.as_str()).context("instance of an unknown operation")?;
         let truth = template.parse_ground_truth(&r.ground_truth_json).map_err(anyhow::Error::msg)?;
         let frames_per_window = dataset.composition_of(r)?.frames_per_window;
-        for &metric in &options.metrics {
-            let all = retrieve(&index, v, &r.operation, r.rate_hz, k_max, metric);
+        let query = WindowQuery { composite: v, frames };
+        for (&mode, &metric) in options.modes.iter().flat_map(|m| options.metrics.iter().map(move |x| (m, x))) {
+            if mode.needs_frames() && frames.is_empty() {
+                bail!(
+                    "{}/{}/{}hz/{}: mode {} compares frames, but this instance is one composed image",
+                    r.operation,
+                    r.scenario,
+                    r.rate_hz,
+                    r.instance,
+                    mode.name()
+                );
+            }
+            let all =
+                retrieve_window(&index, &query, mode, options.frames_weight, &r.operation, r.rate_hz, k_max, metric);
             for &k in &options.ks {
                 let refs = &all[..k.min(all.len())];
                 let (objects, ballot) = vote(&index, refs, options.unknown_margin)?;
@@ -497,6 +543,7 @@ pub fn run(
                     scenario: r.scenario.clone(),
                     instance: r.instance.clone(),
                     frames_per_window,
+                    mode: mode.name().to_string(),
                     metric: metric.name().to_string(),
                     k,
                     top1_scenario: top1.map(|t| t.scenario.clone()).unwrap_or_default(),
@@ -507,7 +554,8 @@ pub fn run(
             }
         }
     }
-    let mut summary = summarise(&identity.name, &identity.sha256, &split, &results, &options.metrics, &options.ks);
+    let mut summary =
+        summarise(&identity.name, &identity.sha256, &split, &results, &options.modes, &options.metrics, &options.ks);
     summary.embeddings = options.embeddings.name();
     summary.frames_per_window = split
         .sets
@@ -523,11 +571,13 @@ pub fn run(
     let windows = used
         .iter()
         .zip(vectors)
-        .map(|((n, inst, is_ref), vector)| Window {
+        .zip(frame_vectors)
+        .map(|(((n, inst, is_ref), vector), frames)| Window {
             instance: *n,
             record: inst.record.clone(),
             is_reference: *is_ref,
             vector,
+            frames,
         })
         .collect();
     Ok(EvalRun { split, windows, reference_instances, results, summary, embedded, from_cache })
@@ -538,16 +588,17 @@ fn summarise(
     sha: &str,
     split: &Split,
     results: &[InstanceResult],
+    modes: &[RetrievalMode],
     metrics: &[Metric],
     ks: &[usize],
 ) -> Summary {
     let mut operations = Vec::new();
     let mut macro_averages = Vec::new();
     let op_names: std::collections::BTreeSet<&str> = results.iter().map(|r| r.operation.as_str()).collect();
-    for metric in metrics {
+    for (mode, metric) in modes.iter().flat_map(|m| metrics.iter().map(move |x| (m.name(), x))) {
         for &k in ks {
             let group: Vec<&InstanceResult> =
-                results.iter().filter(|r| r.metric == metric.name() && r.k == k).collect();
+                results.iter().filter(|r| r.mode == mode && r.metric == metric.name() && r.k == k).collect();
             let mut per_op = Vec::new();
             for &op in &op_names {
                 let in_op: Vec<&InstanceResult> = group.iter().copied().filter(|r| r.operation == op).collect();
@@ -567,6 +618,7 @@ fn summarise(
                 }
                 per_op.push(OperationSummary {
                     operation: op.to_string(),
+                    mode: mode.to_string(),
                     metric: metric.name().to_string(),
                     k,
                     all_rates: score(&in_op),
@@ -590,6 +642,7 @@ fn summarise(
                 }
             };
             macro_averages.push(MacroSummary {
+                mode: mode.to_string(),
                 metric: metric.name().to_string(),
                 k,
                 top1_scenario: mean(&|o| o.all_rates.top1_scenario.accuracy),
@@ -597,6 +650,27 @@ fn summarise(
                 status: mean(&status_mean),
             });
             operations.extend(per_op);
+        }
+    }
+    let mut recommended_modes = Vec::new();
+    let k_min = ks.iter().copied().min().unwrap_or(1);
+    if modes.len() > 1 {
+        for &op in &op_names {
+            let best = |mode: &str| {
+                operations
+                    .iter()
+                    .filter(|o: &&OperationSummary| o.operation == op && o.mode == mode && o.k == k_min)
+                    .map(|o| o.all_rates.vote_scenario.ci95_low)
+                    .fold(f64::NEG_INFINITY, f64::max)
+            };
+            let pick =
+                modes.iter().map(|m| (m.name(), best(m.name()))).fold(None, |acc: Option<(&str, f64)>, c| match acc {
+                    Some(a) if a.1 >= c.1 => Some(a),
+                    _ => Some(c),
+                });
+            if let Some((mode, low)) = pick {
+                recommended_modes.push((op.to_string(), mode.to_string(), low));
+            }
         }
     }
     let held_out = split.sets.iter().map(|s| s.held_out.len()).sum();
@@ -609,6 +683,7 @@ fn summarise(
         held_out,
         references,
         skipped: split.skipped.clone(),
+        recommended_modes,
         operations,
         macro_averages,
     }
@@ -625,7 +700,7 @@ fn csv_field(s: &str) -> String {
 
 fn write_csv(path: &Path, results: &[InstanceResult]) -> Result<()> {
     let mut out = String::from(
-        "operation,rate_hz,frames_per_window,scenario,instance,metric,k,top1_scenario,top1_distance,vote_scenario,object,true_status,predicted_status,true_sub_failure,predicted_sub_failure\n",
+        "operation,rate_hz,frames_per_window,scenario,instance,mode,metric,k,top1_scenario,top1_distance,vote_scenario,object,true_status,predicted_status,true_sub_failure,predicted_sub_failure\n",
     );
     for r in results {
         for (name, (want, got, want_sub, got_sub)) in &r.objects {
@@ -635,6 +710,7 @@ fn write_csv(path: &Path, results: &[InstanceResult]) -> Result<()> {
                 r.frames_per_window.to_string(),
                 r.scenario.clone(),
                 r.instance.clone(),
+                r.mode.clone(),
                 r.metric.clone(),
                 r.k.to_string(),
                 r.top1_scenario.clone(),
@@ -673,11 +749,5 @@ mod tests {
         assert_eq!(csv_field("plain"), "plain");
         assert_eq!(csv_field("a,b"), "\"a,b\"");
         assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
-    }
-
-    #[test]
-    fn the_prng_is_fixed() {
-        let mut r = SplitMix64(0);
-        assert_eq!(r.next(), 0xe220_a839_7b1d_cdaf);
     }
 }

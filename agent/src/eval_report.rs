@@ -300,7 +300,7 @@ pub fn write(
             .operations
             .iter()
             .filter(|o| &o.operation == op && o.k == k_min)
-            .map(|o| (o.metric.clone(), o.per_rate.iter().map(|(r, s)| (*r, s.top1_scenario)).collect()))
+            .map(|o| (label(o), o.per_rate.iter().map(|(r, s)| (*r, s.top1_scenario)).collect()))
             .collect();
         let path = dir.join(format!("accuracy-vs-rate-{op}.png"));
         draw_accuracy_vs_rate(op, &lines, &format!("top-1 accuracy vs rate, {model_label}"), &path)?;
@@ -327,7 +327,12 @@ pub fn write(
     let points: Vec<SetPoint> = matrices
         .iter()
         .filter_map(|(op, rate, m)| {
-            let o = run.summary.operations.iter().find(|o| &o.operation == op && o.metric == cosine && o.k == k_min)?;
+            let first_mode = run.summary.operations.first().map(|o| o.mode.as_str()).unwrap_or("composite");
+            let o = run
+                .summary
+                .operations
+                .iter()
+                .find(|o| &o.operation == op && o.mode == first_mode && o.metric == cosine && o.k == k_min)?;
             let (_, s) = o.per_rate.iter().find(|(r, _)| r == rate)?;
             Some(SetPoint {
                 operation: op.clone(),
@@ -360,6 +365,15 @@ fn embeddings_sentence(embeddings: &str) -> &'static str {
     } else {
         "embeddings <b>unit</b> (scaled to length 1, the agent's default): cosine, L2 and dot rank alike (L2² = 2 − 2·cos), \
          so their rows agree by construction; run with <code>--embeddings raw</code> to compare the metrics"
+    }
+}
+
+/// The name of a summary's retrieval: its metric, preceded by its mode when that is not the paper's composite.
+fn label(o: &crate::eval::OperationSummary) -> String {
+    if o.mode == "composite" {
+        o.metric.clone()
+    } else {
+        format!("{} {}", o.mode, o.metric)
     }
 }
 
@@ -422,11 +436,19 @@ fn render_html(
         }
         let _ = write!(h, "</ul>");
     }
-    let _ = write!(h, "<h2>Macro averages over operations</h2><table><tr><th>metric</th><th>k</th><th>top-1</th><th>vote</th><th>status (mean over objects)</th></tr>");
+    if !s.recommended_modes.is_empty() {
+        let _ = write!(h, "<h2>Recommended retrieval mode</h2><p>Per operation, the mode whose vote accuracy (best metric, smallest k) has the highest lower 95&nbsp;% bound: set it as <code>retrieval</code> of the operation.</p><ul>");
+        for (op, mode, low) in &s.recommended_modes {
+            let _ = write!(h, "<li>{}: <b>{}</b> (at least {:.1} %)</li>", esc(op), esc(mode), 100.0 * low);
+        }
+        let _ = write!(h, "</ul>");
+    }
+    let _ = write!(h, "<h2>Macro averages over operations</h2><table><tr><th>mode</th><th>metric</th><th>k</th><th>top-1</th><th>vote</th><th>status (mean over objects)</th></tr>");
     for m in &s.macro_averages {
         let _ = write!(
             h,
-            "<tr><td>{}</td><td>{}</td><td>{:.1} %</td><td>{:.1} %</td><td>{:.1} %</td></tr>",
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:.1} %</td><td>{:.1} %</td><td>{:.1} %</td></tr>",
+            esc(&m.mode),
             esc(&m.metric),
             m.k,
             100.0 * m.top1_scenario,
@@ -442,9 +464,9 @@ fn render_html(
     for (op, summaries) in by_op {
         let _ = write!(h, "<h2>Operation {}</h2><table><tr><th>metric, k, rate</th><th>top-1 scenario</th><th>vote scenario</th><th>status per object</th></tr>", esc(op));
         for o in &summaries {
-            h.push_str(&scores_row(&format!("{} k={} all rates", o.metric, o.k), &o.all_rates));
+            h.push_str(&scores_row(&format!("{} k={} all rates", label(o), o.k), &o.all_rates));
             for (rate, sc) in &o.per_rate {
-                h.push_str(&scores_row(&format!("{} k={} {rate} Hz", o.metric, o.k), sc));
+                h.push_str(&scores_row(&format!("{} k={} {rate} Hz", label(o), o.k), sc));
             }
         }
         let _ = write!(h, "</table>");

@@ -27,6 +27,7 @@ pub mod preflight;
 pub mod publish;
 pub mod reload;
 pub mod retrieve;
+mod splitmix;
 pub mod synth;
 pub mod vlm_stage;
 pub mod watch;

@@ -24,6 +24,81 @@ pub fn retrieve(
         .collect()
 }
 
+/// How a window is compared with the references: the paper's composite image, its frames one by one (time-aligned,
+/// [`FRAME_SHIFT`] frames of tolerance), or both distances mixed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RetrievalMode {
+    Composite,
+    Frames,
+    Both,
+}
+
+impl RetrievalMode {
+    pub const ALL: [Self; 3] = [Self::Composite, Self::Frames, Self::Both];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Composite => "composite",
+            Self::Frames => "frames",
+            Self::Both => "both",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.name() == text.trim())
+    }
+
+    pub fn needs_frames(self) -> bool {
+        self != Self::Composite
+    }
+}
+
+/// Frames of shift the per-frame comparison tolerates either way (a window that starts one frame late).
+pub const FRAME_SHIFT: usize = 1;
+
+/// A window as the retriever sees it: its composite embedding and its frames' embeddings (either may be empty when
+/// the mode does not use it).
+pub struct WindowQuery<'a> {
+    pub composite: &'a [f32],
+    pub frames: &'a [Vec<f32>],
+}
+
+/// Top-k references for one window under `mode`; with [`RetrievalMode::Both`], the distance is
+/// `(1 - frames_weight) × composite + frames_weight × frames` over the entries that have both.
+#[allow(clippy::too_many_arguments)]
+pub fn retrieve_window(
+    index: &Index,
+    query: &WindowQuery<'_>,
+    mode: RetrievalMode,
+    frames_weight: f32,
+    operation: &str,
+    rate_hz: f32,
+    k: usize,
+    metric: Metric,
+) -> Vec<Reference> {
+    let filter = SearchFilter { operation: Some(operation), rate_hz: Some(rate_hz) };
+    let hits = match mode {
+        RetrievalMode::Composite => index.search(query.composite, k, metric, &filter),
+        RetrievalMode::Frames => index.search_frames(query.frames, k, metric, &filter, FRAME_SHIFT),
+        RetrievalMode::Both => {
+            let w = frames_weight.clamp(0.0, 1.0);
+            let mut mixed: Vec<Hit> = index
+                .search(query.composite, index.len(), metric, &filter)
+                .into_iter()
+                .filter_map(|h| {
+                    let f = index.frames_distance(query.frames, h.entry, metric, FRAME_SHIFT)?;
+                    Some(Hit { entry: h.entry, distance: (1.0 - w) * h.distance + w * f })
+                })
+                .collect();
+            mixed.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.entry.cmp(&b.entry)));
+            mixed.truncate(k);
+            mixed
+        }
+    };
+    hits.iter().enumerate().filter_map(|(rank, hit)| reference(index, rank, hit)).collect()
+}
+
 fn reference(index: &Index, rank: usize, hit: &Hit) -> Option<Reference> {
     let rec = index.records().get(hit.entry)?;
     Some(Reference {

@@ -13,6 +13,7 @@
 //! recordings (never in the dataset) for the camera bridge: per operation one window per scenario, in order.
 
 use crate::config::AgentConfig;
+use crate::splitmix::SplitMix64 as Rng;
 use anyhow::{bail, Context, Result};
 use image::{Rgb, RgbImage};
 use serde_json::json;
@@ -159,33 +160,6 @@ pub struct SynthOptions {
     pub height: u32,
     /// How many of the five rate gradations, from the slowest.
     pub gradations: usize,
-}
-
-/// A counter-based PRNG (splitmix64 over a stream id), so every image's randomness depends only on its seed and name.
-struct Rng(u64);
-
-impl Rng {
-    fn new(seed: u64, stream: &str) -> Self {
-        let mut h = seed ^ 0x243f_6a88_85a3_08d3;
-        for b in stream.bytes() {
-            h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
-        }
-        Self(h)
-    }
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    fn unit(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-    }
-    fn range(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * self.unit()
-    }
 }
 
 /// How one recording differs from another of the same scenario.
@@ -667,7 +641,7 @@ pub fn generate(options: &SynthOptions, out: &Path, mut progress: impl FnMut(usi
                 for i in 0..options.instances {
                     let dir = sc_dir.join(rate_folder(*rate)).join(format!("i{i}"));
                     std::fs::create_dir_all(&dir)?;
-                    let mut rng = Rng::new(options.seed, &format!("{}/{}/{g}/{i}", op.name, scenario.name));
+                    let mut rng = Rng::stream(options.seed, &format!("{}/{}/{g}/{i}", op.name, scenario.name));
                     for (f, img) in
                         recording(op.name, scenario.name, n, options.width, options.height, &mut rng).iter().enumerate()
                     {
@@ -680,7 +654,7 @@ pub fn generate(options: &SynthOptions, out: &Path, mut progress: impl FnMut(usi
                 }
             }
             // A fresh recording for the bridge, from a stream no dataset instance uses.
-            let mut rng = Rng::new(options.seed, &format!("replay/{}/{}", op.name, scenario.name));
+            let mut rng = Rng::stream(options.seed, &format!("replay/{}/{}", op.name, scenario.name));
             let n = FRAMES_PER_GRADATION[fastest];
             let w = replay_windows.len();
             for (f, img) in
@@ -743,7 +717,7 @@ mod tests {
 
     #[test]
     fn recordings_are_deterministic_and_instances_differ() {
-        let frames = |stream: &str| recording("palletizing", "normal", 5, 64, 48, &mut Rng::new(7, stream));
+        let frames = |stream: &str| recording("palletizing", "normal", 5, 64, 48, &mut Rng::stream(7, stream));
         assert_eq!(frames("a"), frames("a"), "same seed and name, same pixels");
         assert_ne!(frames("a"), frames("b"), "another instance looks different");
         let f = frames("a");
@@ -770,7 +744,7 @@ mod tests {
             let ends: Vec<RgbImage> = op
                 .scenarios
                 .iter()
-                .map(|s| render(&scene(op.name, s.name, 1.0, &look), &look, 96, 72, &mut Rng::new(0, "x")))
+                .map(|s| render(&scene(op.name, s.name, 1.0, &look), &look, 96, 72, &mut Rng::stream(0, "x")))
                 .collect();
             for i in 0..ends.len() {
                 for j in i + 1..ends.len() {

@@ -79,6 +79,8 @@ pub mod kind {
     /// Absent means the defaults; marked required when its content is not the default, so a 1.0 reader refuses a
     /// file it would otherwise query wrongly.
     pub const SETTINGS: u32 = 6;
+    /// Optional (since 1.1): each entry's per-frame embeddings, for retrieval frame by frame.
+    pub const FRAME_VECTORS: u32 = 7;
 
     pub fn name(kind: u32) -> &'static str {
         match kind {
@@ -88,6 +90,7 @@ pub mod kind {
             NORMS => "norms",
             THUMBNAILS => "thumbnails",
             SETTINGS => "settings",
+            FRAME_VECTORS => "frame_vectors",
             _ => "unknown",
         }
     }

@@ -61,6 +61,8 @@ pub enum IndexError {
     DuplicateRate { operation: String, rate_hz: f32 },
     #[error("entry {entry} has a non-finite norm")]
     BadNorm { entry: usize },
+    #[error("frame-vectors table is inconsistent at entry {entry}")]
+    FrameTable { entry: usize },
     #[error("thumbnail table is inconsistent at entry {entry}")]
     ThumbnailTable { entry: usize },
     #[error(
@@ -94,6 +96,8 @@ pub struct Index {
     norms: Range<usize>,
     /// Offsets range and blob range of the thumbnail section, if present.
     thumbnails: Option<(Range<usize>, Range<usize>)>,
+    /// Offsets range (in frames) and element range of the frame-vectors section, if present.
+    frame_vectors: Option<(Range<usize>, Range<usize>)>,
     vec_crc: u32,
     /// Per entry, the position of its operation in `meta.operations` (filters compare integers, not strings).
     pub(crate) entry_operation: Vec<u32>,
@@ -303,6 +307,10 @@ impl Index {
             Some(t) => Some(Self::thumbnail_ranges(b, t.range.clone(), count)?),
             None => None,
         };
+        let frame_vectors = match find(kind::FRAME_VECTORS) {
+            Some(f) => Some(Self::frame_ranges(b, f.range.clone(), count, dim as u64 * element.size() as u64)?),
+            None => None,
+        };
         let vec_crc = vec_e.crc;
         let (vectors, norms) = (vec_e.range.clone(), norm_e.range.clone());
         let index = Self {
@@ -318,6 +326,7 @@ impl Index {
             vectors,
             norms,
             thumbnails,
+            frame_vectors,
             vec_crc,
             entry_operation,
             entry_rate,
@@ -366,6 +375,72 @@ impl Index {
         }
         let offsets = section.start + 8..section.start + table_len as usize;
         Ok((offsets, section.start + table_len as usize..section.end))
+    }
+
+    /// Validates the frame-vectors table: count matches, offsets (in frames) start at 0 and never decrease, and the
+    /// elements fill the rest of the section exactly.
+    fn frame_ranges(
+        b: &[u8],
+        section: Range<usize>,
+        count: u64,
+        row_bytes: u64,
+    ) -> Result<(Range<usize>, Range<usize>), IndexError> {
+        let bad = |entry| IndexError::FrameTable { entry };
+        let s = &b[section.clone()];
+        if s.len() < 8 || u64_at(s, 0) != count {
+            return Err(bad(0));
+        }
+        let table_len =
+            count.checked_add(1).and_then(|n| n.checked_mul(8)).and_then(|n| n.checked_add(8)).ok_or(bad(0))?;
+        if table_len > s.len() as u64 {
+            return Err(bad(0));
+        }
+        let mut prev = 0u64;
+        for i in 0..=count as usize {
+            let off = u64_at(s, 8 + i * 8);
+            if (i == 0 && off != 0) || off < prev {
+                return Err(bad(i));
+            }
+            prev = off;
+        }
+        let data_len = prev.checked_mul(row_bytes).ok_or(bad(count as usize))?;
+        if table_len.checked_add(data_len) != Some(s.len() as u64) {
+            return Err(bad(count as usize));
+        }
+        let offsets = section.start + 8..section.start + table_len as usize;
+        Ok((offsets, section.start + table_len as usize..section.end))
+    }
+
+    /// Whether the index holds per-frame embeddings (built for retrieval frame by frame).
+    pub fn has_frame_vectors(&self) -> bool {
+        self.frame_vectors.is_some()
+    }
+
+    /// How many frame embeddings entry `i` has (0 without the section, or for an entry made from a composed image).
+    pub fn frame_count(&self, i: usize) -> usize {
+        self.frame_span(i).map_or(0, |r| r.len())
+    }
+
+    fn frame_span(&self, i: usize) -> Option<Range<usize>> {
+        let (offsets, _) = self.frame_vectors.as_ref()?;
+        if i >= self.count {
+            return None;
+        }
+        let o = &self.map[offsets.clone()];
+        Some(u64_at(o, i * 8) as usize..u64_at(o, i * 8 + 8) as usize)
+    }
+
+    /// Entry `i`'s frame embeddings, row after row (frame_count(i) × dimension elements).
+    pub fn frame_vectors(&self, i: usize) -> Option<Vectors<'_>> {
+        let span = self.frame_span(i)?;
+        let (_, data) = self.frame_vectors.as_ref()?;
+        let bytes = &self.map[data.clone()];
+        let rows = span.start.checked_mul(self.dim)?..span.end.checked_mul(self.dim)?;
+        // The section is 64-byte aligned and its table a multiple of 8 bytes long, so the casts hold.
+        match self.element {
+            ElementType::F32 => bytemuck::try_cast_slice::<u8, f32>(bytes).ok()?.get(rows).map(Vectors::F32),
+            ElementType::F16 => bytemuck::try_cast_slice::<u8, half::f16>(bytes).ok()?.get(rows).map(Vectors::F16),
+        }
     }
 
     /// All vectors, row-major.

@@ -92,48 +92,129 @@ impl Ord for ByDistance {
     }
 }
 
+/// The k nearest hits pushed so far.
+struct TopK {
+    k: usize,
+    heap: BinaryHeap<ByDistance>,
+}
+
+impl TopK {
+    fn new(k: usize) -> Self {
+        Self { k, heap: BinaryHeap::with_capacity(k + 1) }
+    }
+    fn push(&mut self, hit: Hit) {
+        let hit = ByDistance(hit);
+        if self.heap.len() < self.k {
+            self.heap.push(hit);
+        } else if self.heap.peek().is_some_and(|worst| hit < *worst) {
+            self.heap.pop();
+            self.heap.push(hit);
+        }
+    }
+    fn into_sorted(self) -> Vec<Hit> {
+        let mut hits: Vec<Hit> = self.heap.into_iter().map(|h| h.0).collect();
+        hits.sort_by_key(|h| ByDistance(*h));
+        hits
+    }
+}
+
 impl Index {
+    /// Whether entry `i` passes `filter`; `None` when the filter names an operation the index does not have.
+    fn entry_filter<'f>(&'f self, filter: &SearchFilter<'_>) -> Option<impl Fn(usize) -> bool + 'f> {
+        let op = match filter.operation {
+            Some(name) => Some(self.meta().operations.iter().position(|o| o.name == name)? as u32),
+            None => None,
+        };
+        let rate = filter.rate_hz;
+        let (ops, rates) = (&self.entry_operation, &self.entry_rate);
+        Some(move |i: usize| {
+            op.is_none_or(|o| ops[i] == o) && rate.is_none_or(|r| crate::format::same_rate(rates[i], r))
+        })
+    }
+
+    /// The time-aligned distance of a window's frame embeddings to entry `entry`'s: for each shift of at most
+    /// `max_shift` frames either way, the mean distance over the frames both sequences have at that shift; the
+    /// smallest over the shifts (a window that starts a frame late still matches). `None` when the entry has no
+    /// frames or no shift overlaps.
+    pub fn frames_distance(&self, query: &[Vec<f32>], entry: usize, metric: Metric, max_shift: usize) -> Option<f32> {
+        let rows = self.frame_vectors(entry)?;
+        let dim = self.dimension();
+        let n_ref = self.frame_count(entry);
+        let row = |f: usize| -> Vec<f32> {
+            match rows {
+                Vectors::F32(v) => v[f * dim..(f + 1) * dim].to_vec(),
+                Vectors::F16(v) => v[f * dim..(f + 1) * dim].iter().map(|h| h.to_f32()).collect(),
+            }
+        };
+        let refs: Vec<Vec<f32>> = (0..n_ref).map(row).collect();
+        let shift = max_shift as isize;
+        let mut best: Option<f32> = None;
+        for s in -shift..=shift {
+            let (mut sum, mut n) = (0f64, 0usize);
+            for (i, q) in query.iter().enumerate() {
+                let j = i as isize + s;
+                if j < 0 || j as usize >= refs.len() {
+                    continue;
+                }
+                sum += metric.distance(q, &refs[j as usize]) as f64;
+                n += 1;
+            }
+            if n > 0 {
+                let d = (sum / n as f64) as f32;
+                best = Some(best.map_or(d, |b: f32| b.min(d)));
+            }
+        }
+        best
+    }
+
+    /// The `k` entries whose frames are nearest to the window's `query` frames ([`Index::frames_distance`]) among
+    /// those that pass `filter` and have frames, nearest first. Queries of the wrong dimension or with non-finite
+    /// values find nothing.
+    pub fn search_frames(
+        &self,
+        query: &[Vec<f32>],
+        k: usize,
+        metric: Metric,
+        filter: &SearchFilter<'_>,
+        max_shift: usize,
+    ) -> Vec<Hit> {
+        let bad = |q: &Vec<f32>| q.len() != self.dimension() || q.iter().any(|v| !v.is_finite());
+        if query.is_empty() || query.iter().any(bad) || k == 0 {
+            return Vec::new();
+        }
+        let Some(keep) = self.entry_filter(filter) else { return Vec::new() };
+        let mut top = TopK::new(k);
+        for entry in (0..self.len()).filter(|&i| keep(i)) {
+            if let Some(distance) = self.frames_distance(query, entry, metric, max_shift) {
+                top.push(Hit { entry, distance });
+            }
+        }
+        top.into_sorted()
+    }
+
     /// The `k` nearest entries to `query` that pass `filter`, nearest first; ties keep index order. A query of
     /// the wrong dimension, or one with non-finite values, finds nothing.
     pub fn search(&self, query: &[f32], k: usize, metric: Metric, filter: &SearchFilter<'_>) -> Vec<Hit> {
         if query.len() != self.dimension() || query.iter().any(|v| !v.is_finite()) || k == 0 {
             return Vec::new();
         }
-        let op = match filter.operation {
-            Some(name) => match self.meta().operations.iter().position(|o| o.name == name) {
-                Some(i) => Some(i as u32),
-                None => return Vec::new(),
-            },
-            None => None,
-        };
-        let rate = filter.rate_hz;
-        let (ops, rates) = (&self.entry_operation, &self.entry_rate);
-        let keep =
-            |i: usize| op.is_none_or(|o| ops[i] == o) && rate.is_none_or(|r| crate::format::same_rate(rates[i], r));
+        let Some(keep) = self.entry_filter(filter) else { return Vec::new() };
         let q_norm = kernels::dot(query, query).sqrt();
         let norms = self.norms();
         let kernel = if metric == Metric::L2 { Kernel::L2Squared } else { Kernel::Dot };
-        let mut heap: BinaryHeap<ByDistance> = BinaryHeap::with_capacity(k + 1);
+        let mut top = TopK::new(k);
         let mut visit = |entry: usize, v: f32| {
             let distance = match metric {
                 Metric::Cosine => cosine_distance(v, q_norm, norms[entry]),
                 Metric::L2 => v.max(0.0).sqrt(),
                 Metric::Dot => -v,
             };
-            let hit = ByDistance(Hit { entry, distance });
-            if heap.len() < k {
-                heap.push(hit);
-            } else if heap.peek().is_some_and(|worst| hit < *worst) {
-                heap.pop();
-                heap.push(hit);
-            }
+            top.push(Hit { entry, distance });
         };
         match self.vectors() {
             Vectors::F32(rows) => kernels::scan_f32(query, rows, self.dimension(), kernel, &keep, &mut visit),
             Vectors::F16(rows) => kernels::scan_f16(query, rows, self.dimension(), kernel, &keep, &mut visit),
         }
-        let mut hits: Vec<Hit> = heap.into_iter().map(|h| h.0).collect();
-        hits.sort_by_key(|h| ByDistance(*h));
-        hits
+        top.into_sorted()
     }
 }

@@ -466,3 +466,86 @@ proptest! {
         }
     }
 }
+
+/// "pick" entries with 3 frame vectors each (dimension 4): entry 0's frames are e0, e1, e2; entry 1's e2, e1, e0;
+/// entry 2 has none (a composed-image instance).
+fn write_with_frames(path: &Path, element: ElementType) {
+    let e = |i: usize| {
+        let mut v = vec![0.0f32; 4];
+        v[i] = 1.0;
+        v
+    };
+    let mut w = IndexWriter::create(path, model(4), operations(), element).expect("create");
+    w.push_with_frames(record("pick", "forward", 2.0), &e(3), &[e(0), e(1), e(2)], None).expect("push");
+    w.push_with_frames(record("pick", "backward", 2.0), &e(3), &[e(2), e(1), e(0)], None).expect("push");
+    w.push(record("pick", "composed", 2.0), &e(3), None).expect("push");
+    w.finish().expect("finish");
+}
+
+#[test]
+fn frame_vectors_round_trip_and_are_searched_time_aligned_with_a_shift() {
+    for element in [ElementType::F32, ElementType::F16] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("f.fidx");
+        write_with_frames(&p, element);
+        let idx = Index::open(&p).expect("open");
+        assert!(idx.has_frame_vectors());
+        assert_eq!((idx.frame_count(0), idx.frame_count(1), idx.frame_count(2), idx.frame_count(9)), (3, 3, 0, 0));
+        let e = |i: usize| {
+            let mut v = vec![0.0f32; 4];
+            v[i] = 1.0;
+            v
+        };
+        // The same sequence: distance 0 to "forward"; "backward" matches only in the middle frame.
+        let hits = idx.search_frames(&[e(0), e(1), e(2)], 5, Metric::Cosine, &SearchFilter::default(), 0);
+        assert_eq!(hits.iter().map(|h| h.entry).collect::<Vec<_>>(), [0, 1], "the composed entry has no frames");
+        assert!(hits[0].distance.abs() < 1e-6);
+        assert!((hits[1].distance - 2.0 / 3.0).abs() < 1e-6, "{:?}", hits[1]);
+        // One frame late (the first frame missed, one more at the end): no exact match without the shift, exact
+        // over the overlap with a shift of 1.
+        let late = [e(1), e(2), e(3)];
+        let strict = idx.frames_distance(&late, 0, Metric::Cosine, 0).expect("distance");
+        let shifted = idx.frames_distance(&late, 0, Metric::Cosine, 1).expect("distance");
+        assert!(strict > 0.5 && shifted.abs() < 1e-6, "strict {strict}, shifted {shifted}");
+        assert_eq!(idx.frames_distance(&late, 2, Metric::Cosine, 1), None);
+        assert!(idx.search_frames(&[vec![f32::NAN; 4]], 3, Metric::L2, &SearchFilter::default(), 1).is_empty());
+        assert!(idx
+            .search_frames(&[e(0)], 3, Metric::L2, &SearchFilter { operation: Some("weld"), rate_hz: None }, 1)
+            .is_empty());
+    }
+    // An index without frames: composite search only.
+    let small = open_bytes(&small_bytes(ElementType::F32)).expect("open");
+    assert!(!small.has_frame_vectors());
+    assert_eq!(small.frame_count(0), 0);
+}
+
+#[test]
+fn a_bad_frame_vectors_table_is_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("f.fidx");
+    write_with_frames(&p, ElementType::F32);
+    let b = std::fs::read(&p).expect("read");
+    let e = entry_of(&b, kind::FRAME_VECTORS);
+    let (off, len) = (u64_at(&b, e + 8) as usize, u64_at(&b, e + 16) as usize);
+    let reseal_section = |mut b: Vec<u8>| {
+        let crc = crc32fast::hash(&b[off..off + len]);
+        b[e + 24..e + 28].copy_from_slice(&crc.to_le_bytes());
+        reseal(b)
+    };
+    // Offsets that go backwards.
+    let mut backwards = b.clone();
+    backwards[off + 24..off + 32].copy_from_slice(&1u64.to_le_bytes()); // offsets 0, 3, 1, 6
+    assert!(matches!(open_bytes(&reseal_section(backwards)), Err(IndexError::FrameTable { .. })));
+    // A total that does not fit the section.
+    let mut too_many = b.clone();
+    too_many[off + 8 + 3 * 8..off + 8 + 4 * 8].copy_from_slice(&7u64.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal_section(too_many)), Err(IndexError::FrameTable { .. })));
+    // The wrong entry count.
+    let mut count = b.clone();
+    count[off..off + 8].copy_from_slice(&2u64.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal_section(count)), Err(IndexError::FrameTable { entry: 0 })));
+    // The writer refuses a frame of the wrong size.
+    let mut w = IndexWriter::create(&p, model(4), operations(), ElementType::F32).expect("create");
+    let err = w.push_with_frames(record("pick", "x", 1.0), &[1.0; 4], &[vec![1.0; 3]], None).expect_err("3 dims");
+    assert!(matches!(err, WriteError::FrameVector { frame: 0, got: 3, .. }));
+}

@@ -23,6 +23,10 @@ pub enum WriteError {
     DuplicateRate { operation: String, rate_hz: f32 },
     #[error("embedding dimension {0} is out of range 1..={MAX_DIMENSION}")]
     BadDimension(u32),
+    #[error(
+        "frame vector {frame} of entry {entry} has {got} dimensions or a non-finite value (the index has {expected})"
+    )]
+    FrameVector { entry: usize, frame: usize, got: usize, expected: usize },
     #[error("the index has no entries")]
     Empty,
     #[error("cannot encode a section: {0}")]
@@ -32,7 +36,7 @@ pub enum WriteError {
 }
 
 /// Where the vector section starts: after the header and a table with room for every section this writer emits.
-const WRITER_SECTIONS: usize = 6;
+const WRITER_SECTIONS: usize = 7;
 const VECTORS_OFFSET: u64 = {
     let end = (HEADER_LEN + WRITER_SECTIONS * SECTION_ENTRY_LEN) as u64;
     end.div_ceil(SECTION_ALIGN as u64) * SECTION_ALIGN as u64
@@ -55,6 +59,11 @@ pub struct IndexWriter {
     spool_path: PathBuf,
     file: HugeChunks,
     spool: BufWriter<File>,
+    /// Frame vectors, spooled like the thumbnails: they can be 25 times the size of the entry vectors.
+    frames_path: PathBuf,
+    frames: Option<BufWriter<File>>,
+    /// Per entry, the running total of frame vectors.
+    frame_ends: Vec<u64>,
     meta: IndexMeta,
     settings: IndexSettings,
     element: ElementType,
@@ -127,6 +136,7 @@ impl IndexWriter {
         let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
         let tmp = dir.join(format!(".{name}.tmp-{}-{n}", std::process::id()));
         let spool_path = dir.join(format!(".{name}.thumbs-{}-{n}", std::process::id()));
+        let frames_path = dir.join(format!(".{name}.frames-{}-{n}", std::process::id()));
         let mut file = HugeChunks::new(File::create(&tmp).map_err(io_at(&tmp))?);
         file.write_all(&vec![0u8; VECTORS_OFFSET as usize]).map_err(io_at(&tmp))?;
         let spool = match File::create(&spool_path) {
@@ -142,6 +152,9 @@ impl IndexWriter {
             spool_path,
             file,
             spool,
+            frames_path,
+            frames: None,
+            frame_ends: Vec::new(),
             dim: model.embedding_dim as usize,
             meta: IndexMeta { model, operations },
             settings: IndexSettings::default(),
@@ -186,7 +199,24 @@ impl IndexWriter {
     /// Appends one entry: its record, its vector (stored as given in the writer's element type, prepared by the
     /// caller as the settings' [`Embeddings`] say), and optionally a JPEG thumbnail.
     pub fn push(&mut self, record: EntryRecord, vector: &[f32], thumbnail: Option<&[u8]>) -> Result<(), WriteError> {
+        self.push_with_frames(record, vector, &[], thumbnail)
+    }
+
+    /// [`push`](Self::push) with the entry's per-frame embeddings (time order, prepared like `vector`), for
+    /// retrieval frame by frame. An index holds the frame-vectors section when any entry has frames.
+    pub fn push_with_frames(
+        &mut self,
+        record: EntryRecord,
+        vector: &[f32],
+        frames: &[Vec<f32>],
+        thumbnail: Option<&[u8]>,
+    ) -> Result<(), WriteError> {
         let entry = self.records.len();
+        for (frame, f) in frames.iter().enumerate() {
+            if f.len() != self.dim || f.iter().any(|v| !v.is_finite()) {
+                return Err(WriteError::FrameVector { entry, frame, got: f.len(), expected: self.dim });
+            }
+        }
         if vector.len() != self.dim {
             return Err(WriteError::Dimension { entry, got: vector.len(), expected: self.dim });
         }
@@ -224,6 +254,18 @@ impl IndexWriter {
         self.spool.write_all(thumb).map_err(io_at(&self.spool_path))?;
         let prev = self.thumb_ends.last().copied().unwrap_or(0);
         self.thumb_ends.push(prev + thumb.len() as u64);
+        if !frames.is_empty() && self.frames.is_none() {
+            let f = File::create(&self.frames_path).map_err(io_at(&self.frames_path))?;
+            self.frames = Some(BufWriter::new(f));
+        }
+        if let Some(out) = self.frames.as_mut() {
+            for f in frames {
+                let bytes = element_bytes(self.element, f, entry)?;
+                out.write_all(&bytes).map_err(io_at(&self.frames_path))?;
+            }
+        }
+        let before = self.frame_ends.last().copied().unwrap_or(0);
+        self.frame_ends.push(before + frames.len() as u64);
         self.records.push(record);
         Ok(())
     }
@@ -267,6 +309,9 @@ impl IndexWriter {
         sections.push(self.section(&mut pos, kind::SETTINGS, flags, &settings)?);
         if self.thumb_ends.last().copied().unwrap_or(0) > 0 {
             sections.push(self.thumbnail_section(&mut pos)?);
+        }
+        if self.frames.is_some() {
+            sections.push(self.frame_vectors_section(&mut pos)?);
         }
 
         let mut table = Vec::with_capacity(sections.len() * SECTION_ENTRY_LEN);
@@ -344,6 +389,59 @@ impl IndexWriter {
     }
 }
 
+/// `vector` in the file's element type, little-endian.
+fn element_bytes(element: ElementType, vector: &[f32], entry: usize) -> Result<Vec<u8>, WriteError> {
+    let mut bytes = Vec::with_capacity(vector.len() * element.size());
+    for v in vector {
+        match element {
+            ElementType::F32 => bytes.extend_from_slice(&v.to_le_bytes()),
+            ElementType::F16 => {
+                let h = half::f16::from_f32(*v);
+                if !h.is_finite() {
+                    return Err(WriteError::NonFinite { entry });
+                }
+                bytes.extend_from_slice(&h.to_le_bytes());
+            }
+        }
+    }
+    Ok(bytes)
+}
+
+impl IndexWriter {
+    /// Frame vectors: u64 entry count, (count + 1) u64 offsets in frames, then the frames' elements row after row.
+    fn frame_vectors_section(&mut self, pos: &mut u64) -> Result<Section, WriteError> {
+        if let Some(f) = self.frames.as_mut() {
+            f.flush().map_err(io_at(&self.frames_path))?;
+        }
+        let mut head = Vec::with_capacity(8 * (self.frame_ends.len() + 2));
+        head.extend_from_slice(&(self.frame_ends.len() as u64).to_le_bytes());
+        head.extend_from_slice(&0u64.to_le_bytes());
+        for end in &self.frame_ends {
+            head.extend_from_slice(&end.to_le_bytes());
+        }
+        self.pad_to_alignment(pos)?;
+        let offset = *pos;
+        let mut crc = crc32fast::Hasher::new();
+        self.file.write_all(&head).map_err(io_at(&self.tmp))?;
+        crc.update(&head);
+        let mut spool = File::open(&self.frames_path).map_err(io_at(&self.frames_path))?;
+        let mut buf = vec![0u8; 1 << 16];
+        let mut copied = 0u64;
+        loop {
+            let n = spool.read(&mut buf).map_err(io_at(&self.frames_path))?;
+            if n == 0 {
+                break;
+            }
+            self.file.write_all(&buf[..n]).map_err(io_at(&self.tmp))?;
+            crc.update(&buf[..n]);
+            copied += n as u64;
+        }
+        let len = head.len() as u64 + copied;
+        *pos += len;
+        Ok(Section { kind: kind::FRAME_VECTORS, flags: 0, offset, len, crc: crc.finalize() })
+    }
+}
+
 impl Drop for IndexWriter {
     fn drop(&mut self) {
         // An unfinished writer leaves nothing behind; the target is untouched.
@@ -351,6 +449,7 @@ impl Drop for IndexWriter {
             let _ = fs::remove_file(&self.tmp);
         }
         let _ = fs::remove_file(&self.spool_path);
+        let _ = fs::remove_file(&self.frames_path);
     }
 }
 

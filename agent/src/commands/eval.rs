@@ -5,6 +5,7 @@ use failrag_agent::dataset::Dataset;
 use failrag_agent::embedder::load_encoder;
 use failrag_agent::eval::{self, EvalOptions};
 use failrag_agent::eval_vlm::VlmEval;
+use failrag_agent::retrieve::RetrievalMode;
 use failrag_clip::LoadOptions;
 use failrag_index::Metric;
 use failrag_vlm::client::{OllamaClient, Timeouts};
@@ -47,6 +48,14 @@ pub struct EvalArgs {
     unknown_margin: f32,
     #[arg(long, default_value = "unit", value_parser = super::parse_embeddings, help = super::EMBEDDINGS_HELP)]
     embeddings: failrag_index::Embeddings,
+    /// Retrieval modes to compare, comma-separated: composite (the paper's one tiled image), frames (each frame
+    /// embedded alone, compared time-aligned with one frame of shift), both (the distances mixed by
+    /// --frames-weight). frames and both embed every frame once (cached).
+    #[arg(long, value_delimiter = ',', default_value = "composite")]
+    mode: Vec<String>,
+    /// The frames' share of the distance in `both` mode (0..=1).
+    #[arg(long, default_value_t = 0.5)]
+    frames_weight: f32,
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL.
@@ -72,6 +81,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if !args.unknown_margin.is_finite() || args.unknown_margin < 0.0 {
         anyhow::bail!("--unknown-margin {}: must be a finite distance ≥ 0", args.unknown_margin);
     }
+    let modes = args
+        .mode
+        .iter()
+        .map(|m| RetrievalMode::parse(m).with_context(|| format!("unknown mode {m:?}; use composite, frames or both")))
+        .collect::<Result<Vec<_>>>()?;
+    if !(0.0..=1.0).contains(&args.frames_weight) {
+        anyhow::bail!("--frames-weight {}: must be within 0..=1", args.frames_weight);
+    }
     let dataset = Dataset::scan(&args.dataset)?;
     let embedder = load_encoder(&args.model, args.threads, &LoadOptions::default())?;
     let options = EvalOptions {
@@ -82,6 +99,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
         ks: args.k.clone(),
         unknown_margin: args.unknown_margin,
         embeddings: args.embeddings,
+        modes,
+        frames_weight: args.frames_weight,
     };
     let bar = super::progress_bar(0, "embedding");
     let result = eval::run(&dataset, &embedder, &options, &args.out, |done, total| {
@@ -100,7 +119,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "untrained": is_untrained,
         "seed": args.seed, "references_per_set": args.references,
         "split": args.split.as_ref().map(|p| p.display().to_string()),
-        "k": args.k, "metrics": args.metric, "unknown_margin": args.unknown_margin,
+        "k": args.k, "metrics": args.metric, "modes": args.mode, "frames_weight": args.frames_weight, "unknown_margin": args.unknown_margin,
         "embeddings": result.summary.embeddings,
         "frames_per_window": result.summary.frames_per_window,
         "embedded": result.embedded, "from_cache": result.from_cache,
@@ -147,10 +166,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         result.embedded,
         result.from_cache
     );
-    println!("{:<8} {:>3}  {:>10}  {:>10}  {:>10}", "metric", "k", "top-1", "vote", "status");
+    println!("{:<10} {:<8} {:>3}  {:>10}  {:>10}  {:>10}", "mode", "metric", "k", "top-1", "vote", "status");
     for m in &result.summary.macro_averages {
         println!(
-            "{:<8} {:>3}  {:>9.1}%  {:>9.1}%  {:>9.1}%",
+            "{:<10} {:<8} {:>3}  {:>9.1}%  {:>9.1}%  {:>9.1}%",
+            m.mode,
             m.metric,
             m.k,
             100.0 * m.top1_scenario,
@@ -182,6 +202,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 o.difference_pp
             );
         }
+    }
+    for (op, mode, low) in &result.summary.recommended_modes {
+        println!("recommended for {op}: retrieval = {mode:?} (vote accuracy at least {:.1} % at 95 %)", 100.0 * low);
     }
     for s in &result.summary.skipped {
         println!("skipped {}/{}/{}hz: {}", s.operation, s.scenario, s.rate_hz, s.reason);

@@ -31,6 +31,10 @@ pub enum IndexCommand {
         f16: bool,
         #[arg(long, default_value = "unit", value_parser = super::parse_embeddings, help = super::EMBEDDINGS_HELP)]
         embeddings: failrag_index::Embeddings,
+        /// Also store each frame's embedding, for retrieval frame by frame (`failrag-agent eval --mode frames`);
+        /// N times the embeddings, and N forward passes per instance to build.
+        #[arg(long)]
+        frame_vectors: bool,
     },
     /// Print an index's header, model identity, sizes and entry counts per operation, scenario and rate.
     Inspect {
@@ -78,7 +82,7 @@ pub enum IndexCommand {
 
 pub fn run(cmd: IndexCommand) -> Result<()> {
     match cmd {
-        IndexCommand::Build { dataset, model, out, threads, f16, embeddings } => {
+        IndexCommand::Build { dataset, model, out, threads, f16, embeddings, frame_vectors } => {
             if out.extension().and_then(|e| e.to_str()) != Some("fidx") {
                 bail!("index files end in .fidx: {}", out.display());
             }
@@ -86,7 +90,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             let embedder = load_encoder(&model, threads, &LoadOptions::default())?;
             let bar = super::progress_bar(ds.instances.len() as u64, "embedding");
             let element = if f16 { failrag_index::ElementType::F16 } else { failrag_index::ElementType::F32 };
-            build_index(&ds, &embedder, &out, element, embeddings, |rec| {
+            build_index(&ds, &embedder, &out, element, embeddings, frame_vectors, |rec| {
                 bar.set_message(format!("{}/{}/{}", rec.operation, rec.scenario, rec.instance));
                 bar.inc(1);
             })?;
@@ -111,6 +115,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 "dimension": idx.dimension(),
                 "element_type": idx.element_type().name(),
                 "embeddings": idx.embeddings().name(),
+                "frame_vectors": (0..idx.len()).map(|i| idx.frame_count(i)).sum::<usize>(),
                 "rate_compositions": idx.settings().rate_compositions,
                 "thumbnails": thumbnails,
                 "content_id": idx.content_id(),
@@ -142,6 +147,10 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 thumbnails,
                 idx.content_id()
             );
+            if idx.has_frame_vectors() {
+                let frames: usize = (0..idx.len()).map(|i| idx.frame_count(i)).sum();
+                println!("  frame vectors {frames} (retrieval frame by frame possible)");
+            }
             println!(
                 "  model {} (sha256 {}), input {} px, embedding {}",
                 m.name, m.sha256, m.input_size, m.embedding_dim

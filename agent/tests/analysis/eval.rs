@@ -6,6 +6,7 @@
 use failrag_agent::dataset::Dataset;
 use failrag_agent::embedder::Embedder;
 use failrag_agent::eval::{self, draw_split, wilson, EvalOptions, Split, SplitSet};
+use failrag_agent::retrieve::RetrievalMode;
 use failrag_clip::ClipEncoder;
 use failrag_index::{Embeddings, Metric, ModelIdentity};
 use image::{Rgb, RgbImage};
@@ -73,6 +74,8 @@ fn options(split: Option<PathBuf>) -> EvalOptions {
         ks: vec![1, 3],
         unknown_margin: 0.0,
         embeddings: Embeddings::Unit,
+        modes: vec![RetrievalMode::Composite],
+        frames_weight: 0.5,
     }
 }
 
@@ -122,13 +125,13 @@ fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
     assert_eq!(rows.len(), 1 + 54 * 2, "a row per result and failure object");
     let lookalike_payload = rows
         .iter()
-        .find(|r| r.starts_with("pick,1,1,lookalike,i5,cosine,1,") && r.contains(",payload,"))
+        .find(|r| r.starts_with("pick,1,1,lookalike,i5,composite,cosine,1,") && r.contains(",payload,"))
         .expect("the lookalike's row");
     let fields: Vec<&str> = lookalike_payload.split(',').collect();
     assert_eq!(fields[2], "1", "frames per window");
-    assert_eq!(fields[7], "normal", "top-1 scenario");
-    assert_eq!(fields[9], "normal", "vote");
-    assert_eq!(&fields[10..], ["payload", "anomalous", "normal", "tilted", "none"]);
+    assert_eq!(fields[8], "normal", "top-1 scenario");
+    assert_eq!(fields[10], "normal", "vote");
+    assert_eq!(&fields[11..], ["payload", "anomalous", "normal", "tilted", "none"]);
     for f in ["split.json", "summary.json"] {
         assert!(out.join(f).is_file(), "{f}");
     }
@@ -322,4 +325,53 @@ fn each_rate_is_composed_with_its_own_frames_per_window() {
     let index = failrag_index::Index::open(&tmp.path().join("out/cache/references.fidx")).expect("references");
     assert_eq!(index.composition("pick", 2.0).map(|c| c.frames_per_window), Some(3));
     assert_eq!(index.composition("pick", 1.0).map(|c| c.frames_per_window), Some(2));
+}
+
+#[test]
+fn frame_by_frame_retrieval_tells_apart_what_the_composite_cannot() {
+    // "forward" shows red, green, blue; "backward" the same frames in reverse. The mean colour of the composite is
+    // the same for both (every reference is at distance 0 from every query), so the composite can only guess;
+    // compared frame by frame, in time order, every window is named right.
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let op = tmp.path().join("pick");
+    std::fs::create_dir_all(&op).expect("mkdir");
+    std::fs::write(op.join("operation.toml"), "frames_per_window = 3\n").expect("write");
+    std::fs::write(op.join("template.json"), TEMPLATE).expect("write");
+    for (scenario, order) in [("forward", [RED, GREEN, BLUE]), ("backward", [BLUE, GREEN, RED])] {
+        let (status, sub) = if scenario == "forward" { ("normal", "none") } else { ("anomalous", "tilted") };
+        std::fs::create_dir_all(op.join(scenario)).expect("mkdir");
+        std::fs::write(op.join(scenario).join("ground_truth.json"), ground_truth(status, sub)).expect("write");
+        for i in 0..8 {
+            let dir = op.join(scenario).join("1hz").join(format!("i{i}"));
+            std::fs::create_dir_all(&dir).expect("mkdir");
+            for (f, colour) in order.iter().enumerate() {
+                RgbImage::from_pixel(16, 12, Rgb(*colour)).save(dir.join(format!("f{f}.png"))).expect("png");
+            }
+        }
+    }
+    let dataset = Dataset::scan(tmp.path()).expect("scan");
+    let modes = vec![RetrievalMode::Composite, RetrievalMode::Frames, RetrievalMode::Both];
+    let options = EvalOptions { modes, metrics: vec![Metric::Cosine], ks: vec![1], ..options(None) };
+    let out = tmp.path().join("out");
+    let run = eval::run(&dataset, &MeanColour, &options, &out, |_, _| {}).expect("eval");
+    let top1 = |mode: &str| {
+        let o = run.summary.operations.iter().find(|o| o.mode == mode).expect("summary");
+        (o.all_rates.top1_scenario.hits, o.all_rates.top1_scenario.n)
+    };
+    assert_eq!(top1("composite"), (3, 6), "a tie among all references: the first entry's scenario every time");
+    assert_eq!(top1("frames"), (6, 6));
+    assert_eq!(top1("both"), (6, 6));
+    assert_eq!(run.summary.recommended_modes.len(), 1);
+    assert_eq!(run.summary.recommended_modes[0].1, "frames", "the first of the best lower bounds");
+    assert!(run.windows.iter().all(|w| w.frames.len() == 3), "every window's frames were embedded");
+    let index = failrag_index::Index::open(&out.join("cache/references.fidx")).expect("references");
+    assert!(index.has_frame_vectors() && index.frame_count(0) == 3);
+    // 3 distinct frames (red, green, blue) and 2 distinct composites were embedded; the rest came from the cache.
+    let cached = std::fs::read_to_string(out.join("cache/embeddings.jsonl")).expect("cache").lines().count();
+    assert_eq!(cached, 5);
+    let csv = std::fs::read_to_string(out.join("results.csv")).expect("csv");
+    assert!(csv.lines().any(|l| l.contains(",frames,cosine,1,")), "rows per mode");
+    let report = failrag_agent::eval_report::write(&run, None, "mean-colour-test", false, &out).expect("report");
+    let html = std::fs::read_to_string(&report.html).expect("html");
+    assert!(html.contains("Recommended retrieval mode") && html.contains("<b>frames</b>"));
 }

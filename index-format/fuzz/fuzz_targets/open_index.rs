@@ -74,6 +74,9 @@ fuzz_target!(|data: &[u8]| {
         if let Some(r) = index.records().get(i) {
             let _ = index.composition(&r.operation, r.rate_hz);
         }
+        let _ = index.frame_vectors(i);
+        let _ = index.frames_distance(&[q.clone(), q.clone()], i, Metric::Cosine, 1);
     }
+    let _ = index.search_frames(&[q.clone()], 3, Metric::L2, &SearchFilter::default(), 1);
     let _ = index.content_id();
 });

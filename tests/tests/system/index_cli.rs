@@ -181,7 +181,7 @@ fn a_small_synthetic_dataset_is_deterministic_and_feeds_index_build_and_eval() {
 
     let index = dir.path().join("synth.fidx");
     let build = agent()
-        .args(["index", "build", "--dataset"])
+        .args(["index", "build", "--frame-vectors", "--dataset"])
         .arg(a.join("dataset"))
         .arg("--model")
         .arg(fixture_model())
@@ -194,6 +194,7 @@ fn a_small_synthetic_dataset_is_deterministic_and_feeds_index_build_and_eval() {
     let report: serde_json::Value = serde_json::from_slice(&inspect.stdout).expect("json");
     assert_eq!(report["entries"], (3 + 2) * 2 * 3, "5 scenarios x 2 rates x 3 instances");
     assert_eq!(report["rate_compositions"].as_array().map(Vec::len), Some(2), "the 10-frame rate of each operation");
+    assert_eq!(report["frame_vectors"], 5 * (5 + 10) * 3, "every frame of every instance");
 
     let out = dir.path().join("eval");
     let eval = agent()
@@ -204,7 +205,7 @@ fn a_small_synthetic_dataset_is_deterministic_and_feeds_index_build_and_eval() {
         .arg(fixture_model())
         .arg("--out")
         .arg(&out)
-        .args(["--references", "2", "--k", "1"])
+        .args(["--references", "2", "--k", "1", "--mode", "composite,frames"])
         .output()
         .expect("eval runs");
     assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
@@ -214,4 +215,10 @@ fn a_small_synthetic_dataset_is_deterministic_and_feeds_index_build_and_eval() {
     let n: Vec<u64> =
         summary["frames_per_window"].as_array().expect("N").iter().filter_map(|e| e[2].as_u64()).collect();
     assert_eq!(n, [5, 10, 5, 10]);
+    let modes: std::collections::BTreeSet<&str> =
+        summary["macro_averages"].as_array().expect("macro").iter().filter_map(|m| m["mode"].as_str()).collect();
+    assert_eq!(modes.into_iter().collect::<Vec<_>>(), ["composite", "frames"]);
+    assert_eq!(summary["recommended_modes"].as_array().map(Vec::len), Some(2), "one per operation");
+    let stdout = String::from_utf8_lossy(&eval.stdout);
+    assert!(stdout.contains("recommended for assembly: retrieval ="), "{stdout}");
 }
