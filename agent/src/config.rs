@@ -1,5 +1,6 @@
 //! The agent's one TOML config file (`failrag-agent run --config FILE`). See `deploy/agent.example.toml`.
 
+use crate::retrieve::RetrievalMode;
 use anyhow::{bail, Context, Result};
 use failrag_index::Metric;
 use serde::Deserialize;
@@ -112,6 +113,29 @@ pub struct OperationConfig {
     /// objects as the index's template. Absent: the index's.
     #[serde(default)]
     pub template: Option<toml::Table>,
+    /// How windows are compared with the references: `composite` (the paper's tiled image, the default), `frames`
+    /// (each sampled frame embedded as it arrives and compared time-aligned; needs `index build --frame-vectors`) or
+    /// `both` (the two distances mixed by `frames_weight`). `failrag-agent eval --mode` says which is best.
+    #[serde(default = "default_retrieval")]
+    pub retrieval: RetrievalMode,
+    /// The frames' share of the distance in `both` mode, 0..=1.
+    #[serde(default = "default_frames_weight")]
+    pub frames_weight: f32,
+}
+
+fn default_retrieval() -> RetrievalMode {
+    RetrievalMode::Composite
+}
+
+fn default_frames_weight() -> f32 {
+    0.5
+}
+
+impl AgentConfig {
+    /// How the cameras of `operation` retrieve: its mode and the frames' weight (the defaults without a section).
+    pub fn retrieval_of(&self, operation: &str) -> (RetrievalMode, f32) {
+        self.operations.get(operation).map_or((RetrievalMode::Composite, 0.5), |o| (o.retrieval, o.frames_weight))
+    }
 }
 
 impl OperationConfig {
@@ -245,6 +269,9 @@ impl AgentConfig {
             }
         }
         for (name, op) in &self.operations {
+            if !(0.0..=1.0).contains(&op.frames_weight) {
+                bail!("operation.{name}.frames_weight must be within 0..=1, got {}", op.frames_weight);
+            }
             if let Some(json) = op.template_json() {
                 failrag_vlm::AnswerTemplate::parse(&json)
                     .map_err(|e| anyhow::anyhow!("operation.{name}.template: {e}"))?;

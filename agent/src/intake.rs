@@ -111,6 +111,7 @@ pub fn run(
                 capture_wall_ns: header.capture_wall_ns,
                 capture_mono_ns: header.capture_mono_ns,
                 image: Arc::new(image),
+                embedding: None,
             });
         }
     }

@@ -14,10 +14,10 @@ use crate::config::CameraConfig;
 use crate::embedder::{verdict_identity, Embedder};
 use crate::intake::{self, IntakeCounters};
 use crate::planner::{Frame, Window, WindowAssembler};
-use crate::preflight::{answer_template, composition_for};
+use crate::preflight::{answer_template, check_retrieval, composition_for};
 use crate::publish::VerdictPublisher;
 use crate::reload::IndexSlot;
-use crate::retrieve::{retrieve, vote};
+use crate::retrieve::{retrieve_window, vote, RetrievalMode, WindowQuery};
 use crate::vlm_stage::{CameraVlm, VlmJob};
 use anyhow::{bail, Context, Result};
 use crossbeam_channel::Receiver as DropOldestReceiver;
@@ -137,6 +137,8 @@ pub struct Shared {
     pub stop: Arc<AtomicBool>,
     /// The VLM host and its settings, when the config has a `[vlm]` section.
     pub vlm: Option<VlmShared>,
+    /// Per operation, its retrieval mode and frames' weight (operations not listed: composite).
+    pub retrieval: std::collections::BTreeMap<String, (RetrievalMode, f32)>,
 }
 
 /// What every camera's VLM stage shares.
@@ -191,11 +193,16 @@ type Outgoing = (Verdict, u64);
 pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     let index = shared.index.current();
     let composition = composition_for(&index, &camera)?;
+    let (mode, frames_weight) =
+        shared.retrieval.get(&camera.operation).copied().unwrap_or((RetrievalMode::Composite, 0.5));
+    check_retrieval(&index, &camera, mode)?;
     let embeddings = index.embeddings();
     let vlm = camera_vlm(shared, &index, &camera)?;
     drop(index);
     let n = composition.frames_per_window as usize;
     let (frames_tx, frames_rx, dropped_frames) = drop_oldest::<Frame>(2 * n);
+    // Frame by frame, each sampled frame is embedded on arrival, between intake and planner.
+    let (embedded_frames_tx, embedded_frames_rx, _) = drop_oldest::<Frame>(2 * n);
     let (windows_tx, windows_rx, dropped_windows) = drop_oldest::<Window>(1);
     let (images_tx, images_rx, dropped_images) = drop_oldest::<Composed>(1);
     let (emb_tx, emb_rx, dropped_embeddings) = drop_oldest::<Embedded>(2);
@@ -224,14 +231,23 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
         model: verdict_identity(&shared.embedder.identity()),
         grid: (composition.columns, composition.rows),
         vlm,
+        mode,
+        frames_weight,
     };
     threads.push(spawn_retriever(retriever, shared, &counters, emb_rx, verdicts_tx, jobs_tx)?);
-    threads.push(spawn_embedder(&name, shared, embeddings, &counters, images_rx, emb_tx)?);
+    let composite = mode != RetrievalMode::Frames;
+    threads.push(spawn_embedder(&name, shared, embeddings, composite, &counters, images_rx, emb_tx)?);
     threads.push(spawn_compositor(&name, composition.clone(), windows_rx, images_tx)?);
-    threads.push(spawn_planner(&name, n, camera.rate_hz, &counters, frames_rx, windows_tx)?);
+    if mode.needs_frames() {
+        threads.push(spawn_planner(&name, n, camera.rate_hz, &counters, embedded_frames_rx, windows_tx)?);
+        threads.push(spawn_frame_embedder(&name, shared, embeddings, &counters, frames_rx, embedded_frames_tx)?);
+    } else {
+        drop((embedded_frames_tx, embedded_frames_rx));
+        threads.push(spawn_planner(&name, n, camera.rate_hz, &counters, frames_rx, windows_tx)?);
+    }
     threads.push(spawn_intake(&name, camera.rate_hz, shared, &counters, frames_tx)?);
     tracing::info!(camera = %name, operation = %camera.operation, rate_hz = camera.rate_hz,
-        frames_per_window = n, embeddings = embeddings.name(), grid = %format!("{}x{}", composition.columns, composition.rows), "pipeline started");
+        frames_per_window = n, embeddings = embeddings.name(), retrieval = mode.name(), grid = %format!("{}x{}", composition.columns, composition.rows), "pipeline started");
     Ok(CameraPipeline { camera: name, counters, threads })
 }
 
@@ -304,6 +320,7 @@ fn spawn_embedder(
     camera: &str,
     shared: &Shared,
     embeddings: Embeddings,
+    composite: bool,
     counters: &Arc<PipelineCounters>,
     images_rx: DropOldestReceiver<Composed>,
     emb_tx: DropOldestSender<Embedded>,
@@ -312,6 +329,11 @@ fn spawn_embedder(
     spawn("embedder", camera, move || {
         for composed in images_rx.iter() {
             let t = Instant::now();
+            if !composite {
+                // Frame by frame only: the frames were embedded as they arrived; the composite is for the VLM.
+                emb_tx.send(Embedded { composed, embedding: Vec::new(), embed_ms: 0.0 });
+                continue;
+            }
             match embedder.embed(&composed.image, embeddings) {
                 Ok(embedding) => emb_tx.send(Embedded { composed, embedding, embed_ms: ms_since(t) }),
                 Err(e) => {
@@ -323,12 +345,40 @@ fn spawn_embedder(
     })
 }
 
+/// Stage 1b (frame-by-frame retrieval): each sampled frame through the encoder as it arrives, so that at window close
+/// only the last frame's embedding and the search remain. A frame that fails to embed travels on without one, and
+/// its window is then not retrieved (counted as a stage error).
+fn spawn_frame_embedder(
+    camera: &str,
+    shared: &Shared,
+    embeddings: Embeddings,
+    counters: &Arc<PipelineCounters>,
+    frames_rx: DropOldestReceiver<Frame>,
+    frames_tx: DropOldestSender<Frame>,
+) -> Result<Stage> {
+    let (embedder, c, cam) = (Arc::clone(&shared.embedder), Arc::clone(counters), camera.to_string());
+    spawn("frame-embedder", camera, move || {
+        for mut frame in frames_rx.iter() {
+            match embedder.embed(&frame.image, embeddings) {
+                Ok(v) => frame.embedding = Some(Arc::new(v)),
+                Err(e) => {
+                    c.stage_errors.fetch_add(1, Ordering::Relaxed);
+                    tracing::error!(camera = %cam, sequence = frame.sequence, "frame embedding failed: {e:#}");
+                }
+            }
+            frames_tx.send(frame);
+        }
+    })
+}
+
 /// What the retriever of one camera needs besides its channels.
 struct Retriever {
     camera: CameraConfig,
     model: failrag_ipc::ModelIdentity,
     grid: (u32, u32),
     vlm: Option<CameraVlm>,
+    mode: RetrievalMode,
+    frames_weight: f32,
 }
 
 /// Stage 5: the nearest references, the retrieval-only verdict (revision 1), and with a VLM the job for stage 5b.
@@ -348,11 +398,39 @@ fn spawn_retriever(
             // One index per window: a replacement takes effect between windows, never inside one.
             let index = index.current();
             let t = Instant::now();
-            let references = retrieve(&index, &embedded.embedding, &cam.operation, cam.rate_hz, cam.top_k, cam.metric);
+            let frames: Vec<Vec<f32>> = if r.mode.needs_frames() {
+                let window = &embedded.composed.window;
+                let got: Vec<Vec<f32>> =
+                    window.frames.iter().filter_map(|f| f.embedding.as_ref().map(|e| e.to_vec())).collect();
+                if got.len() != window.frames.len() {
+                    c.stage_errors.fetch_add(1, Ordering::Relaxed);
+                    tracing::error!(camera = %cam.name, window = window.id, "a frame of the window has no embedding");
+                    continue;
+                }
+                got
+            } else {
+                Vec::new()
+            };
+            let query = WindowQuery { composite: &embedded.embedding, frames: &frames };
+            let references = retrieve_window(
+                &index,
+                &query,
+                r.mode,
+                r.frames_weight,
+                &cam.operation,
+                cam.rate_hz,
+                cam.top_k,
+                cam.metric,
+            );
             let retrieve_ms = ms_since(t);
             let last_capture_mono_ns = embedded.composed.window.frames.last().map(|f| f.capture_mono_ns).unwrap_or(0);
             let mut verdict = match retrieval_verdict(&index, cam, &r.model, &embedded, references, retrieve_ms) {
-                Ok(v) => v,
+                Ok(mut v) => {
+                    if let Some(vote) = v.retrieval.as_mut() {
+                        vote.mode = r.mode.name().to_string();
+                    }
+                    v
+                }
                 Err(e) => {
                     c.stage_errors.fetch_add(1, Ordering::Relaxed);
                     tracing::error!(camera = %cam.name, "building verdict failed: {e:#}");

@@ -19,6 +19,8 @@ pub struct Frame {
     pub capture_wall_ns: u64,
     pub capture_mono_ns: u64,
     pub image: Arc<image::RgbImage>,
+    /// The frame's own embedding, when the camera retrieves frame by frame (set by the frame embedder).
+    pub embedding: Option<Arc<Vec<f32>>>,
 }
 
 /// Decides from the header alone whether a frame is sampled, so unsampled frames are never copied.
@@ -139,6 +141,7 @@ mod tests {
             capture_wall_ns: t_ms * MS,
             capture_mono_ns: t_ms * MS,
             image: Arc::new(image::RgbImage::new(1, 1)),
+            embedding: None,
         }
     }
 

@@ -3,6 +3,7 @@
 //! answer template is the index's (or a config template naming the same failure objects).
 
 use crate::config::{AgentConfig, CameraConfig, OperationConfig};
+use crate::retrieve::RetrievalMode;
 use anyhow::{bail, Context, Result};
 use failrag_index::{same_rate, CompositionSettings, Index};
 use failrag_vlm::AnswerTemplate;
@@ -42,6 +43,33 @@ pub fn composition_for(index: &Index, camera: &CameraConfig) -> Result<Compositi
         .with_context(|| format!("camera {}: no composition for {:?}", camera.name, camera.operation))
 }
 
+/// Checks that the index can serve `camera` in `mode`: frame by frame needs every entry of the camera's operation and
+/// rate to carry frame vectors.
+pub fn check_retrieval(index: &Index, camera: &CameraConfig, mode: RetrievalMode) -> Result<()> {
+    if !mode.needs_frames() {
+        return Ok(());
+    }
+    let entries: Vec<usize> = (0..index.len())
+        .filter(|&i| {
+            let r = &index.records()[i];
+            r.operation == camera.operation && same_rate(r.rate_hz, camera.rate_hz)
+        })
+        .collect();
+    let without = entries.iter().filter(|&&i| index.frame_count(i) == 0).count();
+    if without > 0 {
+        bail!(
+            "camera {}: operation {:?} is configured retrieval = {:?}, but {without} of its {} entries at {} Hz have no \
+             frame vectors; rebuild the index with `failrag-agent index build --frame-vectors`",
+            camera.name,
+            camera.operation,
+            mode.name(),
+            entries.len(),
+            camera.rate_hz
+        );
+    }
+    Ok(())
+}
+
 /// The answer template of `operation`: the config's, else the index's. A config template must name the same failure
 /// objects as the index's, whose ground truths are the references' answers.
 pub fn answer_template(index: &Index, operation: &str, configured: Option<&OperationConfig>) -> Result<AnswerTemplate> {
@@ -76,6 +104,8 @@ pub fn check(config: &Path, cfg: &AgentConfig, model_sha256: &str, index: &Index
     })?;
     for camera in &cfg.cameras {
         composition_for(index, camera).with_context(|| format!("{at}: [[camera]] {}", camera.name))?;
+        check_retrieval(index, camera, cfg.retrieval_of(&camera.operation).0)
+            .with_context(|| format!("{at}: [operation.{}] retrieval", camera.operation))?;
         answer_template(index, &camera.operation, cfg.operations.get(&camera.operation))
             .with_context(|| format!("{at}: [operation.{}]", camera.operation))?;
     }

@@ -5,7 +5,8 @@
 //! dropped; a file that fails any check is refused with an error in the log, and the old index stays in service.
 
 use crate::config::CameraConfig;
-use crate::preflight::composition_for;
+use crate::preflight::{check_retrieval, composition_for};
+use crate::retrieve::RetrievalMode;
 use anyhow::{bail, Context, Result};
 use failrag_index::Index;
 use std::os::unix::fs::MetadataExt;
@@ -62,13 +63,19 @@ fn identity(path: &Path) -> Option<FileIdentity> {
 pub struct IndexReloader {
     path: PathBuf,
     slot: Arc<IndexSlot>,
-    cameras: Vec<CameraConfig>,
+    /// Each camera with the retrieval mode of its operation (a new index must still serve it).
+    cameras: Vec<(CameraConfig, RetrievalMode)>,
     model_sha256: String,
     seen: Option<FileIdentity>,
 }
 
 impl IndexReloader {
-    pub fn new(path: &Path, slot: Arc<IndexSlot>, cameras: Vec<CameraConfig>, model_sha256: String) -> Self {
+    pub fn new(
+        path: &Path,
+        slot: Arc<IndexSlot>,
+        cameras: Vec<(CameraConfig, RetrievalMode)>,
+        model_sha256: String,
+    ) -> Self {
         Self { path: path.to_path_buf(), seen: identity(path), slot, cameras, model_sha256 }
     }
 
@@ -107,7 +114,8 @@ impl IndexReloader {
                 old.embeddings().name()
             );
         }
-        for camera in &self.cameras {
+        for (camera, mode) in &self.cameras {
+            check_retrieval(&new, camera, *mode)?;
             let now = composition_for(&new, camera)?;
             let before = composition_for(&old, camera)?;
             if now != before {

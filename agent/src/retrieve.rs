@@ -166,6 +166,8 @@ pub fn vote(
         runner_up: runner.map(|r| r.0.to_string()),
         margin,
         contested,
+        // The caller that knows the mode sets it; `vote` alone is the composite's.
+        mode: RetrievalMode::Composite.name().to_string(),
     };
     Ok((objects, Some(vote)))
 }

@@ -278,6 +278,14 @@ pub struct RetrievalVote {
     /// Failure objects set to `unknown` because winner and runner-up disagree on them within the configured margin.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub contested: Vec<String>,
+    /// How the window was compared with the references: `composite` (the tiled image), `frames` (frame by frame) or
+    /// `both`. Absent in verdicts of earlier agents, which meant `composite`.
+    #[serde(default = "composite_mode")]
+    pub mode: String,
+}
+
+fn composite_mode() -> String {
+    "composite".into()
 }
 
 /// The whole verdict: the JSON body of a verdict sample, and what `failrag-agent watch` prints.
@@ -394,6 +402,7 @@ mod tests {
                 runner_up: None,
                 margin: 0.0,
                 contested: vec![],
+                mode: "frames".into(),
             }),
             vlm: Some(VlmOutcome {
                 state: VlmState::Timeout,

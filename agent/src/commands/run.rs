@@ -36,7 +36,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     preflight::check(config_path, &cfg, &model_sha256, &index)?;
     tracing::info!(index = %cfg.index.display(), entries = index.len(), content_id = %index.content_id(), "index loaded");
     let slot = Arc::new(IndexSlot::new(index));
-    let mut reloader = IndexReloader::new(&cfg.index, Arc::clone(&slot), cfg.cameras.clone(), model_sha256);
+    let cameras = cfg.cameras.iter().map(|c| (c.clone(), cfg.retrieval_of(&c.operation).0)).collect();
+    let mut reloader = IndexReloader::new(&cfg.index, Arc::clone(&slot), cameras, model_sha256);
     let reload = failrag_process::install_reload_flag()?;
     let vlm = vlm_shared(&cfg, &slot.current())?;
     if let Some(v) = &vlm {
@@ -49,6 +50,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         ipc: failrag_ipc::services::ipc_config(cfg.ipc_prefix.as_deref())?,
         stop: Arc::clone(&stop),
         vlm,
+        retrieval: cfg.operations.iter().map(|(name, o)| (name.clone(), (o.retrieval, o.frames_weight))).collect(),
     };
     let mut pipelines = Vec::new();
     for camera in &cfg.cameras {
