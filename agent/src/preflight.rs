@@ -121,3 +121,63 @@ pub fn check(config: &Path, cfg: &AgentConfig, model_sha256: &str, index: &Index
 pub fn open_index(config: &Path, cfg: &AgentConfig) -> Result<Index> {
     Index::open(&cfg.index).with_context(|| format!("{}: key `index` ({})", config.display(), cfg.index.display()))
 }
+
+/// The share of the encoder's time one camera needs: a composite per window, and in `frames`/`both` mode an
+/// embedding per sampled frame as well (`frames`: the frames only).
+pub fn encoder_share(rate_hz: f32, frames_per_window: u32, mode: RetrievalMode, embed_ms: f64) -> f64 {
+    let per_second = match mode {
+        RetrievalMode::Composite => rate_hz as f64 / frames_per_window.max(1) as f64,
+        RetrievalMode::Frames => rate_hz as f64,
+        RetrievalMode::Both => rate_hz as f64 * (1.0 + 1.0 / frames_per_window.max(1) as f64),
+    };
+    per_second * embed_ms / 1000.0
+}
+
+/// The most of the encoder's time the cameras may need together: the rest absorbs jitter and the VLM stage's image
+/// encoding, so windows are not dropped in steady state.
+pub const ENCODER_BUDGET: f64 = 0.8;
+
+/// Refuses a config whose frame-by-frame cameras would need more of the (shared) encoder than [`ENCODER_BUDGET`],
+/// given one embedding's measured time; `cameras` are (name, rate, N, mode). Configs without a frame-by-frame
+/// camera are not judged here (a composite window's embedding is a small share at the paper's rates).
+pub fn check_encoder_budget(cameras: &[(String, f32, u32, RetrievalMode)], embed_ms: f64) -> Result<()> {
+    if !cameras.iter().any(|c| c.3.needs_frames()) {
+        return Ok(());
+    }
+    let shares: Vec<(String, f64)> =
+        cameras.iter().map(|(name, rate, n, mode)| (name.clone(), encoder_share(*rate, *n, *mode, embed_ms))).collect();
+    let total: f64 = shares.iter().map(|s| s.1).sum();
+    if total > ENCODER_BUDGET {
+        let each: Vec<String> = shares.iter().map(|(n, s)| format!("{n} {:.0} %", 100.0 * s)).collect();
+        bail!(
+            "the cameras need {:.0} % of the encoder's time ({}), more than {:.0} %: one embedding takes {embed_ms:.0} ms \
+             here, and retrieval frame by frame embeds every sampled frame. Lower rate_hz, use retrieval = \"composite\" \
+             for some operations, give the agent more threads or a faster (quantized) model",
+            100.0 * total,
+            each.join(", "),
+            100.0 * ENCODER_BUDGET
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod budget_tests {
+    use super::*;
+
+    #[test]
+    fn frame_by_frame_costs_an_embedding_per_frame_and_an_overload_is_refused_with_the_numbers() {
+        // 2.5 Hz, N = 25, 100 ms per embedding: composite 1 % of the encoder, frames 25 %, both 26 %.
+        assert!((encoder_share(2.5, 25, RetrievalMode::Composite, 100.0) - 0.01).abs() < 1e-12);
+        assert!((encoder_share(2.5, 25, RetrievalMode::Frames, 100.0) - 0.25).abs() < 1e-12);
+        assert!((encoder_share(2.5, 25, RetrievalMode::Both, 100.0) - 0.26).abs() < 1e-12);
+        let cam = |name: &str, mode| (name.to_string(), 2.5f32, 25u32, mode);
+        // Composite only: never judged, whatever the numbers.
+        assert!(check_encoder_budget(&[cam("a", RetrievalMode::Composite)], 10_000.0).is_ok());
+        // Three frame-by-frame cameras at 100 ms: 75 %, accepted; at 120 ms: 90 %, refused, with each share named.
+        let three = [cam("a", RetrievalMode::Frames), cam("b", RetrievalMode::Frames), cam("c", RetrievalMode::Frames)];
+        assert!(check_encoder_budget(&three, 100.0).is_ok());
+        let err = format!("{:#}", check_encoder_budget(&three, 120.0).expect_err("over budget"));
+        assert!(err.contains("90 %") && err.contains("a 30 %") && err.contains("120 ms"), "{err}");
+    }
+}

@@ -25,6 +25,32 @@ pub struct RunArgs {
     config: PathBuf,
 }
 
+/// With a frame-by-frame camera, times one embedding here and refuses a config the encoder cannot keep up with.
+fn check_encoder_time(cfg: &AgentConfig, embedder: &failrag_clip::ClipEncoder, index: &Index) -> Result<()> {
+    let cameras: Vec<(String, f32, u32, failrag_agent::retrieve::RetrievalMode)> = cfg
+        .cameras
+        .iter()
+        .map(|c| {
+            let n = composition_for(index, c).map(|comp| comp.frames_per_window).unwrap_or(1);
+            (c.name.clone(), c.rate_hz, n, cfg.retrieval_of(&c.operation).0)
+        })
+        .collect();
+    if !cameras.iter().any(|c| c.3.needs_frames()) {
+        return Ok(());
+    }
+    let probe = image::RgbImage::from_pixel(320, 240, image::Rgb([120, 120, 120]));
+    let mut times = Vec::new();
+    for _ in 0..3 {
+        let t = Instant::now();
+        embedder.embed(&probe).context("timing one embedding")?;
+        times.push(t.elapsed().as_secs_f64() * 1000.0);
+    }
+    // The first run warms caches and the pool; the better of the other two is the steady state.
+    let embed_ms = times[1].min(times[2]);
+    tracing::info!(embed_ms, "one embedding timed for the frame-by-frame budget");
+    preflight::check_encoder_budget(&cameras, embed_ms)
+}
+
 pub fn run(args: RunArgs) -> Result<()> {
     let config_path = args.config.as_path();
     let cfg = AgentConfig::load(config_path)?;
@@ -34,6 +60,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let index = preflight::open_index(config_path, &cfg)?;
     let model_sha256 = embedder.identity().sha256.clone();
     preflight::check(config_path, &cfg, &model_sha256, &index)?;
+    check_encoder_time(&cfg, &embedder, &index)?;
     tracing::info!(index = %cfg.index.display(), entries = index.len(), content_id = %index.content_id(), "index loaded");
     let slot = Arc::new(IndexSlot::new(index));
     let cameras = cfg.cameras.iter().map(|c| (c.clone(), cfg.retrieval_of(&c.operation).0)).collect();
