@@ -2,7 +2,7 @@
 # Runs the benchmarks. `--smoke` (CI): the bundled tiny encoder, few runs; the figures only show the programs work.
 # Without it: a generated full-size random-init ViT-B/32 tower (~350 MB, made once in ~/.cache/failrag-bench), a
 # stack of bare matmuls of its MLP shapes (where the f32 gap to onnxruntime is), and
-# index search over 10^4, 10^5 and 10^6 random 512-d vectors.
+# index search over 10^4, 10^5 and 10^6 random 512-d vectors, and the cost of the three retrieval modes live.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
@@ -24,8 +24,15 @@ if [ "${1:-}" = "--smoke" ]; then
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx --rounds 2 --runs 2
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 2 --rounds 1 --runs 1
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 2000 --queries 5
+  python3 bench/retrieval_modes.py --agent "$CARGO_TARGET_DIR/$profile" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx \
+    --dataset tests/fixtures/dataset --replay tests/fixtures/replay/pick_place --operation pick_place --rate 2.5 --windows 3
 else
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --preset vit-b-32 --rounds 5 --runs 4
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 24 --rounds 5 --runs 4
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 10000,100000,1000000
+  # The retrieval modes on the synthetic mobile-manipulator transport at 2.5 Hz (N = 25) with the trained encoder.
+  synth="$HOME/.cache/failrag-bench/synth-moma-transport"
+  [ -d "$synth/dataset" ] || "$agent" dataset synth --operations moma_transport --instances 5 --out "$synth"
+  python3 bench/retrieval_modes.py --agent "$CARGO_TARGET_DIR/$profile" --model tests/fixtures/models/efficientnet-lite0-imagenet-not-clip.onnx \
+    --dataset "$synth/dataset" --replay "$synth/replay/moma_transport" --operation moma_transport --rate 2.5 --windows 4
 fi
