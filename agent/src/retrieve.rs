@@ -87,7 +87,8 @@ pub fn retrieve_window(
                 .search(query.composite, index.len(), metric, &filter)
                 .into_iter()
                 .filter_map(|h| {
-                    let f = index.frames_distance(query.frames, h.entry, metric, FRAME_SHIFT)?;
+                    let f =
+                        index.frames_distance(query.frames, h.entry, metric, FRAME_SHIFT).filter(|f| f.is_finite())?;
                     Some(Hit { entry: h.entry, distance: (1.0 - w) * h.distance + w * f })
                 })
                 .collect();

@@ -59,6 +59,8 @@ pub enum IndexError {
     UnknownRateOperation { operation: String },
     #[error("the settings give operation {operation:?} two compositions for {rate_hz} Hz")]
     DuplicateRate { operation: String, rate_hz: f32 },
+    #[error("entry {entry} has a non-finite vector element (NaN or infinity)")]
+    NonFiniteVector { entry: usize },
     #[error("entry {entry} has a non-finite norm")]
     BadNorm { entry: usize },
     #[error("frame-vectors table is inconsistent at entry {entry}")]
@@ -341,6 +343,26 @@ impl Index {
         }
         if let Some(entry) = index.norms().iter().position(|n| !n.is_finite()) {
             return Err(IndexError::BadNorm { entry });
+        }
+        // The stored norms are the writer's word; the elements themselves are checked too, so that no NaN distance
+        // can come out of a file another writer (or a flipped bit behind a recomputed checksum) made.
+        let dim = index.dim.max(1);
+        let first_bad = match index.vectors() {
+            Vectors::F32(v) => v.iter().position(|x| !x.is_finite()),
+            Vectors::F16(v) => v.iter().position(|x| !x.is_finite()),
+        };
+        if let Some(at) = first_bad {
+            return Err(IndexError::NonFiniteVector { entry: at / dim });
+        }
+        for entry in 0..index.count {
+            let bad = match index.frame_vectors(entry) {
+                Some(Vectors::F32(v)) => v.iter().any(|x| !x.is_finite()),
+                Some(Vectors::F16(v)) => v.iter().any(|x| !x.is_finite()),
+                None => false,
+            };
+            if bad {
+                return Err(IndexError::NonFiniteVector { entry });
+            }
         }
         Ok(index)
     }

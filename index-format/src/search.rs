@@ -103,6 +103,10 @@ impl TopK {
         Self { k, heap: BinaryHeap::with_capacity(k + 1) }
     }
     fn push(&mut self, hit: Hit) {
+        // A distance that overflowed is no evidence of nearness: it never becomes a reference.
+        if !hit.distance.is_finite() {
+            return;
+        }
         let hit = ByDistance(hit);
         if self.heap.len() < self.k {
             self.heap.push(hit);
@@ -200,6 +204,9 @@ impl Index {
         }
         let Some(keep) = self.entry_filter(filter) else { return Vec::new() };
         let q_norm = kernels::dot(query, query).sqrt();
+        if !q_norm.is_finite() {
+            return Vec::new(); // finite elements whose squares overflow: every distance would be NaN or infinite
+        }
         let norms = self.norms();
         let kernel = if metric == Metric::L2 { Kernel::L2Squared } else { Kernel::Dot };
         let mut top = TopK::new(k);

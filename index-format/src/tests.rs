@@ -549,3 +549,36 @@ fn a_bad_frame_vectors_table_is_refused() {
     let err = w.push_with_frames(record("pick", "x", 1.0), &[1.0; 4], &[vec![1.0; 3]], None).expect_err("3 dims");
     assert!(matches!(err, WriteError::FrameVector { frame: 0, got: 3, .. }));
 }
+
+#[test]
+fn non_finite_elements_are_refused_and_overflowing_queries_find_nothing() {
+    // A NaN written into the vectors behind valid checksums (the stored norm stays finite): refused at open.
+    let b = small_bytes(ElementType::F32);
+    let e = entry_of(&b, kind::VECTORS);
+    let (off, len) = (u64_at(&b, e + 8) as usize, u64_at(&b, e + 16) as usize);
+    let mut nan = b.clone();
+    nan[off + 4 * 5..off + 4 * 6].copy_from_slice(&f32::NAN.to_le_bytes()); // entry 1, element 1
+    let crc = crc32fast::hash(&nan[off..off + len]);
+    nan[e + 24..e + 28].copy_from_slice(&crc.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(nan)), Err(IndexError::NonFiniteVector { entry: 1 })));
+    // The same in a frame vector.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("f.fidx");
+    write_with_frames(&p, ElementType::F32);
+    let mut b = std::fs::read(&p).expect("read");
+    let e = entry_of(&b, kind::FRAME_VECTORS);
+    let (off, len) = (u64_at(&b, e + 8) as usize, u64_at(&b, e + 16) as usize);
+    let data = off + 8 + 8 * 4; // count and 4 offsets
+    b[data + 4 * 4 * 4..data + 4 * 4 * 4 + 4].copy_from_slice(&f32::INFINITY.to_le_bytes()); // entry 1's first frame
+    let crc = crc32fast::hash(&b[off..off + len]);
+    b[e + 24..e + 28].copy_from_slice(&crc.to_le_bytes());
+    assert!(matches!(open_bytes(&reseal(b)), Err(IndexError::NonFiniteVector { entry: 1 })));
+    // A query of finite elements whose norm overflows would give NaN cosines: nothing is found, under every metric.
+    let idx = open_bytes(&small_bytes(ElementType::F32)).expect("open");
+    let huge = [3e38f32, 3e38, 3e38, 3e38];
+    for metric in Metric::ALL {
+        let hits = idx.search(&huge, 4, metric, &SearchFilter::default());
+        assert!(hits.iter().all(|h| h.distance.is_finite()), "{metric:?}: {hits:?}");
+    }
+    assert!(idx.search(&huge, 4, Metric::Cosine, &SearchFilter::default()).is_empty());
+}
