@@ -71,6 +71,10 @@ def run_mode(bins, model, index, replay, operation, rate, mode, windows, work):
     finally:
         agent.terminate()
         agent.wait(20)
+        # iceoryx2 keeps a per-prefix node counter in /dev/shm after every process has gone: remove this run's.
+        for name in os.listdir("/dev/shm"):
+            if name.startswith(prefix) and name.endswith("global_mgmt"):
+                os.remove(os.path.join("/dev/shm", name))
     verdicts = [json.loads(l) for l in out.splitlines() if l.strip()]
     if len(verdicts) < windows:
         sys.exit(f"mode {mode}: {len(verdicts)} verdicts of {windows}")
