@@ -6,7 +6,7 @@ use failrag_ipc::{ObjectVerdict, Reference, RetrievalVote, Status};
 use failrag_vlm::AnswerTemplate;
 use std::collections::BTreeMap;
 
-/// Top-k references for one query, restricted to the camera's operation and sampling rate.
+/// Top-k references for one composite query, restricted to the camera's operation and sampling rate.
 pub fn retrieve(
     index: &Index,
     query: &[f32],
@@ -15,13 +15,8 @@ pub fn retrieve(
     k: usize,
     metric: Metric,
 ) -> Vec<Reference> {
-    let filter = SearchFilter { operation: Some(operation), rate_hz: Some(rate_hz) };
-    index
-        .search(query, k, metric, &filter)
-        .iter()
-        .enumerate()
-        .filter_map(|(rank, hit)| reference(index, rank, hit))
-        .collect()
+    let query = WindowQuery { composite: query, frames: &[] };
+    retrieve_window(index, &query, RetrievalMode::Composite, 0.0, operation, rate_hz, k, metric)
 }
 
 /// How a window is compared with the references: the paper's composite image, its frames one by one (time-aligned,

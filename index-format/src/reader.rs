@@ -373,30 +373,7 @@ impl Index {
         section: Range<usize>,
         count: u64,
     ) -> Result<(Range<usize>, Range<usize>), IndexError> {
-        let bad = |entry| IndexError::ThumbnailTable { entry };
-        let s = &b[section.clone()];
-        if s.len() < 8 || u64_at(s, 0) != count {
-            return Err(bad(0));
-        }
-        let table_len =
-            count.checked_add(1).and_then(|n| n.checked_mul(8)).and_then(|n| n.checked_add(8)).ok_or(bad(0))?;
-        if table_len > s.len() as u64 {
-            return Err(bad(0));
-        }
-        let blob_len = s.len() as u64 - table_len;
-        let mut prev = 0u64;
-        for i in 0..=count as usize {
-            let off = u64_at(s, 8 + i * 8);
-            if (i == 0 && off != 0) || off < prev || off > blob_len {
-                return Err(bad(i));
-            }
-            prev = off;
-        }
-        if prev != blob_len {
-            return Err(bad(count as usize));
-        }
-        let offsets = section.start + 8..section.start + table_len as usize;
-        Ok((offsets, section.start + table_len as usize..section.end))
+        Self::offset_table(b, section, count, 1, |entry| IndexError::ThumbnailTable { entry })
     }
 
     /// Validates the frame-vectors table: count matches, offsets (in frames) start at 0 and never decrease, and the
@@ -407,7 +384,19 @@ impl Index {
         count: u64,
         row_bytes: u64,
     ) -> Result<(Range<usize>, Range<usize>), IndexError> {
-        let bad = |entry| IndexError::FrameTable { entry };
+        Self::offset_table(b, section, count, row_bytes, |entry| IndexError::FrameTable { entry })
+    }
+
+    /// The layout both offset-table sections share: u64 count (= `count`), (count + 1) u64 offsets in units of
+    /// `unit_bytes`, starting at 0, never decreasing, the last one ending the data that fills the rest of the section
+    /// exactly. Returns the offsets' range and the data's.
+    fn offset_table(
+        b: &[u8],
+        section: Range<usize>,
+        count: u64,
+        unit_bytes: u64,
+        bad: impl Fn(usize) -> IndexError,
+    ) -> Result<(Range<usize>, Range<usize>), IndexError> {
         let s = &b[section.clone()];
         if s.len() < 8 || u64_at(s, 0) != count {
             return Err(bad(0));
@@ -417,16 +406,17 @@ impl Index {
         if table_len > s.len() as u64 {
             return Err(bad(0));
         }
+        let data_len = s.len() as u64 - table_len;
         let mut prev = 0u64;
         for i in 0..=count as usize {
             let off = u64_at(s, 8 + i * 8);
-            if (i == 0 && off != 0) || off < prev {
+            let end = off.checked_mul(unit_bytes);
+            if (i == 0 && off != 0) || off < prev || end.is_none_or(|e| e > data_len) {
                 return Err(bad(i));
             }
             prev = off;
         }
-        let data_len = prev.checked_mul(row_bytes).ok_or(bad(count as usize))?;
-        if table_len.checked_add(data_len) != Some(s.len() as u64) {
+        if prev.checked_mul(unit_bytes) != Some(data_len) {
             return Err(bad(count as usize));
         }
         let offsets = section.start + 8..section.start + table_len as usize;

@@ -141,16 +141,17 @@ impl Index {
     /// smallest over the shifts (a window that starts a frame late still matches). `None` when the entry has no
     /// frames or no shift overlaps.
     pub fn frames_distance(&self, query: &[Vec<f32>], entry: usize, metric: Metric, max_shift: usize) -> Option<f32> {
-        let rows = self.frame_vectors(entry)?;
         let dim = self.dimension();
-        let n_ref = self.frame_count(entry);
-        let row = |f: usize| -> Vec<f32> {
-            match rows {
-                Vectors::F32(v) => v[f * dim..(f + 1) * dim].to_vec(),
-                Vectors::F16(v) => v[f * dim..(f + 1) * dim].iter().map(|h| h.to_f32()).collect(),
+        // f32 rows are used in place; f16 rows are widened once per entry, not once per shift.
+        let widened: Vec<f32>;
+        let flat: &[f32] = match self.frame_vectors(entry)? {
+            Vectors::F32(v) => v,
+            Vectors::F16(v) => {
+                widened = v.iter().map(|h| h.to_f32()).collect();
+                &widened
             }
         };
-        let refs: Vec<Vec<f32>> = (0..n_ref).map(row).collect();
+        let refs: Vec<&[f32]> = flat.chunks_exact(dim.max(1)).collect();
         let shift = max_shift as isize;
         let mut best: Option<f32> = None;
         for s in -shift..=shift {
@@ -160,7 +161,7 @@ impl Index {
                 if j < 0 || j as usize >= refs.len() {
                     continue;
                 }
-                sum += metric.distance(q, &refs[j as usize]) as f64;
+                sum += metric.distance(q, refs[j as usize]) as f64;
                 n += 1;
             }
             if n > 0 {

@@ -226,26 +226,13 @@ impl IndexWriter {
         if self.meta.operation(&record.operation).is_none() {
             return Err(WriteError::UnknownOperation { entry, operation: record.operation });
         }
-        let mut bytes = Vec::with_capacity(self.dim * self.element.size());
-        let mut norm2 = 0.0f64;
-        match self.element {
-            ElementType::F32 => {
-                for v in vector {
-                    bytes.extend_from_slice(&v.to_le_bytes());
-                    norm2 += (*v as f64) * (*v as f64);
-                }
-            }
-            ElementType::F16 => {
-                for v in vector {
-                    let h = half::f16::from_f32(*v);
-                    if !h.is_finite() {
-                        return Err(WriteError::NonFinite { entry });
-                    }
-                    bytes.extend_from_slice(&h.to_le_bytes());
-                    norm2 += (h.to_f32() as f64).powi(2);
-                }
-            }
-        }
+        let bytes = element_bytes(self.element, vector, entry)?;
+        // The norm of the values as stored (after f16 rounding), which is what the search divides by.
+        let stored = |v: f32| match self.element {
+            ElementType::F32 => v,
+            ElementType::F16 => half::f16::from_f32(v).to_f32(),
+        };
+        let norm2: f64 = vector.iter().map(|v| (stored(*v) as f64).powi(2)).sum();
         self.file.write_all(&bytes).map_err(io_at(&self.tmp))?;
         self.vec_crc.update(&bytes);
         self.vec_len += bytes.len() as u64;
@@ -360,10 +347,26 @@ impl IndexWriter {
     /// Thumbnails: u64 count, (count + 1) u64 offsets into the blob, the blob (JPEG bytes, entry after entry).
     fn thumbnail_section(&mut self, pos: &mut u64) -> Result<Section, WriteError> {
         self.spool.flush().map_err(io_at(&self.spool_path))?;
-        let mut head = Vec::with_capacity(8 * (self.thumb_ends.len() + 2));
-        head.extend_from_slice(&(self.thumb_ends.len() as u64).to_le_bytes());
+        let (ends, spool) = (std::mem::take(&mut self.thumb_ends), self.spool_path.clone());
+        self.spooled_section(pos, kind::THUMBNAILS, &ends, &spool)
+    }
+
+    /// Frame vectors: u64 entry count, (count + 1) u64 offsets in frames, then the frames' elements row after row.
+    fn frame_vectors_section(&mut self, pos: &mut u64) -> Result<Section, WriteError> {
+        if let Some(f) = self.frames.as_mut() {
+            f.flush().map_err(io_at(&self.frames_path))?;
+        }
+        let (ends, spool) = (std::mem::take(&mut self.frame_ends), self.frames_path.clone());
+        self.spooled_section(pos, kind::FRAME_VECTORS, &ends, &spool)
+    }
+
+    /// An optional section of the shape both spooled sections share: u64 entry count, (count + 1) u64 offsets from
+    /// 0 to the running `ends`, then the spool file's bytes copied in.
+    fn spooled_section(&mut self, pos: &mut u64, kind: u32, ends: &[u64], spool: &Path) -> Result<Section, WriteError> {
+        let mut head = Vec::with_capacity(8 * (ends.len() + 2));
+        head.extend_from_slice(&(ends.len() as u64).to_le_bytes());
         head.extend_from_slice(&0u64.to_le_bytes());
-        for end in &self.thumb_ends {
+        for end in ends {
             head.extend_from_slice(&end.to_le_bytes());
         }
         self.pad_to_alignment(pos)?;
@@ -371,11 +374,11 @@ impl IndexWriter {
         let mut crc = crc32fast::Hasher::new();
         self.file.write_all(&head).map_err(io_at(&self.tmp))?;
         crc.update(&head);
-        let mut spool = File::open(&self.spool_path).map_err(io_at(&self.spool_path))?;
+        let mut from = File::open(spool).map_err(io_at(spool))?;
         let mut buf = vec![0u8; 1 << 16];
         let mut copied = 0u64;
         loop {
-            let n = spool.read(&mut buf).map_err(io_at(&self.spool_path))?;
+            let n = from.read(&mut buf).map_err(io_at(spool))?;
             if n == 0 {
                 break;
             }
@@ -385,7 +388,7 @@ impl IndexWriter {
         }
         let len = head.len() as u64 + copied;
         *pos += len;
-        Ok(Section { kind: kind::THUMBNAILS, flags: 0, offset, len, crc: crc.finalize() })
+        Ok(Section { kind, flags: 0, offset, len, crc: crc.finalize() })
     }
 }
 
@@ -405,41 +408,6 @@ fn element_bytes(element: ElementType, vector: &[f32], entry: usize) -> Result<V
         }
     }
     Ok(bytes)
-}
-
-impl IndexWriter {
-    /// Frame vectors: u64 entry count, (count + 1) u64 offsets in frames, then the frames' elements row after row.
-    fn frame_vectors_section(&mut self, pos: &mut u64) -> Result<Section, WriteError> {
-        if let Some(f) = self.frames.as_mut() {
-            f.flush().map_err(io_at(&self.frames_path))?;
-        }
-        let mut head = Vec::with_capacity(8 * (self.frame_ends.len() + 2));
-        head.extend_from_slice(&(self.frame_ends.len() as u64).to_le_bytes());
-        head.extend_from_slice(&0u64.to_le_bytes());
-        for end in &self.frame_ends {
-            head.extend_from_slice(&end.to_le_bytes());
-        }
-        self.pad_to_alignment(pos)?;
-        let offset = *pos;
-        let mut crc = crc32fast::Hasher::new();
-        self.file.write_all(&head).map_err(io_at(&self.tmp))?;
-        crc.update(&head);
-        let mut spool = File::open(&self.frames_path).map_err(io_at(&self.frames_path))?;
-        let mut buf = vec![0u8; 1 << 16];
-        let mut copied = 0u64;
-        loop {
-            let n = spool.read(&mut buf).map_err(io_at(&self.frames_path))?;
-            if n == 0 {
-                break;
-            }
-            self.file.write_all(&buf[..n]).map_err(io_at(&self.tmp))?;
-            crc.update(&buf[..n]);
-            copied += n as u64;
-        }
-        let len = head.len() as u64 + copied;
-        *pos += len;
-        Ok(Section { kind: kind::FRAME_VECTORS, flags: 0, offset, len, crc: crc.finalize() })
-    }
 }
 
 impl Drop for IndexWriter {

@@ -27,10 +27,16 @@ pub fn build_fixture_index(dir: &Path) -> Result<PathBuf> {
 
 /// Like [`build_fixture_index`], to a given path and with extra `index build` flags (e.g. `--f16`).
 pub fn build_fixture_index_at(out: &Path, extra: &[&str]) -> Result<()> {
+    build_index(&workspace_root().join("tests/fixtures/dataset"), out, extra)
+}
+
+/// `failrag-agent index build` of `dataset` with the bundled fixture model and `extra` flags, checked with
+/// `index verify`.
+pub fn build_index(dataset: &Path, out: &Path, extra: &[&str]) -> Result<()> {
     let agent = binary("failrag-agent")?;
     let status = Command::new(&agent)
         .args(["index", "build", "--dataset"])
-        .arg(workspace_root().join("tests/fixtures/dataset"))
+        .arg(dataset)
         .arg("--model")
         .arg(fixture_model())
         .arg("--out")

@@ -85,16 +85,7 @@ fn raw_vectors_and_the_frames_of_the_camera_rate_reach_the_live_pipeline() {
     std::fs::write(data.join("pick_place/operation.toml"), "frames_per_window = 3\n[frames_per_rate]\n\"2.5hz\" = 6\n")
         .expect("operation.toml");
     let index = dir.path().join("raw.fidx");
-    let status = Command::new(binary("failrag-agent").expect("agent"))
-        .args(["index", "build", "--embeddings", "raw", "--dataset"])
-        .arg(&data)
-        .arg("--model")
-        .arg(fixture_model())
-        .arg("--out")
-        .arg(&index)
-        .status()
-        .expect("index build runs");
-    assert!(status.success());
+    build_index(&data, &index, &["--embeddings", "raw"]).expect("index build");
     let inspect = Command::new(binary("failrag-agent").expect("agent"))
         .args(["index", "inspect", "--json"])
         .arg(&index)

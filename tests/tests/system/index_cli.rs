@@ -180,16 +180,7 @@ fn a_small_synthetic_dataset_is_deterministic_and_feeds_index_build_and_eval() {
     assert_eq!(replay_frames, 2 * 10 + 1, "two windows of 10 frames and windows.json");
 
     let index = dir.path().join("synth.fidx");
-    let build = agent()
-        .args(["index", "build", "--frame-vectors", "--dataset"])
-        .arg(a.join("dataset"))
-        .arg("--model")
-        .arg(fixture_model())
-        .arg("--out")
-        .arg(&index)
-        .status()
-        .expect("index build runs");
-    assert!(build.success());
+    build_index(&a.join("dataset"), &index, &["--frame-vectors"]).expect("index build");
     let inspect = agent().args(["index", "inspect", "--json"]).arg(&index).output().expect("inspect");
     let report: serde_json::Value = serde_json::from_slice(&inspect.stdout).expect("json");
     assert_eq!(report["entries"], (3 + 2) * 2 * 3, "5 scenarios x 2 rates x 3 instances");
