@@ -29,6 +29,8 @@ cleanup() {
   for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
   wait 2>/dev/null || true
   rm -rf "$work"
+  # iceoryx2's per-prefix node counter outlives the processes by design; the demo's prefix is its own.
+  rm -f /dev/shm/"$prefix"*global_mgmt
 }
 trap cleanup EXIT INT TERM
 

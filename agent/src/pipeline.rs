@@ -135,10 +135,39 @@ pub struct Shared {
     pub index: Arc<IndexSlot>,
     pub ipc: iceoryx2::config::Config,
     pub stop: Arc<AtomicBool>,
+    /// Where a stage that cannot go on records why; `run` exits with it.
+    pub fatal: Arc<Fatal>,
     /// The VLM host and its settings, when the config has a `[vlm]` section.
     pub vlm: Option<VlmShared>,
     /// Per operation, its retrieval mode and frames' weight (operations not listed: composite).
     pub retrieval: std::collections::BTreeMap<String, (RetrievalMode, f32)>,
+}
+
+/// The first fatal error of any stage. Recording one stops the agent, and `run` then exits with it, non-zero, so that
+/// systemd sees a failure and restarts the service (a clean exit 0 would be taken as a deliberate stop).
+pub struct Fatal {
+    stop: Arc<AtomicBool>,
+    first: std::sync::Mutex<Option<String>>,
+}
+
+impl Fatal {
+    pub fn new(stop: Arc<AtomicBool>) -> Self {
+        Self { stop, first: std::sync::Mutex::new(None) }
+    }
+
+    /// Logs `why`, keeps it if it is the first, and stops the agent.
+    pub fn fail(&self, camera: &str, why: String) {
+        tracing::error!(camera, "{why}; stopping the agent");
+        if let Ok(mut first) = self.first.lock() {
+            first.get_or_insert_with(|| format!("camera {camera}: {why}"));
+        }
+        self.stop.store(true, Ordering::Relaxed);
+    }
+
+    /// The first fatal error recorded, if any.
+    pub fn first(&self) -> Option<String> {
+        self.first.lock().ok().and_then(|f| f.clone())
+    }
 }
 
 /// What every camera's VLM stage shares.
@@ -169,14 +198,22 @@ fn camera_vlm(shared: &Shared, index: &Index, camera: &CameraConfig) -> Result<O
     }))
 }
 
+/// Starts one stage thread. A panic in it (a bug: input errors are handled where they occur) is a fatal error of the
+/// agent, never a silently missing stage.
 fn spawn(
     name: &'static str,
     camera: &str,
+    fatal: &Arc<Fatal>,
     f: impl FnOnce() + Send + 'static,
 ) -> Result<(&'static str, JoinHandle<()>)> {
+    let (fatal, cam) = (Arc::clone(fatal), camera.to_string());
     let handle = std::thread::Builder::new()
         .name(format!("{name}-{camera}"))
-        .spawn(f)
+        .spawn(move || {
+            if std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).is_err() {
+                fatal.fail(&cam, format!("the {name} stage panicked"));
+            }
+        })
         .with_context(|| format!("spawning the {name} thread"))?;
     Ok((name, handle))
 }
@@ -237,13 +274,21 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     threads.push(spawn_retriever(retriever, shared, &counters, emb_rx, verdicts_tx, jobs_tx)?);
     let composite = mode != RetrievalMode::Frames;
     threads.push(spawn_embedder(&name, shared, embeddings, composite, &counters, images_rx, emb_tx)?);
-    threads.push(spawn_compositor(&name, composition.clone(), windows_rx, images_tx)?);
+    threads.push(spawn_compositor(&name, &shared.fatal, composition.clone(), windows_rx, images_tx)?);
     if mode.needs_frames() {
-        threads.push(spawn_planner(&name, n, camera.rate_hz, &counters, embedded_frames_rx, windows_tx)?);
+        threads.push(spawn_planner(
+            &name,
+            &shared.fatal,
+            n,
+            camera.rate_hz,
+            &counters,
+            embedded_frames_rx,
+            windows_tx,
+        )?);
         threads.push(spawn_frame_embedder(&name, shared, embeddings, &counters, frames_rx, embedded_frames_tx)?);
     } else {
         drop((embedded_frames_tx, embedded_frames_rx));
-        threads.push(spawn_planner(&name, n, camera.rate_hz, &counters, frames_rx, windows_tx)?);
+        threads.push(spawn_planner(&name, &shared.fatal, n, camera.rate_hz, &counters, frames_rx, windows_tx)?);
     }
     threads.push(spawn_intake(&name, camera.rate_hz, shared, &counters, frames_tx)?);
     tracing::info!(camera = %name, operation = %camera.operation, rate_hz = camera.rate_hz,
@@ -262,10 +307,10 @@ fn spawn_intake(
     frames_tx: DropOldestSender<Frame>,
 ) -> Result<Stage> {
     let (cam, ipc, stop, c) = (camera.to_string(), shared.ipc.clone(), Arc::clone(&shared.stop), Arc::clone(counters));
-    spawn("intake", camera, move || {
+    let fatal = Arc::clone(&shared.fatal);
+    spawn("intake", camera, &shared.fatal, move || {
         if let Err(e) = intake::run(&cam, &ipc, rate_hz, frames_tx, Arc::clone(&stop), Arc::clone(&c.intake)) {
-            tracing::error!(camera = %cam, "frame intake failed: {e:#}");
-            stop.store(true, Ordering::Relaxed);
+            fatal.fail(&cam, format!("frame intake failed: {e:#}"));
         }
     })
 }
@@ -273,6 +318,7 @@ fn spawn_intake(
 /// Stage 2: sampled frames into tumbling windows of `n`; a stream break discards the window in progress.
 fn spawn_planner(
     camera: &str,
+    fatal: &Arc<Fatal>,
     n: usize,
     rate_hz: f32,
     counters: &Arc<PipelineCounters>,
@@ -281,7 +327,7 @@ fn spawn_planner(
 ) -> Result<Stage> {
     let (c, cam) = (Arc::clone(counters), camera.to_string());
     let period_ns = crate::planner::RateGate::new(rate_hz).period_ns();
-    spawn("planner", camera, move || {
+    spawn("planner", camera, fatal, move || {
         let mut asm = WindowAssembler::new(n, period_ns);
         for frame in frames_rx.iter() {
             let (window, brk) = asm.push(frame);
@@ -300,11 +346,12 @@ fn spawn_planner(
 /// Stage 3: a window's frames tiled into the time-sequence image.
 fn spawn_compositor(
     camera: &str,
+    fatal: &Arc<Fatal>,
     settings: CompositionSettings,
     windows_rx: DropOldestReceiver<Window>,
     images_tx: DropOldestSender<Composed>,
 ) -> Result<Stage> {
-    spawn("compositor", camera, move || {
+    spawn("compositor", camera, fatal, move || {
         for window in windows_rx.iter() {
             let t = Instant::now();
             let frames: Vec<&image::RgbImage> = window.frames.iter().map(|f| f.image.as_ref()).collect();
@@ -326,7 +373,7 @@ fn spawn_embedder(
     emb_tx: DropOldestSender<Embedded>,
 ) -> Result<Stage> {
     let (embedder, c, cam) = (Arc::clone(&shared.embedder), Arc::clone(counters), camera.to_string());
-    spawn("embedder", camera, move || {
+    spawn("embedder", camera, &shared.fatal, move || {
         for composed in images_rx.iter() {
             let t = Instant::now();
             if !composite {
@@ -357,7 +404,7 @@ fn spawn_frame_embedder(
     frames_tx: DropOldestSender<Frame>,
 ) -> Result<Stage> {
     let (embedder, c, cam) = (Arc::clone(&shared.embedder), Arc::clone(counters), camera.to_string());
-    spawn("frame-embedder", camera, move || {
+    spawn("frame-embedder", camera, &shared.fatal, move || {
         for mut frame in frames_rx.iter() {
             match embedder.embed(&frame.image, embeddings) {
                 Ok(v) => frame.embedding = Some(Arc::new(v)),
@@ -392,7 +439,7 @@ fn spawn_retriever(
 ) -> Result<Stage> {
     let (index, c) = (Arc::clone(&shared.index), Arc::clone(counters));
     let name = r.camera.name.clone();
-    spawn("retriever", &name, move || {
+    spawn("retriever", &name, &shared.fatal, move || {
         let cam = &r.camera;
         for embedded in emb_rx.iter() {
             // One index per window: a replacement takes effect between windows, never inside one.
@@ -490,7 +537,7 @@ fn spawn_vlm(
     verdicts_tx: Arc<DropOldestSender<Outgoing>>,
 ) -> Result<Stage> {
     let (cam, stop) = (camera.to_string(), Arc::clone(&shared.stop));
-    spawn("vlm", camera, move || {
+    spawn("vlm", camera, &shared.fatal, move || {
         crate::vlm_stage::run(&cam, &vlm, jobs_rx, Box::new(move |v, mono| verdicts_tx.send((v, mono))), stop);
     })
 }
@@ -503,13 +550,13 @@ fn spawn_publisher(
     counters: &Arc<PipelineCounters>,
     verdicts_rx: DropOldestReceiver<Outgoing>,
 ) -> Result<Stage> {
-    let (ipc, c, cam, stop) = (shared.ipc.clone(), Arc::clone(counters), camera.to_string(), Arc::clone(&shared.stop));
-    spawn("publisher", camera, move || {
+    let (ipc, c, cam) = (shared.ipc.clone(), Arc::clone(counters), camera.to_string());
+    let fatal = Arc::clone(&shared.fatal);
+    spawn("publisher", camera, &shared.fatal, move || {
         let publisher = match VerdictPublisher::open(&ipc, &cam) {
             Ok(p) => p,
             Err(e) => {
-                tracing::error!(camera = %cam, "cannot publish verdicts: {e:#}");
-                stop.store(true, Ordering::Relaxed);
+                fatal.fail(&cam, format!("cannot publish verdicts: {e:#}"));
                 return;
             }
         };

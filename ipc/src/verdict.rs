@@ -329,13 +329,42 @@ pub enum VerdictDecodeError {
 }
 
 impl Verdict {
-    /// The JSON body, or an error if it would exceed [`MAX_VERDICT_BODY_BYTES`].
+    /// The JSON body, within [`MAX_VERDICT_BODY_BYTES`]. Free text that would make it longer — the VLM's reasons and
+    /// sub-failures, the VLM stage's detail (an error body), instance names — is cut to a shrinking length per field,
+    /// at a character boundary and marked with `…`, until the body fits: a verdict is never lost to its words. Errs
+    /// only if the body does not fit with every such text cut to nothing (the names of the configuration itself are
+    /// too long), which [`Self::FREE_TEXT_LIMITS`] makes unreachable for any template that fits a body at all.
     pub fn to_body(&self) -> Result<Vec<u8>, String> {
         let body = serde_json::to_vec(self).map_err(|e| e.to_string())?;
-        if body.len() > MAX_VERDICT_BODY_BYTES {
-            return Err(format!("verdict body of {} bytes exceeds {MAX_VERDICT_BODY_BYTES}", body.len()));
+        if body.len() <= MAX_VERDICT_BODY_BYTES {
+            return Ok(body);
         }
-        Ok(body)
+        let whole = body.len();
+        for limit in Self::FREE_TEXT_LIMITS {
+            let mut cut = self.clone();
+            cut.cut_free_text(limit);
+            let body = serde_json::to_vec(&cut).map_err(|e| e.to_string())?;
+            if body.len() <= MAX_VERDICT_BODY_BYTES {
+                return Ok(body);
+            }
+        }
+        Err(format!("verdict body of {whole} bytes exceeds {MAX_VERDICT_BODY_BYTES} even without its free text"))
+    }
+
+    /// Byte lengths each free-text field is cut to, in turn, until the body fits.
+    pub const FREE_TEXT_LIMITS: [usize; 7] = [4096, 1024, 256, 64, 16, 1, 0];
+
+    fn cut_free_text(&mut self, limit: usize) {
+        for object in self.objects.values_mut() {
+            cut_text(&mut object.reason, limit);
+            cut_text(&mut object.sub_failure, limit);
+        }
+        if let Some(vlm) = &mut self.vlm {
+            cut_text(&mut vlm.detail, limit);
+        }
+        for r in &mut self.references {
+            cut_text(&mut r.instance, limit);
+        }
     }
 
     /// Reads a received sample, checking the header's layout and the body's schema versions.
@@ -348,6 +377,21 @@ impl Verdict {
             return Err(VerdictDecodeError::SchemaVersion { found: verdict.schema_version });
         }
         Ok(verdict)
+    }
+}
+
+/// Cuts `text` to at most `limit` bytes at a character boundary, ending it with `…` when anything was cut.
+fn cut_text(text: &mut String, limit: usize) {
+    if text.len() <= limit {
+        return;
+    }
+    let mut end = limit.saturating_sub('…'.len_utf8());
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    text.truncate(end);
+    if limit >= '…'.len_utf8() {
+        text.push('…');
     }
 }
 
@@ -440,6 +484,67 @@ mod tests {
         newer.schema_version = 9;
         let body = serde_json::to_vec(&newer).expect("serialises");
         assert!(matches!(Verdict::decode(&h, &body), Err(VerdictDecodeError::SchemaVersion { found: 9 })));
+    }
+
+    /// A VLM that writes 100 KB of reasons, an error body of 60 KB: the body still fits, each text cut at a
+    /// character boundary (multi-byte characters throughout), everything else whole.
+    #[test]
+    fn overlong_free_text_is_cut_to_fit_the_body_never_lost() {
+        let mut v = sample();
+        let long: String = "é✓".repeat(20_000);
+        for o in v.objects.values_mut() {
+            o.reason = long.clone();
+            o.sub_failure = long.clone();
+        }
+        if let Some(vlm) = &mut v.vlm {
+            vlm.detail = "ü".repeat(30_000);
+        }
+        assert!(serde_json::to_vec(&v).expect("json").len() > MAX_VERDICT_BODY_BYTES);
+        let body = v.to_body().expect("fits after cutting");
+        assert!(body.len() <= MAX_VERDICT_BODY_BYTES, "{} bytes", body.len());
+        let h = VerdictHeader::summarise(&v);
+        let back = Verdict::decode(&h, &body).expect("decodes");
+        for (name, o) in &back.objects {
+            assert!(o.reason.ends_with('…'), "{name}: cut and marked");
+            assert!(long.starts_with(o.reason.trim_end_matches('…')), "{name}: a prefix of the original");
+            assert!(o.reason.len() <= Verdict::FREE_TEXT_LIMITS[0]);
+        }
+        assert!(back.vlm.as_ref().expect("vlm").detail.ends_with('…'));
+        // Nothing but the free text changed.
+        assert_eq!((back.window_id, back.revision, back.is_final), (v.window_id, v.revision, v.is_final));
+        assert_eq!(back.overall_status, v.overall_status);
+        assert_eq!(back.objects.keys().collect::<Vec<_>>(), v.objects.keys().collect::<Vec<_>>());
+        assert_eq!(back.references.len(), v.references.len());
+
+        // Many objects with long texts: the cut goes further, down to what fits.
+        let mut many = sample();
+        let template = many.objects.values().next().cloned().expect("an object");
+        for i in 0..200 {
+            let mut o = template.clone();
+            o.reason = "x".repeat(5000);
+            many.objects.insert(format!("object_{i:03}"), o);
+        }
+        let body = many.to_body().expect("fits");
+        assert!(body.len() <= MAX_VERDICT_BODY_BYTES);
+        let back = Verdict::decode(&VerdictHeader::summarise(&many), &body).expect("decodes");
+        assert_eq!(back.objects.len(), many.objects.len());
+
+        // A body whose configured names alone are too long is the one error left.
+        let mut names = sample();
+        names.camera = "c".repeat(MAX_VERDICT_BODY_BYTES);
+        assert!(names.to_body().expect_err("cannot fit").contains("even without its free text"));
+    }
+
+    #[test]
+    fn cutting_keeps_character_boundaries() {
+        for limit in 0..12 {
+            let mut t = "aé✓𝄞b".repeat(3);
+            cut_text(&mut t, limit);
+            assert!(t.len() <= limit, "limit {limit}: {t:?} is {} bytes", t.len());
+        }
+        let mut short = "ok".to_string();
+        cut_text(&mut short, 2);
+        assert_eq!(short, "ok");
     }
 
     #[test]

@@ -177,8 +177,13 @@ impl Process {
 }
 
 impl Drop for Process {
+    /// A test that ends early (a failed assertion, or simply done) stops its processes as systemd would: SIGTERM,
+    /// then SIGKILL after 5 s. A SIGKILL alone would leave the process's iceoryx2 files behind in /dev/shm.
     fn drop(&mut self) {
         if let Ok(None) = self.child.try_wait() {
+            if self.terminate().is_ok() && self.wait(Duration::from_secs(5)).is_ok() {
+                return;
+            }
             let _ = self.child.kill();
             let _ = self.child.wait();
         }
@@ -198,10 +203,20 @@ pub fn shm_objects(prefix: &str) -> Vec<String> {
         .unwrap_or_default()
 }
 
-/// Removes the prefix's persistent management segment once no process of the prefix runs (test hygiene).
-pub fn remove_global_mgmt(prefix: &str) {
-    for name in shm_objects(prefix) {
-        if name.ends_with("global_mgmt") {
+/// Owns a test's iceoryx2 prefix: when dropped (the test passed, failed or panicked) it removes whatever of the
+/// prefix is left in /dev/shm — the node counter iceoryx2 keeps by design, and the files of a process that had to be
+/// killed. Declare it before the processes of the test, so that it drops after them.
+pub struct ShmPrefix(pub String);
+
+impl ShmPrefix {
+    pub fn new(tag: &str) -> Self {
+        Self(unique_prefix(tag))
+    }
+}
+
+impl Drop for ShmPrefix {
+    fn drop(&mut self) {
+        for name in shm_objects(&self.0) {
             let _ = std::fs::remove_file(Path::new("/dev/shm").join(name));
         }
     }
@@ -284,8 +299,10 @@ impl Deployment {
 }
 
 impl Drop for Deployment {
+    /// Removes everything of the prefix left in /dev/shm (see [`ShmPrefix`]); processes of the deployment still
+    /// running are stopped by their own drop, and hold only unlinked files by then.
     fn drop(&mut self) {
-        remove_global_mgmt(&self.prefix);
+        drop(ShmPrefix(std::mem::take(&mut self.prefix)));
     }
 }
 

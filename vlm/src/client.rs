@@ -128,8 +128,11 @@ pub struct OllamaClient {
 
 /// Largest non-streamed response read (`/api/show` carries the model's template and parameters).
 const MAX_METADATA_BYTES: u64 = 8 << 20;
-/// Largest streamed line; a chat chunk is a few hundred bytes.
-const MAX_LINE_BYTES: usize = 1 << 20;
+/// Largest streamed line; a chat chunk is a few hundred bytes. Enforced while the line is read.
+pub const MAX_LINE_BYTES: usize = 1 << 20;
+/// Largest whole answer (the filled template is a few KB); a host that streams without end is cut off here, not
+/// only at the deadline.
+pub const MAX_ANSWER_BYTES: usize = 1 << 20;
 
 impl OllamaClient {
     /// `url` is `http(s)://host[:port][/path]`, or `host[:port]` (then http, port 11434 as Ollama's own default).
@@ -243,13 +246,13 @@ impl OllamaClient {
         if status != 200 {
             return Err(status_error(status, &error_message(resp)));
         }
-        let reader = BufReader::new(resp.into_body().into_reader());
+        let mut reader = BufReader::new(resp.into_body().into_reader());
         let mut answer = ChatAnswer::default();
         let mut lines = 0u64;
-        for line in reader.split(b'\n') {
-            let line = line.map_err(|e| io_error(&e))?;
+        let mut line = Vec::new();
+        while read_line_bounded(&mut reader, &mut line, MAX_LINE_BYTES).map_err(|e| io_error(&e))? {
             if line.len() > MAX_LINE_BYTES {
-                return Err(VlmError::Stream(format!("a streamed line of {} bytes", line.len())));
+                return Err(VlmError::Stream(format!("a streamed line longer than {MAX_LINE_BYTES} bytes")));
             }
             if line.iter().all(u8::is_ascii_whitespace) {
                 continue;
@@ -262,6 +265,11 @@ impl OllamaClient {
                 return Err(VlmError::Stream(err));
             }
             if let Some(m) = chunk.message {
+                if answer.content.len() + m.content.len() > MAX_ANSWER_BYTES {
+                    return Err(VlmError::Stream(format!(
+                        "the answer grew past {MAX_ANSWER_BYTES} bytes in {lines} lines without done"
+                    )));
+                }
                 answer.content.push_str(&m.content);
             }
             if chunk.done {
@@ -273,6 +281,39 @@ impl OllamaClient {
             }
         }
         Err(VlmError::Stream(format!("the stream ended after {lines} lines without done")))
+    }
+}
+
+/// Reads one `\n`-terminated line into `line` (without the `\n`), holding at most `max + 1` bytes of it: a longer
+/// line stops the read there (the caller sees `line.len() > max`), so a host that never sends a newline cannot grow
+/// the buffer. `false` at the end of the stream with nothing read.
+fn read_line_bounded(reader: &mut impl BufRead, line: &mut Vec<u8>, max: usize) -> std::io::Result<bool> {
+    line.clear();
+    loop {
+        let available = match reader.fill_buf() {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e),
+        };
+        if available.is_empty() {
+            return Ok(!line.is_empty());
+        }
+        let room = (max + 1).saturating_sub(line.len());
+        let (taken, ended) = match available.iter().position(|b| *b == b'\n') {
+            Some(i) if i <= room => (i + 1, true),
+            _ => (available.len().min(room), false),
+        };
+        line.extend_from_slice(&available[..taken.min(room)]);
+        reader.consume(taken);
+        if ended {
+            if line.last() == Some(&b'\n') {
+                line.pop();
+            }
+            return Ok(true);
+        }
+        if line.len() > max {
+            return Ok(true);
+        }
     }
 }
 
@@ -404,6 +445,27 @@ fn read_json(resp: ureq::http::Response<ureq::Body>) -> Result<Value, VlmError> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn lines_are_bounded_while_they_are_read() {
+        let mut line = Vec::new();
+        let mut r = std::io::BufReader::with_capacity(7, &b"ab\n\ncdef\nlast"[..]);
+        let mut seen = Vec::new();
+        while read_line_bounded(&mut r, &mut line, 16).expect("read") {
+            seen.push(String::from_utf8(line.clone()).expect("utf8"));
+        }
+        assert_eq!(seen, ["ab", "", "cdef", "last"]);
+        // An endless line: the reader stops after max + 1 bytes, however much more there is.
+        let endless = std::io::Read::take(std::io::repeat(b'x'), 1 << 30);
+        let mut r = std::io::BufReader::with_capacity(4096, endless);
+        assert!(read_line_bounded(&mut r, &mut line, 10_000).expect("read"));
+        assert_eq!(line.len(), 10_001);
+        assert!(line.capacity() < 64 * 1024, "capacity {}", line.capacity());
+        // A line of exactly max bytes is whole.
+        let mut r = std::io::BufReader::with_capacity(3, &b"12345\nz"[..]);
+        assert!(read_line_bounded(&mut r, &mut line, 5).expect("read"));
+        assert_eq!(line, b"12345");
+    }
 
     #[test]
     fn urls_follow_ollamas_host_rules() {

@@ -76,6 +76,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         index: slot,
         ipc: failrag_ipc::services::ipc_config(cfg.ipc_prefix.as_deref())?,
         stop: Arc::clone(&stop),
+        fatal: Arc::new(pipeline::Fatal::new(Arc::clone(&stop))),
         vlm,
         retrieval: cfg.operations.iter().map(|(name, o)| (name.clone(), (o.retrieval, o.frames_weight))).collect(),
     };
@@ -98,6 +99,9 @@ pub fn run(args: RunArgs) -> Result<()> {
         p.log_counters();
     }
     pipelines.into_iter().for_each(CameraPipeline::join);
+    if let Some(why) = shared.fatal.first() {
+        anyhow::bail!("a stage could not go on: {why}");
+    }
     tracing::info!("{}", failrag_process::log_events::AGENT_STOPPED);
     Ok(())
 }

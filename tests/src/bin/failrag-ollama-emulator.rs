@@ -14,7 +14,9 @@
 //! `--delay-first-byte` s before the headers), `stall` (waits `--stall` s between chunks), `hang` (never answers),
 //! `drop-before-response`, `drop-mid-stream`, `malformed-json` (the answer is not JSON), `malformed-stream` (a line
 //! that is not JSON), `schema-violation` (JSON outside the schema), `invalid-once` (invalid, then valid when asked
-//! again). `llama3.2:3b` is a model without vision; unknown models get 404; `--require-token` puts a bearer-token
+//! again), `huge-answer` (valid, with reasons of 40 KB each), `huge-error` (a 500 whose error text is 65 KB, just
+//! under what a client reads of an error body), `endless-line` (a 200 whose first line never ends, 64 KiB every
+//! chunk interval), `endless-stream` (valid lines of 8 KiB, without end and never `done`). `llama3.2:3b` is a model without vision; unknown models get 404; `--require-token` puts a bearer-token
 //! proxy in front (401), `--host-guard` Ollama's 403 for a foreign Host header. `POST /emulator/fault {"fault": NAME}` changes the fault while it runs, and
 //! `GET /emulator/stats` reports what it was asked.
 
@@ -105,7 +107,11 @@ fn tls_config(cert: &std::path::Path, key: &std::path::Path) -> Result<Arc<rustl
 
 const VISION_MODELS: [&str; 2] = ["qwen2.5vl:7b", "qwen2.5vl:3b"];
 const TEXT_MODEL: &str = "llama3.2:3b";
-const FAULTS: [&str; 13] = [
+const FAULTS: [&str; 17] = [
+    "huge-answer",
+    "huge-error",
+    "endless-line",
+    "endless-stream",
     "busy",
     "crash",
     "error-after-200",
@@ -618,6 +624,11 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
             error(out, 500, "model runner has unexpectedly stopped, this may be due to resource limitations or an internal error, check ollama server logs for details")?;
             return Ok(true);
         }
+        "huge-error" => {
+            error(out, 500, &format!("model runner failed: {}", "ø".repeat(32_500)))?;
+            return Ok(true);
+        }
+        "endless-line" | "endless-stream" => return endless(emu, out, &input, fault),
         "hang" => loop {
             std::thread::sleep(Duration::from_secs(3600));
         },
@@ -639,7 +650,9 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
         }
     }
     let eval_count = (content.len() as u64).div_ceil(4);
-    let chunks: Vec<String> = content.chars().collect::<Vec<_>>().chunks(12).map(|c| c.iter().collect()).collect();
+    // Ollama streams a token or two per line; the huge answer comes in bigger pieces so that it takes no longer.
+    let piece = if fault == "huge-answer" { 4096 } else { 12 };
+    let chunks: Vec<String> = content.chars().collect::<Vec<_>>().chunks(piece).map(|c| c.iter().collect()).collect();
     let mut done = json!({"model": input.model, "created_at": rfc3339(SystemTime::now()),
         "message": {"role": "assistant", "content": ""}, "done": true, "done_reason": done_reason});
     add_metrics(&mut done, started, load_ns, prompt_eval_count, 2_900_000, eval_count, 1_100_000);
@@ -684,6 +697,32 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
     write_chunk(out, format!("{done}\n").as_bytes())?;
     write_chunk(out, b"")?;
     Ok(true)
+}
+
+/// A 200 stream that never ends, until the client goes away: one line that never ends, or valid lines that never
+/// say `done`.
+fn endless(emu: &Emulator, out: &mut dyn Conn, input: &ChatInput, fault: &str) -> std::io::Result<bool> {
+    out.write_all(
+        format!(
+            "HTTP/1.1 200 OK\r\nContent-Type: application/x-ndjson\r\nDate: {}\r\nTransfer-Encoding: chunked\r\n\r\n",
+            http_date()
+        )
+        .as_bytes(),
+    )?;
+    let data = if fault == "endless-line" {
+        vec![b'a'; 64 * 1024]
+    } else {
+        let line = json!({"model": input.model, "created_at": rfc3339(SystemTime::now()),
+            "message": {"role": "assistant", "content": "z".repeat(8 * 1024)}, "done": false});
+        format!("{line}\n").into_bytes()
+    };
+    let interval = Duration::from_secs_f64(emu.cli.chunk_interval);
+    loop {
+        if write_chunk(out, &data).is_err() {
+            return Ok(false);
+        }
+        std::thread::sleep(interval);
+    }
 }
 
 fn write_chunk(out: &mut dyn Conn, data: &[u8]) -> std::io::Result<()> {
@@ -735,6 +774,19 @@ fn add_metrics(
 
 /// The answer text under the emulator's rule (see the module docs).
 fn answer(input: &ChatInput, fault: &str, repair: bool) -> String {
+    let text = valid_answer(input, fault, repair);
+    if fault != "huge-answer" {
+        return text;
+    }
+    let Ok(Value::Object(mut objects)) = serde_json::from_str::<Value>(&text) else { return text };
+    for value in objects.values_mut() {
+        let reason = value["reason"].as_str().unwrap_or("").to_string();
+        value["reason"] = json!(format!("{reason} {}", "ü".repeat(20_000)));
+    }
+    Value::Object(objects).to_string()
+}
+
+fn valid_answer(input: &ChatInput, fault: &str, repair: bool) -> String {
     match fault {
         "malformed-json" => return "{\"robot_arm\": {\"status\": \"norm".into(),
         "schema-violation" => return "{\"robot_arm\": {\"status\": \"broken\", \"sub_failure\": 7}}".into(),

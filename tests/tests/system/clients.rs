@@ -215,7 +215,8 @@ fn a_rust_header_reads_the_same_in_python_and_c_and_a_changed_layout_is_refused(
 /// `IncompatibleAgent` instead of reading v2 headers as v1.
 #[test]
 fn the_python_client_refuses_a_service_of_another_header_type() {
-    let prefix = unique_prefix("pyv2");
+    let guard = ShmPrefix::new("pyv2");
+    let prefix = guard.0.clone();
     let script = r#"
 import ctypes, sys
 import iceoryx2 as iox
@@ -238,7 +239,6 @@ except IncompatibleAgent as e:
     print("incompatible:", e)
 "#;
     let out = python().args(["-c", script, &prefix]).output().expect("python3");
-    remove_global_mgmt(&prefix);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.starts_with("incompatible:"), "{stdout}");

@@ -196,3 +196,33 @@ fn the_agent_refuses_an_index_built_with_another_model() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("was built with model"), "{err}");
 }
+
+/// A stage that cannot go on stops the agent with a non-zero exit, so that systemd counts a failure and restarts it
+/// (exit 0 is a deliberate stop to systemd). Here the verdict service already exists with another payload type — a
+/// foreign or older program holds the name — so the publisher stage cannot open it.
+#[test]
+fn a_fatal_stage_error_exits_non_zero_naming_it() {
+    use iceoryx2::prelude::*;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("fixture index");
+    let d = Deployment::new(dir.path(), "fatal", &index, "").expect("deployment");
+    let ipc = failrag_ipc::services::ipc_config(Some(&d.prefix)).expect("ipc config");
+    let node = NodeBuilder::new().config(&ipc).create::<ipc::Service>().expect("node");
+    let name = failrag_ipc::names::verdict_service(&d.camera);
+    let _foreign = node
+        .service_builder(&ServiceName::new(&name).expect("service name"))
+        .publish_subscribe::<u64>()
+        .create()
+        .expect("a service of another type under the verdicts' name");
+    let mut agent = Process::spawn(
+        "agent",
+        Command::new(binary("failrag-agent").expect("binary")).args(["run", "--config"]).arg(&d.config),
+    )
+    .expect("agent");
+    let status = agent.wait(Duration::from_secs(30)).expect("the agent stops by itself");
+    assert!(!status.success(), "a fatal stage error must not exit 0: {status}");
+    let lines = agent.all_lines().join("\n");
+    assert!(lines.contains("cannot publish verdicts"), "{lines}");
+    assert!(lines.contains("a stage could not go on"), "{lines}");
+    assert!(!lines.contains(log_events::AGENT_STOPPED), "not reported as a clean stop: {lines}");
+}

@@ -20,16 +20,24 @@ fn ground_truth(scenario: &str) -> Value {
     serde_json::from_str(&std::fs::read_to_string(path).expect("ground truth")).expect("json")
 }
 
+/// VmHWM of a process: its peak resident memory so far.
+fn peak_rss_kb(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("proc status");
+    let line = status.lines().find(|l| l.starts_with("VmHWM:")).expect("VmHWM");
+    line.split_whitespace().nth(1).and_then(|n| n.parse().ok()).expect("kB")
+}
+
 fn vlm_section(url: &str, extra: &str) -> String {
     format!("[vlm]\nurl = {url:?}\nmodel = \"qwen2.5vl:7b\"\n{extra}")
 }
 
+/// Fields drop in this order: the processes stop (SIGTERM) before the deployment removes what is left of its prefix.
 struct Cell {
-    _dir: tempfile::TempDir,
-    d: Deployment,
     agent: Process,
     tail: VerdictTail,
     bridge: Process,
+    d: Deployment,
+    _dir: tempfile::TempDir,
 }
 
 fn cell(tag: &str, vlm: &str) -> Cell {
@@ -108,11 +116,18 @@ fn every_fault_gets_a_final_verdict_with_its_reason_by_the_deadline() {
     let emu = OllamaEmulator::start(0, &["--delay-first-byte", "4", "--stall", "3"]).expect("emulator");
     let vlm = vlm_section(
         &emu.url(),
-        "deadline_s = 3.5\nfirst_byte_timeout_s = 1.5\nchunk_timeout_s = 1\nfailures_to_open = 1000\n",
+        "deadline_s = 3.5\nfirst_byte_timeout_s = 1.5\nchunk_timeout_s = 1\nfailures_to_open = 1000\nnum_predict = 60000\n",
     );
     let mut c = cell("vfault", &vlm);
     c.agent.wait_for_log(log_events::VLM_HOST_READY, Duration::from_secs(20)).expect("ready");
-    let cases: [(&str, &str, &str, u64); 13] = [
+    let peak_before = peak_rss_kb(c.agent.child.id());
+    let cases: [(&str, &str, &str, u64); 17] = [
+        // Answers and error texts too long for a verdict body: cut to fit, revision 2 still published.
+        ("huge-answer", "answered", "", 1),
+        ("huge-error", "server_error", "model runner failed: øø", 1),
+        // Streams without end: bounded while read, ended long before the deadline.
+        ("endless-line", "server_error", "a streamed line longer than 1048576 bytes", 1),
+        ("endless-stream", "server_error", "without done", 1),
         ("busy", "server_error", "server busy, please try again.  maximum pending requests exceeded", 1),
         ("crash", "server_error", "HTTP 500", 1),
         ("error-after-200", "server_error", "model runner has unexpectedly stopped", 1),
@@ -142,7 +157,19 @@ fn every_fault_gets_a_final_verdict_with_its_reason_by_the_deadline() {
             assert_eq!(last["objects"], first["objects"], "{fault}: the retrieval-only answer stands");
         }
         assert!(between <= 3.5 + 1.0, "{fault}: final revision {between:.2} s after the first, deadline 3.5 s");
+        if fault == "huge-answer" {
+            for (object, o) in last["objects"].as_object().expect("objects") {
+                let reason = o["reason"].as_str().expect("reason");
+                assert!(reason.ends_with('…') && reason.len() <= 4096, "{object}: cut to fit: {} bytes", reason.len());
+            }
+        }
+        if fault == "huge-error" {
+            assert!(last["vlm"]["detail"].as_str().expect("detail").ends_with('…'), "cut to fit");
+        }
     }
+    // The endless streams were read in bounded buffers: 12 MB/s for seconds did not reach the agent's memory.
+    let growth_kb = peak_rss_kb(c.agent.child.id()).saturating_sub(peak_before);
+    assert!(growth_kb < 16 * 1024, "peak resident memory grew by {growth_kb} kB over the faults");
     assert!(c.agent.child.try_wait().expect("status").is_none(), "the agent survived every fault");
     c.agent.terminate().expect("SIGTERM");
     assert!(c.agent.wait(Duration::from_secs(20)).expect("exits").success());
