@@ -28,6 +28,7 @@ pub mod publish;
 pub mod reload;
 pub mod retrieve;
 mod splitmix;
+pub mod stage_clock;
 pub mod synth;
 pub mod vlm_stage;
 pub mod watch;

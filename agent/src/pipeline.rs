@@ -59,6 +59,8 @@ pub struct PipelineCounters {
     pub dropped_verdicts: Arc<AtomicU64>,
     /// The last verdict published, in a few words (for systemd's STATUS line).
     pub last_verdict: std::sync::Mutex<String>,
+    /// Which stage is on an item since when (the watchdog's view).
+    pub stages: crate::stage_clock::StageClocks,
 }
 
 /// A running pipeline.
@@ -78,25 +80,19 @@ impl CameraPipeline {
         }
     }
 
-    /// Whether the pipeline makes progress: the intake loop turned within `limit`, and no window has waited longer
-    /// than `limit` for its verdict (a wedged stage stops verdicts while windows keep arriving). `last_verdicts` is
-    /// the caller's memory of (verdict count, when it last changed).
-    pub fn healthy(&self, limit: std::time::Duration, last_verdicts: &mut (u64, Instant)) -> bool {
-        let c = &self.counters;
-        let r = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        let beat = r(&c.intake.heartbeat_mono_ns);
-        let intake_alive = beat == 0 || clock::monotonic_ns().saturating_sub(beat) <= limit.as_nanos() as u64;
-        let done = r(&c.verdicts)
-            + r(&c.stage_errors)
-            + r(&c.dropped_windows)
-            + r(&c.dropped_images)
-            + r(&c.dropped_embeddings)
-            + r(&c.dropped_verdicts);
-        if done != last_verdicts.0 {
-            *last_verdicts = (done, Instant::now());
+    /// Whether the pipeline makes progress, or why not: the intake loop turned within `limit`, and no stage has been
+    /// on one item for longer than `limit` (plus its allowance). Waiting for input is progress: a quiet camera is not
+    /// a wedged agent.
+    pub fn health(&self, limit: std::time::Duration) -> Result<(), String> {
+        let beat = self.counters.intake.heartbeat_mono_ns.load(Ordering::Relaxed);
+        let since = clock::monotonic_ns().saturating_sub(beat);
+        if beat != 0 && since > limit.as_nanos() as u64 {
+            return Err(format!("the frame intake has not turned for {:.1} s", since as f64 / 1e9));
         }
-        let pending = r(&c.windows).saturating_sub(done);
-        intake_alive && (pending == 0 || last_verdicts.1.elapsed() <= limit)
+        match self.counters.stages.wedged(limit) {
+            Some(why) => Err(why),
+            None => Ok(()),
+        }
     }
 
     /// One line for systemd's STATUS: frames/s is over the whole run.
@@ -259,7 +255,7 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     let name = camera.name.clone();
     let mut threads = vec![spawn_publisher(&name, shared, &counters, verdicts_rx)?];
     if let Some(vlm) = vlm.clone() {
-        threads.push(spawn_vlm(&name, shared, vlm, jobs_rx, Arc::clone(&verdicts_tx))?);
+        threads.push(spawn_vlm(&name, shared, vlm, &counters, jobs_rx, Arc::clone(&verdicts_tx))?);
     } else {
         drop(jobs_rx);
     }
@@ -274,7 +270,7 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     threads.push(spawn_retriever(retriever, shared, &counters, emb_rx, verdicts_tx, jobs_tx)?);
     let composite = mode != RetrievalMode::Frames;
     threads.push(spawn_embedder(&name, shared, embeddings, composite, &counters, images_rx, emb_tx)?);
-    threads.push(spawn_compositor(&name, &shared.fatal, composition.clone(), windows_rx, images_tx)?);
+    threads.push(spawn_compositor(&name, &shared.fatal, composition.clone(), &counters, windows_rx, images_tx)?);
     if mode.needs_frames() {
         threads.push(spawn_planner(
             &name,
@@ -330,6 +326,7 @@ fn spawn_planner(
     spawn("planner", camera, fatal, move || {
         let mut asm = WindowAssembler::new(n, period_ns);
         for frame in frames_rx.iter() {
+            let _busy = c.stages.planner.enter();
             let (window, brk) = asm.push(frame);
             if let Some(b) = brk {
                 c.windows_discarded.fetch_add(1, Ordering::Relaxed);
@@ -348,11 +345,14 @@ fn spawn_compositor(
     camera: &str,
     fatal: &Arc<Fatal>,
     settings: CompositionSettings,
+    counters: &Arc<PipelineCounters>,
     windows_rx: DropOldestReceiver<Window>,
     images_tx: DropOldestSender<Composed>,
 ) -> Result<Stage> {
+    let c = Arc::clone(counters);
     spawn("compositor", camera, fatal, move || {
         for window in windows_rx.iter() {
+            let _busy = c.stages.compositor.enter();
             let t = Instant::now();
             let frames: Vec<&image::RgbImage> = window.frames.iter().map(|f| f.image.as_ref()).collect();
             let image = compose(&frames, &settings);
@@ -375,6 +375,7 @@ fn spawn_embedder(
     let (embedder, c, cam) = (Arc::clone(&shared.embedder), Arc::clone(counters), camera.to_string());
     spawn("embedder", camera, &shared.fatal, move || {
         for composed in images_rx.iter() {
+            let _busy = c.stages.embedder.enter();
             let t = Instant::now();
             if !composite {
                 // Frame by frame only: the frames were embedded as they arrived; the composite is for the VLM.
@@ -406,6 +407,7 @@ fn spawn_frame_embedder(
     let (embedder, c, cam) = (Arc::clone(&shared.embedder), Arc::clone(counters), camera.to_string());
     spawn("frame-embedder", camera, &shared.fatal, move || {
         for mut frame in frames_rx.iter() {
+            let _busy = c.stages.frame_embedder.enter();
             match embedder.embed(&frame.image, embeddings) {
                 Ok(v) => frame.embedding = Some(Arc::new(v)),
                 Err(e) => {
@@ -442,6 +444,7 @@ fn spawn_retriever(
     spawn("retriever", &name, &shared.fatal, move || {
         let cam = &r.camera;
         for embedded in emb_rx.iter() {
+            let _busy = c.stages.retriever.enter();
             // One index per window: a replacement takes effect between windows, never inside one.
             let index = index.current();
             let t = Instant::now();
@@ -533,12 +536,16 @@ fn spawn_vlm(
     camera: &str,
     shared: &Shared,
     vlm: CameraVlm,
+    counters: &Arc<PipelineCounters>,
     jobs_rx: crossbeam_channel::Receiver<VlmJob>,
     verdicts_tx: Arc<DropOldestSender<Outgoing>>,
 ) -> Result<Stage> {
-    let (cam, stop) = (camera.to_string(), Arc::clone(&shared.stop));
+    let (cam, stop, c) = (camera.to_string(), Arc::clone(&shared.stop), Arc::clone(counters));
+    // A window's call ends by its deadline; the slack covers the repair request's JSON work and the publish.
+    c.stages.vlm.set_allowance(vlm.deadline + std::time::Duration::from_secs(2));
     spawn("vlm", camera, &shared.fatal, move || {
-        crate::vlm_stage::run(&cam, &vlm, jobs_rx, Box::new(move |v, mono| verdicts_tx.send((v, mono))), stop);
+        let publish = Box::new(move |v, mono| verdicts_tx.send((v, mono)));
+        crate::vlm_stage::run(&cam, &vlm, jobs_rx, publish, stop, &c.stages.vlm);
     })
 }
 
@@ -561,6 +568,7 @@ fn spawn_publisher(
             }
         };
         for (mut verdict, last_capture_mono_ns) in verdicts_rx.iter() {
+            let _busy = c.stages.publisher.enter();
             // Total latency runs from the last frame's capture to the publish call, so it is taken here, last.
             verdict.latency.total_ms = clock::monotonic_ns().saturating_sub(last_capture_mono_ns) as f32 / 1e6;
             match publisher.publish(&verdict) {

@@ -9,6 +9,7 @@
 //! the waiting one is closed as `superseded` (the VLM always works on the newest window, as the drop-oldest channels
 //! before it do). Nothing queues without bound.
 
+use crate::stage_clock::StageClock;
 use crossbeam_channel::{Receiver, Sender};
 use failrag_ipc::{Mode, Verdict, VlmOutcome, VlmState};
 use failrag_vlm::client::{chat_body, ChatAnswer, ChatEvent, ChatOptions, VlmError};
@@ -49,7 +50,15 @@ pub type VerdictSink = Box<dyn Fn(Verdict, u64) + Send>;
 /// Runs until `jobs` closes.
 /// When `stop` is set, a call in flight is abandoned so that shutdown never waits for a slow host: its window is
 /// closed at once with the retrieval-only answer.
-pub fn run(camera: &str, vlm: &CameraVlm, jobs: Receiver<VlmJob>, publish: VerdictSink, stop: Arc<AtomicBool>) {
+/// `clock` shows the watchdog when the stage is on a window.
+pub fn run(
+    camera: &str,
+    vlm: &CameraVlm,
+    jobs: Receiver<VlmJob>,
+    publish: VerdictSink,
+    stop: Arc<AtomicBool>,
+    clock: &StageClock,
+) {
     let mut waiting: Option<VlmJob> = None;
     loop {
         let job = match waiting.take() {
@@ -59,6 +68,7 @@ pub fn run(camera: &str, vlm: &CameraVlm, jobs: Receiver<VlmJob>, publish: Verdi
                 Err(_) => return,
             },
         };
+        let _busy = clock.enter();
         let mut queue = Queue { camera, jobs: &jobs, waiting: &mut waiting, publish: &publish, stop: &stop };
         let outcome = refine(vlm, &job, &mut queue);
         finish(camera, vlm, job, outcome, &publish);

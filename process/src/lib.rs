@@ -181,4 +181,6 @@ pub mod log_events {
     pub const RECONNECTING: &str = "reconnecting the video source";
     /// A verdict client subscribed.
     pub const WATCHING: &str = "watching verdicts";
+    /// A stage is wedged (or the intake stopped turning): the agent stops feeding systemd's watchdog.
+    pub const WATCHDOG_STARVED: &str = "watchdog starved";
 }

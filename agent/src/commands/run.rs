@@ -128,7 +128,7 @@ fn supervise(
     };
     sd_notify::ready(&status());
     let watchdog = sd_notify::watchdog_interval();
-    let mut progress: Vec<(u64, Instant)> = pipelines.iter().map(|_| (0, Instant::now())).collect();
+    let mut wedged: Option<String> = None;
     let stats_every = Duration::from_secs_f64(cfg.stats_every_s.max(1.0));
     let (mut last_stats, mut last_check, mut last_status) = (Instant::now(), Instant::now(), Instant::now());
     while !stop.load(Ordering::Relaxed) {
@@ -136,9 +136,24 @@ fn supervise(
         if let Some(interval) = watchdog {
             // Only a pipeline that makes progress keeps systemd's watchdog fed; a wedged one gets the agent restarted.
             let limit = interval.max(Duration::from_secs(2));
-            let healthy = pipelines.iter().zip(progress.iter_mut()).all(|(p, seen)| p.healthy(limit, seen));
-            if healthy {
-                sd_notify::watchdog_ping();
+            let health =
+                pipelines.iter().try_for_each(|p| p.health(limit).map_err(|why| format!("{}: {why}", p.camera)));
+            match (health, &wedged) {
+                (Ok(()), None) => sd_notify::watchdog_ping(),
+                (Ok(()), Some(_)) => {
+                    tracing::info!("every stage makes progress again; feeding the watchdog");
+                    wedged = None;
+                    sd_notify::watchdog_ping();
+                }
+                (Err(why), seen) if seen.as_deref() != Some(why.as_str()) => {
+                    // Once per state change: systemd restarts the agent when the watchdog interval passes.
+                    tracing::error!(
+                        "{}: camera {why}; systemd restarts the agent when its watchdog interval passes",
+                        failrag_process::log_events::WATCHDOG_STARVED
+                    );
+                    wedged = Some(why);
+                }
+                (Err(_), _) => {}
             }
         }
         if last_status.elapsed() >= Duration::from_secs(5) {

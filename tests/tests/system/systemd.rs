@@ -147,3 +147,65 @@ fn the_agent_reports_ready_status_and_feeds_the_watchdog() {
     }
     assert!(stopping, "STOPPING=1 on SIGTERM");
 }
+
+/// A stage that stops for good (the test hook `FAILRAG_TEST_WEDGE_STAGE` parks it on its second item) with the VLM
+/// on, where each window's two revisions used to hide it: the agent logs which stage is wedged and stops feeding the
+/// watchdog, while the intake still turns and the first window's verdicts were published. With the unit's
+/// `WatchdogSec=` and `Restart=always`, systemd then kills and restarts it.
+#[test]
+fn a_wedged_stage_starves_the_watchdog_with_the_vlm_on() {
+    let unit = std::fs::read_to_string(workspace_root().join("deploy/systemd/failrag-agent.service")).expect("unit");
+    assert!(unit.contains("WatchdogSec=") && unit.contains("Restart=always"), "systemd restarts a starved agent");
+    let emu = OllamaEmulator::start(0, &[]).expect("emulator");
+    for stage in ["embedder", "retriever", "vlm"] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let index = build_fixture_index(dir.path()).expect("index");
+        let vlm = format!("[vlm]\nurl = {:?}\nmodel = \"qwen2.5vl:7b\"\ndeadline_s = 2\n", emu.url());
+        let d = Deployment::new(dir.path(), "wdg", &index, &vlm).expect("deployment");
+        let socket_path = dir.path().join("notify.sock");
+        let socket = UnixDatagram::bind(&socket_path).expect("bind");
+        socket.set_read_timeout(Some(Duration::from_millis(200))).expect("timeout");
+        let mut cmd = Command::new(binary("failrag-agent").expect("agent"));
+        cmd.args(["run", "--config"]).arg(&d.config);
+        cmd.env("NOTIFY_SOCKET", &socket_path).env("WATCHDOG_USEC", "1000000");
+        cmd.env(failrag_agent_wedge_env(), stage);
+        let mut agent = Process::spawn("agent", &mut cmd).expect("agent");
+        agent.wait_for_log(failrag_process::log_events::AGENT_RUNNING, Duration::from_secs(30)).expect("runs");
+        let _bridge = d.replay_bridge().expect("bridge");
+        // Pings while the first window flows; then the stage wedges on the second and the agent says so.
+        let starved_line = failrag_process::log_events::WATCHDOG_STARVED;
+        let mut pings_before = 0;
+        let until = Instant::now() + Duration::from_secs(40);
+        let mut buf = [0u8; 4096];
+        while Instant::now() < until {
+            if let Ok(n) = socket.recv(&mut buf) {
+                pings_before += usize::from(String::from_utf8_lossy(&buf[..n]).trim_end() == "WATCHDOG=1");
+            }
+            if agent.wait_for_log(starved_line, Duration::from_millis(1)).is_ok() {
+                break;
+            }
+        }
+        let line = agent.seen.iter().find(|l| l.contains(starved_line)).cloned();
+        let line = line.unwrap_or_else(|| panic!("{stage}: no {starved_line:?} line"));
+        assert!(line.contains(&format!("the {stage} stage has been on one item")), "{stage}: {line}");
+        assert!(pings_before > 0, "{stage}: the watchdog was fed before the wedge");
+        assert!(agent.count_logged("revision=1") >= 1, "{stage}: the first window was published");
+        // From now on no ping: systemd's WatchdogSec passes and it restarts the agent.
+        let quiet_until = Instant::now() + Duration::from_secs(4);
+        while Instant::now() < quiet_until {
+            if let Ok(n) = socket.recv(&mut buf) {
+                let msg = String::from_utf8_lossy(&buf[..n]).into_owned();
+                assert_ne!(msg.trim_end(), "WATCHDOG=1", "{stage}: a ping after the wedge");
+            }
+        }
+        assert!(agent.child.try_wait().expect("status").is_none(), "{stage}: wedged, not exited");
+        // The wedged thread never returns; the test stops the agent as systemd would, with SIGKILL.
+        let _ = agent.child.kill();
+        let _ = agent.child.wait();
+    }
+}
+
+/// The test hook's variable (agent/src/stage_clock.rs), spelled here so that the test does not link the agent.
+fn failrag_agent_wedge_env() -> &'static str {
+    "FAILRAG_TEST_WEDGE_STAGE"
+}
