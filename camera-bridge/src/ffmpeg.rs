@@ -44,6 +44,11 @@ impl Input {
         None
     }
 
+    /// The target as logs and errors show it: a URL's password replaced by `***` (`rtsp://user:***@cam/…`).
+    pub fn target_for_logs(&self) -> String {
+        redact_url(self.target())
+    }
+
     fn target(&self) -> &str {
         match self {
             Self::File { path, .. } => path,
@@ -94,6 +99,8 @@ pub struct FfmpegOptions {
     /// RTSP transport: `tcp` (interleaved; crosses NAT and firewalls) or `udp`; `None`: ffmpeg's default (UDP,
     /// falling back to TCP when no packet arrives).
     pub rtsp_transport: Option<String>,
+    /// Longest wait between two attempts to reach a live source (the backoff doubles from 0.5 s up to it).
+    pub retry_max: Duration,
 }
 
 impl Default for FfmpegOptions {
@@ -103,6 +110,7 @@ impl Default for FfmpegOptions {
             stall_timeout: Duration::from_secs(5),
             probe_timeout: Duration::from_secs(15),
             rtsp_transport: None,
+            retry_max: BACKOFF_MAX,
         }
     }
 }
@@ -130,7 +138,11 @@ pub fn probe_size(input: &Input, opts: &FfmpegOptions) -> Result<(u32, u32), Str
             Ok(None) => {
                 let _ = child.kill();
                 let _ = child.wait();
-                return Err(format!("ffprobe did not read {} within {:.0} s", input.target(), timeout.as_secs_f64()));
+                return Err(format!(
+                    "ffprobe did not read {} within {:.0} s",
+                    input.target_for_logs(),
+                    timeout.as_secs_f64()
+                ));
             }
             Err(e) => return Err(format!("ffprobe: {e}")),
         }
@@ -149,8 +161,8 @@ pub fn probe_size(input: &Input, opts: &FfmpegOptions) -> Result<(u32, u32), Str
         Some((w, h)) if w > 0 && h > 0 => Ok((w, h)),
         _ => Err(format!(
             "ffprobe found no video stream in {}: {}",
-            input.target(),
-            err.trim().lines().last().unwrap_or("no output")
+            input.target_for_logs(),
+            redact_url(err.trim().lines().last().unwrap_or("no output"))
         )),
     }
 }
@@ -190,10 +202,25 @@ const BACKOFF_MAX: Duration = Duration::from_secs(10);
 
 impl FfmpegSource {
     /// Probes the input and starts ffmpeg. `stop` ends a reconnect wait early.
+    ///
+    /// A live source (network, V4L2) that cannot be probed yet is waited for inside the process, with the backoff,
+    /// for as long as it takes: after a power cut the PC boots before the camera, and a camera may be gone for an
+    /// hour. Exiting instead would run into systemd's start limit (20 starts in 10 minutes) and leave the camera
+    /// unwatched for good. Meanwhile systemd hears READY with a STATUS naming the wait, and the watchdog is fed.
+    /// A recorded file that cannot be probed is an error at once.
     pub fn open(input: Input, opts: FfmpegOptions, stop: Arc<AtomicBool>) -> Result<Self, SourceError> {
-        let native = probe_size(&input, &opts).map_err(SourceError::Ffmpeg)?;
+        let native = match probe_size(&input, &opts) {
+            Ok(size) => size,
+            Err(e) if !input.restarts_at_end() || matches!(input, Input::File { .. }) => {
+                return Err(SourceError::Ffmpeg(e))
+            }
+            Err(first) => match wait_for_source(&input, &opts, &stop, first)? {
+                Some(size) => size,
+                None => return Err(SourceError::Ffmpeg("stopped while waiting for the source".into())),
+            },
+        };
         let size = output_size(native, opts.resize_width);
-        tracing::info!(input = %input.target(), native_width = native.0, native_height = native.1, width = size.0,
+        tracing::info!(input = %input.target_for_logs(), native_width = native.0, native_height = native.1, width = size.0,
             height = size.1, "{}", failrag_process::log_events::SOURCE_PROBED);
         let mut src = Self {
             input,
@@ -231,7 +258,7 @@ impl FfmpegSource {
         let mut child = cmd.spawn().map_err(|e| format!("cannot run ffmpeg (install ffmpeg): {e}"))?;
         let stdout = child.stdout.take().ok_or("ffmpeg has no stdout")?;
         if let Some(stderr) = child.stderr.take() {
-            let target = self.input.target().to_string();
+            let target = self.input.target_for_logs();
             let _ = std::thread::Builder::new().name("ffmpeg-stderr".into()).spawn(move || {
                 // A broken stream can make ffmpeg print an error per frame; journald gets the first lines of each
                 // child and then one count a minute, not a flood.
@@ -240,12 +267,12 @@ impl FfmpegSource {
                 for line in BufReader::new(stderr).lines().map_while(Result::ok) {
                     lines += 1;
                     if lines <= FIRST {
-                        tracing::warn!(input = %target, "ffmpeg: {line}");
+                        tracing::warn!(input = %target, "ffmpeg: {}", redact_url(&line));
                         continue;
                     }
                     hidden += 1;
                     if since.elapsed() >= Duration::from_secs(60) {
-                        tracing::warn!(input = %target, hidden, "ffmpeg keeps reporting errors; last: {line}");
+                        tracing::warn!(input = %target, hidden, "ffmpeg keeps reporting errors; last: {}", redact_url(&line));
                         (hidden, since) = (0, Instant::now());
                     }
                 }
@@ -284,7 +311,7 @@ impl FfmpegSource {
                 }
             })
             .map_err(|e| format!("cannot start the frame reader: {e}"))?;
-        tracing::info!(input = %self.input.target(), pid = child.id(), "ffmpeg started");
+        tracing::info!(input = %self.input.target_for_logs(), pid = child.id(), "ffmpeg started");
         self.running = Some(Running { child, frames: rx, delivered: false });
         Ok(())
     }
@@ -295,10 +322,12 @@ impl FfmpegSource {
             let _ = r.child.kill();
             match r.child.wait() {
                 Ok(status) if status.success() => {
-                    tracing::info!(input = %self.input.target(), "ffmpeg finished: {why}")
+                    tracing::info!(input = %self.input.target_for_logs(), "ffmpeg finished: {why}")
                 }
-                Ok(status) => tracing::warn!(input = %self.input.target(), %status, "ffmpeg stopped: {why}"),
-                Err(e) => tracing::warn!(input = %self.input.target(), error = %e, "ffmpeg could not be reaped: {why}"),
+                Ok(status) => tracing::warn!(input = %self.input.target_for_logs(), %status, "ffmpeg stopped: {why}"),
+                Err(e) => {
+                    tracing::warn!(input = %self.input.target_for_logs(), error = %e, "ffmpeg could not be reaped: {why}")
+                }
             }
         }
     }
@@ -306,7 +335,7 @@ impl FfmpegSource {
     /// Waits out the backoff (returning false if asked to stop), then restarts ffmpeg.
     fn reconnect(&mut self) -> bool {
         let until = Instant::now() + self.backoff;
-        tracing::info!(input = %self.input.target(), retry_in_s = self.backoff.as_secs_f32(), "{}", failrag_process::log_events::RECONNECTING);
+        tracing::info!(input = %self.input.target_for_logs(), retry_in_s = self.backoff.as_secs_f32(), "{}", failrag_process::log_events::RECONNECTING);
         while Instant::now() < until {
             if self.stop.load(Ordering::Relaxed) {
                 return false;
@@ -314,13 +343,87 @@ impl FfmpegSource {
             failrag_process::sd_notify::watchdog_ping();
             std::thread::sleep(Duration::from_millis(50));
         }
-        self.backoff = (self.backoff * 2).min(BACKOFF_MAX);
+        self.backoff = (self.backoff * 2).min(self.opts.retry_max.max(BACKOFF_MIN));
         self.reconnects += 1;
         if let Err(e) = self.start() {
-            tracing::warn!(input = %self.input.target(), "restarting ffmpeg failed: {e}");
+            tracing::warn!(input = %self.input.target_for_logs(), "restarting ffmpeg failed: {e}");
         }
         true
     }
+}
+
+/// `scheme://user:password@host/…` with the password replaced by `***`; anything else unchanged. ffmpeg and ffprobe
+/// also print the URL they were given in their errors, so their lines pass through here too.
+pub fn redact_url(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut rest = text;
+    while let Some(i) = rest.find("://") {
+        let (head, tail) = rest.split_at(i + 3);
+        out.push_str(head);
+        let authority_end = tail.find(['/', '?', '#', ' ', '\'', '"']).unwrap_or(tail.len());
+        let authority = &tail[..authority_end];
+        match authority.rfind('@') {
+            Some(at) => {
+                let userinfo = &authority[..at];
+                match userinfo.find(':') {
+                    Some(colon) => {
+                        out.push_str(&userinfo[..colon]);
+                        out.push_str(":***");
+                    }
+                    None => out.push_str(userinfo),
+                }
+                out.push_str(&authority[at..]);
+            }
+            None => out.push_str(authority),
+        }
+        rest = &tail[authority_end..];
+    }
+    out.push_str(rest);
+    out
+}
+
+/// Probes a live source until it answers (its size), with the backoff between attempts; `None` if asked to stop.
+fn wait_for_source(
+    input: &Input,
+    opts: &FfmpegOptions,
+    stop: &AtomicBool,
+    first_error: String,
+) -> Result<Option<(u32, u32)>, SourceError> {
+    if first_error.contains("install ffmpeg") {
+        return Err(SourceError::Ffmpeg(first_error)); // no ffprobe: waiting will not help
+    }
+    let target = input.target_for_logs();
+    let started = Instant::now();
+    let mut backoff = BACKOFF_MIN;
+    let mut error = first_error;
+    for attempt in 2u64.. {
+        let waited = started.elapsed().as_secs();
+        failrag_process::sd_notify::ready(&format!(
+            "waiting for the source {target} for {waited} s (attempt {attempt}): {error}"
+        ));
+        // Every attempt at first, then once a minute: a camera gone for an hour is 60 lines, not 360.
+        if attempt <= 5 || waited % 60 < backoff.as_secs().max(1) {
+            tracing::warn!(input = %target, attempt, waited_s = waited, retry_in_s = backoff.as_secs_f32(),
+                "{}: the source cannot be read yet: {error}", failrag_process::log_events::WAITING_FOR_SOURCE);
+        }
+        let until = Instant::now() + backoff;
+        while Instant::now() < until {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(None);
+            }
+            failrag_process::sd_notify::watchdog_ping();
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        backoff = (backoff * 2).min(opts.retry_max.max(BACKOFF_MIN));
+        match probe_size(input, opts) {
+            Ok(size) => {
+                tracing::info!(input = %target, attempt, waited_s = started.elapsed().as_secs(), "the source answers");
+                return Ok(Some(size));
+            }
+            Err(e) => error = e,
+        }
+    }
+    Ok(None)
 }
 
 impl FrameSource for FfmpegSource {
@@ -392,7 +495,7 @@ impl FrameSource for FfmpegSource {
             Input::Network { .. } => "network stream",
             Input::V4l2 { .. } => "V4L2 device",
         };
-        format!("{} ({kind}, {}x{} through ffmpeg)", self.input.target(), self.size.0, self.size.1)
+        format!("{} ({kind}, {}x{} through ffmpeg)", self.input.target_for_logs(), self.size.0, self.size.1)
     }
 
     fn is_live(&self) -> bool {
@@ -419,6 +522,19 @@ impl Drop for FfmpegSource {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn passwords_in_urls_are_redacted_wherever_they_appear() {
+        use super::redact_url;
+        assert_eq!(redact_url("rtsp://admin:s3cr:et@10.0.0.21:554/stream1"), "rtsp://admin:***@10.0.0.21:554/stream1");
+        assert_eq!(redact_url("rtsp://10.0.0.21/stream"), "rtsp://10.0.0.21/stream");
+        assert_eq!(redact_url("http://user@cam/x"), "http://user@cam/x");
+        assert_eq!(
+            redact_url("rtsp://a:b@h/1: Connection refused, then 'rtsp://c:d@h2'"),
+            "rtsp://a:***@h/1: Connection refused, then 'rtsp://c:***@h2'"
+        );
+        assert_eq!(redact_url("/dev/video0"), "/dev/video0");
+    }
+
     use super::*;
 
     #[test]

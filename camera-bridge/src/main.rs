@@ -38,19 +38,23 @@ struct Cli {
     #[arg(long, value_parser = ["tcp", "udp"])]
     rtsp_transport: Option<String>,
     /// Restart an ffmpeg source that delivers no frame for this long.
-    #[arg(long, value_name = "SECONDS", default_value_t = 5.0)]
+    #[arg(long, value_name = "SECONDS", default_value_t = 5.0, value_parser = process::parse_seconds)]
     stall_timeout: f64,
+    /// Longest wait between two attempts to reach a live source that is not there (yet): the wait doubles from
+    /// 0.5 s up to this. The bridge keeps trying for as long as it takes; it does not exit.
+    #[arg(long, value_name = "SECONDS", default_value_t = 10.0, value_parser = process::parse_seconds)]
+    retry_max: f64,
     /// Stop after this many frames.
     #[arg(long)]
     frames: Option<u64>,
     /// Wait up to this many seconds for a subscriber before the first frame (useful for replays).
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", value_parser = process::parse_seconds)]
     wait_for_subscriber: Option<f64>,
     /// iceoryx2 prefix isolating this deployment's shared memory; must match the agent's `ipc_prefix`.
     #[arg(long, env = "FAILRAG_IPC_PREFIX")]
     ipc_prefix: Option<String>,
     /// Seconds between counter log lines.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = process::parse_seconds)]
     stats_every: f64,
 }
 
@@ -63,6 +67,7 @@ fn main() -> ExitCode {
             resize_width: cli.resize_width,
             stall_timeout: Duration::from_secs_f64(cli.stall_timeout.max(0.5)),
             rtsp_transport: cli.rtsp_transport.clone(),
+            retry_max: Duration::from_secs_f64(cli.retry_max),
             ..Default::default()
         };
         let mut src = source::open_source(&cli.source, cli.looping, &ffmpeg, std::sync::Arc::clone(&stop))?;

@@ -57,6 +57,26 @@ pub fn is_image(p: &Path) -> bool {
 /// systemd's notification protocol (sd_notify(3)) through the `sd-notify` crate: READY, STATUS, WATCHDOG and
 /// STOPPING on `$NOTIFY_SOCKET`. Each call does nothing when the process was not started by systemd with
 /// `Type=notify`; a failed send is logged at debug level, never an error (the service keeps working).
+/// Longest duration any setting takes, in seconds (30 days): beyond it a value is a typo, and `inf` or `1e300` would
+/// panic in `Duration::from_secs_f64`.
+pub const MAX_SECONDS: f64 = 30.0 * 24.0 * 3600.0;
+
+/// Checks a duration in seconds from a config file or a command line: finite, ≥ 0 and ≤ [`MAX_SECONDS`]. The error
+/// names the value; callers put the key or flag in front of it.
+pub fn check_seconds(value: f64) -> Result<std::time::Duration, String> {
+    if value.is_finite() && (0.0..=MAX_SECONDS).contains(&value) {
+        Ok(std::time::Duration::from_secs_f64(value))
+    } else {
+        Err(format!("{value} s is not a duration: it must be a number of seconds from 0 to {MAX_SECONDS}"))
+    }
+}
+
+/// A clap value parser for seconds (`--stall-timeout 5`), refusing what [`check_seconds`] refuses.
+pub fn parse_seconds(text: &str) -> Result<f64, String> {
+    let value: f64 = text.trim().parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
+    check_seconds(value).map(|_| value)
+}
+
 pub mod sd_notify {
     use sd_notify::NotifyState;
     use std::sync::atomic::{AtomicU64, Ordering};
@@ -179,6 +199,8 @@ pub mod log_events {
     pub const SOURCE_PROBED: &str = "video source probed";
     /// A video source dropped or stalled; the bridge restarts it with backoff.
     pub const RECONNECTING: &str = "reconnecting the video source";
+    /// A live source cannot be probed yet (camera not up, or gone); the bridge keeps trying with backoff.
+    pub const WAITING_FOR_SOURCE: &str = "waiting for the source";
     /// A verdict client subscribed.
     pub const WATCHING: &str = "watching verdicts";
     /// A stage is wedged (or the intake stopped turning): the agent stops feeding systemd's watchdog.

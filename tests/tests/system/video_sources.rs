@@ -410,3 +410,66 @@ fn an_rtsp_camera_is_decoded_and_reconnected_after_it_reboots() {
     let _ = pusher.child.kill();
     let _ = server.child.kill();
 }
+
+/// After a power cut the PC is up before the camera. The bridge waits for it inside the process — more attempts
+/// than systemd's StartLimitBurst would have allowed restarts (the unit's own value) — reports READY with a STATUS
+/// naming the wait, and publishes as soon as the camera answers. A camera gone for an hour is the same loop.
+#[test]
+fn a_camera_that_answers_only_later_is_waited_for_inside_the_process() {
+    let unit = std::fs::read_to_string(workspace_root().join("deploy/systemd/failrag-camera-bridge@.service"))
+        .expect("bridge unit");
+    let burst: u64 = unit
+        .lines()
+        .find_map(|l| l.strip_prefix("StartLimitBurst="))
+        .and_then(|v| v.trim().parse().ok())
+        .expect("StartLimitBurst in the unit");
+    let cam = MjpegCamera::start();
+    cam.online.store(false, Ordering::Relaxed);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "late", &index, "").expect("deployment");
+    let socket_path = dir.path().join("notify.sock");
+    let socket = std::os::unix::net::UnixDatagram::bind(&socket_path).expect("bind");
+    socket.set_read_timeout(Some(Duration::from_millis(200))).expect("timeout");
+    // With credentials in the URL, as many IP cameras want: no log line may show the password.
+    let url = format!("http://admin:hunter2@127.0.0.1:{}/stream.mjpg", cam.port);
+    let mut b = Process::spawn(
+        "bridge",
+        Command::new(binary("failrag-camera-bridge").expect("bridge binary"))
+            .args(["--camera", &d.camera, "--ipc-prefix", &d.prefix, "--source", &url])
+            .args(["--fps", "5", "--retry-max", "0.5", "--stall-timeout", "1"])
+            .env("NOTIFY_SOCKET", &socket_path)
+            .env("WATCHDOG_USEC", "2000000"),
+    )
+    .expect("bridge starts");
+    let (mut attempts, mut ready, mut pings) = (0u64, false, 0u32);
+    let until = Instant::now() + Duration::from_secs(60);
+    let mut buf = [0u8; 4096];
+    while attempts <= burst && Instant::now() < until {
+        if let Ok(n) = socket.recv(&mut buf) {
+            let msg = String::from_utf8_lossy(&buf[..n]).into_owned();
+            ready |= msg.contains("READY=1") && msg.contains("waiting for the source");
+            pings += u32::from(msg.trim_end() == "WATCHDOG=1");
+            if let Some(a) = msg.split("(attempt ").nth(1).and_then(|r| r.split(')').next()?.parse().ok()) {
+                attempts = attempts.max(a);
+            }
+        }
+        assert!(b.child.try_wait().expect("status").is_none(), "the bridge exited while the camera was away");
+    }
+    assert!(attempts > burst, "{attempts} attempts within 60 s; systemd would have allowed {burst} restarts");
+    assert!(ready, "READY with a STATUS naming the wait, so that systemd's start timeout does not fire");
+    assert!(pings > 0, "the watchdog is fed while waiting");
+    b.wait_for_log(log_events::WAITING_FOR_SOURCE, Duration::from_secs(1)).expect("the wait is logged");
+    let logged = b.count_logged(log_events::WAITING_FOR_SOURCE) as u64;
+    assert!(logged < attempts, "not one warning per attempt: {logged} lines for {attempts} attempts");
+    assert!(b.seen.iter().all(|l| !l.contains("install ffmpeg")), "ffprobe ran");
+
+    cam.online.store(true, Ordering::Relaxed);
+    b.wait_for_log(log_events::PUBLISHING_FRAMES, Duration::from_secs(20)).expect("publishes once the camera answers");
+    drop(socket); // nobody reads it any more: sd_notify datagrams are then dropped, never queued
+    b.terminate().expect("SIGTERM");
+    assert!(b.wait(Duration::from_secs(10)).expect("exits").success());
+    let lines = b.all_lines();
+    assert!(lines.iter().any(|l| l.contains("admin:***@127.0.0.1")), "the URL is shown, redacted");
+    assert!(lines.iter().all(|l| !l.contains("hunter2")), "a log line shows the camera's password");
+}
