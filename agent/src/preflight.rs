@@ -117,9 +117,10 @@ pub fn check(config: &Path, cfg: &AgentConfig, model_sha256: &str, index: &Index
     Ok(())
 }
 
-/// Opens the config's index, naming the key on failure.
+/// Reads the config's index into the agent's own memory (see [`Index::read`]: the file may be replaced in place while
+/// it is served), naming the key on failure.
 pub fn open_index(config: &Path, cfg: &AgentConfig) -> Result<Index> {
-    Index::open(&cfg.index).with_context(|| format!("{}: key `index` ({})", config.display(), cfg.index.display()))
+    Index::read(&cfg.index).with_context(|| format!("{}: key `index` ({})", config.display(), cfg.index.display()))
 }
 
 /// The share of the encoder's time one camera needs: a composite per window, and in `frames`/`both` mode an

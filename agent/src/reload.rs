@@ -3,6 +3,8 @@
 //! operation and rate present, the same composition settings as the live windows use — before it replaces the old
 //! one. Retrievers take the current index once per window, so the switch happens between windows and no window is
 //! dropped; a file that fails any check is refused with an error in the log, and the old index stays in service.
+//! Each index is read into the agent's own memory, so a file rewritten in place (`cp` over it) cannot pull pages
+//! from under a search: a half-written file is refused, and the finished one taken at the next check.
 
 use crate::config::CameraConfig;
 use crate::preflight::{check_retrieval, composition_for};
@@ -104,7 +106,7 @@ impl IndexReloader {
     }
 
     fn load(&self) -> Result<Index> {
-        let new = Index::open(&self.path).with_context(|| format!("opening {}", self.path.display()))?;
+        let new = Index::read(&self.path).with_context(|| format!("opening {}", self.path.display()))?;
         new.check_model(&self.model_sha256)?;
         let old = self.slot.current();
         if new.embeddings() != old.embeddings() {

@@ -146,7 +146,8 @@ fn check_composition(c: &CompositionSettings) -> Result<(), &'static str> {
 }
 
 impl Index {
-    /// Maps and validates the file at `path`.
+    /// Maps and validates the file at `path`, for short-lived readers (the CLI, eval, benchmarks). A process that
+    /// serves an index for long uses [`Index::read`]: a file rewritten in place under a mapping can kill its reader.
     pub fn open(path: &Path) -> Result<Self, IndexError> {
         let io = |source| IndexError::Io { path: path.to_path_buf(), source };
         let file = File::open(path).map_err(io)?;
@@ -158,6 +159,36 @@ impl Index {
         // writer, which makes the folios that big when the file is written).
         #[cfg(target_os = "linux")]
         let _ = map.advise(memmap2::Advice::HugePage);
+        Self::from_map(path.to_path_buf(), map)
+    }
+
+    /// Reads the file at `path` into anonymous memory of its own, then validates it: the index a long-running
+    /// process serves. A mapping of the file itself is only as safe as the file: `cp new.fidx index.fidx` truncates
+    /// and rewrites it in place, and a process reading a truncated mapping dies of SIGBUS. This copy cannot change
+    /// under the reader; a file read while being written fails its checksums and is refused like any corrupt file.
+    /// (It costs one read of the file and its size in memory, which the page cache held anyway.)
+    pub fn read(path: &Path) -> Result<Self, IndexError> {
+        use std::io::Read;
+        let io = |source| IndexError::Io { path: path.to_path_buf(), source };
+        let mut file = File::open(path).map_err(io)?;
+        let len = file.metadata().map_err(io)?.len();
+        let len = usize::try_from(len).map_err(|_| io(std::io::Error::other("larger than this platform's memory")))?;
+        let mut anon = memmap2::MmapMut::map_anon(len.max(1)).map_err(io)?;
+        file.read_exact(&mut anon[..len]).map_err(io)?;
+        // A file that grew while it was read is being written: its copy would be torn.
+        let mut probe = [0u8; 1];
+        if file.read(&mut probe).map_err(io)? != 0 {
+            return Err(IndexError::Io {
+                path: path.to_path_buf(),
+                source: std::io::Error::other("the file grew while it was read (being written?)"),
+            });
+        }
+        #[cfg(target_os = "linux")]
+        let _ = anon.advise(memmap2::Advice::HugePage);
+        let map = anon.make_read_only().map_err(io)?;
+        if len == 0 {
+            return Err(IndexError::TooShort { len: 0 });
+        }
         Self::from_map(path.to_path_buf(), map)
     }
 

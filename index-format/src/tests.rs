@@ -110,6 +110,28 @@ fn round_trip_f32_and_f16() {
     );
 }
 
+/// `Index::read` serves its own copy: the same index as `open`, and untouched when the file is truncated and
+/// rewritten in place afterwards (under `open`'s mapping that search would die of SIGBUS). Empty files and garbage
+/// are refused as `open` refuses them.
+#[test]
+fn a_read_index_survives_its_file_being_rewritten_in_place() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("a.fidx");
+    write_small(&p, ElementType::F32);
+    let mapped = Index::open(&p).expect("open");
+    let read = Index::read(&p).expect("read");
+    assert_eq!(read.content_id(), mapped.content_id());
+    assert_eq!(read.records(), mapped.records());
+    drop(mapped);
+    std::fs::OpenOptions::new().write(true).open(&p).expect("open").set_len(0).expect("truncate");
+    let hits = read.search(&[0.0, 1.0, 0.0, 0.0], 1, Metric::Cosine, &SearchFilter { operation: None, rate_hz: None });
+    assert_eq!(hits.first().map(|h| h.entry), Some(1), "the copy still answers");
+    assert_eq!(read.vector(1), Some(vec![0.0, 1.0, 0.0, 0.0]));
+    assert!(matches!(Index::read(&p), Err(IndexError::TooShort { len: 0 })));
+    std::fs::write(&p, b"FAILRAGX and no more").expect("write");
+    assert!(Index::read(&p).is_err());
+}
+
 #[test]
 fn an_unfinished_writer_leaves_the_target_alone() {
     let dir = tempfile::tempdir().expect("tempdir");
