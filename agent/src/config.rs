@@ -268,7 +268,17 @@ impl AgentConfig {
                 bail!("model_url must be an http:// or https:// URL, got {url:?}");
             }
         }
+        let seconds = |key: &str, value: f64| -> Result<()> {
+            failrag_process::check_seconds(value).map(|_| ()).map_err(|e| anyhow::anyhow!("{key}: {e}"))
+        };
+        seconds("stats_every_s", self.stats_every_s)?;
         for (name, op) in &self.operations {
+            // An operation no camera watches is a typo in a name (the camera's or the section's): its prompt and
+            // template would silently never be used.
+            if !self.cameras.iter().any(|c| &c.operation == name) {
+                let watched: Vec<&str> = self.cameras.iter().map(|c| c.operation.as_str()).collect();
+                bail!("[operation.{name}] matches no camera (the cameras watch {})", watched.join(", "));
+            }
             if !(0.0..=1.0).contains(&op.frames_weight) {
                 bail!("operation.{name}.frames_weight must be within 0..=1, got {}", op.frames_weight);
             }
@@ -282,7 +292,7 @@ impl AgentConfig {
                 if !(value.is_finite() && value > 0.0) {
                     bail!("vlm.{key} must be a positive number of seconds, got {value}");
                 }
-                Ok(())
+                seconds(&format!("vlm.{key}"), value)
             };
             positive("deadline_s", v.deadline_s)?;
             positive("connect_timeout_s", v.connect_timeout_s)?;
@@ -417,9 +427,18 @@ mod shipped_examples {
         let dir = tempfile::tempdir().expect("tempdir");
         let p = dir.path().join("agent.toml");
         let base = "model = \"m\"\nindex = \"i\"\n[[camera]]\nname = \"a\"\noperation = \"x\"\nrate_hz = 2.0\n";
+        for top in ["stats_every_s = inf\n", "stats_every_s = -1\n", "stats_every_s = 1e99\n"] {
+            std::fs::write(&p, format!("{top}{base}")).expect("write");
+            let err = format!("{:#}", AgentConfig::load(&p).expect_err(top));
+            assert!(err.contains("stats_every_s") && err.contains("not a duration"), "{top}: {err}");
+        }
         for (bad, key) in [
             ("[vlm]\nurl = \"ftp://x\"\nmodel = \"m\"\n", "vlm.url"),
             ("[vlm]\nurl = \"h\"\nmodel = \"m\"\ndeadline_s = 0\n", "vlm.deadline_s"),
+            ("[vlm]\nurl = \"h\"\nmodel = \"m\"\ndeadline_s = inf\n", "vlm.deadline_s"),
+            ("[vlm]\nurl = \"h\"\nmodel = \"m\"\nretry_max_s = 1e300\n", "vlm.retry_max_s"),
+            ("[vlm]\nurl = \"h\"\nmodel = \"m\"\nchunk_timeout_s = nan\n", "vlm.chunk_timeout_s"),
+            ("[operation.y]\nprompt = \"p\"\n", "[operation.y] matches no camera (the cameras watch x)"),
             ("[vlm]\nurl = \"h\"\nmodel = \"m\"\nnum_predict = 0\n", "vlm.num_predict"),
             ("[vlm]\nurl = \"h\"\nmodel = \"m\"\nsecret = \"x\"\n", "secret"),
             ("[operation.x]\nprompt = \"p\"\n[operation.x.template]\n", "operation.x.template"),

@@ -1,8 +1,7 @@
 //! `failrag-agent config check | example`.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use failrag_agent::config::AgentConfig;
-use failrag_agent::preflight;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Subcommand, Debug)]
@@ -24,20 +23,20 @@ pub fn run(cmd: ConfigCommand) -> Result<()> {
     }
 }
 
-/// The same checks as `run` makes before it starts, without loading the model into tract.
+/// Every check `run` makes before it serves a camera (`run::prepare`): the config, the model loaded into tract, the
+/// index against both, the encoder's time for frame-by-frame cameras, the VLM's token and CA files, the iceoryx2
+/// settings. It does not open shared memory or call the VLM host.
 fn check(path: &Path) -> Result<()> {
     let cfg = AgentConfig::load(path)?;
-    let sha = failrag_clip::sha256_file(&cfg.model)
-        .with_context(|| format!("{}: key `model` ({})", path.display(), cfg.model.display()))?;
-    let index = preflight::open_index(path, &cfg)?;
-    preflight::check(path, &cfg, &sha, &index)?;
+    let prepared = super::run::prepare(path, &cfg)?;
     println!(
-        "{}: ok ({} cameras, model {}, index {} with {} entries)",
+        "{}: ok ({} cameras, model {}, index {} with {} entries{})",
         path.display(),
         cfg.cameras.len(),
         cfg.model.display(),
         cfg.index.display(),
-        index.len()
+        prepared.index.len(),
+        if prepared.vlm.is_some() { ", VLM configured" } else { "" }
     );
     Ok(())
 }

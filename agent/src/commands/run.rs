@@ -51,22 +51,41 @@ fn check_encoder_time(cfg: &AgentConfig, embedder: &failrag_clip::ClipEncoder, i
     preflight::check_encoder_budget(&cameras, embed_ms)
 }
 
+/// Everything `run` loads and checks before it serves a camera; `config check` goes through the same.
+pub struct Prepared {
+    pub embedder: failrag_clip::ClipEncoder,
+    pub index: Index,
+    pub ipc: iceoryx2::config::Config,
+    pub vlm: Option<pipeline::VlmShared>,
+}
+
+/// Loads the model into tract and the index, checks them against the config and each other, times the encoder for
+/// frame-by-frame cameras, reads the VLM's token and CA files and the iceoryx2 settings. Touches no camera, no shared
+/// memory and no network.
+pub fn prepare(config_path: &std::path::Path, cfg: &AgentConfig) -> Result<Prepared> {
+    let options = LoadOptions { cache_dir: cfg.model_cache_dir(), tract_matmul: cfg.tract_matmul };
+    let embedder = load_encoder(&cfg.model, cfg.threads, &options)
+        .with_context(|| format!("{}: key `model`", config_path.display()))?;
+    let index = preflight::open_index(config_path, cfg)?;
+    preflight::check(config_path, cfg, &embedder.identity().sha256, &index)?;
+    check_encoder_time(cfg, &embedder, &index)?;
+    let ipc = failrag_ipc::services::ipc_config(cfg.ipc_prefix.as_deref())
+        .with_context(|| format!("{}: key `ipc_prefix`", config_path.display()))?;
+    let vlm = vlm_shared(cfg, &index).with_context(|| format!("{}: section [vlm]", config_path.display()))?;
+    Ok(Prepared { embedder, index, ipc, vlm })
+}
+
 pub fn run(args: RunArgs) -> Result<()> {
     let config_path = args.config.as_path();
     let cfg = AgentConfig::load(config_path)?;
     let stop = failrag_process::install_stop_flag()?;
-    let options = LoadOptions { cache_dir: cfg.model_cache_dir(), tract_matmul: cfg.tract_matmul };
-    let embedder = load_encoder(&cfg.model, cfg.threads, &options)?;
-    let index = preflight::open_index(config_path, &cfg)?;
+    let Prepared { embedder, index, ipc, vlm } = prepare(config_path, &cfg)?;
     let model_sha256 = embedder.identity().sha256.clone();
-    preflight::check(config_path, &cfg, &model_sha256, &index)?;
-    check_encoder_time(&cfg, &embedder, &index)?;
     tracing::info!(index = %cfg.index.display(), entries = index.len(), content_id = %index.content_id(), "index loaded");
     let slot = Arc::new(IndexSlot::new(index));
     let cameras = cfg.cameras.iter().map(|c| (c.clone(), cfg.retrieval_of(&c.operation).0)).collect();
     let mut reloader = IndexReloader::new(&cfg.index, Arc::clone(&slot), cameras, model_sha256);
     let reload = failrag_process::install_reload_flag()?;
-    let vlm = vlm_shared(&cfg, &slot.current())?;
     if let Some(v) = &vlm {
         host::spawn_monitor(Arc::clone(&v.host), Arc::clone(&stop)).context("starting the VLM monitor")?;
     }
@@ -74,7 +93,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let shared = pipeline::Shared {
         embedder: Arc::new(embedder),
         index: slot,
-        ipc: failrag_ipc::services::ipc_config(cfg.ipc_prefix.as_deref())?,
+        ipc,
         stop: Arc::clone(&stop),
         fatal: Arc::new(pipeline::Fatal::new(Arc::clone(&stop))),
         vlm,

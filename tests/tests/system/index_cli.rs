@@ -102,6 +102,24 @@ fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("key `model`"), "{}", String::from_utf8_lossy(&out.stderr));
 
+    // What `run` checks beyond the config file itself, `config check` checks too.
+    let garbage_model = dir.path().join("garbage.onnx");
+    std::fs::write(&garbage_model, b"not an ONNX protobuf").expect("write");
+    let vlm = "[vlm]\nurl = \"http://127.0.0.1:9\"\nmodel = \"qwen2.5vl:7b\"\nca_file = \"/nonexistent/plant-ca.pem\"\n";
+    for (name, config, expected) in [
+        ("ipc.toml", text.replace("ipc_prefix = \"", "ipc_prefix = \"bad/"), "ipc_prefix"),
+        ("ca.toml", text.replace("[[camera]]", &format!("{vlm}[[camera]]")), "vlm.ca_file"),
+        ("model.toml", text.replacen(&format!("{:?}", fixture_model()), &format!("{garbage_model:?}"), 1), "model"),
+    ] {
+        let file = dir.path().join(name);
+        std::fs::write(&file, &config).expect("write");
+        assert_ne!(config, text, "{name}: the case changed the config");
+        let out = agent().args(["config", "check"]).arg(&file).output().expect("runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{name}: accepted");
+        assert!(err.contains(expected), "{name}: {err}");
+    }
+
     let example = agent().args(["config", "example"]).output().expect("runs");
     let example: toml::Value = toml::from_str(&String::from_utf8_lossy(&example.stdout)).expect("the example parses");
     assert!(example.get("camera").is_some());
