@@ -105,7 +105,7 @@ pub fn parse_rate(name: &str) -> Option<f32> {
 }
 
 fn read_image(p: &Path) -> Result<RgbImage> {
-    Ok(image::open(p).with_context(|| format!("decoding {}", p.display()))?.to_rgb8())
+    failrag_process::read_image(p).map_err(anyhow::Error::msg)
 }
 
 impl Dataset {

@@ -466,7 +466,7 @@ pub fn run(
                     let raw = match cache.get(&key) {
                         Some(v) => v.clone(),
                         None => {
-                            let img = image::open(p).with_context(|| format!("decoding {}", p.display()))?.to_rgb8();
+                            let img = failrag_process::read_image(p).map_err(anyhow::Error::msg)?;
                             let v = embedder.embed_raw(&img).with_context(|| format!("embedding {}", p.display()))?;
                             cache.store(key, v.clone())?;
                             v

@@ -121,8 +121,8 @@ impl FrameSource for DirSource {
             }
             let path = &self.files[self.next];
             self.next += 1;
-            let frame = match image::open(path) {
-                Ok(img) => img.to_rgb8(),
+            let frame = match failrag_process::read_image(path) {
+                Ok(img) => img,
                 Err(e) => {
                     self.skipped += 1;
                     tracing::warn!(file = %path.display(), error = %e, "skipping undecodable frame");

@@ -54,9 +54,48 @@ pub fn is_image(p: &Path) -> bool {
     )
 }
 
-/// systemd's notification protocol (sd_notify(3)) through the `sd-notify` crate: READY, STATUS, WATCHDOG and
-/// STOPPING on `$NOTIFY_SOCKET`. Each call does nothing when the process was not started by systemd with
-/// `Type=notify`; a failed send is logged at debug level, never an error (the service keeps working).
+/// Largest side of an image file read from a dataset, a replay folder or a query (8K UHD is 7680).
+pub const MAX_IMAGE_SIDE: u32 = 8192;
+/// Largest decoded image in bytes (8192 × 8192 RGB is 192 MiB; an RGBA 16-bit PNG of that size would be more).
+pub const MAX_IMAGE_ALLOC: u64 = 256 << 20;
+
+/// Decodes an image file as RGB, refusing one whose header declares more than [`MAX_IMAGE_SIDE`] on a side (or would
+/// need more than [`MAX_IMAGE_ALLOC`]) before any pixel is allocated: a 60-byte PNG can claim 100 000 × 100 000 pixels
+/// and take 30 GB to decode.
+pub fn read_image(path: &Path) -> Result<image::RgbImage, String> {
+    let reader = image::ImageReader::open(path)
+        .map_err(|e| format!("{}: {e}", path.display()))?
+        .with_guessed_format()
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    decode_limited(reader, &path.display().to_string())
+}
+
+/// [`read_image`] for an image in memory (a thumbnail from an index file), `what` naming it in errors.
+pub fn decode_image(bytes: &[u8], what: &str) -> Result<image::RgbImage, String> {
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| format!("{what}: {e}"))?;
+    decode_limited(reader, what)
+}
+
+fn decode_limited<R: std::io::BufRead + std::io::Seek>(
+    mut reader: image::ImageReader<R>,
+    what: &str,
+) -> Result<image::RgbImage, String> {
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_IMAGE_ALLOC);
+    reader.limits(limits);
+    match reader.decode() {
+        Ok(img) => Ok(img.to_rgb8()),
+        Err(image::ImageError::Limits(e)) => {
+            Err(format!("{what}: {e} (at most {MAX_IMAGE_SIDE} × {MAX_IMAGE_SIDE} pixels are read)"))
+        }
+        Err(e) => Err(format!("decoding {what}: {e}")),
+    }
+}
+
 /// Longest duration any setting takes, in seconds (30 days): beyond it a value is a typo, and `inf` or `1e300` would
 /// panic in `Duration::from_secs_f64`.
 pub const MAX_SECONDS: f64 = 30.0 * 24.0 * 3600.0;
@@ -77,6 +116,9 @@ pub fn parse_seconds(text: &str) -> Result<f64, String> {
     check_seconds(value).map(|_| value)
 }
 
+/// systemd's notification protocol (sd_notify(3)) through the `sd-notify` crate: READY, STATUS, WATCHDOG and
+/// STOPPING on `$NOTIFY_SOCKET`. Each call does nothing when the process was not started by systemd with
+/// `Type=notify`; a failed send is logged at debug level, never an error (the service keeps working).
 pub mod sd_notify {
     use sd_notify::NotifyState;
     use std::sync::atomic::{AtomicU64, Ordering};
@@ -205,4 +247,52 @@ pub mod log_events {
     pub const WATCHING: &str = "watching verdicts";
     /// A stage is wedged (or the intake stopped turning): the agent stops feeding systemd's watchdog.
     pub const WATCHDOG_STARVED: &str = "watchdog starved";
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn durations_must_be_finite_non_negative_and_bounded() {
+        for bad in ["inf", "-1", "NaN", "1e300", "abc", "-0.5"] {
+            assert!(super::parse_seconds(bad).is_err(), "{bad}");
+        }
+        assert_eq!(super::parse_seconds("2.5"), Ok(2.5));
+        assert_eq!(super::parse_seconds("0"), Ok(0.0));
+        assert!(super::check_seconds(f64::INFINITY).unwrap_err().contains("not a duration"));
+    }
+
+    /// A PNG whose header claims 100 000 × 100 000 pixels: refused from the header, nothing allocated; a sound one
+    /// decodes.
+    #[test]
+    fn image_headers_beyond_the_limits_are_refused_before_decoding() {
+        let dir = std::env::temp_dir().join(format!("failrag-process-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let ok = dir.join("ok.png");
+        image::RgbImage::from_pixel(4, 3, image::Rgb([1, 2, 3])).save(&ok).expect("save");
+        assert_eq!(super::read_image(&ok).expect("decodes").dimensions(), (4, 3));
+        let mut bomb = std::fs::read(&ok).expect("read");
+        // IHDR: width and height at bytes 16..24, then its CRC at 29..33.
+        bomb[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+        bomb[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        let crc = crc32(&bomb[12..29]);
+        bomb[29..33].copy_from_slice(&crc.to_be_bytes());
+        let bomb_path = dir.join("bomb.png");
+        std::fs::write(&bomb_path, &bomb).expect("write");
+        let err = super::read_image(&bomb_path).expect_err("a decompression bomb");
+        assert!(err.contains("8192"), "{err}");
+        std::fs::write(&bomb_path, b"not an image").expect("write");
+        assert!(super::read_image(&bomb_path).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    fn crc32(data: &[u8]) -> u32 {
+        let mut crc = 0xFFFF_FFFFu32;
+        for &b in data {
+            crc ^= u32::from(b);
+            for _ in 0..8 {
+                crc = if crc & 1 == 1 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+            }
+        }
+        !crc
+    }
 }

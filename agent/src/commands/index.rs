@@ -191,8 +191,8 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             }
             for i in 0..idx.len() {
                 if let Some(jpeg) = idx.thumbnail(i) {
-                    image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg)
-                        .with_context(|| format!("entry {i}: thumbnail is not a decodable JPEG"))?;
+                    failrag_process::decode_image(jpeg, &format!("entry {i}'s thumbnail"))
+                        .map_err(|e| anyhow::anyhow!("{e}: not a decodable JPEG"))?;
                 }
             }
             println!("{}: ok ({} entries, all checksums and records valid)", file.display(), idx.len());
@@ -229,12 +229,12 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 let decoded = frames
                     .iter()
                     .take(n)
-                    .map(|p| Ok(image::open(p).with_context(|| format!("decoding {}", p.display()))?.to_rgb8()))
+                    .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::msg))
                     .collect::<Result<Vec<_>>>()?;
                 let refs: Vec<&image::RgbImage> = decoded.iter().collect();
                 compose(&refs, composition)
             } else {
-                image::open(&input).with_context(|| format!("decoding {}", input.display()))?.to_rgb8()
+                failrag_process::read_image(&input).map_err(anyhow::Error::msg)?
             };
             let q = idx.embeddings().prepare(m.embed_raw(&image)?);
             let filter = failrag_index::SearchFilter { operation: operation.as_deref(), rate_hz: rate };

@@ -105,7 +105,8 @@ fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
     // What `run` checks beyond the config file itself, `config check` checks too.
     let garbage_model = dir.path().join("garbage.onnx");
     std::fs::write(&garbage_model, b"not an ONNX protobuf").expect("write");
-    let vlm = "[vlm]\nurl = \"http://127.0.0.1:9\"\nmodel = \"qwen2.5vl:7b\"\nca_file = \"/nonexistent/plant-ca.pem\"\n";
+    let vlm =
+        "[vlm]\nurl = \"http://127.0.0.1:9\"\nmodel = \"qwen2.5vl:7b\"\nca_file = \"/nonexistent/plant-ca.pem\"\n";
     for (name, config, expected) in [
         ("ipc.toml", text.replace("ipc_prefix = \"", "ipc_prefix = \"bad/"), "ipc_prefix"),
         ("ca.toml", text.replace("[[camera]]", &format!("{vlm}[[camera]]")), "vlm.ca_file"),
