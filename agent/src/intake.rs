@@ -87,6 +87,11 @@ pub fn run(
                     continue;
                 }
             };
+            if let Err(e) = header.check_times(failrag_ipc::clock::monotonic_ns()) {
+                counters.rejected_invalid.fetch_add(1, Ordering::Relaxed);
+                log_rejection(camera, header.sequence, &e);
+                continue;
+            }
             if header.camera_id.as_str() != Some(camera) {
                 counters.rejected_camera.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(camera, header_camera = %header.camera_id.to_string_lossy(), "frame names another camera; rejected");

@@ -95,7 +95,15 @@ pub enum FrameError {
     Stride { stride: u32, width: u32, bpp: u32 },
     #[error("payload of {actual} bytes, header says stride {stride} x height {height} = {expected}")]
     PayloadSize { actual: usize, expected: usize, stride: u32, height: u32 },
+    #[error("capture time {capture_mono_ns} ns is {ahead_ms} ms ahead of this machine's monotonic clock")]
+    FromTheFuture { capture_mono_ns: u64, ahead_ms: u64 },
+    #[error("capture wall time {capture_wall_ns} ns is beyond what a signed 64-bit timestamp holds (year 2262)")]
+    WallTimeOutOfRange { capture_wall_ns: u64 },
 }
+
+/// How far a frame's monotonic capture time may be ahead of the reader's clock: the bridge and the agent read the same
+/// CLOCK_MONOTONIC, so anything ahead is a bug or a forged header; a little slack covers the two reads' order.
+pub const MAX_CLOCK_AHEAD_NS: u64 = 1_000_000_000;
 
 impl FrameHeader {
     /// Header for a frame captured now.
@@ -115,6 +123,22 @@ impl FrameHeader {
     }
 
     /// Checks the header against itself and against the payload it came with. A frame that fails is never used.
+    /// Checks the capture times against the reader's monotonic clock `now_mono_ns`: the same clock as the bridge's, so
+    /// a frame from the future (or one near the integer limit, where sums of periods overflow) is refused.
+    pub fn check_times(&self, now_mono_ns: u64) -> Result<(), FrameError> {
+        let ahead = self.capture_mono_ns.saturating_sub(now_mono_ns);
+        if ahead > MAX_CLOCK_AHEAD_NS {
+            return Err(FrameError::FromTheFuture {
+                capture_mono_ns: self.capture_mono_ns,
+                ahead_ms: ahead / 1_000_000,
+            });
+        }
+        if self.capture_wall_ns > i64::MAX as u64 {
+            return Err(FrameError::WallTimeOutOfRange { capture_wall_ns: self.capture_wall_ns });
+        }
+        Ok(())
+    }
+
     pub fn validate(&self, payload_len: usize) -> Result<FrameGeometry, FrameError> {
         if self.layout_version != FRAME_LAYOUT_VERSION {
             return Err(FrameError::LayoutVersion { found: self.layout_version });
@@ -145,6 +169,23 @@ mod tests {
         let mut hd = FrameHeader::new(FixedStr::new("cam").expect("fits"), 7, FrameGeometry::rgb8(w, h), 1, 2);
         hd.stride = stride;
         hd
+    }
+
+    #[test]
+    fn frames_from_the_future_or_near_the_integer_limit_are_refused() {
+        let mut h = header(4, 2, 12);
+        let now = 5_000_000_000;
+        h.capture_mono_ns = now + MAX_CLOCK_AHEAD_NS / 2;
+        assert!(h.check_times(now).is_ok(), "within the slack");
+        h.capture_mono_ns = now - 1;
+        assert!(h.check_times(now).is_ok());
+        h.capture_mono_ns = now + 3_000_000_000;
+        assert!(matches!(h.check_times(now), Err(FrameError::FromTheFuture { ahead_ms: 3000, .. })));
+        h.capture_mono_ns = u64::MAX - 5;
+        assert!(matches!(h.check_times(now), Err(FrameError::FromTheFuture { .. })));
+        h.capture_mono_ns = now;
+        h.capture_wall_ns = u64::MAX;
+        assert!(matches!(h.check_times(now), Err(FrameError::WallTimeOutOfRange { .. })));
     }
 
     #[test]

@@ -1,5 +1,5 @@
-//! A frame whose header disagrees with its payload reaches the real agent: it is rejected, counted and logged, and
-//! the agent keeps running and exits cleanly.
+//! A frame whose header disagrees with its payload, or whose capture time is from the future, reaches the real agent:
+//! it is rejected, counted and logged, and the agent keeps running and exits cleanly.
 
 use failrag_ipc::{clock, event, limits, names, services, FixedStr, FrameGeometry, FrameHeader};
 use failrag_process::log_events;
@@ -49,8 +49,20 @@ fn the_agent_rejects_frames_that_lie_about_their_size() {
         sample.write_from_fn(|_| 0u8).send().expect("send");
         notifier.notify_with_custom_event_id(EventId::new(event::FRAME)).expect("notify");
         agent.wait_for_log("unknown pixel format code 77", Duration::from_secs(5)).expect("named reason");
+        // Capture times from the future, and near the integer limit, are refused and counted too.
+        for (sequence, mono, reason) in [
+            (2, clock::monotonic_ns() + 3_600_000_000_000, "ahead of this machine's monotonic clock"),
+            (3, u64::MAX - 1, "ahead of this machine's monotonic clock"),
+        ] {
+            let h = FrameHeader::new(FixedStr::new(&camera).expect("id"), sequence, geometry, clock::wall_ns(), mono);
+            let mut sample = publisher.loan_slice_uninit(geometry.payload_len()).expect("loan");
+            *sample.user_header_mut() = h;
+            sample.write_from_fn(|_| 0u8).send().expect("send");
+            notifier.notify_with_custom_event_id(EventId::new(event::FRAME)).expect("notify");
+            agent.wait_for_logged(reason, sequence as usize - 1, Duration::from_secs(5)).expect("named reason");
+        }
     }
-    agent.wait_for_log("frames_rejected=2", Duration::from_secs(5)).expect("both counted");
+    agent.wait_for_log("frames_rejected=4", Duration::from_secs(5)).expect("all four counted");
     agent.terminate().expect("SIGTERM");
     assert!(agent.wait(Duration::from_secs(15)).expect("exits").success());
     assert!(!agent.all_lines().iter().any(|l| l.contains(" verdict camera=")), "no verdict from rejected frames");
