@@ -193,3 +193,39 @@ pub fn draw_heatmap_scaled(s: &Separability, max: f32, title: &str, out: &Path) 
         Ok(())
     })
 }
+
+/// A file name stem for a name read from an index file (an operation's): the file is not trusted, so anything but
+/// ASCII letters, digits, `-` and `_` becomes `_` (no `/`, no `..`, no hidden file), cut to 64 bytes; a stem already
+/// in `taken` gets `-2`, `-3`, … so two names never write one file.
+pub fn file_stem_for(name: &str, taken: &mut std::collections::BTreeSet<String>) -> String {
+    let mut stem: String = name
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .take(64)
+        .collect();
+    if stem.is_empty() {
+        stem.push('_');
+    }
+    let mut candidate = stem.clone();
+    let mut n = 2;
+    while !taken.insert(candidate.clone()) {
+        candidate = format!("{stem}-{n}");
+        n += 1;
+    }
+    candidate
+}
+
+#[cfg(test)]
+mod file_stem_tests {
+    #[test]
+    fn names_from_the_file_never_become_paths() {
+        let mut taken = std::collections::BTreeSet::new();
+        assert_eq!(super::file_stem_for("pick_place", &mut taken), "pick_place");
+        assert_eq!(super::file_stem_for("../../etc/cron.d/x", &mut taken), "______etc_cron_d_x");
+        assert_eq!(super::file_stem_for("/abs", &mut taken), "_abs");
+        assert_eq!(super::file_stem_for("", &mut taken), "_");
+        assert_eq!(super::file_stem_for("pick/place", &mut taken), "pick_place-2", "a collision gets a suffix");
+        assert_eq!(super::file_stem_for(&"x".repeat(500), &mut taken).len(), 64);
+        assert_eq!(super::file_stem_for("..", &mut taken), "__");
+    }
+}

@@ -39,6 +39,8 @@ pub enum IndexError {
     UnknownRequiredSection(u32),
     #[error("{0} section is missing")]
     MissingSection(&'static str),
+    #[error("padding byte at offset {offset} is {value:#04x}; the format says padding is zero (the file was altered)")]
+    NonZeroPadding { offset: u64, value: u8 },
     #[error("{section} section offset {offset} is not 64-byte aligned")]
     Misaligned { section: &'static str, offset: u64 },
     #[error("{section} section is {len} bytes, but {count} entries need {expected:?}")]
@@ -87,6 +89,8 @@ pub enum Vectors<'a> {
 pub struct Index {
     path: PathBuf,
     map: Mmap,
+    /// Byte ranges of the header, the table and every section.
+    occupied: Vec<Range<usize>>,
     meta: IndexMeta,
     settings: IndexSettings,
     records: Vec<EntryRecord>,
@@ -192,6 +196,26 @@ impl Index {
         Self::from_map(path.to_path_buf(), map)
     }
 
+    /// Checks that every byte outside the header, the table and the sections is zero, as the format requires. No
+    /// checksum covers padding, so `open` does not look; `index verify` does, since non-zero padding means the file
+    /// was altered after it was written.
+    pub fn check_padding(&self) -> Result<(), IndexError> {
+        let mut ranges = self.occupied.clone();
+        ranges.sort_by_key(|r| r.start);
+        let mut at = 0usize;
+        let b: &[u8] = &self.map;
+        for r in ranges.iter().chain(std::iter::once(&(b.len()..b.len()))) {
+            if r.start > at {
+                if let Some(pos) = b[at..r.start].iter().position(|&x| x != 0) {
+                    let offset = at + pos;
+                    return Err(IndexError::NonZeroPadding { offset: offset as u64, value: b[offset] });
+                }
+            }
+            at = at.max(r.end);
+        }
+        Ok(())
+    }
+
     /// Validates a mapping. Public for the fuzz target, which maps anonymous memory.
     pub fn from_map(path: PathBuf, map: Mmap) -> Result<Self, IndexError> {
         if cfg!(target_endian = "big") {
@@ -237,6 +261,9 @@ impl Index {
         }
 
         let mut known: Vec<Entry> = Vec::new();
+        // Every byte range the file's structure claims (header, table, each section, unknown ones included): the
+        // rest is padding, which `check_padding` holds to zero.
+        let mut occupied: Vec<Range<usize>> = vec![0..HEADER_LEN, table.clone()];
         for i in 0..n_sections as usize {
             let e = table.start + i * SECTION_ENTRY_LEN;
             let (kind_code, flags) = (u32_at(b, e), u32_at(b, e + 4));
@@ -247,6 +274,7 @@ impl Index {
                 Some(end) if offset >= table.end as u64 && end <= b.len() as u64 => offset as usize..end as usize,
                 _ => return Err(IndexError::SectionBounds { section: name, offset, len, file_len: b.len() }),
             };
+            occupied.push(range.clone());
             if name == "unknown" {
                 if flags & FLAG_REQUIRED != 0 {
                     return Err(IndexError::UnknownRequiredSection(kind_code));
@@ -363,6 +391,7 @@ impl Index {
             vec_crc,
             entry_operation,
             entry_rate,
+            occupied,
         };
         // Sections are 64-byte aligned in a page-aligned mapping, so these casts cannot fail; checked anyway.
         let aligned = match index.element {

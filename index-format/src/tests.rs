@@ -194,6 +194,33 @@ fn every_bit_flip_outside_padding_is_an_error() {
     assert!(flipped > 300);
 }
 
+/// Padding carries no checksum, so `open` accepts a changed padding byte; `check_padding` (what `index verify`
+/// runs) refuses every one of them, and a sound file passes.
+#[test]
+fn every_changed_padding_byte_is_found_by_check_padding() {
+    let bytes = small_bytes(ElementType::F16);
+    let n = u32_at(&bytes, 20) as usize;
+    let mut covered = vec![false; bytes.len()];
+    covered[..64 + n * 32].iter_mut().for_each(|c| *c = true);
+    for i in 0..n {
+        let e = 64 + i * 32;
+        let (off, len) = (u64_at(&bytes, e + 8) as usize, u64_at(&bytes, e + 16) as usize);
+        covered[off..off + len].iter_mut().for_each(|c| *c = true);
+    }
+    open_bytes(&bytes).expect("sound").check_padding().expect("zero padding");
+    let padding: Vec<usize> = (0..bytes.len()).filter(|&p| !covered[p]).collect();
+    assert!(padding.len() > 10, "the small file has padding between its sections");
+    for &pos in &padding {
+        let mut b = bytes.clone();
+        b[pos] = 0x5A;
+        let idx = open_bytes(&b).expect("padding is covered by no checksum");
+        match idx.check_padding() {
+            Err(IndexError::NonZeroPadding { offset, value: 0x5A }) => assert_eq!(offset as usize, pos),
+            other => panic!("changed padding byte {pos}: {other:?}"),
+        }
+    }
+}
+
 #[test]
 fn hostile_headers_and_tables_are_named() {
     let bytes = small_bytes(ElementType::F32);

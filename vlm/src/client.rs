@@ -284,6 +284,24 @@ impl OllamaClient {
     }
 }
 
+/// The warning for a bearer token sent in the clear: over `http://` to a host other than this machine, anyone on the
+/// network path reads the token. `None` for https, loopback, or no token.
+pub fn plain_http_token_warning(base_url: &str, has_token: bool) -> Option<String> {
+    let rest = base_url.strip_prefix("http://")?;
+    let host = rest.split(['/', '?']).next().unwrap_or("");
+    let host = match host.strip_prefix('[') {
+        Some(v6) => v6.split(']').next().unwrap_or(""),
+        None => host.rsplit_once(':').map(|(h, _)| h).unwrap_or(host),
+    };
+    let loopback = host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback());
+    (has_token && !loopback).then(|| {
+        format!(
+            "the VLM token goes to {base_url} over plain http: anyone on the network path can read it; put a TLS \
+             proxy in front of Ollama and use an https:// url"
+        )
+    })
+}
+
 /// Reads one `\n`-terminated line into `line` (without the `\n`), holding at most `max + 1` bytes of it: a longer
 /// line stops the read there (the caller sees `line.len() > max`), so a host that never sends a newline cannot grow
 /// the buffer. `false` at the end of the stream with nothing read.
@@ -445,6 +463,17 @@ fn read_json(resp: ureq::http::Response<ureq::Body>) -> Result<Value, VlmError> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_token_over_plain_http_to_another_host_is_warned_about() {
+        assert!(plain_http_token_warning("http://gpu-box:11434", true).expect("warned").contains("plain http"));
+        assert!(plain_http_token_warning("http://10.0.0.5:11434/ollama", true).is_some());
+        assert!(plain_http_token_warning("https://gpu-box", true).is_none());
+        assert!(plain_http_token_warning("http://gpu-box:11434", false).is_none(), "no token, nothing to leak");
+        assert!(plain_http_token_warning("http://127.0.0.1:11434", true).is_none(), "loopback");
+        assert!(plain_http_token_warning("http://localhost:11434", true).is_none());
+        assert!(plain_http_token_warning("http://[::1]:11434", true).is_none());
+    }
 
     #[test]
     fn lines_are_bounded_while_they_are_read() {

@@ -71,7 +71,7 @@ pub enum IndexCommand {
     /// distance, and a warning for every scenario whose entries are nearest to another scenario.
     Separability {
         file: PathBuf,
-        /// Folder for the heatmaps (<operation>.png).
+        /// Folder for the heatmaps (<operation>.png; in the file name, characters other than letters, digits, - and _ become _).
         #[arg(long, default_value = ".")]
         out: PathBuf,
         /// Print JSON instead of text.
@@ -177,6 +177,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
         }
         IndexCommand::Verify { file } => {
             let idx = Index::open(&file).with_context(|| format!("{} is not sound", file.display()))?;
+            idx.check_padding().with_context(|| format!("{} is not sound", file.display()))?;
             for (i, e) in idx.records().iter().enumerate() {
                 let op = idx.meta().operation(&e.operation).context("entry of an unknown operation")?;
                 AnswerTemplate::parse(&op.template_json)
@@ -252,8 +253,10 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             let idx = Index::open(&file)?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let analyses = analysis::separability(&idx);
+            let mut stems = std::collections::BTreeSet::new();
             for s in &analyses {
-                let png = out.join(format!("{}.png", s.operation));
+                // The operation's name comes from the file: never a path of its own.
+                let png = out.join(format!("{}.png", analysis::file_stem_for(&s.operation, &mut stems)));
                 analysis::draw_heatmap(s, &png)?;
                 if !json {
                     println!(

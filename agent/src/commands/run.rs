@@ -206,6 +206,9 @@ fn vlm_shared(cfg: &AgentConfig, index: &Index) -> Result<Option<pipeline::VlmSh
     };
     let client =
         OllamaClient::new(&v.url, token.clone(), timeouts, ca.as_deref()).map_err(|e| anyhow::anyhow!("vlm: {e}"))?;
+    if let Some(warning) = failrag_vlm::client::plain_http_token_warning(client.base_url(), token.is_some()) {
+        tracing::warn!("{warning}");
+    }
     let mut budget = ContextBudget::default();
     for cam in cfg.cameras.iter().filter(|c| c.vlm) {
         let settings = composition_for(index, cam)?;

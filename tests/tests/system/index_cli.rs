@@ -52,6 +52,24 @@ fn verify_fails_on_a_damaged_index_and_names_the_problem() {
     let truncated = dir.path().join("truncated.fidx");
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).expect("write");
     assert!(!agent().args(["index", "verify"]).arg(&truncated).status().expect("runs").success());
+
+    // A byte changed in the padding between sections: no checksum covers it, verify still refuses it.
+    let mut sound = std::fs::read(&index).expect("read");
+    let u64_at = |b: &[u8], at: usize| u64::from_le_bytes(b[at..at + 8].try_into().expect("8 bytes"));
+    let sections = u32::from_le_bytes(sound[20..24].try_into().expect("4 bytes")) as usize;
+    let mut covered = vec![false; sound.len()];
+    covered[..64 + sections * 32].iter_mut().for_each(|c| *c = true);
+    for i in 0..sections {
+        let (off, len) = (u64_at(&sound, 64 + i * 32 + 8) as usize, u64_at(&sound, 64 + i * 32 + 16) as usize);
+        covered[off..off + len].iter_mut().for_each(|c| *c = true);
+    }
+    let pad = covered.iter().position(|c| !c).expect("the fixture index has padding");
+    sound[pad] = 0x42;
+    let altered = dir.path().join("altered.fidx");
+    std::fs::write(&altered, &sound).expect("write");
+    let out = agent().args(["index", "verify"]).arg(&altered).output().expect("runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains(&format!("padding byte at offset {pad}")), "{err}");
 }
 
 #[test]
