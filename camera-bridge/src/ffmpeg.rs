@@ -101,6 +101,8 @@ pub struct FfmpegOptions {
     pub rtsp_transport: Option<String>,
     /// Longest wait between two attempts to reach a live source (the backoff doubles from 0.5 s up to it).
     pub retry_max: Duration,
+    /// The network camera's password, kept off every command line (see [`HiddenUrl`]).
+    pub password: Option<String>,
 }
 
 impl Default for FfmpegOptions {
@@ -111,24 +113,30 @@ impl Default for FfmpegOptions {
             probe_timeout: Duration::from_secs(15),
             rtsp_transport: None,
             retry_max: BACKOFF_MAX,
+            password: None,
         }
     }
 }
 
 /// The stream's size as `ffprobe` reports it for the first video stream.
-pub fn probe_size(input: &Input, opts: &FfmpegOptions) -> Result<(u32, u32), String> {
+pub fn probe_size(input: &Input, opts: &FfmpegOptions, hidden: Option<&HiddenUrl>) -> Result<(u32, u32), String> {
     let timeout = opts.probe_timeout;
     let mut cmd = Command::new("ffprobe");
     cmd.args(["-v", "error", "-select_streams", "v:0", "-show_entries", "stream=width,height", "-of", "csv=p=0:s=x"]);
-    if let Input::V4l2 { .. } = input {
-        cmd.args(["-f", "v4l2"]);
-    }
-    if let (Input::Network { url }, Some(t)) = (input, &opts.rtsp_transport) {
-        if url.starts_with("rtsp") {
-            cmd.args(["-rtsp_transport", t]);
+    if let Some(h) = hidden {
+        cmd.args(HiddenUrl::DEMUXER_ARGS).arg(&h.path);
+    } else {
+        if let Input::V4l2 { .. } = input {
+            cmd.args(["-f", "v4l2"]);
         }
+        if let (Input::Network { url }, Some(t)) = (input, &opts.rtsp_transport) {
+            if url.starts_with("rtsp") {
+                cmd.args(["-rtsp_transport", t]);
+            }
+        }
+        cmd.arg(input.target());
     }
-    cmd.arg(input.target()).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+    cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
     let mut child = cmd.spawn().map_err(|e| format!("cannot run ffprobe (install ffmpeg): {e}"))?;
     let until = Instant::now() + timeout;
     loop {
@@ -167,6 +175,87 @@ pub fn probe_size(input: &Input, opts: &FfmpegOptions) -> Result<(u32, u32), Str
     }
 }
 
+/// A network camera's URL with its password, handed to ffmpeg and ffprobe in a file instead of on their command
+/// lines: `/proc/PID/cmdline` is readable by every user of the machine, a file of mode 0600 in the service's runtime
+/// directory only by the service. The file is an ffconcat script of one entry (ffmpeg's concat demuxer opens the URL
+/// as its only input, with the input's options as `option` lines); it is removed when the source is dropped.
+#[derive(Debug)]
+pub struct HiddenUrl {
+    path: std::path::PathBuf,
+}
+
+impl HiddenUrl {
+    /// What goes before the file's path in place of the input's own options and URL.
+    const DEMUXER_ARGS: [&'static str; 6] = [
+        "-f",
+        "concat",
+        "-safe",
+        "0",
+        "-protocol_whitelist",
+        "file,rtsp,rtsps,rtp,srtp,udp,tcp,tls,http,https,httpproxy,crypto",
+    ];
+
+    /// For a network input: the URL with `password` put in, or the URL as given if it carries a password itself
+    /// (so that at least ffmpeg's command line does not show it). `None` for anything else.
+    pub fn for_input(input: &Input, opts: &FfmpegOptions) -> Result<Option<Self>, String> {
+        let Input::Network { url } = input else { return Ok(None) };
+        let full = match &opts.password {
+            Some(pw) => with_password(url, pw)?,
+            None if redact_url(url) != *url => url.clone(),
+            None => return Ok(None),
+        };
+        let mut script = format!("ffconcat version 1.0\nfile '{}'\n", full.replace('\'', "'\\''"));
+        if url.starts_with("rtsp") {
+            script.push_str("option timeout 5000000\n");
+            if let Some(t) = &opts.rtsp_transport {
+                script.push_str(&format!("option rtsp_transport {t}\n"));
+            }
+        } else {
+            script.push_str("option rw_timeout 5000000\n");
+        }
+        let dir = std::env::var_os("RUNTIME_DIRECTORY")
+            .and_then(|d| std::env::split_paths(&d).next())
+            .unwrap_or_else(std::env::temp_dir);
+        static COUNT: AtomicU64 = AtomicU64::new(0);
+        let n = COUNT.fetch_add(1, Ordering::Relaxed);
+        let path = dir.join(format!("failrag-source-{}-{n}.ffconcat", std::process::id()));
+        use std::io::Write;
+        use std::os::unix::fs::OpenOptionsExt;
+        let mut file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(&path)
+            .map_err(|e| format!("cannot write the camera's URL file {}: {e}", path.display()))?;
+        file.write_all(script.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))?;
+        Ok(Some(Self { path }))
+    }
+}
+
+impl Drop for HiddenUrl {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// `scheme://user@host/…` with `:password` put after the user. The password is taken as it is (no percent-encoding),
+/// so characters that would end the user part are refused.
+pub fn with_password(url: &str, password: &str) -> Result<String, String> {
+    if password.is_empty() || password.chars().any(|c| matches!(c, '@' | '/' | '?' | '#') || c.is_whitespace()) {
+        return Err("the camera password is empty or holds one of @ / ? # or a space, which a URL cannot carry".into());
+    }
+    let (scheme, rest) = url.split_once("://").ok_or("the source is not a URL")?;
+    let authority_end = rest.find(['/', '?', '#']).unwrap_or(rest.len());
+    let (authority, path) = rest.split_at(authority_end);
+    let Some((user, host)) = authority.rsplit_once('@') else {
+        return Err(format!("the source URL names no user ({scheme}://USER@{authority}/…); the password needs one"));
+    };
+    if user.contains(':') {
+        return Err("the source URL carries a password already; give it in one place only".into());
+    }
+    Ok(format!("{scheme}://{user}:{password}@{host}{path}"))
+}
+
 /// The output size for a native size and an optional width: the aspect kept, both sides even (as RGB scaling and
 /// most encoders want), at least 2.
 pub fn output_size(native: (u32, u32), resize_width: Option<u32>) -> (u32, u32) {
@@ -195,6 +284,8 @@ pub struct FfmpegSource {
     reconnects: u64,
     /// Frames the reader thread dropped because the publish loop had not taken the previous ones.
     dropped_backlog: Arc<AtomicU64>,
+    /// The URL with its password, when there is one (ffmpeg reads it from this file).
+    hidden: Option<HiddenUrl>,
 }
 
 const BACKOFF_MIN: Duration = Duration::from_millis(500);
@@ -209,12 +300,13 @@ impl FfmpegSource {
     /// unwatched for good. Meanwhile systemd hears READY with a STATUS naming the wait, and the watchdog is fed.
     /// A recorded file that cannot be probed is an error at once.
     pub fn open(input: Input, opts: FfmpegOptions, stop: Arc<AtomicBool>) -> Result<Self, SourceError> {
-        let native = match probe_size(&input, &opts) {
+        let hidden = HiddenUrl::for_input(&input, &opts).map_err(SourceError::Ffmpeg)?;
+        let native = match probe_size(&input, &opts, hidden.as_ref()) {
             Ok(size) => size,
             Err(e) if !input.restarts_at_end() || matches!(input, Input::File { .. }) => {
                 return Err(SourceError::Ffmpeg(e))
             }
-            Err(first) => match wait_for_source(&input, &opts, &stop, first)? {
+            Err(first) => match wait_for_source(&input, &opts, hidden.as_ref(), &stop, first)? {
                 Some(size) => size,
                 None => return Err(SourceError::Ffmpeg("stopped while waiting for the source".into())),
             },
@@ -231,6 +323,7 @@ impl FfmpegSource {
             backoff: BACKOFF_MIN,
             reconnects: 0,
             dropped_backlog: Arc::new(AtomicU64::new(0)),
+            hidden,
         };
         src.start().map_err(SourceError::Ffmpeg)?;
         Ok(src)
@@ -247,11 +340,12 @@ impl FfmpegSource {
         let vf =
             format!("scale={w}:{h}:force_original_aspect_ratio=decrease,pad={w}:{h}:(ow-iw)/2:(oh-ih)/2,format=rgb24");
         let mut cmd = Command::new("ffmpeg");
-        cmd.args(["-hide_banner", "-nostdin", "-loglevel", "error"])
-            .args(self.input.input_args(&self.opts))
-            .arg("-i")
-            .arg(self.input.target())
-            .args(["-an", "-sn", "-dn", "-vf", &vf, "-pix_fmt", "rgb24", "-f", "rawvideo", "pipe:1"])
+        cmd.args(["-hide_banner", "-nostdin", "-loglevel", "error"]);
+        match &self.hidden {
+            Some(h) => cmd.args(HiddenUrl::DEMUXER_ARGS).arg("-i").arg(&h.path),
+            None => cmd.args(self.input.input_args(&self.opts)).arg("-i").arg(self.input.target()),
+        };
+        cmd.args(["-an", "-sn", "-dn", "-vf", &vf, "-pix_fmt", "rgb24", "-f", "rawvideo", "pipe:1"])
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
@@ -386,6 +480,7 @@ pub fn redact_url(text: &str) -> String {
 fn wait_for_source(
     input: &Input,
     opts: &FfmpegOptions,
+    hidden: Option<&HiddenUrl>,
     stop: &AtomicBool,
     first_error: String,
 ) -> Result<Option<(u32, u32)>, SourceError> {
@@ -415,7 +510,7 @@ fn wait_for_source(
             std::thread::sleep(Duration::from_millis(50));
         }
         backoff = (backoff * 2).min(opts.retry_max.max(BACKOFF_MIN));
-        match probe_size(input, opts) {
+        match probe_size(input, opts, hidden) {
             Ok(size) => {
                 tracing::info!(input = %target, attempt, waited_s = started.elapsed().as_secs(), "the source answers");
                 return Ok(Some(size));
@@ -522,6 +617,32 @@ impl Drop for FfmpegSource {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_password_goes_into_the_url_and_the_url_into_a_private_file() {
+        use super::*;
+        assert_eq!(with_password("rtsp://viewer@cam:554/s1", "pw").expect("ok"), "rtsp://viewer:pw@cam:554/s1");
+        assert!(with_password("rtsp://cam/s1", "pw").expect_err("no user").contains("names no user"));
+        assert!(with_password("rtsp://v:x@cam/s1", "pw").expect_err("twice").contains("already"));
+        assert!(with_password("rtsp://v@cam/s1", "a@b").is_err());
+        let input = Input::parse("rtsp://viewer@cam/s1", false).expect("rtsp");
+        let opts =
+            FfmpegOptions { password: Some("it's".into()), rtsp_transport: Some("tcp".into()), ..Default::default() };
+        let hidden = HiddenUrl::for_input(&input, &opts).expect("written").expect("a password");
+        let text = std::fs::read_to_string(&hidden.path).expect("read");
+        assert!(text.starts_with("ffconcat version 1.0\nfile 'rtsp://viewer:it'\\''s@cam/s1'\n"), "{text}");
+        assert!(text.contains("option rtsp_transport tcp"), "{text}");
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&hidden.path).expect("meta").permissions().mode();
+        assert_eq!(mode & 0o777, 0o600, "only the service reads it");
+        let path = hidden.path.clone();
+        drop(hidden);
+        assert!(!path.exists(), "removed with the source");
+        let plain = FfmpegOptions::default();
+        assert!(HiddenUrl::for_input(&input, &plain).expect("ok").is_none(), "no password, no file");
+        let v4l2 = Input::parse("v4l2:/dev/video0", false).expect("v4l2");
+        assert!(HiddenUrl::for_input(&v4l2, &opts).expect("ok").is_none());
+    }
+
     #[test]
     fn passwords_in_urls_are_redacted_wherever_they_appear() {
         use super::redact_url;

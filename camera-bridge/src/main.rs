@@ -40,6 +40,12 @@ struct Cli {
     /// Restart an ffmpeg source that delivers no frame for this long.
     #[arg(long, value_name = "SECONDS", default_value_t = 5.0, value_parser = process::parse_seconds)]
     stall_timeout: f64,
+    /// File whose first line is the network camera's password, put into the `--source` URL (which names the user:
+    /// `rtsp://viewer@10.0.0.21/stream1`). Under systemd, the credential `source-password` (`LoadCredential=`) is used
+    /// when this is not given. The password never appears on a command line (ffmpeg reads the URL from a file of mode
+    /// 0600) nor in a log line.
+    #[arg(long, value_name = "FILE")]
+    source_password_file: Option<std::path::PathBuf>,
     /// Longest wait between two attempts to reach a live source that is not there (yet): the wait doubles from
     /// 0.5 s up to this. The bridge keeps trying for as long as it takes; it does not exit.
     #[arg(long, value_name = "SECONDS", default_value_t = 10.0, value_parser = process::parse_seconds)]
@@ -58,12 +64,40 @@ struct Cli {
     stats_every: f64,
 }
 
+/// The camera's password: the first line of `file`, or of the systemd credential `source-password`.
+fn source_password(file: Option<&std::path::Path>) -> anyhow::Result<Option<String>> {
+    let path = match file {
+        Some(f) => f.to_path_buf(),
+        None => match std::env::var_os("CREDENTIALS_DIRECTORY") {
+            Some(dir) if std::path::Path::new(&dir).join("source-password").is_file() => {
+                std::path::Path::new(&dir).join("source-password")
+            }
+            _ => return Ok(None),
+        },
+    };
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| anyhow::anyhow!("reading the camera password from {}: {e}", path.display()))?;
+    let line = text.lines().next().unwrap_or("").trim_end_matches('\r').to_string();
+    if line.is_empty() {
+        anyhow::bail!("{} holds no password on its first line", path.display());
+    }
+    Ok(Some(line))
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     process::init_logging();
     let result = (|| -> anyhow::Result<publish::Counters> {
         let stop = process::install_stop_flag()?;
+        let password = source_password(cli.source_password_file.as_deref())?;
+        if failrag_camera_bridge::ffmpeg::redact_url(&cli.source) != cli.source {
+            tracing::warn!(
+                "the --source URL carries a password, which every user of this machine can read in /proc/PID/cmdline; \
+                 give it with --source-password-file or the systemd credential source-password instead"
+            );
+        }
         let ffmpeg = failrag_camera_bridge::ffmpeg::FfmpegOptions {
+            password,
             resize_width: cli.resize_width,
             stall_timeout: Duration::from_secs_f64(cli.stall_timeout.max(0.5)),
             rtsp_transport: cli.rtsp_transport.clone(),

@@ -29,6 +29,17 @@ fn encode_replay(dir: &Path) -> PathBuf {
     out
 }
 
+/// The command line of every process this user can see, as `/proc/PID/cmdline` shows it to anyone.
+fn all_cmdlines() -> Vec<String> {
+    let Ok(entries) = std::fs::read_dir("/proc") else { return Vec::new() };
+    entries
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().chars().all(|c| c.is_ascii_digit()))
+        .filter_map(|e| std::fs::read(e.path().join("cmdline")).ok())
+        .map(|b| String::from_utf8_lossy(&b).replace('\0', " "))
+        .collect()
+}
+
 fn bridge(d: &Deployment, source: &str, extra: &[&str]) -> Process {
     Process::spawn(
         "bridge",
@@ -380,9 +391,23 @@ fn an_rtsp_camera_is_decoded_and_reconnected_after_it_reboots() {
 
     let index = build_fixture_index(dir.path()).expect("index");
     let d = Deployment::new(dir.path(), "rtsp", &index, "").expect("deployment");
-    let url = format!("rtsp://127.0.0.1:{client_port}/live");
-    let mut b = bridge(&d, &url, &["--fps", "2.5", "--stats-every", "0.5", "--stall-timeout", "2"]);
+    // The camera wants a user and a password, as most do; the password comes from a file, never a command line.
+    let url = format!("rtsp://viewer@127.0.0.1:{client_port}/live");
+    let password_file = dir.path().join("camera-password");
+    std::fs::write(&password_file, "hunter2\n").expect("write");
+    let pw_arg = password_file.to_string_lossy().into_owned();
+    let mut b = bridge(
+        &d,
+        &url,
+        &["--fps", "2.5", "--stats-every", "0.5", "--stall-timeout", "2", "--source-password-file", &pw_arg],
+    );
     b.wait_for_log(log_events::PUBLISHING_FRAMES, Duration::from_secs(20)).expect("probed and publishing");
+    let cmdlines = all_cmdlines();
+    assert!(
+        cmdlines.iter().any(|c| c.contains("concat") && c.contains("failrag-source-")),
+        "ffmpeg reads the URL from its file: {cmdlines:?}"
+    );
+    assert!(!cmdlines.iter().any(|c| c.contains("hunter2")), "the password is on a command line");
     assert!(b.seen.iter().any(|l| l.contains("native_width=320") && l.contains("native_height=240")), "{:?}", b.seen);
     b.wait_for_logged(log_events::BRIDGE_COUNTERS, 3, Duration::from_secs(10)).expect("counters");
     let before = published(&b);
@@ -405,8 +430,10 @@ fn an_rtsp_camera_is_decoded_and_reconnected_after_it_reboots() {
         );
     }
     assert!(published(&b) >= before + 5, "frames resumed after the camera came back: {before} then {}", published(&b));
+    assert!(!all_cmdlines().iter().any(|c| c.contains("hunter2")), "the restarted ffmpeg shows no password");
     b.terminate().expect("SIGTERM");
     assert!(b.wait(Duration::from_secs(10)).expect("exits").success());
+    assert!(b.all_lines().iter().all(|l| !l.contains("hunter2")), "a log line shows the password");
     let _ = pusher.child.kill();
     let _ = server.child.kill();
 }
