@@ -2,7 +2,8 @@
 # Runs the benchmarks. `--smoke` (CI): the bundled tiny encoder, few runs; the figures only show the programs work.
 # Without it: a generated full-size random-init ViT-B/32 tower (~350 MB, made once in ~/.cache/failrag-bench), a
 # stack of bare matmuls of its MLP shapes (where the f32 gap to onnxruntime is), and
-# index search over 10^4, 10^5 and 10^6 random 512-d vectors, and the cost of the three retrieval modes live.
+# index search over 10^4, 10^5 and 10^6 random 512-d vectors, the cost of the three retrieval modes live, and the
+# frame transport (iceoryx2 against a Unix socket) at 480p, 720p and 1080p.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
@@ -15,18 +16,23 @@ agent="$CARGO_TARGET_DIR/$profile/failrag-agent"
 # The search figures in BENCHMARKS.md are from the test build (the index crate is at opt-level 3 in it too).
 cargo build -q -p failrag-index --example search_bench
 search="$CARGO_TARGET_DIR/debug/examples/search_bench"
+# Frame transport: the product's frame service against a Unix socket, in the build of the bench's profile.
+cargo build -q -p failrag-ipc --example frame_transport $([ $profile = release ] && echo --release)
+transport="$CARGO_TARGET_DIR/$profile/examples/frame_transport"
 # The peers (onnxruntime, faiss-cpu, numpy) and the model generator (onnx) come from PyPI.
 python3 -c "import onnxruntime, onnx, numpy, faiss, threadpoolctl" 2>/dev/null ||
   python3 -m pip install -q --disable-pip-version-check onnxruntime onnx numpy faiss-cpu threadpoolctl
 # OPENBLAS_CORETYPE/OPENBLAS_L2_SIZE work around old OpenBLAS bugs and slow a current numpy: unset for the peers.
 peer_env=(env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE)
 if [ "${1:-}" = "--smoke" ]; then
+  "$transport" --sizes 640x480 --frames 20 --seconds 0.3
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx --rounds 2 --runs 2
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 2 --rounds 1 --runs 1
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 2000 --queries 5
   python3 bench/retrieval_modes.py --agent "$CARGO_TARGET_DIR/$profile" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx \
     --dataset tests/fixtures/dataset --replay tests/fixtures/replay/pick_place --operation pick_place --rate 2.5 --windows 3
 else
+  "$transport" --sizes 640x480,1280x720,1920x1080 --frames 300 --seconds 2
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --preset vit-b-32 --rounds 5 --runs 4
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 24 --rounds 5 --runs 4
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 10000,100000,1000000
