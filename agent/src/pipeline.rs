@@ -373,8 +373,12 @@ fn spawn_embedder(
     emb_tx: DropOldestSender<Embedded>,
 ) -> Result<Stage> {
     let (embedder, c, cam) = (Arc::clone(&shared.embedder), Arc::clone(counters), camera.to_string());
+    let throttle = crate::stage_clock::test_embed_delay();
     spawn("embedder", camera, &shared.fatal, move || {
         for composed in images_rx.iter() {
+            if let Some(extra) = throttle {
+                std::thread::sleep(extra);
+            }
             let _busy = c.stages.embedder.enter();
             let t = Instant::now();
             if !composite {

@@ -13,6 +13,17 @@ use std::time::Duration;
 /// stuck in a driver call or a lock would (the watchdog test; never set in production).
 pub const TEST_WEDGE_ENV: &str = "FAILRAG_TEST_WEDGE_STAGE";
 
+/// Environment variable of the second test-only hook: every composite embedding takes this many milliseconds more,
+/// an encoder slower than the camera's windows (the overload test; never set in production).
+pub const TEST_EMBED_DELAY_ENV: &str = "FAILRAG_TEST_EMBED_DELAY_MS";
+
+/// The extra time per embedding the overload test asks for, if any.
+pub fn test_embed_delay() -> Option<Duration> {
+    let ms: u64 = std::env::var(TEST_EMBED_DELAY_ENV).ok()?.parse().ok()?;
+    tracing::warn!("{TEST_EMBED_DELAY_ENV}: every embedding takes {ms} ms more (test hook)");
+    Some(Duration::from_millis(ms))
+}
+
 /// One stage's clock.
 #[derive(Debug)]
 pub struct StageClock {

@@ -203,14 +203,14 @@ impl ClipEncoder {
         crate::int8_ops::register(&mut onnx);
         let tract_error = || ClipError::onnx(path);
         let unsupported = |reason: String| ClipError::unsupported(path, reason);
-        let mut proto = match onnx.proto_model_for_path(path) {
+        let mut proto = match crate::onnx_read::read_model_proto(path) {
             Ok(proto) => proto,
             // A file that is not there is an I/O error, not a bad model.
             Err(_) if !path.is_file() => {
                 let source = std::fs::metadata(path).err().unwrap_or_else(|| std::io::ErrorKind::NotFound.into());
                 return Err(ClipError::Io { path: path.to_path_buf(), source });
             }
-            Err(e) => return Err(tract_error()(e)),
+            Err(detail) => return Err(ClipError::Onnx { path: path.to_path_buf(), detail }),
         };
         let quantization =
             proto.metadata_props.iter().find(|p| p.key == crate::quantize::METADATA_KEY).map(|p| p.value.clone());
@@ -222,13 +222,27 @@ impl ClipEncoder {
             let fused = crate::int8_ops::fuse(&mut proto);
             (rewrites.int8_quantize_fused, rewrites.int8_dequantize_fused) = (fused.quantize, fused.dequantize);
         }
-        // External tensor data is looked up beside the model file.
-        let parsed = onnx.parse(&proto, path.parent().and_then(|d| d.to_str())).map_err(tract_error())?;
-        if !parsed.unresolved_inputs.is_empty() {
-            return Err(unsupported(format!("inputs that nothing defines: {:?}", parsed.unresolved_inputs)));
+        // The weights are taken out of the protobuf before tract parses the graph, and turned into tensors one at a
+        // time afterwards, each initializer freed as its tensor is made: tract's own parse converts them all while
+        // the whole protobuf is still held, which puts the weights in memory twice at the peak (~717 MB for
+        // ViT-B/32's 335 MB).
+        let initializers = proto.graph.as_mut().map(|g| std::mem::take(&mut g.initializer)).unwrap_or_default();
+        // Files of IR version < 4 also list every initializer among the graph inputs, often without a type: left
+        // there, tract would want a type for each; taken out, each is an undefined input until it becomes a constant.
+        if let Some(g) = proto.graph.as_mut() {
+            let names: std::collections::HashSet<&str> = initializers.iter().map(|t| t.name.as_str()).collect();
+            g.input.retain(|i| !names.contains(i.name.as_str()));
         }
+        // External tensor data is looked up beside the model file.
+        let model_dir = path.parent().and_then(|d| d.to_str());
+        let parsed = onnx.parse(&proto, model_dir).map_err(tract_error())?;
         drop(proto);
         let mut model = parsed.model;
+        let mut unresolved = parsed.unresolved_inputs;
+        constants_from_initializers(&mut model, initializers, model_dir, &mut unresolved).map_err(tract_error())?;
+        if !unresolved.is_empty() {
+            return Err(unsupported(format!("inputs that nothing defines: {unresolved:?}")));
+        }
         let inputs: Vec<TensorInfo> = model
             .input_outlets()
             .map_err(tract_error())?
@@ -545,6 +559,35 @@ mod cache {
             let _ = std::fs::remove_file(&self.tar);
         }
     }
+}
+
+/// Turns the graph inputs that stand for `initializers` (tract parsed the graph without them, so each became a
+/// source) into constants, one initializer at a time, freeing each one's bytes as its tensor is made. What tract's
+/// parse would have built, without holding the protobuf's copy of every weight beside tract's.
+fn constants_from_initializers(
+    model: &mut tract_onnx::prelude::InferenceModel,
+    initializers: Vec<tract_onnx::pb::TensorProto>,
+    model_dir: Option<&str>,
+    unresolved: &mut Vec<String>,
+) -> tract_onnx::prelude::TractResult<()> {
+    use tract_onnx::prelude::*;
+    let sources: std::collections::HashMap<String, usize> =
+        model.inputs.iter().map(|o| (model.node(o.node).name.clone(), o.node)).collect();
+    let mut converted = std::collections::HashSet::new();
+    for init in initializers {
+        let Some(&id) = sources.get(&init.name) else { continue }; // an initializer nothing uses
+        let tensor = tract_onnx::tensor::load_tensor(&tract_onnx::data_resolver::FopenDataResolver, &init, model_dir)?;
+        converted.insert(init.name.clone());
+        drop(init);
+        let tensor = tensor.into_arc_tensor();
+        let fact = TypedFact::try_from(tensor.clone())?;
+        let node = model.node_mut(id);
+        node.op = Box::new(tract_onnx::tract_core::ops::konst::Const::new(tensor)?);
+        node.outputs[0].fact = fact.into();
+        model.inputs.retain(|o| o.node != id);
+    }
+    unresolved.retain(|name| !converted.contains(name));
+    Ok(())
 }
 
 #[cfg(test)]

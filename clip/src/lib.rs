@@ -12,6 +12,7 @@ mod encoder;
 mod error;
 mod int8_ops;
 mod onnx_proto;
+mod onnx_read;
 mod patchify;
 mod preprocess;
 mod quantize;

@@ -500,3 +500,76 @@ fn a_camera_that_answers_only_later_is_waited_for_inside_the_process() {
     assert!(lines.iter().any(|l| l.contains("admin:***@127.0.0.1")), "the URL is shown, redacted");
     assert!(lines.iter().all(|l| !l.contains("hunter2")), "a log line shows the camera's password");
 }
+
+/// Copies a dataset folder, renaming every rate folder `from` to `to` (the same windows, indexed at another rate).
+fn copy_dataset_at_rate(src: &Path, dst: &Path, from: &str, to: &str) {
+    std::fs::create_dir_all(dst).expect("mkdir");
+    for e in std::fs::read_dir(src).expect("read").flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let target = dst.join(if name == from { to } else { name.as_str() });
+        if e.path().is_dir() {
+            copy_dataset_at_rate(&e.path(), &target, from, to);
+        } else {
+            std::fs::copy(e.path(), &target).expect("copy");
+        }
+    }
+}
+
+/// Windows arrive faster than they can be embedded: 10 Hz sampling of a 30 fps camera, 6 frames a window (one
+/// every 0.6 s), an encoder throttled to 1.5 s per window by the test hook. The agent must drop the oldest waiting
+/// windows (counted), keep publishing the newest, keep its verdict latency bounded (no queue grows) and its memory
+/// flat — the overload test above never made the agent slower than its input.
+#[test]
+fn windows_faster_than_the_encoder_are_dropped_oldest_first_with_bounded_latency() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dataset = dir.path().join("dataset");
+    copy_dataset_at_rate(&workspace_root().join("tests/fixtures/dataset"), &dataset, "2.5hz", "10hz");
+    let index = dir.path().join("fast.fidx");
+    build_index(&dataset, &index, &[]).expect("index at 10 Hz");
+    let d = Deployment::new(dir.path(), "ovr", &index, "stats_every_s = 1\n").expect("deployment");
+    let config = std::fs::read_to_string(&d.config).expect("config").replace("rate_hz = 2.5", "rate_hz = 10");
+    std::fs::write(&d.config, config).expect("write");
+    let mut agent = Process::spawn(
+        "agent",
+        Command::new(binary("failrag-agent").expect("agent"))
+            .args(["run", "--config"])
+            .arg(&d.config)
+            .env("FAILRAG_TEST_EMBED_DELAY_MS", "1500"),
+    )
+    .expect("agent");
+    agent.wait_for_log(log_events::AGENT_RUNNING, Duration::from_secs(30)).expect("runs");
+    let mut tail = VerdictTail::start(&d).expect("watch");
+    let mut b = bridge(&d, "synthetic:5", &["--fps", "30"]);
+    let _ = tail.next(Duration::from_secs(20)).expect("first verdict");
+    let rss_start = rss_kb(agent.child.id());
+    let started = Instant::now();
+    let (mut worst, mut verdicts) = (0.0f64, 0u32);
+    while started.elapsed() < Duration::from_secs(15) {
+        let (_, v) = tail.next(Duration::from_secs(10)).expect("verdicts keep coming under overload");
+        worst = worst.max(v["latency"]["total_ms"].as_f64().expect("latency"));
+        verdicts += 1;
+    }
+    let rss_end = rss_kb(agent.child.id());
+    let n = agent.count_logged(log_events::PIPELINE_COUNTERS);
+    agent.wait_for_logged(log_events::PIPELINE_COUNTERS, n + 1, Duration::from_secs(5)).expect("counters");
+    let counters = agent.seen.iter().rev().find(|l| l.contains("pipeline counters")).cloned().expect("counters");
+    let field = |k: &str| -> u64 {
+        counters.split(&format!("{k}=")).nth(1).and_then(|s| s.split_whitespace().next()?.parse().ok()).unwrap_or(0)
+    };
+    let (windows, published, dropped) = (field("windows"), field("verdicts"), field("dropped_windows"));
+    eprintln!(
+        "overload: {verdicts} verdicts in 15 s, {windows} windows, {dropped} dropped, worst latency {worst:.0} ms, \
+         resident {rss_start} → {rss_end} kB"
+    );
+    // 1.5 s per embedding: at most ~11 in 16 s; windows come every 0.6 s, ~27 of them.
+    assert!((5..=14).contains(&verdicts), "{verdicts} verdicts in 15 s at 1.5 s per embedding");
+    assert!(windows >= 2 * published, "the input outpaces the encoder: {counters}");
+    assert!(dropped >= windows / 3, "waiting windows are dropped, oldest first, and counted: {counters}");
+    // A window waits at most for the embedding in progress and its own: ~3 s plus composition, never a queue.
+    assert!(worst < 4000.0, "verdict latency stays bounded: worst {worst:.0} ms");
+    assert!(rss_end < rss_start + 30_000, "agent memory stays flat: {rss_start} kB → {rss_end} kB");
+    for p in [&mut b, &mut agent] {
+        p.terminate().expect("SIGTERM");
+        assert!(p.wait(Duration::from_secs(15)).expect("exits").success());
+    }
+}
