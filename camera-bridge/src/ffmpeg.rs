@@ -216,6 +216,7 @@ impl HiddenUrl {
         let dir = std::env::var_os("RUNTIME_DIRECTORY")
             .and_then(|d| std::env::split_paths(&d).next())
             .unwrap_or_else(std::env::temp_dir);
+        remove_stale_url_files(&dir);
         static COUNT: AtomicU64 = AtomicU64::new(0);
         let n = COUNT.fetch_add(1, Ordering::Relaxed);
         let path = dir.join(format!("failrag-source-{}-{n}.ffconcat", std::process::id()));
@@ -229,6 +230,19 @@ impl HiddenUrl {
             .map_err(|e| format!("cannot write the camera's URL file {}: {e}", path.display()))?;
         file.write_all(script.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))?;
         Ok(Some(Self { path }))
+    }
+}
+
+/// Removes the URL files of bridges that are gone (killed with SIGKILL, they could not remove their own): a file
+/// whose process id is no longer running. Other cameras' bridges share the directory, so only dead ones' go.
+fn remove_stale_url_files(dir: &std::path::Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(pid) = name.strip_prefix("failrag-source-").and_then(|r| r.split('-').next()) else { continue };
+        if pid.parse::<u32>().is_ok() && !std::path::Path::new("/proc").join(pid).exists() {
+            let _ = std::fs::remove_file(e.path());
+        }
     }
 }
 
@@ -637,6 +651,16 @@ mod tests {
         let path = hidden.path.clone();
         drop(hidden);
         assert!(!path.exists(), "removed with the source");
+        // A file left by a bridge that was killed is removed by the next one; a live bridge's is kept.
+        let dir = std::env::temp_dir();
+        let dead = dir.join("failrag-source-4194300-0.ffconcat");
+        let alive = dir.join(format!("failrag-source-{}-999.ffconcat", std::process::id()));
+        std::fs::write(&dead, "x").expect("write");
+        std::fs::write(&alive, "x").expect("write");
+        let again = HiddenUrl::for_input(&input, &opts).expect("written").expect("a password");
+        assert!(!dead.exists() && alive.exists());
+        drop(again);
+        let _ = std::fs::remove_file(&alive);
         let plain = FfmpegOptions::default();
         assert!(HiddenUrl::for_input(&input, &plain).expect("ok").is_none(), "no password, no file");
         let v4l2 = Input::parse("v4l2:/dev/video0", false).expect("v4l2");

@@ -16,7 +16,8 @@
 //! that is not JSON), `schema-violation` (JSON outside the schema), `invalid-once` (invalid, then valid when asked
 //! again), `huge-answer` (valid, with reasons of 40 KB each), `huge-error` (a 500 whose error text is 65 KB, just
 //! under what a client reads of an error body), `endless-line` (a 200 whose first line never ends, 64 KiB every
-//! chunk interval), `endless-stream` (valid lines of 8 KiB, without end and never `done`). `llama3.2:3b` is a model without vision; unknown models get 404; `--require-token` puts a bearer-token
+//! chunk interval), `endless-stream` (valid lines of 8 KiB, without end and never `done`), `drip` (a 200 whose bytes
+//! come one every 200 ms, without end). `llama3.2:3b` is a model without vision; unknown models get 404; `--require-token` puts a bearer-token
 //! proxy in front (401), `--host-guard` Ollama's 403 for a foreign Host header. `POST /emulator/fault {"fault": NAME}` changes the fault while it runs, and
 //! `GET /emulator/stats` reports what it was asked.
 
@@ -107,7 +108,8 @@ fn tls_config(cert: &std::path::Path, key: &std::path::Path) -> Result<Arc<rustl
 
 const VISION_MODELS: [&str; 2] = ["qwen2.5vl:7b", "qwen2.5vl:3b"];
 const TEXT_MODEL: &str = "llama3.2:3b";
-const FAULTS: [&str; 17] = [
+const FAULTS: [&str; 18] = [
+    "drip",
     "huge-answer",
     "huge-error",
     "endless-line",
@@ -628,7 +630,7 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
             error(out, 500, &format!("model runner failed: {}", "ø".repeat(32_500)))?;
             return Ok(true);
         }
-        "endless-line" | "endless-stream" => return endless(emu, out, &input, fault),
+        "endless-line" | "endless-stream" | "drip" => return endless(emu, out, &input, fault),
         "hang" => loop {
             std::thread::sleep(Duration::from_secs(3600));
         },
@@ -709,6 +711,15 @@ fn endless(emu: &Emulator, out: &mut dyn Conn, input: &ChatInput, fault: &str) -
         )
         .as_bytes(),
     )?;
+    if fault == "drip" {
+        let line = json!({"model": input.model, "message": {"role": "assistant", "content": "x"}, "done": false});
+        for byte in format!("{line}\n").bytes().cycle() {
+            if write_chunk(out, &[byte]).is_err() {
+                return Ok(false);
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
     let data = if fault == "endless-line" {
         vec![b'a'; 64 * 1024]
     } else {

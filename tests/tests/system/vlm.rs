@@ -121,13 +121,15 @@ fn every_fault_gets_a_final_verdict_with_its_reason_by_the_deadline() {
     let mut c = cell("vfault", &vlm);
     c.agent.wait_for_log(log_events::VLM_HOST_READY, Duration::from_secs(20)).expect("ready");
     let peak_before = peak_rss_kb(c.agent.child.id());
-    let cases: [(&str, &str, &str, u64); 17] = [
+    let cases: [(&str, &str, &str, u64); 18] = [
         // Answers and error texts too long for a verdict body: cut to fit, revision 2 still published.
         ("huge-answer", "answered", "", 1),
         ("huge-error", "server_error", "model runner failed: øø", 1),
         // Streams without end: bounded while read, ended long before the deadline.
         ("endless-line", "server_error", "a streamed line longer than 1048576 bytes", 1),
         ("endless-stream", "server_error", "without done", 1),
+        // A byte every 200 ms: no line is ever complete, so the idle limit between chunks ends it.
+        ("drip", "timeout", "between two chunks", 1),
         ("busy", "server_error", "server busy, please try again.  maximum pending requests exceeded", 1),
         ("crash", "server_error", "HTTP 500", 1),
         ("error-after-200", "server_error", "model runner has unexpectedly stopped", 1),
