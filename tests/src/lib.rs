@@ -154,6 +154,14 @@ impl Process {
         signal(self.child.id(), "TERM")
     }
 
+    /// Takes every line the process has written so far into `seen` (lines are otherwise only taken while waiting for
+    /// one), so that a following wait sees only lines written after this call.
+    pub fn drain(&mut self) {
+        while let Ok(line) = self.lines.try_recv() {
+            self.seen.push(line);
+        }
+    }
+
     /// How many stderr lines seen so far contain `needle`.
     pub fn count_logged(&self, needle: &str) -> usize {
         self.seen.iter().filter(|l| l.contains(needle)).count()

@@ -87,6 +87,7 @@ fn an_index_rewritten_in_place_under_the_agent_is_survived() {
     served.set_len(0).expect("truncate in place, as cp's O_TRUNC does");
     drop(served);
     agent.wait_for_log(log_events::INDEX_REFUSED, Duration::from_secs(5)).expect("the empty file is refused");
+    agent.drain();
     let verdicts_then = agent.count_logged(&format!(" {} camera=", log_events::VERDICT));
     agent
         .wait_for_logged(&format!(" {} camera=", log_events::VERDICT), verdicts_then + 2, Duration::from_secs(20))

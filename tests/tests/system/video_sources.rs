@@ -251,6 +251,7 @@ fn a_bridge_killed_and_restarted_resumes_within_two_seconds_and_the_agent_keeps_
     assert!(kept.is_empty(), "the dead bridge's segments were removed, but {kept:?} remain");
     // The agent discards the window the dead bridge left half-done (sequence went back), and keeps windowing.
     agent.wait_for_log(log_events::STREAM_BREAK, Duration::from_secs(5)).expect("rule applied");
+    agent.drain();
     let windows_before = agent.count_logged(&format!("{} camera=", log_events::VERDICT));
     agent
         .wait_for_logged(&format!("{} camera=", log_events::VERDICT), windows_before + 1, Duration::from_secs(10))
@@ -275,6 +276,7 @@ fn an_agent_killed_and_restarted_never_blocks_the_bridge() {
     b.wait_for_logged(log_events::BRIDGE_COUNTERS, 2, Duration::from_secs(10)).expect("publishing");
     agent.child.kill().expect("SIGKILL agent");
     let _ = agent.child.wait();
+    b.drain();
     let at_kill = published(&b);
     let n = b.count_logged(log_events::BRIDGE_COUNTERS);
     b.wait_for_logged(log_events::BRIDGE_COUNTERS, n + 4, Duration::from_secs(5)).expect("the bridge keeps logging");
@@ -315,6 +317,8 @@ fn overload_is_dropped_and_counted_with_bounded_memory_and_latency() {
         worst = worst.max(v["latency"]["total_ms"].as_f64().expect("latency"));
     }
     let rss_end = rss_kb(agent.child.id());
+    // The counters written after the measurement, not an early line still queued.
+    agent.drain();
     let n = agent.count_logged(log_events::PIPELINE_COUNTERS);
     agent.wait_for_logged(log_events::PIPELINE_COUNTERS, n + 1, Duration::from_secs(5)).expect("counters");
     assert!(worst < 2000.0, "verdict latency stays bounded under overload: worst {worst:.0} ms");
@@ -550,6 +554,8 @@ fn windows_faster_than_the_encoder_are_dropped_oldest_first_with_bounded_latency
         verdicts += 1;
     }
     let rss_end = rss_kb(agent.child.id());
+    // The counters written after the measurement, not an early line still queued.
+    agent.drain();
     let n = agent.count_logged(log_events::PIPELINE_COUNTERS);
     agent.wait_for_logged(log_events::PIPELINE_COUNTERS, n + 1, Duration::from_secs(5)).expect("counters");
     let counters = agent.seen.iter().rev().find(|l| l.contains("pipeline counters")).cloned().expect("counters");
