@@ -167,6 +167,10 @@ pub struct CameraConfig {
     /// Ask the VLM about this camera's windows (when `[vlm]` is configured).
     #[serde(default = "yes")]
     pub vlm: bool,
+    /// Sampled frames between the starts of two windows: a verdict every `stride` frames instead of every N (the
+    /// index's frames per window). Default N: windows do not overlap. 1..=N; each window keeps its own frames.
+    #[serde(default)]
+    pub stride: Option<usize>,
 }
 
 fn yes() -> bool {

@@ -233,6 +233,7 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     let vlm = camera_vlm(shared, &index, &camera)?;
     drop(index);
     let n = composition.frames_per_window as usize;
+    let stride = crate::preflight::stride_for(&camera, &composition)?;
     let (frames_tx, frames_rx, dropped_frames) = drop_oldest::<Frame>(2 * n);
     // Frame by frame, each sampled frame is embedded on arrival, between intake and planner.
     let (embedded_frames_tx, embedded_frames_rx, _) = drop_oldest::<Frame>(2 * n);
@@ -275,7 +276,7 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
         threads.push(spawn_planner(
             &name,
             &shared.fatal,
-            n,
+            (n, stride),
             camera.rate_hz,
             &counters,
             embedded_frames_rx,
@@ -284,11 +285,19 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
         threads.push(spawn_frame_embedder(&name, shared, embeddings, &counters, frames_rx, embedded_frames_tx)?);
     } else {
         drop((embedded_frames_tx, embedded_frames_rx));
-        threads.push(spawn_planner(&name, &shared.fatal, n, camera.rate_hz, &counters, frames_rx, windows_tx)?);
+        threads.push(spawn_planner(
+            &name,
+            &shared.fatal,
+            (n, stride),
+            camera.rate_hz,
+            &counters,
+            frames_rx,
+            windows_tx,
+        )?);
     }
     threads.push(spawn_intake(&name, camera.rate_hz, shared, &counters, frames_tx)?);
     tracing::info!(camera = %name, operation = %camera.operation, rate_hz = camera.rate_hz,
-        frames_per_window = n, embeddings = embeddings.name(), retrieval = mode.name(), grid = %format!("{}x{}", composition.columns, composition.rows), "pipeline started");
+        frames_per_window = n, stride, embeddings = embeddings.name(), retrieval = mode.name(), grid = %format!("{}x{}", composition.columns, composition.rows), "pipeline started");
     Ok(CameraPipeline { camera: name, counters, threads })
 }
 
@@ -315,7 +324,7 @@ fn spawn_intake(
 fn spawn_planner(
     camera: &str,
     fatal: &Arc<Fatal>,
-    n: usize,
+    (n, stride): (usize, usize),
     rate_hz: f32,
     counters: &Arc<PipelineCounters>,
     frames_rx: DropOldestReceiver<Frame>,
@@ -324,7 +333,7 @@ fn spawn_planner(
     let (c, cam) = (Arc::clone(counters), camera.to_string());
     let period_ns = crate::planner::RateGate::new(rate_hz).period_ns();
     spawn("planner", camera, fatal, move || {
-        let mut asm = WindowAssembler::new(n, period_ns);
+        let mut asm = WindowAssembler::with_stride(n, stride, period_ns);
         for frame in frames_rx.iter() {
             let _busy = c.stages.planner.enter();
             let (window, brk) = asm.push(frame);

@@ -5,7 +5,10 @@
 //! to a tenth of a period early still counts, which absorbs capture jitter when the camera runs at exactly the
 //! sampling rate.
 //!
-//! Windows are tumbling (non-overlapping): N kept frames make one window. The window in progress is discarded when
+//! Windows are tumbling by default: N kept frames make one window. With a stride S < N they overlap: a window
+//! completes every S kept frames, made of the last N (the paper names the delay of waiting for N frames as its main
+//! limitation; S = 1 gives a verdict per sampled frame). Each window holds its own frames. The window in progress
+//! is discarded when
 //! the stream breaks: a gap of more than 2.5 periods between kept frames (frames lost, bridge restarted) or a
 //! sequence number that goes backwards (a new bridge process). A window is never stitched across a break.
 
@@ -81,6 +84,8 @@ pub enum Break {
 #[derive(Debug)]
 pub struct WindowAssembler {
     frames_per_window: usize,
+    /// Frames dropped from the front after each window: N for tumbling windows, fewer for overlapping ones.
+    stride: usize,
     max_gap_ns: u64,
     current: heapless::Vec<Frame, MAX_FRAMES_PER_WINDOW>,
     next_id: u64,
@@ -89,8 +94,15 @@ pub struct WindowAssembler {
 
 impl WindowAssembler {
     pub fn new(frames_per_window: usize, period_ns: u64) -> Self {
+        Self::with_stride(frames_per_window, frames_per_window, period_ns)
+    }
+
+    /// Windows of `frames_per_window` frames, one every `stride` frames (clamped to 1..=frames_per_window).
+    pub fn with_stride(frames_per_window: usize, stride: usize, period_ns: u64) -> Self {
+        let frames_per_window = frames_per_window.clamp(1, MAX_FRAMES_PER_WINDOW);
         Self {
-            frames_per_window: frames_per_window.clamp(1, MAX_FRAMES_PER_WINDOW),
+            frames_per_window,
+            stride: stride.clamp(1, frames_per_window),
             max_gap_ns: period_ns.saturating_mul(5) / 2,
             current: heapless::Vec::new(),
             next_id: 1,
@@ -122,7 +134,14 @@ impl WindowAssembler {
         if self.current.len() < self.frames_per_window {
             return (None, brk);
         }
-        let frames = std::mem::take(&mut self.current);
+        let frames = if self.stride >= self.frames_per_window {
+            std::mem::take(&mut self.current)
+        } else {
+            // The next window starts `stride` frames later and shares the rest of these (Arc'd images).
+            let window = self.current.clone();
+            self.current = self.current.iter().skip(self.stride).cloned().collect();
+            window
+        };
         let id = self.next_id;
         self.next_id += 1;
         (Some(Window { id, frames }), brk)
@@ -162,6 +181,31 @@ mod tests {
         let mut gate = RateGate::new(10.0);
         let times = [0u64, 98, 203, 297, 401, 499, 602];
         assert!(times.iter().all(|t| gate.admit(t * MS)));
+    }
+
+    #[test]
+    fn overlapping_windows_complete_every_stride_frames() {
+        let seqs = |w: &Window| w.frames.iter().map(|f| f.sequence).collect::<Vec<_>>();
+        let mut asm = WindowAssembler::with_stride(3, 1, 100 * MS);
+        let windows: Vec<Window> = (0..6u64).filter_map(|i| asm.push(frame(i, i * 100)).0).collect();
+        assert_eq!(windows.iter().map(seqs).collect::<Vec<_>>(), [[0, 1, 2], [1, 2, 3], [2, 3, 4], [3, 4, 5]]);
+        assert_eq!(windows.iter().map(|w| w.id).collect::<Vec<_>>(), [1, 2, 3, 4]);
+        let mut asm = WindowAssembler::with_stride(3, 2, 100 * MS);
+        let windows: Vec<Window> = (0..7u64).filter_map(|i| asm.push(frame(i, i * 100)).0).collect();
+        assert_eq!(windows.iter().map(seqs).collect::<Vec<_>>(), [[0, 1, 2], [2, 3, 4], [4, 5, 6]]);
+        // A break throws away the overlap too: no window spans it.
+        let mut asm = WindowAssembler::with_stride(3, 1, 100 * MS);
+        (0..3u64).for_each(|i| {
+            asm.push(frame(i, i * 100));
+        });
+        let (w, brk) = asm.push(frame(3, 900));
+        assert!(w.is_none() && brk == Some(Break::Gap));
+        let w: Vec<Window> = (4..6u64).filter_map(|i| asm.push(frame(i, 600 + i * 100)).0).collect();
+        assert_eq!(w.iter().map(seqs).collect::<Vec<_>>(), [[3, 4, 5]]);
+        // A stride beyond N is N: tumbling.
+        let mut asm = WindowAssembler::with_stride(2, 9, 100 * MS);
+        let w: Vec<Window> = (0..4u64).filter_map(|i| asm.push(frame(i, i * 100)).0).collect();
+        assert_eq!(w.iter().map(seqs).collect::<Vec<_>>(), [[0, 1], [2, 3]]);
     }
 
     #[test]

@@ -103,7 +103,9 @@ pub fn check(config: &Path, cfg: &AgentConfig, model_sha256: &str, index: &Index
         )
     })?;
     for camera in &cfg.cameras {
-        composition_for(index, camera).with_context(|| format!("{at}: [[camera]] {}", camera.name))?;
+        let composition =
+            composition_for(index, camera).with_context(|| format!("{at}: [[camera]] {}", camera.name))?;
+        stride_for(camera, &composition).with_context(|| format!("{at}: [[camera]] {}", camera.name))?;
         check_retrieval(index, camera, cfg.retrieval_of(&camera.operation).0)
             .with_context(|| format!("{at}: [operation.{}] retrieval", camera.operation))?;
         answer_template(index, &camera.operation, cfg.operations.get(&camera.operation))
@@ -115,6 +117,16 @@ pub fn check(config: &Path, cfg: &AgentConfig, model_sha256: &str, index: &Index
             .with_context(|| format!("{at}: key `vlm.token_file`"))?;
     }
     Ok(())
+}
+
+/// The camera's window stride: `stride` from its config, or the index's frames per window (tumbling windows).
+pub fn stride_for(camera: &CameraConfig, composition: &CompositionSettings) -> Result<usize> {
+    let n = composition.frames_per_window as usize;
+    match camera.stride {
+        None => Ok(n),
+        Some(s) if (1..=n).contains(&s) => Ok(s),
+        Some(s) => bail!("stride {s} must be 1..={n} (the index composes {n} frames per window at this rate)"),
+    }
 }
 
 /// Reads the config's index into the agent's own memory (see [`Index::read`]: the file may be replaced in place while

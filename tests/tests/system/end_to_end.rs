@@ -226,3 +226,37 @@ fn a_fatal_stage_error_exits_non_zero_naming_it() {
     assert!(lines.contains("a stage could not go on"), "{lines}");
     assert!(!lines.contains(log_events::AGENT_STOPPED), "not reported as a clean stop: {lines}");
 }
+
+/// Overlapping windows: with `stride = 1` a window completes at every sampled frame once the first six are in, each
+/// of the last six frames — the first one still the replayed `normal` instance exactly, the later ones sliding on.
+#[test]
+fn a_stride_of_one_gives_a_verdict_per_sampled_frame() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("fixture index");
+    let d = Deployment::new(dir.path(), "strd", &index, "threads = 2\n").expect("deployment");
+    let mut config = std::fs::read_to_string(&d.config).expect("config");
+    config.push_str("stride = 1\n"); // the [[camera]] table is the file's last
+    std::fs::write(&d.config, config).expect("write");
+    let mut agent = d.agent().expect("agent starts");
+    agent.wait_for_log("stride=1", Duration::from_secs(1)).expect("the pipeline says its stride");
+    let watch_out = dir.path().join("watch.jsonl");
+    let mut watch = d.watch(4, 60, &watch_out).expect("watch starts");
+    let _bridge = d.replay_bridge().expect("bridge");
+    assert!(watch.wait(Duration::from_secs(70)).expect("watch exits").success());
+    let verdicts = read_verdicts(&watch_out).expect("verdicts");
+    assert_eq!(verdicts.len(), 4);
+    assert_eq!(verdicts[0]["references"][0]["scenario"], SCENARIOS[0]);
+    assert!(verdicts[0]["references"][0]["distance"].as_f64().expect("distance") < 1e-4, "the first window is i0");
+    for (i, pair) in verdicts.windows(2).enumerate() {
+        let (a, b) = (&pair[0]["window"], &pair[1]["window"]);
+        assert_eq!(pair[1]["window_id"], (i + 2) as u64);
+        assert_eq!(b["frames"], 6, "every window still holds N frames");
+        let step =
+            b["first_sequence"].as_u64().expect("seq") as i64 - a["first_sequence"].as_u64().expect("seq") as i64;
+        assert!(step > 0 && step <= 2, "windows start one sampled frame apart: {a} then {b}");
+        let gap_ms = (b["end_wall_ns"].as_u64().expect("t") - a["end_wall_ns"].as_u64().expect("t")) as f64 / 1e6;
+        assert!((300.0..=500.0).contains(&gap_ms), "one window per 0.4 s sampled frame: {gap_ms:.0} ms");
+    }
+    agent.terminate().expect("SIGTERM");
+    assert!(agent.wait(Duration::from_secs(15)).expect("exits").success());
+}

@@ -126,6 +126,7 @@ fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
     let vlm =
         "[vlm]\nurl = \"http://127.0.0.1:9\"\nmodel = \"qwen2.5vl:7b\"\nca_file = \"/nonexistent/plant-ca.pem\"\n";
     for (name, config, expected) in [
+        ("stride.toml", format!("{text}stride = 7\n"), "stride 7 must be 1..=6"),
         ("ipc.toml", text.replace("ipc_prefix = \"", "ipc_prefix = \"bad/"), "ipc_prefix"),
         ("ca.toml", text.replace("[[camera]]", &format!("{vlm}[[camera]]")), "vlm.ca_file"),
         ("model.toml", text.replacen(&format!("{:?}", fixture_model()), &format!("{garbage_model:?}"), 1), "model"),
