@@ -26,6 +26,7 @@ python3 -c "import onnxruntime, onnx, numpy, faiss, threadpoolctl" 2>/dev/null |
 peer_env=(env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE)
 if [ "${1:-}" = "--smoke" ]; then
   "$transport" --sizes 640x480 --frames 20 --seconds 0.3
+  python3 bench/stride.py --bins "$CARGO_TARGET_DIR/$profile" --seconds 12
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx --rounds 2 --runs 2
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 2 --rounds 1 --runs 1
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 2000 --queries 5
@@ -33,6 +34,7 @@ if [ "${1:-}" = "--smoke" ]; then
     --dataset tests/fixtures/dataset --replay tests/fixtures/replay/pick_place --operation pick_place --rate 2.5 --windows 3
 else
   "$transport" --sizes 640x480,1280x720,1920x1080 --frames 300 --seconds 2
+  python3 bench/stride.py --bins "$CARGO_TARGET_DIR/$profile" --seconds 40
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --preset vit-b-32 --rounds 5 --runs 4
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 24 --rounds 5 --runs 4
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 10000,100000,1000000
