@@ -272,28 +272,16 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     let composite = mode != RetrievalMode::Frames;
     threads.push(spawn_embedder(&name, shared, embeddings, composite, &counters, images_rx, emb_tx)?);
     threads.push(spawn_compositor(&name, &shared.fatal, composition.clone(), &counters, windows_rx, images_tx)?);
-    if mode.needs_frames() {
-        threads.push(spawn_planner(
-            &name,
-            &shared.fatal,
-            (n, stride),
-            camera.rate_hz,
-            &counters,
-            embedded_frames_rx,
-            windows_tx,
-        )?);
-        threads.push(spawn_frame_embedder(&name, shared, embeddings, &counters, frames_rx, embedded_frames_tx)?);
+    // Frame by frame, the planner takes its frames from the frame embedder, which sits between it and the intake.
+    let (planner_rx, frame_embedder) = if mode.needs_frames() {
+        (embedded_frames_rx, Some((frames_rx, embedded_frames_tx)))
     } else {
         drop((embedded_frames_tx, embedded_frames_rx));
-        threads.push(spawn_planner(
-            &name,
-            &shared.fatal,
-            (n, stride),
-            camera.rate_hz,
-            &counters,
-            frames_rx,
-            windows_tx,
-        )?);
+        (frames_rx, None)
+    };
+    threads.push(spawn_planner(&name, &shared.fatal, (n, stride), camera.rate_hz, &counters, planner_rx, windows_tx)?);
+    if let Some((rx, tx)) = frame_embedder {
+        threads.push(spawn_frame_embedder(&name, shared, embeddings, &counters, rx, tx)?);
     }
     threads.push(spawn_intake(&name, camera.rate_hz, shared, &counters, frames_tx)?);
     tracing::info!(camera = %name, operation = %camera.operation, rate_hz = camera.rate_hz,

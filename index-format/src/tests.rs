@@ -172,17 +172,23 @@ fn every_truncation_is_an_error() {
     }
 }
 
-#[test]
-fn every_bit_flip_outside_padding_is_an_error() {
-    let bytes = small_bytes(ElementType::F16);
-    let n = u32_at(&bytes, 20) as usize;
+/// Which bytes of a file the header, the section table and the sections claim; the rest is padding.
+fn covered_bytes(bytes: &[u8]) -> Vec<bool> {
+    let n = u32_at(bytes, 20) as usize;
     let mut covered = vec![false; bytes.len()];
     covered[..64 + n * 32].iter_mut().for_each(|c| *c = true);
     for i in 0..n {
         let e = 64 + i * 32;
-        let (off, len) = (u64_at(&bytes, e + 8) as usize, u64_at(&bytes, e + 16) as usize);
+        let (off, len) = (u64_at(bytes, e + 8) as usize, u64_at(bytes, e + 16) as usize);
         covered[off..off + len].iter_mut().for_each(|c| *c = true);
     }
+    covered
+}
+
+#[test]
+fn every_bit_flip_outside_padding_is_an_error() {
+    let bytes = small_bytes(ElementType::F16);
+    let covered = covered_bytes(&bytes);
     // Reserved header bytes 44..60 are covered by the header checksum too.
     let mut flipped = 0;
     for pos in (0..bytes.len()).filter(|&p| covered[p]) {
@@ -199,14 +205,7 @@ fn every_bit_flip_outside_padding_is_an_error() {
 #[test]
 fn every_changed_padding_byte_is_found_by_check_padding() {
     let bytes = small_bytes(ElementType::F16);
-    let n = u32_at(&bytes, 20) as usize;
-    let mut covered = vec![false; bytes.len()];
-    covered[..64 + n * 32].iter_mut().for_each(|c| *c = true);
-    for i in 0..n {
-        let e = 64 + i * 32;
-        let (off, len) = (u64_at(&bytes, e + 8) as usize, u64_at(&bytes, e + 16) as usize);
-        covered[off..off + len].iter_mut().for_each(|c| *c = true);
-    }
+    let covered = covered_bytes(&bytes);
     open_bytes(&bytes).expect("sound").check_padding().expect("zero padding");
     let padding: Vec<usize> = (0..bytes.len()).filter(|&p| !covered[p]).collect();
     assert!(padding.len() > 10, "the small file has padding between its sections");

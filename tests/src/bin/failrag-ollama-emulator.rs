@@ -665,13 +665,7 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
         return Ok(true);
     }
     // Streaming: headers go out with the first chunk; chunked transfer encoding, one JSON object per line.
-    out.write_all(
-        format!(
-            "HTTP/1.1 200 OK\r\nContent-Type: application/x-ndjson\r\nDate: {}\r\nTransfer-Encoding: chunked\r\n\r\n",
-            http_date()
-        )
-        .as_bytes(),
-    )?;
+    write_stream_head(out)?;
     let interval = Duration::from_secs_f64(if fault == "stall" { emu.cli.stall } else { emu.cli.chunk_interval });
     for (i, piece) in chunks.iter().enumerate() {
         if i > 0 {
@@ -704,13 +698,7 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
 /// A 200 stream that never ends, until the client goes away: one line that never ends, or valid lines that never
 /// say `done`.
 fn endless(emu: &Emulator, out: &mut dyn Conn, input: &ChatInput, fault: &str) -> std::io::Result<bool> {
-    out.write_all(
-        format!(
-            "HTTP/1.1 200 OK\r\nContent-Type: application/x-ndjson\r\nDate: {}\r\nTransfer-Encoding: chunked\r\n\r\n",
-            http_date()
-        )
-        .as_bytes(),
-    )?;
+    write_stream_head(out)?;
     if fault == "drip" {
         let line = json!({"model": input.model, "message": {"role": "assistant", "content": "x"}, "done": false});
         for byte in format!("{line}\n").bytes().cycle() {
@@ -736,6 +724,17 @@ fn endless(emu: &Emulator, out: &mut dyn Conn, input: &ChatInput, fault: &str) -
     }
 }
 
+/// The headers of a streamed 200: NDJSON in chunked transfer encoding, as Ollama sends them.
+fn write_stream_head(out: &mut dyn Conn) -> std::io::Result<()> {
+    out.write_all(
+        format!(
+            "HTTP/1.1 200 OK\r\nContent-Type: application/x-ndjson\r\nDate: {}\r\nTransfer-Encoding: chunked\r\n\r\n",
+            http_date()
+        )
+        .as_bytes(),
+    )
+}
+
 fn write_chunk(out: &mut dyn Conn, data: &[u8]) -> std::io::Result<()> {
     out.write_all(format!("{:x}\r\n", data.len()).as_bytes())?;
     out.write_all(data)?;
@@ -746,10 +745,7 @@ fn write_chunk(out: &mut dyn Conn, data: &[u8]) -> std::io::Result<()> {
 fn send_single_or_stream(out: &mut dyn Conn, stream: bool, _chunks: &[String], done: Value) -> std::io::Result<bool> {
     if stream {
         let line = format!("{done}\n");
-        out.write_all(
-            format!("HTTP/1.1 200 OK\r\nContent-Type: application/x-ndjson\r\nDate: {}\r\nTransfer-Encoding: chunked\r\n\r\n", http_date())
-                .as_bytes(),
-        )?;
+        write_stream_head(out)?;
         write_chunk(out, line.as_bytes())?;
         write_chunk(out, b"")?;
     } else {
