@@ -48,6 +48,9 @@ pub struct AgentConfig {
     /// Per operation: the VLM prompt and, optionally, the answer template (else the index's).
     #[serde(default, rename = "operation")]
     pub operations: BTreeMap<String, OperationConfig>,
+    /// The capture store of recent windows (for `failrag-agent serve` and `index add --window`); none without it.
+    #[serde(default)]
+    pub capture: Option<crate::capture::CaptureConfig>,
 }
 
 /// `[vlm]`: the remote Ollama host and how the agent talks to it.
@@ -171,6 +174,9 @@ pub struct CameraConfig {
     /// index's frames per window). Default N: windows do not overlap. 1..=N; each window keeps its own frames.
     #[serde(default)]
     pub stride: Option<usize>,
+    /// Which windows the capture store keeps (with a `[capture]` section): `all` (default), `not-normal`, `none`.
+    #[serde(default)]
+    pub capture: crate::capture::CapturePolicy,
 }
 
 fn yes() -> bool {
@@ -233,6 +239,9 @@ impl AgentConfig {
         if let Some(d) = cfg.model_cache_dir.as_mut() {
             *d = base.join(&*d);
         }
+        if let Some(c) = cfg.capture.as_mut() {
+            c.dir = base.join(&c.dir);
+        }
         if let Some(v) = cfg.vlm.as_mut() {
             for p in [v.token_file.as_mut(), v.ca_file.as_mut()].into_iter().flatten() {
                 *p = base.join(&*p);
@@ -276,6 +285,9 @@ impl AgentConfig {
             failrag_process::check_seconds(value).map(|_| ()).map_err(|e| anyhow::anyhow!("{key}: {e}"))
         };
         seconds("stats_every_s", self.stats_every_s)?;
+        if let Some(c) = &self.capture {
+            c.validate()?;
+        }
         for (name, op) in &self.operations {
             // An operation no camera watches is a typo in a name (the camera's or the section's): its prompt and
             // template would silently never be used.

@@ -11,6 +11,7 @@
 //! on them (index build and analysis, model fetch). `ARCHITECTURE.md` walks one frame through them.
 
 pub mod analysis;
+pub mod capture;
 pub mod channel;
 pub mod compose;
 pub mod config;

@@ -137,6 +137,8 @@ pub struct Shared {
     pub vlm: Option<VlmShared>,
     /// Per operation, its retrieval mode and frames' weight (operations not listed: composite).
     pub retrieval: std::collections::BTreeMap<String, (RetrievalMode, f32)>,
+    /// The capture store's sink, when the config has a `[capture]` section.
+    pub capture: Option<Arc<crate::capture::CaptureSink>>,
 }
 
 /// The first fatal error of any stage. Recording one stops the agent, and `run` then exits with it, non-zero, so that
@@ -254,7 +256,8 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
         ..Default::default()
     });
     let name = camera.name.clone();
-    let mut threads = vec![spawn_publisher(&name, shared, &counters, verdicts_rx)?];
+    let capture = shared.capture.as_ref().filter(|c| c.wants(&name)).map(Arc::clone);
+    let mut threads = vec![spawn_publisher(&name, shared, &counters, verdicts_rx, capture.clone())?];
     if let Some(vlm) = vlm.clone() {
         threads.push(spawn_vlm(&name, shared, vlm, &counters, jobs_rx, Arc::clone(&verdicts_tx))?);
     } else {
@@ -267,6 +270,8 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
         vlm,
         mode,
         frames_weight,
+        composition: composition.clone(),
+        capture,
     };
     threads.push(spawn_retriever(retriever, shared, &counters, emb_rx, verdicts_tx, jobs_tx)?);
     let composite = mode != RetrievalMode::Frames;
@@ -429,6 +434,9 @@ struct Retriever {
     vlm: Option<CameraVlm>,
     mode: RetrievalMode,
     frames_weight: f32,
+    composition: CompositionSettings,
+    /// Where the window's images go for review, if this camera's windows are captured.
+    capture: Option<Arc<crate::capture::CaptureSink>>,
 }
 
 /// Stage 5: the nearest references, the retrieval-only verdict (revision 1), and with a VLM the job for stage 5b.
@@ -488,6 +496,10 @@ fn spawn_retriever(
                     continue;
                 }
             };
+            if let Some(sink) = &r.capture {
+                // Before the verdict is sent: the store then knows the window when its first revision comes.
+                sink.send(capture_event(&r, &index, &embedded, &verdict));
+            }
             let Some(vlm) = r.vlm.as_ref() else {
                 verdicts_tx.send((verdict, last_capture_mono_ns));
                 continue;
@@ -557,6 +569,7 @@ fn spawn_publisher(
     shared: &Shared,
     counters: &Arc<PipelineCounters>,
     verdicts_rx: DropOldestReceiver<Outgoing>,
+    capture: Option<Arc<crate::capture::CaptureSink>>,
 ) -> Result<Stage> {
     let (ipc, c, cam) = (shared.ipc.clone(), Arc::clone(counters), camera.to_string());
     let fatal = Arc::clone(&shared.fatal);
@@ -588,6 +601,9 @@ fn spawn_publisher(
                         mode = ?verdict.mode, status = ?verdict.overall_status, vlm, nearest,
                         distance = verdict.references.first().map(|r| r.distance).unwrap_or(f32::NAN),
                         total_ms = verdict.latency.total_ms, "{}", failrag_process::log_events::VERDICT);
+                    if let Some(sink) = &capture {
+                        sink.send(crate::capture::CaptureEvent::Revision(Box::new(verdict)));
+                    }
                 }
                 Err(e) => {
                     c.stage_errors.fetch_add(1, Ordering::Relaxed);
@@ -596,6 +612,34 @@ fn spawn_publisher(
             }
         }
     })
+}
+
+/// A window's images and identity for the capture store (the frames are shared, the composite copied: the VLM stage
+/// takes the original).
+fn capture_event(r: &Retriever, index: &Index, embedded: &Embedded, verdict: &Verdict) -> crate::capture::CaptureEvent {
+    use crate::capture::{CaptureEvent, CapturedFrame, CapturedMeta, WindowCapture};
+    let window = &embedded.composed.window;
+    let meta = CapturedMeta {
+        camera: r.camera.name.clone(),
+        operation: r.camera.operation.clone(),
+        rate_hz: r.camera.rate_hz,
+        window_id: window.id,
+        start_wall_ns: verdict.window.start_wall_ns,
+        end_wall_ns: verdict.window.end_wall_ns,
+        frames: window
+            .frames
+            .iter()
+            .map(|f| CapturedFrame { sequence: f.sequence, capture_wall_ns: f.capture_wall_ns })
+            .collect(),
+        composition: r.composition.clone(),
+        model_sha256: r.model.sha256.clone(),
+        index_content_id: index.content_id(),
+    };
+    CaptureEvent::Window(Box::new(WindowCapture {
+        meta,
+        composite: embedded.composed.image.clone(),
+        frames: window.frames.iter().map(|f| Arc::clone(&f.image)).collect(),
+    }))
 }
 
 /// The references' thumbnails and answers, copied out of the index so that a replaced index cannot change them

@@ -630,3 +630,54 @@ fn non_finite_elements_are_refused_and_overflowing_queries_find_nothing() {
     }
     assert!(idx.search(&huge, 4, Metric::Cosine, &SearchFilter::default()).is_empty());
 }
+
+/// `index add | remove` copy entries instead of re-embedding them: a copy of every entry of an index (f32 and f16,
+/// with frame vectors, thumbnails and per-rate settings) is the same file byte for byte, and a copy with one entry
+/// left out and one added holds exactly the others, unchanged.
+#[test]
+fn copied_entries_are_bit_exact() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for element in [ElementType::F32, ElementType::F16] {
+        let src = dir.path().join(format!("src-{}.fidx", element.name()));
+        let e = |i: usize| {
+            let mut v = vec![0.1f32; 4];
+            v[i % 4] = 0.7 + i as f32 * 0.013;
+            v
+        };
+        let mut w = IndexWriter::create(&src, model(4), operations(), element)
+            .expect("create")
+            .with_settings(per_rate_settings())
+            .expect("settings");
+        w.push_with_frames(record("pick", "a", 2.0), &e(0), &[e(1), e(2)], Some(&[0xFF, 0xD8, 1, 0xFF, 0xD9]))
+            .expect("push");
+        w.push(record("pick", "b", 2.0), &e(1), None).expect("push");
+        w.push_with_frames(record("place", "c", 0.5), &e(2), &[e(3), e(0)], Some(&[0xFF, 0xD8, 2, 0xFF, 0xD9]))
+            .expect("push");
+        w.finish().expect("finish");
+        let source = Index::open(&src).expect("open");
+
+        let whole = dir.path().join("whole.fidx");
+        let mut w = IndexWriter::like(&source, &whole).expect("like");
+        (0..source.len()).for_each(|i| w.copy_entry(&source, i).expect("copy"));
+        w.finish().expect("finish");
+        assert_eq!(std::fs::read(&whole).expect("read"), std::fs::read(&src).expect("read"), "{element:?}");
+
+        let edited = dir.path().join("edited.fidx");
+        let mut w = IndexWriter::like(&source, &edited).expect("like");
+        w.copy_entry(&source, 0).expect("copy");
+        w.copy_entry(&source, 2).expect("copy");
+        w.push(record("pick", "new", 2.0), &e(3), None).expect("push");
+        assert!(matches!(w.copy_entry(&source, 9), Err(WriteError::NoSuchEntry(9))));
+        w.finish().expect("finish");
+        let out = Index::open(&edited).expect("open");
+        assert_eq!(out.len(), 3);
+        for (new, old) in [(0, 0), (1, 2)] {
+            assert_eq!(out.records()[new], source.records()[old]);
+            assert_eq!(out.vector(new), source.vector(old));
+            assert_eq!(out.thumbnail(new), source.thumbnail(old));
+            assert_eq!(out.frame_count(new), source.frame_count(old));
+        }
+        assert_eq!(out.settings(), source.settings());
+        assert_eq!(out.records()[2].scenario, "new");
+    }
+}

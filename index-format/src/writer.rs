@@ -4,6 +4,7 @@
 //! order give the same bytes.
 
 use crate::format::*;
+use crate::reader::{Index, Vectors};
 use std::fs::{self, File};
 use std::io::{self, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -29,6 +30,8 @@ pub enum WriteError {
     FrameVector { entry: usize, frame: usize, got: usize, expected: usize },
     #[error("the index has no entries")]
     Empty,
+    #[error("the source index has no entry {0}")]
+    NoSuchEntry(usize),
     #[error("cannot encode a section: {0}")]
     Encode(#[from] postcard::Error),
     #[error("writing {path}: {source}")]
@@ -182,6 +185,32 @@ impl IndexWriter {
         }
         self.settings = settings;
         Ok(self)
+    }
+
+    /// A new index for `target` with `source`'s model, operations, settings and element type: the start of a copy
+    /// with entries added or taken out (`failrag-agent index add | remove`).
+    pub fn like(source: &Index, target: &Path) -> Result<Self, WriteError> {
+        let meta = source.meta();
+        Self::create(target, meta.model.clone(), meta.operations.clone(), source.element_type())?
+            .with_settings(source.settings().clone())
+    }
+
+    /// Appends entry `i` of `source` as it is stored there: record, vector, frame vectors and thumbnail, nothing
+    /// re-embedded. f16 values widen to f32 and round back to the same f16, so the copy is bit-exact.
+    pub fn copy_entry(&mut self, source: &Index, i: usize) -> Result<(), WriteError> {
+        let record = source.records().get(i).cloned().ok_or(WriteError::NoSuchEntry(i))?;
+        let vector = source.vector(i).ok_or(WriteError::NoSuchEntry(i))?;
+        let frames: Vec<Vec<f32>> = match source.frame_vectors(i) {
+            Some(v) => {
+                let widened: Vec<f32> = match v {
+                    Vectors::F32(v) => v.to_vec(),
+                    Vectors::F16(v) => v.iter().map(|h| h.to_f32()).collect(),
+                };
+                widened.chunks(source.dimension().max(1)).map(<[f32]>::to_vec).collect()
+            }
+            None => Vec::new(),
+        };
+        self.push_with_frames(record, &vector, &frames, source.thumbnail(i))
     }
 
     pub fn dimension(&self) -> usize {

@@ -157,7 +157,7 @@ pub struct Reference {
 }
 
 /// When the window was captured.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct WindowSpan {
     pub start_wall_ns: u64,
     pub end_wall_ns: u64,
@@ -180,7 +180,7 @@ pub struct StageLatencies {
 
 /// Which embedding model produced the query. The contract's own type, versioned with the verdict body (the agent
 /// fills it from the index's record of the model, which has its own versioning rules).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ModelIdentity {
     /// File name of the model, for people.
     pub name: String,
@@ -192,7 +192,7 @@ pub struct ModelIdentity {
 }
 
 /// Which index answered.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct IndexIdentity {
     pub path: String,
     /// CRC-32 of the index's vector section, as hex; changes whenever the content does.

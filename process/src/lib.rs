@@ -247,6 +247,12 @@ pub mod log_events {
     pub const WATCHING: &str = "watching verdicts";
     /// A stage is wedged (or the intake stopped turning): the agent stops feeding systemd's watchdog.
     pub const WATCHDOG_STARVED: &str = "watchdog starved";
+    /// Captured windows cannot be written (disk full or failing): they are dropped, verdicts are not.
+    pub const CAPTURE_FAILING: &str = "capture store failing, windows dropped";
+    /// The capture store writes again (field: failed, the captures lost meanwhile).
+    pub const CAPTURE_RECOVERED: &str = "capture store writing again";
+    /// `failrag-agent serve` listens (field: address).
+    pub const SERVING: &str = "review page serving";
 }
 
 #[cfg(test)]

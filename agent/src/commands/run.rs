@@ -90,6 +90,15 @@ pub fn run(args: RunArgs) -> Result<()> {
         host::spawn_monitor(Arc::clone(&v.host), Arc::clone(&stop)).context("starting the VLM monitor")?;
     }
     let host = vlm.as_ref().map(|v| Arc::clone(&v.host));
+    let (capture_sink, capture_writer) = match &cfg.capture {
+        Some(c) => {
+            let policies = cfg.cameras.iter().map(|cam| (cam.name.clone(), cam.capture)).collect();
+            let (sink, writer) = failrag_agent::capture::start(c, policies)
+                .with_context(|| format!("{}: section [capture]", config_path.display()))?;
+            (Some(sink), Some(writer))
+        }
+        None => (None, None),
+    };
     let shared = pipeline::Shared {
         embedder: Arc::new(embedder),
         index: slot,
@@ -98,6 +107,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         fatal: Arc::new(pipeline::Fatal::new(Arc::clone(&stop))),
         vlm,
         retrieval: cfg.operations.iter().map(|(name, o)| (name.clone(), (o.retrieval, o.frames_weight))).collect(),
+        capture: capture_sink,
     };
     let mut pipelines = Vec::new();
     for camera in &cfg.cameras {
@@ -111,13 +121,22 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
     }
     tracing::info!(cameras = pipelines.len(), "{}", failrag_process::log_events::AGENT_RUNNING);
-    supervise(&cfg, &pipelines, host.as_deref(), &mut reloader, &stop, &reload);
+    let capture_counters = capture_writer.as_ref().map(|w| Arc::clone(&w.counters));
+    supervise(&cfg, &pipelines, host.as_deref(), capture_counters.as_deref(), &mut reloader, (&stop, &reload));
     tracing::info!("stop requested; finishing windows in flight");
     sd_notify::stopping();
     for p in &pipelines {
         p.log_counters();
     }
     pipelines.into_iter().for_each(CameraPipeline::join);
+    // The pipelines' sinks are gone with their threads; this last one ends the writer after its queue.
+    drop(shared.capture);
+    if let Some(w) = capture_writer {
+        if w.handle.join().is_err() {
+            tracing::error!("the capture thread panicked");
+        }
+        log_capture(&w.counters);
+    }
     if let Some(why) = shared.fatal.first() {
         anyhow::bail!("a stage could not go on: {why}");
     }
@@ -131,9 +150,9 @@ fn supervise(
     cfg: &AgentConfig,
     pipelines: &[CameraPipeline],
     host: Option<&VlmHost>,
+    capture: Option<&failrag_agent::capture::CaptureCounters>,
     reloader: &mut IndexReloader,
-    stop: &std::sync::atomic::AtomicBool,
-    reload: &std::sync::atomic::AtomicBool,
+    (stop, reload): (&std::sync::atomic::AtomicBool, &std::sync::atomic::AtomicBool),
 ) {
     let started = Instant::now();
     let status = || {
@@ -187,8 +206,23 @@ fn supervise(
         if last_stats.elapsed() >= stats_every {
             last_stats = Instant::now();
             pipelines.iter().for_each(CameraPipeline::log_counters);
+            capture.into_iter().for_each(log_capture);
         }
     }
+}
+
+fn log_capture(c: &failrag_agent::capture::CaptureCounters) {
+    let r = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    tracing::info!(
+        windows = r(&c.windows),
+        bytes = r(&c.bytes),
+        written = r(&c.windows_written),
+        revisions = r(&c.revisions_written),
+        evicted = r(&c.evicted),
+        failed = r(&c.failed),
+        dropped = r(&c.dropped),
+        "capture counters"
+    );
 }
 
 /// The VLM host of a config with a `[vlm]` section: the client, its token, and the context budget of the largest
