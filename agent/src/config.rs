@@ -51,6 +51,10 @@ pub struct AgentConfig {
     /// The capture store of recent windows (for `failrag-agent serve` and `index add --window`); none without it.
     #[serde(default)]
     pub capture: Option<crate::capture::CaptureConfig>,
+    /// The labelled dataset folder the index was built from: examples taught with `index add --config` and the
+    /// review page are written into it too, so a later full `index build` contains them.
+    #[serde(default)]
+    pub dataset: Option<PathBuf>,
 }
 
 /// `[vlm]`: the remote Ollama host and how the agent talks to it.
@@ -241,6 +245,9 @@ impl AgentConfig {
         }
         if let Some(c) = cfg.capture.as_mut() {
             c.dir = base.join(&c.dir);
+        }
+        if let Some(d) = cfg.dataset.as_mut() {
+            *d = base.join(&*d);
         }
         if let Some(v) = cfg.vlm.as_mut() {
             for p in [v.token_file.as_mut(), v.ca_file.as_mut()].into_iter().flatten() {

@@ -31,5 +31,6 @@ pub mod retrieve;
 mod splitmix;
 pub mod stage_clock;
 pub mod synth;
+pub mod teach;
 pub mod vlm_stage;
 pub mod watch;

@@ -463,3 +463,39 @@ pub fn skip(reason: &str) {
     }
     eprintln!("SKIPPED: {reason}");
 }
+
+/// Copies a folder tree (a dataset, so that a test can edit its copy).
+pub fn copy_dir(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to)?;
+    for entry in std::fs::read_dir(from)? {
+        let entry = entry?;
+        let target = to.join(entry.file_name());
+        if entry.file_type()?.is_dir() {
+            copy_dir(&entry.path(), &target)?;
+        } else {
+            std::fs::copy(entry.path(), &target)?;
+        }
+    }
+    Ok(())
+}
+
+/// The bundled dataset copied to `dir/dataset` without scenario `left_out`, and its index at `dir/taught.fidx`: the
+/// start of a test that teaches the agent `left_out`.
+pub fn dataset_without(dir: &Path, left_out: &str) -> Result<(PathBuf, PathBuf)> {
+    let dataset = dir.join("dataset");
+    copy_dir(&workspace_root().join("tests/fixtures/dataset"), &dataset)?;
+    std::fs::remove_dir_all(dataset.join("pick_place").join(left_out))?;
+    let index = dir.join("taught.fidx");
+    build_index(&dataset, &index, &[])?;
+    Ok((dataset, index))
+}
+
+/// `failrag-agent ARGS…`, its status and its stdout and stderr as text.
+pub fn agent_cli(args: &[&std::ffi::OsStr]) -> Result<(bool, String, String)> {
+    let out = Command::new(binary("failrag-agent")?).args(args).output()?;
+    Ok((
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    ))
+}

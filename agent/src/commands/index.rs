@@ -1,10 +1,13 @@
-//! `failrag-agent index build | inspect | verify | query | separability`: the `.fidx` embedding index.
+//! `failrag-agent index build | add | remove | inspect | verify | query | separability`: the `.fidx` embedding index.
 
 use anyhow::{bail, Context, Result};
 use failrag_agent::analysis;
+use failrag_agent::capture::StoredWindow;
 use failrag_agent::compose::compose;
+use failrag_agent::config::AgentConfig;
 use failrag_agent::dataset::{build_index, Dataset};
 use failrag_agent::embedder::load_encoder;
+use failrag_agent::teach::{self, Addition, Selector, Source};
 use failrag_clip::LoadOptions;
 use failrag_index::Index;
 use failrag_vlm::AnswerTemplate;
@@ -35,6 +38,58 @@ pub enum IndexCommand {
         /// N times the embeddings, and N forward passes per instance to build.
         #[arg(long)]
         frame_vectors: bool,
+    },
+    /// Teach a new example without a rebuild: embed one window of the capture store (or one dataset-layout
+    /// instance) and write the index anew with it, the old entries copied as they are. A running agent takes the new
+    /// file over between two windows. Refused: another model or composition, an unknown operation or rate, a ground
+    /// truth that does not fit the operation's template.
+    Add {
+        #[command(flatten)]
+        target: Target,
+        /// A captured window, as CAMERA/KEY (the review page and the capture folder name it; KEY looks like
+        /// 1765895412345-17).
+        #[arg(long, conflicts_with = "instance", required_unless_present = "instance")]
+        window: Option<String>,
+        /// The capture folder (default: the config's [capture] dir).
+        #[arg(long)]
+        capture_dir: Option<PathBuf>,
+        /// A dataset-layout instance instead: a folder of frames or one composed image (needs --operation and --rate).
+        #[arg(long, requires_all = ["operation", "rate"])]
+        instance: Option<PathBuf>,
+        #[arg(long)]
+        operation: Option<String>,
+        #[arg(long)]
+        rate: Option<f32>,
+        /// The scenario the example shows: one the index has, or a new one (then --answer is needed).
+        #[arg(long)]
+        scenario: String,
+        /// The operation's template filled in for this scenario (JSON file); default: the scenario's ground truth in
+        /// the index.
+        #[arg(long)]
+        answer: Option<PathBuf>,
+        /// The instance's name (default: CAMERA-KEY, or the instance's file name).
+        #[arg(long)]
+        name: Option<String>,
+        /// ONNX image encoder (default: the config's `model`); must be the index's model.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+    /// Take one entry out of an index (written anew, the others copied; a running agent takes it over).
+    Remove {
+        #[command(flatten)]
+        target: Target,
+        /// The entry's number (as `index query` and verdicts give it).
+        #[arg(long, conflicts_with_all = ["operation", "scenario", "instance"], required_unless_present = "instance")]
+        entry: Option<usize>,
+        /// Or the entry by name: operation, scenario and instance.
+        #[arg(long, requires_all = ["scenario", "instance"])]
+        operation: Option<String>,
+        #[arg(long, requires = "instance")]
+        scenario: Option<String>,
+        #[arg(long, requires = "operation")]
+        instance: Option<String>,
     },
     /// Print an index's header, model identity, sizes and entry counts per operation, scenario and rate.
     Inspect {
@@ -80,8 +135,125 @@ pub enum IndexCommand {
     },
 }
 
+/// The index `add` and `remove` rewrite, and the dataset folder they keep in step.
+#[derive(clap::Args, Debug)]
+pub struct Target {
+    /// The index (default: the config's `index`).
+    index: Option<PathBuf>,
+    /// The agent's config: the index, model, capture folder and dataset it names are the defaults.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The dataset folder to write the instance into (or take it out of) as well, so a later full build agrees
+    /// (default: the config's `dataset`).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Print what was done as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+impl Target {
+    fn resolve(&self) -> Result<(PathBuf, Option<PathBuf>, Option<AgentConfig>)> {
+        let cfg = self.config.as_deref().map(AgentConfig::load).transpose()?;
+        let index = match (&self.index, &cfg) {
+            (Some(i), _) => i.clone(),
+            (None, Some(c)) => c.index.clone(),
+            (None, None) => bail!("name the index, or give --config"),
+        };
+        let dataset = self.dataset.clone().or_else(|| cfg.as_ref().and_then(|c| c.dataset.clone()));
+        Ok((index, dataset, cfg))
+    }
+
+    fn print(&self, value: &impl serde::Serialize, text: String) -> Result<()> {
+        if self.json {
+            println!("{}", serde_json::to_string(value)?);
+        } else {
+            println!("{text}");
+        }
+        Ok(())
+    }
+}
+
+/// `CAMERA/KEY` of a captured window.
+fn split_window(id: &str) -> Result<(&str, &str)> {
+    id.split_once('/').with_context(|| format!("--window {id:?}: give CAMERA/KEY, e.g. cell1/1765895412345-17"))
+}
+
 pub fn run(cmd: IndexCommand) -> Result<()> {
     match cmd {
+        IndexCommand::Add {
+            target,
+            window,
+            capture_dir,
+            instance,
+            operation,
+            rate,
+            scenario,
+            answer,
+            name,
+            model,
+            threads,
+        } => {
+            let (index, dataset, cfg) = target.resolve()?;
+            let source = match (window, instance) {
+                (Some(w), _) => {
+                    let (camera, key) = split_window(&w)?;
+                    let store = capture_dir
+                        .or_else(|| cfg.as_ref().and_then(|c| c.capture.as_ref().map(|c| c.dir.clone())))
+                        .context("a --window needs the capture folder: --capture-dir, or a --config with [capture]")?;
+                    Source::Window(StoredWindow::read(&store, camera, key)?)
+                }
+                (None, Some(path)) => Source::Instance {
+                    path,
+                    operation: operation.context("--instance needs --operation")?,
+                    rate_hz: rate.context("--instance needs --rate")?,
+                },
+                (None, None) => bail!("give --window CAMERA/KEY or --instance PATH"),
+            };
+            let answer_json = match &answer {
+                Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
+                None => None,
+            };
+            let model = model.or_else(|| cfg.as_ref().map(|c| c.model.clone())).context("give --model or --config")?;
+            let embedder = load_encoder(&model, threads, &LoadOptions::default())?;
+            let addition = Addition { source, scenario, answer_json, instance: name, dataset };
+            let added = teach::add(&index, &embedder, &addition)?;
+            let text = format!(
+                "{}: entry {} added ({}/{}/{} at {} Hz{}), {} entries, content id {}",
+                index.display(),
+                added.entry,
+                added.operation,
+                added.scenario,
+                added.instance,
+                added.rate_hz,
+                if added.new_scenario { ", a new scenario" } else { "" },
+                added.entries,
+                added.content_id
+            );
+            target.print(&added, text)
+        }
+        IndexCommand::Remove { target, entry, operation, scenario, instance } => {
+            let (index, dataset, _) = target.resolve()?;
+            let selector = match (entry, operation, scenario, instance) {
+                (Some(e), ..) => Selector::Entry(e),
+                (None, Some(operation), Some(scenario), Some(instance)) => {
+                    Selector::Named { operation, scenario, instance }
+                }
+                _ => bail!("give --entry N, or --operation, --scenario and --instance"),
+            };
+            let removed = teach::remove(&index, &selector, dataset.as_deref())?;
+            let r = &removed.record;
+            let text = format!(
+                "{}: {}/{}/{} removed, {} entries, content id {}",
+                index.display(),
+                r.operation,
+                r.scenario,
+                r.instance,
+                removed.entries,
+                removed.content_id
+            );
+            target.print(&removed, text)
+        }
         IndexCommand::Build { dataset, model, out, threads, f16, embeddings, frame_vectors } => {
             if out.extension().and_then(|e| e.to_str()) != Some("fidx") {
                 bail!("index files end in .fidx: {}", out.display());

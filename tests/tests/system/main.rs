@@ -9,5 +9,6 @@ mod index_cli;
 mod malformed_frames;
 mod model_fetch;
 mod systemd;
+mod teach;
 mod video_sources;
 mod vlm;
