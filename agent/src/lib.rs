@@ -28,6 +28,7 @@ pub mod preflight;
 pub mod publish;
 pub mod reload;
 pub mod retrieve;
+pub mod serve;
 mod splitmix;
 pub mod stage_clock;
 pub mod synth;

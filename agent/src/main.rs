@@ -5,7 +5,7 @@ mod commands;
 use clap::{Parser, Subcommand};
 use commands::{
     config::ConfigCommand, dataset::DatasetCommand, eval::EvalArgs, index::IndexCommand, model::ModelCommand,
-    run::RunArgs, watch::WatchArgs,
+    run::RunArgs, serve::ServeArgs, watch::WatchArgs,
 };
 use std::process::ExitCode;
 
@@ -36,6 +36,8 @@ enum Command {
     /// Make datasets: `dataset synth` renders the paper's five operations as a synthetic robot-cell dataset.
     #[command(subcommand)]
     Dataset(DatasetCommand),
+    /// The local review page: live verdicts, recent windows, and labels that teach the agent a new failure.
+    Serve(ServeArgs),
     /// Check a config file, or print a documented example.
     #[command(subcommand)]
     Config(ConfigCommand),
@@ -50,6 +52,7 @@ fn main() -> ExitCode {
         Command::Watch(args) => commands::watch::run(args),
         Command::Model(cmd) => commands::model::run(cmd),
         Command::Config(cmd) => commands::config::run(cmd),
+        Command::Serve(args) => commands::serve::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Dataset(cmd) => commands::dataset::run(cmd),
     };

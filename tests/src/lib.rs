@@ -1,5 +1,7 @@
 //! Helpers for tests that run the real `failrag-camera-bridge` and `failrag-agent` processes.
 
+pub mod browser;
+
 use anyhow::{bail, Context, Result};
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

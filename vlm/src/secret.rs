@@ -1,4 +1,4 @@
-//! The VLM bearer token: read from a file or a systemd credential, never from the command line, never logged.
+//! Bearer tokens (the VLM host's, the review page's): read from a file or a systemd credential, never from the command line, never logged.
 
 use std::path::Path;
 
@@ -10,21 +10,26 @@ impl Secret {
     /// Reads the first line of `path` (surrounding whitespace removed).
     pub fn from_file(path: &Path) -> Result<Self, String> {
         let text =
-            std::fs::read_to_string(path).map_err(|e| format!("reading the VLM token file {}: {e}", path.display()))?;
+            std::fs::read_to_string(path).map_err(|e| format!("reading the token file {}: {e}", path.display()))?;
         let token = text.lines().next().unwrap_or("").trim().to_string();
         if token.is_empty() {
-            return Err(format!("the VLM token file {} is empty", path.display()));
+            return Err(format!("the token file {} is empty", path.display()));
         }
         if token.bytes().any(|b| b.is_ascii_control() || b == b' ') {
-            return Err(format!("the VLM token in {} contains spaces or control characters", path.display()));
+            return Err(format!("the token in {} contains spaces or control characters", path.display()));
         }
         Ok(Self(token))
     }
 
     /// The token of systemd's `LoadCredential=ollama-token:…`, if the unit passes one.
     pub fn from_credentials() -> Option<Result<Self, String>> {
+        Self::from_credential("ollama-token")
+    }
+
+    /// The systemd credential `name` (`LoadCredential=name:…`), if the unit passes one.
+    pub fn from_credential(name: &str) -> Option<Result<Self, String>> {
         let dir = std::env::var_os("CREDENTIALS_DIRECTORY")?;
-        let path = Path::new(&dir).join("ollama-token");
+        let path = Path::new(&dir).join(name);
         path.is_file().then(|| Self::from_file(&path))
     }
 

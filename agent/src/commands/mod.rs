@@ -1,5 +1,5 @@
 //! The agent binary's subcommands, one file each: `run`, `index`, `model`, `config`, `eval`, `watch`,
-//! `dataset`.
+//! `dataset`, `serve`.
 
 pub mod config;
 pub mod dataset;
@@ -7,6 +7,7 @@ pub mod eval;
 pub mod index;
 pub mod model;
 pub mod run;
+pub mod serve;
 pub mod watch;
 
 /// A progress bar for long work, labelled `what`, with a message slot and an ETA; hidden when stderr is no terminal.

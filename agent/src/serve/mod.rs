@@ -1,0 +1,496 @@
+//! `failrag-agent serve`: the review page beside the agent. A verdict client (it subscribes like any other and adds
+//! nothing to the agent's hot path) that shows each camera's latest verdict live, the captured windows and their
+//! references, and teaches the agent a window it got wrong (`crate::teach::add`, the same code as `index add`).
+//!
+//! Routes: `GET /` (cameras and history), `/card/<camera>` (one card, for the live update), `/events` (server-sent
+//! events), `/window/<camera>/<key>`, `/capture/<camera>/<key>/<file>`, `/reference/<entry>.jpg`, `/healthz`;
+//! `POST /window/<camera>/<key>/label`.
+//!
+//! Access: on a loopback address the page needs no token, but every request must name that address as its `Host`
+//! (a page elsewhere cannot reach it by DNS rebinding) and a form post must come from the page itself (`Origin`).
+//! On any other address a token is required: `Authorization: Bearer`, or `?token=` once, which sets a cookie.
+
+mod live;
+pub mod page;
+
+use crate::capture::{self, StoredWindow};
+use crate::config::AgentConfig;
+use crate::teach::{self, Addition, Source};
+use anyhow::{bail, Context, Result};
+use failrag_index::Index;
+use failrag_vlm::secret::Secret;
+use live::{Hub, Latest};
+use std::io::Write;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tiny_http::{Header, Method, Request, Response};
+
+/// Requests served at once; more get 503 (each holds a thread; event streams are capped separately).
+const MAX_CONNECTIONS: usize = 48;
+/// Largest form body accepted (the answer JSON of a new scenario).
+const MAX_FORM_BYTES: u64 = 256 * 1024;
+/// Windows listed in a camera's history.
+const HISTORY: usize = 60;
+
+pub struct ServeOptions {
+    pub config_path: PathBuf,
+    pub listen: SocketAddr,
+    /// Required (and only then used) when `listen` is not a loopback address.
+    pub token: Option<Secret>,
+}
+
+/// The index as last read, re-read when its file changes (by rename: `index add` and rebuilds).
+struct IndexView {
+    stamp: Option<(u64, u64, i64)>,
+    index: Option<Arc<Index>>,
+}
+
+struct App {
+    cfg: AgentConfig,
+    latest: Arc<Latest>,
+    hub: Arc<Hub>,
+    index: Mutex<IndexView>,
+    /// Loaded with the first label (the page alone needs no model).
+    embedder: Mutex<Option<failrag_clip::ClipEncoder>>,
+    token: Option<Secret>,
+    listen: SocketAddr,
+    stop: Arc<AtomicBool>,
+}
+
+/// Runs the page until `stop`.
+pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
+    let cfg = AgentConfig::load(&opts.config_path)?;
+    let loopback = opts.listen.ip().is_loopback();
+    if !loopback && opts.token.is_none() {
+        bail!(
+            "{} is not a loopback address: the page then needs a token (--token-file, or a systemd credential named serve-token)",
+            opts.listen
+        );
+    }
+    let server =
+        tiny_http::Server::http(opts.listen).map_err(|e| anyhow::anyhow!("listening on {}: {e}", opts.listen))?;
+    let listen = server.server_addr().to_ip().context("not an IP listener")?;
+    let cameras: Vec<String> = cfg.cameras.iter().map(|c| c.name.clone()).collect();
+    let app = Arc::new(App {
+        latest: Arc::new(Mutex::new(Default::default())),
+        hub: Arc::new(Hub::default()),
+        index: Mutex::new(IndexView { stamp: None, index: None }),
+        embedder: Mutex::new(None),
+        token: if loopback { None } else { opts.token },
+        listen,
+        stop: Arc::clone(&stop),
+        cfg,
+    });
+    let subscribers = live::spawn_subscribers(&cameras, app.cfg.ipc_prefix.as_deref(), &app.latest, &app.hub, &stop)?;
+    if app.token.is_some() {
+        tracing::warn!(address = %listen, "not a loopback address: every request needs the token");
+    }
+    if app.cfg.capture.is_none() {
+        tracing::warn!("the config has no [capture] section: the page shows live verdicts only, nothing to label");
+    }
+    tracing::info!(address = %listen, url = %format!("http://{listen}/"), cameras = cameras.len(),
+        "{}", failrag_process::log_events::SERVING);
+    failrag_process::sd_notify::ready(&format!("serving http://{listen}/"));
+    let active = Arc::new(AtomicUsize::new(0));
+    while !stop.load(Ordering::Relaxed) {
+        let request = match server.recv_timeout(Duration::from_millis(200)) {
+            Ok(Some(r)) => r,
+            Ok(None) => continue,
+            Err(e) => {
+                tracing::warn!("accepting a connection failed: {e}");
+                continue;
+            }
+        };
+        if active.fetch_add(1, Ordering::Relaxed) >= MAX_CONNECTIONS {
+            active.fetch_sub(1, Ordering::Relaxed);
+            let _ = request.respond(text(503, "too many connections"));
+            continue;
+        }
+        let (app, active) = (Arc::clone(&app), Arc::clone(&active));
+        let spawned = std::thread::Builder::new().name("serve-request".into()).spawn(move || {
+            handle(&app, request);
+            active.fetch_sub(1, Ordering::Relaxed);
+        });
+        if let Err(e) = spawned {
+            tracing::warn!("no thread for a request: {e}");
+        }
+    }
+    subscribers.into_iter().for_each(|t| {
+        let _ = t.join();
+    });
+    Ok(())
+}
+
+type Reply = Response<std::io::Cursor<Vec<u8>>>;
+
+fn header(name: &str, value: &str) -> Header {
+    // Names and values here are ASCII built by this module; a failure would be a bug, answered without the header.
+    Header::from_bytes(name.as_bytes(), value.as_bytes()).unwrap_or_else(|_| {
+        Header::from_bytes(&b"X-Invalid-Header"[..], &b"1"[..]).unwrap_or_else(|_| unreachable!("a fixed header"))
+    })
+}
+
+fn with_common(r: Reply, content_type: &str) -> Reply {
+    r.with_header(header("Content-Type", content_type))
+        .with_header(header("Cache-Control", "no-store"))
+        .with_header(header("X-Content-Type-Options", "nosniff"))
+        .with_header(header("Content-Security-Policy", "default-src 'self'; script-src 'unsafe-inline' 'self'; style-src 'unsafe-inline'; img-src 'self'; frame-ancestors 'none'"))
+        .with_header(header("Referrer-Policy", "same-origin"))
+}
+
+fn text(status: u16, body: &str) -> Reply {
+    with_common(Response::from_string(body).with_status_code(status), "text/plain; charset=utf-8")
+}
+
+fn html(body: String) -> Reply {
+    with_common(Response::from_data(body.into_bytes()), "text/html; charset=utf-8")
+}
+
+fn bytes(data: Vec<u8>, content_type: &str) -> Reply {
+    with_common(Response::from_data(data), content_type)
+}
+
+fn header_value<'a>(request: &'a Request, name: &'static str) -> Option<&'a str> {
+    request.headers().iter().find(|h| h.field.equiv(name)).map(|h| h.value.as_str())
+}
+
+/// Compares in time independent of where the first difference is.
+fn same_secret(a: &str, b: &str) -> bool {
+    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Query parameters of a URL.
+fn query(url: &str) -> Vec<(String, String)> {
+    url.split_once('?').map(|(_, q)| form_urlencoded::parse(q.as_bytes()).into_owned().collect()).unwrap_or_default()
+}
+
+enum Access {
+    Granted,
+    /// The token came in the query: set it as a cookie and send the browser to the same path without it.
+    SetCookie(String),
+    Denied(u16, &'static str),
+}
+
+fn access(app: &App, request: &Request) -> Access {
+    let Some(token) = &app.token else {
+        // Loopback: the Host must be this address, by number or as localhost (DNS rebinding gets another name).
+        let port = app.listen.port();
+        let host = header_value(request, "Host").unwrap_or("");
+        let allowed =
+            [format!("127.0.0.1:{port}"), format!("localhost:{port}"), format!("[::1]:{port}"), app.listen.to_string()];
+        if !allowed.iter().any(|a| a == host) {
+            return Access::Denied(421, "this page answers only to its own loopback address");
+        }
+        return Access::Granted;
+    };
+    let expected = token.expose();
+    let bearer = header_value(request, "Authorization").and_then(|v| v.strip_prefix("Bearer "));
+    let cookie = header_value(request, "Cookie")
+        .and_then(|c| c.split(';').map(str::trim).find_map(|kv| kv.strip_prefix("failrag_token=")));
+    if bearer.or(cookie).is_some_and(|t| same_secret(t, expected)) {
+        return Access::Granted;
+    }
+    if let Some((_, t)) = query(request.url()).into_iter().find(|(k, _)| k == "token") {
+        if same_secret(&t, expected) {
+            return Access::SetCookie(t);
+        }
+    }
+    Access::Denied(401, "a token is needed: open the page once as /?token=…, or send Authorization: Bearer …")
+}
+
+fn handle(app: &App, mut request: Request) {
+    let started = Instant::now();
+    let (method, url) = (request.method().clone(), request.url().to_string());
+    match access(app, &request) {
+        Access::Granted => {}
+        Access::SetCookie(t) => {
+            let path = url.split('?').next().unwrap_or("/").to_string();
+            let reply = text(303, "token accepted")
+                .with_header(header("Set-Cookie", &format!("failrag_token={t}; HttpOnly; SameSite=Strict; Path=/")))
+                .with_header(header("Location", &path));
+            let _ = request.respond(reply);
+            return;
+        }
+        Access::Denied(status, why) => {
+            tracing::warn!(method = %method, path = %url.split('?').next().unwrap_or(""), status, "request refused: {why}");
+            let _ = request.respond(text(status, why));
+            return;
+        }
+    }
+    let path = url.split('?').next().unwrap_or("/").to_string();
+    let parts: Vec<&str> = path.trim_matches('/').split('/').filter(|s| !s.is_empty()).collect();
+    if method == Method::Get && parts == ["events"] {
+        stream_events(app, request);
+        return;
+    }
+    let reply = match (&method, parts.as_slice()) {
+        (Method::Get, []) => Ok(html(overview(app, &query(&url)))),
+        (Method::Get, ["healthz"]) => Ok(text(200, "ok")),
+        (Method::Get, ["card", camera]) => card(app, camera),
+        (Method::Get, ["window", camera, key]) => window(app, camera, key),
+        (Method::Get, ["capture", camera, key, file]) => capture_file(app, camera, key, file),
+        (Method::Get, ["reference", file]) => reference(app, file),
+        (Method::Post, ["window", camera, key, "label"]) => {
+            let form = request_form(&mut request);
+            label(app, form, camera, key, &request)
+        }
+        (Method::Get | Method::Post, _) => Err((404, "no such page".to_string())),
+        _ => Err((405, "method not allowed".to_string())),
+    };
+    let status = match &reply {
+        Ok(_) => 200,
+        Err((s, _)) => *s,
+    };
+    let reply = reply.unwrap_or_else(|(status, why)| text(status, &why));
+    if let Err(e) = request.respond(reply) {
+        tracing::debug!("response not delivered: {e}");
+    }
+    tracing::debug!(method = %method, path = %path, status, ms = started.elapsed().as_millis() as u64, "request");
+}
+
+/// The form body of a POST, or why not.
+fn request_form(request: &mut Request) -> Result<Vec<(String, String)>, (u16, String)> {
+    let form_type = header_value(request, "Content-Type").is_some_and(|t| {
+        t.split(';').next().is_some_and(|t| t.trim().eq_ignore_ascii_case("application/x-www-form-urlencoded"))
+    });
+    if !form_type {
+        return Err((415, "send the label as a form (application/x-www-form-urlencoded)".into()));
+    }
+    let mut body = Vec::new();
+    std::io::Read::read_to_end(&mut std::io::Read::take(request.as_reader(), MAX_FORM_BYTES + 1), &mut body)
+        .map_err(|e| (400, format!("reading the form: {e}")))?;
+    if body.len() as u64 > MAX_FORM_BYTES {
+        return Err((413, format!("a form is at most {MAX_FORM_BYTES} bytes")));
+    }
+    Ok(form_urlencoded::parse(&body).into_owned().collect())
+}
+
+fn store(app: &App) -> Option<&Path> {
+    app.cfg.capture.as_ref().map(|c| c.dir.as_path())
+}
+
+fn operation_of<'a>(app: &'a App, camera: &str) -> Option<&'a str> {
+    app.cfg.cameras.iter().find(|c| c.name == camera).map(|c| c.operation.as_str())
+}
+
+/// The index, re-read when its file was replaced.
+fn current_index(app: &App) -> Option<Arc<Index>> {
+    let path = &app.cfg.index;
+    let stamp = std::fs::metadata(path).ok().map(|m| {
+        use std::os::unix::fs::MetadataExt;
+        (m.ino(), m.len(), m.mtime_nsec() + m.mtime() * 1_000_000_000)
+    });
+    let mut view = app.index.lock().ok()?;
+    if view.stamp != stamp || view.index.is_none() {
+        match Index::read(path) {
+            Ok(i) => {
+                view.index = Some(Arc::new(i));
+                view.stamp = stamp;
+            }
+            Err(e) => tracing::warn!(index = %path.display(), "index not readable, the last one is shown: {e}"),
+        }
+    }
+    view.index.clone()
+}
+
+fn overview(app: &App, q: &[(String, String)]) -> String {
+    let get = |k: &str| q.iter().find(|(n, v)| n == k && !v.is_empty()).map(|(_, v)| v.clone());
+    let filters = page::Filters { status: get("status"), scenario: get("scenario") };
+    let only = get("camera");
+    let latest = app.latest.lock().map(|l| l.clone()).unwrap_or_default();
+    let mut body = String::from("<h1>Fail-RAG · cameras</h1>");
+    for cam in &app.cfg.cameras {
+        body.push_str(&page::camera_card(&cam.name, &cam.operation, latest.get(&cam.name), store(app)));
+    }
+    if let Some(s) = store(app) {
+        for cam in app.cfg.cameras.iter().filter(|c| only.as_deref().is_none_or(|o| o == c.name)) {
+            let windows: Vec<StoredWindow> = capture::list(s, &cam.name, HISTORY)
+                .iter()
+                .filter_map(|k| StoredWindow::read(s, &cam.name, k).ok())
+                .collect();
+            let f = if only.as_deref() == Some(cam.name.as_str()) || only.is_none() {
+                &filters
+            } else {
+                &page::Filters::default()
+            };
+            body.push_str(&page::history(&cam.name, &windows, f));
+        }
+    }
+    page::page("Fail-RAG", &body, true)
+}
+
+type Routed = Result<Reply, (u16, String)>;
+
+fn card(app: &App, camera: &str) -> Routed {
+    let op = operation_of(app, camera).ok_or((404, format!("no camera {camera:?}")))?;
+    let v = app.latest.lock().ok().and_then(|l| l.get(camera).cloned());
+    // The capture store writes a window just after its verdict is published: give it a moment.
+    if let (Some(v), Some(s)) = (&v, store(app)) {
+        let file = s.join(camera).join(capture::window_key(v.window.start_wall_ns, v.window_id)).join("composite.png");
+        let until = Instant::now() + Duration::from_millis(500);
+        while !file.is_file() && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(25));
+        }
+    }
+    Ok(html(page::camera_card(camera, op, v.as_ref(), store(app))))
+}
+
+fn stored(app: &App, camera: &str, key: &str) -> Result<StoredWindow, (u16, String)> {
+    let s = store(app).ok_or((404, "no capture store configured".to_string()))?;
+    operation_of(app, camera).ok_or((404, format!("no camera {camera:?}")))?;
+    StoredWindow::read(s, camera, key).map_err(|e| (404, format!("{e:#}")))
+}
+
+fn window(app: &App, camera: &str, key: &str) -> Routed {
+    let w = stored(app, camera, key)?;
+    let index = current_index(app).ok_or((503, "the index cannot be read".to_string()))?;
+    let mut scenarios: Vec<String> =
+        index.records().iter().filter(|r| r.operation == w.meta.operation).map(|r| r.scenario.clone()).collect();
+    scenarios.sort();
+    scenarios.dedup();
+    let template = index.meta().operation(&w.meta.operation).map(|o| o.template_json.clone()).unwrap_or_default();
+    let pretty = serde_json::from_str::<serde_json::Value>(&template)
+        .and_then(|v| serde_json::to_string_pretty(&v))
+        .unwrap_or(template);
+    Ok(html(page::window_page(&w, &scenarios, &pretty, &index.content_id())))
+}
+
+fn capture_file(app: &App, camera: &str, key: &str, file: &str) -> Routed {
+    let w = stored(app, camera, key)?;
+    let frame = file
+        .strip_prefix("frame-")
+        .and_then(|f| f.strip_suffix(".jpg"))
+        .is_some_and(|n| n.len() == 2 && n.bytes().all(|b| b.is_ascii_digit()));
+    let content_type = match file {
+        "composite.png" => "image/png",
+        _ if frame => "image/jpeg",
+        _ => return Err((404, "no such file".into())),
+    };
+    let data = std::fs::read(w.dir.join(file)).map_err(|_| (404, "no such file".to_string()))?;
+    Ok(bytes(data, content_type))
+}
+
+fn reference(app: &App, file: &str) -> Routed {
+    let entry: usize =
+        file.strip_suffix(".jpg").and_then(|n| n.parse().ok()).ok_or((404, "no such reference".to_string()))?;
+    let index = current_index(app).ok_or((503, "the index cannot be read".to_string()))?;
+    let jpeg = index.thumbnail(entry).ok_or((404, format!("entry {entry} has no thumbnail")))?;
+    Ok(bytes(jpeg.to_vec(), "image/jpeg"))
+}
+
+/// Serves `/events` until the page goes away or the server stops: a `verdict` event per verdict, a comment every
+/// 15 s so proxies and the browser keep the connection.
+fn stream_events(app: &App, request: Request) {
+    let Some(stream) = app.hub.subscribe() else {
+        let _ = request.respond(text(503, "too many event streams open"));
+        return;
+    };
+    let mut out = request.into_writer();
+    let head = "HTTP/1.1 200 OK\r\nContent-Type: text/event-stream\r\nCache-Control: no-store\r\nConnection: close\r\nX-Accel-Buffering: no\r\n\r\nretry: 2000\n\n";
+    if out.write_all(head.as_bytes()).and_then(|_| out.flush()).is_err() {
+        return;
+    }
+    let mut last = Instant::now();
+    while !app.stop.load(Ordering::Relaxed) {
+        let msg = match stream.events.recv_timeout(Duration::from_millis(500)) {
+            Ok(data) => format!("event: verdict\ndata: {data}\n\n"),
+            Err(crossbeam_channel::RecvTimeoutError::Timeout) if last.elapsed() >= Duration::from_secs(15) => {
+                ": keep-alive\n\n".to_string()
+            }
+            Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
+            Err(crossbeam_channel::RecvTimeoutError::Disconnected) => return,
+        };
+        if out.write_all(msg.as_bytes()).and_then(|_| out.flush()).is_err() {
+            return;
+        }
+        last = Instant::now();
+    }
+}
+
+/// A label: teaches the window as the scenario it names, and keeps the label beside the window.
+fn label(
+    app: &App,
+    form: Result<Vec<(String, String)>, (u16, String)>,
+    camera: &str,
+    key: &str,
+    request: &Request,
+) -> Routed {
+    // A form post from another site (the operator's browser has the page open): refused.
+    if let Some(origin) = header_value(request, "Origin") {
+        let host = header_value(request, "Host").unwrap_or("");
+        if origin != format!("http://{host}") && origin != format!("https://{host}") {
+            return Err((403, format!("a label must come from this page, not from {origin}")));
+        }
+    }
+    let form = form?;
+    let field = |k: &str| form.iter().find(|(n, _)| n == k).map(|(_, v)| v.trim().to_string());
+    let w = stored(app, camera, key)?;
+    let action = field("action").unwrap_or_default();
+    let scenario = field("scenario").filter(|s| !s.is_empty()).ok_or((400, "name a scenario".to_string()))?;
+    let answer_json = match action.as_str() {
+        "right" | "other" => None,
+        "new" => Some(
+            field("answer").filter(|a| !a.is_empty()).ok_or((400, "a new scenario needs its answer".to_string()))?,
+        ),
+        other => return Err((400, format!("unknown label {other:?}"))),
+    };
+    let outcome = teach_window(app, w.clone(), &scenario, answer_json);
+    match &outcome {
+        Ok(added) => {
+            let record = serde_json::json!({"action": action, "scenario": scenario, "entry": added.entry,
+                "content_id": added.content_id, "labelled_wall_ns": failrag_ipc::clock::wall_ns()});
+            if let Err(e) = std::fs::write(w.dir.join("label.json"), record.to_string()) {
+                tracing::warn!(window = %key, "label not kept beside the window: {e}");
+            }
+            tracing::info!(camera, window = %key, action = %action, scenario = %scenario, entry = added.entry,
+                "window labelled and taught");
+        }
+        Err(why) => {
+            tracing::warn!(camera, window = %key, action = %action, scenario = %scenario, "label refused: {why}")
+        }
+    }
+    Ok(html(page::label_result(camera, key, outcome.as_ref().map_err(String::clone))))
+}
+
+fn teach_window(
+    app: &App,
+    w: StoredWindow,
+    scenario: &str,
+    answer_json: Option<String>,
+) -> Result<teach::Added, String> {
+    let mut embedder = app.embedder.lock().map_err(|_| "the model lock is poisoned".to_string())?;
+    if embedder.is_none() {
+        let options =
+            failrag_clip::LoadOptions { cache_dir: app.cfg.model_cache_dir(), tract_matmul: app.cfg.tract_matmul };
+        let loaded =
+            crate::embedder::load_encoder(&app.cfg.model, app.cfg.threads, &options).map_err(|e| format!("{e:#}"))?;
+        *embedder = Some(loaded);
+    }
+    let e = embedder.as_ref().ok_or("no model")?;
+    let addition = Addition {
+        source: Source::Window(w),
+        scenario: scenario.to_string(),
+        answer_json,
+        instance: None,
+        dataset: app.cfg.dataset.clone(),
+    };
+    teach::add(&app.cfg.index, e, &addition).map_err(|e| format!("{e:#}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn secrets_compare_whole() {
+        assert!(same_secret("abc", "abc"));
+        assert!(!same_secret("abc", "abd") && !same_secret("abc", "ab") && !same_secret("", "a"));
+        assert_eq!(
+            query("/x?a=1&b=%20c+d"),
+            [("a".to_string(), "1".to_string()), ("b".to_string(), " c d".to_string())]
+        );
+    }
+}

@@ -1,0 +1,168 @@
+//! `failrag-agent serve`, the review page, in a real browser (Debian's headless Chromium over WebDriver) against the
+//! real agent and bridge: a verdict appears live, a window the agent got wrong is labelled as a new scenario, and the
+//! next window of that replayed scenario retrieves the new entry. And the page's access rules, over plain HTTP.
+
+use failrag_process::log_events;
+use failrag_tests::browser::{chromium, Browser};
+use failrag_tests::*;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+fn serve(config: &std::path::Path, listen: &str, extra: &[&str]) -> Process {
+    let mut p = Process::spawn(
+        "serve",
+        Command::new(binary("failrag-agent").expect("agent"))
+            .args(["serve", "--config"])
+            .arg(config)
+            .args(["--listen", listen])
+            .args(extra),
+    )
+    .expect("serve starts");
+    p.wait_for_log(log_events::SERVING, Duration::from_secs(20)).expect("serving");
+    p
+}
+
+#[test]
+fn a_window_labelled_in_the_browser_is_retrieved_as_the_new_entry_next_time() {
+    let Some((chromium, driver)) = chromium() else {
+        skip("chromium and chromium-driver are not installed (Debian packages chromium, chromium-driver)");
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (dataset, index) = dataset_without(dir.path(), "box_dropped").expect("dataset and index");
+    let capture = dir.path().join("capture");
+    let d =
+        Deployment::new(dir.path(), "page", &index, &format!("dataset = {dataset:?}\n[capture]\ndir = {capture:?}\n"))
+            .expect("deployment");
+    let mut agent = d.agent().expect("agent");
+    let listen = format!("127.0.0.1:{}", free_port().expect("port"));
+    let _serve = serve(&d.config, &listen, &[]);
+    let browser = Browser::start(&chromium, &driver).expect("browser");
+    let card = format!("#cam-{}", d.camera);
+
+    // Before any frame: the card waits. Then the bridge starts and the first verdict appears without a reload.
+    browser.goto(&format!("http://{listen}/")).expect("page");
+    browser.wait_for(&card, Duration::from_secs(10)).expect("the camera's card");
+    assert!(browser.find(&format!("{card}[data-window-id]")).expect("find").is_none(), "no verdict yet");
+    let _bridge = d.replay_bridge().expect("bridge");
+    let live = browser.wait_for(&format!("{card}[data-window-id]"), Duration::from_secs(40)).expect("a live verdict");
+    assert!(browser.attr(&live, "data-top-scenario").expect("attr").is_some_and(|s| !s.is_empty()));
+    assert!(
+        browser.find(&format!("{card} img.composite")).expect("find").is_some(),
+        "the window beside its references"
+    );
+    assert!(browser.find(&format!("{card} figure.ref img")).expect("find").is_some(), "reference thumbnails");
+
+    // Window 2 shows box_dropped, which the index lacks: open it from the history once it is there.
+    let link = ".window-link[data-window-id=\"2\"]";
+    let until = Instant::now() + Duration::from_secs(30);
+    let link = loop {
+        browser.goto(&format!("http://{listen}/")).expect("reload");
+        if let Some(l) = browser.find(link).expect("find") {
+            break l;
+        }
+        assert!(Instant::now() < until, "window 2 never appeared in the history");
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    browser.click(&link).expect("open window 2");
+    let nearest = browser.wait_for("figure.ref", Duration::from_secs(10)).expect("references");
+    assert_ne!(browser.attr(&nearest, "data-scenario").expect("attr").as_deref(), Some("box_dropped"));
+
+    // "New scenario": its name and the template filled in.
+    let answer = std::fs::read_to_string(
+        workspace_root().join("tests/fixtures/dataset/pick_place/box_dropped/ground_truth.json"),
+    )
+    .expect("ground truth");
+    let name = browser.wait_for("#new-scenario", Duration::from_secs(5)).expect("name field");
+    browser.type_text(&name, "box_dropped").expect("type");
+    let text = browser.wait_for("#new-answer", Duration::from_secs(5)).expect("answer field");
+    browser.clear(&text).expect("clear");
+    browser.type_text(&text, &answer).expect("type");
+    browser.click(&browser.wait_for("#label-new", Duration::from_secs(5)).expect("button")).expect("submit");
+    let added = browser.wait_for("#added", Duration::from_secs(60)).expect("the label was taught");
+    let entry = browser.attr(&added, "data-entry").expect("attr").expect("entry");
+    let content_id = browser.attr(&added, "data-content-id").expect("attr").expect("content id");
+    assert_eq!(browser.attr(&added, "data-scenario").expect("attr").as_deref(), Some("box_dropped"));
+    agent.wait_for_log(log_events::INDEX_REPLACED, Duration::from_secs(10)).expect("the agent takes the new index");
+
+    // Back on the live page: the next box_dropped window (ids 2, 5, 8, …) retrieves the new entry.
+    browser.goto(&format!("http://{listen}/")).expect("page");
+    let until = Instant::now() + Duration::from_secs(60);
+    loop {
+        assert!(Instant::now() < until, "no box_dropped window retrieved the new entry in time");
+        std::thread::sleep(Duration::from_millis(200));
+        let Some(c) = browser.find(&card).expect("find") else { continue };
+        let attr = |n: &str| browser.attr(&c, n).ok().flatten().unwrap_or_default();
+        let id: u64 = attr("data-window-id").parse().unwrap_or(0);
+        if attr("data-content-id") != content_id || id % 3 != 2 {
+            continue;
+        }
+        assert_eq!(attr("data-top-scenario"), "box_dropped", "window {id}");
+        assert_eq!(attr("data-top-entry"), entry, "window {id}");
+        let status = browser.find(&format!("{card}.status-anomalous")).expect("find");
+        assert!(status.is_some(), "window {id} is shown anomalous");
+        break;
+    }
+    assert!(dataset.join("pick_place/box_dropped/ground_truth.json").is_file(), "the label went into the dataset too");
+}
+
+#[test]
+fn the_page_answers_only_its_own_address_and_elsewhere_needs_its_token() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "pageauth", &index, "").expect("deployment");
+    let port = free_port().expect("port");
+    let listen = format!("127.0.0.1:{port}");
+    let mut local = serve(&d.config, &listen, &[]);
+    assert_eq!(http_with_host(&listen, &listen, "GET", "/healthz", "").expect("http").0, 200);
+    assert_eq!(http_with_host(&listen, &format!("localhost:{port}"), "GET", "/", "").expect("http").0, 200);
+    let (status, body) = http_with_host(&listen, "attacker.example", "GET", "/", "").expect("http");
+    assert_eq!(status, 421, "a rebinding name is refused: {body}");
+    for path in ["/capture/x/../../etc/passwd", "/window/nope/1-1", "/reference/zz.jpg", "/card/nope"] {
+        assert_eq!(http_with_host(&listen, &listen, "GET", path, "").expect("http").0, 404, "{path}");
+    }
+    local.terminate().expect("SIGTERM");
+    assert!(local.wait(Duration::from_secs(10)).expect("exits").success());
+
+    // Any other address: refused without a token; with one, only requests that carry it.
+    let out = Command::new(binary("failrag-agent").expect("agent"))
+        .args(["serve", "--config"])
+        .arg(&d.config)
+        .args(["--listen", "0.0.0.0:0"])
+        .output()
+        .expect("runs");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("needs a token"), "{}", String::from_utf8_lossy(&out.stderr));
+    let token = dir.path().join("token");
+    std::fs::write(&token, "s3cret-token\n").expect("write");
+    let port = free_port().expect("port");
+    let mut remote = serve(&d.config, &format!("0.0.0.0:{port}"), &["--token-file", token.to_str().expect("utf-8")]);
+    assert!(remote.seen.iter().any(|l| l.contains("every request needs the token")), "the log says so");
+    let addr = format!("127.0.0.1:{port}");
+    assert_eq!(http(&addr, "GET", "/", "").expect("http").0, 401);
+    assert_eq!(http(&addr, "GET", "/?token=wrong", "").expect("http").0, 401);
+    let (status, _) = http(&addr, "GET", "/?token=s3cret-token", "").expect("http");
+    assert_eq!(status, 303, "the token in the query becomes a cookie");
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(&addr).expect("connect");
+    write!(s, "GET / HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer s3cret-token\r\nConnection: close\r\n\r\n")
+        .expect("write");
+    let mut text = String::new();
+    s.read_to_string(&mut text).expect("read");
+    assert!(text.starts_with("HTTP/1.1 200"), "{}", text.lines().next().unwrap_or(""));
+    let mut s = std::net::TcpStream::connect(&addr).expect("connect");
+    write!(s, "GET / HTTP/1.1\r\nHost: x\r\nCookie: failrag_token=s3cret-token\r\nConnection: close\r\n\r\n")
+        .expect("write");
+    let mut text = String::new();
+    s.read_to_string(&mut text).expect("read");
+    assert!(text.starts_with("HTTP/1.1 200"), "{}", text.lines().next().unwrap_or(""));
+    // A form post from another site's page: refused before anything is read or taught.
+    let form = "action=new&scenario=x&answer=%7B%7D";
+    let mut s = std::net::TcpStream::connect(&addr).expect("connect");
+    write!(s, "POST /window/{}/1-1/label HTTP/1.1\r\nHost: {addr}\r\nOrigin: http://attacker.example\r\nAuthorization: Bearer s3cret-token\r\nContent-Type: application/x-www-form-urlencoded\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{form}", d.camera, form.len()).expect("write");
+    let mut text = String::new();
+    s.read_to_string(&mut text).expect("read");
+    assert!(text.starts_with("HTTP/1.1 403"), "{}", text.lines().next().unwrap_or(""));
+    remote.terminate().expect("SIGTERM");
+    assert!(remote.wait(Duration::from_secs(10)).expect("exits").success());
+}
