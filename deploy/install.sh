@@ -54,7 +54,8 @@ for b in failrag-agent failrag-camera-bridge; do
   fi
 done
 install -m 0755 "$BIN_DIR/failrag-agent" "$BIN_DIR/failrag-camera-bridge" "$DESTDIR/usr/local/bin/"
-install -m 0644 "$here/systemd/failrag-agent.service" "$here/systemd/failrag-camera-bridge@.service" "$DESTDIR/etc/systemd/system/"
+install -m 0644 "$here/systemd/failrag-agent.service" "$here/systemd/failrag-camera-bridge@.service" \
+  "$here/systemd/failrag-serve.service" "$DESTDIR/etc/systemd/system/"
 install -m 0644 "$root/README.md" "$root/ARCHITECTURE.md" "$DESTDIR/usr/local/share/doc/failrag/"
 install -d -m 0755 "$DESTDIR/etc/failrag"
 # Configuration is the operator's: installed once, never overwritten (the shipped version goes beside it).
@@ -69,6 +70,7 @@ done
 dir 0750 /var/lib/failrag
 dir 0750 /var/lib/failrag/models
 dir 0750 /var/lib/failrag/index
+dir 0750 /var/lib/failrag/capture
 
 if [ -z "$DESTDIR" ] && ! { command -v ffmpeg && command -v ffprobe; } >/dev/null 2>&1; then
   echo "install.sh: ffmpeg/ffprobe not found: bridges on rtsp://, http(s)://, v4l2: and file: sources need them" >&2

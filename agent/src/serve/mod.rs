@@ -10,6 +10,7 @@
 //! (a page elsewhere cannot reach it by DNS rebinding) and a form post must come from the page itself (`Origin`).
 //! On any other address a token is required: `Authorization: Bearer`, or `?token=` once, which sets a cookie.
 
+mod http;
 mod live;
 pub mod page;
 
@@ -19,19 +20,17 @@ use crate::teach::{self, Addition, Source};
 use anyhow::{bail, Context, Result};
 use failrag_index::Index;
 use failrag_vlm::secret::Secret;
+use http::{Reply, Request};
 use live::{Hub, Latest};
 use std::io::Write;
-use std::net::SocketAddr;
+use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tiny_http::{Header, Method, Request, Response};
 
 /// Requests served at once; more get 503 (each holds a thread; event streams are capped separately).
 const MAX_CONNECTIONS: usize = 48;
-/// Largest form body accepted (the answer JSON of a new scenario).
-const MAX_FORM_BYTES: u64 = 256 * 1024;
 /// Windows listed in a camera's history.
 const HISTORY: usize = 60;
 
@@ -70,9 +69,10 @@ pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
             opts.listen
         );
     }
-    let server =
-        tiny_http::Server::http(opts.listen).map_err(|e| anyhow::anyhow!("listening on {}: {e}", opts.listen))?;
-    let listen = server.server_addr().to_ip().context("not an IP listener")?;
+    let listener = TcpListener::bind(opts.listen).with_context(|| format!("listening on {}", opts.listen))?;
+    let listen = listener.local_addr()?;
+    // Non-blocking accept, so that the loop sees a stop request within its poll interval.
+    listener.set_nonblocking(true)?;
     let cameras: Vec<String> = cfg.cameras.iter().map(|c| c.name.clone()).collect();
     let app = Arc::new(App {
         latest: Arc::new(Mutex::new(Default::default())),
@@ -96,22 +96,29 @@ pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
     failrag_process::sd_notify::ready(&format!("serving http://{listen}/"));
     let active = Arc::new(AtomicUsize::new(0));
     while !stop.load(Ordering::Relaxed) {
-        let request = match server.recv_timeout(Duration::from_millis(200)) {
-            Ok(Some(r)) => r,
-            Ok(None) => continue,
+        let mut stream = match listener.accept() {
+            Ok((s, _)) => s,
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                std::thread::sleep(Duration::from_millis(20));
+                continue;
+            }
             Err(e) => {
                 tracing::warn!("accepting a connection failed: {e}");
+                std::thread::sleep(Duration::from_millis(100));
                 continue;
             }
         };
+        if stream.set_nonblocking(false).is_err() {
+            continue;
+        }
         if active.fetch_add(1, Ordering::Relaxed) >= MAX_CONNECTIONS {
             active.fetch_sub(1, Ordering::Relaxed);
-            let _ = request.respond(text(503, "too many connections"));
+            let _ = http::write_reply(&mut stream, &text(503, "too many connections"), false);
             continue;
         }
         let (app, active) = (Arc::clone(&app), Arc::clone(&active));
         let spawned = std::thread::Builder::new().name("serve-request".into()).spawn(move || {
-            handle(&app, request);
+            handle(&app, stream);
             active.fetch_sub(1, Ordering::Relaxed);
         });
         if let Err(e) = spawned {
@@ -124,47 +131,17 @@ pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
     Ok(())
 }
 
-type Reply = Response<std::io::Cursor<Vec<u8>>>;
-
-fn header(name: &str, value: &str) -> Header {
-    // Names and values here are ASCII built by this module; a failure would be a bug, answered without the header.
-    Header::from_bytes(name.as_bytes(), value.as_bytes()).unwrap_or_else(|_| {
-        Header::from_bytes(&b"X-Invalid-Header"[..], &b"1"[..]).unwrap_or_else(|_| unreachable!("a fixed header"))
-    })
-}
-
-fn with_common(r: Reply, content_type: &str) -> Reply {
-    r.with_header(header("Content-Type", content_type))
-        .with_header(header("Cache-Control", "no-store"))
-        .with_header(header("X-Content-Type-Options", "nosniff"))
-        .with_header(header("Content-Security-Policy", "default-src 'self'; script-src 'unsafe-inline' 'self'; style-src 'unsafe-inline'; img-src 'self'; frame-ancestors 'none'"))
-        .with_header(header("Referrer-Policy", "same-origin"))
-}
-
 fn text(status: u16, body: &str) -> Reply {
-    with_common(Response::from_string(body).with_status_code(status), "text/plain; charset=utf-8")
+    Reply::new(status, "text/plain; charset=utf-8", body.as_bytes().to_vec())
 }
 
 fn html(body: String) -> Reply {
-    with_common(Response::from_data(body.into_bytes()), "text/html; charset=utf-8")
-}
-
-fn bytes(data: Vec<u8>, content_type: &str) -> Reply {
-    with_common(Response::from_data(data), content_type)
-}
-
-fn header_value<'a>(request: &'a Request, name: &'static str) -> Option<&'a str> {
-    request.headers().iter().find(|h| h.field.equiv(name)).map(|h| h.value.as_str())
+    Reply::new(200, "text/html; charset=utf-8", body.into_bytes())
 }
 
 /// Compares in time independent of where the first difference is.
 fn same_secret(a: &str, b: &str) -> bool {
     a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
-}
-
-/// Query parameters of a URL.
-fn query(url: &str) -> Vec<(String, String)> {
-    url.split_once('?').map(|(_, q)| form_urlencoded::parse(q.as_bytes()).into_owned().collect()).unwrap_or_default()
 }
 
 enum Access {
@@ -178,7 +155,7 @@ fn access(app: &App, request: &Request) -> Access {
     let Some(token) = &app.token else {
         // Loopback: the Host must be this address, by number or as localhost (DNS rebinding gets another name).
         let port = app.listen.port();
-        let host = header_value(request, "Host").unwrap_or("");
+        let host = request.header("Host").unwrap_or("");
         let allowed =
             [format!("127.0.0.1:{port}"), format!("localhost:{port}"), format!("[::1]:{port}"), app.listen.to_string()];
         if !allowed.iter().any(|a| a == host) {
@@ -187,13 +164,14 @@ fn access(app: &App, request: &Request) -> Access {
         return Access::Granted;
     };
     let expected = token.expose();
-    let bearer = header_value(request, "Authorization").and_then(|v| v.strip_prefix("Bearer "));
-    let cookie = header_value(request, "Cookie")
+    let bearer = request.header("Authorization").and_then(|v| v.strip_prefix("Bearer "));
+    let cookie = request
+        .header("Cookie")
         .and_then(|c| c.split(';').map(str::trim).find_map(|kv| kv.strip_prefix("failrag_token=")));
     if bearer.or(cookie).is_some_and(|t| same_secret(t, expected)) {
         return Access::Granted;
     }
-    if let Some((_, t)) = query(request.url()).into_iter().find(|(k, _)| k == "token") {
+    if let Some((_, t)) = request.query().into_iter().find(|(k, _)| k == "token") {
         if same_secret(&t, expected) {
             return Access::SetCookie(t);
         }
@@ -201,71 +179,64 @@ fn access(app: &App, request: &Request) -> Access {
     Access::Denied(401, "a token is needed: open the page once as /?token=…, or send Authorization: Bearer …")
 }
 
-fn handle(app: &App, mut request: Request) {
+fn handle(app: &App, mut stream: TcpStream) {
     let started = Instant::now();
-    let (method, url) = (request.method().clone(), request.url().to_string());
-    match access(app, &request) {
-        Access::Granted => {}
-        Access::SetCookie(t) => {
-            let path = url.split('?').next().unwrap_or("/").to_string();
-            let reply = text(303, "token accepted")
-                .with_header(header("Set-Cookie", &format!("failrag_token={t}; HttpOnly; SameSite=Strict; Path=/")))
-                .with_header(header("Location", &path));
-            let _ = request.respond(reply);
+    let request = match http::read_request(&mut stream) {
+        Ok(r) => r,
+        Err((status, why)) => {
+            tracing::debug!(status, "unreadable request: {why}");
+            let _ = http::write_reply(&mut stream, &text(status, &why), false);
             return;
         }
+    };
+    let reply = match access(app, &request) {
+        Access::Granted => None,
+        Access::SetCookie(t) => Some(
+            text(303, "token accepted")
+                .with("Set-Cookie", format!("failrag_token={t}; HttpOnly; SameSite=Strict; Path=/"))
+                .with("Location", request.path().to_string()),
+        ),
         Access::Denied(status, why) => {
-            tracing::warn!(method = %method, path = %url.split('?').next().unwrap_or(""), status, "request refused: {why}");
-            let _ = request.respond(text(status, why));
-            return;
+            tracing::warn!(method = %request.method, path = %request.path(), status, "request refused: {why}");
+            Some(text(status, why))
         }
-    }
-    let path = url.split('?').next().unwrap_or("/").to_string();
+    };
+    let path = request.path().to_string();
     let parts: Vec<&str> = path.trim_matches('/').split('/').filter(|s| !s.is_empty()).collect();
-    if method == Method::Get && parts == ["events"] {
-        stream_events(app, request);
+    let method = request.method.as_str();
+    if reply.is_none() && method == "GET" && parts == ["events"] {
+        stream_events(app, stream);
         return;
     }
-    let reply = match (&method, parts.as_slice()) {
-        (Method::Get, []) => Ok(html(overview(app, &query(&url)))),
-        (Method::Get, ["healthz"]) => Ok(text(200, "ok")),
-        (Method::Get, ["card", camera]) => card(app, camera),
-        (Method::Get, ["window", camera, key]) => window(app, camera, key),
-        (Method::Get, ["capture", camera, key, file]) => capture_file(app, camera, key, file),
-        (Method::Get, ["reference", file]) => reference(app, file),
-        (Method::Post, ["window", camera, key, "label"]) => {
-            let form = request_form(&mut request);
-            label(app, form, camera, key, &request)
-        }
-        (Method::Get | Method::Post, _) => Err((404, "no such page".to_string())),
-        _ => Err((405, "method not allowed".to_string())),
-    };
-    let status = match &reply {
-        Ok(_) => 200,
-        Err((s, _)) => *s,
-    };
-    let reply = reply.unwrap_or_else(|(status, why)| text(status, &why));
-    if let Err(e) = request.respond(reply) {
+    let reply = reply.unwrap_or_else(|| {
+        let routed = match (method, parts.as_slice()) {
+            ("GET" | "HEAD", []) => Ok(html(overview(app, &request.query()))),
+            ("GET" | "HEAD", ["healthz"]) => Ok(text(200, "ok")),
+            ("GET" | "HEAD", ["card", camera]) => card(app, camera),
+            ("GET" | "HEAD", ["window", camera, key]) => window(app, camera, key),
+            ("GET" | "HEAD", ["capture", camera, key, file]) => capture_file(app, camera, key, file),
+            ("GET" | "HEAD", ["reference", file]) => reference(app, file),
+            ("POST", ["window", camera, key, "label"]) => label(app, &request, camera, key),
+            ("GET" | "HEAD" | "POST", _) => Err((404, "no such page".to_string())),
+            _ => Err((405, "method not allowed".to_string())),
+        };
+        routed.unwrap_or_else(|(status, why)| text(status, &why))
+    });
+    if let Err(e) = http::write_reply(&mut stream, &reply, method == "HEAD") {
         tracing::debug!("response not delivered: {e}");
     }
-    tracing::debug!(method = %method, path = %path, status, ms = started.elapsed().as_millis() as u64, "request");
+    tracing::debug!(method, path = %path, status = reply.status, ms = started.elapsed().as_millis() as u64, "request");
 }
 
 /// The form body of a POST, or why not.
-fn request_form(request: &mut Request) -> Result<Vec<(String, String)>, (u16, String)> {
-    let form_type = header_value(request, "Content-Type").is_some_and(|t| {
+fn request_form(request: &Request) -> Result<Vec<(String, String)>, (u16, String)> {
+    let form_type = request.header("Content-Type").is_some_and(|t| {
         t.split(';').next().is_some_and(|t| t.trim().eq_ignore_ascii_case("application/x-www-form-urlencoded"))
     });
     if !form_type {
         return Err((415, "send the label as a form (application/x-www-form-urlencoded)".into()));
     }
-    let mut body = Vec::new();
-    std::io::Read::read_to_end(&mut std::io::Read::take(request.as_reader(), MAX_FORM_BYTES + 1), &mut body)
-        .map_err(|e| (400, format!("reading the form: {e}")))?;
-    if body.len() as u64 > MAX_FORM_BYTES {
-        return Err((413, format!("a form is at most {MAX_FORM_BYTES} bytes")));
-    }
-    Ok(form_urlencoded::parse(&body).into_owned().collect())
+    Ok(form_urlencoded::parse(&request.body).into_owned().collect())
 }
 
 fn store(app: &App) -> Option<&Path> {
@@ -370,7 +341,7 @@ fn capture_file(app: &App, camera: &str, key: &str, file: &str) -> Routed {
         _ => return Err((404, "no such file".into())),
     };
     let data = std::fs::read(w.dir.join(file)).map_err(|_| (404, "no such file".to_string()))?;
-    Ok(bytes(data, content_type))
+    Ok(Reply::new(200, content_type, data))
 }
 
 fn reference(app: &App, file: &str) -> Routed {
@@ -378,19 +349,17 @@ fn reference(app: &App, file: &str) -> Routed {
         file.strip_suffix(".jpg").and_then(|n| n.parse().ok()).ok_or((404, "no such reference".to_string()))?;
     let index = current_index(app).ok_or((503, "the index cannot be read".to_string()))?;
     let jpeg = index.thumbnail(entry).ok_or((404, format!("entry {entry} has no thumbnail")))?;
-    Ok(bytes(jpeg.to_vec(), "image/jpeg"))
+    Ok(Reply::new(200, "image/jpeg", jpeg.to_vec()))
 }
 
 /// Serves `/events` until the page goes away or the server stops: a `verdict` event per verdict, a comment every
 /// 15 s so proxies and the browser keep the connection.
-fn stream_events(app: &App, request: Request) {
+fn stream_events(app: &App, mut out: TcpStream) {
     let Some(stream) = app.hub.subscribe() else {
-        let _ = request.respond(text(503, "too many event streams open"));
+        let _ = http::write_reply(&mut out, &text(503, "too many event streams open"), false);
         return;
     };
-    let mut out = request.into_writer();
-    let head = "HTTP/1.1 200 OK\r\nContent-Type: text/event-stream\r\nCache-Control: no-store\r\nConnection: close\r\nX-Accel-Buffering: no\r\n\r\nretry: 2000\n\n";
-    if out.write_all(head.as_bytes()).and_then(|_| out.flush()).is_err() {
+    if http::write_event_stream_head(&mut out).is_err() {
         return;
     }
     let mut last = Instant::now();
@@ -411,21 +380,15 @@ fn stream_events(app: &App, request: Request) {
 }
 
 /// A label: teaches the window as the scenario it names, and keeps the label beside the window.
-fn label(
-    app: &App,
-    form: Result<Vec<(String, String)>, (u16, String)>,
-    camera: &str,
-    key: &str,
-    request: &Request,
-) -> Routed {
+fn label(app: &App, request: &Request, camera: &str, key: &str) -> Routed {
     // A form post from another site (the operator's browser has the page open): refused.
-    if let Some(origin) = header_value(request, "Origin") {
-        let host = header_value(request, "Host").unwrap_or("");
+    if let Some(origin) = request.header("Origin") {
+        let host = request.header("Host").unwrap_or("");
         if origin != format!("http://{host}") && origin != format!("https://{host}") {
             return Err((403, format!("a label must come from this page, not from {origin}")));
         }
     }
-    let form = form?;
+    let form = request_form(request)?;
     let field = |k: &str| form.iter().find(|(n, _)| n == k).map(|(_, v)| v.trim().to_string());
     let w = stored(app, camera, key)?;
     let action = field("action").unwrap_or_default();
@@ -489,7 +452,7 @@ mod tests {
         assert!(same_secret("abc", "abc"));
         assert!(!same_secret("abc", "abd") && !same_secret("abc", "ab") && !same_secret("", "a"));
         assert_eq!(
-            query("/x?a=1&b=%20c+d"),
+            http::query("/x?a=1&b=%20c+d"),
             [("a".to_string(), "1".to_string()), ("b".to_string(), " c d".to_string())]
         );
     }

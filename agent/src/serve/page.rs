@@ -51,9 +51,13 @@ form.label{border:1px solid #ddd;padding:.5rem;margin:.4rem 0;background:#fff} t
 .ok{background:#e8f5e9;border:1px solid #2e7d32;padding:.6rem} .err{background:#ffebee;border:1px solid #c62828;padding:.6rem}
 ";
 
-/// Re-fetches a camera's card when a verdict event names it (the page keeps working without script, on reload).
+/// Re-fetches a camera's card when a verdict event names it (the page keeps working without script, on reload). The
+/// stream is closed when the page is left: a page kept in the back-forward cache would otherwise hold one of the
+/// browser's six connections to the host, and a few of them starve the next page's images.
 const LIVE: &str = "
 const es=new EventSource('/events');
+addEventListener('pagehide',()=>es.close());
+addEventListener('pageshow',e=>{if(e.persisted)location.reload();});
 es.addEventListener('verdict',e=>{const d=JSON.parse(e.data);const el=document.getElementById('cam-'+d.camera);
 if(!el)return;fetch('/card/'+encodeURIComponent(d.camera)).then(r=>r.ok?r.text():null).then(h=>{if(h)el.outerHTML=h;});});
 ";

@@ -104,6 +104,47 @@ fn a_window_labelled_in_the_browser_is_retrieved_as_the_new_entry_next_time() {
         break;
     }
     assert!(dataset.join("pick_place/box_dropped/ground_truth.json").is_file(), "the label went into the dataset too");
+
+    // The history's filters, and the other two labels, as the page's forms send them.
+    let (status, page) =
+        http_with_host(&listen, &listen, "GET", &format!("/?camera={}&status=anomalous", d.camera), "").expect("http");
+    assert_eq!(status, 200);
+    let table = page.split("class=\"history\"").nth(1).expect("a history table");
+    let rows = table.matches("<tr><td>").count();
+    assert!(rows >= 1 && table.matches("b-anomalous").count() == rows, "only anomalous rows: {rows}");
+    assert!(!table.contains("b-normal"), "no normal window passes the filter");
+    let key = |id: u64| {
+        std::fs::read_dir(capture.join(&d.camera))
+            .expect("captures")
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .find(|k| k.ends_with(&format!("-{id}")))
+    };
+    let post = |key: &str, form: &str| {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(&listen).expect("connect");
+        write!(s, "POST /window/{}/{key}/label HTTP/1.1\r\nHost: {listen}\r\nOrigin: http://{listen}\r\nContent-Type: application/x-www-form-urlencoded\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{form}", d.camera, form.len()).expect("write");
+        let mut text = String::new();
+        s.read_to_string(&mut text).expect("read");
+        text
+    };
+    let first = key(1).expect("window 1 kept");
+    let answer = post(&first, "action=right&scenario=normal");
+    assert!(answer.contains("id=\"added\"") && answer.contains("data-scenario=\"normal\""), "{answer}");
+    let third = key(3).expect("window 3 kept");
+    let answer = post(&third, "action=other&scenario=no_such_scenario");
+    assert!(
+        answer.contains("id=\"refused\"") && answer.contains("is new to pick_place"),
+        "an unknown scenario needs its answer"
+    );
+    let answer = post(&third, "action=other&scenario=box_upside_down");
+    assert!(answer.contains("id=\"added\""), "{answer}");
+    let (_, window_page) =
+        http_with_host(&listen, &listen, "GET", &format!("/window/{}/{third}", d.camera), "").expect("http");
+    assert!(
+        window_page.contains("id=\"labelled\"") && window_page.contains("other box_upside_down"),
+        "the label is kept"
+    );
 }
 
 #[test]

@@ -8,7 +8,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-const UNITS: [&str; 2] = ["failrag-agent.service", "failrag-camera-bridge@.service"];
+const UNITS: [&str; 3] = ["failrag-agent.service", "failrag-camera-bridge@.service", "failrag-serve.service"];
 
 fn have_systemd_analyze() -> bool {
     let ok = Command::new("systemd-analyze").arg("--version").output().is_ok_and(|o| o.status.success());
@@ -39,6 +39,7 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
         "usr/local/bin/failrag-camera-bridge",
         "etc/systemd/system/failrag-agent.service",
         "etc/systemd/system/failrag-camera-bridge@.service",
+        "etc/systemd/system/failrag-serve.service",
         "etc/failrag/agent.toml",
         "etc/failrag/iceoryx2.toml",
         "usr/local/share/doc/failrag/README.md",
@@ -78,6 +79,7 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(!root.join("usr/local/bin/failrag-agent").exists());
     assert!(!root.join("etc/systemd/system/failrag-agent.service").exists());
+    assert!(!root.join("etc/systemd/system/failrag-serve.service").exists());
     assert!(cfg.is_file() && root.join("var/lib/failrag/index/cell.fidx").is_file());
 }
 
