@@ -3,7 +3,8 @@
 # Without it: a generated full-size random-init ViT-B/32 tower (~350 MB, made once in ~/.cache/failrag-bench), a
 # stack of bare matmuls of its MLP shapes (where the f32 gap to onnxruntime is), and
 # index search over 10^4, 10^5 and 10^6 random 512-d vectors, the cost of the three retrieval modes live, and the
-# frame transport (iceoryx2 against a Unix socket) at 480p, 720p and 1080p.
+# frame transport (iceoryx2 against a Unix socket) at 480p, 720p and 1080p, the compositor's resize against `image`'s,
+# and a window's latency from its last frame to its first verdict at 480p to 4K and N = 5, 15, 25.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
@@ -19,6 +20,9 @@ search="$CARGO_TARGET_DIR/debug/examples/search_bench"
 # Frame transport: the product's frame service against a Unix socket, in the build of the bench's profile.
 cargo build -q -p failrag-ipc --example frame_transport $([ $profile = release ] && echo --release)
 transport="$CARGO_TARGET_DIR/$profile/examples/frame_transport"
+# The compositor's resize against `image`'s, in the same profile.
+cargo build -q -p failrag-agent --example compose_bench $([ $profile = release ] && echo --release)
+compose="$CARGO_TARGET_DIR/$profile/examples/compose_bench"
 # The peers (onnxruntime, faiss-cpu, numpy) and the model generator (onnx) come from PyPI.
 python3 -c "import onnxruntime, onnx, numpy, faiss, threadpoolctl" 2>/dev/null ||
   python3 -m pip install -q --disable-pip-version-check onnxruntime onnx numpy faiss-cpu threadpoolctl
@@ -26,6 +30,9 @@ python3 -c "import onnxruntime, onnx, numpy, faiss, threadpoolctl" 2>/dev/null |
 peer_env=(env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE)
 if [ "${1:-}" = "--smoke" ]; then
   "$transport" --sizes 640x480 --frames 20 --seconds 0.3
+  "$compose" --sizes 640x480 --frames 5 --runs 2
+  python3 bench/latency.py --bins "$CARGO_TARGET_DIR/$profile" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx \
+    --sizes 640x480 --frames 5 --windows 3
   python3 bench/stride.py --bins "$CARGO_TARGET_DIR/$profile" --seconds 12
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx --rounds 2 --runs 2
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 2 --rounds 1 --runs 1
@@ -34,8 +41,11 @@ if [ "${1:-}" = "--smoke" ]; then
     --dataset tests/fixtures/dataset --replay tests/fixtures/replay/pick_place --operation pick_place --rate 2.5 --windows 3
 else
   "$transport" --sizes 640x480,1280x720,1920x1080 --frames 300 --seconds 2
+  "$compose" --runs 9
   python3 bench/stride.py --bins "$CARGO_TARGET_DIR/$profile" --seconds 40
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --preset vit-b-32 --rounds 5 --runs 4
+  # (the line above made the full-size random-init tower this one runs)
+  python3 bench/latency.py --bins "$CARGO_TARGET_DIR/$profile" --model "$HOME/.cache/failrag-bench/clip-vit-b-32-untrained-random-init.onnx" --windows 20
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 24 --rounds 5 --runs 4
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 10000,100000,1000000
   # The retrieval modes on the synthetic mobile-manipulator transport at 2.5 Hz (N = 25) with the trained encoder.

@@ -54,25 +54,100 @@ pub fn plan_composition(frames: u32, frame_width: u32, frame_height: u32, canvas
     }
 }
 
-/// Tiles `frames` (in time order) onto the canvas. Missing frames leave their cell background; extra frames
-/// beyond `frames_per_window` are ignored.
-pub fn compose(frames: &[&RgbImage], settings: &CompositionSettings) -> RgbImage {
+/// Which resampling made the tiles: an index records the version of the compositor that composed its entries, and
+/// the agent refuses an index made by another (its composites would differ from live ones by a rounding in every
+/// pixel). 1: `image`'s triangle filter (f32); 2: `fast_image_resize`'s bilinear convolution (fixed point, SIMD).
+pub const COMPOSITOR_VERSION: u32 = 2;
+
+/// One frame scaled to its tile: a convolution with a triangle kernel as wide as the scale factor (every source
+/// pixel contributes, so a large frame is averaged down, not point-sampled), on `fast_image_resize`'s SIMD paths
+/// (AVX2, SSE4.1 or NEON, chosen at run time; the portable one otherwise). Live frames are tiled one by one as they
+/// arrive, and the index's instances by the same function.
+pub fn tile(frame: &RgbImage, settings: &CompositionSettings) -> RgbImage {
+    let (tw, th) = (settings.tile_width.max(1), settings.tile_height.max(1));
+    if frame.dimensions() == (tw, th) {
+        return frame.clone();
+    }
+    resize(frame, tw, th).unwrap_or_else(|| {
+        // Unreachable for a decoded frame (the sizes and buffer agree); the reference filter keeps a window whole.
+        imageops::resize(frame, tw, th, imageops::FilterType::Triangle)
+    })
+}
+
+/// `img` resized to `w`×`h` with the compositor's filter; `None` only if the buffer does not match its size.
+pub fn resize(img: &RgbImage, w: u32, h: u32) -> Option<RgbImage> {
+    resize_on(img, w, h, forced_isa())
+}
+
+/// The SIMD path `FAILRAG_RESIZE_ISA` asks for (`avx2`, `sse4.1`, `neon` or `none` for the portable code), if the CPU
+/// has it; `None`: the best the CPU has. For measuring what another CPU gets; every path gives the same pixels.
+fn forced_isa() -> Option<fast_image_resize::CpuExtensions> {
+    use fast_image_resize::CpuExtensions as X;
+    static FORCED: std::sync::OnceLock<Option<X>> = std::sync::OnceLock::new();
+    *FORCED.get_or_init(|| {
+        let want = std::env::var("FAILRAG_RESIZE_ISA").ok()?.to_ascii_lowercase();
+        let isa = match want.as_str() {
+            "none" | "portable" => X::None,
+            #[cfg(target_arch = "x86_64")]
+            "avx2" => X::Avx2,
+            #[cfg(target_arch = "x86_64")]
+            "sse4.1" | "sse4_1" => X::Sse4_1,
+            #[cfg(target_arch = "aarch64")]
+            "neon" => X::Neon,
+            _ => return None,
+        };
+        isa.is_supported().then_some(isa)
+    })
+}
+
+fn resize_on(img: &RgbImage, w: u32, h: u32, isa: Option<fast_image_resize::CpuExtensions>) -> Option<RgbImage> {
+    use fast_image_resize as fr;
+    if img.width() == 0 || img.height() == 0 || w == 0 || h == 0 {
+        return None;
+    }
+    let src = fr::images::ImageRef::new(img.width(), img.height(), img.as_raw(), fr::PixelType::U8x3).ok()?;
+    let mut dst = fr::images::Image::new(w, h, fr::PixelType::U8x3);
+    let options = fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Bilinear));
+    let mut resizer = fr::Resizer::new();
+    if let Some(isa) = isa.filter(|i| i.is_supported()) {
+        // SAFETY: the extension was checked to be supported by this CPU just above, which is the whole contract of
+        // `set_cpu_extensions`.
+        unsafe { resizer.set_cpu_extensions(isa) };
+    }
+    resizer.resize(&src, &mut dst, &options).ok()?;
+    RgbImage::from_raw(w, h, dst.into_vec())
+}
+
+/// Places ready tiles (in time order) on the canvas. Missing tiles leave their cell background; extra ones beyond
+/// `frames_per_window` are ignored; a tile of another size is scaled first (never the case in a pipeline).
+pub fn compose_tiles(tiles: &[&RgbImage], settings: &CompositionSettings) -> RgbImage {
     let s = settings;
     let mut canvas = RgbImage::from_pixel(s.canvas_side, s.canvas_side, Rgb(s.background));
     let grid_w = s.columns * s.tile_width;
     let grid_h = s.rows * s.tile_height;
     let x0 = s.canvas_side.saturating_sub(grid_w) / 2;
     let y0 = s.canvas_side.saturating_sub(grid_h) / 2;
-    for (i, frame) in frames.iter().take(s.frames_per_window as usize).enumerate() {
-        let (col, row) = (i as u32 % s.columns, i as u32 / s.columns);
-        let tile = if frame.dimensions() == (s.tile_width, s.tile_height) {
-            (*frame).clone()
+    for (i, t) in tiles.iter().take(s.frames_per_window as usize).enumerate() {
+        let (col, row) = (i as u32 % s.columns.max(1), i as u32 / s.columns.max(1));
+        let scaled;
+        let t = if t.dimensions() == (s.tile_width, s.tile_height) {
+            *t
         } else {
-            imageops::resize(*frame, s.tile_width, s.tile_height, imageops::FilterType::Triangle)
+            scaled = tile(t, s);
+            &scaled
         };
-        imageops::replace(&mut canvas, &tile, (x0 + col * s.tile_width) as i64, (y0 + row * s.tile_height) as i64);
+        imageops::replace(&mut canvas, t, (x0 + col * s.tile_width) as i64, (y0 + row * s.tile_height) as i64);
     }
     canvas
+}
+
+/// Tiles `frames` (in time order) onto the canvas: [`tile`] each, then [`compose_tiles`]. Missing frames leave their
+/// cell background; extra frames beyond `frames_per_window` are ignored.
+pub fn compose(frames: &[&RgbImage], settings: &CompositionSettings) -> RgbImage {
+    let tiles: Vec<RgbImage> =
+        frames.iter().take(settings.frames_per_window as usize).map(|f| tile(f, settings)).collect();
+    let refs: Vec<&RgbImage> = tiles.iter().collect();
+    compose_tiles(&refs, settings)
 }
 
 #[cfg(test)]
@@ -110,5 +185,42 @@ mod tests {
             assert_eq!(img.get_pixel(cx, cy)[0], (i * 60) as u8, "frame {i}");
         }
         assert_eq!(img.get_pixel(0, 0).0, CLIP_MEAN_RGB);
+    }
+
+    /// Frames tiled one by one as they arrive and placed at window close give the very composite `compose` makes
+    /// of the whole window (what `index build` runs); and the filter averages: a fine checkerboard becomes grey,
+    /// where point sampling would keep black or white.
+    #[test]
+    fn tiles_made_on_arrival_compose_to_the_same_image_and_average_down() {
+        let s = plan_composition(5, 1920, 1080, 448);
+        let frames: Vec<RgbImage> = (0..5u32)
+            .map(|i| {
+                RgbImage::from_fn(1920, 1080, |x, y| {
+                    Rgb([((x + i * 7) % 251) as u8, ((y * 3) % 253) as u8, (i * 40) as u8])
+                })
+            })
+            .collect();
+        let refs: Vec<&RgbImage> = frames.iter().collect();
+        let tiles: Vec<RgbImage> = frames.iter().map(|f| tile(f, &s)).collect();
+        let tile_refs: Vec<&RgbImage> = tiles.iter().collect();
+        assert_eq!(compose_tiles(&tile_refs, &s), compose(&refs, &s));
+        assert_eq!(tiles[0].dimensions(), (s.tile_width, s.tile_height));
+        // The portable code and each SIMD path this CPU has give the same pixels: an index built on one machine serves
+        // another.
+        use fast_image_resize::CpuExtensions as X;
+        #[cfg(target_arch = "x86_64")]
+        let paths = [X::None, X::Sse4_1, X::Avx2];
+        #[cfg(not(target_arch = "x86_64"))]
+        let paths = [X::None];
+        for isa in paths.into_iter().filter(|i| i.is_supported()) {
+            for f in &frames[..2] {
+                let t = resize_on(f, s.tile_width, s.tile_height, Some(isa)).expect("resize");
+                assert!(t == tile(f, &s), "{isa:?} differs from the default path");
+            }
+        }
+        let board =
+            RgbImage::from_fn(1920, 1080, |x, y| if (x + y) % 2 == 0 { Rgb([0, 0, 0]) } else { Rgb([255, 255, 255]) });
+        let t = tile(&board, &s);
+        assert!(t.pixels().all(|p| (120..=135).contains(&p[0])), "averaged, not sampled: {:?}", t.get_pixel(5, 5));
     }
 }

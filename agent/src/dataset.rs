@@ -277,8 +277,9 @@ pub fn build_index(
     mut progress: impl FnMut(&EntryRecord),
 ) -> Result<()> {
     let settings = IndexSettings { embeddings, rate_compositions: dataset.rate_compositions.clone() };
-    let mut writer =
-        IndexWriter::create(out, embedder.identity(), dataset.operations.clone(), element)?.with_settings(settings)?;
+    let mut writer = IndexWriter::create(out, embedder.identity(), dataset.operations.clone(), element)?
+        .with_settings(settings)?
+        .with_compositor(crate::compose::COMPOSITOR_VERSION);
     for inst in &dataset.instances {
         let img = instance_image(inst, dataset.composition_of(&inst.record)?)?;
         let v = embedder.embed(&img, embeddings).with_context(|| {

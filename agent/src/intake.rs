@@ -117,6 +117,7 @@ pub fn run(
                 capture_mono_ns: header.capture_mono_ns,
                 image: Arc::new(image),
                 embedding: None,
+                tile: None,
             });
         }
     }

@@ -24,6 +24,9 @@ pub struct Frame {
     pub image: Arc<image::RgbImage>,
     /// The frame's own embedding, when the camera retrieves frame by frame (set by the frame embedder).
     pub embedding: Option<Arc<Vec<f32>>>,
+    /// The frame scaled to its tile of the window's composite (set by the tiler as the frame arrives; shared by the
+    /// overlapping windows that hold the frame, each placing it in its own cell).
+    pub tile: Option<Arc<image::RgbImage>>,
 }
 
 /// Decides from the header alone whether a frame is sampled, so unsampled frames are never copied.
@@ -161,6 +164,7 @@ mod tests {
             capture_mono_ns: t_ms * MS,
             image: Arc::new(image::RgbImage::new(1, 1)),
             embedding: None,
+            tile: None,
         }
     }
 

@@ -90,6 +90,20 @@ pub fn answer_template(index: &Index, operation: &str, configured: Option<&Opera
     Ok(from_config)
 }
 
+/// The index's windows were composed as this agent composes live ones (the same resampling), or it is refused:
+/// live windows would then differ from every entry by a rounding, which retrieval would take for a difference.
+pub fn check_compositor(index: &Index) -> Result<()> {
+    let theirs = index.compositor_version().unwrap_or(1);
+    if theirs != crate::compose::COMPOSITOR_VERSION {
+        bail!(
+            "{} was composed by compositor version {theirs}, this agent composes with version {}: rebuild it with this              agent's `failrag-agent index build` (the dataset folder is all it needs)",
+            index.path().display(),
+            crate::compose::COMPOSITOR_VERSION
+        );
+    }
+    Ok(())
+}
+
 /// Everything `run` checks before it starts a camera, given the model's digest and the opened index; `config` is the
 /// file the keys come from, for the messages.
 pub fn check(config: &Path, cfg: &AgentConfig, model_sha256: &str, index: &Index) -> Result<()> {
@@ -102,6 +116,7 @@ pub fn check(config: &Path, cfg: &AgentConfig, model_sha256: &str, index: &Index
             cfg.model.display()
         )
     })?;
+    check_compositor(index).with_context(|| format!("{at}: key `index`"))?;
     for camera in &cfg.cameras {
         let composition =
             composition_for(index, camera).with_context(|| format!("{at}: [[camera]] {}", camera.name))?;
@@ -192,5 +207,48 @@ mod budget_tests {
         assert!(check_encoder_budget(&three, 100.0).is_ok());
         let err = format!("{:#}", check_encoder_budget(&three, 120.0).expect_err("over budget"));
         assert!(err.contains("90 %") && err.contains("a 30 %") && err.contains("120 ms"), "{err}");
+    }
+}
+
+#[cfg(test)]
+mod compositor_tests {
+    use super::*;
+    use failrag_index::{ElementType, EntryRecord, IndexWriter, ModelIdentity, OperationSettings};
+
+    fn write(path: &Path, version: Option<u32>) -> Index {
+        let model = ModelIdentity { name: "m".into(), sha256: "ab".repeat(32), input_size: 224, embedding_dim: 2 };
+        let op = OperationSettings {
+            name: "pick".into(),
+            template_json: "{}".into(),
+            composition: crate::compose::plan_composition(4, 64, 48, 64),
+        };
+        let mut w = IndexWriter::create(path, model, vec![op], ElementType::F32).expect("create");
+        if let Some(v) = version {
+            w = w.with_compositor(v);
+        }
+        let record = EntryRecord {
+            operation: "pick".into(),
+            scenario: "normal".into(),
+            rate_hz: 1.0,
+            instance: "i0".into(),
+            ground_truth_json: "{}".into(),
+        };
+        w.push(record, &[1.0, 0.0], None).expect("push");
+        w.finish().expect("finish");
+        Index::open(path).expect("open")
+    }
+
+    /// An index composed by another compositor (or one that does not say, from before the version was recorded) is
+    /// refused with what to do; one of this compositor is served.
+    #[test]
+    fn an_index_of_another_compositor_is_refused_with_the_way_out() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        assert!(
+            check_compositor(&write(&dir.path().join("now.fidx"), Some(crate::compose::COMPOSITOR_VERSION))).is_ok()
+        );
+        for (name, version) in [("old.fidx", None), ("other.fidx", Some(crate::compose::COMPOSITOR_VERSION + 1))] {
+            let err = format!("{:#}", check_compositor(&write(&dir.path().join(name), version)).expect_err(name));
+            assert!(err.contains("rebuild it") && err.contains("compositor version"), "{name}: {err}");
+        }
     }
 }

@@ -108,6 +108,7 @@ impl IndexReloader {
     fn load(&self) -> Result<Index> {
         let new = Index::read(&self.path).with_context(|| format!("opening {}", self.path.display()))?;
         new.check_model(&self.model_sha256)?;
+        crate::preflight::check_compositor(&new)?;
         let old = self.slot.current();
         if new.embeddings() != old.embeddings() {
             bail!(

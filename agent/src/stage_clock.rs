@@ -101,6 +101,7 @@ impl Drop for Busy<'_> {
 /// The clocks of one pipeline's stages after the intake (which has its own heartbeat).
 #[derive(Debug)]
 pub struct StageClocks {
+    pub tiler: StageClock,
     pub planner: StageClock,
     pub frame_embedder: StageClock,
     pub compositor: StageClock,
@@ -113,6 +114,7 @@ pub struct StageClocks {
 impl Default for StageClocks {
     fn default() -> Self {
         Self {
+            tiler: StageClock::new("tiler"),
             planner: StageClock::new("planner"),
             frame_embedder: StageClock::new("frame-embedder"),
             compositor: StageClock::new("compositor"),
@@ -125,8 +127,9 @@ impl Default for StageClocks {
 }
 
 impl StageClocks {
-    pub fn all(&self) -> [&StageClock; 7] {
+    pub fn all(&self) -> [&StageClock; 8] {
         [
+            &self.tiler,
             &self.planner,
             &self.frame_embedder,
             &self.compositor,

@@ -209,6 +209,7 @@ pub fn add(index_path: &Path, embedder: &dyn Embedder, addition: &Addition) -> R
             short(&model.sha256)
         );
     }
+    crate::preflight::check_compositor(&index)?;
     let p = prepare(&index, &addition.source, addition.instance.as_deref())?;
     check_name("instance", &p.instance)?;
     let (ground_truth_json, new_scenario) =

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 pub const MAGIC: &[u8; 8] = b"FAILRAGX";
 pub const FORMAT_MAJOR: u16 = 1;
 /// 1: the optional settings section (raw embeddings, per-rate compositions).
-pub const FORMAT_MINOR: u16 = 1;
+pub const FORMAT_MINOR: u16 = 2;
 /// Fixed header; the section table follows at [`HEADER_LEN`].
 pub const HEADER_LEN: usize = 64;
 pub const SECTION_ENTRY_LEN: usize = 32;
@@ -81,6 +81,9 @@ pub mod kind {
     pub const SETTINGS: u32 = 6;
     /// Optional (since 1.1): each entry's per-frame embeddings, for retrieval frame by frame.
     pub const FRAME_VECTORS: u32 = 7;
+    /// Since 1.2, required when present: postcard u32, the version of the compositor that composed the entries'
+    /// images (its resampling). A reader that composes otherwise must refuse the file, so a 1.1 reader does.
+    pub const COMPOSITOR: u32 = 8;
 
     pub fn name(kind: u32) -> &'static str {
         match kind {
@@ -91,6 +94,7 @@ pub mod kind {
             THUMBNAILS => "thumbnails",
             SETTINGS => "settings",
             FRAME_VECTORS => "frame_vectors",
+            COMPOSITOR => "compositor",
             _ => "unknown",
         }
     }

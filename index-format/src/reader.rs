@@ -93,6 +93,7 @@ pub struct Index {
     occupied: Vec<Range<usize>>,
     meta: IndexMeta,
     settings: IndexSettings,
+    compositor: Option<u32>,
     records: Vec<EntryRecord>,
     element: ElementType,
     dim: usize,
@@ -368,6 +369,13 @@ impl Index {
             Some(t) => Some(Self::thumbnail_ranges(b, t.range.clone(), count)?),
             None => None,
         };
+        let compositor: Option<u32> = match find(kind::COMPOSITOR) {
+            Some(e) => Some(
+                postcard::from_bytes(&b[e.range.clone()])
+                    .map_err(|source| IndexError::Decode { section: "compositor", source })?,
+            ),
+            None => None,
+        };
         let frame_vectors = match find(kind::FRAME_VECTORS) {
             Some(f) => Some(Self::frame_ranges(b, f.range.clone(), count, dim as u64 * element.size() as u64)?),
             None => None,
@@ -379,6 +387,7 @@ impl Index {
             map,
             meta,
             settings,
+            compositor,
             records,
             element,
             dim: dim as usize,
@@ -570,6 +579,12 @@ impl Index {
     pub fn meta(&self) -> &IndexMeta {
         &self.meta
     }
+    /// The version of the compositor that composed the entries' images; `None` for a file that does not say (made
+    /// before 1.2, whose writers used the agent's compositor version 1).
+    pub fn compositor_version(&self) -> Option<u32> {
+        self.compositor
+    }
+
     /// The settings section (the defaults for a file without one).
     pub fn settings(&self) -> &IndexSettings {
         &self.settings

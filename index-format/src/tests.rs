@@ -662,6 +662,19 @@ fn copied_entries_are_bit_exact() {
         w.finish().expect("finish");
         assert_eq!(std::fs::read(&whole).expect("read"), std::fs::read(&src).expect("read"), "{element:?}");
 
+        assert_eq!(source.compositor_version(), None, "a file that does not say");
+        let versioned = dir.path().join("versioned.fidx");
+        let mut w = IndexWriter::like(&source, &versioned).expect("like").with_compositor(2);
+        (0..source.len()).for_each(|i| w.copy_entry(&source, i).expect("copy"));
+        w.finish().expect("finish");
+        let v = Index::open(&versioned).expect("open");
+        assert_eq!(v.compositor_version(), Some(2));
+        let copy = dir.path().join("copy.fidx");
+        let mut w = IndexWriter::like(&v, &copy).expect("like");
+        w.copy_entry(&v, 0).expect("copy");
+        w.finish().expect("finish");
+        assert_eq!(Index::open(&copy).expect("open").compositor_version(), Some(2), "a copy keeps the version");
+
         let edited = dir.path().join("edited.fidx");
         let mut w = IndexWriter::like(&source, &edited).expect("like");
         w.copy_entry(&source, 0).expect("copy");

@@ -39,7 +39,7 @@ pub enum WriteError {
 }
 
 /// Where the vector section starts: after the header and a table with room for every section this writer emits.
-const WRITER_SECTIONS: usize = 7;
+const WRITER_SECTIONS: usize = 8;
 const VECTORS_OFFSET: u64 = {
     let end = (HEADER_LEN + WRITER_SECTIONS * SECTION_ENTRY_LEN) as u64;
     end.div_ceil(SECTION_ALIGN as u64) * SECTION_ALIGN as u64
@@ -69,6 +69,7 @@ pub struct IndexWriter {
     frame_ends: Vec<u64>,
     meta: IndexMeta,
     settings: IndexSettings,
+    compositor: Option<u32>,
     element: ElementType,
     dim: usize,
     records: Vec<EntryRecord>,
@@ -161,6 +162,7 @@ impl IndexWriter {
             dim: model.embedding_dim as usize,
             meta: IndexMeta { model, operations },
             settings: IndexSettings::default(),
+            compositor: None,
             element,
             records: Vec::new(),
             norms: Vec::new(),
@@ -187,12 +189,20 @@ impl IndexWriter {
         Ok(self)
     }
 
-    /// A new index for `target` with `source`'s model, operations, settings and element type: the start of a copy
-    /// with entries added or taken out (`failrag-agent index add | remove`).
+    /// Records the version of the compositor that composed the entries' images (the `compositor` section).
+    pub fn with_compositor(mut self, version: u32) -> Self {
+        self.compositor = Some(version);
+        self
+    }
+
+    /// A new index for `target` with `source`'s model, operations, settings, compositor version and element type:
+    /// the start of a copy with entries added or taken out (`failrag-agent index add | remove`).
     pub fn like(source: &Index, target: &Path) -> Result<Self, WriteError> {
         let meta = source.meta();
-        Self::create(target, meta.model.clone(), meta.operations.clone(), source.element_type())?
-            .with_settings(source.settings().clone())
+        let mut w = Self::create(target, meta.model.clone(), meta.operations.clone(), source.element_type())?
+            .with_settings(source.settings().clone())?;
+        w.compositor = source.compositor_version();
+        Ok(w)
     }
 
     /// Appends entry `i` of `source` as it is stored there: record, vector, frame vectors and thumbnail, nothing
@@ -323,6 +333,10 @@ impl IndexWriter {
         let settings = postcard::to_allocvec(&self.settings)?;
         let flags = if self.settings.is_default() { 0 } else { FLAG_REQUIRED };
         sections.push(self.section(&mut pos, kind::SETTINGS, flags, &settings)?);
+        if let Some(version) = self.compositor {
+            let bytes = postcard::to_allocvec(&version)?;
+            sections.push(self.section(&mut pos, kind::COMPOSITOR, FLAG_REQUIRED, &bytes)?);
+        }
         if self.thumb_ends.last().copied().unwrap_or(0) > 0 {
             sections.push(self.thumbnail_section(&mut pos)?);
         }

@@ -121,6 +121,9 @@ pub enum IndexCommand {
         metric: String,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Also write the composed window, as the encoder sees it, to this PNG file.
+        #[arg(long, value_name = "PNG")]
+        save_composite: Option<PathBuf>,
     },
     /// The paper's embedding analysis: per operation a PNG heatmap of cosine distances between all entries, the mean
     /// distance, and a warning for every scenario whose entries are nearest to another scenario.
@@ -287,6 +290,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 "dimension": idx.dimension(),
                 "element_type": idx.element_type().name(),
                 "embeddings": idx.embeddings().name(),
+                "compositor": idx.compositor_version().unwrap_or(1),
                 "frame_vectors": (0..idx.len()).map(|i| idx.frame_count(i)).sum::<usize>(),
                 "rate_compositions": idx.settings().rate_compositions,
                 "thumbnails": thumbnails,
@@ -318,6 +322,11 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 idx.embeddings().name(),
                 thumbnails,
                 idx.content_id()
+            );
+            println!(
+                "  compositor version {}{}",
+                idx.compositor_version().unwrap_or(1),
+                if idx.compositor_version().is_none() { " (not recorded: made before format 1.2)" } else { "" }
             );
             if idx.has_frame_vectors() {
                 let frames: usize = (0..idx.len()).map(|i| idx.frame_count(i)).sum();
@@ -371,7 +380,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             println!("{}: ok ({} entries, all checksums and records valid)", file.display(), idx.len());
             Ok(())
         }
-        IndexCommand::Query { file, model, input, operation, rate, k, metric, threads } => {
+        IndexCommand::Query { file, model, input, operation, rate, k, metric, threads, save_composite } => {
             let idx = Index::open(&file)?;
             let metric = failrag_index::Metric::parse(&metric)
                 .with_context(|| format!("unknown metric {metric:?}; use cosine, l2 or dot"))?;
@@ -409,6 +418,9 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             } else {
                 failrag_process::read_image(&input).map_err(anyhow::Error::msg)?
             };
+            if let Some(png) = &save_composite {
+                image.save(png).with_context(|| format!("writing {}", png.display()))?;
+            }
             let q = idx.embeddings().prepare(m.embed_raw(&image)?);
             let filter = failrag_index::SearchFilter { operation: operation.as_deref(), rate_hz: rate };
             for (rank, hit) in idx.search(&q, k, metric, &filter).iter().enumerate() {

@@ -204,6 +204,38 @@ fn a_captured_window_taught_with_index_add_is_retrieved_by_the_running_agent() {
     assert_eq!(kept["window_id"], 2);
     assert_eq!(kept["references"], wrong["references"], "the stored revision is the published one");
 
+    // The live composite (tiles made frame by frame as they arrived) is the very image `index build` and `index
+    // query` compose from the same frames at once.
+    let first = std::fs::read_dir(capture.join(&d.camera))
+        .expect("captures")
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.file_name().is_some_and(|n| n.to_string_lossy().ends_with("-1")))
+        .expect("window 1 kept");
+    let frames = dir.path().join("window-1-frames");
+    std::fs::create_dir_all(&frames).expect("mkdir");
+    let replay = workspace_root().join("tests/fixtures/replay/pick_place");
+    let mut names: Vec<_> = std::fs::read_dir(&replay).expect("replay").flatten().map(|e| e.path()).collect();
+    names.sort();
+    for p in names.iter().take(6) {
+        std::fs::copy(p, frames.join(p.file_name().expect("name"))).expect("copy");
+    }
+    let built = dir.path().join("built.png");
+    let (ok, _, err) = agent_cli(&[
+        os("index"),
+        os("query"),
+        index.as_os_str(),
+        os("--model"),
+        fixture_model().as_os_str(),
+        frames.as_os_str(),
+        os("--save-composite"),
+        built.as_os_str(),
+    ])
+    .expect("runs");
+    assert!(ok, "{err}");
+    let live = image::open(first.join("composite.png")).expect("live composite").to_rgb8();
+    assert!(live == image::open(&built).expect("built composite").to_rgb8(), "live and built composites differ");
+
     let window = format!("{}/{key}", d.camera);
     let answer = fixture("box_dropped/ground_truth.json");
     let (ok, out, err) = agent_cli(&[
