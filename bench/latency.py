@@ -94,6 +94,8 @@ def run_case(bins, model, size, n, windows, frames, work):
     replay = os.path.dirname(frames[0])
     try:
         time.sleep(3.0)
+        if agent.poll() is not None:
+            sys.exit(f"{size} N={n}: the agent exited: " + "".join(open(log_path).readlines()[-5:]))
         # The first window is a warm-up (caches, the thread pool): one more than asked, the first dropped.
         watch = subprocess.Popen([f"{bins}/failrag-agent", "watch", "--camera", "lat", "--ipc-prefix", prefix,
                                   "--count", str(windows + 1), "--timeout", str(n / FPS + windows / FPS + 60)],
@@ -113,7 +115,8 @@ def run_case(bins, model, size, n, windows, frames, work):
                 os.remove(os.path.join("/dev/shm", name))
     verdicts = [json.loads(l) for l in out.splitlines() if l.strip()][1:]
     if len(verdicts) < max(1, windows // 2):
-        sys.exit(f"{size} N={n}: only {len(verdicts)} verdicts (agent log: {log_path})")
+        tail = "".join(open(log_path).readlines()[-8:])
+        sys.exit(f"{size} N={n}: only {len(verdicts)} verdicts; the agent's log ends:\n{tail}")
     tile_ms = float("nan")
     for line in open(log_path):
         if "tile_ms_per_frame=" in line:
@@ -139,11 +142,12 @@ def main():
     ap.add_argument("--cache", default=os.path.expanduser("~/.cache/failrag-bench/latency"))
     args = ap.parse_args()
     ns = [int(n) for n in args.frames.split(",")]
-    with tempfile.TemporaryDirectory() as work:
+    model = os.path.abspath(args.model)  # the agent resolves config paths against the config's folder
+    with tempfile.TemporaryDirectory(prefix="failrag-latency-") as work:
         for size in args.sizes.split(","):
             frames = frames_for(size, max(ns) + 5, args.cache)
             for n in ns:
-                print(json.dumps(run_case(args.bins, args.model, size, n, args.windows, frames, work)), flush=True)
+                print(json.dumps(run_case(args.bins, model, size, n, args.windows, frames, work)), flush=True)
 
 
 if __name__ == "__main__":

@@ -136,9 +136,25 @@ pub fn compose_tiles(tiles: &[&RgbImage], settings: &CompositionSettings) -> Rgb
             scaled = tile(t, s);
             &scaled
         };
-        imageops::replace(&mut canvas, t, (x0 + col * s.tile_width) as i64, (y0 + row * s.tile_height) as i64);
+        place(&mut canvas, t, x0 + col * s.tile_width, y0 + row * s.tile_height);
     }
     canvas
+}
+
+/// Copies `tile` onto `canvas` at (`x`, `y`), a row at a time (what is outside the canvas is left out).
+fn place(canvas: &mut RgbImage, tile: &RgbImage, x: u32, y: u32) {
+    let (cw, ch) = canvas.dimensions();
+    if x >= cw || y >= ch {
+        return;
+    }
+    let w = tile.width().min(cw - x) as usize * 3;
+    let rows = tile.height().min(ch - y) as usize;
+    let (stride, tile_stride) = (cw as usize * 3, tile.width() as usize * 3);
+    let (dst, src) = (&mut **canvas, tile.as_raw());
+    for r in 0..rows {
+        let d = (y as usize + r) * stride + x as usize * 3;
+        dst[d..d + w].copy_from_slice(&src[r * tile_stride..r * tile_stride + w]);
+    }
 }
 
 /// Tiles `frames` (in time order) onto the canvas: [`tile`] each, then [`compose_tiles`]. Missing frames leave their
@@ -204,6 +220,14 @@ mod tests {
         let tiles: Vec<RgbImage> = frames.iter().map(|f| tile(f, &s)).collect();
         let tile_refs: Vec<&RgbImage> = tiles.iter().collect();
         assert_eq!(compose_tiles(&tile_refs, &s), compose(&refs, &s));
+        // Placing rows by hand is `image`'s own placing.
+        let mut reference = RgbImage::from_pixel(s.canvas_side, s.canvas_side, Rgb(s.background));
+        let (x0, y0) = ((s.canvas_side - s.columns * s.tile_width) / 2, (s.canvas_side - s.rows * s.tile_height) / 2);
+        for (i, t) in tiles.iter().enumerate() {
+            let (c, r) = (i as u32 % s.columns, i as u32 / s.columns);
+            imageops::replace(&mut reference, t, (x0 + c * s.tile_width) as i64, (y0 + r * s.tile_height) as i64);
+        }
+        assert!(compose_tiles(&tile_refs, &s) == reference);
         assert_eq!(tiles[0].dimensions(), (s.tile_width, s.tile_height));
         // The portable code and each SIMD path this CPU has give the same pixels: an index built on one machine serves
         // another.
