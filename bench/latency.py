@@ -18,7 +18,8 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
+
+import deployment
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FPS = 2.0
@@ -89,31 +90,12 @@ def run_case(bins, model, size, n, windows, frames, work):
                 f'[[camera]]\nname = "lat"\noperation = "lat"\nrate_hz = {FPS}\nstride = 1\n')
     env = dict(os.environ, FAILRAG_LOG="info")
     log_path = os.path.join(work, f"agent-{size}-{n}.log")
-    with open(log_path, "w") as log:
-        agent = subprocess.Popen([f"{bins}/failrag-agent", "run", "--config", config], env=env, stderr=log)
-    replay = os.path.dirname(frames[0])
-    try:
-        time.sleep(3.0)
-        if agent.poll() is not None:
-            sys.exit(f"{size} N={n}: the agent exited: " + "".join(open(log_path).readlines()[-5:]))
-        # The first window is a warm-up (caches, the thread pool): one more than asked, the first dropped.
-        watch = subprocess.Popen([f"{bins}/failrag-agent", "watch", "--camera", "lat", "--ipc-prefix", prefix,
-                                  "--count", str(windows + 1), "--timeout", str(n / FPS + windows / FPS + 60)],
-                                 stdout=subprocess.PIPE, env=dict(env, FAILRAG_LOG="warn"), text=True)
-        time.sleep(0.5)
-        bridge = subprocess.Popen([f"{bins}/failrag-camera-bridge", "--camera", "lat", "--source", f"dir:{replay}",
-                                   "--fps", str(FPS), "--loop", "--wait-for-subscriber", "10", "--ipc-prefix", prefix],
-                                  env=dict(env, FAILRAG_LOG="warn"), stderr=subprocess.DEVNULL)
-        out, _ = watch.communicate()
-        bridge.terminate()
-        bridge.wait(10)
-    finally:
-        agent.terminate()
-        agent.wait(30)
-        for name in os.listdir("/dev/shm"):
-            if name.startswith(prefix):
-                os.remove(os.path.join("/dev/shm", name))
-    verdicts = [json.loads(l) for l in out.splitlines() if l.strip()][1:]
+    quiet = dict(env, FAILRAG_LOG="warn")
+    # The first window is a warm-up (caches, the thread pool): one more than asked, the first dropped.
+    watch_args = ["--count", str(windows + 1), "--timeout", str(n / FPS + windows / FPS + 60)]
+    with open(log_path, "w") as log, deployment.agent(bins, config, prefix, env, stderr=log, describe=f" ({log_path})"):
+        verdicts, _, _ = deployment.replay(bins, "lat", prefix, os.path.dirname(frames[0]), FPS, watch_args, quiet)
+    verdicts = verdicts[1:]
     if len(verdicts) < max(1, windows // 2):
         tail = "".join(open(log_path).readlines()[-8:])
         sys.exit(f"{size} N={n}: only {len(verdicts)} verdicts; the agent's log ends:\n{tail}")
@@ -122,7 +104,8 @@ def run_case(bins, model, size, n, windows, frames, work):
         if "tile_ms_per_frame=" in line:
             tile_ms = float(line.split("tile_ms_per_frame=")[1].split()[0])
     lat = {k: [v["latency"][f"{k}_ms"] for v in verdicts] for k in ("compose", "embed", "total")}
-    row = {"bench": "window_latency", "size": size, "frames_per_window": n, "windows": len(verdicts),
+    row = {"bench": "window_latency", "isa": "avx2" if os.environ.get("FAILRAG_DENSE_ISA") == "avx2" else "best",
+           "size": size, "frames_per_window": n, "windows": len(verdicts),
            "tile_ms_per_frame": tile_ms}
     for k, vals in lat.items():
         row[f"{k}_p50_ms"] = round(statistics.median(vals), 2)
@@ -140,9 +123,15 @@ def main():
     ap.add_argument("--frames", default="5,15,25")
     ap.add_argument("--windows", type=int, default=20)
     ap.add_argument("--cache", default=os.path.expanduser("~/.cache/failrag-bench/latency"))
+    ap.add_argument("--isa", choices=["best", "avx2"], default="best",
+                    help="avx2: the agent's kernel, tract's and the resize on their AVX2 paths (what most industrial "
+                         "PCs have) on a CPU with AVX-512")
     args = ap.parse_args()
     ns = [int(n) for n in args.frames.split(",")]
     model = os.path.abspath(args.model)  # the agent resolves config paths against the config's folder
+    if args.isa == "avx2":
+        os.environ.update(FAILRAG_DENSE_ISA="avx2", FAILRAG_RESIZE_ISA="avx2",
+                          TRACT_CPU_ISA="-avx512f,-avx512vnni,-avx512fp16,-amx-int8,-amx-bf16")
     with tempfile.TemporaryDirectory(prefix="failrag-latency-") as work:
         for size in args.sizes.split(","):
             frames = frames_for(size, max(ns) + 5, args.cache)

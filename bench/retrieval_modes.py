@@ -22,6 +22,8 @@ import sys
 import tempfile
 import time
 
+import deployment
+
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -49,33 +51,11 @@ def run_mode(bins, model, index, replay, operation, rate, mode, windows, work):
                 f'[[camera]]\nname = "{camera}"\noperation = "{operation}"\nrate_hz = {rate}\n'
                 f'[operation.{operation}]\nretrieval = "{mode}"\n')
     env = dict(os.environ, FAILRAG_LOG="warn")
-    agent = subprocess.Popen([f"{bins}/failrag-agent", "run", "--config", config], env=env,
-                             stderr=subprocess.PIPE, text=True)
-    try:
-        # The agent is running once its stderr says so (FAILRAG_LOG=warn hides it): wait for the services instead.
-        time.sleep(3.0)
-        if agent.poll() is not None:
-            sys.exit(f"agent exited in mode {mode}: {agent.stderr.read()}")
-        watch = subprocess.Popen([f"{bins}/failrag-agent", "watch", "--camera", camera, "--ipc-prefix", prefix,
-                                  "--count", str(windows), "--timeout", str(int(60 + windows * 40 / rate))],
-                                 stdout=subprocess.PIPE, env=env, text=True)
-        time.sleep(0.5)
-        bridge = subprocess.Popen([f"{bins}/failrag-camera-bridge", "--camera", camera, "--source", f"dir:{replay}",
-                                   "--fps", str(rate), "--loop", "--wait-for-subscriber", "10",
-                                   "--ipc-prefix", prefix], env=env, stderr=subprocess.DEVNULL)
-        cpu0, t0 = cpu_seconds(agent.pid), time.monotonic()
-        out, _ = watch.communicate()
-        cpu1, t1 = cpu_seconds(agent.pid), time.monotonic()
-        bridge.terminate()
-        bridge.wait(10)
-    finally:
-        agent.terminate()
-        agent.wait(20)
-        # iceoryx2 keeps a per-prefix node counter in /dev/shm after every process has gone: remove this run's.
-        for name in os.listdir("/dev/shm"):
-            if name.startswith(prefix) and name.endswith("global_mgmt"):
-                os.remove(os.path.join("/dev/shm", name))
-    verdicts = [json.loads(l) for l in out.splitlines() if l.strip()]
+    with deployment.agent(bins, config, prefix, env, stderr=subprocess.PIPE, describe=f" in mode {mode}") as agent:
+        clock = lambda: (cpu_seconds(agent.pid), time.monotonic())
+        watch_args = ["--count", str(windows), "--timeout", str(int(60 + windows * 40 / rate))]
+        verdicts, (cpu0, t0), (cpu1, t1) = deployment.replay(bins, camera, prefix, replay, rate, watch_args, env,
+                                                             around=clock)
     if len(verdicts) < windows:
         sys.exit(f"mode {mode}: {len(verdicts)} verdicts of {windows}")
     return verdicts, cpu1 - cpu0, t1 - t0

@@ -42,10 +42,12 @@ if [ "${1:-}" = "--smoke" ]; then
 else
   "$transport" --sizes 640x480,1280x720,1920x1080 --frames 300 --seconds 2
   "$compose" --runs 9
+  FAILRAG_RESIZE_ISA=none "$compose" --runs 5           # the portable path (an aarch64 PC without NEON tuning, or any other)
   python3 bench/stride.py --bins "$CARGO_TARGET_DIR/$profile" --seconds 40
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --preset vit-b-32 --rounds 5 --runs 4
   # (the line above made the full-size random-init tower this one runs)
   python3 bench/latency.py --bins "$CARGO_TARGET_DIR/$profile" --model "$HOME/.cache/failrag-bench/clip-vit-b-32-untrained-random-init.onnx" --windows 20
+  python3 bench/latency.py --bins "$CARGO_TARGET_DIR/$profile" --model "$HOME/.cache/failrag-bench/clip-vit-b-32-untrained-random-init.onnx" --windows 20 --isa avx2
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 24 --rounds 5 --runs 4
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 10000,100000,1000000
   # The retrieval modes on the synthetic mobile-manipulator transport at 2.5 Hz (N = 25) with the trained encoder.

@@ -16,7 +16,8 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
+
+import deployment
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENARIOS = ["normal", "box_dropped", "box_upside_down"]
@@ -31,26 +32,9 @@ def run(bins, index, stride, seconds, work):
         f.write(f'model = "{model}"\nindex = "{index}"\nipc_prefix = "{prefix}"\nthreads = 2\n'
                 f'[[camera]]\nname = "bench"\noperation = "pick_place"\nrate_hz = {RATE}\nstride = {stride}\n')
     env = dict(os.environ, FAILRAG_LOG="warn")
-    agent = subprocess.Popen([f"{bins}/failrag-agent", "run", "--config", config], env=env, stderr=subprocess.DEVNULL)
-    try:
-        time.sleep(3.0)
-        watch = subprocess.Popen([f"{bins}/failrag-agent", "watch", "--camera", "bench", "--ipc-prefix", prefix,
-                                  "--timeout", str(seconds)], stdout=subprocess.PIPE, env=env, text=True)
-        time.sleep(0.5)
-        replay = os.path.join(ROOT, "tests/fixtures/replay/pick_place")
-        bridge = subprocess.Popen([f"{bins}/failrag-camera-bridge", "--camera", "bench", "--source", f"dir:{replay}",
-                                   "--fps", str(RATE), "--loop", "--wait-for-subscriber", "10", "--ipc-prefix", prefix],
-                                  env=env, stderr=subprocess.DEVNULL)
-        out, _ = watch.communicate()
-        bridge.terminate()
-        bridge.wait(10)
-    finally:
-        agent.terminate()
-        agent.wait(20)
-        for name in os.listdir("/dev/shm"):
-            if name.startswith(prefix):
-                os.remove(os.path.join("/dev/shm", name))
-    verdicts = [json.loads(l) for l in out.splitlines() if l.strip()]
+    replay = os.path.join(ROOT, "tests/fixtures/replay/pick_place")
+    with deployment.agent(bins, config, prefix, env, describe=f" at stride {stride}"):
+        verdicts, _, _ = deployment.replay(bins, "bench", prefix, replay, RATE, ["--timeout", str(seconds)], env)
     if len(verdicts) < 3:
         sys.exit(f"stride {stride}: only {len(verdicts)} verdicts")
     return verdicts

@@ -3,6 +3,8 @@
 //! paper's window sizes; prints one JSON line per case with both medians and their ratio.
 //!
 //! `cargo run --release -p failrag-agent --example compose_bench -- [--sizes 640x480,...] [--frames 5,15,25] [--runs 9]`
+//! (`FAILRAG_RESIZE_ISA=none` times the portable path, `sse4.1` or `avx2` a SIMD one; the default is the best the
+//! CPU has.)
 
 use failrag_agent::compose::{plan_composition, tile, DEFAULT_CANVAS_SIDE};
 use image::{imageops, Rgb, RgbImage};
@@ -61,6 +63,7 @@ fn main() {
             println!(
                 "{}",
                 serde_json::json!({"bench": "compose_tile", "size": size, "frames_per_window": n,
+                    "resize_isa": std::env::var("FAILRAG_RESIZE_ISA").unwrap_or_else(|_| "best".into()),
                     "tile": format!("{}x{}", s.tile_width, s.tile_height), "fast_image_resize_ms": fir,
                     "image_triangle_ms": image_crate, "ratio": fir / image_crate, "max_pixel_difference": max_diff,
                     "window_ms_at_close_before": image_crate * n as f64})

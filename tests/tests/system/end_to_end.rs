@@ -60,20 +60,6 @@ fn replayed_sequences_get_one_verdict_per_window_naming_the_scenario() {
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
 
-fn copy_dir(from: &std::path::Path, to: &std::path::Path) -> std::io::Result<()> {
-    std::fs::create_dir_all(to)?;
-    for entry in std::fs::read_dir(from)? {
-        let entry = entry?;
-        let target = to.join(entry.file_name());
-        if entry.file_type()?.is_dir() {
-            copy_dir(&entry.path(), &target)?;
-        } else {
-            std::fs::copy(entry.path(), target)?;
-        }
-    }
-    Ok(())
-}
-
 /// The index settings of format 1.1 reach the live pipeline: an index of raw vectors whose operation composes 2.5 Hz
 /// windows of 6 frames while its default is 3. The agent must compose 6 frames (a 3-frame window matches no
 /// reference) and query with raw vectors under L2 (unit queries would be far from every raw entry).
