@@ -39,11 +39,21 @@ def cpu_name():
     return platform.processor() or "unknown"
 
 
+# What `--isa` sets for the agent (never for onnxruntime, which has no such switch): the agent's kernels and tract's
+# on their AVX2 paths, or the agent's portable int8 kernel, on a CPU that has more.
+ISA_ENV = {
+    "best": {},
+    "avx2": {"FAILRAG_DENSE_ISA": "avx2", "TRACT_CPU_ISA": "-avx512f,-avx512vnni,-avx512fp16,-amx-int8,-amx-bf16"},
+    "portable": {"FAILRAG_DENSE_ISA": "portable"},
+}
+AGENT_ENV = {}
+
+
 def agent_runs(agent, model, tensor_path, runs, threads, extra=()):
     out = subprocess.run(
         [agent, "model", "bench", model, "--input-f32le", tensor_path, "--runs", str(runs), "--warmup", "1",
          "--threads", str(threads), *extra],
-        check=True, capture_output=True, text=True, env={**os.environ, "FAILRAG_LOG": "warn"})
+        check=True, capture_output=True, text=True, env={**os.environ, "FAILRAG_LOG": "warn", **AGENT_ENV})
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -75,7 +85,11 @@ def main():
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--runs", type=int, default=4, help="runs per engine per round")
     ap.add_argument("--json-out", help="also write the figures here")
+    ap.add_argument("--isa", choices=sorted(ISA_ENV), default="best",
+                    help="the agent's kernels (and tract's) on this path: avx2 is what most industrial PCs have; "
+                         "portable runs the int8 matmuls on the plain-Rust kernel and the f32 ones on tract's")
     a = ap.parse_args()
+    AGENT_ENV.update(ISA_ENV[a.isa])
 
     model = a.model
     if model is None:
@@ -106,7 +120,7 @@ def main():
 
     sessions = {1: ort_session(model, 1), 2: ort_session(model, 2), "int8": ort_session(ort_int8, 2)}
     times = {"agent_2t": [], "ort_2t": [], "ort_1t": [], "agent_1t": [], "agent_int8_2t": [], "ort_int8_2t": [],
-             "agent_tract_mm_2t": []}
+             "agent_tract_mm_2t": [], "agent_int8_tract_mm_2t": []}
     meta = {}
     for _ in range(a.rounds):
         r = agent_runs(a.agent, model, tensor_path, a.runs, 2)
@@ -123,6 +137,9 @@ def main():
         times["ort_int8_2t"] += ort_runs(sessions["int8"], x, a.runs)
         # The agent with its constant-weight matmuls left to tract's kernel (what the agent's own kernel gains).
         times["agent_tract_mm_2t"] += agent_runs(a.agent, model, tensor_path, a.runs, 2, ["--tract-matmul"])["runs_ms"]
+        # The int8 file with its matmuls on tract's MatMulInteger (what the agent's int8 kernel gains).
+        times["agent_int8_tract_mm_2t"] += agent_runs(a.agent, agent_int8, tensor_path, max(1, a.runs // 2), 2,
+                                                      ["--tract-matmul"])["runs_ms"]
     os.unlink(tensor_path)
     name = sessions[2].get_inputs()[0].name
     f32_out = sessions[2].run(None, {name: x})[0].ravel()
@@ -134,7 +151,7 @@ def main():
 
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"model: {os.path.basename(model)} ({os.path.getsize(model) / 1e6:.1f} MB, input {side}px) - UNTRAINED weights")
-    print(f"machine: {cpu_name()}, {os.cpu_count()} cores; onnxruntime {ort.__version__}")
+    print(f"machine: {cpu_name()}, {os.cpu_count()} cores; onnxruntime {ort.__version__}; agent kernels: {a.isa}")
     print(f"runs per engine: {len(times['agent_2t'])} in {a.rounds} alternating rounds; medians:")
     for k in times:
         print(f"  {k:13} {med[k]:9.2f} ms")
@@ -143,6 +160,8 @@ def main():
     print(f"  ratio agent int8 / onnxruntime int8, 2 threads: {med['agent_int8_2t'] / med['ort_int8_2t']:.2f}")
     print(f"  ratio agent int8 / onnxruntime f32, 2 threads:  {med['agent_int8_2t'] / med['ort_2t']:.2f}")
     print(f"  ratio agent / agent on tract's matmul, 2 threads: {med['agent_2t'] / med['agent_tract_mm_2t']:.2f}")
+    print(f"  ratio agent int8 / agent int8 on tract's MatMulInteger, 2 threads: "
+          f"{med['agent_int8_2t'] / med['agent_int8_tract_mm_2t']:.2f}")
     print(f"  agent int8 file vs f32: cosine {agreement:.6f} (onnxruntime running both, same input)")
     print(f"  agent resident memory after load: f32 {statistics.median(meta['f32_rss_mb']):.0f} MB, "
           f"int8 {statistics.median(meta['int8_rss_mb']):.0f} MB")
@@ -154,8 +173,10 @@ def main():
             (f"{stem}-embed-1t", "agent_1t", "onnxruntime-1t", "ort_1t"),
             (f"{stem}-embed-int8", "agent_int8_2t", "onnxruntime-int8-2t", "ort_int8_2t"),
             (f"{stem}-embed-int8-vs-f32-peer", "agent_int8_2t", "onnxruntime-2t", "ort_2t"),
-            (f"{stem}-embed-vs-tract-matmul", "agent_2t", "failrag-agent-tract-matmul-2t", "agent_tract_mm_2t")):
-        print(json.dumps({"bench": bench, "ours": round(med[ours], 3), "peer": peer,
+            (f"{stem}-embed-vs-tract-matmul", "agent_2t", "failrag-agent-tract-matmul-2t", "agent_tract_mm_2t"),
+            (f"{stem}-embed-int8-vs-tract-matmul-integer", "agent_int8_2t", "failrag-agent-tract-matmul-integer-2t",
+             "agent_int8_tract_mm_2t")):
+        print(json.dumps({"bench": bench, "isa": a.isa, "ours": round(med[ours], 3), "peer": peer,
                           "peer_value": round(med[peer_key], 3), "unit": "ms",
                           "ratio": round(med[ours] / med[peer_key], 3)}))
     if a.json_out:

@@ -47,18 +47,50 @@ pub enum Isa {
 }
 
 /// The kernel this CPU runs: AVX-512F where present, else AVX2 with FMA, else none (tract's matmul stays).
-/// `FAILRAG_DENSE_ISA=avx2` picks the AVX2 kernel on an AVX-512 CPU, to measure what an AVX2 machine gets.
+/// `FAILRAG_DENSE_ISA=avx2` picks the AVX2 kernel on an AVX-512 CPU, to measure what an AVX2 machine gets;
+/// `portable` leaves the f32 matmuls to tract (there is no portable f32 kernel of the agent's) and runs the int8 ones
+/// on the portable kernel of dense_i8.rs, as a CPU without AVX2 would.
 pub fn isa() -> Option<Isa> {
     static CHOSEN: std::sync::OnceLock<Option<Isa>> = std::sync::OnceLock::new();
     *CHOSEN.get_or_init(|| {
         let (avx512, avx2) = cpu_isas();
-        let want_avx2 = std::env::var("FAILRAG_DENSE_ISA").is_ok_and(|v| v.eq_ignore_ascii_case("avx2"));
-        match (avx512, avx2) {
-            (true, _) if !want_avx2 => Some(Isa::Avx512),
-            (_, true) => Some(Isa::Avx2Fma),
+        match (requested_isa().as_deref(), avx512, avx2) {
+            (Some("portable"), _, _) => None,
+            (Some("avx2"), _, true) => Some(Isa::Avx2Fma),
+            (_, true, _) => Some(Isa::Avx512),
+            (_, _, true) => Some(Isa::Avx2Fma),
             _ => None,
         }
     })
+}
+
+/// `FAILRAG_DENSE_ISA`, lowercase, if set: the kernel a benchmark asks for instead of the best this CPU has.
+pub(crate) fn requested_isa() -> Option<String> {
+    std::env::var("FAILRAG_DENSE_ISA").ok().map(|v| v.to_ascii_lowercase())
+}
+
+/// The threads of tract's pool the current inference may use (1 without one).
+pub(crate) fn pool_threads() -> usize {
+    match tract_linalg::multithread::current_tract_executor() {
+        tract_linalg::multithread::Executor::MultiThread(pool) => pool.current_num_threads(),
+        _ => 1,
+    }
+}
+
+/// Runs `worker` on up to `threads` threads of tract's pool at once (this one included), or once on this thread
+/// when there is no pool or `parts` is 1. The workers share the work through a counter of their own.
+pub(crate) fn on_pool(threads: usize, parts: usize, worker: impl Fn() + Sync) {
+    match tract_linalg::multithread::current_tract_executor() {
+        tract_linalg::multithread::Executor::MultiThread(pool) if threads > 1 && parts > 1 => pool.install(|| {
+            rayon::in_place_scope(|s| {
+                for _ in 1..threads.min(parts) {
+                    s.spawn(|_| worker());
+                }
+                worker();
+            })
+        }),
+        _ => worker(),
+    }
 }
 
 /// (AVX-512F, AVX2 + FMA) on this CPU.
@@ -136,7 +168,7 @@ pub enum Activation {
 
 impl Activation {
     #[inline(always)]
-    fn apply(self, y: f32) -> f32 {
+    pub(crate) fn apply(self, y: f32) -> f32 {
         match self {
             Activation::None => y,
             Activation::QuickGelu { alpha_bits } => y * sigmoid(f32::from_bits(alpha_bits) * y),
@@ -252,17 +284,7 @@ fn multiply_packed(
             let _ = (isa, packed, out_ptr, &mut tile);
         }
     };
-    match tract_linalg::multithread::current_tract_executor() {
-        tract_linalg::multithread::Executor::MultiThread(pool) if threads > 1 && panels > 1 => pool.install(|| {
-            rayon::in_place_scope(|s| {
-                for _ in 1..threads.min(panels) {
-                    s.spawn(|_| worker());
-                }
-                worker();
-            })
-        }),
-        _ => worker(),
-    }
+    on_pool(threads, panels, worker);
 }
 
 /// The activations in blocks of [`MR`] rows (the last one shorter), each block k-major: element (r, p) of the block
@@ -686,13 +708,9 @@ impl EvalOp for DenseF32 {
         // SAFETY: f32 has no invalid bit patterns, and the matmul below writes every element before anything reads it.
         let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
         ensure!(out.len() == rows * self.weights.n, "DenseF32: output {:?} for {rows} rows", self.output_shape);
-        let threads = match tract_linalg::multithread::current_tract_executor() {
-            tract_linalg::multithread::Executor::MultiThread(pool) => pool.current_num_threads(),
-            _ => 1,
-        };
         {
             let mut out_plain = out.try_as_plain_ram_mut()?;
-            matmul_then(x, rows, &self.weights, out_plain.as_slice_mut::<f32>()?, threads, self.activation)?;
+            matmul_then(x, rows, &self.weights, out_plain.as_slice_mut::<f32>()?, pool_threads(), self.activation)?;
         }
         Ok(tvec!(out.into_tvalue()))
     }
@@ -867,7 +885,9 @@ fn folded_bias(model: &TypedModel, node: &TypedNode, n: usize) -> TractResult<Op
 /// has neither AVX-512F nor AVX2 with FMA.
 pub fn substitute(model: &mut TypedModel) -> TractResult<Substituted> {
     if !available() {
-        return Ok(Substituted::default());
+        // The int8 matmuls (dense_i8.rs) have a portable kernel, so they may be there without this one.
+        let quick_gelus = fuse_quick_gelus::<crate::dense_i8::DenseI8>(model)?;
+        return Ok(Substituted { matmuls: 0, quick_gelus });
     }
     let (mut done, started, mut packing) = (0, std::time::Instant::now(), std::time::Duration::ZERO);
     for id in model.eval_order()? {
@@ -912,7 +932,7 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<Substituted> {
         patch.apply(model)?;
         done += 1;
     }
-    let quick_gelus = fuse_quick_gelus(model)?;
+    let quick_gelus = fuse_quick_gelus::<DenseF32>(model)? + fuse_quick_gelus::<crate::dense_i8::DenseI8>(model)?;
     tracing::debug!(
         matmuls = done,
         quick_gelus,
@@ -932,19 +952,35 @@ pub struct Substituted {
     pub quick_gelus: usize,
 }
 
-/// Folds `Mul(y, Sigmoid(Mul(y, α)))` after a [`DenseF32`] into it (the three nodes read nothing else and nothing
-/// else reads them but the last).
-fn fuse_quick_gelus(model: &mut TypedModel) -> TractResult<usize> {
-    let denses: Vec<usize> = model.nodes().iter().filter(|n| n.op_is::<DenseF32>()).map(|n| n.id).collect();
+/// A matmul operator of the agent's, which can apply an activation to each value it writes.
+pub(crate) trait ActivatedMatmul: TypedOp + Clone {
+    fn activation(&self) -> Activation;
+    fn then(&self, activation: Activation) -> Self;
+}
+
+impl ActivatedMatmul for DenseF32 {
+    fn activation(&self) -> Activation {
+        self.activation
+    }
+
+    fn then(&self, activation: Activation) -> Self {
+        DenseF32 { activation, ..self.clone() }
+    }
+}
+
+/// Folds `Mul(y, Sigmoid(Mul(y, α)))` after a matmul of type `T` into it (the three nodes read nothing else and
+/// nothing else reads them but the last).
+fn fuse_quick_gelus<T: ActivatedMatmul>(model: &mut TypedModel) -> TractResult<usize> {
+    let denses: Vec<usize> = model.nodes().iter().filter(|n| n.op_is::<T>()).map(|n| n.id).collect();
     let mut fused = 0;
     for id in denses {
         let Some((alpha, last)) = quick_gelu_after(model, id)? else { continue };
         let node = model.node(id);
-        let Some(op) = node.op_as::<DenseF32>() else { continue };
-        if op.activation != Activation::None {
+        let Some(op) = node.op_as::<T>() else { continue };
+        if op.activation() != Activation::None {
             continue;
         }
-        let op = DenseF32 { activation: Activation::QuickGelu { alpha_bits: alpha.to_bits() }, ..op.clone() };
+        let op = op.then(Activation::QuickGelu { alpha_bits: alpha.to_bits() });
         let mut patch = TypedModelPatch::default();
         let x = patch.tap_model(model, node.inputs[0])?;
         let y = patch.wire_node(format!("{}.quick_gelu", node.name), op, &[x])?[0];

@@ -61,6 +61,10 @@ pub struct Rewrites {
     /// QuickGELUs computed by the agent's matmul before them, instead of by three tract ops.
     #[serde(default)]
     pub quick_gelus_fused: usize,
+    /// int8 matmuls (`model quantize` files) run by the agent's integer kernel, each with its quantize and rescale
+    /// steps (dense_i8.rs).
+    #[serde(default)]
+    pub agent_int8_matmuls: usize,
 }
 
 /// How [`ClipEncoder::load_with`] builds the plan.
@@ -68,8 +72,9 @@ pub struct Rewrites {
 pub struct LoadOptions {
     /// NNEF cache folder (see [`ClipEncoder::load_cached`]); `None`: no cache.
     pub cache_dir: Option<PathBuf>,
-    /// Leave the constant-weight matmuls to tract's kernel instead of the agent's (dense.rs): config `tract_matmul`,
-    /// `model bench --tract-matmul`. The agent's kernel needs AVX-512F or AVX2 with FMA either way.
+    /// Leave the constant-weight matmuls, f32 and int8, to tract's kernels instead of the agent's (dense.rs,
+    /// dense_i8.rs): config `tract_matmul`, `model bench --tract-matmul`. The agent's kernels need AVX-512 or AVX2
+    /// either way (or `FAILRAG_DENSE_ISA=portable` for the int8 one).
     pub tract_matmul: bool,
 }
 
@@ -150,7 +155,7 @@ impl ClipEncoder {
         let (model, info, from_cache) = match cached {
             Some((m, i)) => (m, i, true),
             None => {
-                let (m, i) = Self::decluttered_from_onnx(path)?;
+                let (m, i) = Self::decluttered_from_onnx(path, options.tract_matmul)?;
                 (m, i, false)
             }
         };
@@ -161,7 +166,7 @@ impl ClipEncoder {
         let (model, mut info, from_cache) = if from_cache && info.sha256 != sha256 {
             // Same size and time, other bytes: never serve a stale entry.
             tracing::info!(model = %path.display(), "the NNEF cache entry is for another version of the model file; rebuilding it");
-            let (m, i) = Self::decluttered_from_onnx(path)?;
+            let (m, i) = Self::decluttered_from_onnx(path, options.tract_matmul)?;
             (m, i, false)
         } else {
             (model, info, from_cache)
@@ -196,8 +201,9 @@ impl ClipEncoder {
         Ok(Self { plan, identity, info })
     }
 
-    /// Parses the ONNX file, picks the embedding output, pins the input, types and declutters the graph.
-    fn decluttered_from_onnx(path: &Path) -> Result<(TypedModel, ModelInfo)> {
+    /// Parses the ONNX file, picks the embedding output, pins the input, types and declutters the graph. The int8
+    /// matmuls of a `model quantize` file go to the agent's kernel here, unless `tract_matmul`.
+    fn decluttered_from_onnx(path: &Path, tract_matmul: bool) -> Result<(TypedModel, ModelInfo)> {
         // What `Onnx::model_for_path` does, in two steps, to read the metadata on the way.
         let mut onnx = tract_onnx::onnx().with_ignore_value_info(true);
         crate::int8_ops::register(&mut onnx);
@@ -221,6 +227,9 @@ impl ClipEncoder {
         if quantization.is_some() {
             let fused = crate::int8_ops::fuse(&mut proto);
             (rewrites.int8_quantize_fused, rewrites.int8_dequantize_fused) = (fused.quantize, fused.dequantize);
+            if !tract_matmul && crate::dense_i8::isa().is_some() {
+                rewrites.agent_int8_matmuls = crate::int8_ops::fuse_dense(&mut proto);
+            }
         }
         // The weights are taken out of the protobuf before tract parses the graph, and turned into tensors one at a
         // time afterwards, each initializer freed as its tensor is made: tract's own parse converts them all while

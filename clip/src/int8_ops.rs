@@ -19,6 +19,8 @@ use tract_onnx::tract_hir::internal::*;
 pub const DOMAIN: &str = "ai.failrag";
 const QUANTIZE: &str = "FailragSymmetricQuantizeI8";
 const DEQUANTIZE: &str = "FailragDequantizeI32";
+/// A whole group, quantize → `MatMulInteger` → rescale (+ bias), run by the agent's kernel (dense_i8.rs).
+const DENSE: &str = "FailragDenseI8";
 
 /// How many groups [`fuse`] replaced.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
@@ -34,6 +36,134 @@ pub fn register(onnx: &mut tract_onnx::Onnx) {
         Ok((expand(SymmetricQuantize { eps_bits: eps.to_bits() }), vec![]))
     });
     onnx.op_register.insert(DEQUANTIZE, |_, _| Ok((expand(DequantizeI32), vec![])));
+    onnx.op_register.insert(DENSE, |_, node| {
+        let eps = node.attribute.iter().find(|a| a.name == "eps").map(|a| a.f).unwrap_or(1e-12);
+        Ok((expand(DenseI8Node { eps_bits: eps.to_bits() }), vec![]))
+    });
+}
+
+/// After [`fuse`]: replaces each fused quantize → `MatMulInteger` → rescale whose weight is an int8 `k × n`
+/// initializer by one node that the agent's int8 kernel runs (dense_i8.rs); a quantize node left with no reader goes
+/// too. Returns how many matmuls it replaced.
+pub fn fuse_dense(model: &mut ModelProto) -> usize {
+    let Some(graph) = model.graph.as_mut() else { return 0 };
+    let (mut replace, remove) = {
+        let wiring = Wiring::new(graph);
+        let nodes = graph.node.as_slice();
+        let mut replace: HashMap<usize, NodeProto> = HashMap::new();
+        let mut remove: HashSet<usize> = HashSet::new();
+        // Per quantize node, how many reads of its outputs the replaced groups took away.
+        let mut reads_gone: HashMap<usize, usize> = HashMap::new();
+        for (i, rescale) in nodes.iter().enumerate() {
+            let Some(group) = dense_group(&wiring, nodes, rescale) else { continue };
+            let (matmul_i, quantize_i, node) = group;
+            replace.insert(i, node);
+            remove.insert(matmul_i);
+            *reads_gone.entry(quantize_i).or_default() += 2;
+        }
+        for (q_i, gone) in reads_gone {
+            let reads: usize =
+                nodes[q_i].output.iter().map(|o| wiring.readers.get(o.as_str()).map_or(0, |r| r.0)).sum();
+            if reads == gone {
+                remove.insert(q_i);
+            }
+        }
+        (replace, remove)
+    };
+    let replaced = replace.len();
+    graph.node = std::mem::take(&mut graph.node)
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| !remove.contains(i))
+        .map(|(i, n)| replace.remove(&i).unwrap_or(n))
+        .collect();
+    replaced
+}
+
+/// The group a fused rescale node ends, if its product is a `MatMulInteger` of a fused quantize's output and an int8
+/// `k × n` initializer: (the matmul's index, the quantize's index, the node for the whole group).
+fn dense_group(wiring: &Wiring, nodes: &[NodeProto], rescale: &NodeProto) -> Option<(usize, usize, NodeProto)> {
+    if rescale.op_type != DEQUANTIZE || rescale.domain != DOMAIN || !(3..=4).contains(&rescale.input.len()) {
+        return None;
+    }
+    let (matmul_i, matmul) = wiring.sole(nodes, rescale.input.first()?, "MatMulInteger")?;
+    let [xq, wq] = matmul.input.as_slice() else { return None };
+    let quantize_i = *wiring.producer.get(xq.as_str())?;
+    let quantize = &nodes[quantize_i];
+    if quantize.op_type != QUANTIZE
+        || quantize.domain != DOMAIN
+        || quantize.output.first() != Some(xq)
+        || quantize.output.get(1) != rescale.input.get(1)
+    {
+        return None;
+    }
+    let w = wiring.constants.get(wq.as_str())?;
+    if w.data_type != DataType::Int8 as i32 || w.dims.len() != 2 || !w.external_data.is_empty() {
+        return None;
+    }
+    let mut input = vec![quantize.input.first()?.clone(), wq.clone()];
+    input.extend(rescale.input[2..].iter().cloned());
+    let node = NodeProto {
+        op_type: DENSE.into(),
+        domain: DOMAIN.into(),
+        name: format!("{}.dense_i8", rescale.output.first()?),
+        input,
+        output: rescale.output.clone(),
+        attribute: quantize.attribute.clone(),
+        ..Default::default()
+    };
+    Some((matmul_i, quantize_i, node))
+}
+
+/// The parsed form of a [`DENSE`] node: typed, it becomes a [`DenseI8`](crate::dense_i8::DenseI8) holding the
+/// packed weight (its inputs other than the activation must be constants).
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+struct DenseI8Node {
+    eps_bits: u32,
+}
+
+impl Expansion for DenseI8Node {
+    fn name(&self) -> StaticName {
+        DENSE.into()
+    }
+
+    fn rules<'r, 'p: 'r, 's: 'r>(
+        &'s self,
+        s: &mut Solver<'r>,
+        inputs: &'p [TensorProxy],
+        outputs: &'p [TensorProxy],
+    ) -> InferenceResult {
+        if inputs.len() != 3 && inputs.len() != 4 {
+            bail!("{DENSE} takes 3 or 4 inputs, got {}", inputs.len());
+        }
+        check_output_arity(outputs, 1)?;
+        s.equals(&inputs[0].datum_type, f32::datum_type())?;
+        s.equals(&inputs[1].datum_type, i8::datum_type())?;
+        s.equals(&inputs[1].rank, 2)?;
+        s.equals(&outputs[0].datum_type, f32::datum_type())?;
+        s.equals(&inputs[0].rank, &outputs[0].rank)?;
+        s.given_2(&inputs[0].shape, &inputs[1].shape, move |s, x, w| {
+            let mut out = x.clone();
+            if let (Some(last), Some(n)) = (out.last_mut(), w.get(1)) {
+                *last = n.clone();
+            }
+            s.equals(&outputs[0].shape, out)
+        })?;
+        Ok(())
+    }
+
+    fn wire(&self, prefix: &str, model: &mut TypedModel, inputs: &[OutletId]) -> TractResult<TVec<OutletId>> {
+        let konst = |i: usize| -> TractResult<Arc<Tensor>> {
+            model.outlet_fact(inputs[i])?.konst.clone().with_context(|| format!("{DENSE}: input {i} is not a constant"))
+        };
+        let (wq, ws) = (konst(1)?, konst(2)?);
+        let bias = if inputs.len() > 3 { Some(konst(3)?) } else { None };
+        let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec());
+        let shape = shape.with_context(|| format!("{DENSE}: the activation's shape is not concrete"))?;
+        let eps = f32::from_bits(self.eps_bits);
+        let op = crate::dense_i8::DenseI8::new(&wq, &ws, bias.as_deref(), eps, &shape)?;
+        model.wire_node(prefix, op, &[inputs[0]])
+    }
 }
 
 /// The graph's nodes with the names they produce and read.
@@ -543,6 +673,81 @@ mod tests {
         }
     }
 
+    /// The agent's int8 node (dense_i8.rs) against tract running the same group as `MatMulInteger` between the
+    /// fused quantize and rescale: the same values, bit for bit, for a weight with every int8 value.
+    #[test]
+    fn the_agents_int8_matmul_computes_what_tracts_matmul_integer_computes() {
+        use tract_onnx::prelude::*;
+        if crate::dense_i8::isa().is_none() {
+            eprintln!("no int8 kernel for this CPU: the group stays with tract, nothing to compare");
+            return;
+        }
+        let (rows, k, n) = (50usize, 97usize, 70usize);
+        let mut model = written(false, true);
+        let graph = model.graph.as_mut().expect("graph");
+        graph.initializer.retain(|t| t.name != "ws" && t.name != "b");
+        let floats = |name: &str, v: Vec<f32>| TensorProto {
+            name: name.into(),
+            data_type: DataType::Float as i32,
+            dims: vec![v.len() as i64],
+            raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            ..Default::default()
+        };
+        graph.initializer.push(floats("ws", (0..n).map(|c| 0.002 + c as f32 * 3e-5).collect()));
+        graph.initializer.push(floats("b", (0..n).map(|c| (c as f32 - 30.0) * 0.07).collect()));
+        graph.initializer.push(TensorProto {
+            name: "wq".into(),
+            data_type: DataType::Int8 as i32,
+            dims: vec![k as i64, n as i64],
+            raw_data: (0..k * n).map(|i| (i * 73 % 256) as u8).collect(),
+            ..Default::default()
+        });
+        use tract_onnx::pb::{tensor_shape_proto::dimension::Value as Dim, type_proto, TensorShapeProto, TypeProto};
+        let dim = |d: usize| tract_onnx::pb::tensor_shape_proto::Dimension {
+            value: Some(Dim::DimValue(d as i64)),
+            ..Default::default()
+        };
+        let tensor_type = type_proto::Tensor {
+            elem_type: DataType::Float as i32,
+            shape: Some(TensorShapeProto { dim: vec![dim(1), dim(rows), dim(k)] }),
+        };
+        graph.input = vec![ValueInfoProto {
+            name: "x".into(),
+            r#type: Some(TypeProto { value: Some(type_proto::Value::TensorType(tensor_type)), ..Default::default() }),
+            ..Default::default()
+        }];
+        fuse(&mut model);
+        let mut dense = model.clone();
+        assert_eq!(fuse_dense(&mut dense), 1);
+        let ops: Vec<&str> = dense.graph.as_ref().expect("graph").node.iter().map(|n| n.op_type.as_str()).collect();
+        assert_eq!(ops, [DENSE], "the quantize node, read by nothing else, goes too");
+
+        let run = |proto: &ModelProto, x: &[f32]| -> Vec<f32> {
+            let mut onnx = tract_onnx::onnx();
+            register(&mut onnx);
+            let plan = onnx
+                .model_for_proto_model(proto)
+                .expect("parses")
+                .with_input_fact(0, f32::fact([1, rows, k]).into())
+                .expect("input")
+                .into_optimized()
+                .expect("optimises")
+                .into_runnable()
+                .expect("plan");
+            let input = Tensor::from_shape(&[1, rows, k], x).expect("tensor");
+            let out = plan.run(tvec!(input.into())).expect("runs");
+            out[0].to_plain_array_view::<f32>().expect("f32").iter().copied().collect()
+        };
+        for seed in [1usize, 7, 29] {
+            let x: Vec<f32> = (0..rows * k).map(|i| ((i * seed * 37 % 1009) as f32 - 504.0) * 0.0137).collect();
+            let (theirs, ours) = (run(&model, &x), run(&dense, &x));
+            assert_eq!(theirs.len(), rows * n);
+            for (i, (t, o)) in theirs.iter().zip(&ours).enumerate() {
+                assert_eq!(t.to_bits(), o.to_bits(), "seed {seed}, value {i}: tract {t}, agent {o}");
+            }
+        }
+    }
+
     #[test]
     fn the_written_groups_become_one_node_each_and_anything_else_stays() {
         let mut model = written(false, false);
@@ -615,6 +820,9 @@ mod file_tests {
 
         let agent = crate::ClipEncoder::load(&out).expect("loads fused");
         let rewrites = agent.info().rewrites;
+        if crate::dense_i8::isa().is_some() {
+            assert_eq!(rewrites.agent_int8_matmuls, summary.quantized, "every int8 matmul on the agent's kernel");
+        }
         assert_eq!(
             (rewrites.int8_quantize_fused, rewrites.int8_dequantize_fused),
             (summary.quantized, summary.quantized),

@@ -8,6 +8,7 @@
 //! matmul kernels — is private to this crate. Errors are [`ClipError`].
 
 mod dense;
+mod dense_i8;
 mod encoder;
 mod error;
 mod int8_ops;

@@ -1,0 +1,750 @@
+//! The int8 matmuls of `model quantize` files, run by the agent's own integer kernels.
+//!
+//! Why: tract runs `MatMulInteger` well where the CPU has VNNI or AMX, and on a generic loop elsewhere: on an
+//! AVX-512 CPU without VNNI (BENCHMARKS.md) the int8 ViT-B/32 took 6× its f32 time. [`fuse_dense`] (int8_ops.rs, at
+//! parse time) replaces each group `model quantize` writes — quantize the activation, `MatMulInteger` with a constant
+//! int8 weight, rescale, add the bias — by one [`DenseI8`], which does the same arithmetic:
+//!
+//! - the activation is quantized per tensor exactly as the fused prologue does ([`symmetric_quantize`]);
+//! - the product is exact in i32, as `MatMulInteger`'s: int8 values sign-extended to i16, pairs of k multiplied and
+//!   added by `vpmaddwd` (16 × 2 per instruction on AVX-512BW, 8 × 2 on AVX2), summed in i32 lanes;
+//! - each value is rescaled as the epilogue does: `acc as f32 * (s_x * s_w[col]) + bias[col]`, a multiply then an
+//!   add (no fused multiply-add, which would round once instead of twice).
+//!
+//! So its result is the file's, bit for bit, whichever kernel runs (tests). Without VNNI no instruction multiplies
+//! signed bytes exactly faster than `vpmaddwd` does: `vpmaddubsw` needs one operand unsigned and saturates its pair
+//! sums, which the `x + 128` shift that makes the activation unsigned would overflow. The gain over the f32 pass is
+//! then the weights' bytes (a quarter), not the arithmetic. Data movement is dense.rs's: the weight packed at load
+//! into panels of 32 columns (here k-pair-major, 64 bytes per pair step: column c's two int8 values side by side),
+//! the activations repacked per call into blocks of 10 rows of i16 pairs, k in blocks that stay in L1, panels taken
+//! one at a time by tract's pool workers.
+//!
+//! VNNI (`vpdpbusd`, four products a step) is not written yet: no machine this was built on could run it, nor could
+//! QEMU (7.2, 10.0) emulate it, and an unrun kernel is not shipped. Such CPUs use the AVX-512BW or AVX2 kernel.
+
+use crate::dense::{on_pool, pool_threads, ActivatedMatmul, Activation};
+use crate::int8_ops::symmetric_quantize;
+use std::sync::Arc;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+
+/// Columns per weight panel.
+const NR: usize = 32;
+/// Rows per row block.
+const MR: usize = 10;
+/// k pairs per block: a panel block is 128 × 64 bytes = 8 KB, as dense.rs's.
+const KP_BLOCK: usize = 128;
+/// The largest k whose i32 sums cannot overflow (127 × 127 × k < 2³¹).
+pub const MAX_K: usize = 133_000;
+
+/// The int8 kernels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum IsaI8 {
+    /// `vpmaddwd` on zmm: a 10 × 32 tile in 20 registers.
+    Avx512Bw,
+    /// `vpmaddwd` on ymm: 3 × 32 tiles in 12 registers.
+    Avx2,
+    /// Plain Rust, for any CPU (what the others are tested against).
+    Portable,
+}
+
+/// The int8 kernel this CPU runs: AVX-512BW, else AVX2, else none (tract's `MatMulInteger` stays: on other
+/// architectures tract has integer kernels of its own). `FAILRAG_DENSE_ISA=avx2` or `=portable` picks that kernel.
+pub fn isa() -> Option<IsaI8> {
+    static CHOSEN: std::sync::OnceLock<Option<IsaI8>> = std::sync::OnceLock::new();
+    *CHOSEN.get_or_init(|| {
+        let (avx512bw, avx2) = cpu_isas();
+        match (crate::dense::requested_isa().as_deref(), avx512bw, avx2) {
+            (Some("portable"), _, _) => Some(IsaI8::Portable),
+            (Some("avx2"), _, true) => Some(IsaI8::Avx2),
+            (_, true, _) => Some(IsaI8::Avx512Bw),
+            (_, _, true) => Some(IsaI8::Avx2),
+            _ => None,
+        }
+    })
+}
+
+/// (AVX-512F with BW, AVX2) on this CPU.
+fn cpu_isas() -> (bool, bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        (has!("avx512f") && has!("avx512bw"), has!("avx2"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        (false, false)
+    }
+}
+
+fn runs_here(isa: IsaI8) -> bool {
+    let (avx512bw, avx2) = cpu_isas();
+    match isa {
+        IsaI8::Avx512Bw => avx512bw,
+        IsaI8::Avx2 => avx2,
+        IsaI8::Portable => true,
+    }
+}
+
+/// A `k × n` int8 weight in panels of [`NR`] columns (the last zero-padded), each k-pair-major: pair step p of
+/// panel j holds, for its columns c, `w[2p][c], w[2p+1][c]` side by side (k odd: the last pair's second value is 0).
+/// With the column scales and the bias.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PackedI8 {
+    pub k: usize,
+    pub n: usize,
+    pairs: usize,
+    panels: Vec<i8>,
+    scales: Vec<f32>,
+    bias: Option<Vec<f32>>,
+}
+
+impl PackedI8 {
+    /// Packs the weight whose element (kk, col) is `at(kk, col)`, with one scale per column and maybe a bias.
+    pub fn pack(k: usize, n: usize, at: impl Fn(usize, usize) -> i8, scales: &[f32], bias: Option<&[f32]>) -> Self {
+        let pairs = k.div_ceil(2);
+        let panel_count = n.div_ceil(NR);
+        let mut panels = vec![0i8; panel_count * pairs * NR * 2];
+        for (j, panel) in panels.chunks_exact_mut((pairs * NR * 2).max(1)).enumerate().take(panel_count) {
+            for (p, step) in panel.chunks_exact_mut(NR * 2).enumerate() {
+                for c in 0..NR {
+                    let col = j * NR + c;
+                    for half in 0..2 {
+                        let kk = 2 * p + half;
+                        if col < n && kk < k {
+                            step[2 * c + half] = at(kk, col);
+                        }
+                    }
+                }
+            }
+        }
+        PackedI8 { k, n, pairs, panels, scales: scales.to_vec(), bias: bias.map(<[f32]>::to_vec) }
+    }
+
+    fn panel_count(&self) -> usize {
+        self.n.div_ceil(NR)
+    }
+}
+
+impl std::hash::Hash for PackedI8 {
+    fn hash<H: std::hash::Hasher>(&self, state: &mut H) {
+        (self.k, self.n, self.panels.len(), self.bias.is_some()).hash(state);
+    }
+}
+
+impl Eq for PackedI8 {}
+
+/// `out[rows × n] = activation(dequantize(quantize(x) · W))` as [`DenseI8`] computes it, on `isa` (which this CPU
+/// must have) and `threads` of tract's pool.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_on(
+    isa: IsaI8,
+    x: &[f32],
+    rows: usize,
+    eps: f32,
+    w: &PackedI8,
+    out: &mut [f32],
+    threads: usize,
+    activation: Activation,
+) -> TractResult<()> {
+    ensure!(
+        x.len() == rows * w.k && out.len() == rows * w.n,
+        "int8 matmul: {} and {} values for {rows} rows of k = {}, n = {}",
+        x.len(),
+        out.len(),
+        w.k,
+        w.n
+    );
+    ensure!(w.scales.len() == w.n && w.bias.as_ref().is_none_or(|b| b.len() == w.n), "int8 matmul: {} scales", w.n);
+    ensure!(runs_here(isa), "this CPU has no {isa:?}");
+    if rows == 0 || w.n == 0 {
+        return Ok(());
+    }
+    // The buffers are kept per thread, as dense.rs's (a fresh one if a second matmul meets the first on a thread).
+    thread_local! {
+        static BUFFERS: std::cell::RefCell<(Vec<i8>, Vec<i32>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+    }
+    BUFFERS.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut b) => {
+            let (q, packed) = &mut *b;
+            multiply(isa, x, rows, eps, w, out, threads, activation, q, packed)
+        }
+        Err(_) => multiply(isa, x, rows, eps, w, out, threads, activation, &mut Vec::new(), &mut Vec::new()),
+    });
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn multiply(
+    isa: IsaI8,
+    x: &[f32],
+    rows: usize,
+    eps: f32,
+    w: &PackedI8,
+    out: &mut [f32],
+    threads: usize,
+    activation: Activation,
+    q: &mut Vec<i8>,
+    packed: &mut Vec<i32>,
+) {
+    q.resize(x.len(), 0);
+    let s_x = symmetric_quantize(x, eps, q);
+    // The epilogue's order: the scale product first, then the multiply.
+    let scales: Vec<f32> = w.scales.iter().map(|s_w| s_x * s_w).collect();
+    if isa != IsaI8::Portable {
+        pack_pairs(q, rows, w.k, w.pairs, packed);
+    }
+    let (q, packed, scales) = (&q[..], &packed[..], &scales[..]);
+    let panels = w.panel_count();
+    let out_ptr = SendPtr(out.as_mut_ptr());
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let worker = || {
+        let mut tile = vec![0i32; rows * NR];
+        loop {
+            let j = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            if j >= panels {
+                break;
+            }
+            match isa {
+                IsaI8::Portable => panel_portable(q, rows, w, j, &mut tile),
+                // SAFETY: `runs_here(isa)` was checked by `matmul_on`; `packed` holds `rows` packed rows of
+                // `w.pairs` pairs; `tile` holds rows × NR values.
+                #[cfg(target_arch = "x86_64")]
+                IsaI8::Avx512Bw => unsafe { x86::panel_avx512(packed, rows, w, j, &mut tile) },
+                // SAFETY: as above.
+                #[cfg(target_arch = "x86_64")]
+                IsaI8::Avx2 => unsafe { x86::panel_avx2(packed, rows, w, j, &mut tile) },
+                #[cfg(not(target_arch = "x86_64"))]
+                _ => unreachable!("only the portable kernel runs here (runs_here)"),
+            }
+            // SAFETY: panel j's columns of every row, which only this worker writes (one panel, one worker).
+            unsafe { dequantize_panel(&tile, rows, w, j, scales, out_ptr.get(), activation) };
+        }
+    };
+    on_pool(threads, panels, worker);
+}
+
+/// Writes panel `j`'s `rows × valid` outputs from its i32 tile: `activation(acc as f32 * scale (+ bias))`.
+///
+/// # Safety
+///
+/// `out` must be valid for `rows * w.n` writes, and nothing else may read or write panel `j`'s columns meanwhile.
+unsafe fn dequantize_panel(
+    tile: &[i32],
+    rows: usize,
+    w: &PackedI8,
+    j: usize,
+    scales: &[f32],
+    out: *mut f32,
+    activation: Activation,
+) {
+    let (c0, valid) = (j * NR, (w.n - j * NR).min(NR));
+    let scales = &scales[c0..c0 + valid];
+    for (r, acc) in tile.chunks_exact(NR).take(rows).enumerate() {
+        // SAFETY: row r's columns c0 .. c0 + valid, inside `rows * w.n` (the contract).
+        let dst = unsafe { std::slice::from_raw_parts_mut(out.add(r * w.n + c0), valid) };
+        match &w.bias {
+            Some(b) => {
+                for (((d, a), s), b) in dst.iter_mut().zip(acc).zip(scales).zip(&b[c0..c0 + valid]) {
+                    *d = activation.apply(*a as f32 * s + b);
+                }
+            }
+            None => {
+                for ((d, a), s) in dst.iter_mut().zip(acc).zip(scales) {
+                    *d = activation.apply(*a as f32 * s);
+                }
+            }
+        }
+    }
+}
+
+/// The int8 activations as i16 pairs in blocks of [`MR`] rows (the last one shorter), each block pair-major: pair p
+/// of row r in the block starting at row r0 with rr rows is at `r0 * pairs + p * rr + (r - r0)`, its k = 2p value in
+/// the low half, k = 2p + 1 (0 past k) in the high half.
+fn pack_pairs(q: &[i8], rows: usize, k: usize, pairs: usize, packed: &mut Vec<i32>) {
+    packed.resize(rows * pairs, 0);
+    let pair = |a: i8, b: i8| (a as i16 as u16 as u32 | ((b as i16 as u16 as u32) << 16)) as i32;
+    let mut r0 = 0;
+    while r0 < rows {
+        let rr = MR.min(rows - r0);
+        let block = &mut packed[r0 * pairs..(r0 + rr) * pairs];
+        for r in 0..rr {
+            let row = &q[(r0 + r) * k..(r0 + r + 1) * k];
+            let mut chunks = row.chunks_exact(2);
+            for (p, two) in (&mut chunks).enumerate() {
+                block[p * rr + r] = pair(two[0], two[1]);
+            }
+            if let [last] = chunks.remainder() {
+                block[(pairs - 1) * rr + r] = pair(*last, 0);
+            }
+        }
+        r0 += rr;
+    }
+}
+
+/// Panel `j`'s i32 products for all rows, in plain Rust from the unpacked int8 activations.
+fn panel_portable(q: &[i8], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
+    let panel = &w.panels[j * w.pairs * NR * 2..(j + 1) * w.pairs * NR * 2];
+    for (r, acc) in tile.chunks_exact_mut(NR).take(rows).enumerate() {
+        acc.fill(0);
+        let row = &q[r * w.k..(r + 1) * w.k];
+        for (p, step) in panel.chunks_exact(NR * 2).enumerate() {
+            let x0 = row[2 * p] as i32;
+            let x1 = row.get(2 * p + 1).map_or(0, |&v| v as i32);
+            for (a, wc) in acc.iter_mut().zip(step.chunks_exact(2)) {
+                *a += x0 * wc[0] as i32 + x1 * wc[1] as i32;
+            }
+        }
+    }
+}
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: the workers of a matmul write disjoint panels' columns (see `multiply`).
+unsafe impl Send for SendPtr {}
+// SAFETY: as for Send: no two threads write the same element through it, and nothing reads it during the matmul.
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{PackedI8, KP_BLOCK, MR, NR};
+    use std::arch::x86_64::*;
+
+    /// One tile of the AVX-512BW kernel: `R` rows × [`NR`] columns over `kp` pair steps. `x`: the row block at this k
+    /// block (pair-major, R pairs per step); `w`: the panel at this k block (64 bytes per step); `c`: the tile's i32
+    /// rows of NR, added to when `accumulate`, else overwritten; `prefetch`: 64 bytes of it fetched per step.
+    ///
+    /// # Safety
+    ///
+    /// The CPU must have AVX-512F and AVX-512BW; `x` must be valid for `kp * R` reads, `w` for `kp * 64` bytes, `c`
+    /// for `R * NR` reads and writes nothing else touches meanwhile. `prefetch` may point anywhere.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn kernel_avx512<const R: usize>(
+        kp: usize,
+        x: *const i32,
+        w: *const i8,
+        c: *mut i32,
+        accumulate: bool,
+        prefetch: *const i8,
+    ) {
+        // SAFETY: every pointer is an argument offset within the extents of the `# Safety` section.
+        unsafe {
+            let mut acc = [[_mm512_setzero_si512(); 2]; R];
+            if accumulate {
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let row = c.add(r * NR);
+                    *a = [_mm512_loadu_si512(row.cast()), _mm512_loadu_si512(row.add(16).cast())];
+                }
+            }
+            // Pointer bumps and intrinsic loads, not indices and `*p`: see dense.rs's kernel (the dev profile's checks).
+            let (mut xp, mut wp, mut pf) = (x, w, prefetch);
+            for _ in 0..kp {
+                _mm_prefetch::<_MM_HINT_T0>(pf);
+                let w0 = _mm512_cvtepi8_epi16(_mm256_loadu_si256(wp.cast()));
+                let w1 = _mm512_cvtepi8_epi16(_mm256_loadu_si256(wp.wrapping_add(32).cast()));
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm512_broadcastd_epi32(_mm_loadu_si32(xp.wrapping_add(r).cast()));
+                    a[0] = _mm512_add_epi32(a[0], _mm512_madd_epi16(xv, w0));
+                    a[1] = _mm512_add_epi32(a[1], _mm512_madd_epi16(xv, w1));
+                }
+                xp = xp.wrapping_add(R);
+                wp = wp.wrapping_add(2 * NR);
+                pf = pf.wrapping_add(64);
+            }
+            for (r, a) in acc.iter().enumerate() {
+                let row = c.add(r * NR);
+                _mm512_storeu_si512(row.cast(), a[0]);
+                _mm512_storeu_si512(row.add(16).cast(), a[1]);
+            }
+        }
+    }
+
+    /// [`kernel_avx512`] on AVX2: `R` ≤ 3 rows, four ymm accumulators each; `x` steps by `x_step` pairs (the rows
+    /// are a slice of a packed row block).
+    ///
+    /// # Safety
+    ///
+    /// As [`kernel_avx512`], with AVX2 instead of AVX-512, and `x` valid for `kp * x_step` reads.
+    #[target_feature(enable = "avx2")]
+    unsafe fn kernel_avx2<const R: usize>(
+        kp: usize,
+        x: *const i32,
+        x_step: usize,
+        w: *const i8,
+        c: *mut i32,
+        accumulate: bool,
+        prefetch: *const i8,
+    ) {
+        // SAFETY: as in `kernel_avx512`.
+        unsafe {
+            let mut acc = [[_mm256_setzero_si256(); 4]; R];
+            if accumulate {
+                for (r, a) in acc.iter_mut().enumerate() {
+                    for (q, v) in a.iter_mut().enumerate() {
+                        *v = _mm256_loadu_si256(c.add(r * NR + 8 * q).cast());
+                    }
+                }
+            }
+            let (mut xp, mut wp, mut pf) = (x, w, prefetch);
+            for _ in 0..kp {
+                _mm_prefetch::<_MM_HINT_T0>(pf);
+                for q in 0..4 {
+                    let wv = _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.wrapping_add(16 * q).cast()));
+                    for (r, a) in acc.iter_mut().enumerate() {
+                        let xv = _mm256_set1_epi32(_mm_cvtsi128_si32(_mm_loadu_si32(xp.wrapping_add(r).cast())));
+                        a[q] = _mm256_add_epi32(a[q], _mm256_madd_epi16(xv, wv));
+                    }
+                }
+                xp = xp.wrapping_add(x_step);
+                wp = wp.wrapping_add(2 * NR);
+                pf = pf.wrapping_add(64);
+            }
+            for (r, a) in acc.iter().enumerate() {
+                for (q, v) in a.iter().enumerate() {
+                    _mm256_storeu_si256(c.add(r * NR + 8 * q).cast(), *v);
+                }
+            }
+        }
+    }
+
+    /// Panel `j`'s i32 products for all rows, on the AVX-512BW kernel.
+    ///
+    /// # Safety
+    ///
+    /// The CPU must have AVX-512F and BW; `x` is `rows` packed rows of `w.pairs` pairs, `j` a panel of `w`, `tile`
+    /// `rows * NR` values.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn panel_avx512(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
+        let run = |kp: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
+            macro_rules! tile {
+                ($r:literal) => {
+                    // SAFETY: as for `panel_loop`.
+                    unsafe { kernel_avx512::<$r>(kp, xb, block, c, acc, pf) }
+                };
+            }
+            match rr {
+                10 => tile!(10),
+                9 => tile!(9),
+                8 => tile!(8),
+                7 => tile!(7),
+                6 => tile!(6),
+                5 => tile!(5),
+                4 => tile!(4),
+                3 => tile!(3),
+                2 => tile!(2),
+                _ => tile!(1),
+            }
+        };
+        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
+        unsafe { panel_loop(x, rows, w, j, tile, run) }
+    }
+
+    /// Panel `j`'s i32 products for all rows, on the AVX2 kernel: each row block in slices of 3 rows.
+    ///
+    /// # Safety
+    ///
+    /// As [`panel_avx512`], with AVX2 instead of AVX-512.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn panel_avx2(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
+        let run = |kp: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
+            let mut r = 0;
+            while r < rr {
+                let (xs, cs) = (xb.wrapping_add(r), c.wrapping_add(r * NR));
+                // SAFETY: as for `panel_loop`; rows r.. of the block, read with the block's step rr.
+                unsafe {
+                    match rr - r {
+                        1 => kernel_avx2::<1>(kp, xs, rr, block, cs, acc, pf),
+                        2 => kernel_avx2::<2>(kp, xs, rr, block, cs, acc, pf),
+                        _ => kernel_avx2::<3>(kp, xs, rr, block, cs, acc, pf),
+                    }
+                }
+                r += 3;
+            }
+        };
+        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
+        unsafe { panel_loop(x, rows, w, j, tile, run) }
+    }
+
+    /// The k-block and row-block loops over panel `j`; `run(pairs, x block, rows in it, weight block, tile rows,
+    /// accumulate, prefetch)` computes one row block at one k block.
+    ///
+    /// # Safety
+    ///
+    /// As [`panel_avx512`] (the instruction set is `run`'s concern).
+    #[inline(always)]
+    unsafe fn panel_loop(
+        x: &[i32],
+        rows: usize,
+        w: &PackedI8,
+        j: usize,
+        tile: &mut [i32],
+        run: impl Fn(usize, *const i32, usize, *const i8, *mut i32, bool, *const i8),
+    ) {
+        let pairs = w.pairs;
+        let scratch = tile.as_mut_ptr();
+        // SAFETY: `panels` holds `ceil(n / NR) * pairs * 2 NR` values and `j` is a panel of it (the contract).
+        let panel = unsafe { w.panels.as_ptr().add(j * pairs * 2 * NR) };
+        let mut p0 = 0;
+        while p0 < pairs {
+            let kp = KP_BLOCK.min(pairs - p0);
+            // SAFETY: `p0 < pairs`, so the block starts inside this panel.
+            let block = unsafe { panel.add(p0 * 2 * NR) };
+            // The next weight block in memory (this panel's next, or the next panel's first), fetched by the first
+            // row block's call: 64 bytes a step is the whole block.
+            let next = block.wrapping_add(kp * 2 * NR);
+            let mut r0 = 0;
+            while r0 < rows {
+                let rr = MR.min(rows - r0);
+                let prefetch = if r0 == 0 { next } else { block };
+                // SAFETY: `r0 < rows`, so both offsets are inside `x` (rows * pairs values) and `tile` (rows * NR).
+                let (xb, c) = unsafe { (x.as_ptr().add(r0 * pairs + p0 * rr), scratch.add(r0 * NR)) };
+                run(kp, xb, rr, block, c, p0 > 0, prefetch);
+                r0 += rr;
+            }
+            p0 += kp;
+        }
+    }
+}
+
+/// `model quantize`'s quantize → `MatMulInteger` → rescale (+ bias) for one constant weight: `input[…, k] →
+/// output[…, n]`, f32 both, the int8 steps inside.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct DenseI8 {
+    weights: Arc<PackedI8>,
+    eps_bits: u32,
+    output_shape: TVec<usize>,
+    activation: Activation,
+}
+
+impl DenseI8 {
+    /// The operator for weight `wq` (`k × n` int8), column scales `ws` (n), bias `b` (n), reading an activation of
+    /// `input_shape` (last axis k).
+    pub fn new(wq: &Tensor, ws: &Tensor, b: Option<&Tensor>, eps: f32, input_shape: &[usize]) -> TractResult<Self> {
+        let &[k, n] = wq.shape() else { bail!("the int8 weight is {:?}, not k × n", wq.shape()) };
+        ensure!(wq.datum_type() == i8::datum_type(), "the int8 weight is {:?}", wq.datum_type());
+        ensure!(input_shape.last() == Some(&k), "an activation of {input_shape:?} for a weight of k = {k}");
+        ensure!(k <= MAX_K, "k = {k}: the i32 sums could overflow");
+        let wq_plain = wq.try_as_plain_ram()?;
+        let w = wq_plain.as_slice::<i8>()?;
+        let ws_plain = ws.cast_to::<f32>()?;
+        let scales = ws_plain.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+        ensure!(scales.len() == n, "{} column scales for n = {n}", scales.len());
+        let bias = match b {
+            Some(b) => {
+                let values = b.cast_to::<f32>()?.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+                ensure!(values.len() == n, "{} biases for n = {n}", values.len());
+                Some(values)
+            }
+            None => None,
+        };
+        let weights = PackedI8::pack(k, n, |kk, col| w[kk * n + col], &scales, bias.as_deref());
+        let mut output_shape: TVec<usize> = input_shape.into();
+        if let Some(last) = output_shape.last_mut() {
+            *last = n;
+        }
+        Ok(DenseI8 { weights: Arc::new(weights), eps_bits: eps.to_bits(), output_shape, activation: Activation::None })
+    }
+}
+
+impl ActivatedMatmul for DenseI8 {
+    fn activation(&self) -> Activation {
+        self.activation
+    }
+
+    fn then(&self, activation: Activation) -> Self {
+        DenseI8 { activation, ..self.clone() }
+    }
+}
+
+impl Op for DenseI8 {
+    fn name(&self) -> StaticName {
+        "DenseI8".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "k={} n={} bias={} then {:?}",
+            self.weights.k,
+            self.weights.n,
+            self.weights.bias.is_some(),
+            self.activation
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for DenseI8 {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = args_1!(inputs);
+        let plain = input.try_as_plain_ram()?;
+        let x = plain.as_slice::<f32>()?;
+        let k = self.weights.k;
+        ensure!(k > 0 && x.len() % k == 0, "DenseI8: {} input values for k = {k}", x.len());
+        let rows = x.len() / k;
+        // SAFETY: f32 has no invalid bit patterns, and the matmul writes every element before anything reads it.
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
+        ensure!(out.len() == rows * self.weights.n, "DenseI8: output {:?} for {rows} rows", self.output_shape);
+        let isa = isa().context("DenseI8 on a CPU with no int8 kernel")?;
+        {
+            let mut out_plain = out.try_as_plain_ram_mut()?;
+            let eps = f32::from_bits(self.eps_bits);
+            let o = out_plain.as_slice_mut::<f32>()?;
+            matmul_on(isa, x, rows, eps, &self.weights, o, pool_threads(), self.activation)?;
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for DenseI8 {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 1 && inputs[0].datum_type == f32::datum_type(), "DenseI8 takes one f32 tensor");
+        Ok(tvec!(f32::fact(&*self.output_shape)))
+    }
+
+    as_op!();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What the file's nodes compute, written out: quantize, i32 product, rescale, bias.
+    fn reference(
+        x: &[f32],
+        rows: usize,
+        k: usize,
+        w: &[i8],
+        n: usize,
+        scales: &[f32],
+        bias: Option<&[f32]>,
+    ) -> Vec<f32> {
+        let mut q = vec![0i8; x.len()];
+        let s_x = symmetric_quantize(x, 1e-12, &mut q);
+        let mut out = vec![0f32; rows * n];
+        for r in 0..rows {
+            for c in 0..n {
+                let acc: i32 = (0..k).map(|p| q[r * k + p] as i32 * w[p * n + c] as i32).sum();
+                let y = acc as f32 * (s_x * scales[c]);
+                out[r * n + c] = match bias {
+                    Some(b) => y + b[c],
+                    None => y,
+                };
+            }
+        }
+        out
+    }
+
+    fn isas_here() -> Vec<IsaI8> {
+        [IsaI8::Avx512Bw, IsaI8::Avx2, IsaI8::Portable].into_iter().filter(|i| runs_here(*i)).collect()
+    }
+
+    #[test]
+    fn every_kernel_computes_the_files_arithmetic_bit_for_bit() {
+        // Rows across the 10-row blocks and 3-row slices, k odd and across the 128-pair blocks, n across panels.
+        for &(rows, k, n) in
+            &[(1, 1, 1), (10, 64, 32), (11, 65, 33), (50, 768, 96), (7, 257, 17), (23, 3, 70), (4, 700, 40)]
+        {
+            let x: Vec<f32> = (0..rows * k).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.05).collect();
+            // Every int8 value, -128 included.
+            let w: Vec<i8> = (0..k * n).map(|i| (i * 13 % 256) as u8 as i8).collect();
+            let scales: Vec<f32> = (0..n).map(|i| 0.001 + i as f32 * 1e-4).collect();
+            let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - 1.0).collect();
+            for with_bias in [false, true] {
+                let b = with_bias.then_some(bias.as_slice());
+                let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, b);
+                let want = reference(&x, rows, k, &w, n, &scales, b);
+                for (isa, threads) in isas_here().into_iter().flat_map(|i| [(i, 1), (i, 3)]) {
+                    let mut got = vec![f32::NAN; rows * n];
+                    matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, threads, Activation::None).expect("runs");
+                    for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                        assert_eq!(
+                            g.to_bits(),
+                            e.to_bits(),
+                            "{isa:?} {rows}x{k}x{n} bias={with_bias} t={threads} [{i}]"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_largest_sums_do_not_overflow_and_nan_spreads_as_the_file_would() {
+        // Every product at its extreme, k = 3072 (ViT-B/32's MLP): 3072 × 127 × 128 fits in i32.
+        let (rows, k, n) = (3, 3072, 40);
+        let x = vec![-1.0f32; rows * k];
+        let w = vec![-128i8; k * n];
+        let scales = vec![1.0f32; n];
+        let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None);
+        let want = reference(&x, rows, k, &w, n, &scales, None);
+        assert!((want[0] / (128.0 * 3072.0) - 1.0).abs() < 1e-6, "the reference itself: {}", want[0]);
+        for isa in isas_here() {
+            let mut got = vec![0f32; rows * n];
+            matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, 2, Activation::None).expect("runs");
+            assert_eq!(got, want, "{isa:?}");
+            let mut nan_in = x.clone();
+            nan_in[5] = f32::NAN;
+            matmul_on(isa, &nan_in, rows, 1e-12, &packed, &mut got, 1, Activation::None).expect("runs");
+            assert!(got.iter().all(|v| v.is_nan()), "{isa:?}: a NaN activation gives a NaN scale, as in the file");
+        }
+    }
+
+    #[test]
+    fn quick_gelu_is_applied_to_the_rescaled_value() {
+        let (rows, k, n) = (13, 70, 45);
+        let x: Vec<f32> = (0..rows * k).map(|i| ((i * 31 % 17) as f32 - 8.0) * 0.1).collect();
+        let w: Vec<i8> = (0..k * n).map(|i| ((i * 7 % 19) as i8) - 9).collect();
+        let scales = vec![0.02f32; n];
+        let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None);
+        let gelu = Activation::QuickGelu { alpha_bits: 1.702f32.to_bits() };
+        for isa in isas_here() {
+            let (mut plain, mut fused) = (vec![0f32; rows * n], vec![0f32; rows * n]);
+            matmul_on(isa, &x, rows, 1e-12, &packed, &mut plain, 1, Activation::None).expect("runs");
+            matmul_on(isa, &x, rows, 1e-12, &packed, &mut fused, 2, gelu).expect("runs");
+            for (p, f) in plain.iter().zip(&fused) {
+                assert_eq!(gelu.apply(*p).to_bits(), f.to_bits(), "{isa:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn packed_pairs_hold_every_value_where_the_kernel_reads_it() {
+        for &(rows, k) in &[(1usize, 1usize), (1, 2), (10, 16), (9, 17), (50, 768), (23, 45)] {
+            let q: Vec<i8> = (0..rows * k).map(|i| (i % 251) as u8 as i8).collect();
+            let pairs = k.div_ceil(2);
+            let mut packed = vec![7i32; 3];
+            pack_pairs(&q, rows, k, pairs, &mut packed);
+            assert_eq!(packed.len(), rows * pairs);
+            for r in 0..rows {
+                let (r0, rr) = (r / MR * MR, MR.min(rows - r / MR * MR));
+                for p in 0..pairs {
+                    let v = packed[r0 * pairs + p * rr + (r - r0)];
+                    assert_eq!(v as i16 as i8, q[r * k + 2 * p], "low half ({r}, {p})");
+                    let high = if 2 * p + 1 < k { q[r * k + 2 * p + 1] } else { 0 };
+                    assert_eq!((v >> 16) as i16 as i8, high, "high half ({r}, {p})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn wrong_sizes_and_a_missing_kernel_are_errors() {
+        let packed = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 3], None);
+        let mut out = vec![0f32; 6];
+        assert!(matmul_on(IsaI8::Portable, &[0.0; 7], 2, 1e-12, &packed, &mut out, 1, Activation::None).is_err());
+        assert!(matmul_on(IsaI8::Portable, &[0.0; 8], 2, 1e-12, &packed, &mut out[..5], 1, Activation::None).is_err());
+        let short_scales = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 2], None);
+        assert!(matmul_on(IsaI8::Portable, &[0.0; 8], 2, 1e-12, &short_scales, &mut out, 1, Activation::None).is_err());
+        for isa in [IsaI8::Avx512Bw, IsaI8::Avx2].into_iter().filter(|i| !runs_here(*i)) {
+            assert!(matmul_on(isa, &[0.0; 8], 2, 1e-12, &packed, &mut out, 1, Activation::None).is_err(), "{isa:?}");
+        }
+    }
+}
