@@ -32,8 +32,8 @@ use tract_onnx::tract_core::internal::*;
 const NR: usize = 32;
 /// Rows per row block.
 const MR: usize = 10;
-/// k pairs per block: a panel block is 128 × 64 bytes = 8 KB, as dense.rs's.
-const KP_BLOCK: usize = 128;
+/// Bytes of a panel's k block (8 KB, as dense.rs's: it stays in L1 while every row block uses it).
+const STEP_BLOCK_BYTES: usize = 8192;
 /// The largest k whose i32 sums cannot overflow (127 × 127 × k < 2³¹).
 pub const MAX_K: usize = 133_000;
 
@@ -86,49 +86,100 @@ fn runs_here(isa: IsaI8) -> bool {
     }
 }
 
-/// A `k × n` int8 weight in panels of [`NR`] columns (the last zero-padded), each k-pair-major: pair step p of
-/// panel j holds, for its columns c, `w[2p][c], w[2p+1][c]` side by side (k odd: the last pair's second value is 0).
-/// With the column scales and the bias.
+/// How a packed weight's k steps are grouped, which decides the kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Layout {
+    /// Two k values per column per step, for `vpmaddwd` on i16 (any int8 weight).
+    Pairs,
+    /// Four k values per column per step, for `vpmaddubsw` (the activation made unsigned by + 128) then `vpmaddwd`
+    /// by ones: possible only when no pair of a step can saturate `vpmaddubsw`'s i16 sum, that is when
+    /// `|w[k]| + |w[k + 1]| <= 128` for every pair it adds (255 × 128 = 32640 < 32767). A file of `model quantize`
+    /// (weights within ±63 since it writes 7-bit weights) always is; 1.4× fewer instructions per product than pairs.
+    Quads,
+}
+
+impl Layout {
+    /// k values per column per step.
+    fn group(self) -> usize {
+        match self {
+            Layout::Pairs => 2,
+            Layout::Quads => 4,
+        }
+    }
+}
+
+/// A `k × n` int8 weight in panels of [`NR`] columns (the last zero-padded), each in steps of
+/// [`Layout::group`] k values: step p of panel j holds, for its columns c, `w[g p][c] … w[g p + g - 1][c]` side by
+/// side (0 past k). With the column scales, the bias, and for [`Layout::Quads`] each column's sum (the + 128 shift
+/// of the activations adds 128 × that to the product, taken off again exactly).
 #[derive(Debug, Clone, PartialEq)]
 pub struct PackedI8 {
     pub k: usize,
     pub n: usize,
-    pairs: usize,
+    pub layout: Layout,
+    steps: usize,
     panels: Vec<i8>,
+    column_sums: Vec<i32>,
     scales: Vec<f32>,
     bias: Option<Vec<f32>>,
 }
 
 impl PackedI8 {
-    /// Packs the weight whose element (kk, col) is `at(kk, col)`, with one scale per column and maybe a bias.
-    pub fn pack(k: usize, n: usize, at: impl Fn(usize, usize) -> i8, scales: &[f32], bias: Option<&[f32]>) -> Self {
-        let pairs = k.div_ceil(2);
+    /// Packs the weight whose element (kk, col) is `at(kk, col)`, with one scale per column and maybe a bias, in
+    /// the quads layout where the weight allows it (and `quads_allowed`), else in pairs.
+    pub fn pack(
+        k: usize,
+        n: usize,
+        at: impl Fn(usize, usize) -> i8,
+        scales: &[f32],
+        bias: Option<&[f32]>,
+        quads_allowed: bool,
+    ) -> Self {
+        let fits_quads = (0..n).all(|col| {
+            (0..k).step_by(2).all(|kk| {
+                let second = if kk + 1 < k { at(kk + 1, col).unsigned_abs() } else { 0 };
+                at(kk, col).unsigned_abs() as u32 + second as u32 <= 128
+            })
+        });
+        let layout = if quads_allowed && fits_quads { Layout::Quads } else { Layout::Pairs };
+        let group = layout.group();
+        let steps = k.div_ceil(group);
         let panel_count = n.div_ceil(NR);
-        let mut panels = vec![0i8; panel_count * pairs * NR * 2];
-        for (j, panel) in panels.chunks_exact_mut((pairs * NR * 2).max(1)).enumerate().take(panel_count) {
-            for (p, step) in panel.chunks_exact_mut(NR * 2).enumerate() {
+        let step_bytes = NR * group;
+        let mut panels = vec![0i8; panel_count * steps * step_bytes];
+        for (j, panel) in panels.chunks_exact_mut((steps * step_bytes).max(1)).enumerate().take(panel_count) {
+            for (p, step) in panel.chunks_exact_mut(step_bytes).enumerate() {
                 for c in 0..NR {
                     let col = j * NR + c;
-                    for half in 0..2 {
-                        let kk = 2 * p + half;
+                    for i in 0..group {
+                        let kk = group * p + i;
                         if col < n && kk < k {
-                            step[2 * c + half] = at(kk, col);
+                            step[group * c + i] = at(kk, col);
                         }
                     }
                 }
             }
         }
-        PackedI8 { k, n, pairs, panels, scales: scales.to_vec(), bias: bias.map(<[f32]>::to_vec) }
+        let column_sums = match layout {
+            Layout::Quads => (0..n).map(|col| (0..k).map(|kk| at(kk, col) as i32).sum()).collect(),
+            Layout::Pairs => Vec::new(),
+        };
+        PackedI8 { k, n, layout, steps, panels, column_sums, scales: scales.to_vec(), bias: bias.map(<[f32]>::to_vec) }
     }
 
     fn panel_count(&self) -> usize {
         self.n.div_ceil(NR)
     }
+
+    /// Bytes of one panel.
+    fn panel_len(&self) -> usize {
+        self.steps * NR * self.layout.group()
+    }
 }
 
 impl std::hash::Hash for PackedI8 {
     fn hash<H: std::hash::Hasher>(&self, state: &mut H) {
-        (self.k, self.n, self.panels.len(), self.bias.is_some()).hash(state);
+        (self.k, self.n, self.layout, self.panels.len(), self.bias.is_some()).hash(state);
     }
 }
 
@@ -192,7 +243,7 @@ fn multiply(
     // The epilogue's order: the scale product first, then the multiply.
     let scales: Vec<f32> = w.scales.iter().map(|s_w| s_x * s_w).collect();
     if isa != IsaI8::Portable {
-        pack_pairs(q, rows, w.k, w.pairs, packed);
+        pack_activations(q, rows, w.k, w.layout, packed);
     }
     let (q, packed, scales) = (&q[..], &packed[..], &scales[..]);
     let panels = w.panel_count();
@@ -205,20 +256,28 @@ fn multiply(
             if j >= panels {
                 break;
             }
-            match isa {
-                IsaI8::Portable => panel_portable(q, rows, w, j, &mut tile),
-                // SAFETY: `runs_here(isa)` was checked by `matmul_on`; `packed` holds `rows` packed rows of
-                // `w.pairs` pairs; `tile` holds rows × NR values.
-                #[cfg(target_arch = "x86_64")]
-                IsaI8::Avx512Bw => unsafe { x86::panel_avx512(packed, rows, w, j, &mut tile) },
+            // SAFETY (each arm): `runs_here(isa)` was checked by `matmul_on`; `packed` holds `rows` rows of
+            // `w.steps` packed steps of this layout; `tile` holds rows × NR values.
+            #[cfg(target_arch = "x86_64")]
+            match (isa, w.layout) {
+                (IsaI8::Portable, _) => panel_portable(q, rows, w, j, &mut tile),
                 // SAFETY: as above.
-                #[cfg(target_arch = "x86_64")]
-                IsaI8::Avx2 => unsafe { x86::panel_avx2(packed, rows, w, j, &mut tile) },
-                #[cfg(not(target_arch = "x86_64"))]
-                _ => unreachable!("only the portable kernel runs here (runs_here)"),
+                (IsaI8::Avx512Bw, Layout::Pairs) => unsafe { x86::panel_avx512(packed, rows, w, j, &mut tile) },
+                // SAFETY: as above.
+                (IsaI8::Avx512Bw, Layout::Quads) => unsafe { x86::panel_avx512_u8(packed, rows, w, j, &mut tile) },
+                // SAFETY: as above.
+                (IsaI8::Avx2, Layout::Pairs) => unsafe { x86::panel_avx2(packed, rows, w, j, &mut tile) },
+                // SAFETY: as above.
+                (IsaI8::Avx2, Layout::Quads) => unsafe { x86::panel_avx2_u8(packed, rows, w, j, &mut tile) },
             }
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                let _ = packed;
+                panel_portable(q, rows, w, j, &mut tile);
+            }
+            let portable = isa == IsaI8::Portable;
             // SAFETY: panel j's columns of every row, which only this worker writes (one panel, one worker).
-            unsafe { dequantize_panel(&tile, rows, w, j, scales, out_ptr.get(), activation) };
+            unsafe { dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation, portable) };
         }
     };
     on_pool(threads, panels, worker);
@@ -229,18 +288,32 @@ fn multiply(
 /// # Safety
 ///
 /// `out` must be valid for `rows * w.n` writes, and nothing else may read or write panel `j`'s columns meanwhile.
+#[allow(clippy::too_many_arguments)]
 unsafe fn dequantize_panel(
-    tile: &[i32],
+    tile: &mut [i32],
     rows: usize,
     w: &PackedI8,
     j: usize,
     scales: &[f32],
     out: *mut f32,
     activation: Activation,
+    portable: bool,
 ) {
     let (c0, valid) = (j * NR, (w.n - j * NR).min(NR));
     let scales = &scales[c0..c0 + valid];
-    for (r, acc) in tile.chunks_exact(NR).take(rows).enumerate() {
+    // The + 128 of the activations in the quads layout, taken off: exact, so both layouts give the same sums (the
+    // portable kernel reads unshifted activations, so nothing is added to take off).
+    let mut shift = [0i32; NR];
+    if w.layout == Layout::Quads && !portable {
+        for (s, sum) in shift.iter_mut().zip(&w.column_sums[c0..c0 + valid]) {
+            *s = 128 * sum;
+        }
+    }
+    for (r, acc) in tile.chunks_exact_mut(NR).take(rows).enumerate() {
+        for (a, s) in acc.iter_mut().zip(&shift) {
+            *a -= s;
+        }
+        let acc = &*acc;
         // SAFETY: row r's columns c0 .. c0 + valid, inside `rows * w.n` (the contract).
         let dst = unsafe { std::slice::from_raw_parts_mut(out.add(r * w.n + c0), valid) };
         match &w.bias {
@@ -258,41 +331,48 @@ unsafe fn dequantize_panel(
     }
 }
 
-/// The int8 activations as i16 pairs in blocks of [`MR`] rows (the last one shorter), each block pair-major: pair p
-/// of row r in the block starting at row r0 with rr rows is at `r0 * pairs + p * rr + (r - r0)`, its k = 2p value in
-/// the low half, k = 2p + 1 (0 past k) in the high half.
-fn pack_pairs(q: &[i8], rows: usize, k: usize, pairs: usize, packed: &mut Vec<i32>) {
-    packed.resize(rows * pairs, 0);
-    let pair = |a: i8, b: i8| (a as i16 as u16 as u32 | ((b as i16 as u16 as u32) << 16)) as i32;
+/// The int8 activations in blocks of [`MR`] rows (the last one shorter), each block step-major: step p of row r in
+/// the block starting at row r0 with rr rows is the i32 at `r0 * steps + p * rr + (r - r0)`. [`Layout::Pairs`]: the
+/// k = 2p value as i16 in the low half, k = 2p + 1 in the high half; [`Layout::Quads`]: k = 4p … 4p + 3 as bytes,
+/// each + 128 (unsigned, for `vpmaddubsw`). Past k: 0 (pairs) or 128 (quads; the weight there is 0 either way).
+fn pack_activations(q: &[i8], rows: usize, k: usize, layout: Layout, packed: &mut Vec<i32>) {
+    let group = layout.group();
+    let steps = k.div_ceil(group);
+    packed.resize(rows * steps, 0);
+    let step_of = |values: &[i8]| -> i32 {
+        let at = |i: usize| values.get(i).copied().unwrap_or(0);
+        match layout {
+            Layout::Pairs => (at(0) as i16 as u16 as u32 | ((at(1) as i16 as u16 as u32) << 16)) as i32,
+            Layout::Quads => {
+                let u = |i: usize| (at(i) as i16 + 128) as u8;
+                i32::from_le_bytes([u(0), u(1), u(2), u(3)])
+            }
+        }
+    };
     let mut r0 = 0;
     while r0 < rows {
         let rr = MR.min(rows - r0);
-        let block = &mut packed[r0 * pairs..(r0 + rr) * pairs];
+        let block = &mut packed[r0 * steps..(r0 + rr) * steps];
         for r in 0..rr {
             let row = &q[(r0 + r) * k..(r0 + r + 1) * k];
-            let mut chunks = row.chunks_exact(2);
-            for (p, two) in (&mut chunks).enumerate() {
-                block[p * rr + r] = pair(two[0], two[1]);
-            }
-            if let [last] = chunks.remainder() {
-                block[(pairs - 1) * rr + r] = pair(*last, 0);
+            for (p, values) in row.chunks(group).enumerate() {
+                block[p * rr + r] = step_of(values);
             }
         }
         r0 += rr;
     }
 }
 
-/// Panel `j`'s i32 products for all rows, in plain Rust from the unpacked int8 activations.
+/// Panel `j`'s i32 products for all rows, in plain Rust from the unpacked int8 activations (either layout).
 fn panel_portable(q: &[i8], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
-    let panel = &w.panels[j * w.pairs * NR * 2..(j + 1) * w.pairs * NR * 2];
+    let group = w.layout.group();
+    let panel = &w.panels[j * w.panel_len()..(j + 1) * w.panel_len()];
     for (r, acc) in tile.chunks_exact_mut(NR).take(rows).enumerate() {
         acc.fill(0);
         let row = &q[r * w.k..(r + 1) * w.k];
-        for (p, step) in panel.chunks_exact(NR * 2).enumerate() {
-            let x0 = row[2 * p] as i32;
-            let x1 = row.get(2 * p + 1).map_or(0, |&v| v as i32);
-            for (a, wc) in acc.iter_mut().zip(step.chunks_exact(2)) {
-                *a += x0 * wc[0] as i32 + x1 * wc[1] as i32;
+        for (x, step) in row.chunks(group).zip(panel.chunks_exact(NR * group)) {
+            for (a, wc) in acc.iter_mut().zip(step.chunks_exact(group)) {
+                *a += x.iter().zip(wc).map(|(&x, &w)| x as i32 * w as i32).sum::<i32>();
             }
         }
     }
@@ -312,12 +392,12 @@ impl SendPtr {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{PackedI8, KP_BLOCK, MR, NR};
+    use super::{PackedI8, MR, NR, STEP_BLOCK_BYTES};
     use std::arch::x86_64::*;
 
-    /// One tile of the AVX-512BW kernel: `R` rows × [`NR`] columns over `kp` pair steps. `x`: the row block at this k
-    /// block (pair-major, R pairs per step); `w`: the panel at this k block (64 bytes per step); `c`: the tile's i32
-    /// rows of NR, added to when `accumulate`, else overwritten; `prefetch`: 64 bytes of it fetched per step.
+    /// One tile of the AVX-512BW pairs kernel: `R` rows × [`NR`] columns over `kp` pair steps. `x`: the row block at
+    /// this k block (step-major, R i32 per step); `w`: the panel at this k block (64 bytes per step); `c`: the tile's
+    /// i32 rows of NR, added to when `accumulate`, else overwritten; `prefetch`: 64 bytes of it fetched per step.
     ///
     /// # Safety
     ///
@@ -334,13 +414,7 @@ mod x86 {
     ) {
         // SAFETY: every pointer is an argument offset within the extents of the `# Safety` section.
         unsafe {
-            let mut acc = [[_mm512_setzero_si512(); 2]; R];
-            if accumulate {
-                for (r, a) in acc.iter_mut().enumerate() {
-                    let row = c.add(r * NR);
-                    *a = [_mm512_loadu_si512(row.cast()), _mm512_loadu_si512(row.add(16).cast())];
-                }
-            }
+            let mut acc = load_or_zero_512::<R>(c, accumulate);
             // Pointer bumps and intrinsic loads, not indices and `*p`: see dense.rs's kernel (the dev profile's checks).
             let (mut xp, mut wp, mut pf) = (x, w, prefetch);
             for _ in 0..kp {
@@ -356,6 +430,73 @@ mod x86 {
                 wp = wp.wrapping_add(2 * NR);
                 pf = pf.wrapping_add(64);
             }
+            store_512(c, &acc);
+        }
+    }
+
+    /// The quads kernel on AVX-512BW: `kq` steps of four k values, unsigned activations (+ 128) times the int8
+    /// weight by `vpmaddubsw` (pairs of products in i16, which the weight's layout keeps from saturating), the pairs
+    /// added into i32 by `vpmaddwd` with ones. `w`: 128 bytes per step; otherwise as [`kernel_avx512`].
+    ///
+    /// # Safety
+    ///
+    /// As [`kernel_avx512`], with `w` valid for `kq * 128` bytes.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn kernel_avx512_u8<const R: usize>(
+        kq: usize,
+        x: *const i32,
+        w: *const i8,
+        c: *mut i32,
+        accumulate: bool,
+        prefetch: *const i8,
+    ) {
+        // SAFETY: as in `kernel_avx512`.
+        unsafe {
+            let mut acc = load_or_zero_512::<R>(c, accumulate);
+            let ones = _mm512_set1_epi16(1);
+            let (mut xp, mut wp, mut pf) = (x, w, prefetch);
+            for _ in 0..kq {
+                _mm_prefetch::<_MM_HINT_T0>(pf);
+                let w0 = _mm512_loadu_si512(wp.cast());
+                let w1 = _mm512_loadu_si512(wp.wrapping_add(64).cast());
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm512_broadcastd_epi32(_mm_loadu_si32(xp.wrapping_add(r).cast()));
+                    a[0] = _mm512_add_epi32(a[0], _mm512_madd_epi16(_mm512_maddubs_epi16(xv, w0), ones));
+                    a[1] = _mm512_add_epi32(a[1], _mm512_madd_epi16(_mm512_maddubs_epi16(xv, w1), ones));
+                }
+                xp = xp.wrapping_add(R);
+                wp = wp.wrapping_add(4 * NR);
+                pf = pf.wrapping_add(64);
+            }
+            store_512(c, &acc);
+        }
+    }
+
+    /// # Safety
+    ///
+    /// AVX-512F; `c` valid for `R * NR` reads when `accumulate`.
+    #[inline(always)]
+    unsafe fn load_or_zero_512<const R: usize>(c: *const i32, accumulate: bool) -> [[__m512i; 2]; R] {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let mut acc = [[_mm512_setzero_si512(); 2]; R];
+            if accumulate {
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let row = c.add(r * NR);
+                    *a = [_mm512_loadu_si512(row.cast()), _mm512_loadu_si512(row.add(16).cast())];
+                }
+            }
+            acc
+        }
+    }
+
+    /// # Safety
+    ///
+    /// AVX-512F; `c` valid for `R * NR` writes.
+    #[inline(always)]
+    unsafe fn store_512<const R: usize>(c: *mut i32, acc: &[[__m512i; 2]; R]) {
+        // SAFETY: the caller's contract.
+        unsafe {
             for (r, a) in acc.iter().enumerate() {
                 let row = c.add(r * NR);
                 _mm512_storeu_si512(row.cast(), a[0]);
@@ -364,8 +505,8 @@ mod x86 {
         }
     }
 
-    /// [`kernel_avx512`] on AVX2: `R` ≤ 3 rows, four ymm accumulators each; `x` steps by `x_step` pairs (the rows
-    /// are a slice of a packed row block).
+    /// [`kernel_avx512`] on AVX2: `R` ≤ 3 rows, four ymm accumulators each; `x` steps by `x_step` (the rows are a
+    /// slice of a packed row block).
     ///
     /// # Safety
     ///
@@ -382,14 +523,7 @@ mod x86 {
     ) {
         // SAFETY: as in `kernel_avx512`.
         unsafe {
-            let mut acc = [[_mm256_setzero_si256(); 4]; R];
-            if accumulate {
-                for (r, a) in acc.iter_mut().enumerate() {
-                    for (q, v) in a.iter_mut().enumerate() {
-                        *v = _mm256_loadu_si256(c.add(r * NR + 8 * q).cast());
-                    }
-                }
-            }
+            let mut acc = load_or_zero_256::<R>(c, accumulate);
             let (mut xp, mut wp, mut pf) = (x, w, prefetch);
             for _ in 0..kp {
                 _mm_prefetch::<_MM_HINT_T0>(pf);
@@ -404,6 +538,73 @@ mod x86 {
                 wp = wp.wrapping_add(2 * NR);
                 pf = pf.wrapping_add(64);
             }
+            store_256(c, &acc);
+        }
+    }
+
+    /// [`kernel_avx512_u8`] on AVX2: `R` ≤ 3 rows, four ymm accumulators each, 128 weight bytes per step.
+    ///
+    /// # Safety
+    ///
+    /// As [`kernel_avx2`], with `w` valid for `kq * 128` bytes.
+    #[target_feature(enable = "avx2")]
+    unsafe fn kernel_avx2_u8<const R: usize>(
+        kq: usize,
+        x: *const i32,
+        x_step: usize,
+        w: *const i8,
+        c: *mut i32,
+        accumulate: bool,
+        prefetch: *const i8,
+    ) {
+        // SAFETY: as in `kernel_avx512`.
+        unsafe {
+            let mut acc = load_or_zero_256::<R>(c, accumulate);
+            let ones = _mm256_set1_epi16(1);
+            let (mut xp, mut wp, mut pf) = (x, w, prefetch);
+            for _ in 0..kq {
+                _mm_prefetch::<_MM_HINT_T0>(pf);
+                for q in 0..4 {
+                    let wv = _mm256_loadu_si256(wp.wrapping_add(32 * q).cast());
+                    for (r, a) in acc.iter_mut().enumerate() {
+                        let xv = _mm256_set1_epi32(_mm_cvtsi128_si32(_mm_loadu_si32(xp.wrapping_add(r).cast())));
+                        a[q] = _mm256_add_epi32(a[q], _mm256_madd_epi16(_mm256_maddubs_epi16(xv, wv), ones));
+                    }
+                }
+                xp = xp.wrapping_add(x_step);
+                wp = wp.wrapping_add(4 * NR);
+                pf = pf.wrapping_add(64);
+            }
+            store_256(c, &acc);
+        }
+    }
+
+    /// # Safety
+    ///
+    /// AVX2; `c` valid for `R * NR` reads when `accumulate`.
+    #[inline(always)]
+    unsafe fn load_or_zero_256<const R: usize>(c: *const i32, accumulate: bool) -> [[__m256i; 4]; R] {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let mut acc = [[_mm256_setzero_si256(); 4]; R];
+            if accumulate {
+                for (r, a) in acc.iter_mut().enumerate() {
+                    for (q, v) in a.iter_mut().enumerate() {
+                        *v = _mm256_loadu_si256(c.add(r * NR + 8 * q).cast());
+                    }
+                }
+            }
+            acc
+        }
+    }
+
+    /// # Safety
+    ///
+    /// AVX2; `c` valid for `R * NR` writes.
+    #[inline(always)]
+    unsafe fn store_256<const R: usize>(c: *mut i32, acc: &[[__m256i; 4]; R]) {
+        // SAFETY: the caller's contract.
+        unsafe {
             for (r, a) in acc.iter().enumerate() {
                 for (q, v) in a.iter().enumerate() {
                     _mm256_storeu_si256(c.add(r * NR + 8 * q).cast(), *v);
@@ -412,39 +613,56 @@ mod x86 {
         }
     }
 
-    /// Panel `j`'s i32 products for all rows, on the AVX-512BW kernel.
+    /// Dispatches a row count to a const-generic AVX-512 kernel.
+    macro_rules! by_rows_512 {
+        ($kernel:ident, $rr:expr, $($arg:expr),*) => {
+            match $rr {
+                10 => $kernel::<10>($($arg),*),
+                9 => $kernel::<9>($($arg),*),
+                8 => $kernel::<8>($($arg),*),
+                7 => $kernel::<7>($($arg),*),
+                6 => $kernel::<6>($($arg),*),
+                5 => $kernel::<5>($($arg),*),
+                4 => $kernel::<4>($($arg),*),
+                3 => $kernel::<3>($($arg),*),
+                2 => $kernel::<2>($($arg),*),
+                _ => $kernel::<1>($($arg),*),
+            }
+        };
+    }
+
+    /// Panel `j`'s i32 products for all rows, on the AVX-512BW pairs kernel.
     ///
     /// # Safety
     ///
-    /// The CPU must have AVX-512F and BW; `x` is `rows` packed rows of `w.pairs` pairs, `j` a panel of `w`, `tile`
-    /// `rows * NR` values.
+    /// The CPU must have AVX-512F and BW; `x` is `rows` rows of `w.steps` packed steps of `w`'s layout, `j` a panel
+    /// of `w`, `tile` `rows * NR` values.
     #[target_feature(enable = "avx512f,avx512bw")]
     pub(super) unsafe fn panel_avx512(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
         let run = |kp: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
-            macro_rules! tile {
-                ($r:literal) => {
-                    // SAFETY: as for `panel_loop`.
-                    unsafe { kernel_avx512::<$r>(kp, xb, block, c, acc, pf) }
-                };
-            }
-            match rr {
-                10 => tile!(10),
-                9 => tile!(9),
-                8 => tile!(8),
-                7 => tile!(7),
-                6 => tile!(6),
-                5 => tile!(5),
-                4 => tile!(4),
-                3 => tile!(3),
-                2 => tile!(2),
-                _ => tile!(1),
-            }
+            // SAFETY: as for `panel_loop`.
+            unsafe { by_rows_512!(kernel_avx512, rr, kp, xb, block, c, acc, pf) }
         };
         // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
         unsafe { panel_loop(x, rows, w, j, tile, run) }
     }
 
-    /// Panel `j`'s i32 products for all rows, on the AVX2 kernel: each row block in slices of 3 rows.
+    /// Panel `j`'s i32 products (activations + 128) for all rows, on the AVX-512BW quads kernel.
+    ///
+    /// # Safety
+    ///
+    /// As [`panel_avx512`].
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn panel_avx512_u8(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
+        let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
+            // SAFETY: as for `panel_loop`.
+            unsafe { by_rows_512!(kernel_avx512_u8, rr, kq, xb, block, c, acc, pf) }
+        };
+        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
+        unsafe { panel_loop(x, rows, w, j, tile, run) }
+    }
+
+    /// Panel `j`'s i32 products for all rows, on the AVX2 pairs kernel: each row block in slices of 3 rows.
     ///
     /// # Safety
     ///
@@ -470,8 +688,34 @@ mod x86 {
         unsafe { panel_loop(x, rows, w, j, tile, run) }
     }
 
-    /// The k-block and row-block loops over panel `j`; `run(pairs, x block, rows in it, weight block, tile rows,
-    /// accumulate, prefetch)` computes one row block at one k block.
+    /// Panel `j`'s i32 products (activations + 128) for all rows, on the AVX2 quads kernel.
+    ///
+    /// # Safety
+    ///
+    /// As [`panel_avx2`].
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn panel_avx2_u8(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
+        let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
+            let mut r = 0;
+            while r < rr {
+                let (xs, cs) = (xb.wrapping_add(r), c.wrapping_add(r * NR));
+                // SAFETY: as for `panel_loop`; rows r.. of the block, read with the block's step rr.
+                unsafe {
+                    match rr - r {
+                        1 => kernel_avx2_u8::<1>(kq, xs, rr, block, cs, acc, pf),
+                        2 => kernel_avx2_u8::<2>(kq, xs, rr, block, cs, acc, pf),
+                        _ => kernel_avx2_u8::<3>(kq, xs, rr, block, cs, acc, pf),
+                    }
+                }
+                r += 3;
+            }
+        };
+        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
+        unsafe { panel_loop(x, rows, w, j, tile, run) }
+    }
+
+    /// The k-block and row-block loops over panel `j`, in steps of `w`'s layout; `run(steps, x block, rows in it,
+    /// weight block, tile rows, accumulate, prefetch)` computes one row block at one k block.
     ///
     /// # Safety
     ///
@@ -485,28 +729,30 @@ mod x86 {
         tile: &mut [i32],
         run: impl Fn(usize, *const i32, usize, *const i8, *mut i32, bool, *const i8),
     ) {
-        let pairs = w.pairs;
+        let (steps, step_bytes) = (w.steps, NR * w.layout.group());
+        let block_steps = STEP_BLOCK_BYTES / step_bytes;
         let scratch = tile.as_mut_ptr();
-        // SAFETY: `panels` holds `ceil(n / NR) * pairs * 2 NR` values and `j` is a panel of it (the contract).
-        let panel = unsafe { w.panels.as_ptr().add(j * pairs * 2 * NR) };
+        // SAFETY: `panels` holds `ceil(n / NR)` panels of `panel_len` bytes and `j` is one of them (the contract).
+        let panel = unsafe { w.panels.as_ptr().add(j * w.panel_len()) };
         let mut p0 = 0;
-        while p0 < pairs {
-            let kp = KP_BLOCK.min(pairs - p0);
-            // SAFETY: `p0 < pairs`, so the block starts inside this panel.
-            let block = unsafe { panel.add(p0 * 2 * NR) };
-            // The next weight block in memory (this panel's next, or the next panel's first), fetched by the first
-            // row block's call: 64 bytes a step is the whole block.
-            let next = block.wrapping_add(kp * 2 * NR);
-            let mut r0 = 0;
+        while p0 < steps {
+            let kc = block_steps.min(steps - p0);
+            // SAFETY: `p0 < steps`, so the block starts inside this panel.
+            let block = unsafe { panel.add(p0 * step_bytes) };
+            // The next weight block in memory (this panel's next, or the next panel's first), 64 bytes a step by
+            // each of the first step_bytes / 64 row-block calls: the whole block.
+            let next = block.wrapping_add(kc * step_bytes);
+            let (mut r0, mut call) = (0, 0);
             while r0 < rows {
                 let rr = MR.min(rows - r0);
-                let prefetch = if r0 == 0 { next } else { block };
-                // SAFETY: `r0 < rows`, so both offsets are inside `x` (rows * pairs values) and `tile` (rows * NR).
-                let (xb, c) = unsafe { (x.as_ptr().add(r0 * pairs + p0 * rr), scratch.add(r0 * NR)) };
-                run(kp, xb, rr, block, c, p0 > 0, prefetch);
+                let prefetch = if call < step_bytes / 64 { next.wrapping_add(call * kc * 64) } else { block };
+                call += 1;
+                // SAFETY: `r0 < rows`, so both offsets are inside `x` (rows * steps values) and `tile` (rows * NR).
+                let (xb, c) = unsafe { (x.as_ptr().add(r0 * steps + p0 * rr), scratch.add(r0 * NR)) };
+                run(kc, xb, rr, block, c, p0 > 0, prefetch);
                 r0 += rr;
             }
-            p0 += kp;
+            p0 += kc;
         }
     }
 }
@@ -542,13 +788,18 @@ impl DenseI8 {
             }
             None => None,
         };
-        let weights = PackedI8::pack(k, n, |kk, col| w[kk * n + col], &scales, bias.as_deref());
+        let weights = PackedI8::pack(k, n, |kk, col| w[kk * n + col], &scales, bias.as_deref(), true);
         let mut output_shape: TVec<usize> = input_shape.into();
         if let Some(last) = output_shape.last_mut() {
             *last = n;
         }
         Ok(DenseI8 { weights: Arc::new(weights), eps_bits: eps.to_bits(), output_shape, activation: Activation::None })
     }
+}
+
+/// How many [`DenseI8`] of `model` run on the unsigned × signed kernel ([`Layout::Quads`]).
+pub fn count_unsigned(model: &TypedModel) -> usize {
+    model.nodes().iter().filter_map(|n| n.op_as::<DenseI8>()).filter(|d| d.weights.layout == Layout::Quads).count()
 }
 
 impl ActivatedMatmul for DenseI8 {
@@ -568,9 +819,10 @@ impl Op for DenseI8 {
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "k={} n={} bias={} then {:?}",
+            "k={} n={} {:?} bias={} then {:?}",
             self.weights.k,
             self.weights.n,
+            self.weights.layout,
             self.weights.bias.is_some(),
             self.activation
         )])
@@ -648,28 +900,35 @@ mod tests {
 
     #[test]
     fn every_kernel_computes_the_files_arithmetic_bit_for_bit() {
-        // Rows across the 10-row blocks and 3-row slices, k odd and across the 128-pair blocks, n across panels.
-        for &(rows, k, n) in
-            &[(1, 1, 1), (10, 64, 32), (11, 65, 33), (50, 768, 96), (7, 257, 17), (23, 3, 70), (4, 700, 40)]
-        {
+        // Rows across the 10-row blocks and 3-row slices, k odd and across the k blocks, n across panels.
+        let shapes = [(1, 1, 1), (10, 64, 32), (11, 65, 33), (50, 768, 96), (7, 257, 17), (23, 3, 70), (4, 1031, 40)];
+        for &(rows, k, n) in &shapes {
             let x: Vec<f32> = (0..rows * k).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.05).collect();
-            // Every int8 value, -128 included.
-            let w: Vec<i8> = (0..k * n).map(|i| (i * 13 % 256) as u8 as i8).collect();
+            // Every int8 value, -128 included (pairs layout), and every value of ±63 (the quads layout).
+            let any: Vec<i8> = (0..k * n).map(|i| (i * 13 % 256) as u8 as i8).collect();
+            let seven_bit: Vec<i8> = (0..k * n).map(|i| (i * 13 % 127) as i8 - 63).collect();
             let scales: Vec<f32> = (0..n).map(|i| 0.001 + i as f32 * 1e-4).collect();
             let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - 1.0).collect();
-            for with_bias in [false, true] {
-                let b = with_bias.then_some(bias.as_slice());
-                let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, b);
-                let want = reference(&x, rows, k, &w, n, &scales, b);
-                for (isa, threads) in isas_here().into_iter().flat_map(|i| [(i, 1), (i, 3)]) {
-                    let mut got = vec![f32::NAN; rows * n];
-                    matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, threads, Activation::None).expect("runs");
-                    for (i, (g, e)) in got.iter().zip(&want).enumerate() {
-                        assert_eq!(
-                            g.to_bits(),
-                            e.to_bits(),
-                            "{isa:?} {rows}x{k}x{n} bias={with_bias} t={threads} [{i}]"
-                        );
+            for (w, quads_allowed, layout) in [
+                (&any, true, if k * n == 1 { Layout::Quads } else { Layout::Pairs }),
+                (&seven_bit, true, Layout::Quads),
+                (&seven_bit, false, Layout::Pairs),
+            ] {
+                for with_bias in [false, true] {
+                    let b = with_bias.then_some(bias.as_slice());
+                    let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, b, quads_allowed);
+                    assert_eq!(packed.layout, layout, "{rows}x{k}x{n}");
+                    let want = reference(&x, rows, k, w, n, &scales, b);
+                    for (isa, threads) in isas_here().into_iter().flat_map(|i| [(i, 1), (i, 3)]) {
+                        let mut got = vec![f32::NAN; rows * n];
+                        matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, threads, Activation::None).expect("runs");
+                        for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                            assert_eq!(
+                                g.to_bits(),
+                                e.to_bits(),
+                                "{isa:?} {layout:?} {rows}x{k}x{n} bias={with_bias} t={threads} [{i}]"
+                            );
+                        }
                     }
                 }
             }
@@ -678,22 +937,34 @@ mod tests {
 
     #[test]
     fn the_largest_sums_do_not_overflow_and_nan_spreads_as_the_file_would() {
-        // Every product at its extreme, k = 3072 (ViT-B/32's MLP): 3072 × 127 × 128 fits in i32.
+        // Every product at its extreme, k = 3072 (ViT-B/32's MLP): 3072 × 127 × 128 fits in i32. And the quads
+        // layout's edge: pairs of 64 + 64 against the largest unsigned activation (127 + 128 = 255): 255 × 128 =
+        // 32640, just inside vpmaddubsw's i16.
         let (rows, k, n) = (3, 3072, 40);
-        let x = vec![-1.0f32; rows * k];
-        let w = vec![-128i8; k * n];
-        let scales = vec![1.0f32; n];
-        let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None);
-        let want = reference(&x, rows, k, &w, n, &scales, None);
-        assert!((want[0] / (128.0 * 3072.0) - 1.0).abs() < 1e-6, "the reference itself: {}", want[0]);
-        for isa in isas_here() {
-            let mut got = vec![0f32; rows * n];
-            matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, 2, Activation::None).expect("runs");
-            assert_eq!(got, want, "{isa:?}");
-            let mut nan_in = x.clone();
-            nan_in[5] = f32::NAN;
-            matmul_on(isa, &nan_in, rows, 1e-12, &packed, &mut got, 1, Activation::None).expect("runs");
-            assert!(got.iter().all(|v| v.is_nan()), "{isa:?}: a NaN activation gives a NaN scale, as in the file");
+        for (x_value, w_value, layout) in [
+            (-1.0f32, -128i8, Layout::Pairs),
+            (1.0, 64, Layout::Quads),
+            (1.0, -64, Layout::Quads),
+            (-1.0, 64, Layout::Quads),
+            (1.0, 65, Layout::Pairs),
+        ] {
+            let x = vec![x_value; rows * k];
+            let w = vec![w_value; k * n];
+            let scales = vec![1.0f32; n];
+            let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, true);
+            assert_eq!(packed.layout, layout, "w = {w_value}");
+            let want = reference(&x, rows, k, &w, n, &scales, None);
+            let exact = (w_value as i32 * 3072) as f32 * x_value.signum();
+            assert!((want[0] / exact - 1.0).abs() < 1e-6, "the reference itself: {} vs {exact}", want[0]);
+            for isa in isas_here() {
+                let mut got = vec![0f32; rows * n];
+                matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, 2, Activation::None).expect("runs");
+                assert_eq!(got, want, "{isa:?} {layout:?} x = {x_value} w = {w_value}");
+                let mut nan_in = x.clone();
+                nan_in[5] = f32::NAN;
+                matmul_on(isa, &nan_in, rows, 1e-12, &packed, &mut got, 1, Activation::None).expect("runs");
+                assert!(got.iter().all(|v| v.is_nan()), "{isa:?}: a NaN activation gives a NaN scale, as in the file");
+            }
         }
     }
 
@@ -703,7 +974,7 @@ mod tests {
         let x: Vec<f32> = (0..rows * k).map(|i| ((i * 31 % 17) as f32 - 8.0) * 0.1).collect();
         let w: Vec<i8> = (0..k * n).map(|i| ((i * 7 % 19) as i8) - 9).collect();
         let scales = vec![0.02f32; n];
-        let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None);
+        let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, true);
         let gelu = Activation::QuickGelu { alpha_bits: 1.702f32.to_bits() };
         for isa in isas_here() {
             let (mut plain, mut fused) = (vec![0f32; rows * n], vec![0f32; rows * n]);
@@ -716,20 +987,28 @@ mod tests {
     }
 
     #[test]
-    fn packed_pairs_hold_every_value_where_the_kernel_reads_it() {
-        for &(rows, k) in &[(1usize, 1usize), (1, 2), (10, 16), (9, 17), (50, 768), (23, 45)] {
+    fn packed_steps_hold_every_value_where_the_kernel_reads_it() {
+        for &(rows, k) in &[(1usize, 1usize), (1, 2), (10, 16), (9, 17), (50, 768), (23, 45), (3, 7)] {
             let q: Vec<i8> = (0..rows * k).map(|i| (i % 251) as u8 as i8).collect();
-            let pairs = k.div_ceil(2);
-            let mut packed = vec![7i32; 3];
-            pack_pairs(&q, rows, k, pairs, &mut packed);
-            assert_eq!(packed.len(), rows * pairs);
-            for r in 0..rows {
-                let (r0, rr) = (r / MR * MR, MR.min(rows - r / MR * MR));
-                for p in 0..pairs {
-                    let v = packed[r0 * pairs + p * rr + (r - r0)];
-                    assert_eq!(v as i16 as i8, q[r * k + 2 * p], "low half ({r}, {p})");
-                    let high = if 2 * p + 1 < k { q[r * k + 2 * p + 1] } else { 0 };
-                    assert_eq!((v >> 16) as i16 as i8, high, "high half ({r}, {p})");
+            for layout in [Layout::Pairs, Layout::Quads] {
+                let group = layout.group();
+                let steps = k.div_ceil(group);
+                let mut packed = vec![7i32; 3];
+                pack_activations(&q, rows, k, layout, &mut packed);
+                assert_eq!(packed.len(), rows * steps);
+                for r in 0..rows {
+                    let (r0, rr) = (r / MR * MR, MR.min(rows - r / MR * MR));
+                    for p in 0..steps {
+                        let v = packed[r0 * steps + p * rr + (r - r0)];
+                        for i in 0..group {
+                            let value = q.get(r * k + group * p + i).filter(|_| group * p + i < k).copied();
+                            let got = match layout {
+                                Layout::Pairs => (v >> (16 * i)) as i16,
+                                Layout::Quads => (v.to_le_bytes()[i] as i16) - 128,
+                            };
+                            assert_eq!(got, value.unwrap_or(0) as i16, "{layout:?} ({r}, {p}, {i})");
+                        }
+                    }
                 }
             }
         }
@@ -737,11 +1016,11 @@ mod tests {
 
     #[test]
     fn wrong_sizes_and_a_missing_kernel_are_errors() {
-        let packed = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 3], None);
+        let packed = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 3], None, true);
         let mut out = vec![0f32; 6];
         assert!(matmul_on(IsaI8::Portable, &[0.0; 7], 2, 1e-12, &packed, &mut out, 1, Activation::None).is_err());
         assert!(matmul_on(IsaI8::Portable, &[0.0; 8], 2, 1e-12, &packed, &mut out[..5], 1, Activation::None).is_err());
-        let short_scales = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 2], None);
+        let short_scales = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 2], None, true);
         assert!(matmul_on(IsaI8::Portable, &[0.0; 8], 2, 1e-12, &short_scales, &mut out, 1, Activation::None).is_err());
         for isa in [IsaI8::Avx512Bw, IsaI8::Avx2].into_iter().filter(|i| !runs_here(*i)) {
             assert!(matmul_on(isa, &[0.0; 8], 2, 1e-12, &packed, &mut out, 1, Activation::None).is_err(), "{isa:?}");

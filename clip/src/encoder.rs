@@ -65,6 +65,10 @@ pub struct Rewrites {
     /// steps (dense_i8.rs).
     #[serde(default)]
     pub agent_int8_matmuls: usize,
+    /// Of those, the ones on the unsigned × signed kernel (`vpmaddubsw`: every pair of weights within ±128 together,
+    /// as `model quantize`'s 7-bit weights always are); the others take the i16 kernel.
+    #[serde(default)]
+    pub agent_int8_matmuls_u8: usize,
 }
 
 /// How [`ClipEncoder::load_with`] builds the plan.
@@ -298,6 +302,7 @@ impl ClipEncoder {
             .map_err(|e| unsupported(format!("cannot infer the model's shapes for a 1x3x{side}x{side} input: {e:#}")))?
             .into_decluttered()
             .map_err(tract_error())?;
+        rewrites.agent_int8_matmuls_u8 = crate::dense_i8::count_unsigned(&model);
         let out_fact = model.output_fact(0).map_err(tract_error())?.clone();
         let dims: Vec<usize> = out_fact
             .shape

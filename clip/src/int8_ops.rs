@@ -683,67 +683,75 @@ mod tests {
             return;
         }
         let (rows, k, n) = (50usize, 97usize, 70usize);
-        let mut model = written(false, true);
-        let graph = model.graph.as_mut().expect("graph");
-        graph.initializer.retain(|t| t.name != "ws" && t.name != "b");
-        let floats = |name: &str, v: Vec<f32>| TensorProto {
-            name: name.into(),
-            data_type: DataType::Float as i32,
-            dims: vec![v.len() as i64],
-            raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            ..Default::default()
-        };
-        graph.initializer.push(floats("ws", (0..n).map(|c| 0.002 + c as f32 * 3e-5).collect()));
-        graph.initializer.push(floats("b", (0..n).map(|c| (c as f32 - 30.0) * 0.07).collect()));
-        graph.initializer.push(TensorProto {
-            name: "wq".into(),
-            data_type: DataType::Int8 as i32,
-            dims: vec![k as i64, n as i64],
-            raw_data: (0..k * n).map(|i| (i * 73 % 256) as u8).collect(),
-            ..Default::default()
-        });
-        use tract_onnx::pb::{tensor_shape_proto::dimension::Value as Dim, type_proto, TensorShapeProto, TypeProto};
-        let dim = |d: usize| tract_onnx::pb::tensor_shape_proto::Dimension {
-            value: Some(Dim::DimValue(d as i64)),
-            ..Default::default()
-        };
-        let tensor_type = type_proto::Tensor {
-            elem_type: DataType::Float as i32,
-            shape: Some(TensorShapeProto { dim: vec![dim(1), dim(rows), dim(k)] }),
-        };
-        graph.input = vec![ValueInfoProto {
-            name: "x".into(),
-            r#type: Some(TypeProto { value: Some(type_proto::Value::TensorType(tensor_type)), ..Default::default() }),
-            ..Default::default()
-        }];
-        fuse(&mut model);
-        let mut dense = model.clone();
-        assert_eq!(fuse_dense(&mut dense), 1);
-        let ops: Vec<&str> = dense.graph.as_ref().expect("graph").node.iter().map(|n| n.op_type.as_str()).collect();
-        assert_eq!(ops, [DENSE], "the quantize node, read by nothing else, goes too");
+        // Every int8 value (the i16 kernel), and the 7-bit range `model quantize` writes (the u8 kernel).
+        for weight_value in [|i: usize| (i * 73 % 256) as u8, |i: usize| ((i * 73 % 127) as i8 - 63) as u8] {
+            let mut model = written(false, true);
+            let graph = model.graph.as_mut().expect("graph");
+            graph.initializer.retain(|t| t.name != "ws" && t.name != "b");
+            let floats = |name: &str, v: Vec<f32>| TensorProto {
+                name: name.into(),
+                data_type: DataType::Float as i32,
+                dims: vec![v.len() as i64],
+                raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                ..Default::default()
+            };
+            graph.initializer.push(floats("ws", (0..n).map(|c| 0.002 + c as f32 * 3e-5).collect()));
+            graph.initializer.push(floats("b", (0..n).map(|c| (c as f32 - 30.0) * 0.07).collect()));
+            graph.initializer.push(TensorProto {
+                name: "wq".into(),
+                data_type: DataType::Int8 as i32,
+                dims: vec![k as i64, n as i64],
+                raw_data: (0..k * n).map(weight_value).collect(),
+                ..Default::default()
+            });
+            use tract_onnx::pb::{
+                tensor_shape_proto::dimension::Value as Dim, type_proto, TensorShapeProto, TypeProto,
+            };
+            let dim = |d: usize| tract_onnx::pb::tensor_shape_proto::Dimension {
+                value: Some(Dim::DimValue(d as i64)),
+                ..Default::default()
+            };
+            let tensor_type = type_proto::Tensor {
+                elem_type: DataType::Float as i32,
+                shape: Some(TensorShapeProto { dim: vec![dim(1), dim(rows), dim(k)] }),
+            };
+            graph.input = vec![ValueInfoProto {
+                name: "x".into(),
+                r#type: Some(TypeProto {
+                    value: Some(type_proto::Value::TensorType(tensor_type)),
+                    ..Default::default()
+                }),
+                ..Default::default()
+            }];
+            fuse(&mut model);
+            let mut dense = model.clone();
+            assert_eq!(fuse_dense(&mut dense), 1);
+            let ops: Vec<&str> = dense.graph.as_ref().expect("graph").node.iter().map(|n| n.op_type.as_str()).collect();
+            assert_eq!(ops, [DENSE], "the quantize node, read by nothing else, goes too");
 
-        let run = |proto: &ModelProto, x: &[f32]| -> Vec<f32> {
-            let mut onnx = tract_onnx::onnx();
-            register(&mut onnx);
-            let plan = onnx
-                .model_for_proto_model(proto)
-                .expect("parses")
-                .with_input_fact(0, f32::fact([1, rows, k]).into())
-                .expect("input")
-                .into_optimized()
-                .expect("optimises")
-                .into_runnable()
-                .expect("plan");
-            let input = Tensor::from_shape(&[1, rows, k], x).expect("tensor");
-            let out = plan.run(tvec!(input.into())).expect("runs");
-            out[0].to_plain_array_view::<f32>().expect("f32").iter().copied().collect()
-        };
-        for seed in [1usize, 7, 29] {
-            let x: Vec<f32> = (0..rows * k).map(|i| ((i * seed * 37 % 1009) as f32 - 504.0) * 0.0137).collect();
-            let (theirs, ours) = (run(&model, &x), run(&dense, &x));
-            assert_eq!(theirs.len(), rows * n);
-            for (i, (t, o)) in theirs.iter().zip(&ours).enumerate() {
-                assert_eq!(t.to_bits(), o.to_bits(), "seed {seed}, value {i}: tract {t}, agent {o}");
+            let run = |proto: &ModelProto, x: &[f32]| -> Vec<f32> {
+                let mut onnx = tract_onnx::onnx();
+                register(&mut onnx);
+                let plan = onnx
+                    .model_for_proto_model(proto)
+                    .expect("parses")
+                    .with_input_fact(0, f32::fact([1, rows, k]).into())
+                    .expect("input")
+                    .into_optimized()
+                    .expect("optimises")
+                    .into_runnable()
+                    .expect("plan");
+                let input = Tensor::from_shape(&[1, rows, k], x).expect("tensor");
+                let out = plan.run(tvec!(input.into())).expect("runs");
+                out[0].to_plain_array_view::<f32>().expect("f32").iter().copied().collect()
+            };
+            for seed in [1usize, 7, 29] {
+                let x: Vec<f32> = (0..rows * k).map(|i| ((i * seed * 37 % 1009) as f32 - 504.0) * 0.0137).collect();
+                let (theirs, ours) = (run(&model, &x), run(&dense, &x));
+                assert_eq!(theirs.len(), rows * n);
+                for (i, (t, o)) in theirs.iter().zip(&ours).enumerate() {
+                    assert_eq!(t.to_bits(), o.to_bits(), "seed {seed}, value {i}: tract {t}, agent {o}");
+                }
             }
         }
     }

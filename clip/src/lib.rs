@@ -25,7 +25,9 @@ pub use encoder::{
 };
 pub use error::{ClipError, Result};
 pub use preprocess::{resize_and_crop, to_clip_tensor, CLIP_MEAN, CLIP_STD};
-pub use quantize::{quantize_file, QuantizeSummary, METADATA_VALUE as QUANTIZATION_MARK};
+pub use quantize::{
+    metadata_value as quantization_mark, quantize_file, quantize_file_with, QuantizeOptions, QuantizeSummary,
+};
 
 /// Whether this CPU runs the constant-weight matmuls on the engine's own kernel (AVX-512F, or AVX2 with FMA); where
 /// it does not, they run on tract's. Set `FAILRAG_DENSE_ISA=avx2` to pick the AVX2 kernel on an AVX-512 CPU.

@@ -7,7 +7,8 @@
 //! y   = Cast<f32>(MatMulInteger(Cast<i8>(Round(x / s_x)), W_q)) * (s_x * s_W)
 //! ```
 //!
-//! with `W_q = round(W / s_W)` in int8 and one scale `s_W = max|W[:, j]| / 127` per output column. Both sides are
+//! with `W_q = round(W / s_W)` in int8 and one scale `s_W = max|W[:, j]| / 127` per output column (`/ 63` with 7-bit
+//! weights, see [`QuantizeOptions`]). Both sides are
 //! symmetric (zero point 0): tract then runs the product on its int8 kernels (AMX or VNNI where the CPU has them)
 //! without the zero-point corrections that an asymmetric uint8 activation (`DynamicQuantizeLinear`) costs it, which
 //! made onnxruntime's own `quantize_dynamic` output slower than f32 in tract (BENCHMARKS.md). Only standard ONNX
@@ -29,8 +30,26 @@ use tract_onnx::pb::{tensor_proto::DataType, ModelProto, NodeProto, StringString
 
 /// Written into the model's `metadata_props` so `model info` and people can tell a quantized file.
 pub(crate) const METADATA_KEY: &str = "failrag.quantization";
-/// The mark's value, which [`ModelInfo::quantization`](crate::ModelInfo::quantization) reports for such a file.
-pub const METADATA_VALUE: &str = "int8 weights per output column, int8 activations per tensor, symmetric, dynamic";
+/// The mark's value, which [`ModelInfo::quantization`](crate::ModelInfo::quantization) reports for such a file, for
+/// weights of `weight_bits` (7: within ±63; 8: within ±127).
+pub fn metadata_value(weight_bits: u8) -> String {
+    format!("int8 weights per output column ({weight_bits}-bit range), int8 activations per tensor, symmetric, dynamic")
+}
+
+/// How [`quantize_file_with`] quantizes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct QuantizeOptions {
+    /// 8 (the default): weights within ±127. 7: within ±63, which lets the agent's int8 kernel use `vpmaddubsw` on
+    /// CPUs without VNNI (most industrial PCs), exactly, with 1.4× fewer instructions per product (0.87× the
+    /// ViT-B/32 pass, BENCHMARKS.md), at about 2.8× the embedding's error. Activations are 8-bit either way.
+    pub weight_bits: u8,
+}
+
+impl Default for QuantizeOptions {
+    fn default() -> Self {
+        QuantizeOptions { weight_bits: 8 }
+    }
+}
 
 /// What a rewrite did.
 #[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
@@ -48,8 +67,9 @@ pub struct QuantizeSummary {
     pub weight_bytes_int8: u64,
 }
 
-/// Quantizes `W` (row-major `k × n`) per output column: returns the int8 values and the `n` scales.
-fn quantize_columns(w: &[f32], k: usize, n: usize) -> (Vec<i8>, Vec<f32>) {
+/// Quantizes `W` (row-major `k × n`) per output column into ±`max` (at most 127): returns the int8 values and the
+/// `n` scales.
+fn quantize_columns(w: &[f32], k: usize, n: usize, max: f32) -> (Vec<i8>, Vec<f32>) {
     let mut scales = vec![0f32; n];
     for row in w.chunks_exact(n) {
         for (s, v) in scales.iter_mut().zip(row) {
@@ -58,11 +78,11 @@ fn quantize_columns(w: &[f32], k: usize, n: usize) -> (Vec<i8>, Vec<f32>) {
     }
     for s in &mut scales {
         // An all-zero column quantizes to zeros whatever the scale; 1 keeps the division finite.
-        *s = if *s > 0.0 && s.is_finite() { *s / 127.0 } else { 1.0 };
+        *s = if *s > 0.0 && s.is_finite() { *s / max } else { 1.0 };
     }
     let mut q = Vec::with_capacity(k * n);
     for row in w.chunks_exact(n) {
-        q.extend(row.iter().zip(&scales).map(|(v, s)| (v / s).round().clamp(-127.0, 127.0) as i8));
+        q.extend(row.iter().zip(&scales).map(|(v, s)| (v / s).round().clamp(-max, max) as i8));
     }
     (q, scales)
 }
@@ -184,10 +204,17 @@ impl<'a> Constants<'a> {
 
 /// Every value some node reads or the graph outputs (fields apart, so the initializers can change meanwhile).
 /// Rewrites `model` in place; the error says why it cannot.
-pub(crate) fn quantize_model(model: &mut ModelProto) -> std::result::Result<QuantizeSummary, String> {
+pub(crate) fn quantize_model(
+    model: &mut ModelProto,
+    options: &QuantizeOptions,
+) -> std::result::Result<QuantizeSummary, String> {
     if model.metadata_props.iter().any(|p| p.key == METADATA_KEY) {
         return Err(format!("this model is already quantized ({METADATA_KEY} is set)"));
     }
+    if !(2..=8).contains(&options.weight_bits) {
+        return Err(format!("weights of {} bits: 2 to 8 can be written", options.weight_bits));
+    }
+    let weight_max = ((1u32 << (options.weight_bits - 1)) - 1) as f32;
     let opset = model
         .opset_import
         .iter()
@@ -243,7 +270,7 @@ pub(crate) fn quantize_model(model: &mut ModelProto) -> std::result::Result<Quan
                 continue;
             }
         };
-        let (q, scales) = quantize_columns(&values, k, c);
+        let (q, scales) = quantize_columns(&values, k, c, weight_max);
         summary.quantized += 1;
         summary.weight_bytes_f32 += (values.len() * 4) as u64;
         summary.weight_bytes_int8 += (q.len() + scales.len() * 4) as u64;
@@ -299,17 +326,23 @@ pub(crate) fn quantize_model(model: &mut ModelProto) -> std::result::Result<Quan
     }
     drop_unread_initializers(graph);
     graph.initializer.extend(new_initializers);
-    model.metadata_props.push(StringStringEntryProto { key: METADATA_KEY.into(), value: METADATA_VALUE.into() });
+    let value = metadata_value(options.weight_bits);
+    model.metadata_props.push(StringStringEntryProto { key: METADATA_KEY.into(), value });
     Ok(summary)
 }
 
-/// Reads `input`, rewrites it and writes `output` atomically (temporary file, fsync, rename).
+/// [`quantize_file_with`] the default options (8-bit weights).
 pub fn quantize_file(input: &Path, output: &Path) -> Result<QuantizeSummary> {
+    quantize_file_with(input, output, &QuantizeOptions::default())
+}
+
+/// Reads `input`, rewrites it and writes `output` atomically (temporary file, fsync, rename).
+pub fn quantize_file_with(input: &Path, output: &Path, options: &QuantizeOptions) -> Result<QuantizeSummary> {
     let refuse = |reason: String| ClipError::Quantize { path: input.to_path_buf(), reason };
     let bytes = std::fs::read(input).map_err(ClipError::io(input))?;
     let mut model = ModelProto::decode(bytes.as_slice()).map_err(|e| refuse(format!("not an ONNX model ({e})")))?;
     drop(bytes);
-    let summary = quantize_model(&mut model).map_err(refuse)?;
+    let summary = quantize_model(&mut model, options).map_err(refuse)?;
     if summary.quantized == 0 {
         return Err(refuse(format!(
             "none of its {} MatMuls has a 2-D f32 weight stored in the file; nothing to quantize",
@@ -352,7 +385,7 @@ mod tests {
     fn column_scales_bound_the_rounding_error() {
         let (k, n) = (5, 3);
         let w: Vec<f32> = (0..k * n).map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.1 * (1 + i % n) as f32).collect();
-        let (q, s) = quantize_columns(&w, k, n);
+        let (q, s) = quantize_columns(&w, k, n, 127.0);
         for (i, (&v, &qi)) in w.iter().zip(&q).enumerate() {
             let scale = s[i % n];
             assert!((v - qi as f32 * scale).abs() <= scale / 2.0 + 1e-6, "entry {i}: {v} vs {} * {scale}", qi);
@@ -449,7 +482,7 @@ mod tests {
             opset_import: vec![tract_onnx::pb::OperatorSetIdProto { domain: String::new(), version: 18 }],
             ..Default::default()
         };
-        let summary = quantize_model(&mut m).expect("quantizes");
+        let summary = quantize_model(&mut m, &QuantizeOptions::default()).expect("quantizes");
         assert_eq!(
             (summary.matmuls, summary.quantized, summary.dynamic_operand, summary.unsupported_weight),
             (5, 4, 1, 0)
@@ -479,7 +512,7 @@ mod tests {
 
     #[test]
     fn zero_column_stays_zero() {
-        let (q, s) = quantize_columns(&[0.0, 1.0, 0.0, -2.0], 2, 2);
+        let (q, s) = quantize_columns(&[0.0, 1.0, 0.0, -2.0], 2, 2, 127.0);
         assert_eq!(q, vec![0, 64, 0, -127]);
         assert_eq!(s[0], 1.0);
     }

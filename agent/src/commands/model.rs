@@ -47,6 +47,11 @@ pub enum ModelCommand {
         /// Where to write the quantized model (replaced atomically).
         #[arg(long, short)]
         output: PathBuf,
+        /// Bits of the weights' range: 8 (±127); 7 (±63) lets the agent's int8 kernel use its faster instruction
+        /// on CPUs without VNNI (most industrial PCs), exactly: ~0.87x the pass there, at ~2.8x the embedding's
+        /// error (BENCHMARKS.md). Check retrieval on your own windows either way.
+        #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u8).range(7..=8))]
+        weight_bits: u8,
     },
     /// Time the forward pass (for bench/embed_vs_onnxruntime.py): prints one JSON object with per-run times.
     Bench {
@@ -104,11 +109,12 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             }
             Ok(())
         }
-        ModelCommand::Quantize { model, output } => {
+        ModelCommand::Quantize { model, output, weight_bits } => {
             if model == output {
                 anyhow::bail!("the output would replace the model it is made from; give another path");
             }
-            let summary = failrag_clip::quantize_file(&model, &output)?;
+            let options = failrag_clip::QuantizeOptions { weight_bits };
+            let summary = failrag_clip::quantize_file_with(&model, &output, &options)?;
             tracing::info!(
                 input = %model.display(),
                 output = %output.display(),
@@ -118,6 +124,7 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
                 left_f32_unsupported = summary.unsupported_weight,
                 weight_mb_f32 = summary.weight_bytes_f32 as f64 / 1e6,
                 weight_mb_int8 = summary.weight_bytes_int8 as f64 / 1e6,
+                weight_bits,
                 "model quantized"
             );
             println!("{}", serde_json::to_string(&summary)?);

@@ -16,7 +16,11 @@ fn quantized_fixture_embeds_images_through_the_agent_path() {
         (ClipEncoder::load(&fixture_model()).expect("f32"), ClipEncoder::load(&out).expect("int8"));
     assert_ne!(f32_model.identity().sha256, int8_model.identity().sha256, "a quantized file is a different model");
     assert_eq!(f32_model.info().quantization, None);
-    assert_eq!(int8_model.info().quantization.as_deref(), Some(failrag_clip::QUANTIZATION_MARK), "`model info` tells");
+    assert_eq!(
+        int8_model.info().quantization.as_deref(),
+        Some(failrag_clip::quantization_mark(8).as_str()),
+        "`model info` tells"
+    );
     let img = image::RgbImage::from_fn(320, 240, |x, y| {
         image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x + y) % 256) as u8])
     });
@@ -24,6 +28,37 @@ fn quantized_fixture_embeds_images_through_the_agent_path() {
     let cos = cosine(&a, &b);
     eprintln!("fixture: cosine int8 vs f32 {cos:.6}");
     assert!(cos >= 0.99, "cosine {cos}");
+}
+
+/// 7-bit weights (`model quantize --weight-bits 7`) put every int8 matmul on the unsigned × signed kernel, and stay
+/// close to the f32 model.
+#[test]
+fn seven_bit_weights_take_the_unsigned_kernel() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (w7, w8) = (tmp.path().join("w7.onnx"), tmp.path().join("w8.onnx"));
+    let summary =
+        failrag_clip::quantize_file_with(&fixture_model(), &w7, &failrag_clip::QuantizeOptions { weight_bits: 7 })
+            .expect("quantizes");
+    quantize_file(&fixture_model(), &w8).expect("quantizes");
+    let (m7, m8) = (ClipEncoder::load(&w7).expect("w7"), ClipEncoder::load(&w8).expect("w8"));
+    assert_eq!(m7.info().quantization.as_deref(), Some(failrag_clip::quantization_mark(7).as_str()));
+    if failrag_clip::own_matmul_kernel_available() {
+        assert_eq!(m7.info().rewrites.agent_int8_matmuls, summary.quantized);
+        assert_eq!(m7.info().rewrites.agent_int8_matmuls_u8, summary.quantized, "every 7-bit weight fits");
+    }
+    let f32_model = ClipEncoder::load(&fixture_model()).expect("f32");
+    let img = image::RgbImage::from_fn(224, 224, |x, y| image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, 90]));
+    let reference = f32_model.embed(&img).expect("f32 embeds");
+    let (c7, c8) = (
+        cosine(&reference, &m7.embed(&img).expect("w7 embeds")),
+        cosine(&reference, &m8.embed(&img).expect("w8 embeds")),
+    );
+    eprintln!("fixture: cosine to f32, 7-bit weights {c7:.6}, 8-bit {c8:.6}");
+    assert!(c7 >= 0.99 && c8 >= 0.99, "cosines {c7} {c8}");
+    let err =
+        failrag_clip::quantize_file_with(&fixture_model(), &w7, &failrag_clip::QuantizeOptions { weight_bits: 1 })
+            .expect_err("1-bit weights refused");
+    assert!(err.to_string().contains("bits"), "{err}");
 }
 
 #[test]
