@@ -53,8 +53,11 @@ pub struct Rewrites {
     /// int8 quantization prologues and rescaling epilogues fused into one operator each (`model quantize` files).
     pub int8_quantize_fused: usize,
     pub int8_dequantize_fused: usize,
-    /// Softmaxes run by the agent's row softmax.
+    /// Softmaxes run by the agent's row softmax (those outside an attention core).
     pub row_softmaxes: usize,
+    /// Attention cores (scores, scale, softmax, weighted sum) run as one operator, heads on the pool (attention.rs).
+    #[serde(default)]
+    pub attention_cores: usize,
     /// f32 matmuls with a constant weight (every projection and MLP layer) run by the agent's own kernel (dense.rs).
     #[serde(default)]
     pub agent_matmuls: usize,
@@ -76,8 +79,8 @@ pub struct Rewrites {
 pub struct LoadOptions {
     /// NNEF cache folder (see [`ClipEncoder::load_cached`]); `None`: no cache.
     pub cache_dir: Option<PathBuf>,
-    /// Leave the constant-weight matmuls, f32 and int8, to tract's kernels instead of the agent's (dense.rs,
-    /// dense_i8.rs): config `tract_matmul`, `model bench --tract-matmul`. The agent's kernels need AVX-512 or AVX2
+    /// Leave the matmuls, f32 and int8, and the attention cores to tract's kernels instead of the agent's (dense.rs,
+    /// dense_i8.rs, attention.rs): config `tract_matmul`, `model bench --tract-matmul`. The agent's kernels need AVX-512 or AVX2
     /// either way (or `FAILRAG_DENSE_ISA=portable` for the int8 one).
     pub tract_matmul: bool,
 }
@@ -192,6 +195,7 @@ impl ClipEncoder {
         let substituted = if options.tract_matmul {
             Default::default()
         } else {
+            info.rewrites.attention_cores = crate::attention::substitute(&mut model).map_err(ClipError::onnx(path))?;
             crate::dense::substitute(&mut model).map_err(ClipError::onnx(path))?
         };
         (info.rewrites.agent_matmuls, info.rewrites.quick_gelus_fused) = (substituted.matmuls, substituted.quick_gelus);

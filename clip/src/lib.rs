@@ -7,6 +7,7 @@
 //! the graph rewrites applied at load (patch embedding as a matmul, fused int8 steps, row softmax) and the agent's own
 //! matmul kernels — is private to this crate. Errors are [`ClipError`].
 
+mod attention;
 mod dense;
 mod dense_i8;
 mod encoder;

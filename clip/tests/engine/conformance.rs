@@ -50,27 +50,30 @@ fn every_exporter_layout_loads_and_matches_onnxruntime() {
         let max_err = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
         assert!(max_err <= 1e-4, "{file}: max abs error {max_err} > 1e-4");
         // The agent's rewrites reached every layout: the patch embedding runs as a matmul (patchify.rs), not through
-        // tract's im2col, and the attention softmax is the agent's (row_softmax.rs).
+        // tract's im2col, and each layer's attention core — both products, the scale and the softmax — is one
+        // operator of the agent's (attention.rs), so neither tract's softmax nor its matmul is left.
         let rewrites = embedder.info().rewrites;
-        assert_eq!((rewrites.patch_embeddings, rewrites.row_softmaxes), (1, 2), "{file}: `model info` counts them");
+        assert_eq!((rewrites.patch_embeddings, rewrites.attention_cores), (1, 2), "{file}: `model info` counts them");
         let ops = embedder.profile_preprocessed(input.clone()).expect("profiles");
-        assert!(ops.iter().all(|o| o.op != "LazyIm2col" && o.op != "Softmax"), "{file}: {ops:?}");
-        assert!(ops.iter().any(|o| o.op == "RowSoftmax"), "{file}: {ops:?}");
-        // Where the CPU has AVX-512F or AVX2, every constant-weight matmul is the agent's (dense.rs): tract's matmul is left
-        // with the attention products only, two per softmax.
+        let nodes = |name: &str| ops.iter().filter(|o| o.op == name).map(|o| o.nodes).sum::<usize>();
+        for gone in ["LazyIm2col", "Softmax", "RowSoftmax", "OptMatMul"] {
+            assert_eq!(nodes(gone), 0, "{file}: {gone} left: {ops:?}");
+        }
+        assert_eq!(nodes("AttentionCore"), 2, "{file}: {ops:?}");
+        // Where the CPU has AVX-512F or AVX2, every constant-weight matmul is the agent's (dense.rs).
         if failrag_clip::own_matmul_kernel_available() {
-            let nodes = |name: &str| ops.iter().filter(|o| o.op == name).map(|o| o.nodes).sum::<usize>();
             assert_eq!(nodes("DenseF32"), rewrites.agent_matmuls, "{file}: {ops:?}");
             assert!(rewrites.agent_matmuls > 0, "{file}: {rewrites:?}");
-            assert_eq!(nodes("OptMatMul"), 2 * rewrites.row_softmaxes, "{file}: {ops:?}");
             // One activation per layer: a QuickGELU folded into the matmul before it, or tract's exact GELU.
             assert_eq!(nodes("Sigmoid"), 0, "{file}: {ops:?}");
-            assert_eq!(rewrites.quick_gelus_fused + nodes("GeluExact"), rewrites.row_softmaxes, "{file}: {ops:?}");
+            assert_eq!(rewrites.quick_gelus_fused + nodes("GeluExact"), 2, "{file}: {ops:?}");
         }
-        // tract's kernel, when asked for, meets the same reference.
+        // tract's kernels, when asked for, meet the same reference: its matmuls, and the agent's row softmax only.
         let options = LoadOptions { tract_matmul: true, ..LoadOptions::default() };
         let tract = ClipEncoder::load_with(&dir.join(file), &options).unwrap_or_else(|e| panic!("{file}: {e:#}"));
-        assert_eq!(tract.info().rewrites.agent_matmuls, 0, "{file}");
+        let tract_rewrites = tract.info().rewrites;
+        assert_eq!((tract_rewrites.agent_matmuls, tract_rewrites.attention_cores), (0, 0), "{file}");
+        assert_eq!(tract_rewrites.row_softmaxes, 2, "{file}");
         let by_tract = tract.run_preprocessed(input.clone()).expect("runs");
         let max_err = by_tract.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
         assert!(max_err <= 1e-4, "{file} on tract's matmul: max abs error {max_err} > 1e-4");

@@ -32,16 +32,25 @@ fn unloadable_files_get_a_clear_error() {
     assert!(missing.contains("none.onnx"), "{missing}");
 }
 
-/// The plan runs the agent's row softmax in place of tract's, and the per-operator profile accounts for every node.
+/// The plan runs each layer's attention core as the agent's operator (tract's row softmax where tract keeps the
+/// products), and the per-operator profile accounts for every node.
 #[test]
 fn the_profile_shows_where_the_forward_pass_goes() {
     let m = ClipEncoder::load(&fixture_model()).expect("loads");
     let side = m.info().input_size as usize;
     let input: Vec<f32> = (0..3 * side * side).map(|i| ((i % 97) as f32 - 48.0) / 40.0).collect();
     let ops = m.profile_preprocessed(input.clone()).expect("profiles");
+    let core = ops.iter().find(|o| o.op == "AttentionCore").expect("the attention core is the agent's");
+    assert_eq!(core.nodes, 2, "one per layer of the fixture: {ops:?}");
+    assert!(core.ms > 0.0, "{ops:?}");
+    assert!(ops.iter().all(|o| o.op != "Softmax" && o.op != "OptMatMul"), "{ops:?}");
+    assert!(ops.windows(2).all(|w| w[0].ms >= w[1].ms), "slowest first");
+
+    let options = failrag_clip::LoadOptions { tract_matmul: true, ..Default::default() };
+    let on_tract = ClipEncoder::load_with(&fixture_model(), &options).expect("loads");
+    let ops = on_tract.profile_preprocessed(input).expect("profiles");
     let softmax = ops.iter().find(|o| o.op == "RowSoftmax").expect("the attention softmax is the agent's");
     assert_eq!(softmax.nodes, 2, "one per layer of the fixture: {ops:?}");
     assert!(ops.iter().all(|o| o.op != "Softmax"), "{ops:?}");
     assert!(ops.iter().any(|o| o.op == "OptMatMul" && o.ms > 0.0), "{ops:?}");
-    assert!(ops.windows(2).all(|w| w[0].ms >= w[1].ms), "slowest first");
 }

@@ -1,0 +1,594 @@
+//! The attention core of each ViT layer — scores, scale, softmax, weighted sum of the values — as one operator whose
+//! heads run on tract's pool.
+//!
+//! Why: tract runs the two products of attention (`Q·Kᵀ` and `P·V`, both operands computed at run time) as generic
+//! matmuls that pack both operands first, and the softmax and the scale between them as ops of their own, all on the
+//! one thread that runs the pass: on ViT-B/32, 24 products, 48 packings, 12 softmaxes and 12 scales took 15–20 % of
+//! a 2-thread pass (`model bench --profile`, BENCHMARKS.md) while the other core waited. Here each head is one task
+//! (12 per layer, taken one at a time by the pool's workers from a counter, as dense.rs's panels are): its rows of
+//! Q, K and V gathered into contiguous blocks, the scores computed row by row as sums of scaled rows of Kᵀ (inner
+//! loops over contiguous memory, which the compiler vectorises), each row's softmax by row_softmax.rs's, then the
+//! output row as a sum of rows of V.
+//!
+//! [`substitute`] finds the pattern in the decluttered model — an `EinSum` of two run-time f32 tensors, an optional
+//! multiply by a scalar constant, a softmax over the key axis, an `EinSum` of that with a third tensor — in whatever
+//! axis layout the exporter left, by each axis's role (head, query, key, feature), and leaves anything else to
+//! tract. The summation order differs from tract's (results differ in the last bits; the conformance tests hold
+//! both to the exporters' reference outputs).
+
+use crate::dense::{on_pool, pool_threads};
+use crate::row_softmax::softmax_row;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::array::Slice;
+use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
+
+/// Where a role's axis is in a tensor: its stride in elements (0 if the tensor has no such axis of size > 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+struct Strides {
+    head: usize,
+    /// Query (Q and the output), key (K and V) or feature (Q and K; V and the output): the tensor's second role.
+    row: usize,
+    col: usize,
+}
+
+/// `softmax(Q·Kᵀ · scale) · V` per head, reading Q, K, V in their layouts, writing the output in its own.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct AttentionCore {
+    heads: usize,
+    /// The queries computed: `queries` of them from `query_offset` (a ViT's last layer needs only the class token's,
+    /// and tract slices them off after the softmax).
+    queries: usize,
+    query_offset: usize,
+    keys: usize,
+    /// Features of Q and K.
+    depth: usize,
+    /// Features of V (and the output).
+    width: usize,
+    /// Strides: Q (head, query, depth), K (head, key, depth), V (head, key, width), output (head, query, width).
+    q: Strides,
+    k: Strides,
+    v: Strides,
+    out: Strides,
+    output_shape: TVec<usize>,
+    scale_bits: Option<u32>,
+    isa: Isa,
+}
+
+/// The instruction set the loops are compiled for (the compiler vectorises them for it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum Isa {
+    Avx512,
+    Avx2Fma,
+    Portable,
+}
+
+impl Op for AttentionCore {
+    fn name(&self) -> StaticName {
+        "AttentionCore".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "heads={} queries={} (from {}) keys={} depth={} width={} scale={:?} {:?}",
+            self.heads,
+            self.queries,
+            self.query_offset,
+            self.keys,
+            self.depth,
+            self.width,
+            self.scale_bits.map(f32::from_bits),
+            self.isa
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for AttentionCore {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let (q, k, v) = args_3!(inputs);
+        let (q, k, v) = (q.try_as_plain_ram()?, k.try_as_plain_ram()?, v.try_as_plain_ram()?);
+        let (q, k, v) = (q.as_slice::<f32>()?, k.as_slice::<f32>()?, v.as_slice::<f32>()?);
+        let last = |s: Strides, a: usize, b: usize, c: usize| {
+            (a.saturating_sub(1)) * s.head + (b.saturating_sub(1)) * s.row + (c.saturating_sub(1)) * s.col
+        };
+        ensure!(
+            last(self.q, self.heads, self.query_offset + self.queries, self.depth) < q.len()
+                && last(self.k, self.heads, self.keys, self.depth) < k.len()
+                && last(self.v, self.heads, self.keys, self.width) < v.len(),
+            "AttentionCore: inputs of {}, {} and {} values",
+            q.len(),
+            k.len(),
+            v.len()
+        );
+        // SAFETY: f32 has no invalid bit patterns, and every output element is written below before it is read.
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&self.output_shape)? };
+        {
+            let mut plain = out.try_as_plain_ram_mut()?;
+            let o = plain.as_slice_mut::<f32>()?;
+            ensure!(last(self.out, self.heads, self.queries, self.width) < o.len(), "AttentionCore: output size");
+            let out_ptr = SendPtr(o.as_mut_ptr());
+            let next = std::sync::atomic::AtomicUsize::new(0);
+            let worker = || {
+                let mut scratch = Scratch::default();
+                loop {
+                    let h = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if h >= self.heads {
+                        break;
+                    }
+                    // SAFETY: each head's output elements (offsets h * out.head + …) are written by this worker only;
+                    // the bounds were checked above.
+                    unsafe { self.head(h, q, k, v, out_ptr.get(), &mut scratch) };
+                }
+            };
+            on_pool(pool_threads(), self.heads, worker);
+        }
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for AttentionCore {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 3 && inputs.iter().all(|f| f.datum_type == f32::datum_type()), "AttentionCore: f32");
+        Ok(tvec!(f32::fact(&*self.output_shape)))
+    }
+
+    as_op!();
+}
+
+/// A worker's buffers, kept across the heads it takes.
+#[derive(Default)]
+struct Scratch {
+    /// Q's rows (queries × depth), Kᵀ (depth × keys), V's rows (keys × width), one row of scores, one output row.
+    q: Vec<f32>,
+    kt: Vec<f32>,
+    v: Vec<f32>,
+    scores: Vec<f32>,
+    row: Vec<f32>,
+}
+
+impl AttentionCore {
+    /// Head `h`: gathers its Q, Kᵀ and V, then each query's scores, softmax and output row.
+    ///
+    /// # Safety
+    ///
+    /// `out` must be valid for writes at every offset of head `h` in the output layout, which nothing else writes.
+    unsafe fn head(&self, h: usize, q: &[f32], k: &[f32], v: &[f32], out: *mut f32, s: &mut Scratch) {
+        let (nq, nk, d, w) = (self.queries, self.keys, self.depth, self.width);
+        gather(&mut s.q, q, h * self.q.head + self.query_offset * self.q.row, nq, self.q.row, d, self.q.col);
+        // Kᵀ: depth rows of keys.
+        gather(&mut s.kt, k, h * self.k.head, d, self.k.col, nk, self.k.row);
+        gather(&mut s.v, v, h * self.v.head, nk, self.v.row, w, self.v.col);
+        s.scores.resize(nk, 0.0);
+        s.row.resize(w, 0.0);
+        let scale = self.scale_bits.map(f32::from_bits);
+        for i in 0..nq {
+            let q_row = &s.q[i * d..(i + 1) * d];
+            match self.isa {
+                // SAFETY: the instruction sets were found on this CPU when the op was made (`substitute`).
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx512 => unsafe { x86::row_avx512(q_row, &s.kt, &s.v, scale, &mut s.scores, &mut s.row) },
+                // SAFETY: as above.
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx2Fma => unsafe { x86::row_avx2(q_row, &s.kt, &s.v, scale, &mut s.scores, &mut s.row) },
+                _ => attend_row(q_row, &s.kt, &s.v, scale, &mut s.scores, &mut s.row),
+            }
+            let base = h * self.out.head + i * self.out.row;
+            for (c, value) in s.row.iter().enumerate() {
+                // SAFETY: an offset of head h (the contract).
+                unsafe { *out.add(base + c * self.out.col) = *value };
+            }
+        }
+    }
+}
+
+/// `dst[r * cols + c] = src[base + r * row_stride + c * col_stride]`.
+fn gather(
+    dst: &mut Vec<f32>,
+    src: &[f32],
+    base: usize,
+    rows: usize,
+    row_stride: usize,
+    cols: usize,
+    col_stride: usize,
+) {
+    dst.clear();
+    for r in 0..rows {
+        let start = base + r * row_stride;
+        if col_stride == 1 {
+            dst.extend_from_slice(&src[start..start + cols]);
+        } else {
+            dst.extend((0..cols).map(|c| src[start + c * col_stride]));
+        }
+    }
+}
+
+/// One query row: `scores = softmax((q · Kᵀ) · scale)`, `row = scores · V`. The score row is a sum of rows of Kᵀ
+/// weighted by q's features and the output a sum of rows of V weighted by the scores: inner loops over contiguous
+/// rows, which vectorise without reassociating any sum.
+#[inline(always)]
+fn attend_row(q: &[f32], kt: &[f32], v: &[f32], scale: Option<f32>, scores: &mut [f32], row: &mut [f32]) {
+    let (nk, w) = (scores.len(), row.len());
+    scores.fill(0.0);
+    for (qd, kt_row) in q.iter().zip(kt.chunks_exact(nk)) {
+        for (s, kv) in scores.iter_mut().zip(kt_row) {
+            *s += qd * kv;
+        }
+    }
+    if let Some(scale) = scale {
+        scores.iter_mut().for_each(|s| *s *= scale);
+    }
+    softmax_row(scores);
+    row.fill(0.0);
+    for (p, v_row) in scores.iter().zip(v.chunks_exact(w)) {
+        for (o, vv) in row.iter_mut().zip(v_row) {
+            *o += p * vv;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    /// [`super::attend_row`] compiled for AVX-512F.
+    ///
+    /// # Safety
+    ///
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn row_avx512(
+        q: &[f32],
+        kt: &[f32],
+        v: &[f32],
+        scale: Option<f32>,
+        scores: &mut [f32],
+        row: &mut [f32],
+    ) {
+        super::attend_row(q, kt, v, scale, scores, row)
+    }
+
+    /// [`super::attend_row`] compiled for AVX2 and FMA.
+    ///
+    /// # Safety
+    ///
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn row_avx2(
+        q: &[f32],
+        kt: &[f32],
+        v: &[f32],
+        scale: Option<f32>,
+        scores: &mut [f32],
+        row: &mut [f32],
+    ) {
+        super::attend_row(q, kt, v, scale, scores, row)
+    }
+}
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: the workers write disjoint heads' elements (see `eval`).
+unsafe impl Send for SendPtr {}
+// SAFETY: as for Send: no two threads write the same element, and nothing reads the output meanwhile.
+unsafe impl Sync for SendPtr {}
+impl SendPtr {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// An `EinSum`'s axes by where they occur: `(in input 0, in input 1, in the output, size)`, each a position or
+/// `None`; axes of size 1 left out. `None` if an axis occurs twice in one tensor.
+type AxisUse = (Option<usize>, Option<usize>, Option<usize>, usize);
+
+fn axis_uses(model: &TypedModel, node: &TypedNode, op: &EinSum) -> TractResult<Option<Vec<AxisUse>>> {
+    let facts = model.node_input_facts(node.id)?;
+    let out = model.outlet_fact(node.id.into())?;
+    let (Some(a), Some(b), Some(o)) =
+        (facts[0].shape.as_concrete(), facts[1].shape.as_concrete(), out.shape.as_concrete())
+    else {
+        return Ok(None);
+    };
+    let mut uses = vec![];
+    for axis in op.axes.iter_all_axes() {
+        let (pa, pb, po) = (&axis.inputs[0], &axis.inputs[1], &axis.outputs[0]);
+        if pa.len() > 1 || pb.len() > 1 || po.len() > 1 {
+            return Ok(None);
+        }
+        let (pa, pb, po) = (pa.first().copied(), pb.first().copied(), po.first().copied());
+        let size = pa.map(|p| a[p]).or(pb.map(|p| b[p])).or(po.map(|p| o[p])).unwrap_or(1);
+        if size > 1 {
+            uses.push((pa, pb, po, size));
+        }
+    }
+    Ok(Some(uses))
+}
+
+/// The stride of each axis of a concrete shape (row-major).
+fn strides_of(model: &TypedModel, outlet: OutletId) -> TractResult<Option<Vec<usize>>> {
+    let shape = model.outlet_fact(outlet)?.shape.as_concrete().map(|s| s.to_vec());
+    Ok(shape.map(|s| Tensor::natural_strides(&s).iter().map(|&x| x as usize).collect()))
+}
+
+/// The only node reading `outlet`, if there is one and `outlet` is not a model output.
+fn sole_reader(model: &TypedModel, outlet: OutletId) -> TractResult<Option<usize>> {
+    let readers = &model.node(outlet.node).outputs[outlet.slot].successors;
+    Ok(match readers.as_slice() {
+        [only] if !model.output_outlets()?.contains(&outlet) => Some(only.node),
+        _ => None,
+    })
+}
+
+/// The attention core starting at `scores` (an `EinSum` node), if the pattern is there: the op, its inputs Q, K, V,
+/// and the node whose output it replaces.
+fn attention_at(
+    model: &TypedModel,
+    scores: &TypedNode,
+    isa: Isa,
+) -> TractResult<Option<(AttentionCore, [OutletId; 3], usize)>> {
+    let Some(op) = scores.op_as::<EinSum>() else { return Ok(None) };
+    let facts = model.node_input_facts(scores.id)?;
+    if op.q_params.is_some()
+        || op.operating_dt != f32::datum_type()
+        || scores.inputs.len() != 2
+        || facts.iter().any(|f| f.konst.is_some() || f.datum_type != f32::datum_type())
+    {
+        return Ok(None);
+    }
+    // Scores → [scale] → softmax → EinSum, each read only by the next.
+    let Some(mut next) = sole_reader(model, scores.id.into())? else { return Ok(None) };
+    let mut scale = None;
+    if model.node(next).op().name() == "Mul" {
+        let mul = model.node(next);
+        let other = mul.inputs.iter().find(|i| **i != OutletId::from(scores.id));
+        let Some(k) = other.and_then(|o| model.outlet_fact(*o).ok()).and_then(|f| f.konst.clone()) else {
+            return Ok(None);
+        };
+        if mul.inputs.len() != 2 || k.len() != 1 || k.datum_type() != f32::datum_type() {
+            return Ok(None);
+        }
+        scale = k.try_as_plain_ram()?.as_slice::<f32>()?.first().copied();
+        if model.outlet_fact(mul.id.into())?.shape != model.outlet_fact(scores.id.into())?.shape {
+            return Ok(None);
+        }
+        let Some(after) = sole_reader(model, mul.id.into())? else { return Ok(None) };
+        next = after;
+    }
+    let softmax_node = model.node(next);
+    let Some(softmax) = softmax_node.op_as::<Softmax>() else { return Ok(None) };
+    let Some(s_shape) = model.outlet_fact(scores.id.into())?.shape.as_concrete().map(|s| s.to_vec()) else {
+        return Ok(None);
+    };
+    if softmax.kind != SoftmaxKind::Softmax || softmax.quant_output_dt.is_some() || softmax.axes.len() != 1 {
+        return Ok(None);
+    }
+    let key_axis = softmax.axes[0];
+    let Some(mut weighted) = sole_reader(model, softmax_node.id.into())? else { return Ok(None) };
+    let mut p_outlet = OutletId::from(softmax_node.id);
+    // The rows of some queries only (tract slices the class token's off in a ViT's last layer).
+    let mut query_slice = None;
+    if let Some(slice) = model.node(weighted).op_as::<Slice>() {
+        let (Ok(start), Ok(end)) = (slice.start.to_usize(), slice.end.to_usize()) else { return Ok(None) };
+        if end <= start || slice.axis == key_axis {
+            return Ok(None);
+        }
+        query_slice = Some((slice.axis, start, end - start));
+        p_outlet = OutletId::from(weighted);
+        let Some(after) = sole_reader(model, p_outlet)? else { return Ok(None) };
+        weighted = after;
+    }
+    let weighted = model.node(weighted);
+    let Some(op2) = weighted.op_as::<EinSum>() else { return Ok(None) };
+    if op2.q_params.is_some() || op2.operating_dt != f32::datum_type() || weighted.inputs.len() != 2 {
+        return Ok(None);
+    }
+    let p_slot = weighted.inputs.iter().position(|i| *i == p_outlet);
+    let Some(p_slot) = p_slot else { return Ok(None) };
+    let v_outlet = weighted.inputs[1 - p_slot];
+    if model.outlet_fact(v_outlet)?.konst.is_some() || model.outlet_fact(v_outlet)?.datum_type != f32::datum_type() {
+        return Ok(None);
+    }
+
+    // The scores' axes: head (both inputs and the output), query (one input and the output), key (the other input
+    // and the output: the softmax's axis), depth (both inputs, summed).
+    let Some(uses) = axis_uses(model, scores, op)? else { return Ok(None) };
+    let key_use = uses.iter().find(|u| u.2 == Some(key_axis));
+    let Some(&(ka, kb, _, n_keys)) = key_use else { return Ok(None) };
+    let k_slot = match (ka, kb) {
+        (None, Some(_)) => 1,
+        (Some(_), None) => 0,
+        _ => return Ok(None),
+    };
+    let q_slot = 1 - k_slot;
+    let pos = |u: &AxisUse, slot: usize| if slot == 0 { u.0 } else { u.1 };
+    let (q_outlet, k_outlet) = (scores.inputs[q_slot], scores.inputs[k_slot]);
+    let (Some(q_str), Some(k_str)) = (strides_of(model, q_outlet)?, strides_of(model, k_outlet)?) else {
+        return Ok(None);
+    };
+    let (mut head, mut query, mut depth) = (None, None, None);
+    for u in &uses {
+        match (pos(u, q_slot), pos(u, k_slot), u.2) {
+            (Some(_), Some(_), Some(_)) if head.is_none() => head = Some(*u),
+            (Some(_), None, Some(_)) if query.is_none() => query = Some(*u),
+            (None, Some(_), Some(o)) if o == key_axis => {}
+            (Some(_), Some(_), None) if depth.is_none() => depth = Some(*u),
+            _ => return Ok(None),
+        }
+    }
+    let (Some(query), Some(depth)) = (query, depth) else { return Ok(None) };
+    let (query_offset, queries) = match query_slice {
+        Some((axis, start, len)) if query.2 == Some(axis) && start + len <= query.3 => (start, len),
+        Some(_) => return Ok(None),
+        None => (0, query.3),
+    };
+    let heads = head.map_or(1, |u| u.3);
+    let stride = |s: &[usize], p: Option<usize>| p.map_or(0, |p| s[p]);
+    let q = Strides {
+        head: head.map_or(0, |u| stride(&q_str, pos(&u, q_slot))),
+        row: stride(&q_str, pos(&query, q_slot)),
+        col: stride(&q_str, pos(&depth, q_slot)),
+    };
+    let k = Strides {
+        head: head.map_or(0, |u| stride(&k_str, pos(&u, k_slot))),
+        row: stride(&k_str, pos(&key_use.copied().unwrap_or_default(), k_slot)),
+        col: stride(&k_str, pos(&depth, k_slot)),
+    };
+    let _ = s_shape;
+
+    // The weighted sum: P's head, query and key axes must be the scores' (by position in the scores' layout), V
+    // has head, key and width, the output head, query and width.
+    let Some(uses2) = axis_uses(model, weighted, op2)? else { return Ok(None) };
+    let v_slot = 1 - p_slot;
+    let (Some(v_str), Some(o_str)) = (strides_of(model, v_outlet)?, strides_of(model, weighted.id.into())?) else {
+        return Ok(None);
+    };
+    let (mut v, mut out) = (Strides::default(), Strides::default());
+    let mut width = None;
+    let (mut saw_head, mut saw_query, mut saw_key) = (false, false, false);
+    for u in &uses2 {
+        let (p_pos, v_pos, o_pos) = (pos(u, p_slot), pos(u, v_slot), u.2);
+        match (p_pos, v_pos, o_pos) {
+            (Some(p), Some(vp), Some(op)) if head.and_then(|h| h.2) == Some(p) => {
+                (v.head, out.head, saw_head) = (v_str[vp], o_str[op], true);
+            }
+            (Some(p), None, Some(op)) if query.2 == Some(p) && u.3 == queries => {
+                (out.row, saw_query) = (o_str[op], true)
+            }
+            (Some(p), Some(vp), None) if p == key_axis && u.3 == n_keys => (v.row, saw_key) = (v_str[vp], true),
+            (None, Some(vp), Some(op)) if width.is_none() => {
+                (v.col, out.col) = (v_str[vp], o_str[op]);
+                width = Some(u.3);
+            }
+            _ => return Ok(None),
+        }
+    }
+    let Some(width) = width else { return Ok(None) };
+    // A single query's axis has size 1 in the weighted sum, so it is not among its axes.
+    if !(saw_query || queries == 1) || !saw_key || saw_head != head.is_some() {
+        return Ok(None);
+    }
+    let Some(output_shape) = model.outlet_fact(weighted.id.into())?.shape.as_concrete().map(|s| s.into()) else {
+        return Ok(None);
+    };
+    let core = AttentionCore {
+        heads,
+        queries,
+        query_offset,
+        keys: n_keys,
+        depth: depth.3,
+        width,
+        q,
+        k,
+        v,
+        out,
+        output_shape,
+        scale_bits: scale.map(f32::to_bits),
+        isa,
+    };
+    Ok(Some((core, [q_outlet, k_outlet, v_outlet], weighted.id)))
+}
+
+/// Puts an [`AttentionCore`] in place of every attention core found in a decluttered model; returns how many.
+pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
+    let isa = match crate::dense::isa() {
+        Some(crate::dense::Isa::Avx512) => Isa::Avx512,
+        Some(crate::dense::Isa::Avx2Fma) => Isa::Avx2Fma,
+        None => Isa::Portable,
+    };
+    let mut done = 0;
+    for id in model.eval_order()? {
+        let Some(node) = model.nodes().get(id) else { continue };
+        let Some((core, inputs, last)) = attention_at(model, node, isa)? else { continue };
+        let mut patch = TypedModelPatch::default();
+        let wired: TVec<OutletId> = inputs.iter().map(|i| patch.tap_model(model, *i)).collect::<TractResult<_>>()?;
+        let name = format!("{}.attention", model.node(last).name);
+        let y = patch.wire_node(name, core, &wired)?[0];
+        patch.shunt_outside(model, OutletId::new(last, 0), y)?;
+        patch.apply(model)?;
+        done += 1;
+    }
+    Ok(done)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// softmax(Q Kᵀ s) V in f64 for row-major Q (h, m, d), K (h, n, d), V (h, n, w).
+    fn reference(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        (h, m, n, d, w): (usize, usize, usize, usize, usize),
+        s: f32,
+    ) -> Vec<f32> {
+        let mut out = vec![0f32; h * m * w];
+        for hh in 0..h {
+            for i in 0..m {
+                let scores: Vec<f64> = (0..n)
+                    .map(|j| {
+                        (0..d).map(|c| q[(hh * m + i) * d + c] as f64 * k[(hh * n + j) * d + c] as f64).sum::<f64>()
+                            * s as f64
+                    })
+                    .collect();
+                let max = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = scores.iter().map(|x| (x - max).exp()).collect();
+                let sum: f64 = e.iter().sum();
+                for c in 0..w {
+                    out[(hh * m + i) * w + c] =
+                        (0..n).map(|j| e[j] / sum * v[(hh * n + j) * w + c] as f64).sum::<f64>() as f32;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn every_path_matches_the_formula_for_strided_layouts() {
+        let (h, m, n, d, w) = (3, 7, 9, 5, 6);
+        let q: Vec<f32> = (0..h * m * d).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.07).collect();
+        let k: Vec<f32> = (0..h * n * d).map(|i| ((i * 13 % 29) as f32 - 14.0) * 0.05).collect();
+        let v: Vec<f32> = (0..h * n * w).map(|i| ((i * 7 % 31) as f32 - 15.0) * 0.1).collect();
+        let want = reference(&q, &k, &v, (h, m, n, d, w), 0.4);
+        // Q, K, V row-major (head, row, col); the output written query-major (query, head, width), as ViTs lay it.
+        let core = |isa| AttentionCore {
+            heads: h,
+            queries: m,
+            query_offset: 0,
+            keys: n,
+            depth: d,
+            width: w,
+            q: Strides { head: m * d, row: d, col: 1 },
+            k: Strides { head: n * d, row: d, col: 1 },
+            v: Strides { head: n * w, row: w, col: 1 },
+            out: Strides { head: w, row: h * w, col: 1 },
+            output_shape: tvec![m, h, w],
+            scale_bits: Some(0.4f32.to_bits()),
+            isa,
+        };
+        let (avx512, avx2) = (crate::dense::isa() == Some(crate::dense::Isa::Avx512), crate::dense::available());
+        for (isa, here) in [(Isa::Portable, true), (Isa::Avx2Fma, avx2), (Isa::Avx512, avx512)] {
+            if !here {
+                continue;
+            }
+            let inputs = tvec![
+                Tensor::from_shape(&[h, m, d], &q).expect("q").into_tvalue(),
+                Tensor::from_shape(&[h, n, d], &k).expect("k").into_tvalue(),
+                Tensor::from_shape(&[h, n, w], &v).expect("v").into_tvalue(),
+            ];
+            let out = core(isa).eval(&EvalContext::out_of_plan(), inputs).expect("runs");
+            let got = out[0].to_plain_array_view::<f32>().expect("f32");
+            for hh in 0..h {
+                for i in 0..m {
+                    for c in 0..w {
+                        let (g, e) = (got[[i, hh, c]], want[(hh * m + i) * w + c]);
+                        assert!((g - e).abs() < 1e-5 * (1.0 + e.abs()), "{isa:?} ({hh}, {i}, {c}): {g} vs {e}");
+                    }
+                }
+            }
+        }
+    }
+}
