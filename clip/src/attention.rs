@@ -207,10 +207,9 @@ fn gather(
     }
 }
 
-/// One query row: `scores = softmax((q · Kᵀ) · scale)`, `row = scores · V`. The score row is a sum of rows of Kᵀ
-/// weighted by q's features and the output a sum of rows of V weighted by the scores: inner loops over contiguous
-/// rows, which vectorise without reassociating any sum.
-#[inline(always)]
+/// One query row: `scores = softmax((q · Kᵀ) · scale)`, `row = scores · V`, for any CPU and any length. The score
+/// row is a sum of rows of Kᵀ weighted by q's features and the output a sum of rows of V weighted by the scores:
+/// inner loops over contiguous rows, which vectorise without reassociating any sum.
 fn attend_row(q: &[f32], kt: &[f32], v: &[f32], scale: Option<f32>, scores: &mut [f32], row: &mut [f32]) {
     let (nk, w) = (scores.len(), row.len());
     scores.fill(0.0);
@@ -233,7 +232,11 @@ fn attend_row(q: &[f32], kt: &[f32], v: &[f32], scale: Option<f32>, scores: &mut
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    /// [`super::attend_row`] compiled for AVX-512F.
+    use std::arch::x86_64::*;
+
+    /// [`super::attend_row`] for AVX-512F: with at most 64 keys and 64 features (ViT-B/32: 50 and 64), the score row
+    /// and the output row each stay in four zmm registers (the last one masked) while every row of Kᵀ or V is added
+    /// in; longer rows take the generic loops.
     ///
     /// # Safety
     ///
@@ -247,10 +250,55 @@ mod x86 {
         scores: &mut [f32],
         row: &mut [f32],
     ) {
-        super::attend_row(q, kt, v, scale, scores, row)
+        let (nk, w) = (scores.len(), row.len());
+        if nk > 64 || w > 64 || nk == 0 || w == 0 || kt.len() < q.len() * nk || v.len() < nk * w {
+            return super::attend_row(q, kt, v, scale, scores, row);
+        }
+        // SAFETY: AVX-512F is this function's contract; every masked load and store below touches only the first
+        // `nk` (or `w`) values of a row of that length, checked above.
+        unsafe {
+            weighted_rows(q, kt, nk, scores);
+            if let Some(scale) = scale {
+                scores.iter_mut().for_each(|s| *s *= scale);
+            }
+            crate::row_softmax::softmax_row(scores);
+            weighted_rows(scores, v, w, row);
+        }
     }
 
-    /// [`super::attend_row`] compiled for AVX2 and FMA.
+    /// `out[..len] = Σ_i a[i] · rows[i][..len]` with `rows` of `len` values, `len` ≤ 64, held in four registers.
+    ///
+    /// # Safety
+    ///
+    /// AVX-512F; `1 <= len <= 64`, `out.len() == len`, `rows.len() >= a.len() * len`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn weighted_rows(a: &[f32], rows: &[f32], len: usize, out: &mut [f32]) {
+        let masks: [__mmask16; 4] = std::array::from_fn(|b| {
+            let lanes = len.saturating_sub(16 * b).min(16);
+            ((1u32 << lanes) - 1) as __mmask16
+        });
+        let mut acc = [_mm512_setzero_ps(); 4];
+        let mut p = rows.as_ptr();
+        for &ai in a {
+            let av = _mm512_set1_ps(ai);
+            for (b, acc) in acc.iter_mut().enumerate() {
+                if masks[b] != 0 {
+                    // SAFETY: lanes past `len` are masked off, so the load reads this row's values only.
+                    let x = unsafe { _mm512_maskz_loadu_ps(masks[b], p.wrapping_add(16 * b)) };
+                    *acc = _mm512_fmadd_ps(av, x, *acc);
+                }
+            }
+            p = p.wrapping_add(len);
+        }
+        for (b, acc) in acc.iter().enumerate() {
+            if masks[b] != 0 {
+                // SAFETY: as above, `out` holds `len` values.
+                unsafe { _mm512_mask_storeu_ps(out.as_mut_ptr().wrapping_add(16 * b), masks[b], *acc) };
+            }
+        }
+    }
+
+    /// [`row_avx512`] for AVX2 and FMA: the rows in eight ymm registers (the last one masked).
     ///
     /// # Safety
     ///
@@ -264,7 +312,57 @@ mod x86 {
         scores: &mut [f32],
         row: &mut [f32],
     ) {
-        super::attend_row(q, kt, v, scale, scores, row)
+        let (nk, w) = (scores.len(), row.len());
+        if nk > 64 || w > 64 || nk == 0 || w == 0 || kt.len() < q.len() * nk || v.len() < nk * w {
+            return super::attend_row(q, kt, v, scale, scores, row);
+        }
+        // SAFETY: AVX2 and FMA are this function's contract; the lengths were checked above.
+        unsafe {
+            weighted_rows_avx2(q, kt, nk, scores);
+            if let Some(scale) = scale {
+                scores.iter_mut().for_each(|s| *s *= scale);
+            }
+            crate::row_softmax::softmax_row(scores);
+            weighted_rows_avx2(scores, v, w, row);
+        }
+    }
+
+    /// [`weighted_rows`] on AVX2: eight ymm accumulators.
+    ///
+    /// # Safety
+    ///
+    /// AVX2 and FMA; `1 <= len <= 64`, `out.len() == len`, `rows.len() >= a.len() * len`.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn weighted_rows_avx2(a: &[f32], rows: &[f32], len: usize, out: &mut [f32]) {
+        let masks: [__m256i; 8] = std::array::from_fn(|b| {
+            let lanes = len.saturating_sub(8 * b).min(8) as i32;
+            _mm256_setr_epi32(
+                -((lanes > 0) as i32),
+                -((lanes > 1) as i32),
+                -((lanes > 2) as i32),
+                -((lanes > 3) as i32),
+                -((lanes > 4) as i32),
+                -((lanes > 5) as i32),
+                -((lanes > 6) as i32),
+                -((lanes > 7) as i32),
+            )
+        });
+        let blocks = len.div_ceil(8);
+        let mut acc = [_mm256_setzero_ps(); 8];
+        let mut p = rows.as_ptr();
+        for &ai in a {
+            let av = _mm256_set1_ps(ai);
+            for (b, acc) in acc.iter_mut().enumerate().take(blocks) {
+                // SAFETY: lanes past `len` are masked off, so the load reads this row's values only.
+                let x = unsafe { _mm256_maskload_ps(p.wrapping_add(8 * b), masks[b]) };
+                *acc = _mm256_fmadd_ps(av, x, *acc);
+            }
+            p = p.wrapping_add(len);
+        }
+        for (b, acc) in acc.iter().enumerate().take(blocks) {
+            // SAFETY: as above, `out` holds `len` values.
+            unsafe { _mm256_maskstore_ps(out.as_mut_ptr().wrapping_add(8 * b), masks[b], *acc) };
+        }
     }
 }
 
@@ -548,7 +646,13 @@ mod tests {
 
     #[test]
     fn every_path_matches_the_formula_for_strided_layouts() {
-        let (h, m, n, d, w) = (3, 7, 9, 5, 6);
+        // Short rows (in registers on the SIMD paths) and rows past 64 (their generic loops).
+        for dims in [(3, 7, 9, 5, 6), (2, 3, 70, 4, 80), (1, 50, 50, 64, 64), (2, 1, 17, 33, 16)] {
+            check_layouts(dims);
+        }
+    }
+
+    fn check_layouts((h, m, n, d, w): (usize, usize, usize, usize, usize)) {
         let q: Vec<f32> = (0..h * m * d).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.07).collect();
         let k: Vec<f32> = (0..h * n * d).map(|i| ((i * 13 % 29) as f32 - 14.0) * 0.05).collect();
         let v: Vec<f32> = (0..h * n * w).map(|i| ((i * 7 % 31) as f32 - 15.0) * 0.1).collect();

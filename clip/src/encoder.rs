@@ -58,6 +58,9 @@ pub struct Rewrites {
     /// Attention cores (scores, scale, softmax, weighted sum) run as one operator, heads on the pool (attention.rs).
     #[serde(default)]
     pub attention_cores: usize,
+    /// Layer norms run with their scale and shift as one pass per row (layer_norm.rs).
+    #[serde(default)]
+    pub layer_norms: usize,
     /// f32 matmuls with a constant weight (every projection and MLP layer) run by the agent's own kernel (dense.rs).
     #[serde(default)]
     pub agent_matmuls: usize,
@@ -79,8 +82,8 @@ pub struct Rewrites {
 pub struct LoadOptions {
     /// NNEF cache folder (see [`ClipEncoder::load_cached`]); `None`: no cache.
     pub cache_dir: Option<PathBuf>,
-    /// Leave the matmuls, f32 and int8, and the attention cores to tract's kernels instead of the agent's (dense.rs,
-    /// dense_i8.rs, attention.rs): config `tract_matmul`, `model bench --tract-matmul`. The agent's kernels need AVX-512 or AVX2
+    /// Leave the matmuls, f32 and int8, the attention cores and the layer norms to tract's kernels instead of the
+    /// agent's (dense.rs, dense_i8.rs, attention.rs, layer_norm.rs): config `tract_matmul`, `model bench --tract-matmul`. The agent's kernels need AVX-512 or AVX2
     /// either way (or `FAILRAG_DENSE_ISA=portable` for the int8 one).
     pub tract_matmul: bool,
 }
@@ -196,6 +199,7 @@ impl ClipEncoder {
             Default::default()
         } else {
             info.rewrites.attention_cores = crate::attention::substitute(&mut model).map_err(ClipError::onnx(path))?;
+            info.rewrites.layer_norms = crate::layer_norm::substitute(&mut model).map_err(ClipError::onnx(path))?;
             crate::dense::substitute(&mut model).map_err(ClipError::onnx(path))?
         };
         (info.rewrites.agent_matmuls, info.rewrites.quick_gelus_fused) = (substituted.matmuls, substituted.quick_gelus);

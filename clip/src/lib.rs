@@ -13,6 +13,7 @@ mod dense_i8;
 mod encoder;
 mod error;
 mod int8_ops;
+mod layer_norm;
 mod onnx_proto;
 mod onnx_read;
 mod patchify;

@@ -60,6 +60,9 @@ fn every_exporter_layout_loads_and_matches_onnxruntime() {
             assert_eq!(nodes(gone), 0, "{file}: {gone} left: {ops:?}");
         }
         assert_eq!(nodes("AttentionCore"), 2, "{file}: {ops:?}");
+        assert_eq!(nodes("LayerNorm"), 0, "{file}: {ops:?}");
+        assert_eq!(nodes("LayerNormAffine"), rewrites.layer_norms, "{file}: {ops:?}");
+        assert!(rewrites.layer_norms >= 5, "{file}: pre-norm, two per layer, post-norm: {rewrites:?}");
         // Where the CPU has AVX-512F or AVX2, every constant-weight matmul is the agent's (dense.rs).
         if failrag_clip::own_matmul_kernel_available() {
             assert_eq!(nodes("DenseF32"), rewrites.agent_matmuls, "{file}: {ops:?}");
