@@ -6,8 +6,8 @@ int8 pair) so that machine noise hits all of them alike; medians over all runs; 
 agent / onnxruntime (below 1 means the agent is faster), as one JSON line
 `{"bench", "ours", "peer", "peer_value", "unit", "ratio"}`.
 
-int8: the agent runs the file `failrag-agent model quantize` makes from the model (7-bit weights, the default; the
-8-bit-weight file too, as a row of its own); onnxruntime runs the file its own
+int8: the agent runs the file `failrag-agent model quantize` makes from the model (8-bit weights, the default; the
+`--weight-bits 7` file too, as rows of its own); onnxruntime runs the file its own
 `quantize_dynamic` makes (int8 weights of every MatMul), each engine its own best int8 form. The script also reports
 how far the agent's int8 file moves the embedding: cosine between onnxruntime's outputs of the f32 and the int8 file
 on the same input (numerical agreement on random weights, not a retrieval-quality figure).
@@ -114,8 +114,8 @@ def main():
     work = tempfile.mkdtemp(prefix="failrag-bench-")
     agent_int8 = os.path.join(work, "agent-int8.onnx")
     ort_int8 = os.path.join(work, "ort-int8.onnx")
-    agent_int8_w8 = os.path.join(work, "agent-int8-w8.onnx")
-    for path, bits in ((agent_int8, "7"), (agent_int8_w8, "8")):
+    agent_int8_w7 = os.path.join(work, "agent-int8-w7.onnx")
+    for path, bits in ((agent_int8, "8"), (agent_int8_w7, "7")):
         subprocess.run([a.agent, "model", "quantize", model, "--output", path, "--weight-bits", bits], check=True,
                        capture_output=True, env={**os.environ, "FAILRAG_LOG": "warn"})
     from onnxruntime.quantization import QuantType, quantize_dynamic
@@ -123,7 +123,7 @@ def main():
 
     sessions = {1: ort_session(model, 1), 2: ort_session(model, 2), "int8": ort_session(ort_int8, 2)}
     times = {"agent_2t": [], "ort_2t": [], "ort_1t": [], "agent_1t": [], "agent_int8_2t": [], "ort_int8_2t": [],
-             "agent_tract_mm_2t": [], "agent_int8_tract_mm_2t": [], "agent_int8_w8_2t": []}
+             "agent_tract_mm_2t": [], "agent_int8_tract_mm_2t": [], "agent_int8_w7_2t": []}
     meta = {}
     for _ in range(a.rounds):
         r = agent_runs(a.agent, model, tensor_path, a.runs, 2)
@@ -138,8 +138,8 @@ def main():
         meta.setdefault("int8_rss_mb", []).append(r["rss_mb"])
         meta.setdefault("f32_rss_mb", []).append(agent_runs(a.agent, model, tensor_path, 1, 2)["rss_mb"])
         times["ort_int8_2t"] += ort_runs(sessions["int8"], x, a.runs)
-        # The 8-bit-weight file: the agent's i16 kernel on CPUs without VNNI (what the 7-bit default gains).
-        times["agent_int8_w8_2t"] += agent_runs(a.agent, agent_int8_w8, tensor_path, a.runs, 2)["runs_ms"]
+        # The 7-bit-weight file (`--weight-bits 7`): the agent's unsigned x signed kernel on CPUs without VNNI.
+        times["agent_int8_w7_2t"] += agent_runs(a.agent, agent_int8_w7, tensor_path, a.runs, 2)["runs_ms"]
         # The agent with its constant-weight matmuls left to tract's kernel (what the agent's own kernel gains).
         times["agent_tract_mm_2t"] += agent_runs(a.agent, model, tensor_path, a.runs, 2, ["--tract-matmul"])["runs_ms"]
         # The int8 file with its matmuls on tract's MatMulInteger (what the agent's int8 kernel gains).
@@ -151,8 +151,8 @@ def main():
     def agreement_of(path):
         out = ort_session(path, 2).run(None, {name: x})[0].ravel()
         return float(f32_out @ out / np.linalg.norm(f32_out) / np.linalg.norm(out))
-    agreement, agreement_w8 = agreement_of(agent_int8), agreement_of(agent_int8_w8)
-    for f in (agent_int8, agent_int8_w8, ort_int8):
+    agreement, agreement_w7 = agreement_of(agent_int8), agreement_of(agent_int8_w7)
+    for f in (agent_int8, agent_int8_w7, ort_int8):
         os.unlink(f)
     os.rmdir(work)
 
@@ -169,10 +169,12 @@ def main():
     print(f"  ratio agent / agent on tract's matmul, 2 threads: {med['agent_2t'] / med['agent_tract_mm_2t']:.2f}")
     print(f"  ratio agent int8 / agent int8 on tract's MatMulInteger, 2 threads: "
           f"{med['agent_int8_2t'] / med['agent_int8_tract_mm_2t']:.2f}")
-    print(f"  ratio agent int8 (7-bit weights) / agent int8 (8-bit weights), 2 threads: "
-          f"{med['agent_int8_2t'] / med['agent_int8_w8_2t']:.2f}")
-    print(f"  agent int8 file vs f32: cosine {agreement:.6f} with 7-bit weights (the default), {agreement_w8:.6f} with "
-          f"8-bit (onnxruntime running both, same input)")
+    print(f"  ratio agent int8 7-bit weights / onnxruntime int8, 2 threads: "
+          f"{med['agent_int8_w7_2t'] / med['ort_int8_2t']:.2f}")
+    print(f"  ratio agent int8 7-bit weights / 8-bit weights, 2 threads: "
+          f"{med['agent_int8_w7_2t'] / med['agent_int8_2t']:.2f}")
+    print(f"  agent int8 file vs f32: cosine {agreement:.6f} with 8-bit weights (the default), {agreement_w7:.6f} with "
+          f"7-bit (onnxruntime running both, same input)")
     print(f"  agent resident memory after load: f32 {statistics.median(meta['f32_rss_mb']):.0f} MB, "
           f"int8 {statistics.median(meta['int8_rss_mb']):.0f} MB")
     print(f"  agent model load: {statistics.median(meta['load_ms']):.0f} ms; "
@@ -186,13 +188,14 @@ def main():
             (f"{stem}-embed-vs-tract-matmul", "agent_2t", "failrag-agent-tract-matmul-2t", "agent_tract_mm_2t"),
             (f"{stem}-embed-int8-vs-tract-matmul-integer", "agent_int8_2t", "failrag-agent-tract-matmul-integer-2t",
              "agent_int8_tract_mm_2t"),
-            (f"{stem}-embed-int8-w7-vs-w8", "agent_int8_2t", "failrag-agent-int8-8bit-weights-2t", "agent_int8_w8_2t")):
+            (f"{stem}-embed-int8-w7", "agent_int8_w7_2t", "onnxruntime-int8-2t", "ort_int8_2t"),
+            (f"{stem}-embed-int8-w7-vs-w8", "agent_int8_w7_2t", "failrag-agent-int8-8bit-weights-2t", "agent_int8_2t")):
         print(json.dumps({"bench": bench, "isa": a.isa, "ours": round(med[ours], 3), "peer": peer,
                           "peer_value": round(med[peer_key], 3), "unit": "ms",
                           "ratio": round(med[ours] / med[peer_key], 3)}))
     if a.json_out:
         json.dump({"model": model, "medians_ms": med, "runs": times, "cpu": cpu_name(), "isa": a.isa,
-                   "int8_cosine_to_f32": {"w7": agreement, "w8": agreement_w8}}, open(a.json_out, "w"), indent=1)
+                   "int8_cosine_to_f32": {"w8": agreement, "w7": agreement_w7}}, open(a.json_out, "w"), indent=1)
 
 
 if __name__ == "__main__":

@@ -30,8 +30,8 @@ pub struct AgentConfig {
     /// Threads for the CLIP forward pass.
     #[serde(default = "default_threads")]
     pub threads: usize,
-    /// Run the encoder's constant-weight matmuls on tract's kernel instead of the agent's own (used where the CPU has
-    /// AVX-512F or AVX2 with FMA). Off by default; a way back if the agent's kernel is ever in doubt.
+    /// Run the encoder's constant-weight matmuls (f32 and int8), attention cores and layer norms on tract's kernels
+    /// instead of the agent's own. Off by default; a way back if the agent's kernels are ever in doubt.
     #[serde(default)]
     pub tract_matmul: bool,
     /// iceoryx2 prefix isolating this deployment's shared memory (same value for the bridge).

@@ -16,7 +16,7 @@
 //! tract. The summation order differs from tract's (results differ in the last bits; the conformance tests hold
 //! both to the exporters' reference outputs).
 
-use crate::dense::{on_pool, pool_threads};
+use crate::dense::{on_pool, pool_threads, SendPtr};
 use crate::row_softmax::softmax_row;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -366,18 +366,6 @@ mod x86 {
     }
 }
 
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: the workers write disjoint heads' elements (see `eval`).
-unsafe impl Send for SendPtr {}
-// SAFETY: as for Send: no two threads write the same element, and nothing reads the output meanwhile.
-unsafe impl Sync for SendPtr {}
-impl SendPtr {
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
 /// An `EinSum`'s axes by where they occur: `(in input 0, in input 1, in the output, size)`, each a position or
 /// `None`; axes of size 1 left out. `None` if an axis occurs twice in one tensor.
 type AxisUse = (Option<usize>, Option<usize>, Option<usize>, usize);
@@ -412,7 +400,7 @@ fn strides_of(model: &TypedModel, outlet: OutletId) -> TractResult<Option<Vec<us
 }
 
 /// The only node reading `outlet`, if there is one and `outlet` is not a model output.
-fn sole_reader(model: &TypedModel, outlet: OutletId) -> TractResult<Option<usize>> {
+pub(crate) fn sole_reader(model: &TypedModel, outlet: OutletId) -> TractResult<Option<usize>> {
     let readers = &model.node(outlet.node).outputs[outlet.slot].successors;
     Ok(match readers.as_slice() {
         [only] if !model.output_outlets()?.contains(&outlet) => Some(only.node),

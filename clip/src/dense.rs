@@ -318,14 +318,16 @@ fn pack_rows(x: &[f32], rows: usize, k: usize, packed: &mut Vec<f32>) {
     }
 }
 
+/// An output buffer shared by the workers of one operator (dense.rs, dense_i8.rs, attention.rs), each of which
+/// writes a part no other touches (a panel's columns, a head's elements) while nothing reads it.
 #[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: the parts of a matmul write disjoint columns (see `matmul`).
+pub(crate) struct SendPtr(pub(crate) *mut f32);
+// SAFETY: the workers of an operator write disjoint parts of the buffer (see the type's comment and each user).
 unsafe impl Send for SendPtr {}
-// SAFETY: as for Send: no two threads write the same element through it, and nothing reads it during the matmul.
+// SAFETY: as for Send: no two threads write the same element through it, and nothing reads it meanwhile.
 unsafe impl Sync for SendPtr {}
 impl SendPtr {
-    fn get(self) -> *mut f32 {
+    pub(crate) fn get(self) -> *mut f32 {
         self.0
     }
 }

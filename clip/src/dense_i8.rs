@@ -22,7 +22,7 @@
 //! VNNI (`vpdpbusd`, four products a step) is not written yet: no machine this was built on could run it, nor could
 //! QEMU (7.2, 10.0) emulate it, and an unrun kernel is not shipped. Such CPUs use the AVX-512BW or AVX2 kernel.
 
-use crate::dense::{on_pool, pool_threads, ActivatedMatmul, Activation};
+use crate::dense::{on_pool, pool_threads, ActivatedMatmul, Activation, SendPtr};
 use crate::int8_ops::symmetric_quantize;
 use std::sync::Arc;
 use tract_onnx::prelude::*;
@@ -375,18 +375,6 @@ fn panel_portable(q: &[i8], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32
                 *a += x.iter().zip(wc).map(|(&x, &w)| x as i32 * w as i32).sum::<i32>();
             }
         }
-    }
-}
-
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: the workers of a matmul write disjoint panels' columns (see `multiply`).
-unsafe impl Send for SendPtr {}
-// SAFETY: as for Send: no two threads write the same element through it, and nothing reads it during the matmul.
-unsafe impl Sync for SendPtr {}
-impl SendPtr {
-    fn get(self) -> *mut f32 {
-        self.0
     }
 }
 

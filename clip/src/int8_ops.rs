@@ -47,7 +47,7 @@ pub fn register(onnx: &mut tract_onnx::Onnx) {
 /// too. Returns how many matmuls it replaced.
 pub fn fuse_dense(model: &mut ModelProto) -> usize {
     let Some(graph) = model.graph.as_mut() else { return 0 };
-    let (mut replace, remove) = {
+    let (replace, remove) = {
         let wiring = Wiring::new(graph);
         let nodes = graph.node.as_slice();
         let mut replace: HashMap<usize, NodeProto> = HashMap::new();
@@ -71,12 +71,7 @@ pub fn fuse_dense(model: &mut ModelProto) -> usize {
         (replace, remove)
     };
     let replaced = replace.len();
-    graph.node = std::mem::take(&mut graph.node)
-        .into_iter()
-        .enumerate()
-        .filter(|(i, _)| !remove.contains(i))
-        .map(|(i, n)| replace.remove(&i).unwrap_or(n))
-        .collect();
+    rebuild(graph, replace, &remove);
     replaced
 }
 
@@ -235,7 +230,7 @@ struct Group {
 pub fn fuse(model: &mut ModelProto) -> Fused {
     let mut fused = Fused::default();
     let Some(graph) = model.graph.as_mut() else { return fused };
-    let (mut replace, remove) = {
+    let (replace, remove) = {
         let wiring = Wiring::new(graph);
         let nodes = graph.node.as_slice();
         let mut replace: HashMap<usize, NodeProto> = HashMap::new();
@@ -257,13 +252,18 @@ pub fn fuse(model: &mut ModelProto) -> Fused {
         }
         (replace, remove)
     };
+    rebuild(graph, replace, &remove);
+    fused
+}
+
+/// The graph's nodes in their order, those at `remove` dropped and those at a key of `replace` replaced.
+fn rebuild(graph: &mut GraphProto, mut replace: HashMap<usize, NodeProto>, remove: &HashSet<usize>) {
     graph.node = std::mem::take(&mut graph.node)
         .into_iter()
         .enumerate()
         .filter(|(i, _)| !remove.contains(i))
         .map(|(i, n)| replace.remove(&i).unwrap_or(n))
         .collect();
-    fused
 }
 
 /// The prologue ending at node `i`: `x_q = Cast<i8>(Round(x / s))`, `s = Max(ReduceMax(Abs(x)), eps) / 127`.

@@ -123,15 +123,9 @@ fn per_feature(model: &TypedModel, node: &TypedNode, x: OutletId, dim: usize) ->
     Ok(Some(k.try_as_plain_ram()?.as_slice::<f32>()?.to_vec()))
 }
 
-/// The only node reading `outlet` (not a model output), if that node is the binary op `name`.
+/// The only node reading `outlet` (not a model output), if that node is the op `name`.
 fn sole_reader_named(model: &TypedModel, outlet: OutletId, name: &str) -> TractResult<Option<usize>> {
-    let readers = &model.node(outlet.node).outputs[outlet.slot].successors;
-    Ok(match readers.as_slice() {
-        [only] if !model.output_outlets()?.contains(&outlet) && model.node(only.node).op().name() == name => {
-            Some(only.node)
-        }
-        _ => None,
-    })
+    Ok(crate::attention::sole_reader(model, outlet)?.filter(|&n| model.node(n).op().name() == name))
 }
 
 /// Puts a [`LayerNormAffine`] in place of every last-axis f32 `LayerNorm` (and its scale and shift) in a decluttered

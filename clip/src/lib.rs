@@ -32,7 +32,8 @@ pub use quantize::{
 };
 
 /// Whether this CPU runs the constant-weight matmuls on the engine's own kernel (AVX-512F, or AVX2 with FMA); where
-/// it does not, they run on tract's. Set `FAILRAG_DENSE_ISA=avx2` to pick the AVX2 kernel on an AVX-512 CPU.
+/// it does not, they run on tract's. Set `FAILRAG_DENSE_ISA=avx2` to pick the AVX2 kernels on an AVX-512 CPU,
+/// `=portable` for the portable int8 kernel (and tract's f32 matmuls).
 pub fn own_matmul_kernel_available() -> bool {
     dense::available()
 }

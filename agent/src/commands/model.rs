@@ -72,8 +72,8 @@ pub enum ModelCommand {
         /// After the timed runs, run once more timing every node and print the time per operator kind to stderr.
         #[arg(long)]
         profile: bool,
-        /// Run the constant-weight matmuls on tract's kernel instead of the agent's own (config
-        /// `tract_matmul`), e.g. to compare the two.
+        /// Run the constant-weight matmuls (f32 and int8), attention cores and layer norms on tract's kernels
+        /// instead of the agent's own (config `tract_matmul`), e.g. to compare the two.
         #[arg(long)]
         tract_matmul: bool,
     },
