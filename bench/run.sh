@@ -23,9 +23,10 @@ transport="$CARGO_TARGET_DIR/$profile/examples/frame_transport"
 # The compositor's resize against `image`'s, in the same profile.
 cargo build -q -p failrag-agent --example compose_bench $([ $profile = release ] && echo --release)
 compose="$CARGO_TARGET_DIR/$profile/examples/compose_bench"
-# The peers (onnxruntime, faiss-cpu, numpy) and the model generator (onnx) come from PyPI.
-python3 -c "import onnxruntime, onnx, numpy, faiss, threadpoolctl" 2>/dev/null ||
-  python3 -m pip install -q --disable-pip-version-check onnxruntime onnx numpy faiss-cpu threadpoolctl
+# The peers (onnxruntime, faiss-cpu, numpy), the model generator (onnx) and the latency bench's frame writer (Pillow)
+# come from PyPI.
+python3 -c "import onnxruntime, onnx, numpy, faiss, threadpoolctl, PIL" 2>/dev/null ||
+  python3 -m pip install -q --disable-pip-version-check onnxruntime onnx numpy faiss-cpu threadpoolctl pillow
 # OPENBLAS_CORETYPE/OPENBLAS_L2_SIZE work around old OpenBLAS bugs and slow a current numpy: unset for the peers.
 peer_env=(env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE)
 if [ "${1:-}" = "--smoke" ]; then
