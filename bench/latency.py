@@ -5,8 +5,9 @@ For each camera resolution and frames-per-window N: generated frames replayed by
 agent (stride 1, so every sampled frame closes a window), and per verdict the agent's own stage times: compose (at
 window close: placing the tiles made as the frames arrived), embed (the forward pass with the encoder's resize) and
 total (from the last frame's capture to the publish call). Prints one JSON line per case with p50 and p99 of each,
-the tiler's time per frame (from the agent's counters), and the goal's ratio: total p50 / (embed p50 + 20 ms) (≤ 1
-meets it).
+the intake's time per frame to tile it (from the shared-memory sample) and each frame's mean lag from its capture by
+the bridge to its tile being ready (both from the agent's counters), and the goal's ratio: total p50 / (embed p50 +
+20 ms) (≤ 1 meets it).
 
     python3 bench/latency.py --bins BIN_DIR --model MODEL.onnx [--sizes 640x480,...] [--frames 5,15,25] [--windows 20]
 """
@@ -99,14 +100,16 @@ def run_case(bins, model, size, n, windows, frames, work):
     if len(verdicts) < max(1, windows // 2):
         tail = "".join(open(log_path).readlines()[-8:])
         sys.exit(f"{size} N={n}: only {len(verdicts)} verdicts; the agent's log ends:\n{tail}")
-    tile_ms = float("nan")
+    tile_ms = lag_ms = float("nan")
     for line in open(log_path):
-        if "tile_ms_per_frame=" in line:
-            tile_ms = float(line.split("tile_ms_per_frame=")[1].split()[0])
+        if " tile_ms_per_frame=" in line:
+            tile_ms = float(line.split(" tile_ms_per_frame=")[1].split()[0])
+        if "capture_to_tile_ms_per_frame=" in line:
+            lag_ms = float(line.split("capture_to_tile_ms_per_frame=")[1].split()[0])
     lat = {k: [v["latency"][f"{k}_ms"] for v in verdicts] for k in ("compose", "embed", "total")}
     row = {"bench": "window_latency", "isa": "avx2" if os.environ.get("FAILRAG_DENSE_ISA") == "avx2" else "best",
            "size": size, "frames_per_window": n, "windows": len(verdicts),
-           "tile_ms_per_frame": tile_ms}
+           "tile_ms_per_frame": tile_ms, "capture_to_tile_ms_per_frame": lag_ms}
     for k, vals in lat.items():
         row[f"{k}_p50_ms"] = round(statistics.median(vals), 2)
         row[f"{k}_p99_ms"] = round(pct(vals, 0.99), 2)

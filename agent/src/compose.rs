@@ -62,16 +62,28 @@ pub const COMPOSITOR_VERSION: u32 = 2;
 /// One frame scaled to its tile: a convolution with a triangle kernel as wide as the scale factor (every source
 /// pixel contributes, so a large frame is averaged down, not point-sampled), on `fast_image_resize`'s SIMD paths
 /// (AVX2, SSE4.1 or NEON, chosen at run time; the portable one otherwise). Live frames are tiled one by one as they
-/// arrive, and the index's instances by the same function.
+/// arrive ([`tile_rgb8`], in shared memory), and the index's instances by the same code.
 pub fn tile(frame: &RgbImage, settings: &CompositionSettings) -> RgbImage {
-    let (tw, th) = (settings.tile_width.max(1), settings.tile_height.max(1));
-    if frame.dimensions() == (tw, th) {
-        return frame.clone();
-    }
-    resize(frame, tw, th).unwrap_or_else(|| {
+    tile_rgb8(frame.as_raw(), frame.width(), frame.height(), settings).unwrap_or_else(|| {
         // Unreachable for a decoded frame (the sizes and buffer agree); the reference filter keeps a window whole.
+        let (tw, th) = (settings.tile_width.max(1), settings.tile_height.max(1));
         imageops::resize(frame, tw, th, imageops::FilterType::Triangle)
     })
+}
+
+/// [`tile`] of a frame given as tightly packed RGB8 rows, read where they lie: the agent tiles a frame straight from
+/// its shared-memory sample, so a window never holds its full-size frames unless something needs them (at 3840×2160
+/// that is 25 MB a frame not copied, and 25 × 25 MB not kept by a window of 25). `None` if `pixels` is not
+/// `width`×`height`×3 bytes or a side is 0.
+pub fn tile_rgb8(pixels: &[u8], width: u32, height: u32, settings: &CompositionSettings) -> Option<RgbImage> {
+    let (tw, th) = (settings.tile_width.max(1), settings.tile_height.max(1));
+    if pixels.len() != width as usize * height as usize * 3 {
+        return None;
+    }
+    if (width, height) == (tw, th) {
+        return RgbImage::from_raw(tw, th, pixels.to_vec());
+    }
+    resize_rgb8(pixels, width, height, tw, th, forced_isa())
 }
 
 /// `img` resized to `w`×`h` with the compositor's filter; `None` only if the buffer does not match its size.
@@ -101,11 +113,22 @@ fn forced_isa() -> Option<fast_image_resize::CpuExtensions> {
 }
 
 fn resize_on(img: &RgbImage, w: u32, h: u32, isa: Option<fast_image_resize::CpuExtensions>) -> Option<RgbImage> {
+    resize_rgb8(img.as_raw(), img.width(), img.height(), w, h, isa)
+}
+
+fn resize_rgb8(
+    pixels: &[u8],
+    width: u32,
+    height: u32,
+    w: u32,
+    h: u32,
+    isa: Option<fast_image_resize::CpuExtensions>,
+) -> Option<RgbImage> {
     use fast_image_resize as fr;
-    if img.width() == 0 || img.height() == 0 || w == 0 || h == 0 {
+    if width == 0 || height == 0 || w == 0 || h == 0 {
         return None;
     }
-    let src = fr::images::ImageRef::new(img.width(), img.height(), img.as_raw(), fr::PixelType::U8x3).ok()?;
+    let src = fr::images::ImageRef::new(width, height, pixels, fr::PixelType::U8x3).ok()?;
     let mut dst = fr::images::Image::new(w, h, fr::PixelType::U8x3);
     let options = fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Bilinear));
     let mut resizer = fr::Resizer::new();

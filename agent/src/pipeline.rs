@@ -9,7 +9,7 @@
 //! what it holds, then returns when its input closes. Windows already in flight are finished and published.
 
 use crate::channel::{drop_oldest, DropOldestSender};
-use crate::compose::{compose, compose_tiles, tile};
+use crate::compose::compose_tiles;
 use crate::config::CameraConfig;
 use crate::embedder::{verdict_identity, Embedder};
 use crate::intake::{self, IntakeCounters};
@@ -57,10 +57,6 @@ pub struct PipelineCounters {
     pub dropped_images: Arc<AtomicU64>,
     pub dropped_embeddings: Arc<AtomicU64>,
     pub dropped_verdicts: Arc<AtomicU64>,
-    pub dropped_tiles: Arc<AtomicU64>,
-    /// Frames tiled as they arrived, and the tiler's time for them (its CPU time: one thread, never waiting inside).
-    pub frames_tiled: AtomicU64,
-    pub tile_ns: AtomicU64,
     /// The last verdict published, in a few words (for systemd's STATUS line).
     pub last_verdict: std::sync::Mutex<String>,
     /// Which stage is on an item since when (the watchdog's view).
@@ -122,8 +118,9 @@ impl CameraPipeline {
             verdicts = r(&c.verdicts),
             dropped_frames = r(&c.dropped_frames),
             dropped_windows = r(&c.dropped_windows) + r(&c.dropped_images) + r(&c.dropped_embeddings) + r(&c.dropped_verdicts),
-            dropped_tiles = r(&c.dropped_tiles),
-            tile_ms_per_frame = r(&c.tile_ns) as f64 / 1e6 / r(&c.frames_tiled).max(1) as f64,
+            tile_ms_per_frame = r(&c.intake.tile_ns) as f64 / 1e6 / r(&c.intake.frames_tiled).max(1) as f64,
+            capture_to_tile_ms_per_frame =
+                r(&c.intake.capture_to_tile_ns) as f64 / 1e6 / r(&c.intake.frames_tiled).max(1) as f64,
             stage_errors = r(&c.stage_errors),
             "{}",
             failrag_process::log_events::PIPELINE_COUNTERS
@@ -242,9 +239,9 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     drop(index);
     let n = composition.frames_per_window as usize;
     let stride = crate::preflight::stride_for(&camera, &composition)?;
+    // Each sampled frame comes out of the intake already scaled to its tile, so a window's pixels are ready when it
+    // closes.
     let (frames_tx, frames_rx, dropped_frames) = drop_oldest::<Frame>(2 * n);
-    // Each sampled frame is scaled to its tile as it arrives, so a window's pixels are ready when it closes.
-    let (tiled_tx, tiled_rx, dropped_tiles) = drop_oldest::<Frame>(2 * n);
     // Frame by frame, each sampled frame is embedded on arrival, between intake and planner.
     let (embedded_frames_tx, embedded_frames_rx, _) = drop_oldest::<Frame>(2 * n);
     let (windows_tx, windows_rx, dropped_windows) = drop_oldest::<Window>(1);
@@ -261,11 +258,12 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
         dropped_images,
         dropped_embeddings,
         dropped_verdicts,
-        dropped_tiles,
         ..Default::default()
     });
     let name = camera.name.clone();
     let capture = shared.capture.as_ref().filter(|c| c.wants(&name)).map(Arc::clone);
+    let preparation =
+        intake::Preparation { composition: composition.clone(), keep_frame: mode.needs_frames() || capture.is_some() };
     let mut threads = vec![spawn_publisher(&name, shared, &counters, verdicts_rx, capture.clone())?];
     if let Some(vlm) = vlm.clone() {
         threads.push(spawn_vlm(&name, shared, vlm, &counters, jobs_rx, Arc::clone(&verdicts_tx))?);
@@ -288,17 +286,16 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
     threads.push(spawn_compositor(&name, &shared.fatal, composition.clone(), &counters, windows_rx, images_tx)?);
     // Frame by frame, the planner takes its frames from the frame embedder, which sits between it and the intake.
     let (planner_rx, frame_embedder) = if mode.needs_frames() {
-        (embedded_frames_rx, Some((tiled_rx, embedded_frames_tx)))
+        (embedded_frames_rx, Some((frames_rx, embedded_frames_tx)))
     } else {
         drop((embedded_frames_tx, embedded_frames_rx));
-        (tiled_rx, None)
+        (frames_rx, None)
     };
     threads.push(spawn_planner(&name, &shared.fatal, (n, stride), camera.rate_hz, &counters, planner_rx, windows_tx)?);
     if let Some((rx, tx)) = frame_embedder {
         threads.push(spawn_frame_embedder(&name, shared, embeddings, &counters, rx, tx)?);
     }
-    threads.push(spawn_tiler(&name, &shared.fatal, composition.clone(), &counters, frames_rx, tiled_tx)?);
-    threads.push(spawn_intake(&name, camera.rate_hz, shared, &counters, frames_tx)?);
+    threads.push(spawn_intake(&name, camera.rate_hz, preparation, shared, &counters, frames_tx)?);
     tracing::info!(camera = %name, operation = %camera.operation, rate_hz = camera.rate_hz,
         frames_per_window = n, stride, embeddings = embeddings.name(), retrieval = mode.name(), grid = %format!("{}x{}", composition.columns, composition.rows), "pipeline started");
     Ok(CameraPipeline { camera: name, counters, threads })
@@ -306,10 +303,11 @@ pub fn start(camera: CameraConfig, shared: &Shared) -> Result<CameraPipeline> {
 
 type Stage = (&'static str, JoinHandle<()>);
 
-/// Stage 1: frames out of shared memory, sampled at the camera's rate. A failure stops the agent.
+/// Stage 1: frames out of shared memory, sampled at the camera's rate and tiled there. A failure stops the agent.
 fn spawn_intake(
     camera: &str,
     rate_hz: f32,
+    preparation: intake::Preparation,
     shared: &Shared,
     counters: &Arc<PipelineCounters>,
     frames_tx: DropOldestSender<Frame>,
@@ -317,31 +315,10 @@ fn spawn_intake(
     let (cam, ipc, stop, c) = (camera.to_string(), shared.ipc.clone(), Arc::clone(&shared.stop), Arc::clone(counters));
     let fatal = Arc::clone(&shared.fatal);
     spawn("intake", camera, &shared.fatal, move || {
-        if let Err(e) = intake::run(&cam, &ipc, rate_hz, frames_tx, Arc::clone(&stop), Arc::clone(&c.intake)) {
+        if let Err(e) =
+            intake::run(&cam, &ipc, rate_hz, &preparation, frames_tx, Arc::clone(&stop), Arc::clone(&c.intake))
+        {
             fatal.fail(&cam, format!("frame intake failed: {e:#}"));
-        }
-    })
-}
-
-/// Stage 1a: each sampled frame scaled to its tile as it arrives (the window's composite is then assembled from
-/// ready tiles at close).
-fn spawn_tiler(
-    camera: &str,
-    fatal: &Arc<Fatal>,
-    settings: CompositionSettings,
-    counters: &Arc<PipelineCounters>,
-    frames_rx: DropOldestReceiver<Frame>,
-    tiled_tx: DropOldestSender<Frame>,
-) -> Result<Stage> {
-    let c = Arc::clone(counters);
-    spawn("tiler", camera, fatal, move || {
-        for mut frame in frames_rx.iter() {
-            let _busy = c.stages.tiler.enter();
-            let t = Instant::now();
-            frame.tile = Some(Arc::new(tile(&frame.image, &settings)));
-            c.tile_ns.fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
-            c.frames_tiled.fetch_add(1, Ordering::Relaxed);
-            tiled_tx.send(frame);
         }
     })
 }
@@ -389,12 +366,9 @@ fn spawn_compositor(
         for window in windows_rx.iter() {
             let _busy = c.stages.compositor.enter();
             let t = Instant::now();
-            // The tiles are ready (the tiler made them as the frames came): only their placing is left.
-            let tiles: Option<Vec<&image::RgbImage>> = window.frames.iter().map(|f| f.tile.as_deref()).collect();
-            let image = match tiles {
-                Some(tiles) => compose_tiles(&tiles, &settings),
-                None => compose(&window.frames.iter().map(|f| f.image.as_ref()).collect::<Vec<_>>(), &settings),
-            };
+            // The tiles are ready (the intake made them as the frames came): only their placing is left.
+            let tiles: Vec<&image::RgbImage> = window.frames.iter().map(|f| f.tile.as_ref()).collect();
+            let image = compose_tiles(&tiles, &settings);
             images_tx.send(Composed { window, image, compose_ms: ms_since(t) });
         }
     })
@@ -451,7 +425,14 @@ fn spawn_frame_embedder(
     spawn("frame-embedder", camera, &shared.fatal, move || {
         for mut frame in frames_rx.iter() {
             let _busy = c.stages.frame_embedder.enter();
-            match embedder.embed(&frame.image, embeddings) {
+            // The intake keeps every frame of a camera retrieved frame by frame.
+            let Some(image) = frame.image.as_deref() else {
+                c.stage_errors.fetch_add(1, Ordering::Relaxed);
+                tracing::error!(camera = %cam, sequence = frame.sequence, "frame embedding: the full frame was not kept");
+                frames_tx.send(frame);
+                continue;
+            };
+            match embedder.embed(image, embeddings) {
                 Ok(v) => frame.embedding = Some(Arc::new(v)),
                 Err(e) => {
                     c.stage_errors.fetch_add(1, Ordering::Relaxed);
@@ -675,7 +656,8 @@ fn capture_event(r: &Retriever, index: &Index, embedded: &Embedded, verdict: &Ve
     CaptureEvent::Window(Box::new(WindowCapture {
         meta,
         composite: embedded.composed.image.clone(),
-        frames: window.frames.iter().map(|f| Arc::clone(&f.image)).collect(),
+        // The intake keeps every frame of a captured camera.
+        frames: window.frames.iter().filter_map(|f| f.image.clone()).collect(),
     }))
 }
 

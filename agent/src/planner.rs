@@ -21,12 +21,14 @@ pub struct Frame {
     pub sequence: u64,
     pub capture_wall_ns: u64,
     pub capture_mono_ns: u64,
-    pub image: Arc<image::RgbImage>,
+    /// The frame scaled to its tile of the window's composite (made by the intake from the shared-memory sample as
+    /// the frame arrives; shared by the overlapping windows that hold the frame, each placing it in its own cell).
+    pub tile: Arc<image::RgbImage>,
+    /// The full-size frame, kept only when something needs it: frame-by-frame retrieval embeds it, the capture
+    /// stores it. Otherwise `None`, and a window holds its tiles alone.
+    pub image: Option<Arc<image::RgbImage>>,
     /// The frame's own embedding, when the camera retrieves frame by frame (set by the frame embedder).
     pub embedding: Option<Arc<Vec<f32>>>,
-    /// The frame scaled to its tile of the window's composite (set by the tiler as the frame arrives; shared by the
-    /// overlapping windows that hold the frame, each placing it in its own cell).
-    pub tile: Option<Arc<image::RgbImage>>,
 }
 
 /// Decides from the header alone whether a frame is sampled, so unsampled frames are never copied.
@@ -162,9 +164,9 @@ mod tests {
             sequence: seq,
             capture_wall_ns: t_ms * MS,
             capture_mono_ns: t_ms * MS,
-            image: Arc::new(image::RgbImage::new(1, 1)),
+            tile: Arc::new(image::RgbImage::new(1, 1)),
+            image: None,
             embedding: None,
-            tile: None,
         }
     }
 

@@ -101,7 +101,6 @@ impl Drop for Busy<'_> {
 /// The clocks of one pipeline's stages after the intake (which has its own heartbeat).
 #[derive(Debug)]
 pub struct StageClocks {
-    pub tiler: StageClock,
     pub planner: StageClock,
     pub frame_embedder: StageClock,
     pub compositor: StageClock,
@@ -114,7 +113,6 @@ pub struct StageClocks {
 impl Default for StageClocks {
     fn default() -> Self {
         Self {
-            tiler: StageClock::new("tiler"),
             planner: StageClock::new("planner"),
             frame_embedder: StageClock::new("frame-embedder"),
             compositor: StageClock::new("compositor"),
@@ -127,9 +125,8 @@ impl Default for StageClocks {
 }
 
 impl StageClocks {
-    pub fn all(&self) -> [&StageClock; 8] {
+    pub fn all(&self) -> [&StageClock; 7] {
         [
-            &self.tiler,
             &self.planner,
             &self.frame_embedder,
             &self.compositor,
