@@ -327,42 +327,42 @@ mod x86 {
         }
     }
 
-    /// [`weighted_rows`] on AVX2: eight ymm accumulators.
+    /// [`weighted_rows`] on AVX2: eight ymm accumulators. Only a partial last block is loaded masked: `vmaskmovps`
+    /// is several times slower than a plain load on AMD's cores (Zen 3: the attention pass was 2.5× onnxruntime's
+    /// with every block masked), and the stores go through a spare row, since its masked store is slower still.
     ///
     /// # Safety
     ///
     /// AVX2 and FMA; `1 <= len <= 64`, `out.len() == len`, `rows.len() >= a.len() * len`.
     #[target_feature(enable = "avx2,fma")]
     unsafe fn weighted_rows_avx2(a: &[f32], rows: &[f32], len: usize, out: &mut [f32]) {
-        let masks: [__m256i; 8] = std::array::from_fn(|b| {
-            let lanes = len.saturating_sub(8 * b).min(8) as i32;
-            _mm256_setr_epi32(
-                -((lanes > 0) as i32),
-                -((lanes > 1) as i32),
-                -((lanes > 2) as i32),
-                -((lanes > 3) as i32),
-                -((lanes > 4) as i32),
-                -((lanes > 5) as i32),
-                -((lanes > 6) as i32),
-                -((lanes > 7) as i32),
-            )
-        });
-        let blocks = len.div_ceil(8);
+        let (full, tail) = (len / 8, len % 8);
+        // Lane i on where i < tail.
+        let tail_mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(tail as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
         let mut acc = [_mm256_setzero_ps(); 8];
         let mut p = rows.as_ptr();
         for &ai in a {
             let av = _mm256_set1_ps(ai);
-            for (b, acc) in acc.iter_mut().enumerate().take(blocks) {
-                // SAFETY: lanes past `len` are masked off, so the load reads this row's values only.
-                let x = unsafe { _mm256_maskload_ps(p.wrapping_add(8 * b), masks[b]) };
+            for (b, acc) in acc.iter_mut().enumerate() {
+                let x = if b < full {
+                    // SAFETY: block b lies wholly within this row of `len` values.
+                    unsafe { _mm256_loadu_ps(p.wrapping_add(8 * b)) }
+                } else if b == full && tail > 0 {
+                    // SAFETY: lanes past `len` are masked off, so the load reads this row's values only.
+                    unsafe { _mm256_maskload_ps(p.wrapping_add(8 * b), tail_mask) }
+                } else {
+                    break;
+                };
                 *acc = _mm256_fmadd_ps(av, x, *acc);
             }
             p = p.wrapping_add(len);
         }
-        for (b, acc) in acc.iter().enumerate().take(blocks) {
-            // SAFETY: as above, `out` holds `len` values.
-            unsafe { _mm256_maskstore_ps(out.as_mut_ptr().wrapping_add(8 * b), masks[b], *acc) };
+        let mut spill = [0f32; 64];
+        for (b, acc) in acc.iter().enumerate().take(len.div_ceil(8)) {
+            // SAFETY: `spill` holds 64 values and b < 8.
+            unsafe { _mm256_storeu_ps(spill.as_mut_ptr().add(8 * b), *acc) };
         }
+        out.copy_from_slice(&spill[..len]);
     }
 }
 
