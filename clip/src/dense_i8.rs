@@ -239,6 +239,17 @@ fn multiply(
     packed: &mut Vec<i32>,
 ) {
     q.resize(x.len(), 0);
+    // The steps around the kernel compiled for AVX2 on the CPUs whose kernel is AVX2 or AVX-512 (every AVX-512 CPU
+    // has AVX2): 8 lanes where the baseline build has SSE2's 4. They were a fifth of the int8 pass on one thread.
+    #[cfg(target_arch = "x86_64")]
+    let wide = isa != IsaI8::Portable;
+    #[cfg(not(target_arch = "x86_64"))]
+    let wide = false;
+    // SAFETY: the AVX2 and AVX-512BW kernels run only where `runs_here` found their instruction set, and a CPU with
+    // AVX-512BW has AVX2.
+    #[cfg(target_arch = "x86_64")]
+    let s_x = if wide { unsafe { x86::quantize(x, eps, q) } } else { symmetric_quantize(x, eps, q) };
+    #[cfg(not(target_arch = "x86_64"))]
     let s_x = symmetric_quantize(x, eps, q);
     // The epilogue's order: the scale product first, then the multiply.
     let scales: Vec<f32> = w.scales.iter().map(|s_w| s_x * s_w).collect();
@@ -276,8 +287,16 @@ fn multiply(
                 panel_portable(q, rows, w, j, &mut tile);
             }
             let portable = isa == IsaI8::Portable;
-            // SAFETY: panel j's columns of every row, which only this worker writes (one panel, one worker).
-            unsafe { dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation, portable) };
+            // SAFETY: panel j's columns of every row, which only this worker writes (one panel, one worker); AVX2
+            // where `wide` (as above).
+            unsafe {
+                #[cfg(target_arch = "x86_64")]
+                if wide {
+                    x86::dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation);
+                    continue;
+                }
+                dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation, portable)
+            };
         }
     };
     on_pool(threads, panels, worker);
@@ -289,6 +308,7 @@ fn multiply(
 ///
 /// `out` must be valid for `rows * w.n` writes, and nothing else may read or write panel `j`'s columns meanwhile.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 unsafe fn dequantize_panel(
     tile: &mut [i32],
     rows: usize,
@@ -355,6 +375,14 @@ fn pack_activations(q: &[i8], rows: usize, k: usize, layout: Layout, packed: &mu
         let block = &mut packed[r0 * steps..(r0 + rr) * steps];
         for r in 0..rr {
             let row = &q[(r0 + r) * k..(r0 + r + 1) * k];
+            if layout == Layout::Quads && k.is_multiple_of(4) {
+                // Whole steps (every real model's k): + 128 on an i8 is its sign bit flipped, four bytes at once.
+                for (p, values) in row.chunks_exact(4).enumerate() {
+                    let bytes = [values[0] as u8, values[1] as u8, values[2] as u8, values[3] as u8];
+                    block[p * rr + r] = (u32::from_le_bytes(bytes) ^ 0x8080_8080) as i32;
+                }
+                continue;
+            }
             for (p, values) in row.chunks(group).enumerate() {
                 block[p * rr + r] = step_of(values);
             }
@@ -381,6 +409,35 @@ fn panel_portable(q: &[i8], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{PackedI8, MR, NR, STEP_BLOCK_BYTES};
+
+    /// [`crate::int8_ops::symmetric_quantize`] compiled for AVX2.
+    ///
+    /// # Safety
+    ///
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn quantize(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
+        crate::int8_ops::symmetric_quantize_inline(x, eps, out)
+    }
+
+    /// [`super::dequantize_panel`] compiled for AVX2 (never the portable kernel's tile).
+    ///
+    /// # Safety
+    ///
+    /// The CPU must have AVX2; otherwise as [`super::dequantize_panel`].
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn dequantize_panel(
+        tile: &mut [i32],
+        rows: usize,
+        w: &PackedI8,
+        j: usize,
+        scales: &[f32],
+        out: *mut f32,
+        activation: crate::dense::Activation,
+    ) {
+        // SAFETY: the caller's contract.
+        unsafe { super::dequantize_panel(tile, rows, w, j, scales, out, activation, false) }
+    }
     use std::arch::x86_64::*;
 
     /// One tile of the AVX-512BW pairs kernel: `R` rows × [`NR`] columns over `kp` pair steps. `x`: the row block at

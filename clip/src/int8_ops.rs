@@ -402,6 +402,13 @@ pub struct SymmetricQuantizeI8 {
 
 /// One pass for the largest magnitude, one for the quantization (the arithmetic of the ONNX nodes it replaces).
 pub fn symmetric_quantize(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
+    symmetric_quantize_inline(x, eps, out)
+}
+
+/// [`symmetric_quantize`]'s body, for callers that compile it for a wider instruction set (the same arithmetic:
+/// maxima and one division per value, nothing reassociated).
+#[inline(always)]
+pub(crate) fn symmetric_quantize_inline(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
     const LANES: usize = 16;
     let mut lanes = [0f32; LANES];
     let mut nan = [false; LANES];
