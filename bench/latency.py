@@ -106,6 +106,9 @@ def run_case(bins, model, size, n, windows, frames, work):
             tile_ms = float(line.split(" tile_ms_per_frame=")[1].split()[0])
         if "capture_to_tile_ms_per_frame=" in line:
             lag_ms = float(line.split("capture_to_tile_ms_per_frame=")[1].split()[0])
+    if tile_ms != tile_ms or lag_ms != lag_ms:
+        sys.exit(f"{size} N={n}: the agent's counters line (tile_ms_per_frame, capture_to_tile_ms_per_frame) is "
+                 f"missing from {log_path}")
     lat = {k: [v["latency"][f"{k}_ms"] for v in verdicts] for k in ("compose", "embed", "total")}
     row = {"bench": "window_latency", "isa": "avx2" if os.environ.get("FAILRAG_DENSE_ISA") == "avx2" else "best",
            "size": size, "frames_per_window": n, "windows": len(verdicts),
