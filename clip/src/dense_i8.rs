@@ -239,21 +239,18 @@ fn multiply(
     packed: &mut Vec<i32>,
 ) {
     q.resize(x.len(), 0);
-    // The steps around the kernel compiled for AVX2 on the CPUs whose kernel is AVX2 or AVX-512 (every AVX-512 CPU
-    // has AVX2): 8 lanes where the baseline build has SSE2's 4. They were a fifth of the int8 pass on one thread.
+    // Outside the portable kernel (the only one off x86-64) the steps around the kernel are compiled for AVX2: the
+    // AVX2 and AVX-512BW kernels run only where `runs_here` found their instruction set, and a CPU with AVX-512BW has
+    // AVX2; 8 lanes where the baseline build has SSE2's 4. They were a fifth of the int8 pass on one thread.
+    let portable = isa == IsaI8::Portable;
+    // SAFETY: AVX2 is on this CPU when the kernel is not the portable one (above).
     #[cfg(target_arch = "x86_64")]
-    let wide = isa != IsaI8::Portable;
-    #[cfg(not(target_arch = "x86_64"))]
-    let wide = false;
-    // SAFETY: the AVX2 and AVX-512BW kernels run only where `runs_here` found their instruction set, and a CPU with
-    // AVX-512BW has AVX2.
-    #[cfg(target_arch = "x86_64")]
-    let s_x = if wide { unsafe { x86::quantize(x, eps, q) } } else { symmetric_quantize(x, eps, q) };
+    let s_x = if portable { symmetric_quantize(x, eps, q) } else { unsafe { x86::quantize(x, eps, q) } };
     #[cfg(not(target_arch = "x86_64"))]
     let s_x = symmetric_quantize(x, eps, q);
     // The epilogue's order: the scale product first, then the multiply.
     let scales: Vec<f32> = w.scales.iter().map(|s_w| s_x * s_w).collect();
-    if isa != IsaI8::Portable {
+    if !portable {
         pack_activations(q, rows, w.k, w.layout, packed);
     }
     let (q, packed, scales) = (&q[..], &packed[..], &scales[..]);
@@ -286,17 +283,15 @@ fn multiply(
                 let _ = packed;
                 panel_portable(q, rows, w, j, &mut tile);
             }
-            let portable = isa == IsaI8::Portable;
-            // SAFETY: panel j's columns of every row, which only this worker writes (one panel, one worker); AVX2
-            // where `wide` (as above).
-            unsafe {
-                #[cfg(target_arch = "x86_64")]
-                if wide {
-                    x86::dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation);
-                    continue;
-                }
-                dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation, portable)
-            };
+            #[cfg(target_arch = "x86_64")]
+            if !portable {
+                // SAFETY: panel j's columns of every row, which only this worker writes (one panel, one worker);
+                // AVX2 outside the portable kernel (as above).
+                unsafe { x86::dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation) };
+                continue;
+            }
+            // SAFETY: panel j's columns of every row, which only this worker writes.
+            unsafe { dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation, portable) };
         }
     };
     on_pool(threads, panels, worker);
@@ -676,6 +671,25 @@ mod x86 {
         };
     }
 
+    /// Runs an AVX2 kernel over a row block of `$rr` rows in slices of at most 3 (its tile's rows), each slice
+    /// reading the block's activations with the block's step `$rr`.
+    macro_rules! by_slices_256 {
+        ($kernel:ident, $rr:expr, $steps:expr, $x:expr, $w:expr, $c:expr, $acc:expr, $pf:expr) => {{
+            let rr: usize = $rr;
+            let mut r = 0;
+            while r < rr {
+                let (xs, cs) = ($x.wrapping_add(r), $c.wrapping_add(r * NR));
+                // Rows r.. of the block: inside it, as the caller's contract says of the whole block.
+                match rr - r {
+                    1 => $kernel::<1>($steps, xs, rr, $w, cs, $acc, $pf),
+                    2 => $kernel::<2>($steps, xs, rr, $w, cs, $acc, $pf),
+                    _ => $kernel::<3>($steps, xs, rr, $w, cs, $acc, $pf),
+                }
+                r += 3;
+            }
+        }};
+    }
+
     /// Panel `j`'s i32 products for all rows, on the AVX-512BW pairs kernel.
     ///
     /// # Safety
@@ -715,19 +729,8 @@ mod x86 {
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn panel_avx2(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
         let run = |kp: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
-            let mut r = 0;
-            while r < rr {
-                let (xs, cs) = (xb.wrapping_add(r), c.wrapping_add(r * NR));
-                // SAFETY: as for `panel_loop`; rows r.. of the block, read with the block's step rr.
-                unsafe {
-                    match rr - r {
-                        1 => kernel_avx2::<1>(kp, xs, rr, block, cs, acc, pf),
-                        2 => kernel_avx2::<2>(kp, xs, rr, block, cs, acc, pf),
-                        _ => kernel_avx2::<3>(kp, xs, rr, block, cs, acc, pf),
-                    }
-                }
-                r += 3;
-            }
+            // SAFETY: as for `panel_loop`.
+            unsafe { by_slices_256!(kernel_avx2, rr, kp, xb, block, c, acc, pf) }
         };
         // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
         unsafe { panel_loop(x, rows, w, j, tile, run) }
@@ -741,19 +744,8 @@ mod x86 {
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn panel_avx2_u8(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
         let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
-            let mut r = 0;
-            while r < rr {
-                let (xs, cs) = (xb.wrapping_add(r), c.wrapping_add(r * NR));
-                // SAFETY: as for `panel_loop`; rows r.. of the block, read with the block's step rr.
-                unsafe {
-                    match rr - r {
-                        1 => kernel_avx2_u8::<1>(kq, xs, rr, block, cs, acc, pf),
-                        2 => kernel_avx2_u8::<2>(kq, xs, rr, block, cs, acc, pf),
-                        _ => kernel_avx2_u8::<3>(kq, xs, rr, block, cs, acc, pf),
-                    }
-                }
-                r += 3;
-            }
+            // SAFETY: as for `panel_loop`.
+            unsafe { by_slices_256!(kernel_avx2_u8, rr, kq, xb, block, c, acc, pf) }
         };
         // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
         unsafe { panel_loop(x, rows, w, j, tile, run) }
