@@ -211,23 +211,39 @@ fn gather(
 /// row is a sum of rows of Kᵀ weighted by q's features and the output a sum of rows of V weighted by the scores:
 /// inner loops over contiguous rows, which vectorise without reassociating any sum.
 fn attend_row(q: &[f32], kt: &[f32], v: &[f32], scale: Option<f32>, scores: &mut [f32], row: &mut [f32]) {
-    let (nk, w) = (scores.len(), row.len());
-    scores.fill(0.0);
-    for (qd, kt_row) in q.iter().zip(kt.chunks_exact(nk)) {
-        for (s, kv) in scores.iter_mut().zip(kt_row) {
-            *s += qd * kv;
+    attend_row_with(q, kt, v, scale, scores, row, weighted_rows);
+}
+
+/// `out = Σ_i a[i] · rows[i]` with `rows` of `out.len()` values, in plain loops.
+fn weighted_rows(a: &[f32], rows: &[f32], len: usize, out: &mut [f32]) {
+    out.fill(0.0);
+    for (ai, r) in a.iter().zip(rows.chunks_exact(len)) {
+        for (o, x) in out.iter_mut().zip(r) {
+            *o += ai * x;
         }
     }
+}
+
+/// One query row, with `weighted(a, rows, len, out)` computing `out[..len] = Σ_i a[i] · rows[i][..len]`: the
+/// scores as q's weights on the rows of Kᵀ, the scale, the softmax, then the scores' weights on the rows of V. Every
+/// path shares it, and inlined into a SIMD path's function it takes that path's instruction set.
+#[inline(always)]
+fn attend_row_with(
+    q: &[f32],
+    kt: &[f32],
+    v: &[f32],
+    scale: Option<f32>,
+    scores: &mut [f32],
+    row: &mut [f32],
+    weighted: impl Fn(&[f32], &[f32], usize, &mut [f32]),
+) {
+    let (nk, w) = (scores.len(), row.len());
+    weighted(q, kt, nk, scores);
     if let Some(scale) = scale {
         scores.iter_mut().for_each(|s| *s *= scale);
     }
     softmax_row(scores);
-    row.fill(0.0);
-    for (p, v_row) in scores.iter().zip(v.chunks_exact(w)) {
-        for (o, vv) in row.iter_mut().zip(v_row) {
-            *o += p * vv;
-        }
-    }
+    weighted(scores, v, w, row);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -254,16 +270,11 @@ mod x86 {
         if nk > 64 || w > 64 || nk == 0 || w == 0 || kt.len() < q.len() * nk || v.len() < nk * w {
             return super::attend_row(q, kt, v, scale, scores, row);
         }
-        // SAFETY: AVX-512F is this function's contract; every masked load and store below touches only the first
-        // `nk` (or `w`) values of a row of that length, checked above.
-        unsafe {
-            weighted_rows(q, kt, nk, scores);
-            if let Some(scale) = scale {
-                scores.iter_mut().for_each(|s| *s *= scale);
-            }
-            crate::row_softmax::softmax_row(scores);
-            weighted_rows(scores, v, w, row);
-        }
+        // SAFETY: AVX-512F is this function's contract; every masked load and store of `weighted_rows` touches only
+        // the first `nk` (or `w`) values of a row of that length, checked above.
+        super::attend_row_with(q, kt, v, scale, scores, row, |a, rows, len, out| unsafe {
+            weighted_rows(a, rows, len, out)
+        });
     }
 
     /// `out[..len] = Σ_i a[i] · rows[i][..len]` with `rows` of `len` values, `len` ≤ 64, held in four registers.
@@ -317,14 +328,9 @@ mod x86 {
             return super::attend_row(q, kt, v, scale, scores, row);
         }
         // SAFETY: AVX2 and FMA are this function's contract; the lengths were checked above.
-        unsafe {
-            weighted_rows_avx2(q, kt, nk, scores);
-            if let Some(scale) = scale {
-                scores.iter_mut().for_each(|s| *s *= scale);
-            }
-            crate::row_softmax::softmax_row(scores);
-            weighted_rows_avx2(scores, v, w, row);
-        }
+        super::attend_row_with(q, kt, v, scale, scores, row, |a, rows, len, out| unsafe {
+            weighted_rows_avx2(a, rows, len, out)
+        });
     }
 
     /// [`weighted_rows`] on AVX2: eight ymm accumulators. Only a partial last block is loaded masked: `vmaskmovps`
@@ -588,12 +594,8 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
     for id in model.eval_order()? {
         let Some(node) = model.nodes().get(id) else { continue };
         let Some((core, inputs, last)) = attention_at(model, node, isa)? else { continue };
-        let mut patch = TypedModelPatch::default();
-        let wired: TVec<OutletId> = inputs.iter().map(|i| patch.tap_model(model, *i)).collect::<TractResult<_>>()?;
         let name = format!("{}.attention", model.node(last).name);
-        let y = patch.wire_node(name, core, &wired)?[0];
-        patch.shunt_outside(model, OutletId::new(last, 0), y)?;
-        patch.apply(model)?;
+        crate::dense::substitute_node(model, &inputs, last, name, core)?;
         done += 1;
     }
     Ok(done)

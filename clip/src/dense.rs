@@ -77,6 +77,22 @@ pub(crate) fn pool_threads() -> usize {
     }
 }
 
+/// Rewires `model` so that what read `last`'s output reads `op` of `inputs` instead, `op` named `name`; the nodes
+/// it replaces are left for tract's pruning. The one graph rewrite of every operator the agent substitutes.
+pub(crate) fn substitute_node(
+    model: &mut TypedModel,
+    inputs: &[OutletId],
+    last: usize,
+    name: String,
+    op: impl Into<Box<dyn TypedOp>>,
+) -> TractResult<()> {
+    let mut patch = TypedModelPatch::default();
+    let wired: TVec<OutletId> = inputs.iter().map(|i| patch.tap_model(model, *i)).collect::<TractResult<_>>()?;
+    let y = patch.wire_node(name, op, &wired)?[0];
+    patch.shunt_outside(model, OutletId::new(last, 0), y)?;
+    patch.apply(model)
+}
+
 /// Runs `worker` on up to `threads` threads of tract's pool at once (this one included), or once on this thread
 /// when there is no pool or `parts` is 1. The workers share the work through a counter of their own.
 pub(crate) fn on_pool(threads: usize, parts: usize, worker: impl Fn() + Sync) {
@@ -917,21 +933,14 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<Substituted> {
             .as_concrete()
             .map(|s| s.into())
             .context("dense output shape")?;
-        let mut patch = TypedModelPatch::default();
-        let x = patch.tap_model(model, gemm.activation)?;
+        let op = DenseF32 {
+            weights: Arc::new(weights),
+            output_shape,
+            gather: gemm.gather.clone(),
+            activation: Activation::None,
+        };
         let name = format!("{}.dense", model.node(last).name);
-        let y = patch.wire_node(
-            name,
-            DenseF32 {
-                weights: Arc::new(weights),
-                output_shape,
-                gather: gemm.gather.clone(),
-                activation: Activation::None,
-            },
-            &[x],
-        )?[0];
-        patch.shunt_outside(model, OutletId::new(last, 0), y)?;
-        patch.apply(model)?;
+        substitute_node(model, &[gemm.activation], last, name, op)?;
         done += 1;
     }
     let quick_gelus = fuse_quick_gelus::<DenseF32>(model)? + fuse_quick_gelus::<crate::dense_i8::DenseI8>(model)?;
@@ -983,11 +992,8 @@ fn fuse_quick_gelus<T: ActivatedMatmul>(model: &mut TypedModel) -> TractResult<u
             continue;
         }
         let op = op.then(Activation::QuickGelu { alpha_bits: alpha.to_bits() });
-        let mut patch = TypedModelPatch::default();
-        let x = patch.tap_model(model, node.inputs[0])?;
-        let y = patch.wire_node(format!("{}.quick_gelu", node.name), op, &[x])?[0];
-        patch.shunt_outside(model, OutletId::new(last, 0), y)?;
-        patch.apply(model)?;
+        let (input, name) = (node.inputs[0], format!("{}.quick_gelu", node.name));
+        substitute_node(model, &[input], last, name, op)?;
         fused += 1;
     }
     Ok(fused)

@@ -155,11 +155,8 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
                 last = add;
             }
         }
-        let mut patch = TypedModelPatch::default();
-        let x = patch.tap_model(model, node.inputs[0])?;
-        let y = patch.wire_node(format!("{}.layer_norm", model.node(last).name), op, &[x])?[0];
-        patch.shunt_outside(model, OutletId::new(last, 0), y)?;
-        patch.apply(model)?;
+        let name = format!("{}.layer_norm", model.node(last).name);
+        crate::dense::substitute_node(model, &[node.inputs[0]], last, name, op)?;
         done += 1;
     }
     Ok(done)
