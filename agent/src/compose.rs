@@ -86,11 +86,6 @@ pub fn tile_rgb8(pixels: &[u8], width: u32, height: u32, settings: &CompositionS
     resize_rgb8(pixels, width, height, tw, th, forced_isa())
 }
 
-/// `img` resized to `w`×`h` with the compositor's filter; `None` only if the buffer does not match its size.
-pub fn resize(img: &RgbImage, w: u32, h: u32) -> Option<RgbImage> {
-    resize_on(img, w, h, forced_isa())
-}
-
 /// The SIMD path `FAILRAG_RESIZE_ISA` asks for (`avx2`, `sse4.1`, `neon` or `none` for the portable code), if the CPU
 /// has it; `None`: the best the CPU has. For measuring what another CPU gets; every path gives the same pixels.
 fn forced_isa() -> Option<fast_image_resize::CpuExtensions> {
@@ -112,10 +107,8 @@ fn forced_isa() -> Option<fast_image_resize::CpuExtensions> {
     })
 }
 
-fn resize_on(img: &RgbImage, w: u32, h: u32, isa: Option<fast_image_resize::CpuExtensions>) -> Option<RgbImage> {
-    resize_rgb8(img.as_raw(), img.width(), img.height(), w, h, isa)
-}
-
+/// `pixels` (`width`×`height` RGB8) resized to `w`×`h` with the compositor's filter on SIMD path `isa` (`None`: the
+/// best this CPU has); `None` if the buffer does not match its size or a side is 0.
 fn resize_rgb8(
     pixels: &[u8],
     width: u32,
@@ -261,7 +254,8 @@ mod tests {
         let paths = [X::None];
         for isa in paths.into_iter().filter(|i| i.is_supported()) {
             for f in &frames[..2] {
-                let t = resize_on(f, s.tile_width, s.tile_height, Some(isa)).expect("resize");
+                let t = resize_rgb8(f.as_raw(), f.width(), f.height(), s.tile_width, s.tile_height, Some(isa))
+                    .expect("resize");
                 assert!(t == tile(f, &s), "{isa:?} differs from the default path");
             }
         }

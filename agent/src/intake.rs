@@ -11,7 +11,7 @@ use failrag_ipc::{limits, names, services, FrameError};
 use iceoryx2::config::Config;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Frame counters of one camera, readable from any thread.
 #[derive(Debug, Default)]
@@ -25,10 +25,9 @@ pub struct IntakeCounters {
     pub receive_errors: AtomicU64,
     /// CLOCK_MONOTONIC ns of the intake loop's last turn (at least every 100 ms while it runs).
     pub heartbeat_mono_ns: AtomicU64,
-    /// Sampled frames tiled, the time spent tiling them (and copying the full frame where it is kept), and the sum
-    /// of each one's lag from its capture by the bridge to its tile being ready (the bridge's copy into shared
-    /// memory, the notification, the tile).
-    pub frames_tiled: AtomicU64,
+    /// For the sampled frames (each is tiled): the time spent tiling them (and copying the full frame where it is
+    /// kept), and the sum of each one's lag from its capture by the bridge to its tile being ready (the bridge's
+    /// copy into shared memory, the notification, the tile).
     pub tile_ns: AtomicU64,
     pub capture_to_tile_ns: AtomicU64,
 }
@@ -146,16 +145,15 @@ pub fn run(
             if !gate.admit(header.capture_mono_ns) {
                 continue;
             }
-            let started = Instant::now();
+            let started_ns = failrag_ipc::clock::monotonic_ns();
             let Some(prepared) = preparation.prepare(payload, geometry.width, geometry.height, geometry.stride) else {
                 counters.rejected_invalid.fetch_add(1, Ordering::Relaxed);
                 continue;
             };
             drop(sample);
             let now = failrag_ipc::clock::monotonic_ns();
-            counters.tile_ns.fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+            counters.tile_ns.fetch_add(now.saturating_sub(started_ns), Ordering::Relaxed);
             counters.capture_to_tile_ns.fetch_add(now.saturating_sub(header.capture_mono_ns), Ordering::Relaxed);
-            counters.frames_tiled.fetch_add(1, Ordering::Relaxed);
             counters.sampled.fetch_add(1, Ordering::Relaxed);
             out.send(Frame {
                 sequence: header.sequence,

@@ -118,9 +118,9 @@ impl CameraPipeline {
             verdicts = r(&c.verdicts),
             dropped_frames = r(&c.dropped_frames),
             dropped_windows = r(&c.dropped_windows) + r(&c.dropped_images) + r(&c.dropped_embeddings) + r(&c.dropped_verdicts),
-            tile_ms_per_frame = r(&c.intake.tile_ns) as f64 / 1e6 / r(&c.intake.frames_tiled).max(1) as f64,
+            tile_ms_per_frame = r(&c.intake.tile_ns) as f64 / 1e6 / r(&c.intake.sampled).max(1) as f64,
             capture_to_tile_ms_per_frame =
-                r(&c.intake.capture_to_tile_ns) as f64 / 1e6 / r(&c.intake.frames_tiled).max(1) as f64,
+                r(&c.intake.capture_to_tile_ns) as f64 / 1e6 / r(&c.intake.sampled).max(1) as f64,
             stage_errors = r(&c.stage_errors),
             "{}",
             failrag_process::log_events::PIPELINE_COUNTERS
