@@ -224,6 +224,13 @@ fn weighted_rows(a: &[f32], rows: &[f32], len: usize, out: &mut [f32]) {
     }
 }
 
+/// Whether a query row of `nk` keys and `w` features suits the SIMD paths, which hold a score row and an output row
+/// of at most 64 values in registers, and whether Kᵀ and V hold the rows they read.
+#[cfg(target_arch = "x86_64")]
+fn row_fits_registers(q: &[f32], kt: &[f32], v: &[f32], nk: usize, w: usize) -> bool {
+    (1..=64).contains(&nk) && (1..=64).contains(&w) && kt.len() >= q.len() * nk && v.len() >= nk * w
+}
+
 /// One query row, with `weighted(a, rows, len, out)` computing `out[..len] = Σ_i a[i] · rows[i][..len]`: the
 /// scores as q's weights on the rows of Kᵀ, the scale, the softmax, then the scores' weights on the rows of V. Every
 /// path shares it, and inlined into a SIMD path's function it takes that path's instruction set.
@@ -266,8 +273,7 @@ mod x86 {
         scores: &mut [f32],
         row: &mut [f32],
     ) {
-        let (nk, w) = (scores.len(), row.len());
-        if nk > 64 || w > 64 || nk == 0 || w == 0 || kt.len() < q.len() * nk || v.len() < nk * w {
+        if !super::row_fits_registers(q, kt, v, scores.len(), row.len()) {
             return super::attend_row(q, kt, v, scale, scores, row);
         }
         // SAFETY: AVX-512F is this function's contract; every masked load and store of `weighted_rows` touches only
@@ -323,8 +329,7 @@ mod x86 {
         scores: &mut [f32],
         row: &mut [f32],
     ) {
-        let (nk, w) = (scores.len(), row.len());
-        if nk > 64 || w > 64 || nk == 0 || w == 0 || kt.len() < q.len() * nk || v.len() < nk * w {
+        if !super::row_fits_registers(q, kt, v, scores.len(), row.len()) {
             return super::attend_row(q, kt, v, scale, scores, row);
         }
         // SAFETY: AVX2 and FMA are this function's contract; the lengths were checked above.
