@@ -109,6 +109,50 @@ pub(crate) fn on_pool(threads: usize, parts: usize, worker: impl Fn() + Sync) {
     }
 }
 
+/// [`on_pool`] after a first phase: `prepare(i)` for each `i` in `0..prepared`, taken by the workers as they come,
+/// then `worker()` on each of them once every `prepare` has returned (the second phase reads what the first wrote).
+/// Why: the activations' copy (and for int8 their quantization) ran on the one thread that runs the pass while the
+/// pool's other threads waited for the panels.
+pub(crate) fn on_pool_prepared(
+    threads: usize,
+    parts: usize,
+    prepared: usize,
+    prepare: impl Fn(usize) + Sync,
+    worker: impl Fn() + Sync,
+) {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    /// Counts a part as done when its call ends, returning or unwinding: a worker never waits on a part whose
+    /// thread panicked (the panic comes out of the pool's scope afterwards).
+    struct Done<'a>(&'a AtomicUsize);
+    impl Drop for Done<'_> {
+        fn drop(&mut self) {
+            self.0.fetch_add(1, Ordering::Release);
+        }
+    }
+    let (next, done) = (AtomicUsize::new(0), AtomicUsize::new(0));
+    on_pool(threads, parts, || {
+        loop {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            if i >= prepared {
+                break;
+            }
+            let _done = Done(&done);
+            prepare(i);
+        }
+        // Only parts some worker has taken are left, and each is being run: the wait is a part's time at most.
+        let mut spins = 0u32;
+        while done.load(Ordering::Acquire) < prepared {
+            if spins < 4096 {
+                std::hint::spin_loop();
+                spins += 1;
+            } else {
+                std::thread::yield_now();
+            }
+        }
+        worker();
+    });
+}
+
 /// (AVX-512F, AVX2 + FMA) on this CPU.
 fn cpu_isas() -> (bool, bool) {
     #[cfg(target_arch = "x86_64")]
@@ -313,12 +357,17 @@ fn pack_rows(x: &[f32], rows: usize, k: usize, packed: &mut Vec<f32>) {
         let rr = MR.min(rows - r0);
         let block = &mut packed[r0 * k..(r0 + rr) * k];
         let src = &x[r0 * k..(r0 + rr) * k];
-        // The first 16·⌊k/16⌋ steps by AVX-512 gathers (this copy was 3.6 ms of a ViT-B/32 pass element by element,
-        // on the one thread that runs the pass between matmuls), the rest one by one.
+        // The first 16·⌊k/16⌋ steps by AVX-512 gathers, or 8·⌊k/8⌋ by AVX2's (this copy was 3.6 ms of a ViT-B/32
+        // pass element by element on a Xeon, 4.4 on Zen 3, on the one thread that runs the pass between matmuls), the
+        // rest one by one.
         #[cfg(target_arch = "x86_64")]
-        let done = if cpu_isas().0 && k * rr < i32::MAX as usize {
+        let (avx512, avx2) = cpu_isas();
+        let done = if avx512 && k * rr < i32::MAX as usize {
             // SAFETY: AVX-512F is present; both slices hold rr × k values (the function reads and writes no others).
             unsafe { x86::transpose_block(src, block, rr, k) }
+        } else if avx2 && k * rr < i32::MAX as usize {
+            // SAFETY: as above, with AVX2.
+            unsafe { x86::transpose_block_avx2(src, block, rr, k) }
         } else {
             0
         };
@@ -337,13 +386,13 @@ fn pack_rows(x: &[f32], rows: usize, k: usize, packed: &mut Vec<f32>) {
 /// An output buffer shared by the workers of one operator (dense.rs, dense_i8.rs, attention.rs), each of which
 /// writes a part no other touches (a panel's columns, a head's elements) while nothing reads it.
 #[derive(Clone, Copy)]
-pub(crate) struct SendPtr(pub(crate) *mut f32);
+pub(crate) struct SendPtr<T = f32>(pub(crate) *mut T);
 // SAFETY: the workers of an operator write disjoint parts of the buffer (see the type's comment and each user).
-unsafe impl Send for SendPtr {}
+unsafe impl<T> Send for SendPtr<T> {}
 // SAFETY: as for Send: no two threads write the same element through it, and nothing reads it meanwhile.
-unsafe impl Sync for SendPtr {}
-impl SendPtr {
-    pub(crate) fn get(self) -> *mut f32 {
+unsafe impl<T> Sync for SendPtr<T> {}
+impl<T> SendPtr<T> {
+    pub(crate) fn get(self) -> *mut T {
         self.0
     }
 }
@@ -385,6 +434,84 @@ mod x86 {
             }
         }
         groups * 16
+    }
+
+    /// [`transpose_block`] on AVX2 for the first `8 * (k / 8)` steps (returned), in shuffles: each 8 steps, rows
+    /// 8 at a time by an 8 × 8 transpose in registers, then 2 at a time by interleaving, then the last one alone.
+    /// AVX2 gathers were no faster than the scalar copy on Zen 3 (4.4 ms of a 65 ms ViT-B/32 pass, on the pass's own
+    /// thread while the pool waited).
+    ///
+    /// # Safety
+    ///
+    /// The CPU must have AVX2, and `src` and `dst` must each hold at least `rr * k` values with `rr <= MR`.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn transpose_block_avx2(src: &[f32], dst: &mut [f32], rr: usize, k: usize) -> usize {
+        assert!(rr <= MR && src.len() >= rr * k && dst.len() >= rr * k);
+        let steps = 8 * (k / 8);
+        let (s, d) = (src.as_ptr(), dst.as_mut_ptr());
+        // SAFETY: every access below has row r < rr and step p + i < steps ≤ k: it reads src[r * k + p + i] < rr * k,
+        // and writes dst[(p + i) * rr + r] < rr * k.
+        unsafe {
+            let row = |r: usize, p: usize| _mm256_loadu_ps(s.add(r * k + p));
+            let mut p = 0;
+            while p < steps {
+                let mut r = 0;
+                while r + 8 <= rr {
+                    let [a0, a1, a2, a3, a4, a5, a6, a7] = std::array::from_fn(|i| row(r + i, p));
+                    let (t0, t1) = (_mm256_unpacklo_ps(a0, a1), _mm256_unpackhi_ps(a0, a1));
+                    let (t2, t3) = (_mm256_unpacklo_ps(a2, a3), _mm256_unpackhi_ps(a2, a3));
+                    let (t4, t5) = (_mm256_unpacklo_ps(a4, a5), _mm256_unpackhi_ps(a4, a5));
+                    let (t6, t7) = (_mm256_unpacklo_ps(a6, a7), _mm256_unpackhi_ps(a6, a7));
+                    // Per 128-bit half: steps 0, 1, 2, 3 (and 4 … 7) of rows r .. r + 4 (and r + 4 .. r + 8).
+                    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+                    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+                    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+                    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+                    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+                    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+                    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+                    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+                    let columns = [
+                        _mm256_permute2f128_ps::<0x20>(u0, u4),
+                        _mm256_permute2f128_ps::<0x20>(u1, u5),
+                        _mm256_permute2f128_ps::<0x20>(u2, u6),
+                        _mm256_permute2f128_ps::<0x20>(u3, u7),
+                        _mm256_permute2f128_ps::<0x31>(u0, u4),
+                        _mm256_permute2f128_ps::<0x31>(u1, u5),
+                        _mm256_permute2f128_ps::<0x31>(u2, u6),
+                        _mm256_permute2f128_ps::<0x31>(u3, u7),
+                    ];
+                    for (i, c) in columns.into_iter().enumerate() {
+                        _mm256_storeu_ps(d.add((p + i) * rr + r), c);
+                    }
+                    r += 8;
+                }
+                while r + 2 <= rr {
+                    let (a, b) = (row(r, p), row(r + 1, p));
+                    // (a0 b0 a1 b1 | a4 b4 a5 b5) and (a2 b2 a3 b3 | a6 b6 a7 b7): each 64-bit lane is one step.
+                    let (lo, hi) = (_mm256_unpacklo_ps(a, b), _mm256_unpackhi_ps(a, b));
+                    let halves = [
+                        _mm256_castps256_ps128(lo),
+                        _mm256_castps256_ps128(hi),
+                        _mm256_extractf128_ps::<1>(lo),
+                        _mm256_extractf128_ps::<1>(hi),
+                    ];
+                    for (h, v) in halves.into_iter().enumerate() {
+                        // movlpd / movhpd: 8 bytes each, no alignment needed.
+                        _mm_storel_pd(d.add((p + 2 * h) * rr + r).cast(), _mm_castps_pd(v));
+                        _mm_storeh_pd(d.add((p + 2 * h + 1) * rr + r).cast(), _mm_castps_pd(v));
+                    }
+                    r += 2;
+                }
+                if r < rr {
+                    for i in 0..8 {
+                        *d.add((p + i) * rr + r) = *s.add(r * k + p + i);
+                    }
+                }
+                p += 8;
+            }
+        }
+        steps
     }
     use std::arch::x86_64::*;
 
@@ -1079,6 +1206,35 @@ mod tests {
                 let (r0, rr) = (r / MR * MR, MR.min(rows - r / MR * MR));
                 for p in 0..k {
                     assert_eq!(packed[r0 * k + p * rr + (r - r0)], x[r * k + p], "rows={rows} k={k}: ({r}, {p})");
+                }
+            }
+        }
+    }
+
+    /// The AVX2 shuffles directly, since an AVX-512 CPU packs with its gathers: every row count of a block (the 8-row
+    /// transpose, the 2-row interleave, the single last row) and k with and without a tail of steps.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_transpose_puts_every_value_where_pack_rows_does() {
+        if !cpu_isas().1 {
+            return;
+        }
+        for rr in 1..=MR {
+            for k in [8, 16, 21, 768] {
+                let src: Vec<f32> = (0..rr * k).map(|i| i as f32).collect();
+                let mut dst = vec![f32::NAN; rr * k];
+                // SAFETY: AVX2 checked above; both slices hold rr × k values.
+                let done = unsafe { x86::transpose_block_avx2(&src, &mut dst, rr, k) };
+                assert_eq!(done, k / 8 * 8);
+                for p in 0..k {
+                    for r in 0..rr {
+                        let got = dst[p * rr + r];
+                        if p < done {
+                            assert_eq!(got, src[r * k + p], "rr={rr} k={k}: ({r}, {p})");
+                        } else {
+                            assert!(got.is_nan(), "rr={rr} k={k}: step {p} past the returned count was written");
+                        }
+                    }
                 }
             }
         }

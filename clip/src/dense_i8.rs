@@ -5,7 +5,8 @@
 //! parse time) replaces each group `model quantize` writes — quantize the activation, `MatMulInteger` with a constant
 //! int8 weight, rescale, add the bias — by one [`DenseI8`], which does the same arithmetic:
 //!
-//! - the activation is quantized per tensor exactly as the fused prologue does ([`symmetric_quantize`]);
+//! - the activation is quantized per tensor exactly as the fused prologue does
+//!   ([`crate::int8_ops::symmetric_quantize`]), a row at a time on every pool worker once its scale is known;
 //! - the product is exact in i32, as `MatMulInteger`'s: int8 values sign-extended to i16, pairs of k multiplied and
 //!   added by `vpmaddwd` (16 × 2 per instruction on AVX-512BW, 8 × 2 on AVX2), summed in i32 lanes;
 //! - each value is rescaled as the epilogue does: `acc as f32 * (s_x * s_w[col]) + bias[col]`, a multiply then an
@@ -22,8 +23,10 @@
 //! VNNI (`vpdpbusd`, four products a step) is not written yet: no machine this was built on could run it, nor could
 //! QEMU (7.2, 10.0) emulate it, and an unrun kernel is not shipped. Such CPUs use the AVX-512BW or AVX2 kernel.
 
-use crate::dense::{on_pool, pool_threads, ActivatedMatmul, Activation, SendPtr};
+use crate::dense::{on_pool_prepared, pool_threads, ActivatedMatmul, Activation, SendPtr};
+#[cfg(test)]
 use crate::int8_ops::symmetric_quantize;
+use crate::int8_ops::{quantize_with_inline, symmetric_scale_inline};
 use std::sync::Arc;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -245,19 +248,54 @@ fn multiply(
     let portable = isa == IsaI8::Portable;
     // SAFETY: AVX2 is on this CPU when the kernel is not the portable one (above).
     #[cfg(target_arch = "x86_64")]
-    let s_x = if portable { symmetric_quantize(x, eps, q) } else { unsafe { x86::quantize(x, eps, q) } };
+    let s_x = if portable { symmetric_scale_inline(x, eps) } else { unsafe { x86::scale(x, eps) } };
     #[cfg(not(target_arch = "x86_64"))]
-    let s_x = symmetric_quantize(x, eps, q);
+    let s_x = symmetric_scale_inline(x, eps);
     // The epilogue's order: the scale product first, then the multiply.
     let scales: Vec<f32> = w.scales.iter().map(|s_w| s_x * s_w).collect();
+    let k = w.k;
     if !portable {
-        pack_activations(q, rows, w.k, w.layout, packed);
+        packed.resize(rows * w.steps, 0);
     }
-    let (q, packed, scales) = (&q[..], &packed[..], &scales[..]);
+    let scales = &scales[..];
+    let (q_len, packed_len) = (q.len(), packed.len());
+    let (q_ptr, packed_ptr) = (SendPtr(q.as_mut_ptr()), SendPtr(packed.as_mut_ptr()));
+    // Phase one on every worker, in parts of a row block × CHUNK values of k (a part's packed steps are one run of
+    // memory: parts of single rows would share cache lines between threads): quantize with the scale of the whole
+    // tensor, and pack.
+    const CHUNK: usize = 256;
+    let (chunks, steps) = (k.div_ceil(CHUNK), w.steps);
+    let prepare = |part: usize| {
+        let (r0, k0) = ((part / chunks) * MR, (part % chunks) * CHUNK);
+        let k1 = (k0 + CHUNK).min(k);
+        for r in r0..(r0 + MR).min(rows) {
+            let x_part = &x[r * k + k0..r * k + k1];
+            // SAFETY: row r's values k0..k1 of `q`, written by this part only; nothing reads them meanwhile.
+            let q_part = unsafe { std::slice::from_raw_parts_mut(q_ptr.get().add(r * k + k0), k1 - k0) };
+            #[cfg(target_arch = "x86_64")]
+            if !portable {
+                // SAFETY: AVX2 (above); row r's steps from k0 of the packed rows, which only this part writes.
+                unsafe {
+                    x86::quantize_with(x_part, s_x, q_part);
+                    pack_row(q_part, k0 / w.layout.group(), steps, r, rows, w.layout, packed_ptr.get());
+                }
+                continue;
+            }
+            quantize_with_inline(x_part, s_x, q_part);
+        }
+    };
     let panels = w.panel_count();
     let out_ptr = SendPtr(out.as_mut_ptr());
     let next = std::sync::atomic::AtomicUsize::new(0);
     let worker = || {
+        // SAFETY: every row was quantized and packed before any worker gets here (on_pool_prepared), and nothing
+        // writes the buffers any more.
+        let (q, packed) = unsafe {
+            (
+                std::slice::from_raw_parts(q_ptr.get().cast_const(), q_len),
+                std::slice::from_raw_parts(packed_ptr.get().cast_const(), packed_len),
+            )
+        };
         let mut tile = vec![0i32; rows * NR];
         loop {
             let j = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -294,7 +332,7 @@ fn multiply(
             unsafe { dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation, portable) };
         }
     };
-    on_pool(threads, panels, worker);
+    on_pool_prepared(threads, panels, rows.div_ceil(MR) * chunks, prepare, worker);
 }
 
 /// Writes panel `j`'s `rows × valid` outputs from its i32 tile: `activation(acc as f32 * scale (+ bias))`.
@@ -350,39 +388,50 @@ unsafe fn dequantize_panel(
 /// the block starting at row r0 with rr rows is the i32 at `r0 * steps + p * rr + (r - r0)`. [`Layout::Pairs`]: the
 /// k = 2p value as i16 in the low half, k = 2p + 1 in the high half; [`Layout::Quads`]: k = 4p … 4p + 3 as bytes,
 /// each + 128 (unsigned, for `vpmaddubsw`). Past k: 0 (pairs) or 128 (quads; the weight there is 0 either way).
+#[cfg(test)]
 fn pack_activations(q: &[i8], rows: usize, k: usize, layout: Layout, packed: &mut Vec<i32>) {
-    let group = layout.group();
-    let steps = k.div_ceil(group);
+    let steps = k.div_ceil(layout.group());
     packed.resize(rows * steps, 0);
-    let step_of = |values: &[i8]| -> i32 {
-        let at = |i: usize| values.get(i).copied().unwrap_or(0);
-        match layout {
+    for (r, row) in q.chunks_exact(k).take(rows).enumerate() {
+        // SAFETY: `packed` holds rows × steps values, and row r's are written by this call only.
+        unsafe { pack_row(row, 0, steps, r, rows, layout, packed.as_mut_ptr()) };
+    }
+}
+
+/// Writes the steps of row `r` (of `rows`) from step `first` on, from `values`, its int8 values from k = `first`
+/// × group (to k's end, or a whole number of steps), where [`pack_activations`]'s layout puts them.
+///
+/// # Safety
+///
+/// `packed` must be valid for `rows * steps` writes, the steps written must be below `steps`, and nothing else may
+/// touch them meanwhile.
+#[inline(always)]
+unsafe fn pack_row(values: &[i8], first: usize, steps: usize, r: usize, rows: usize, layout: Layout, packed: *mut i32) {
+    let r0 = r - r % MR;
+    let rr = MR.min(rows - r0);
+    // Step p of this row is at `base + p * rr`, inside the block's rr × steps values.
+    // SAFETY: r0 * steps + (r - r0) < rows * steps (the contract's size).
+    let base = unsafe { packed.add(r0 * steps + (r - r0)) };
+    if layout == Layout::Quads && values.len().is_multiple_of(4) {
+        // Whole steps (every real model's k): + 128 on an i8 is its sign bit flipped, four bytes at once.
+        for (p, v) in values.chunks_exact(4).enumerate() {
+            let bytes = [v[0] as u8, v[1] as u8, v[2] as u8, v[3] as u8];
+            // SAFETY: first + p < steps, so the step is inside the block (above).
+            unsafe { *base.add((first + p) * rr) = (u32::from_le_bytes(bytes) ^ 0x8080_8080) as i32 };
+        }
+        return;
+    }
+    for (p, v) in values.chunks(layout.group()).enumerate() {
+        let at = |i: usize| v.get(i).copied().unwrap_or(0);
+        let step = match layout {
             Layout::Pairs => (at(0) as i16 as u16 as u32 | ((at(1) as i16 as u16 as u32) << 16)) as i32,
             Layout::Quads => {
                 let u = |i: usize| (at(i) as i16 + 128) as u8;
                 i32::from_le_bytes([u(0), u(1), u(2), u(3)])
             }
-        }
-    };
-    let mut r0 = 0;
-    while r0 < rows {
-        let rr = MR.min(rows - r0);
-        let block = &mut packed[r0 * steps..(r0 + rr) * steps];
-        for r in 0..rr {
-            let row = &q[(r0 + r) * k..(r0 + r + 1) * k];
-            if layout == Layout::Quads && k.is_multiple_of(4) {
-                // Whole steps (every real model's k): + 128 on an i8 is its sign bit flipped, four bytes at once.
-                for (p, values) in row.chunks_exact(4).enumerate() {
-                    let bytes = [values[0] as u8, values[1] as u8, values[2] as u8, values[3] as u8];
-                    block[p * rr + r] = (u32::from_le_bytes(bytes) ^ 0x8080_8080) as i32;
-                }
-                continue;
-            }
-            for (p, values) in row.chunks(group).enumerate() {
-                block[p * rr + r] = step_of(values);
-            }
-        }
-        r0 += rr;
+        };
+        // SAFETY: as above.
+        unsafe { *base.add((first + p) * rr) = step };
     }
 }
 
@@ -405,14 +454,24 @@ fn panel_portable(q: &[i8], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32
 mod x86 {
     use super::{PackedI8, MR, NR, STEP_BLOCK_BYTES};
 
-    /// [`crate::int8_ops::symmetric_quantize`] compiled for AVX2.
+    /// [`crate::int8_ops::symmetric_scale_inline`] compiled for AVX2.
     ///
     /// # Safety
     ///
     /// The CPU must have AVX2.
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn quantize(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
-        crate::int8_ops::symmetric_quantize_inline(x, eps, out)
+    pub(super) unsafe fn scale(x: &[f32], eps: f32) -> f32 {
+        crate::int8_ops::symmetric_scale_inline(x, eps)
+    }
+
+    /// [`crate::int8_ops::quantize_with_inline`] compiled for AVX2.
+    ///
+    /// # Safety
+    ///
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn quantize_with(x: &[f32], scale: f32, out: &mut [i8]) {
+        crate::int8_ops::quantize_with_inline(x, scale, out)
     }
 
     /// [`super::dequantize_panel`] compiled for AVX2 (never the portable kernel's tile).
@@ -937,8 +996,10 @@ mod tests {
 
     #[test]
     fn every_kernel_computes_the_files_arithmetic_bit_for_bit() {
+        use tract_linalg::multithread::{multithread_tract_scope, Executor};
         // Rows across the 10-row blocks and 3-row slices, k odd and across the k blocks, n across panels.
         let shapes = [(1, 1, 1), (10, 64, 32), (11, 65, 33), (50, 768, 96), (7, 257, 17), (23, 3, 70), (4, 1031, 40)];
+        let pool = Executor::multithread(3);
         for &(rows, k, n) in &shapes {
             let x: Vec<f32> = (0..rows * k).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.05).collect();
             // Every int8 value, -128 included (pairs layout), and every value of ±63 (the quads layout).
@@ -958,7 +1019,12 @@ mod tests {
                     let want = reference(&x, rows, k, w, n, &scales, b);
                     for (isa, threads) in isas_here().into_iter().flat_map(|i| [(i, 1), (i, 3)]) {
                         let mut got = vec![f32::NAN; rows * n];
-                        matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, threads, Activation::None).expect("runs");
+                        // On a pool of its own, so that 3 threads really share the rows and panels.
+                        let executor = if threads == 1 { Executor::SingleThread } else { pool.clone() };
+                        multithread_tract_scope(executor, || {
+                            matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, threads, Activation::None)
+                        })
+                        .expect("runs");
                         for (i, (g, e)) in got.iter().zip(&want).enumerate() {
                             assert_eq!(
                                 g.to_bits(),

@@ -409,6 +409,15 @@ pub fn symmetric_quantize(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
 /// maxima and one division per value, nothing reassociated).
 #[inline(always)]
 pub(crate) fn symmetric_quantize_inline(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
+    let scale = symmetric_scale_inline(x, eps);
+    quantize_with_inline(x, scale, out);
+    scale
+}
+
+/// The scale of [`symmetric_quantize`]: the largest magnitude of `x` (at least `eps`) over 127, NaN if `x` holds a
+/// NaN, infinite if it holds an infinity.
+#[inline(always)]
+pub(crate) fn symmetric_scale_inline(x: &[f32], eps: f32) -> f32 {
     const LANES: usize = 16;
     let mut lanes = [0f32; LANES];
     let mut nan = [false; LANES];
@@ -431,11 +440,17 @@ pub(crate) fn symmetric_quantize_inline(x: &[f32], eps: f32, out: &mut [i8]) -> 
     }
     // A NaN activation gives a NaN scale, so the product is NaN too (the comparisons above skip NaN).
     let amax = if any_nan { f32::NAN } else { amax.max(eps) };
-    let scale = amax / 127.0;
+    amax / 127.0
+}
+
+/// The quantization step of [`symmetric_quantize`] with its scale known: any slice of `x` (here `x` and `out` are
+/// that slice), since each value is quantized on its own.
+#[inline(always)]
+pub(crate) fn quantize_with_inline(x: &[f32], scale: f32, out: &mut [i8]) {
     if !scale.is_finite() {
         // A NaN or an infinity in x: x / scale is 0 or NaN everywhere, which tract's Cast<i8> makes 0.
         out.fill(0);
-        return scale;
+        return;
     }
     // |x / scale| ≤ 127 here, so adding 1.5·2^23 rounds half to even in the float unit and leaves the integer in
     // the low mantissa bits: no call to a rounding function, no saturating conversion, and the loop vectorises.
@@ -443,7 +458,6 @@ pub(crate) fn symmetric_quantize_inline(x: &[f32], eps: f32, out: &mut [i8]) -> 
     for (q, v) in out.iter_mut().zip(x) {
         *q = ((v / scale + ROUND).to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32) as i8;
     }
-    scale
 }
 
 impl Op for SymmetricQuantizeI8 {
