@@ -126,7 +126,7 @@ fn shape_text(fact: &InferenceFact) -> String {
 }
 
 /// The input side assumed where a graph leaves its spatial size symbolic (CLIP's own).
-const DEFAULT_INPUT_SIZE: u32 = 224;
+pub(crate) const DEFAULT_INPUT_SIZE: u32 = 224;
 
 /// A CLIP image encoder loaded and optimised for this CPU; shared between threads (`&self` everywhere).
 pub struct ClipEncoder {

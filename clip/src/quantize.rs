@@ -14,6 +14,10 @@
 //! made onnxruntime's own `quantize_dynamic` output slower than f32 in tract (BENCHMARKS.md). Only standard ONNX
 //! operators are used (opset ≥ 13), so the file still loads anywhere.
 //!
+//! The ViT patch embedding's `Conv` is first rewritten as the matmul the loader would make of it (patchify.rs:
+//! reshape, transpose, `MatMul`, standard operators), then quantized like the rest: it is 2.6 % of the multiply-adds
+//! and was the one f32 matmul left, 2 of 32 ms of the int8 ViT-B/32 pass on 2 threads (BENCHMARKS.md).
+//!
 //! A weight is traced back through the constant `Transpose` and row-`Split` nodes exporters put in front of it
 //! (torch's dynamo exporter splits one `in_proj_weight` into q, k and v and transposes each) and through `Constant`
 //! nodes; the nodes left unread then go. f16 or externally stored weights stay f32; the summary counts them.
@@ -54,6 +58,9 @@ impl Default for QuantizeOptions {
 /// What a rewrite did.
 #[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
 pub struct QuantizeSummary {
+    /// Patch-embedding convolutions first rewritten as the matmul the loader makes of them (patchify.rs), so that
+    /// they are quantized like the other projections (counted in `matmuls` and `quantized` too).
+    pub patch_embeddings: usize,
     /// MatMul nodes in the graph.
     pub matmuls: usize,
     /// MatMul nodes rewritten to int8.
@@ -225,6 +232,7 @@ pub(crate) fn quantize_model(
     if opset < 13 {
         return Err(format!("the model's ONNX opset is {opset}; the int8 rewrite needs 13 or later"));
     }
+    let patch_embeddings = crate::patchify::patchify(model, crate::encoder::DEFAULT_INPUT_SIZE.into());
     let graph = model.graph.as_mut().ok_or("the model has no graph")?;
     let is_matmul =
         |n: &NodeProto| n.op_type == "MatMul" && default_domain(n) && n.input.len() == 2 && n.output.len() == 1;
@@ -244,7 +252,7 @@ pub(crate) fn quantize_model(
             i += 1;
         }
     };
-    let mut summary = QuantizeSummary::default();
+    let mut summary = QuantizeSummary { patch_embeddings, ..QuantizeSummary::default() };
     let mut nodes = Vec::with_capacity(graph.node.len());
     let mut new_initializers = Vec::new();
     // Shared constants.

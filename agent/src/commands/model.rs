@@ -38,8 +38,9 @@ pub enum ModelCommand {
         retries: u32,
     },
     /// Write a copy of an ONNX image encoder with int8 weights: every MatMul whose weight is a 2-D f32 tensor in
-    /// the file runs as an int8 product (weights per output column, activations per tensor, both symmetric and the
-    /// activations' scale computed per run). Faster in tract and ~4x smaller, at a small numerical cost: compare
+    /// the file, and the ViT patch embedding's convolution (written as the matmul it is), runs as an int8 product
+    /// (weights per output column, activations per tensor, both symmetric and the activations' scale computed per
+    /// run). Faster in tract and ~4x smaller, at a small numerical cost: compare
     /// `model embed` of both files on your own images before deploying, and build the index with the quantized file
     /// (it is a different model, with its own SHA-256).
     Quantize {
@@ -120,6 +121,7 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
                 output = %output.display(),
                 quantized = summary.quantized,
                 matmuls = summary.matmuls,
+                patch_embeddings = summary.patch_embeddings,
                 left_f32_dynamic = summary.dynamic_operand,
                 left_f32_unsupported = summary.unsupported_weight,
                 weight_mb_f32 = summary.weight_bytes_f32 as f64 / 1e6,

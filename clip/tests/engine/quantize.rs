@@ -42,6 +42,8 @@ fn seven_bit_weights_take_the_unsigned_kernel() {
     quantize_file(&fixture_model(), &w8).expect("quantizes");
     let (m7, m8) = (ClipEncoder::load(&w7).expect("w7"), ClipEncoder::load(&w8).expect("w8"));
     assert_eq!(m7.info().quantization.as_deref(), Some(failrag_clip::quantization_mark(7).as_str()));
+    assert_eq!(summary.patch_embeddings, 1, "the patch convolution is quantized, as a matmul");
+    assert_eq!(m7.info().rewrites.patch_embeddings, 0, "the file holds it as a matmul already");
     if failrag_clip::own_matmul_kernel_available() {
         assert_eq!(m7.info().rewrites.agent_int8_matmuls, summary.quantized);
         assert_eq!(m7.info().rewrites.agent_int8_matmuls_u8, summary.quantized, "every 7-bit weight fits");
