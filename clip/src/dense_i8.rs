@@ -7,21 +7,27 @@
 //!
 //! - the activation is quantized per tensor exactly as the fused prologue does
 //!   ([`crate::int8_ops::symmetric_quantize`]), a row at a time on every pool worker once its scale is known;
-//! - the product is exact in i32, as `MatMulInteger`'s: int8 values sign-extended to i16, pairs of k multiplied and
-//!   added by `vpmaddwd` (16 × 2 per instruction on AVX-512BW, 8 × 2 on AVX2), summed in i32 lanes;
+//! - the product is exact in i32, as `MatMulInteger`'s, by one of three kinds of kernel (the weight's layout,
+//!   chosen at load):
+//!   - *pairs*: int8 values sign-extended to i16, pairs of k multiplied and added by `vpmaddwd` (AVX-512BW, AVX2);
+//!   - *quads* without VNNI: the activation made unsigned by + 128 (taken off again exactly through each column's
+//!     sum), four k values a step by `vpmaddubsw` then `vpmaddwd` with ones — `vpmaddubsw` saturates its pair sums,
+//!     so only weights whose pairs stay within ±128 together take it (every `--weight-bits 7` file);
+//!   - *quads* with VNNI: `vpdpbusd` (AVX-512 VNNI, AVX-VNNI) adds the four products into i32 without saturating,
+//!     so every weight takes the quads layout, 8-bit ones included;
 //! - each value is rescaled as the epilogue does: `acc as f32 * (s_x * s_w[col]) + bias[col]`, a multiply then an
 //!   add (no fused multiply-add, which would round once instead of twice).
 //!
-//! So its result is the file's, bit for bit, whichever kernel runs (tests). Without VNNI no instruction multiplies
-//! signed bytes exactly faster than `vpmaddwd` does: `vpmaddubsw` needs one operand unsigned and saturates its pair
-//! sums, which the `x + 128` shift that makes the activation unsigned would overflow. The gain over the f32 pass is
-//! then the weights' bytes (a quarter), not the arithmetic. Data movement is dense.rs's: the weight packed at load
-//! into panels of 32 columns (here k-pair-major, 64 bytes per pair step: column c's two int8 values side by side),
-//! the activations repacked per call into blocks of 10 rows of i16 pairs, k in blocks that stay in L1, panels taken
-//! one at a time by tract's pool workers.
+//! So its result is the file's, bit for bit, whichever kernel runs (tests). Data movement is dense.rs's: the weight
+//! packed at load into panels of 32 columns (k-pair- or k-quad-major: a column's two or four int8 values side by
+//! side), the activations repacked per call into blocks of 10 rows, k in blocks that stay in L1, panels taken one at
+//! a time by tract's pool workers.
 //!
-//! VNNI (`vpdpbusd`, four products a step) is not written yet: no machine this was built on could run it, nor could
-//! QEMU (7.2, 10.0) emulate it, and an unrun kernel is not shipped. Such CPUs use the AVX-512BW or AVX2 kernel.
+//! The VNNI kernels could not be run on any machine this was built on (none had VNNI, and QEMU 7.2 and 10.0 emulate
+//! neither VNNI extension). What is tested here is their code with `vpdpbusd` computed exactly in AVX2 instead (the
+//! same macro, another dot-product step); and [`isa`] takes a VNNI kernel only after it has computed a test product
+//! bit for bit as the portable kernel does on the CPU itself, so an error in the one untested instruction falls back
+//! to the AVX-512BW or AVX2 kernel with a warning instead of wrong embeddings.
 
 use crate::dense::{on_pool_prepared, pool_threads, ActivatedMatmul, Activation, SendPtr};
 #[cfg(test)]
@@ -43,50 +49,116 @@ pub const MAX_K: usize = 133_000;
 /// The int8 kernels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum IsaI8 {
+    /// AVX-512 VNNI: `vpdpbusd` on zmm (four products of unsigned × signed bytes added into each i32, exactly), so
+    /// every weight takes the quads layout; the pairs layout, if a weight has it, on the AVX-512BW kernel.
+    Avx512Vnni,
     /// `vpmaddwd` on zmm: a 10 × 32 tile in 20 registers.
     Avx512Bw,
+    /// AVX-VNNI: `vpdpbusd` on ymm, as [`IsaI8::Avx512Vnni`] with the AVX2 tiles.
+    AvxVnni,
     /// `vpmaddwd` on ymm: 3 × 32 tiles in 12 registers.
     Avx2,
     /// Plain Rust, for any CPU (what the others are tested against).
     Portable,
 }
 
-/// The int8 kernel this CPU runs: AVX-512BW, else AVX2, else none (tract's `MatMulInteger` stays: on other
-/// architectures tract has integer kernels of its own). `FAILRAG_DENSE_ISA=avx2` or `=portable` picks that kernel.
+impl IsaI8 {
+    /// Whether the kernel adds unsigned × signed byte products without saturating (`vpdpbusd`): then any int8
+    /// weight, not only one within ±63 pairwise, can take the quads layout.
+    pub fn has_vnni(self) -> bool {
+        matches!(self, IsaI8::Avx512Vnni | IsaI8::AvxVnni)
+    }
+}
+
+/// The int8 kernel this CPU runs: AVX-512 VNNI, AVX-512BW, AVX-VNNI, AVX2, in that order of preference, else none
+/// (tract's `MatMulInteger` stays: on other architectures tract has integer kernels of its own).
+/// `FAILRAG_DENSE_ISA=avx2` or `=portable` picks that kernel. A VNNI kernel is taken only once it has computed a
+/// test product exactly as the portable kernel does on this CPU ([`agrees_with_portable`]): no machine these
+/// kernels were built on had VNNI, so the first one that has it checks them before trusting them.
 pub fn isa() -> Option<IsaI8> {
     static CHOSEN: std::sync::OnceLock<Option<IsaI8>> = std::sync::OnceLock::new();
     *CHOSEN.get_or_init(|| {
-        let (avx512bw, avx2) = cpu_isas();
-        match (crate::dense::requested_isa().as_deref(), avx512bw, avx2) {
-            (Some("portable"), _, _) => Some(IsaI8::Portable),
-            (Some("avx2"), _, true) => Some(IsaI8::Avx2),
-            (_, true, _) => Some(IsaI8::Avx512Bw),
-            (_, _, true) => Some(IsaI8::Avx2),
-            _ => None,
+        let usable = |isa: IsaI8| {
+            let ok = runs_here(isa) && (!isa.has_vnni() || agrees_with_portable(isa));
+            if runs_here(isa) && !ok {
+                tracing::warn!(
+                    ?isa,
+                    "the int8 VNNI kernel disagreed with the portable one on a test product; not using it"
+                );
+            }
+            ok
+        };
+        match crate::dense::requested_isa().as_deref() {
+            Some("portable") => Some(IsaI8::Portable),
+            Some("avx2") if runs_here(IsaI8::Avx2) => Some(IsaI8::Avx2),
+            _ => [IsaI8::Avx512Vnni, IsaI8::Avx512Bw, IsaI8::AvxVnni, IsaI8::Avx2].into_iter().find(|i| usable(*i)),
         }
     })
 }
 
-/// (AVX-512F with BW, AVX2) on this CPU.
-fn cpu_isas() -> (bool, bool) {
+/// Whether `isa` computes a product of every int8 weight value (−128 and ±127 included), over k with a tail and
+/// across k blocks, bit for bit as the portable kernel does.
+pub fn agrees_with_portable(isa: IsaI8) -> bool {
+    let (rows, k, n) = (13, 1029, 40);
+    let x: Vec<f32> = (0..rows * k).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.05).collect();
+    let w: Vec<i8> = (0..k * n).map(|i| (i * 13 % 256) as u8 as i8).collect();
+    let scales: Vec<f32> = (0..n).map(|i| 0.001 + i as f32 * 1e-4).collect();
+    let quads = if isa.has_vnni() { Quads::Always } else { Quads::WhereExact };
+    let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, quads);
+    let plain = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, Quads::Never);
+    let (mut got, mut want) = (vec![f32::NAN; rows * n], vec![f32::NAN; rows * n]);
+    let ran = matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, 1, Activation::None)
+        .and_then(|_| matmul_on(IsaI8::Portable, &x, rows, 1e-12, &plain, &mut want, 1, Activation::None));
+    ran.is_ok() && got.iter().zip(&want).all(|(g, e)| g.to_bits() == e.to_bits())
+}
+
+/// What this CPU has of the int8 kernels' instruction sets.
+#[derive(Clone, Copy)]
+struct CpuI8 {
+    avx512bw: bool,
+    avx512vnni: bool,
+    avx2: bool,
+    avxvnni: bool,
+}
+
+fn cpu_isas() -> CpuI8 {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::is_x86_feature_detected as has;
-        (has!("avx512f") && has!("avx512bw"), has!("avx2"))
+        let avx512bw = has!("avx512f") && has!("avx512bw");
+        CpuI8 {
+            avx512bw,
+            avx512vnni: avx512bw && has!("avx512vnni"),
+            avx2: has!("avx2"),
+            avxvnni: has!("avx2") && has!("avxvnni"),
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        (false, false)
+        CpuI8 { avx512bw: false, avx512vnni: false, avx2: false, avxvnni: false }
     }
 }
 
 fn runs_here(isa: IsaI8) -> bool {
-    let (avx512bw, avx2) = cpu_isas();
+    let cpu = cpu_isas();
     match isa {
-        IsaI8::Avx512Bw => avx512bw,
-        IsaI8::Avx2 => avx2,
+        IsaI8::Avx512Vnni => cpu.avx512vnni,
+        IsaI8::Avx512Bw => cpu.avx512bw,
+        IsaI8::AvxVnni => cpu.avxvnni,
+        IsaI8::Avx2 => cpu.avx2,
         IsaI8::Portable => true,
     }
+}
+
+/// Which weights [`PackedI8::pack`] puts in the quads layout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Quads {
+    /// None: the pairs layout for every weight.
+    Never,
+    /// Those no pair of which can saturate `vpmaddubsw` (every 7-bit weight); the others in pairs.
+    WhereExact,
+    /// Every weight: for the VNNI kernels, whose `vpdpbusd` does not saturate.
+    Always,
 }
 
 /// How a packed weight's k steps are grouped, which decides the kernel.
@@ -120,6 +192,8 @@ pub struct PackedI8 {
     pub k: usize,
     pub n: usize,
     pub layout: Layout,
+    /// Whether no pair of the weight can saturate `vpmaddubsw` (so the non-VNNI quads kernels may run it).
+    exact_on_maddubs: bool,
     steps: usize,
     panels: Vec<i8>,
     column_sums: Vec<i32>,
@@ -129,14 +203,14 @@ pub struct PackedI8 {
 
 impl PackedI8 {
     /// Packs the weight whose element (kk, col) is `at(kk, col)`, with one scale per column and maybe a bias, in
-    /// the quads layout where the weight allows it (and `quads_allowed`), else in pairs.
+    /// the quads layout where `quads` says so, else in pairs.
     pub fn pack(
         k: usize,
         n: usize,
         at: impl Fn(usize, usize) -> i8,
         scales: &[f32],
         bias: Option<&[f32]>,
-        quads_allowed: bool,
+        quads: Quads,
     ) -> Self {
         let fits_quads = (0..n).all(|col| {
             (0..k).step_by(2).all(|kk| {
@@ -144,7 +218,11 @@ impl PackedI8 {
                 at(kk, col).unsigned_abs() as u32 + second as u32 <= 128
             })
         });
-        let layout = if quads_allowed && fits_quads { Layout::Quads } else { Layout::Pairs };
+        let layout = match quads {
+            Quads::Always => Layout::Quads,
+            Quads::WhereExact if fits_quads => Layout::Quads,
+            _ => Layout::Pairs,
+        };
         let group = layout.group();
         let steps = k.div_ceil(group);
         let panel_count = n.div_ceil(NR);
@@ -167,7 +245,17 @@ impl PackedI8 {
             Layout::Quads => (0..n).map(|col| (0..k).map(|kk| at(kk, col) as i32).sum()).collect(),
             Layout::Pairs => Vec::new(),
         };
-        PackedI8 { k, n, layout, steps, panels, column_sums, scales: scales.to_vec(), bias: bias.map(<[f32]>::to_vec) }
+        PackedI8 {
+            k,
+            n,
+            layout,
+            exact_on_maddubs: fits_quads,
+            steps,
+            panels,
+            column_sums,
+            scales: scales.to_vec(),
+            bias: bias.map(<[f32]>::to_vec),
+        }
     }
 
     fn panel_count(&self) -> usize {
@@ -211,6 +299,10 @@ pub(crate) fn matmul_on(
     );
     ensure!(w.scales.len() == w.n && w.bias.as_ref().is_none_or(|b| b.len() == w.n), "int8 matmul: {} scales", w.n);
     ensure!(runs_here(isa), "this CPU has no {isa:?}");
+    ensure!(
+        w.layout == Layout::Pairs || w.exact_on_maddubs || isa.has_vnni() || isa == IsaI8::Portable,
+        "int8 matmul: a weight packed for VNNI (pairs that would saturate vpmaddubsw) on the {isa:?} kernel"
+    );
     if rows == 0 || w.n == 0 {
         return Ok(());
     }
@@ -308,11 +400,19 @@ fn multiply(
             match (isa, w.layout) {
                 (IsaI8::Portable, _) => panel_portable(q, rows, w, j, &mut tile),
                 // SAFETY: as above.
-                (IsaI8::Avx512Bw, Layout::Pairs) => unsafe { x86::panel_avx512(packed, rows, w, j, &mut tile) },
+                (IsaI8::Avx512Bw | IsaI8::Avx512Vnni, Layout::Pairs) => unsafe {
+                    x86::panel_avx512(packed, rows, w, j, &mut tile)
+                },
+                // SAFETY: as above.
+                (IsaI8::Avx512Vnni, Layout::Quads) => unsafe { x86::panel_avx512_vnni(packed, rows, w, j, &mut tile) },
                 // SAFETY: as above.
                 (IsaI8::Avx512Bw, Layout::Quads) => unsafe { x86::panel_avx512_u8(packed, rows, w, j, &mut tile) },
                 // SAFETY: as above.
-                (IsaI8::Avx2, Layout::Pairs) => unsafe { x86::panel_avx2(packed, rows, w, j, &mut tile) },
+                (IsaI8::Avx2 | IsaI8::AvxVnni, Layout::Pairs) => unsafe {
+                    x86::panel_avx2(packed, rows, w, j, &mut tile)
+                },
+                // SAFETY: as above.
+                (IsaI8::AvxVnni, Layout::Quads) => unsafe { x86::panel_avxvnni(packed, rows, w, j, &mut tile) },
                 // SAFETY: as above.
                 (IsaI8::Avx2, Layout::Quads) => unsafe { x86::panel_avx2_u8(packed, rows, w, j, &mut tile) },
             }
@@ -533,43 +633,77 @@ mod x86 {
         }
     }
 
-    /// The quads kernel on AVX-512BW: `kq` steps of four k values, unsigned activations (+ 128) times the int8
-    /// weight by `vpmaddubsw` (pairs of products in i16, which the weight's layout keeps from saturating), the pairs
-    /// added into i32 by `vpmaddwd` with ones. `w`: 128 bytes per step; otherwise as [`kernel_avx512`].
-    ///
-    /// # Safety
-    ///
-    /// As [`kernel_avx512`], with `w` valid for `kq * 128` bytes.
-    #[target_feature(enable = "avx512f,avx512bw")]
-    unsafe fn kernel_avx512_u8<const R: usize>(
-        kq: usize,
-        x: *const i32,
-        w: *const i8,
-        c: *mut i32,
-        accumulate: bool,
-        prefetch: *const i8,
-    ) {
-        // SAFETY: as in `kernel_avx512`.
-        unsafe {
-            let mut acc = load_or_zero_512::<R>(c, accumulate);
-            let ones = _mm512_set1_epi16(1);
-            let (mut xp, mut wp, mut pf) = (x, w, prefetch);
-            for _ in 0..kq {
-                _mm_prefetch::<_MM_HINT_T0>(pf);
-                let w0 = _mm512_loadu_si512(wp.cast());
-                let w1 = _mm512_loadu_si512(wp.wrapping_add(64).cast());
-                for (r, a) in acc.iter_mut().enumerate() {
-                    let xv = _mm512_broadcastd_epi32(_mm_loadu_si32(xp.wrapping_add(r).cast()));
-                    a[0] = _mm512_add_epi32(a[0], _mm512_madd_epi16(_mm512_maddubs_epi16(xv, w0), ones));
-                    a[1] = _mm512_add_epi32(a[1], _mm512_madd_epi16(_mm512_maddubs_epi16(xv, w1), ones));
+    /// Defines a quads kernel on zmm: `kq` steps of four k values, unsigned activations (+ 128) times the int8 weight,
+    /// each i32 lane's four products added to it by `$dot!(acc, x, w)`. `w`: 128 bytes per step; otherwise as
+    /// [`kernel_avx512`].
+    macro_rules! quads_kernel_512 {
+        ($(#[$doc:meta])* $name:ident, $features:literal, $dot:ident) => {
+            $(#[$doc])*
+            ///
+            /// # Safety
+            ///
+            /// As [`kernel_avx512`], with the CPU features this kernel is compiled for and `w` valid for `kq * 128`
+            /// bytes.
+            #[target_feature(enable = $features)]
+            unsafe fn $name<const R: usize>(
+                kq: usize,
+                x: *const i32,
+                w: *const i8,
+                c: *mut i32,
+                accumulate: bool,
+                prefetch: *const i8,
+            ) {
+                // SAFETY: as in `kernel_avx512`.
+                unsafe {
+                    let mut acc = load_or_zero_512::<R>(c, accumulate);
+                    let (mut xp, mut wp, mut pf) = (x, w, prefetch);
+                    for _ in 0..kq {
+                        _mm_prefetch::<_MM_HINT_T0>(pf);
+                        let w0 = _mm512_loadu_si512(wp.cast());
+                        let w1 = _mm512_loadu_si512(wp.wrapping_add(64).cast());
+                        for (r, a) in acc.iter_mut().enumerate() {
+                            let xv = _mm512_broadcastd_epi32(_mm_loadu_si32(xp.wrapping_add(r).cast()));
+                            a[0] = $dot!(a[0], xv, w0);
+                            a[1] = $dot!(a[1], xv, w1);
+                        }
+                        xp = xp.wrapping_add(R);
+                        wp = wp.wrapping_add(4 * NR);
+                        pf = pf.wrapping_add(64);
+                    }
+                    store_512(c, &acc);
                 }
-                xp = xp.wrapping_add(R);
-                wp = wp.wrapping_add(4 * NR);
-                pf = pf.wrapping_add(64);
             }
-            store_512(c, &acc);
-        }
+        };
     }
+
+    /// `vpmaddubsw` (pairs of products in i16, which the weight's layout keeps from saturating), then the pairs
+    /// added into i32 by `vpmaddwd` with ones.
+    macro_rules! dot_maddubs_512 {
+        ($acc:expr, $x:expr, $w:expr) => {
+            _mm512_add_epi32($acc, _mm512_madd_epi16(_mm512_maddubs_epi16($x, $w), _mm512_set1_epi16(1)))
+        };
+    }
+
+    /// `vpdpbusd`: the four products in i32, any weight.
+    macro_rules! dot_vnni_512 {
+        ($acc:expr, $x:expr, $w:expr) => {
+            _mm512_dpbusd_epi32($acc, $x, $w)
+        };
+    }
+
+    quads_kernel_512!(
+        /// The quads kernel on AVX-512BW: `vpmaddubsw` then `vpmaddwd` by ones.
+        kernel_avx512_u8,
+        "avx512f,avx512bw",
+        dot_maddubs_512
+    );
+
+    quads_kernel_512!(
+        /// The quads kernel on AVX-512 VNNI: one `vpdpbusd` a step and register.
+        kernel_avx512_vnni,
+        "avx512f,avx512bw,avx512vnni",
+        dot_vnni_512
+    );
 
     /// # Safety
     ///
@@ -641,42 +775,96 @@ mod x86 {
         }
     }
 
-    /// [`kernel_avx512_u8`] on AVX2: `R` ≤ 3 rows, four ymm accumulators each, 128 weight bytes per step.
-    ///
-    /// # Safety
-    ///
-    /// As [`kernel_avx2`], with `w` valid for `kq * 128` bytes.
-    #[target_feature(enable = "avx2")]
-    unsafe fn kernel_avx2_u8<const R: usize>(
-        kq: usize,
-        x: *const i32,
-        x_step: usize,
-        w: *const i8,
-        c: *mut i32,
-        accumulate: bool,
-        prefetch: *const i8,
-    ) {
-        // SAFETY: as in `kernel_avx512`.
-        unsafe {
-            let mut acc = load_or_zero_256::<R>(c, accumulate);
-            let ones = _mm256_set1_epi16(1);
-            let (mut xp, mut wp, mut pf) = (x, w, prefetch);
-            for _ in 0..kq {
-                _mm_prefetch::<_MM_HINT_T0>(pf);
-                for q in 0..4 {
-                    let wv = _mm256_loadu_si256(wp.wrapping_add(32 * q).cast());
-                    for (r, a) in acc.iter_mut().enumerate() {
-                        let xv = _mm256_set1_epi32(_mm_cvtsi128_si32(_mm_loadu_si32(xp.wrapping_add(r).cast())));
-                        a[q] = _mm256_add_epi32(a[q], _mm256_madd_epi16(_mm256_maddubs_epi16(xv, wv), ones));
+    /// Defines a quads kernel on ymm, as `quads_kernel_512` with AVX2's tiles: `R` ≤ 3 rows, four ymm accumulators
+    /// each, 128 weight bytes per step, `x` stepping by `x_step`.
+    macro_rules! quads_kernel_256 {
+        ($(#[$doc:meta])* $name:ident, $features:literal, $dot:ident) => {
+            $(#[$doc])*
+            ///
+            /// # Safety
+            ///
+            /// As [`kernel_avx2`], with the CPU features this kernel is compiled for and `w` valid for `kq * 128`
+            /// bytes.
+            #[target_feature(enable = $features)]
+            unsafe fn $name<const R: usize>(
+                kq: usize,
+                x: *const i32,
+                x_step: usize,
+                w: *const i8,
+                c: *mut i32,
+                accumulate: bool,
+                prefetch: *const i8,
+            ) {
+                // SAFETY: as in `kernel_avx512`.
+                unsafe {
+                    let mut acc = load_or_zero_256::<R>(c, accumulate);
+                    let (mut xp, mut wp, mut pf) = (x, w, prefetch);
+                    for _ in 0..kq {
+                        _mm_prefetch::<_MM_HINT_T0>(pf);
+                        for q in 0..4 {
+                            let wv = _mm256_loadu_si256(wp.wrapping_add(32 * q).cast());
+                            for (r, a) in acc.iter_mut().enumerate() {
+                                let xv = _mm256_set1_epi32(_mm_cvtsi128_si32(_mm_loadu_si32(xp.wrapping_add(r).cast())));
+                                a[q] = $dot!(a[q], xv, wv);
+                            }
+                        }
+                        xp = xp.wrapping_add(x_step);
+                        wp = wp.wrapping_add(4 * NR);
+                        pf = pf.wrapping_add(64);
                     }
+                    store_256(c, &acc);
                 }
-                xp = xp.wrapping_add(x_step);
-                wp = wp.wrapping_add(4 * NR);
-                pf = pf.wrapping_add(64);
             }
-            store_256(c, &acc);
-        }
+        };
     }
+
+    /// As `dot_maddubs_512`, on ymm.
+    macro_rules! dot_maddubs_256 {
+        ($acc:expr, $x:expr, $w:expr) => {
+            _mm256_add_epi32($acc, _mm256_madd_epi16(_mm256_maddubs_epi16($x, $w), _mm256_set1_epi16(1)))
+        };
+    }
+
+    /// AVX-VNNI's `vpdpbusd` on ymm.
+    macro_rules! dot_vnni_256 {
+        ($acc:expr, $x:expr, $w:expr) => {
+            _mm256_dpbusd_avx_epi32($acc, $x, $w)
+        };
+    }
+
+    /// What `vpdpbusd` computes, in AVX2 and exactly (the bytes widened to i16, two `vpmaddwd`): the stand-in by
+    /// which this machine's tests run the VNNI kernels' code with any int8 weight in the quads layout.
+    #[cfg(test)]
+    macro_rules! dot_vnni_on_avx2 {
+        ($acc:expr, $x:expr, $w:expr) => {{
+            let (x, w) = ($x, $w);
+            let (x_even, x_odd) = (_mm256_and_si256(x, _mm256_set1_epi16(0x00FF)), _mm256_srli_epi16::<8>(x));
+            let (w_even, w_odd) = (_mm256_srai_epi16::<8>(_mm256_slli_epi16::<8>(w)), _mm256_srai_epi16::<8>(w));
+            _mm256_add_epi32($acc, _mm256_add_epi32(_mm256_madd_epi16(x_even, w_even), _mm256_madd_epi16(x_odd, w_odd)))
+        }};
+    }
+
+    quads_kernel_256!(
+        /// The quads kernel on AVX2: `vpmaddubsw` then `vpmaddwd` by ones.
+        kernel_avx2_u8,
+        "avx2",
+        dot_maddubs_256
+    );
+
+    quads_kernel_256!(
+        /// The quads kernel on AVX-VNNI: one `vpdpbusd` a step and register.
+        kernel_avxvnni,
+        "avx2,avxvnni",
+        dot_vnni_256
+    );
+
+    #[cfg(test)]
+    quads_kernel_256!(
+        /// The AVX-VNNI kernel's code with `vpdpbusd` computed in AVX2.
+        kernel_vnni_on_avx2,
+        "avx2",
+        dot_vnni_on_avx2
+    );
 
     /// # Safety
     ///
@@ -775,6 +963,52 @@ mod x86 {
         let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
             // SAFETY: as for `panel_loop`.
             unsafe { by_rows_512!(kernel_avx512_u8, rr, kq, xb, block, c, acc, pf) }
+        };
+        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
+        unsafe { panel_loop(x, rows, w, j, tile, run) }
+    }
+
+    /// Panel `j`'s i32 products (activations + 128) for all rows, on the AVX-512 VNNI quads kernel.
+    ///
+    /// # Safety
+    ///
+    /// As [`panel_avx512`], with AVX-512 VNNI too.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub(super) unsafe fn panel_avx512_vnni(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
+        let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
+            // SAFETY: as for `panel_loop`.
+            unsafe { by_rows_512!(kernel_avx512_vnni, rr, kq, xb, block, c, acc, pf) }
+        };
+        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
+        unsafe { panel_loop(x, rows, w, j, tile, run) }
+    }
+
+    /// Panel `j`'s i32 products (activations + 128) for all rows, on the AVX-VNNI quads kernel.
+    ///
+    /// # Safety
+    ///
+    /// As [`panel_avx2`], with AVX-VNNI too.
+    #[target_feature(enable = "avx2,avxvnni")]
+    pub(super) unsafe fn panel_avxvnni(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
+        let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
+            // SAFETY: as for `panel_loop`.
+            unsafe { by_slices_256!(kernel_avxvnni, rr, kq, xb, block, c, acc, pf) }
+        };
+        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
+        unsafe { panel_loop(x, rows, w, j, tile, run) }
+    }
+
+    /// [`panel_avxvnni`] with `vpdpbusd` computed in AVX2 (tests).
+    ///
+    /// # Safety
+    ///
+    /// As [`panel_avx2`].
+    #[cfg(test)]
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn panel_vnni_on_avx2(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
+        let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
+            // SAFETY: as for `panel_loop`.
+            unsafe { by_slices_256!(kernel_vnni_on_avx2, rr, kq, xb, block, c, acc, pf) }
         };
         // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
         unsafe { panel_loop(x, rows, w, j, tile, run) }
@@ -884,7 +1118,8 @@ impl DenseI8 {
             }
             None => None,
         };
-        let weights = PackedI8::pack(k, n, |kk, col| w[kk * n + col], &scales, bias.as_deref(), true);
+        let quads = if isa().is_some_and(IsaI8::has_vnni) { Quads::Always } else { Quads::WhereExact };
+        let weights = PackedI8::pack(k, n, |kk, col| w[kk * n + col], &scales, bias.as_deref(), quads);
         let mut output_shape: TVec<usize> = input_shape.into();
         if let Some(last) = output_shape.last_mut() {
             *last = n;
@@ -991,7 +1226,10 @@ mod tests {
     }
 
     fn isas_here() -> Vec<IsaI8> {
-        [IsaI8::Avx512Bw, IsaI8::Avx2, IsaI8::Portable].into_iter().filter(|i| runs_here(*i)).collect()
+        [IsaI8::Avx512Vnni, IsaI8::Avx512Bw, IsaI8::AvxVnni, IsaI8::Avx2, IsaI8::Portable]
+            .into_iter()
+            .filter(|i| runs_here(*i))
+            .collect()
     }
 
     #[test]
@@ -1007,17 +1245,25 @@ mod tests {
             let seven_bit: Vec<i8> = (0..k * n).map(|i| (i * 13 % 127) as i8 - 63).collect();
             let scales: Vec<f32> = (0..n).map(|i| 0.001 + i as f32 * 1e-4).collect();
             let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - 1.0).collect();
-            for (w, quads_allowed, layout) in [
-                (&any, true, if k * n == 1 { Layout::Quads } else { Layout::Pairs }),
-                (&seven_bit, true, Layout::Quads),
-                (&seven_bit, false, Layout::Pairs),
+            for (w, quads, layout) in [
+                (&any, Quads::WhereExact, if k * n == 1 { Layout::Quads } else { Layout::Pairs }),
+                (&any, Quads::Always, Layout::Quads),
+                (&seven_bit, Quads::WhereExact, Layout::Quads),
+                (&seven_bit, Quads::Never, Layout::Pairs),
             ] {
                 for with_bias in [false, true] {
                     let b = with_bias.then_some(bias.as_slice());
-                    let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, b, quads_allowed);
+                    let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, b, quads);
                     assert_eq!(packed.layout, layout, "{rows}x{k}x{n}");
                     let want = reference(&x, rows, k, w, n, &scales, b);
-                    for (isa, threads) in isas_here().into_iter().flat_map(|i| [(i, 1), (i, 3)]) {
+                    // A weight that only VNNI (or plain Rust) can run in quads is refused by the others (a test below).
+                    let runs = |i: &IsaI8| {
+                        packed.exact_on_maddubs
+                            || packed.layout == Layout::Pairs
+                            || i.has_vnni()
+                            || *i == IsaI8::Portable
+                    };
+                    for (isa, threads) in isas_here().into_iter().filter(runs).flat_map(|i| [(i, 1), (i, 3)]) {
                         let mut got = vec![f32::NAN; rows * n];
                         // On a pool of its own, so that 3 threads really share the rows and panels.
                         let executor = if threads == 1 { Executor::SingleThread } else { pool.clone() };
@@ -1054,7 +1300,7 @@ mod tests {
             let x = vec![x_value; rows * k];
             let w = vec![w_value; k * n];
             let scales = vec![1.0f32; n];
-            let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, true);
+            let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, Quads::WhereExact);
             assert_eq!(packed.layout, layout, "w = {w_value}");
             let want = reference(&x, rows, k, &w, n, &scales, None);
             let exact = (w_value as i32 * 3072) as f32 * x_value.signum();
@@ -1077,7 +1323,7 @@ mod tests {
         let x: Vec<f32> = (0..rows * k).map(|i| ((i * 31 % 17) as f32 - 8.0) * 0.1).collect();
         let w: Vec<i8> = (0..k * n).map(|i| ((i * 7 % 19) as i8) - 9).collect();
         let scales = vec![0.02f32; n];
-        let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, true);
+        let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, Quads::WhereExact);
         let gelu = Activation::QuickGelu { alpha_bits: 1.702f32.to_bits() };
         for isa in isas_here() {
             let (mut plain, mut fused) = (vec![0f32; rows * n], vec![0f32; rows * n]);
@@ -1119,14 +1365,66 @@ mod tests {
 
     #[test]
     fn wrong_sizes_and_a_missing_kernel_are_errors() {
-        let packed = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 3], None, true);
+        let packed = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 3], None, Quads::WhereExact);
         let mut out = vec![0f32; 6];
         assert!(matmul_on(IsaI8::Portable, &[0.0; 7], 2, 1e-12, &packed, &mut out, 1, Activation::None).is_err());
         assert!(matmul_on(IsaI8::Portable, &[0.0; 8], 2, 1e-12, &packed, &mut out[..5], 1, Activation::None).is_err());
-        let short_scales = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 2], None, true);
+        let short_scales = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 2], None, Quads::WhereExact);
         assert!(matmul_on(IsaI8::Portable, &[0.0; 8], 2, 1e-12, &short_scales, &mut out, 1, Activation::None).is_err());
         for isa in [IsaI8::Avx512Bw, IsaI8::Avx2].into_iter().filter(|i| !runs_here(*i)) {
             assert!(matmul_on(isa, &[0.0; 8], 2, 1e-12, &packed, &mut out, 1, Activation::None).is_err(), "{isa:?}");
+        }
+    }
+
+    /// The VNNI kernels' code, with `vpdpbusd` computed in AVX2 (this machine has no VNNI): every int8 weight value
+    /// in the quads layout, rows across the slices, k with a tail and across k blocks, n across panels; each panel's
+    /// tile holds Σ (x + 128) · w exactly.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_vnni_kernel_code_takes_any_int8_weight_in_quads_exactly() {
+        if !runs_here(IsaI8::Avx2) {
+            return;
+        }
+        for &(rows, k, n) in &[(1, 4, 1), (11, 65, 33), (50, 768, 96), (4, 2053, 40)] {
+            let x: Vec<f32> = (0..rows * k).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.05).collect();
+            let w: Vec<i8> = (0..k * n).map(|i| (i * 13 % 256) as u8 as i8).collect();
+            let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &vec![1.0; n], None, Quads::Always);
+            assert_eq!(packed.layout, Layout::Quads);
+            let mut q = vec![0i8; rows * k];
+            symmetric_quantize(&x, 1e-12, &mut q);
+            let mut xp = Vec::new();
+            pack_activations(&q, rows, k, Layout::Quads, &mut xp);
+            let mut tile = vec![0i32; rows * NR];
+            for j in 0..n.div_ceil(NR) {
+                // SAFETY: AVX2 checked above; `xp` holds the packed rows of this layout, `tile` rows × NR values.
+                unsafe { x86::panel_vnni_on_avx2(&xp, rows, &packed, j, &mut tile) };
+                for r in 0..rows {
+                    for c in 0..NR.min(n - j * NR) {
+                        let col = j * NR + c;
+                        let want: i32 = (0..k).map(|p| (q[r * k + p] as i32 + 128) * w[p * n + col] as i32).sum();
+                        assert_eq!(tile[r * NR + c], want, "{rows}x{k}x{n} ({r}, {col})");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_weight_packed_for_vnni_is_refused_by_the_kernels_that_would_saturate() {
+        let w = [127i8, 127, 127, 127];
+        let packed = PackedI8::pack(4, 1, |p, _| w[p], &[1.0], None, Quads::Always);
+        assert!(!packed.exact_on_maddubs);
+        let mut out = [0.0f32];
+        for isa in isas_here() {
+            let r = matmul_on(isa, &[1.0; 4], 1, 1e-12, &packed, &mut out, 1, Activation::None);
+            assert_eq!(r.is_ok(), isa.has_vnni() || isa == IsaI8::Portable, "{isa:?}: {r:?}");
+        }
+    }
+
+    #[test]
+    fn every_kernel_here_passes_the_check_a_vnni_kernel_must_pass_before_it_is_used() {
+        for isa in isas_here() {
+            assert!(agrees_with_portable(isa), "{isa:?}");
         }
     }
 }
