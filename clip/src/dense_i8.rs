@@ -47,12 +47,15 @@ const STEP_BLOCK_BYTES: usize = 8192;
 pub const MAX_K: usize = 133_000;
 
 /// The int8 kernels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum IsaI8 {
     /// AVX-512 VNNI: `vpdpbusd` on zmm (four products of unsigned × signed bytes added into each i32, exactly), so
     /// every weight takes the quads layout; the pairs layout, if a weight has it, on the AVX-512BW kernel.
+    #[serde(rename = "avx512-vnni")]
     Avx512Vnni,
     /// `vpmaddwd` on zmm: a 10 × 32 tile in 20 registers.
+    #[serde(rename = "avx512-bw")]
     Avx512Bw,
     /// AVX-VNNI: `vpdpbusd` on ymm, as [`IsaI8::Avx512Vnni`] with the AVX2 tiles.
     AvxVnni,

@@ -72,9 +72,14 @@ pub struct Rewrites {
     #[serde(default)]
     pub agent_int8_matmuls: usize,
     /// Of those, the ones on the unsigned × signed kernel (`vpmaddubsw`: every pair of weights within ±128 together,
-    /// as `model quantize`'s 7-bit weights always are); the others take the i16 kernel.
+    /// as `model quantize`'s 7-bit weights always are; with VNNI, `vpdpbusd` and every weight); the others take the
+    /// i16 kernel.
     #[serde(default)]
     pub agent_int8_matmuls_u8: usize,
+    /// The integer kernel those run on: `avx512-vnni`, `avx512-bw`, `avx-vnni`, `avx2` or `portable` (a VNNI kernel
+    /// only once it computed a test product exactly on this CPU).
+    #[serde(default)]
+    pub agent_int8_kernel: Option<crate::dense_i8::IsaI8>,
 }
 
 /// How [`ClipEncoder::load_with`] builds the plan.
@@ -241,6 +246,7 @@ impl ClipEncoder {
             (rewrites.int8_quantize_fused, rewrites.int8_dequantize_fused) = (fused.quantize, fused.dequantize);
             if !tract_matmul && crate::dense_i8::isa().is_some() {
                 rewrites.agent_int8_matmuls = crate::int8_ops::fuse_dense(&mut proto);
+                rewrites.agent_int8_kernel = crate::dense_i8::isa().filter(|_| rewrites.agent_int8_matmuls > 0);
             }
         }
         // The weights are taken out of the protobuf before tract parses the graph, and turned into tensors one at a

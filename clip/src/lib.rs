@@ -21,6 +21,7 @@ mod preprocess;
 mod quantize;
 mod row_softmax;
 
+pub use dense_i8::IsaI8;
 pub use encoder::{
     configure_threads, l2_normalise, sha256_file, ClipEncoder, EncoderIdentity, LoadOptions, ModelInfo, OpTime,
     Rewrites, TensorInfo,

@@ -47,6 +47,12 @@ fn seven_bit_weights_take_the_unsigned_kernel() {
     if failrag_clip::own_matmul_kernel_available() {
         assert_eq!(m7.info().rewrites.agent_int8_matmuls, summary.quantized);
         assert_eq!(m7.info().rewrites.agent_int8_matmuls_u8, summary.quantized, "every 7-bit weight fits");
+        let kernel = m7.info().rewrites.agent_int8_kernel.expect("the int8 kernel is named");
+        let named = serde_json::to_value(kernel).expect("serializes");
+        assert!(
+            ["avx512-vnni", "avx512-bw", "avx-vnni", "avx2", "portable"].contains(&named.as_str().unwrap_or("")),
+            "{named}"
+        );
     }
     let f32_model = ClipEncoder::load(&fixture_model()).expect("f32");
     let img = image::RgbImage::from_fn(224, 224, |x, y| image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, 90]));
