@@ -940,112 +940,57 @@ mod x86 {
         }};
     }
 
-    /// Panel `j`'s i32 products for all rows, on the AVX-512BW pairs kernel.
-    ///
-    /// # Safety
-    ///
-    /// The CPU must have AVX-512F and BW; `x` is `rows` rows of `w.steps` packed steps of `w`'s layout, `j` a panel
-    /// of `w`, `tile` `rows * NR` values.
-    #[target_feature(enable = "avx512f,avx512bw")]
-    pub(super) unsafe fn panel_avx512(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
-        let run = |kp: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
-            // SAFETY: as for `panel_loop`.
-            unsafe { by_rows_512!(kernel_avx512, rr, kp, xb, block, c, acc, pf) }
+    /// Defines a `panel_*` function: panel `j`'s i32 products for all rows on one kernel, each row block at each k
+    /// block handed to `$by` (`by_rows_512`, or `by_slices_256` for the 3-row AVX2 tiles) by `panel_loop`.
+    macro_rules! panel_fn {
+        ($(#[$doc:meta])* $name:ident, $features:literal, $by:ident, $kernel:ident) => {
+            $(#[$doc])*
+            ///
+            /// # Safety
+            ///
+            /// The CPU must have the features this is compiled for; `x` is `rows` rows of `w.steps` packed steps
+            /// of `w`'s layout, `j` a panel of `w`, `tile` `rows * NR` values.
+            #[target_feature(enable = $features)]
+            pub(super) unsafe fn $name(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
+                let run = |steps: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
+                    // SAFETY: as for `panel_loop`.
+                    unsafe { $by!($kernel, rr, steps, xb, block, c, acc, pf) }
+                };
+                // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
+                unsafe { panel_loop(x, rows, w, j, tile, run) }
+            }
         };
-        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
-        unsafe { panel_loop(x, rows, w, j, tile, run) }
     }
 
-    /// Panel `j`'s i32 products (activations + 128) for all rows, on the AVX-512BW quads kernel.
-    ///
-    /// # Safety
-    ///
-    /// As [`panel_avx512`].
-    #[target_feature(enable = "avx512f,avx512bw")]
-    pub(super) unsafe fn panel_avx512_u8(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
-        let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
-            // SAFETY: as for `panel_loop`.
-            unsafe { by_rows_512!(kernel_avx512_u8, rr, kq, xb, block, c, acc, pf) }
-        };
-        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
-        unsafe { panel_loop(x, rows, w, j, tile, run) }
-    }
-
-    /// Panel `j`'s i32 products (activations + 128) for all rows, on the AVX-512 VNNI quads kernel.
-    ///
-    /// # Safety
-    ///
-    /// As [`panel_avx512`], with AVX-512 VNNI too.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    pub(super) unsafe fn panel_avx512_vnni(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
-        let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
-            // SAFETY: as for `panel_loop`.
-            unsafe { by_rows_512!(kernel_avx512_vnni, rr, kq, xb, block, c, acc, pf) }
-        };
-        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
-        unsafe { panel_loop(x, rows, w, j, tile, run) }
-    }
-
-    /// Panel `j`'s i32 products (activations + 128) for all rows, on the AVX-VNNI quads kernel.
-    ///
-    /// # Safety
-    ///
-    /// As [`panel_avx2`], with AVX-VNNI too.
-    #[target_feature(enable = "avx2,avxvnni")]
-    pub(super) unsafe fn panel_avxvnni(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
-        let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
-            // SAFETY: as for `panel_loop`.
-            unsafe { by_slices_256!(kernel_avxvnni, rr, kq, xb, block, c, acc, pf) }
-        };
-        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
-        unsafe { panel_loop(x, rows, w, j, tile, run) }
-    }
-
-    /// [`panel_avxvnni`] with `vpdpbusd` computed in AVX2 (tests).
-    ///
-    /// # Safety
-    ///
-    /// As [`panel_avx2`].
+    panel_fn!(
+        /// On the AVX-512BW pairs kernel.
+        panel_avx512, "avx512f,avx512bw", by_rows_512, kernel_avx512
+    );
+    panel_fn!(
+        /// On the AVX-512BW quads kernel (activations + 128).
+        panel_avx512_u8, "avx512f,avx512bw", by_rows_512, kernel_avx512_u8
+    );
+    panel_fn!(
+        /// On the AVX-512 VNNI quads kernel (activations + 128).
+        panel_avx512_vnni, "avx512f,avx512bw,avx512vnni", by_rows_512, kernel_avx512_vnni
+    );
+    panel_fn!(
+        /// On the AVX2 pairs kernel, each row block in slices of 3 rows.
+        panel_avx2, "avx2", by_slices_256, kernel_avx2
+    );
+    panel_fn!(
+        /// On the AVX2 quads kernel (activations + 128).
+        panel_avx2_u8, "avx2", by_slices_256, kernel_avx2_u8
+    );
+    panel_fn!(
+        /// On the AVX-VNNI quads kernel (activations + 128).
+        panel_avxvnni, "avx2,avxvnni", by_slices_256, kernel_avxvnni
+    );
     #[cfg(test)]
-    #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn panel_vnni_on_avx2(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
-        let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
-            // SAFETY: as for `panel_loop`.
-            unsafe { by_slices_256!(kernel_vnni_on_avx2, rr, kq, xb, block, c, acc, pf) }
-        };
-        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
-        unsafe { panel_loop(x, rows, w, j, tile, run) }
-    }
-
-    /// Panel `j`'s i32 products for all rows, on the AVX2 pairs kernel: each row block in slices of 3 rows.
-    ///
-    /// # Safety
-    ///
-    /// As [`panel_avx512`], with AVX2 instead of AVX-512.
-    #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn panel_avx2(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
-        let run = |kp: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
-            // SAFETY: as for `panel_loop`.
-            unsafe { by_slices_256!(kernel_avx2, rr, kp, xb, block, c, acc, pf) }
-        };
-        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
-        unsafe { panel_loop(x, rows, w, j, tile, run) }
-    }
-
-    /// Panel `j`'s i32 products (activations + 128) for all rows, on the AVX2 quads kernel.
-    ///
-    /// # Safety
-    ///
-    /// As [`panel_avx2`].
-    #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn panel_avx2_u8(x: &[i32], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
-        let run = |kq: usize, xb: *const i32, rr: usize, block: *const i8, c: *mut i32, acc: bool, pf: *const i8| {
-            // SAFETY: as for `panel_loop`.
-            unsafe { by_slices_256!(kernel_avx2_u8, rr, kq, xb, block, c, acc, pf) }
-        };
-        // SAFETY: this function's contract is `panel_loop`'s; `run` stays within what it is handed.
-        unsafe { panel_loop(x, rows, w, j, tile, run) }
-    }
+    panel_fn!(
+        /// The AVX-VNNI quads kernel's code with `vpdpbusd` computed in AVX2 (tests).
+        panel_vnni_on_avx2, "avx2", by_slices_256, kernel_vnni_on_avx2
+    );
 
     /// The k-block and row-block loops over panel `j`, in steps of `w`'s layout; `run(steps, x block, rows in it,
     /// weight block, tile rows, accumulate, prefetch)` computes one row block at one k block.
