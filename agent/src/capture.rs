@@ -19,6 +19,7 @@
 //! over its byte or window budget.
 
 use crate::channel::{drop_oldest, DropOldestSender};
+use crate::dataset::name_of;
 use anyhow::{bail, Context, Result};
 use failrag_index::CompositionSettings;
 use failrag_ipc::{Status, Verdict};
@@ -215,10 +216,10 @@ impl Store {
             if !cam.is_dir() {
                 continue;
             }
-            let camera = file_name(&cam);
+            let camera = name_of(&cam);
             for w in std::fs::read_dir(&cam)? {
                 let w = w?.path();
-                let key = file_name(&w);
+                let key = name_of(&w);
                 if key.starts_with(".tmp-") {
                     // A window a crash interrupted: never shown, never counted.
                     let _ = std::fs::remove_dir_all(&w);
@@ -307,19 +308,8 @@ impl Store {
                 bail!("no room for a revision within the capture budget");
             }
         }
-        let dir = self.dir.join(camera).join(key);
-        let tmp = dir.join(format!(".tmp-{name}"));
-        let result = (|| -> Result<()> {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(bytes)?;
-            f.sync_data()?;
-            std::fs::rename(&tmp, dir.join(name))?;
-            Ok(())
-        })();
-        if let Err(e) = result {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(e.context(format!("writing {name} of window {camera}/{key}")));
-        }
+        let path = self.dir.join(camera).join(key).join(name);
+        write_file_atomically(&path, bytes).with_context(|| format!("writing {name} of window {camera}/{key}"))?;
         if let Some(e) = self.entries.iter_mut().find(|e| e.camera == camera && e.key == key) {
             e.bytes += size;
         }
@@ -328,8 +318,22 @@ impl Store {
     }
 }
 
-fn file_name(p: &Path) -> String {
-    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+/// Writes `bytes` to `path` so that a reader finds the old file or the whole new one, never part of it: into a
+/// temporary name beside it (`.tmp-<name>.<pid>`), its data synced, then renamed into place; the temporary file is
+/// removed when a step fails. (A whole window is written the same way as a folder, in `write_window`.)
+pub(crate) fn write_file_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "file".into());
+    let tmp = path.with_file_name(format!(".tmp-{name}.{}", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_data()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
 }
 
 fn folder_bytes(dir: &Path) -> u64 {
@@ -539,7 +543,7 @@ pub fn valid_key(key: &str) -> bool {
 /// The keys of a camera's stored windows, newest first, at most `limit`.
 pub fn list(store: &Path, camera: &str, limit: usize) -> Vec<String> {
     let mut keys: Vec<String> = std::fs::read_dir(store.join(camera))
-        .map(|d| d.filter_map(|e| e.ok()).map(|e| file_name(&e.path())).filter(|k| valid_key(k)).collect())
+        .map(|d| d.filter_map(|e| e.ok()).map(|e| name_of(&e.path())).filter(|k| valid_key(k)).collect())
         .unwrap_or_default();
     keys.sort_by(|a, b| b.cmp(a));
     keys.truncate(limit);
@@ -549,6 +553,22 @@ pub fn list(store: &Path, camera: &str, limit: usize) -> Vec<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_file_written_atomically_replaces_the_old_one_whole_and_leaves_no_temporary_name() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("label.json");
+        write_file_atomically(&path, b"first").expect("writes");
+        write_file_atomically(&path, b"second, longer").expect("replaces");
+        assert_eq!(std::fs::read(&path).expect("reads"), b"second, longer");
+        let names: Vec<String> =
+            std::fs::read_dir(dir.path()).expect("dir").map(|e| name_of(&e.expect("entry").path())).collect();
+        assert_eq!(names, ["label.json"]);
+        // A folder that is not there: an error, and nothing written anywhere.
+        let missing = dir.path().join("gone").join("label.json");
+        assert!(write_file_atomically(&missing, b"x").is_err());
+        assert!(!dir.path().join("gone").exists());
+    }
     use failrag_ipc::verdict::VERDICT_SCHEMA_VERSION;
 
     fn meta(camera: &str, id: u64) -> CapturedMeta {

@@ -93,7 +93,8 @@ fn sorted_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(v)
 }
 
-fn name_of(p: &Path) -> String {
+/// The last component of `p` as text (lossy), empty when it has none.
+pub(crate) fn name_of(p: &Path) -> String {
     p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
 }
 

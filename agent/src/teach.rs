@@ -5,7 +5,7 @@
 //! and a running agent takes it over between two windows (its hot replacement). With a dataset folder, the instance
 //! is written into it (or taken out of it) in the dataset layout too, so a later full `index build` agrees.
 
-use crate::capture::StoredWindow;
+use crate::capture::{write_file_atomically, StoredWindow};
 use crate::compose::compose;
 use crate::dataset::{parse_rate, thumbnail_jpeg};
 use crate::embedder::Embedder;
@@ -339,24 +339,14 @@ fn write_dataset_instance(t: &DatasetTarget, record: &EntryRecord, composite: &R
     if t.write_ground_truth {
         let text =
             serde_json::to_string_pretty(&serde_json::from_str::<serde_json::Value>(&record.ground_truth_json)?)?;
-        write_atomic(&t.scenario_dir.join("ground_truth.json"), text.as_bytes())?;
+        let path = t.scenario_dir.join("ground_truth.json");
+        write_file_atomically(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
     }
     let path = t.rate_dir.join(format!("{}.png", record.instance));
     let mut png = Vec::new();
     composite.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
-    write_atomic(&path, &png)?;
+    write_file_atomically(&path, &png).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_file_name(format!(
-        ".{}.tmp-{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("f"),
-        std::process::id()
-    ));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(())
 }
 
 /// Which entry to take out.
