@@ -58,6 +58,16 @@ def agent_runs(agent, model, tensor_path, runs, threads, extra=()):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def int8_kernel(agent, model):
+    """The agent's int8 kernel for a quantized file and how many of its matmuls take the unsigned x signed (quads)
+    layout, from `model info` (so a figure says whether it came from VNNI, AVX-512BW, AVX2 or the portable kernel)."""
+    out = subprocess.run([agent, "model", "info", model], check=True, capture_output=True, text=True,
+                         env={**os.environ, "FAILRAG_LOG": "warn", **AGENT_ENV})
+    rewrites = json.loads(out.stdout).get("rewrites", {})
+    return (rewrites.get("agent_int8_kernel") or "tract",
+            f"{rewrites.get('agent_int8_matmuls_u8', 0)}/{rewrites.get('agent_int8_matmuls', 0)} quads")
+
+
 def ort_session(model, threads):
     import onnxruntime as ort
     opts = ort.SessionOptions()
@@ -118,6 +128,7 @@ def main():
     for path, bits in ((agent_int8, "8"), (agent_int8_w7, "7")):
         subprocess.run([a.agent, "model", "quantize", model, "--output", path, "--weight-bits", bits], check=True,
                        capture_output=True, env={**os.environ, "FAILRAG_LOG": "warn"})
+    kernels = {bits: int8_kernel(a.agent, path) for path, bits in ((agent_int8, "8"), (agent_int8_w7, "7"))}
     from onnxruntime.quantization import QuantType, quantize_dynamic
     quantize_dynamic(model, ort_int8, weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul"])
 
@@ -159,6 +170,8 @@ def main():
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"model: {os.path.basename(model)} ({os.path.getsize(model) / 1e6:.1f} MB, input {side}px) - UNTRAINED weights")
     print(f"machine: {cpu_name()}, {os.cpu_count()} cores; onnxruntime {ort.__version__}; agent kernels: {a.isa}")
+    print(f"agent int8 kernel: 8-bit file {kernels['8'][0]} ({kernels['8'][1]}), 7-bit file {kernels['7'][0]} "
+          f"({kernels['7'][1]})")
     print(f"runs per engine: {len(times['agent_2t'])} in {a.rounds} alternating rounds; medians:")
     for k in times:
         print(f"  {k:13} {med[k]:9.2f} ms")
@@ -190,11 +203,14 @@ def main():
              "agent_int8_tract_mm_2t"),
             (f"{stem}-embed-int8-w7", "agent_int8_w7_2t", "onnxruntime-int8-2t", "ort_int8_2t"),
             (f"{stem}-embed-int8-w7-vs-w8", "agent_int8_w7_2t", "failrag-agent-int8-8bit-weights-2t", "agent_int8_2t")):
-        print(json.dumps({"bench": bench, "isa": a.isa, "ours": round(med[ours], 3), "peer": peer,
+        kernel = kernels["7" if "w7" in ours else "8"][0] if "int8" in ours else None
+        print(json.dumps({"bench": bench, "isa": a.isa, **({"int8_kernel": kernel} if kernel else {}),
+                          "ours": round(med[ours], 3), "peer": peer,
                           "peer_value": round(med[peer_key], 3), "unit": "ms",
                           "ratio": round(med[ours] / med[peer_key], 3)}))
     if a.json_out:
         json.dump({"model": model, "medians_ms": med, "runs": times, "cpu": cpu_name(), "isa": a.isa,
+                   "int8_kernel": {"w8": kernels["8"], "w7": kernels["7"]},
                    "int8_cosine_to_f32": {"w8": agreement, "w7": agreement_w7}}, open(a.json_out, "w"), indent=1)
 
 
