@@ -741,14 +741,19 @@ mod x86 {
         }
     }
 
-    /// [`kernel_avx512`] on AVX2: `R` ≤ 3 rows, four ymm accumulators each; `x` steps by `x_step` (the rows are a
-    /// slice of a packed row block).
+    /// [`kernel_avx512`] on AVX2, on half a panel: `R` ≤ 5 rows × 16 columns, two ymm accumulators a row; `w`
+    /// points at the half's 32 bytes of the first step (steps 64 bytes apart), `c` at its first column of the tile,
+    /// and `x` steps by `x_step` (the rows are a slice of a packed row block). Why half a panel: the 3 × 32 tile this
+    /// replaced needs 12 accumulators, 3 broadcasts, a weight and a product, 17 registers of AVX2's 16, and the
+    /// compiled loop kept one accumulator on the stack, whose store-to-load chain every step bounded the loop; here
+    /// at most 10 + 2 + 1 + 1.
     ///
     /// # Safety
     ///
-    /// As [`kernel_avx512`], with AVX2 instead of AVX-512, and `x` valid for `kp * x_step` reads.
+    /// As [`kernel_avx512`], with AVX2 instead of AVX-512, `x` valid for `kp * x_step` reads, `w` for `kp * 64`
+    /// bytes from the panel's step start, `c` for `R` rows of [`NR`] from the panel's.
     #[target_feature(enable = "avx2")]
-    unsafe fn kernel_avx2<const R: usize>(
+    unsafe fn kernel_avx2_half<const R: usize>(
         kp: usize,
         x: *const i32,
         x_step: usize,
@@ -759,23 +764,58 @@ mod x86 {
     ) {
         // SAFETY: as in `kernel_avx512`.
         unsafe {
-            let mut acc = load_or_zero_256::<R>(c, accumulate);
+            let mut acc = [[_mm256_setzero_si256(); 2]; R];
+            if accumulate {
+                for (r, a) in acc.iter_mut().enumerate() {
+                    for (q, v) in a.iter_mut().enumerate() {
+                        *v = _mm256_loadu_si256(c.add(r * NR + 8 * q).cast());
+                    }
+                }
+            }
             let (mut xp, mut wp, mut pf) = (x, w, prefetch);
             for _ in 0..kp {
                 _mm_prefetch::<_MM_HINT_T0>(pf);
-                for q in 0..4 {
-                    let wv = _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.wrapping_add(16 * q).cast()));
-                    for (r, a) in acc.iter_mut().enumerate() {
-                        let xv = _mm256_set1_epi32(_mm_cvtsi128_si32(_mm_loadu_si32(xp.wrapping_add(r).cast())));
-                        a[q] = _mm256_add_epi32(a[q], _mm256_madd_epi16(xv, wv));
-                    }
+                let w0 = _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.cast()));
+                let w1 = _mm256_cvtepi8_epi16(_mm_loadu_si128(wp.wrapping_add(16).cast()));
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm256_set1_epi32(_mm_cvtsi128_si32(_mm_loadu_si32(xp.wrapping_add(r).cast())));
+                    a[0] = _mm256_add_epi32(a[0], _mm256_madd_epi16(xv, w0));
+                    a[1] = _mm256_add_epi32(a[1], _mm256_madd_epi16(xv, w1));
                 }
                 xp = xp.wrapping_add(x_step);
                 wp = wp.wrapping_add(2 * NR);
                 pf = pf.wrapping_add(64);
             }
-            store_256(c, &acc);
+            for (r, a) in acc.iter().enumerate() {
+                for (q, v) in a.iter().enumerate() {
+                    _mm256_storeu_si256(c.add(r * NR + 8 * q).cast(), *v);
+                }
+            }
         }
+    }
+
+    /// Runs [`kernel_avx2_half`] over a row block of `$rr` rows in slices of at most 5, each slice on both halves of
+    /// the panel (the half's weights 32 bytes in, its tile columns 16 in).
+    macro_rules! by_halves_256 {
+        ($kernel:ident, $rr:expr, $steps:expr, $x:expr, $w:expr, $c:expr, $acc:expr, $pf:expr) => {{
+            let rr: usize = $rr;
+            let mut r = 0;
+            while r < rr {
+                for half in 0..2 {
+                    let (xs, ws, cs) =
+                        ($x.wrapping_add(r), $w.wrapping_add(32 * half), $c.wrapping_add(r * NR + 16 * half));
+                    // Rows r.. of the block: inside it, as the caller's contract says of the whole block.
+                    match rr - r {
+                        1 => $kernel::<1>($steps, xs, rr, ws, cs, $acc, $pf),
+                        2 => $kernel::<2>($steps, xs, rr, ws, cs, $acc, $pf),
+                        3 => $kernel::<3>($steps, xs, rr, ws, cs, $acc, $pf),
+                        4 => $kernel::<4>($steps, xs, rr, ws, cs, $acc, $pf),
+                        _ => $kernel::<5>($steps, xs, rr, ws, cs, $acc, $pf),
+                    }
+                }
+                r += 5;
+            }
+        }};
     }
 
     /// Defines a quads kernel on ymm, as `quads_kernel_512` with AVX2's tiles: `R` ≤ 3 rows, four ymm accumulators
@@ -975,8 +1015,8 @@ mod x86 {
         panel_avx512_vnni, "avx512f,avx512bw,avx512vnni", by_rows_512, kernel_avx512_vnni
     );
     panel_fn!(
-        /// On the AVX2 pairs kernel, each row block in slices of 3 rows.
-        panel_avx2, "avx2", by_slices_256, kernel_avx2
+        /// On the AVX2 pairs kernel, each row block in slices of 5 rows, each slice on both halves of the panel.
+        panel_avx2, "avx2", by_halves_256, kernel_avx2_half
     );
     panel_fn!(
         /// On the AVX2 quads kernel (activations + 128).
