@@ -49,7 +49,7 @@ pub enum ModelCommand {
         #[arg(long, short)]
         output: PathBuf,
         /// Bits of the weights' range: 8 (±127); 7 (±63) lets the agent's int8 kernel use its faster instruction
-        /// on CPUs without VNNI (most industrial PCs), exactly: 0.56-0.79x the pass there, level with onnxruntime's
+        /// on CPUs without VNNI (most industrial PCs), exactly: 0.77-0.79x the pass there, level with onnxruntime's
         /// int8, at ~2.8x the embedding's error (BENCHMARKS.md). On a CPU with VNNI both run on the VNNI kernel.
         /// Check retrieval on your own windows either way.
         #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u8).range(7..=8))]
