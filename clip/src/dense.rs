@@ -352,6 +352,8 @@ fn multiply_packed(
 /// is written).
 fn pack_rows(x: &[f32], rows: usize, k: usize, packed: &mut Vec<f32>) {
     packed.resize(rows * k, 0.0);
+    #[cfg(target_arch = "x86_64")]
+    let (avx512, avx2) = cpu_isas();
     let mut r0 = 0;
     while r0 < rows {
         let rr = MR.min(rows - r0);
@@ -360,12 +362,12 @@ fn pack_rows(x: &[f32], rows: usize, k: usize, packed: &mut Vec<f32>) {
         // The first 16·⌊k/16⌋ steps by AVX-512 gathers, or 8·⌊k/8⌋ by AVX2's (this copy was 3.6 ms of a ViT-B/32
         // pass element by element on a Xeon, 4.4 on Zen 3, on the one thread that runs the pass between matmuls), the
         // rest one by one.
+        // (The gathers' i32 indices bound rr × k; the shuffles have no such bound.)
         #[cfg(target_arch = "x86_64")]
-        let (avx512, avx2) = cpu_isas();
         let done = if avx512 && k * rr < i32::MAX as usize {
             // SAFETY: AVX-512F is present; both slices hold rr × k values (the function reads and writes no others).
             unsafe { x86::transpose_block(src, block, rr, k) }
-        } else if avx2 && k * rr < i32::MAX as usize {
+        } else if avx2 {
             // SAFETY: as above, with AVX2.
             unsafe { x86::transpose_block_avx2(src, block, rr, k) }
         } else {

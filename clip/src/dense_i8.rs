@@ -82,14 +82,17 @@ pub fn isa() -> Option<IsaI8> {
     static CHOSEN: std::sync::OnceLock<Option<IsaI8>> = std::sync::OnceLock::new();
     *CHOSEN.get_or_init(|| {
         let usable = |isa: IsaI8| {
-            let ok = runs_here(isa) && (!isa.has_vnni() || agrees_with_portable(isa));
-            if runs_here(isa) && !ok {
-                tracing::warn!(
-                    ?isa,
-                    "the int8 VNNI kernel disagreed with the portable one on a test product; not using it"
-                );
-            }
-            ok
+            runs_here(isa)
+                && (!isa.has_vnni() || {
+                    let agrees = agrees_with_portable(isa);
+                    if !agrees {
+                        tracing::warn!(
+                            ?isa,
+                            "the int8 VNNI kernel disagreed with the portable one on a test product; not using it"
+                        );
+                    }
+                    agrees
+                })
         };
         match crate::dense::requested_isa().as_deref() {
             Some("portable") => Some(IsaI8::Portable),
@@ -338,8 +341,8 @@ fn multiply(
 ) {
     q.resize(x.len(), 0);
     // Outside the portable kernel (the only one off x86-64) the steps around the kernel are compiled for AVX2: the
-    // AVX2 and AVX-512BW kernels run only where `runs_here` found their instruction set, and a CPU with AVX-512BW has
-    // AVX2; 8 lanes where the baseline build has SSE2's 4. They were a fifth of the int8 pass on one thread.
+    // SIMD kernels run only where `runs_here` found their instruction set, and each of those CPUs has AVX2 (AVX-512BW
+    // implies it, AVX-VNNI is checked with it); 8 lanes where the baseline build has SSE2's 4. They were a fifth of the int8 pass on one thread.
     let portable = isa == IsaI8::Portable;
     // SAFETY: AVX2 is on this CPU when the kernel is not the portable one (above).
     #[cfg(target_arch = "x86_64")]

@@ -402,19 +402,14 @@ pub struct SymmetricQuantizeI8 {
 
 /// One pass for the largest magnitude, one for the quantization (the arithmetic of the ONNX nodes it replaces).
 pub fn symmetric_quantize(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
-    symmetric_quantize_inline(x, eps, out)
-}
-
-/// [`symmetric_quantize`]'s body, for callers that compile it for a wider instruction set (the same arithmetic:
-/// maxima and one division per value, nothing reassociated).
-#[inline(always)]
-pub(crate) fn symmetric_quantize_inline(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
     let scale = symmetric_scale_inline(x, eps);
     quantize_with_inline(x, scale, out);
     scale
 }
 
-/// The scale of [`symmetric_quantize`]: the largest magnitude of `x` (at least `eps`) over 127, NaN if `x` holds a
+/// The scale of [`symmetric_quantize`] (its two steps are inlined where callers compile them for a wider
+/// instruction set, dense_i8.rs: the same arithmetic, maxima and one division per value, nothing reassociated): the
+/// largest magnitude of `x` (at least `eps`) over 127, NaN if `x` holds a
 /// NaN, infinite if it holds an infinity.
 #[inline(always)]
 pub(crate) fn symmetric_scale_inline(x: &[f32], eps: f32) -> f32 {

@@ -44,7 +44,7 @@ pub fn metadata_value(weight_bits: u8) -> String {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct QuantizeOptions {
     /// 8 (the default): weights within ±127. 7: within ±63, which lets the agent's int8 kernel use `vpmaddubsw` on
-    /// CPUs without VNNI (most industrial PCs), exactly, with 1.4× fewer instructions per product (0.58–0.79×
+    /// CPUs without VNNI (most industrial PCs), exactly, with fewer instructions per product (0.77–0.79×
     /// the ViT-B/32 pass on the CPUs of BENCHMARKS.md), at about 2.8× the embedding's error. Activations are 8-bit either way.
     pub weight_bits: u8,
 }
