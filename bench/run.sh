@@ -21,7 +21,7 @@ search="$CARGO_TARGET_DIR/debug/examples/search_bench"
 cargo build -q -p failrag-ipc --example frame_transport $([ $profile = release ] && echo --release)
 transport="$CARGO_TARGET_DIR/$profile/examples/frame_transport"
 # The compositor's resize against `image`'s, in the same profile.
-cargo build -q -p failrag-agent --example compose_bench $([ $profile = release ] && echo --release)
+cargo build -q -p failrag-method --example compose_bench $([ $profile = release ] && echo --release)
 compose="$CARGO_TARGET_DIR/$profile/examples/compose_bench"
 # The peers (onnxruntime, faiss-cpu, numpy), the model generator (onnx) and the latency bench's frame writer (Pillow)
 # come from PyPI.

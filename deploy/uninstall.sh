@@ -8,6 +8,7 @@ if [ -z "$DESTDIR" ] && [ -d /run/systemd/system ]; then
   systemctl disable --now failrag-serve.service failrag-agent.service 'failrag-camera-bridge@*.service' 2>/dev/null || true
 fi
 rm -f "$DESTDIR/usr/local/bin/failrag-agent" "$DESTDIR/usr/local/bin/failrag-camera-bridge" \
+      "$DESTDIR/usr/local/bin/failrag-watch" "$DESTDIR/usr/local/bin/failrag-watch.prev" \
       "$DESTDIR/usr/local/bin/failrag-agent.prev" "$DESTDIR/usr/local/bin/failrag-camera-bridge.prev" \
       "$DESTDIR/etc/systemd/system/failrag-agent.service" "$DESTDIR/etc/systemd/system/failrag-camera-bridge@.service" \
       "$DESTDIR/etc/systemd/system/failrag-serve.service"

@@ -1,7 +1,7 @@
 //! `failrag-agent config check | example`.
 
 use anyhow::Result;
-use failrag_agent::config::AgentConfig;
+use failrag_method::config::AgentConfig;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Subcommand, Debug)]

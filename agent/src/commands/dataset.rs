@@ -1,7 +1,7 @@
 //! `failrag-agent dataset synth`: the synthetic robot-cell dataset.
 
 use anyhow::{Context, Result};
-use failrag_agent::synth::{self, SynthOptions};
+use failrag_tools::synth::{self, SynthOptions};
 use std::path::PathBuf;
 
 #[derive(clap::Subcommand, Debug)]

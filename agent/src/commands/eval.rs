@@ -1,13 +1,13 @@
 //! `failrag-agent eval`: how well retrieval identifies the failures of a labelled dataset.
 
 use anyhow::{Context, Result};
-use failrag_agent::dataset::Dataset;
-use failrag_agent::embedder::load_encoder;
-use failrag_agent::eval::{self, EvalOptions};
-use failrag_agent::eval_vlm::VlmEval;
-use failrag_agent::retrieve::RetrievalMode;
 use failrag_clip::LoadOptions;
 use failrag_index::Metric;
+use failrag_method::embedder::load_encoder;
+use failrag_method::retrieve::RetrievalMode;
+use failrag_tools::dataset::Dataset;
+use failrag_tools::eval::vlm::VlmEval;
+use failrag_tools::eval::{self, EvalOptions};
 use failrag_vlm::client::{OllamaClient, Timeouts};
 use failrag_vlm::secret::Secret;
 use std::path::PathBuf;
@@ -146,7 +146,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             .map_err(|e| anyhow::anyhow!("--vlm: {e}"))?;
             let v = VlmEval { client, model: model.clone(), k: args.vlm_k.max(1), timeout };
             let bar = super::progress_bar(0, "asking the VLM");
-            let summary = failrag_agent::eval_vlm::compare(&dataset, &result, &v, &args.out, |done, total| {
+            let summary = failrag_tools::eval::vlm::compare(&dataset, &result, &v, &args.out, |done, total| {
                 bar.set_length(total as u64);
                 bar.set_position(done as u64);
             })?;
@@ -155,7 +155,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         _ => None,
     };
-    let report = failrag_agent::eval_report::write(&result, vlm.as_ref(), &identity.name, is_untrained, &args.out)?;
+    let report = failrag_tools::eval::report::write(&result, vlm.as_ref(), &identity.name, is_untrained, &args.out)?;
     let untrained = if is_untrained { " (UNTRAINED model: a baseline, not CLIP)" } else { "" };
     println!(
         "{}: {} held-out instances against {} references, model {}{untrained}; {} embedded, {} from the cache",

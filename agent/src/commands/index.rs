@@ -1,15 +1,15 @@
 //! `failrag-agent index build | add | remove | inspect | verify | query | separability`: the `.fidx` embedding index.
 
 use anyhow::{bail, Context, Result};
-use failrag_agent::analysis;
-use failrag_agent::capture::StoredWindow;
-use failrag_agent::compose::compose;
-use failrag_agent::config::AgentConfig;
-use failrag_agent::dataset::{build_index, Dataset};
-use failrag_agent::embedder::load_encoder;
-use failrag_agent::teach::{self, Addition, Selector, Source};
+use failrag_agent::operator::capture::StoredWindow;
+use failrag_agent::operator::teach::{self, Addition, Selector, Source};
 use failrag_clip::LoadOptions;
 use failrag_index::Index;
+use failrag_method::compose::compose;
+use failrag_method::config::AgentConfig;
+use failrag_method::embedder::load_encoder;
+use failrag_tools::analysis;
+use failrag_tools::dataset::{build_index, Dataset};
 use failrag_vlm::AnswerTemplate;
 use std::collections::BTreeMap;
 use std::path::PathBuf;

@@ -1,10 +1,10 @@
 //! `failrag-agent model info | embed | fetch | quantize | bench`: the CLIP image encoder.
 
 use anyhow::{bail, Context, Result};
-use failrag_agent::config::AgentConfig;
-use failrag_agent::embedder::load_encoder;
-use failrag_agent::fetch;
 use failrag_clip::{ClipEncoder, LoadOptions};
+use failrag_method::config::AgentConfig;
+use failrag_method::embedder::load_encoder;
+use failrag_tools::fetch;
 use std::path::PathBuf;
 use std::time::Instant;
 

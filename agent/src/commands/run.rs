@@ -3,13 +3,13 @@
 //! signal.
 
 use anyhow::{Context, Result};
-use failrag_agent::config::AgentConfig;
-use failrag_agent::embedder::load_encoder;
+use failrag_agent::pipeline::reload::{IndexReloader, IndexSlot};
 use failrag_agent::pipeline::{self, CameraPipeline};
-use failrag_agent::preflight::{self, answer_template, composition_for};
-use failrag_agent::reload::{IndexReloader, IndexSlot};
 use failrag_clip::LoadOptions;
 use failrag_index::Index;
+use failrag_method::config::AgentConfig;
+use failrag_method::embedder::load_encoder;
+use failrag_method::preflight::{self, answer_template, composition_for};
 use failrag_process::sd_notify;
 use failrag_vlm::host::{self, HostSummary, VlmHost};
 use std::path::PathBuf;
@@ -27,7 +27,7 @@ pub struct RunArgs {
 
 /// With a frame-by-frame camera, times one embedding here and refuses a config the encoder cannot keep up with.
 fn check_encoder_time(cfg: &AgentConfig, embedder: &failrag_clip::ClipEncoder, index: &Index) -> Result<()> {
-    let cameras: Vec<(String, f32, u32, failrag_agent::retrieve::RetrievalMode)> = cfg
+    let cameras: Vec<(String, f32, u32, failrag_method::retrieve::RetrievalMode)> = cfg
         .cameras
         .iter()
         .map(|c| {
@@ -93,7 +93,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let (capture_sink, capture_writer) = match &cfg.capture {
         Some(c) => {
             let policies = cfg.cameras.iter().map(|cam| (cam.name.clone(), cam.capture)).collect();
-            let (sink, writer) = failrag_agent::capture::start(c, policies)
+            let (sink, writer) = failrag_agent::operator::capture::start(c, policies)
                 .with_context(|| format!("{}: section [capture]", config_path.display()))?;
             (Some(sink), Some(writer))
         }
@@ -150,7 +150,7 @@ fn supervise(
     cfg: &AgentConfig,
     pipelines: &[CameraPipeline],
     host: Option<&VlmHost>,
-    capture: Option<&failrag_agent::capture::CaptureCounters>,
+    capture: Option<&failrag_agent::operator::capture::CaptureCounters>,
     reloader: &mut IndexReloader,
     (stop, reload): (&std::sync::atomic::AtomicBool, &std::sync::atomic::AtomicBool),
 ) {
@@ -211,7 +211,7 @@ fn supervise(
     }
 }
 
-fn log_capture(c: &failrag_agent::capture::CaptureCounters) {
+fn log_capture(c: &failrag_agent::operator::capture::CaptureCounters) {
     let r = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
     tracing::info!(
         windows = r(&c.windows),

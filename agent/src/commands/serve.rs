@@ -1,7 +1,7 @@
-//! `failrag-agent serve`: the local review page (see `failrag_agent::serve`).
+//! `failrag-agent serve`: the local review page (see `failrag_agent::operator::serve`).
 
 use anyhow::Result;
-use failrag_agent::serve::{self, ServeOptions};
+use failrag_agent::operator::serve::{self, ServeOptions};
 use failrag_vlm::secret::Secret;
 use std::net::SocketAddr;
 use std::path::PathBuf;

@@ -37,6 +37,7 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
     for f in [
         "usr/local/bin/failrag-agent",
         "usr/local/bin/failrag-camera-bridge",
+        "usr/local/bin/failrag-watch",
         "etc/systemd/system/failrag-agent.service",
         "etc/systemd/system/failrag-camera-bridge@.service",
         "etc/systemd/system/failrag-serve.service",
@@ -78,6 +79,7 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
         .expect("runs");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(!root.join("usr/local/bin/failrag-agent").exists());
+    assert!(!root.join("usr/local/bin/failrag-watch").exists());
     assert!(!root.join("etc/systemd/system/failrag-agent.service").exists());
     assert!(!root.join("etc/systemd/system/failrag-serve.service").exists());
     assert!(cfg.is_file() && root.join("var/lib/failrag/index/cell.fidx").is_file());

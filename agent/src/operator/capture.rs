@@ -1,0 +1,661 @@
+//! The capture store: recent windows kept on disk for review (`failrag-agent serve`) and for teaching the agent a
+//! new failure (`failrag-agent index add --window`).
+//!
+//! ```text
+//! <capture dir>/
+//!   <camera>/
+//!     <window key>/        key = <start wall time, ms since 1970, 13 digits>-<window id>: names sort by time
+//!       window.json        camera, operation, rate, window id, frames, composition, model and index identity
+//!       composite.png      the composed time-sequence image the encoder saw (lossless)
+//!       frame-00.jpg …     each frame, longest side at most FRAME_SIDE
+//!       verdict-1.json …   every revision's body, as published
+//!     .tmp-<key>/          a window being written; renamed into place when complete, removed at start
+//! ```
+//!
+//! One thread writes for every camera, fed by a drop-oldest channel: a slow or full disk drops captures (counted,
+//! logged once per change of state), never frames or verdicts. A window is written into a `.tmp-` folder and renamed
+//! when whole, a revision into a temporary file renamed over its name: after a crash a window is there whole or not
+//! at all. Files are encoded in memory first, so the oldest windows are evicted *before* a write would take the store
+//! over its byte or window budget.
+
+use anyhow::{bail, Context, Result};
+use failrag_index::CompositionSettings;
+use failrag_ipc::{Status, Verdict};
+use failrag_method::channel::{drop_oldest, DropOldestSender};
+use failrag_method::config::{CaptureConfig, CapturePolicy};
+use failrag_method::files::{name_of, write_file_atomically};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, VecDeque};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+/// Longest side of a stored frame (enough for the encoder's 224 px input from a 16:9 frame's short side).
+pub const FRAME_SIDE: u32 = 480;
+/// JPEG quality of stored frames.
+const FRAME_JPEG_QUALITY: u8 = 85;
+/// Windows held in memory until their final revision, when only not-normal ones are kept.
+const MAX_PENDING: usize = 32;
+
+/// What `window.json` holds: everything `index add --window` needs besides the images.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CapturedMeta {
+    pub camera: String,
+    pub operation: String,
+    pub rate_hz: f32,
+    pub window_id: u64,
+    pub start_wall_ns: u64,
+    pub end_wall_ns: u64,
+    /// Per frame: its bridge sequence number and capture time.
+    pub frames: Vec<CapturedFrame>,
+    /// How the composite was tiled (`index add` refuses an index that composes this operation otherwise).
+    pub composition: CompositionSettings,
+    pub model_sha256: String,
+    pub index_content_id: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CapturedFrame {
+    pub sequence: u64,
+    pub capture_wall_ns: u64,
+}
+
+/// A window's images and identity, sent by the retriever.
+pub struct WindowCapture {
+    pub meta: CapturedMeta,
+    pub composite: image::RgbImage,
+    pub frames: Vec<Arc<image::RgbImage>>,
+}
+
+pub enum CaptureEvent {
+    Window(Box<WindowCapture>),
+    /// A revision as published (the publisher sends every one).
+    Revision(Box<Verdict>),
+}
+
+/// The store's counters (logged with the pipeline counters).
+#[derive(Debug, Default)]
+pub struct CaptureCounters {
+    pub windows_written: AtomicU64,
+    pub revisions_written: AtomicU64,
+    /// Windows or revisions a write failed for (a full or failing disk).
+    pub failed: AtomicU64,
+    pub evicted: AtomicU64,
+    /// Events dropped because the writer fell behind (the channel's drop-oldest count).
+    pub dropped: Arc<AtomicU64>,
+    pub bytes: AtomicU64,
+    pub windows: AtomicU64,
+}
+
+/// The sending side the pipelines hold.
+pub struct CaptureSink {
+    tx: DropOldestSender<CaptureEvent>,
+    policies: BTreeMap<String, CapturePolicy>,
+}
+
+impl CaptureSink {
+    /// Whether `camera`'s windows are captured at all.
+    pub fn wants(&self, camera: &str) -> bool {
+        self.policies.get(camera).is_some_and(|p| *p != CapturePolicy::None)
+    }
+
+    /// Queues an event; never blocks (the oldest queued event is dropped when the writer is behind).
+    pub fn send(&self, event: CaptureEvent) {
+        self.tx.send(event);
+    }
+}
+
+/// The writer thread and its counters.
+pub struct CaptureWriter {
+    pub counters: Arc<CaptureCounters>,
+    pub handle: std::thread::JoinHandle<()>,
+}
+
+/// Opens the store (removing half-written windows of a crash, counting what is there) and starts its writer. The
+/// writer returns when every [`CaptureSink`] clone is dropped.
+pub fn start(
+    config: &CaptureConfig,
+    policies: BTreeMap<String, CapturePolicy>,
+) -> Result<(Arc<CaptureSink>, CaptureWriter)> {
+    let store = Store::open(&config.dir, config.max_bytes(), config.max_windows)?;
+    let (tx, rx, dropped) = drop_oldest::<CaptureEvent>(16);
+    let counters = Arc::new(CaptureCounters { dropped, ..Default::default() });
+    store.publish_counts(&counters);
+    tracing::info!(dir = %config.dir.display(), windows = store.entries.len(), bytes = store.bytes,
+        max_bytes = store.max_bytes, max_windows = store.max_windows, "capture store opened");
+    let c = Arc::clone(&counters);
+    let policies_w = policies.clone();
+    let handle = std::thread::Builder::new()
+        .name("capture".into())
+        .spawn(move || {
+            let mut writer = Writer { store, policies: policies_w, pending: VecDeque::new(), failing: None };
+            for event in rx.iter() {
+                writer.handle(event, &c);
+            }
+        })
+        .context("spawning the capture thread")?;
+    Ok((Arc::new(CaptureSink { tx, policies }), CaptureWriter { counters, handle }))
+}
+
+/// A window's folder name: sorts by start time, unique per camera.
+pub fn window_key(start_wall_ns: u64, window_id: u64) -> String {
+    format!("{:013}-{window_id}", start_wall_ns / 1_000_000)
+}
+
+struct Entry {
+    camera: String,
+    key: String,
+    bytes: u64,
+}
+
+/// The folder and its accounting. Every byte the store writes is counted before it is written.
+struct Store {
+    dir: PathBuf,
+    max_bytes: u64,
+    max_windows: usize,
+    /// Oldest first.
+    entries: VecDeque<Entry>,
+    bytes: u64,
+}
+
+impl Store {
+    fn open(dir: &Path, max_bytes: u64, max_windows: usize) -> Result<Self> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating the capture folder {}", dir.display()))?;
+        let mut found: Vec<Entry> = Vec::new();
+        for cam in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+            let cam = cam?.path();
+            if !cam.is_dir() {
+                continue;
+            }
+            let camera = name_of(&cam);
+            for w in std::fs::read_dir(&cam)? {
+                let w = w?.path();
+                let key = name_of(&w);
+                if key.starts_with(".tmp-") {
+                    // A window a crash interrupted: never shown, never counted.
+                    let _ = std::fs::remove_dir_all(&w);
+                    continue;
+                }
+                if w.is_dir() {
+                    found.push(Entry { camera: camera.clone(), bytes: folder_bytes(&w), key });
+                }
+            }
+        }
+        found.sort_by(|a, b| a.key.cmp(&b.key).then_with(|| a.camera.cmp(&b.camera)));
+        let bytes = found.iter().map(|e| e.bytes).sum();
+        let mut store = Self { dir: dir.to_path_buf(), max_bytes, max_windows, entries: found.into(), bytes };
+        // A smaller budget than last run's: trim now.
+        store.make_room(0, 0);
+        Ok(store)
+    }
+
+    fn publish_counts(&self, c: &CaptureCounters) {
+        c.bytes.store(self.bytes, Ordering::Relaxed);
+        c.windows.store(self.entries.len() as u64, Ordering::Relaxed);
+    }
+
+    /// Evicts the oldest windows until `extra_bytes` more (and `extra_windows` more windows) fit the budget; returns
+    /// how many went.
+    fn make_room(&mut self, extra_bytes: u64, extra_windows: usize) -> u64 {
+        let mut evicted = 0;
+        while (self.bytes + extra_bytes > self.max_bytes || self.entries.len() + extra_windows > self.max_windows)
+            && !self.entries.is_empty()
+        {
+            let Some(old) = self.entries.pop_front() else { break };
+            let path = self.dir.join(&old.camera).join(&old.key);
+            if let Err(e) = std::fs::remove_dir_all(&path) {
+                if e.kind() != std::io::ErrorKind::NotFound {
+                    tracing::warn!(path = %path.display(), error = %e, "could not evict a captured window");
+                }
+            }
+            self.bytes = self.bytes.saturating_sub(old.bytes);
+            evicted += 1;
+        }
+        evicted
+    }
+
+    /// Writes a whole window atomically. `files` are (name, bytes).
+    fn write_window(&mut self, camera: &str, key: &str, files: &[(String, Vec<u8>)]) -> Result<u64> {
+        let size: u64 = files.iter().map(|(_, b)| b.len() as u64).sum();
+        if size > self.max_bytes {
+            bail!("a window of {size} bytes is larger than the whole capture budget");
+        }
+        let evicted = self.make_room(size, 1);
+        let cam_dir = self.dir.join(camera);
+        std::fs::create_dir_all(&cam_dir).with_context(|| format!("creating {}", cam_dir.display()))?;
+        let tmp = cam_dir.join(format!(".tmp-{key}"));
+        let result = (|| -> Result<()> {
+            let _ = std::fs::remove_dir_all(&tmp);
+            std::fs::create_dir(&tmp)?;
+            for (name, bytes) in files {
+                let mut f = std::fs::File::create(tmp.join(name))?;
+                f.write_all(bytes)?;
+                f.sync_data()?;
+            }
+            std::fs::rename(&tmp, cam_dir.join(key))?;
+            Ok(())
+        })();
+        if let Err(e) = result {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e.context(format!("writing window {camera}/{key}")));
+        }
+        self.entries.push_back(Entry { camera: camera.to_string(), key: key.to_string(), bytes: size });
+        self.bytes += size;
+        Ok(evicted)
+    }
+
+    /// Adds one file to a stored window atomically (temporary name, renamed); `false` if the window was evicted.
+    fn add_file(&mut self, camera: &str, key: &str, name: &str, bytes: &[u8]) -> Result<bool> {
+        let Some(pos) = self.entries.iter().position(|e| e.camera == camera && e.key == key) else { return Ok(false) };
+        let size = bytes.len() as u64;
+        if self.bytes + size > self.max_bytes {
+            // Room for a revision is made from other windows, never from the one it belongs to.
+            let entry = self.entries.remove(pos).map(|e| (e.camera, e.key, e.bytes));
+            self.make_room(size, 0);
+            if let Some((camera, key, b)) = entry {
+                self.entries.push_back(Entry { camera, key, bytes: b });
+            }
+            if self.bytes + size > self.max_bytes {
+                bail!("no room for a revision within the capture budget");
+            }
+        }
+        let path = self.dir.join(camera).join(key).join(name);
+        write_file_atomically(&path, bytes).with_context(|| format!("writing {name} of window {camera}/{key}"))?;
+        if let Some(e) = self.entries.iter_mut().find(|e| e.camera == camera && e.key == key) {
+            e.bytes += size;
+        }
+        self.bytes += size;
+        Ok(true)
+    }
+}
+
+fn folder_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .map(|d| d.filter_map(|e| e.ok()?.metadata().ok()).filter(|m| m.is_file()).map(|m| m.len()).sum())
+        .unwrap_or(0)
+}
+
+/// A window waiting for its revisions.
+struct Pending {
+    window: Box<WindowCapture>,
+    key: String,
+    revisions: Vec<Verdict>,
+    written: bool,
+}
+
+struct Writer {
+    store: Store,
+    policies: BTreeMap<String, CapturePolicy>,
+    pending: VecDeque<Pending>,
+    /// Why writes fail, while they do (logged once per change of state).
+    failing: Option<String>,
+}
+
+impl Writer {
+    fn handle(&mut self, event: CaptureEvent, c: &CaptureCounters) {
+        match event {
+            CaptureEvent::Window(window) => {
+                let key = window_key(window.meta.start_wall_ns, window.meta.window_id);
+                if self.pending.len() >= MAX_PENDING {
+                    // Windows whose final revision never came (the VLM stage lost them): let them go.
+                    self.pending.pop_front();
+                }
+                self.pending.push_back(Pending { window, key, revisions: Vec::new(), written: false });
+            }
+            CaptureEvent::Revision(verdict) => {
+                let Some(pos) = self.pending.iter().position(|p| {
+                    p.window.meta.camera == verdict.camera && p.window.meta.window_id == verdict.window_id
+                }) else {
+                    return;
+                };
+                let policy = self.policies.get(&verdict.camera).copied().unwrap_or(CapturePolicy::None);
+                let is_final = verdict.is_final;
+                let result = self.revision(pos, *verdict, policy, c);
+                self.note(result, c);
+                if is_final {
+                    self.pending.remove(pos);
+                }
+                self.store.publish_counts(c);
+            }
+        }
+    }
+
+    fn revision(&mut self, pos: usize, verdict: Verdict, policy: CapturePolicy, c: &CaptureCounters) -> Result<()> {
+        let p = &mut self.pending[pos];
+        let name = format!("verdict-{}.json", verdict.revision);
+        let body = verdict.to_body().map_err(anyhow::Error::msg)?;
+        p.revisions.push(verdict);
+        if p.written {
+            let (camera, key) = (p.window.meta.camera.clone(), p.key.clone());
+            if self.store.add_file(&camera, &key, &name, &body)? {
+                c.revisions_written.fetch_add(1, Ordering::Relaxed);
+            }
+            return Ok(());
+        }
+        let keep = match policy {
+            CapturePolicy::All => true,
+            CapturePolicy::NotNormal => p.revisions.iter().any(|v| v.overall_status != Status::Normal),
+            CapturePolicy::None => false,
+        };
+        if !keep {
+            return Ok(());
+        }
+        let files = window_files(&p.window, &p.revisions)?;
+        let (camera, key) = (p.window.meta.camera.clone(), p.key.clone());
+        // Marked written first: a failed write is not retried with the next revision (that one would be lost too).
+        p.written = true;
+        let evicted = self.store.write_window(&camera, &key, &files)?;
+        c.evicted.fetch_add(evicted, Ordering::Relaxed);
+        c.windows_written.fetch_add(1, Ordering::Relaxed);
+        c.revisions_written.fetch_add(self.pending[pos].revisions.len() as u64, Ordering::Relaxed);
+        Ok(())
+    }
+
+    fn note(&mut self, result: Result<()>, c: &CaptureCounters) {
+        match (result, &self.failing) {
+            (Ok(()), None) => {}
+            (Ok(()), Some(_)) => {
+                tracing::info!(
+                    failed = c.failed.load(Ordering::Relaxed),
+                    "{}",
+                    failrag_process::log_events::CAPTURE_RECOVERED
+                );
+                self.failing = None;
+            }
+            (Err(e), seen) => {
+                c.failed.fetch_add(1, Ordering::Relaxed);
+                let why = format!("{e:#}");
+                if seen.is_none() {
+                    tracing::warn!(error = %why, "{}", failrag_process::log_events::CAPTURE_FAILING);
+                    self.failing = Some(why);
+                }
+            }
+        }
+    }
+}
+
+/// The files of a window: meta, composite, frames and the revisions so far, encoded.
+fn window_files(w: &WindowCapture, revisions: &[Verdict]) -> Result<Vec<(String, Vec<u8>)>> {
+    let mut files = vec![("window.json".to_string(), serde_json::to_vec_pretty(&w.meta)?)];
+    let mut png = Vec::new();
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut png,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Adaptive,
+    )
+    .write_image(w.composite.as_raw(), w.composite.width(), w.composite.height(), image::ExtendedColorType::Rgb8)
+    .context("encoding the composite")?;
+    files.push(("composite.png".into(), png));
+    for (i, frame) in w.frames.iter().enumerate() {
+        let small = shrink(frame, FRAME_SIDE);
+        let jpeg = failrag_method::files::encode_jpeg(small.as_ref().unwrap_or(frame), FRAME_JPEG_QUALITY)
+            .context("encoding a frame")?;
+        files.push((format!("frame-{i:02}.jpg"), jpeg));
+    }
+    for v in revisions {
+        files.push((format!("verdict-{}.json", v.revision), v.to_body().map_err(anyhow::Error::msg)?));
+    }
+    Ok(files)
+}
+
+use image::ImageEncoder;
+
+/// `img` scaled so its longest side is at most `side`, or `None` when it already is.
+fn shrink(img: &image::RgbImage, side: u32) -> Option<image::RgbImage> {
+    let (w, h) = img.dimensions();
+    if w.max(h) <= side {
+        return None;
+    }
+    let scale = side as f64 / w.max(h) as f64;
+    let (nw, nh) = (((w as f64 * scale).round() as u32).max(1), ((h as f64 * scale).round() as u32).max(1));
+    Some(image::imageops::resize(img, nw, nh, image::imageops::FilterType::Triangle))
+}
+
+/// One stored window, read back (by `serve` and `index add --window`).
+#[derive(Debug, Clone)]
+pub struct StoredWindow {
+    pub dir: PathBuf,
+    pub key: String,
+    pub meta: CapturedMeta,
+    /// Revisions in order.
+    pub revisions: Vec<Verdict>,
+}
+
+impl StoredWindow {
+    /// Reads `<store>/<camera>/<key>`.
+    pub fn read(store: &Path, camera: &str, key: &str) -> Result<Self> {
+        failrag_ipc::names::validate_camera_id(camera).map_err(anyhow::Error::msg)?;
+        if !valid_key(key) {
+            bail!("{key:?} is not a captured window's name (like 1765895412345-17)");
+        }
+        let dir = store.join(camera).join(key);
+        let meta: CapturedMeta = serde_json::from_slice(
+            &std::fs::read(dir.join("window.json"))
+                .with_context(|| format!("window {camera}/{key} is not in the capture store {}", store.display()))?,
+        )
+        .with_context(|| format!("{}/window.json", dir.display()))?;
+        let mut revisions = Vec::new();
+        for r in 1..=8u32 {
+            match std::fs::read(dir.join(format!("verdict-{r}.json"))) {
+                Ok(b) => {
+                    revisions.push(serde_json::from_slice(&b).with_context(|| format!("verdict-{r}.json of {key}"))?)
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Ok(Self { dir, key: key.to_string(), meta, revisions })
+    }
+
+    /// The newest revision.
+    pub fn latest(&self) -> Option<&Verdict> {
+        self.revisions.last()
+    }
+
+    pub fn composite_path(&self) -> PathBuf {
+        self.dir.join("composite.png")
+    }
+
+    /// The stored frames, in time order.
+    pub fn frame_paths(&self) -> Vec<PathBuf> {
+        (0..self.meta.frames.len())
+            .map(|i| self.dir.join(format!("frame-{i:02}.jpg")))
+            .filter(|p| p.is_file())
+            .collect()
+    }
+}
+
+/// Whether `key` has the shape [`window_key`] gives (digits, a dash, digits): safe as a path component.
+pub fn valid_key(key: &str) -> bool {
+    let mut parts = key.splitn(2, '-');
+    let digits =
+        |s: Option<&str>| s.is_some_and(|s| !s.is_empty() && s.len() <= 20 && s.bytes().all(|b| b.is_ascii_digit()));
+    digits(parts.next()) && digits(parts.next())
+}
+
+/// The keys of a camera's stored windows, newest first, at most `limit`.
+pub fn list(store: &Path, camera: &str, limit: usize) -> Vec<String> {
+    let mut keys: Vec<String> = std::fs::read_dir(store.join(camera))
+        .map(|d| d.filter_map(|e| e.ok()).map(|e| name_of(&e.path())).filter(|k| valid_key(k)).collect())
+        .unwrap_or_default();
+    keys.sort_by(|a, b| b.cmp(a));
+    keys.truncate(limit);
+    keys
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    use failrag_ipc::verdict::VERDICT_SCHEMA_VERSION;
+
+    fn meta(camera: &str, id: u64) -> CapturedMeta {
+        CapturedMeta {
+            camera: camera.into(),
+            operation: "pick_place".into(),
+            rate_hz: 2.5,
+            window_id: id,
+            start_wall_ns: 1_700_000_000_000_000_000 + id * 1_000_000_000,
+            end_wall_ns: 1_700_000_000_000_000_000 + id * 1_000_000_000 + 500,
+            frames: (0..2).map(|i| CapturedFrame { sequence: id * 2 + i, capture_wall_ns: i }).collect(),
+            composition: failrag_method::compose::plan_composition(2, 64, 48, 64),
+            model_sha256: "ab".repeat(32),
+            index_content_id: "c".into(),
+        }
+    }
+
+    fn noisy(seed: u32) -> image::RgbImage {
+        // Noise, so PNG cannot shrink it to nothing and the sizes stay realistic.
+        let mut s = seed.wrapping_mul(2654435761).max(1);
+        image::RgbImage::from_fn(64, 64, |_, _| {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            image::Rgb([s as u8, (s >> 8) as u8, (s >> 16) as u8])
+        })
+    }
+
+    fn window(camera: &str, id: u64) -> CaptureEvent {
+        let frame = Arc::new(noisy(id as u32 + 7));
+        CaptureEvent::Window(Box::new(WindowCapture {
+            meta: meta(camera, id),
+            composite: noisy(id as u32),
+            frames: vec![Arc::clone(&frame), frame],
+        }))
+    }
+
+    fn verdict(camera: &str, id: u64, revision: u32, status: Status, is_final: bool) -> CaptureEvent {
+        let v = Verdict {
+            schema_version: VERDICT_SCHEMA_VERSION,
+            window_id: id,
+            camera: camera.into(),
+            operation: "pick_place".into(),
+            revision,
+            mode: failrag_ipc::Mode::RetrievalOnly,
+            overall_status: status,
+            objects: Default::default(),
+            references: vec![],
+            window: Default::default(),
+            latency: Default::default(),
+            model: Default::default(),
+            index: Default::default(),
+            is_final,
+            retrieval: None,
+            vlm: None,
+        };
+        CaptureEvent::Revision(Box::new(v))
+    }
+
+    fn writer(dir: &Path, max_bytes: u64, max_windows: usize, policy: CapturePolicy) -> Writer {
+        Writer {
+            store: Store::open(dir, max_bytes, max_windows).expect("open"),
+            policies: [("cam".to_string(), policy), ("other".to_string(), policy)].into(),
+            pending: VecDeque::new(),
+            failing: None,
+        }
+    }
+
+    #[test]
+    fn every_revision_is_kept_and_the_budget_evicts_the_oldest_first() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let c = CaptureCounters::default();
+        // One window is ~35 KB of noise; a 150 KB budget holds a few.
+        let mut w = writer(dir.path(), 150_000, 100, CapturePolicy::All);
+        for id in 1..=10 {
+            let cam = if id % 2 == 0 { "cam" } else { "other" };
+            w.handle(window(cam, id), &c);
+            w.handle(verdict(cam, id, 1, Status::Normal, false), &c);
+            w.handle(verdict(cam, id, 2, Status::Anomalous, true), &c);
+            assert!(w.store.bytes <= 150_000, "{} bytes after window {id}", w.store.bytes);
+            assert_eq!(w.store.bytes, du(dir.path()), "accounting matches the disk");
+        }
+        assert_eq!(c.windows_written.load(Ordering::Relaxed), 10);
+        let kept: Vec<String> = w.store.entries.iter().map(|e| format!("{}/{}", e.camera, e.key)).collect();
+        assert!((2..=8).contains(&kept.len()), "{kept:?}");
+        assert_eq!(c.evicted.load(Ordering::Relaxed) as usize, 10 - kept.len());
+        assert_eq!(
+            kept.last().map(String::as_str),
+            Some(&*format!("cam/{}", window_key(meta("cam", 10).start_wall_ns, 10)))
+        );
+        let newest = StoredWindow::read(dir.path(), "cam", &list(dir.path(), "cam", 1)[0]).expect("read");
+        assert_eq!(newest.revisions.iter().map(|v| v.revision).collect::<Vec<_>>(), [1, 2]);
+        assert_eq!(newest.meta, meta("cam", 10));
+        assert_eq!(newest.frame_paths().len(), 2);
+        assert_eq!(image::open(newest.composite_path()).expect("png").to_rgb8(), noisy(10), "lossless composite");
+
+        // A count budget as well; reopening counts what is there and trims to a smaller budget.
+        drop(w);
+        let w = writer(dir.path(), 150_000, 1, CapturePolicy::All);
+        assert_eq!(w.store.entries.len(), 1);
+        assert_eq!(w.store.bytes, du(dir.path()));
+    }
+
+    #[test]
+    fn not_normal_keeps_only_windows_a_revision_called_not_normal() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let c = CaptureCounters::default();
+        let mut w = writer(dir.path(), 10_000_000, 100, CapturePolicy::NotNormal);
+        w.handle(window("cam", 1), &c);
+        w.handle(verdict("cam", 1, 1, Status::Normal, true), &c);
+        w.handle(window("cam", 2), &c);
+        w.handle(verdict("cam", 2, 1, Status::Normal, false), &c);
+        w.handle(verdict("cam", 2, 2, Status::Anomalous, true), &c);
+        w.handle(window("cam", 3), &c);
+        w.handle(verdict("cam", 3, 1, Status::Unknown, true), &c);
+        let keys = list(dir.path(), "cam", 10);
+        assert_eq!(keys.len(), 2, "{keys:?}");
+        assert!(keys[1].ends_with("-2") && keys[0].ends_with("-3"), "{keys:?}");
+        let two = StoredWindow::read(dir.path(), "cam", &keys[1]).expect("read");
+        assert_eq!(two.revisions.len(), 2, "the normal revision 1 is kept with the anomalous final one");
+        assert!(w.pending.is_empty(), "final windows leave memory");
+    }
+
+    #[test]
+    fn a_crash_leaves_no_half_window_and_a_failing_write_is_counted_not_fatal() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        std::fs::create_dir_all(dir.path().join("cam/.tmp-0000000000001-1")).expect("mkdir");
+        std::fs::write(dir.path().join("cam/.tmp-0000000000001-1/composite.png"), b"half").expect("write");
+        let c = CaptureCounters::default();
+        let mut w = writer(dir.path(), 10_000_000, 100, CapturePolicy::All);
+        assert!(!dir.path().join("cam/.tmp-0000000000001-1").exists());
+        assert_eq!(w.store.bytes, 0);
+        // The camera's folder turned into a file: every write fails, and each failure is counted.
+        std::fs::remove_dir_all(dir.path().join("cam")).expect("rm");
+        std::fs::write(dir.path().join("cam"), b"not a folder").expect("write");
+        for id in 1..=3 {
+            w.handle(window("cam", id), &c);
+            w.handle(verdict("cam", id, 1, Status::Normal, true), &c);
+        }
+        assert_eq!(c.failed.load(Ordering::Relaxed), 3);
+        assert!(w.failing.is_some());
+        std::fs::remove_file(dir.path().join("cam")).expect("rm");
+        w.handle(window("cam", 4), &c);
+        w.handle(verdict("cam", 4, 1, Status::Normal, true), &c);
+        assert!(w.failing.is_none(), "recovered");
+        assert_eq!(list(dir.path(), "cam", 10).len(), 1);
+    }
+
+    #[test]
+    fn keys_are_safe_path_components() {
+        assert!(valid_key(&window_key(1_765_895_412_345_000_000, 17)));
+        assert_eq!(window_key(1_765_895_412_345_000_000, 17), "1765895412345-17");
+        for bad in ["", "-", "1-", "-1", "../1-2", "1-2/..", "1-2-3", "a-1"] {
+            assert!(!valid_key(bad), "{bad}");
+        }
+        let dir = tempfile::tempdir().expect("tempdir");
+        assert!(StoredWindow::read(dir.path(), "cam", "../x").is_err());
+    }
+
+    fn du(dir: &Path) -> u64 {
+        let mut total = 0;
+        for cam in std::fs::read_dir(dir).expect("dir").flatten() {
+            if cam.path().is_dir() {
+                for w in std::fs::read_dir(cam.path()).expect("dir").flatten() {
+                    total += folder_bytes(&w.path());
+                }
+            }
+        }
+        total
+    }
+}

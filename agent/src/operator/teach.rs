@@ -1,0 +1,465 @@
+//! Teaching the agent a failure without a rebuild: `failrag-agent index add | remove` and the review page's labels.
+//!
+//! Adding embeds the one new instance and writes a new index of the old entries (copied as stored, not re-embedded)
+//! plus the new one; removing writes one without an entry. Either way the file appears at the index's path by rename,
+//! and a running agent takes it over between two windows (its hot replacement). With a dataset folder, the instance
+//! is written into it (or taken out of it) in the dataset layout too, so a later full `index build` agrees.
+
+use crate::operator::capture::StoredWindow;
+use anyhow::{bail, Context, Result};
+use failrag_index::{same_rate, CompositionSettings, EntryRecord, Index, IndexWriter};
+use failrag_method::compose::compose;
+use failrag_method::embedder::Embedder;
+use failrag_method::files::{parse_rate, thumbnail_jpeg, write_file_atomically};
+use failrag_vlm::AnswerTemplate;
+use image::RgbImage;
+use std::path::{Path, PathBuf};
+
+/// Where the new instance comes from.
+pub enum Source {
+    /// A window of the capture store: its composite exactly as the encoder saw it, and its stored frames.
+    Window(StoredWindow),
+    /// A dataset-layout instance: a folder of frames (composed as the index composes the operation's windows) or one
+    /// composed image, of `operation` at `rate_hz`.
+    Instance { path: PathBuf, operation: String, rate_hz: f32 },
+}
+
+/// What to add.
+pub struct Addition {
+    pub source: Source,
+    pub scenario: String,
+    /// The template filled for this scenario (JSON); `None`: the ground truth the index holds for the scenario.
+    pub answer_json: Option<String>,
+    /// The instance's name; default from the window or the folder.
+    pub instance: Option<String>,
+    /// The dataset folder to write the instance into as well.
+    pub dataset: Option<PathBuf>,
+}
+
+/// What was added.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Added {
+    pub entry: usize,
+    pub entries: usize,
+    pub operation: String,
+    pub scenario: String,
+    pub rate_hz: f32,
+    pub instance: String,
+    pub new_scenario: bool,
+    pub content_id: String,
+    /// Where the instance went in the dataset folder, if one was given.
+    pub dataset_path: Option<PathBuf>,
+}
+
+/// A scenario name usable as a folder name and in verdicts.
+pub fn check_name(what: &str, name: &str) -> Result<()> {
+    let ok = !name.is_empty()
+        && name.len() <= 64
+        && name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-' || b == b'.')
+        && !name.starts_with('.');
+    if !ok {
+        bail!("{what} {name:?}: use 1 to 64 letters, digits, _ - or . (not first)");
+    }
+    Ok(())
+}
+
+/// The images of the new instance, checked against the index's composition.
+struct Prepared {
+    operation: String,
+    rate_hz: f32,
+    composite: RgbImage,
+    frames: Vec<RgbImage>,
+    instance: String,
+}
+
+fn prepare(index: &Index, source: &Source, name: Option<&str>) -> Result<Prepared> {
+    let (operation, rate_hz) = match source {
+        Source::Window(w) => (w.meta.operation.clone(), w.meta.rate_hz),
+        Source::Instance { operation, rate_hz, .. } => (operation.clone(), *rate_hz),
+    };
+    let Some(op) = index.meta().operation(&operation) else {
+        let known: Vec<&str> = index.meta().operations.iter().map(|o| o.name.as_str()).collect();
+        bail!("operation {operation:?} is not in the index (it holds {}); build one that has it", known.join(", "));
+    };
+    let rates: Vec<f32> = index.records().iter().filter(|r| r.operation == operation).map(|r| r.rate_hz).collect();
+    if !rates.iter().any(|r| same_rate(*r, rate_hz)) {
+        let mut listed: Vec<String> = rates.iter().map(|r| format!("{r} Hz")).collect();
+        listed.dedup();
+        bail!(
+            "operation {operation:?} has no entries at {rate_hz} Hz (it has {}); a new rate needs a new index build",
+            listed.join(", ")
+        );
+    }
+    let settings = index.composition(&operation, rate_hz).unwrap_or(&op.composition).clone();
+    match source {
+        Source::Window(w) => {
+            if w.meta.composition != settings {
+                bail!(
+                    "window {} was composed {} (another composition than the index's {} for {operation} at {rate_hz} Hz): \
+                     it was captured with another index; capture a window with this one",
+                    w.key,
+                    describe(&w.meta.composition),
+                    describe(&settings)
+                );
+            }
+            let composite = failrag_process::read_image(&w.composite_path()).map_err(anyhow::Error::msg)?;
+            check_canvas(&composite, &settings)?;
+            let frames = w
+                .frame_paths()
+                .iter()
+                .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::msg))
+                .collect::<Result<Vec<_>>>()?;
+            let instance = name.map(str::to_string).unwrap_or_else(|| format!("{}-{}", w.meta.camera, w.key));
+            Ok(Prepared { operation, rate_hz, composite, frames, instance })
+        }
+        Source::Instance { path, .. } => {
+            let stem = path.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let instance = name.map(str::to_string).unwrap_or(stem);
+            if path.is_dir() {
+                let paths =
+                    failrag_process::list_images(path).with_context(|| format!("listing {}", path.display()))?;
+                let n = settings.frames_per_window as usize;
+                if paths.len() < n {
+                    bail!(
+                        "{}: {} frames, windows of {operation} at {rate_hz} Hz hold {n}",
+                        path.display(),
+                        paths.len()
+                    );
+                }
+                let frames = paths
+                    .iter()
+                    .take(n)
+                    .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::msg))
+                    .collect::<Result<Vec<_>>>()?;
+                let refs: Vec<&RgbImage> = frames.iter().collect();
+                let composite = compose(&refs, &settings);
+                Ok(Prepared { operation, rate_hz, composite, frames, instance })
+            } else {
+                let composite = failrag_process::read_image(path).map_err(anyhow::Error::msg)?;
+                check_canvas(&composite, &settings)?;
+                Ok(Prepared { operation, rate_hz, composite, frames: Vec::new(), instance })
+            }
+        }
+    }
+}
+
+fn describe(c: &CompositionSettings) -> String {
+    format!(
+        "{} frames as {}x{} tiles of {}x{} on a {} px canvas",
+        c.frames_per_window, c.columns, c.rows, c.tile_width, c.tile_height, c.canvas_side
+    )
+}
+
+fn check_canvas(img: &RgbImage, settings: &CompositionSettings) -> Result<()> {
+    if img.dimensions() != (settings.canvas_side, settings.canvas_side) {
+        bail!(
+            "a composed image of {}x{} px, the index composes {}x{} (another composition): give the frames instead",
+            img.width(),
+            img.height(),
+            settings.canvas_side,
+            settings.canvas_side
+        );
+    }
+    Ok(())
+}
+
+/// The ground truth of the new entry: the one given (checked against the operation's template) or the one the
+/// index holds for the scenario.
+fn ground_truth(index: &Index, operation: &str, scenario: &str, answer: Option<&str>) -> Result<(String, bool)> {
+    let existing = index.records().iter().find(|r| r.operation == operation && r.scenario == scenario);
+    let template_json = index.meta().operation(operation).map(|o| o.template_json.as_str()).unwrap_or("{}");
+    let template = AnswerTemplate::parse(template_json).map_err(anyhow::Error::msg)?;
+    match (answer, existing) {
+        (Some(json), _) => {
+            template
+                .parse_ground_truth(json)
+                .map_err(|e| anyhow::anyhow!("the answer does not fit {operation}'s template: {e}"))?;
+            if let Some(e) = existing {
+                let same = serde_json::from_str::<serde_json::Value>(json).ok()
+                    == serde_json::from_str::<serde_json::Value>(&e.ground_truth_json).ok();
+                if !same {
+                    bail!(
+                        "scenario {scenario:?} of {operation} already has another ground truth in the index; \
+                         name a new scenario, or leave out the answer to use the one it has"
+                    );
+                }
+            }
+            Ok((json.to_string(), existing.is_none()))
+        }
+        (None, Some(e)) => Ok((e.ground_truth_json.clone(), false)),
+        (None, None) => bail!(
+            "scenario {scenario:?} is new to {operation}: give its ground truth (the template filled in) with --answer FILE; \
+             the template is {template_json}"
+        ),
+    }
+}
+
+/// Adds one instance to the index at `index_path` (see the module text). Refuses another model, another
+/// composition, an unknown operation or rate, a ground truth that does not fit the template, a duplicate name.
+pub fn add(index_path: &Path, embedder: &dyn Embedder, addition: &Addition) -> Result<Added> {
+    check_name("scenario", &addition.scenario)?;
+    let index = Index::read(index_path).with_context(|| format!("index {}", index_path.display()))?;
+    let model = embedder.identity();
+    if index.meta().model.sha256 != model.sha256 {
+        bail!(
+            "the index was built with model {} ({}), this is {} ({}): another model's vectors cannot be mixed in",
+            index.meta().model.name,
+            short(&index.meta().model.sha256),
+            model.name,
+            short(&model.sha256)
+        );
+    }
+    failrag_method::preflight::check_compositor(&index)?;
+    let p = prepare(&index, &addition.source, addition.instance.as_deref())?;
+    check_name("instance", &p.instance)?;
+    let (ground_truth_json, new_scenario) =
+        ground_truth(&index, &p.operation, &addition.scenario, addition.answer_json.as_deref())?;
+    let record = EntryRecord {
+        operation: p.operation.clone(),
+        scenario: addition.scenario.clone(),
+        rate_hz: p.rate_hz,
+        instance: p.instance.clone(),
+        ground_truth_json,
+    };
+    if index.records().iter().any(|r| {
+        r.operation == record.operation
+            && r.scenario == record.scenario
+            && same_rate(r.rate_hz, record.rate_hz)
+            && r.instance == record.instance
+    }) {
+        bail!(
+            "{}/{}/{}: the index already has an instance of that name",
+            record.operation,
+            record.scenario,
+            record.instance
+        );
+    }
+    let dataset_target = match &addition.dataset {
+        Some(d) => Some(dataset_target(d, &record)?),
+        None => None,
+    };
+    let embeddings = index.embeddings();
+    let vector = embedder.embed(&p.composite, embeddings).context("embedding the new instance")?;
+    let frames = if index.has_frame_vectors() {
+        p.frames.iter().map(|f| embedder.embed(f, embeddings)).collect::<Result<Vec<_>>>()?
+    } else {
+        Vec::new()
+    };
+    // The dataset first: if the index cannot be written, the instance is taken out of it again.
+    let dataset_path = match &dataset_target {
+        Some(t) => Some(write_dataset_instance(t, &record, &p.composite)?),
+        None => None,
+    };
+    let written = (|| -> Result<()> {
+        let mut w = IndexWriter::like(&index, index_path)?;
+        for i in 0..index.len() {
+            w.copy_entry(&index, i)?;
+        }
+        w.push_with_frames(record.clone(), &vector, &frames, Some(&thumbnail_jpeg(&p.composite)?))?;
+        w.finish()?;
+        Ok(())
+    })();
+    if let Err(e) = written {
+        if let Some(path) = &dataset_path {
+            let _ = std::fs::remove_file(path);
+        }
+        return Err(e.context(format!("writing {}", index_path.display())));
+    }
+    let out = Index::read(index_path)?;
+    tracing::info!(index = %index_path.display(), operation = %record.operation, scenario = %record.scenario,
+        rate_hz = record.rate_hz, instance = %record.instance, entries = out.len(), content_id = %out.content_id(),
+        "entry added to the index");
+    Ok(Added {
+        entry: index.len(),
+        entries: out.len(),
+        operation: record.operation,
+        scenario: record.scenario,
+        rate_hz: record.rate_hz,
+        instance: record.instance,
+        new_scenario,
+        content_id: out.content_id(),
+        dataset_path,
+    })
+}
+
+fn short(sha: &str) -> &str {
+    sha.get(..12).unwrap_or(sha)
+}
+
+/// Where an instance goes in the dataset layout, after checking the operation is there and the scenario's ground
+/// truth (if the folder has one) is the same.
+struct DatasetTarget {
+    scenario_dir: PathBuf,
+    rate_dir: PathBuf,
+    write_ground_truth: bool,
+}
+
+fn dataset_target(dataset: &Path, record: &EntryRecord) -> Result<DatasetTarget> {
+    let op_dir = dataset.join(&record.operation);
+    if !op_dir.join("template.json").is_file() {
+        bail!("dataset {}: no operation {} (its template.json is missing)", dataset.display(), record.operation);
+    }
+    let scenario_dir = op_dir.join(&record.scenario);
+    let gt = scenario_dir.join("ground_truth.json");
+    let write_ground_truth = match std::fs::read_to_string(&gt) {
+        Ok(text) => {
+            let same = serde_json::from_str::<serde_json::Value>(&text).ok()
+                == serde_json::from_str::<serde_json::Value>(&record.ground_truth_json).ok();
+            if !same {
+                bail!("{}: another ground truth than the index's for this scenario", gt.display());
+            }
+            false
+        }
+        Err(_) => true,
+    };
+    // An existing rate folder of the same rate keeps its spelling (2hz, 2.0hz).
+    let rate_dir = std::fs::read_dir(&scenario_dir)
+        .ok()
+        .and_then(|d| {
+            d.filter_map(|e| e.ok().map(|e| e.path())).find(|p| {
+                p.is_dir()
+                    && p.file_name()
+                        .and_then(|n| n.to_str())
+                        .and_then(parse_rate)
+                        .is_some_and(|r| same_rate(r, record.rate_hz))
+            })
+        })
+        .unwrap_or_else(|| scenario_dir.join(format!("{}hz", record.rate_hz)));
+    let target = rate_dir.join(format!("{}.png", record.instance));
+    if target.exists() || rate_dir.join(&record.instance).exists() {
+        bail!("{}: the dataset already has an instance of that name", target.display());
+    }
+    Ok(DatasetTarget { scenario_dir, rate_dir, write_ground_truth })
+}
+
+/// Writes the composite as `<rate>hz/<instance>.png` (the layout's composed form: a later build embeds exactly
+/// this image) and a new scenario's ground truth.
+fn write_dataset_instance(t: &DatasetTarget, record: &EntryRecord, composite: &RgbImage) -> Result<PathBuf> {
+    std::fs::create_dir_all(&t.rate_dir).with_context(|| format!("creating {}", t.rate_dir.display()))?;
+    if t.write_ground_truth {
+        let text =
+            serde_json::to_string_pretty(&serde_json::from_str::<serde_json::Value>(&record.ground_truth_json)?)?;
+        let path = t.scenario_dir.join("ground_truth.json");
+        write_file_atomically(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let path = t.rate_dir.join(format!("{}.png", record.instance));
+    let mut png = Vec::new();
+    composite.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    write_file_atomically(&path, &png).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
+/// Which entry to take out.
+pub enum Selector {
+    Entry(usize),
+    /// operation, scenario, instance name.
+    Named {
+        operation: String,
+        scenario: String,
+        instance: String,
+    },
+}
+
+/// What was removed.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Removed {
+    pub record: EntryRecord,
+    pub entries: usize,
+    pub content_id: String,
+    pub dataset_path: Option<PathBuf>,
+}
+
+/// Writes the index at `index_path` without one entry (the others copied as stored). Refuses to take out the last
+/// entry of an operation at a rate: cameras sampling at that rate would have nothing to retrieve.
+pub fn remove(index_path: &Path, selector: &Selector, dataset: Option<&Path>) -> Result<Removed> {
+    let index = Index::read(index_path).with_context(|| format!("index {}", index_path.display()))?;
+    let at = match selector {
+        Selector::Entry(i) if *i < index.len() => *i,
+        Selector::Entry(i) => bail!("the index has entries 0..{}, not {i}", index.len()),
+        Selector::Named { operation, scenario, instance } => index
+            .records()
+            .iter()
+            .position(|r| &r.operation == operation && &r.scenario == scenario && &r.instance == instance)
+            .with_context(|| format!("no entry {operation}/{scenario}/{instance} in the index"))?,
+    };
+    let record = index.records()[at].clone();
+    let others_at_rate = index
+        .records()
+        .iter()
+        .enumerate()
+        .filter(|(i, r)| *i != at && r.operation == record.operation && same_rate(r.rate_hz, record.rate_hz))
+        .count();
+    if others_at_rate == 0 {
+        bail!(
+            "entry {at} is the last of {} at {} Hz: cameras at that rate would have nothing to retrieve",
+            record.operation,
+            record.rate_hz
+        );
+    }
+    let mut w = IndexWriter::like(&index, index_path)?;
+    for i in (0..index.len()).filter(|&i| i != at) {
+        w.copy_entry(&index, i)?;
+    }
+    w.finish().with_context(|| format!("writing {}", index_path.display()))?;
+    let dataset_path = match dataset {
+        Some(d) => remove_dataset_instance(d, &record)?,
+        None => None,
+    };
+    let out = Index::read(index_path)?;
+    tracing::info!(index = %index_path.display(), operation = %record.operation, scenario = %record.scenario,
+        instance = %record.instance, entries = out.len(), "entry removed from the index");
+    Ok(Removed { record, entries: out.len(), content_id: out.content_id(), dataset_path })
+}
+
+/// Takes the instance out of the dataset folder (a composed image or a frame folder), and then empty rate and
+/// scenario folders, which `index build` would refuse.
+fn remove_dataset_instance(dataset: &Path, record: &EntryRecord) -> Result<Option<PathBuf>> {
+    let scenario_dir = dataset.join(&record.operation).join(&record.scenario);
+    let Ok(rates) = std::fs::read_dir(&scenario_dir) else { return Ok(None) };
+    for rate_dir in rates.filter_map(|e| e.ok().map(|e| e.path())) {
+        let Some(r) = rate_dir.file_name().and_then(|n| n.to_str()).and_then(parse_rate) else { continue };
+        if !same_rate(r, record.rate_hz) {
+            continue;
+        }
+        let Ok(entries) = std::fs::read_dir(&rate_dir) else { continue };
+        for p in entries.filter_map(|e| e.ok().map(|e| e.path())) {
+            let stem = p.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            if stem != record.instance || !(p.is_dir() || failrag_process::is_image(&p)) {
+                continue;
+            }
+            if p.is_dir() {
+                std::fs::remove_dir_all(&p)?;
+            } else {
+                std::fs::remove_file(&p)?;
+            }
+            remove_if_empty(&rate_dir, &[]);
+            remove_if_empty(&scenario_dir, &["ground_truth.json"]);
+            return Ok(Some(p));
+        }
+    }
+    Ok(None)
+}
+
+/// Removes `dir` if it holds nothing but the files named in `besides`.
+fn remove_if_empty(dir: &Path, besides: &[&str]) {
+    let Ok(d) = std::fs::read_dir(dir) else { return };
+    let names: Vec<String> = d.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    if names.iter().all(|n| besides.contains(&n.as_str())) {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_folder_safe() {
+        for ok in ["box_dropped", "stack-slid.2", "A1"] {
+            assert!(check_name("scenario", ok).is_ok(), "{ok}");
+        }
+        for bad in ["", "../x", "a/b", ".hidden", "with space", &"x".repeat(65)] {
+            assert!(check_name("scenario", bad).is_err(), "{bad}");
+        }
+    }
+}

@@ -1,0 +1,216 @@
+//! Frame intake: subscribes to `failrag/<camera>/frames`, validates each frame, applies the view planner's rate
+//! gate on the header, and scales each sampled frame to its tile straight from the shared-memory sample (then
+//! releases the sample). The full-size frame is copied out only when the camera needs it (frame-by-frame
+//! retrieval, capture): a window otherwise holds only its tiles, and a 4K frame is never copied.
+
+use crate::pipeline::planner::{Frame, RateGate};
+use anyhow::Result;
+use failrag_index::CompositionSettings;
+use failrag_ipc::{limits, names, services, FrameError};
+use failrag_method::channel::DropOldestSender;
+use iceoryx2::config::Config;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Frame counters of one camera, readable from any thread.
+#[derive(Debug, Default)]
+pub struct IntakeCounters {
+    pub received: AtomicU64,
+    pub sampled: AtomicU64,
+    /// Header disagrees with itself or its payload.
+    pub rejected_invalid: AtomicU64,
+    /// Header names another camera.
+    pub rejected_camera: AtomicU64,
+    pub receive_errors: AtomicU64,
+    /// CLOCK_MONOTONIC ns of the intake loop's last turn (at least every 100 ms while it runs).
+    pub heartbeat_mono_ns: AtomicU64,
+    /// For the sampled frames (each is tiled): the time spent tiling them (and copying the full frame where it is
+    /// kept), and the sum of each one's lag from its capture by the bridge to its tile being ready (the bridge's
+    /// copy into shared memory, the notification, the tile).
+    pub tile_ns: AtomicU64,
+    pub capture_to_tile_ns: AtomicU64,
+}
+
+/// What the intake makes of each sampled frame before it releases the shared-memory sample.
+#[derive(Debug, Clone)]
+pub struct Preparation {
+    /// The camera's composite layout, whose tile size every frame is scaled to.
+    pub composition: CompositionSettings,
+    /// Keep a copy of the full-size frame as well (frame-by-frame retrieval embeds it; the capture stores it).
+    pub keep_frame: bool,
+}
+
+impl Preparation {
+    /// The tile of a validated RGB8 payload, and the full-size frame if it is to be kept; `None` if the payload
+    /// does not hold the rows its geometry says.
+    fn prepare(&self, payload: &[u8], width: u32, height: u32, stride: u32) -> Option<Prepared> {
+        let tight = stride as usize == width as usize * 3;
+        if tight && !self.keep_frame {
+            let pixels = payload.get(..width as usize * height as usize * 3)?;
+            let tile = failrag_method::compose::tile_rgb8(pixels, width, height, &self.composition)?;
+            return Some(Prepared { tile, image: None });
+        }
+        // Padded rows (no bridge of ours writes them) or a frame to keep: one tight copy, tiled from there.
+        let image = copy_frame(payload, width, height, stride)?;
+        let tile = failrag_method::compose::tile(&image, &self.composition);
+        Some(Prepared { tile, image: self.keep_frame.then_some(image) })
+    }
+}
+
+struct Prepared {
+    tile: image::RgbImage,
+    image: Option<image::RgbImage>,
+}
+
+/// Copies a validated RGB8 payload into a tightly packed image.
+fn copy_frame(payload: &[u8], width: u32, height: u32, stride: u32) -> Option<image::RgbImage> {
+    let row = width as usize * 3;
+    if stride as usize == row {
+        return image::RgbImage::from_raw(width, height, payload.to_vec());
+    }
+    let mut data = Vec::with_capacity(row * height as usize);
+    for y in 0..height as usize {
+        data.extend_from_slice(payload.get(y * stride as usize..y * stride as usize + row)?);
+    }
+    image::RgbImage::from_raw(width, height, data)
+}
+
+/// Runs until `stop` is set. Must be called on its own thread (iceoryx2 `ipc::Service` ports are not `Send`).
+pub fn run(
+    camera: &str,
+    config: &Config,
+    rate_hz: f32,
+    preparation: &Preparation,
+    out: DropOldestSender<Frame>,
+    stop: Arc<AtomicBool>,
+    counters: Arc<IntakeCounters>,
+) -> Result<()> {
+    let node = services::create_node(config, &format!("failrag-agent-intake-{camera}"))?;
+    let service = services::frame_service(&node, camera)?;
+    let events = services::event_service(&node, &names::frame_service(camera), limits::FRAME_MAX_NODES)?;
+    let subscriber = service
+        .subscriber_builder()
+        .buffer_size(limits::FRAME_SUBSCRIBER_BUFFER)
+        .create()
+        .map_err(|e| anyhow::anyhow!("frame subscriber for {camera}: {e:?}"))?;
+    let listener = events.listener_builder().create().map_err(|e| anyhow::anyhow!("frame listener: {e:?}"))?;
+    let mut gate = RateGate::new(rate_hz);
+    let mut last_sequence: Option<u64> = None;
+    tracing::info!(camera, service = %names::frame_service(camera), rate_hz, "subscribed to frames");
+
+    while !stop.load(Ordering::Relaxed) {
+        counters.heartbeat_mono_ns.store(failrag_ipc::clock::monotonic_ns(), Ordering::Relaxed);
+        // Wake on the bridge's notification; the timeout only bounds how late a stop request is noticed.
+        if let Err(e) = listener.timed_wait(|_| {}, Duration::from_millis(100)) {
+            tracing::warn!(error = ?e, "frame listener wait failed");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        loop {
+            let sample = match subscriber.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(e) => {
+                    counters.receive_errors.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(error = ?e, "frame receive failed");
+                    break;
+                }
+            };
+            counters.received.fetch_add(1, Ordering::Relaxed);
+            let header = *sample.user_header();
+            let payload = sample.payload();
+            let geometry = match header.validate(payload.len()) {
+                Ok(g) => g,
+                Err(e) => {
+                    counters.rejected_invalid.fetch_add(1, Ordering::Relaxed);
+                    log_rejection(camera, header.sequence, &e);
+                    continue;
+                }
+            };
+            if let Err(e) = header.check_times(failrag_ipc::clock::monotonic_ns()) {
+                counters.rejected_invalid.fetch_add(1, Ordering::Relaxed);
+                log_rejection(camera, header.sequence, &e);
+                continue;
+            }
+            if header.camera_id.as_str() != Some(camera) {
+                counters.rejected_camera.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(camera, header_camera = %header.camera_id.to_string_lossy(), "frame names another camera; rejected");
+                continue;
+            }
+            // A new bridge process restarts its sequence: restart the sampling schedule with it.
+            if last_sequence.is_some_and(|s| header.sequence <= s) {
+                gate.reset();
+            }
+            last_sequence = Some(header.sequence);
+            if !gate.admit(header.capture_mono_ns) {
+                continue;
+            }
+            let started_ns = failrag_ipc::clock::monotonic_ns();
+            let Some(prepared) = preparation.prepare(payload, geometry.width, geometry.height, geometry.stride) else {
+                counters.rejected_invalid.fetch_add(1, Ordering::Relaxed);
+                continue;
+            };
+            drop(sample);
+            let now = failrag_ipc::clock::monotonic_ns();
+            counters.tile_ns.fetch_add(now.saturating_sub(started_ns), Ordering::Relaxed);
+            counters.capture_to_tile_ns.fetch_add(now.saturating_sub(header.capture_mono_ns), Ordering::Relaxed);
+            counters.sampled.fetch_add(1, Ordering::Relaxed);
+            out.send(Frame {
+                sequence: header.sequence,
+                capture_wall_ns: header.capture_wall_ns,
+                capture_mono_ns: header.capture_mono_ns,
+                tile: Arc::new(prepared.tile),
+                image: prepared.image.map(Arc::new),
+                embedding: None,
+            });
+        }
+    }
+    Ok(())
+}
+
+fn log_rejection(camera: &str, sequence: u64, e: &FrameError) {
+    tracing::warn!(camera, sequence, error = %e, "{}", failrag_process::log_events::FRAME_REJECTED);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn copies_padded_rows_tightly() {
+        // 2x2 RGB with 2 bytes of row padding
+        let payload = [1, 2, 3, 4, 5, 6, 0, 0, 7, 8, 9, 10, 11, 12, 0, 0];
+        let img = copy_frame(&payload, 2, 2, 8).expect("fits");
+        assert_eq!(img.as_raw(), &vec![1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]);
+        assert!(copy_frame(&payload[..10], 2, 2, 8).is_none());
+    }
+
+    /// A frame tiled in place, tiled from its copy, and tiled from padded rows: the same tile, which is the tile the
+    /// index builder's `compose` makes of the decoded frame; the full frame is kept only when asked for.
+    #[test]
+    fn tiles_in_place_as_from_a_copy_and_keeps_the_frame_only_when_asked() {
+        let (w, h) = (97u32, 61u32);
+        let frame = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 5 % 256) as u8, (y * 3 % 256) as u8, 77]));
+        let composition = failrag_method::compose::plan_composition(5, w, h, 64);
+        let expected = failrag_method::compose::tile(&frame, &composition);
+        let tight = Preparation { composition: composition.clone(), keep_frame: false };
+        let keeping = Preparation { composition, keep_frame: true };
+
+        let in_place = tight.prepare(frame.as_raw(), w, h, w * 3).expect("tight");
+        assert!(in_place.tile == expected && in_place.image.is_none());
+        let kept = keeping.prepare(frame.as_raw(), w, h, w * 3).expect("kept");
+        assert!(kept.tile == expected && kept.image.as_ref() == Some(&frame));
+
+        let stride = w * 3 + 5;
+        let mut padded = vec![0xAB; (stride * h) as usize];
+        for y in 0..h as usize {
+            padded[y * stride as usize..][..w as usize * 3]
+                .copy_from_slice(&frame.as_raw()[y * w as usize * 3..][..w as usize * 3]);
+        }
+        let from_padded = tight.prepare(&padded, w, h, stride).expect("padded");
+        assert!(from_padded.tile == expected && from_padded.image.is_none());
+        // A payload short of its rows is refused, not read past.
+        assert!(tight.prepare(&frame.as_raw()[..100], w, h, w * 3).is_none());
+        assert!(keeping.prepare(&padded[..200], w, h, stride).is_none());
+    }
+}

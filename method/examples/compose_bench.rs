@@ -1,0 +1,73 @@
+//! The compositor's resize against its peer: one frame scaled to its tile by `fast_image_resize` (the compositor,
+//! version 2) and by `image`'s triangle filter (version 1, what the agent used before), at camera resolutions and the
+//! paper's window sizes; prints one JSON line per case with both medians and their ratio.
+//!
+//! `cargo run --release -p failrag-method --example compose_bench -- [--sizes 640x480,...] [--frames 5,15,25] [--runs 9]`
+//! (`FAILRAG_RESIZE_ISA=none` times the portable path, `sse4.1` or `avx2` a SIMD one; the default is the best the
+//! CPU has.)
+
+use failrag_method::compose::{plan_composition, tile, DEFAULT_CANVAS_SIDE};
+use image::{imageops, Rgb, RgbImage};
+use std::time::Instant;
+
+fn arg(args: &[String], name: &str, default: &str) -> String {
+    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string())
+}
+
+fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..runs)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[t.len() / 2]
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let sizes = arg(&args, "--sizes", "640x480,1280x720,1920x1080,3840x2160");
+    let frames = arg(&args, "--frames", "5,15,25");
+    let runs: usize = arg(&args, "--runs", "9").parse().unwrap_or(9).max(1);
+    for size in sizes.split(',') {
+        let Some((w, h)) =
+            size.split_once('x').and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)))
+        else {
+            eprintln!("--sizes: {size:?} is not WxH");
+            std::process::exit(2);
+        };
+        // A camera-like frame: smooth gradients and hard edges, so neither filter meets a trivial input.
+        let frame = RgbImage::from_fn(w, h, |x, y| {
+            let edge = if (x / 97 + y / 61) % 2 == 0 { 40 } else { 0 };
+            Rgb([(x * 255 / w) as u8, (y * 255 / h) as u8, (((x + y) % 256) as u8).saturating_add(edge)])
+        });
+        for n in frames.split(',').filter_map(|n| n.parse::<u32>().ok()) {
+            let s = plan_composition(n, w, h, DEFAULT_CANVAS_SIDE);
+            let fir = median_ms(runs, || {
+                std::hint::black_box(tile(&frame, &s));
+            });
+            let image_crate = median_ms(runs, || {
+                std::hint::black_box(imageops::resize(
+                    &frame,
+                    s.tile_width,
+                    s.tile_height,
+                    imageops::FilterType::Triangle,
+                ));
+            });
+            let a = tile(&frame, &s);
+            let b = imageops::resize(&frame, s.tile_width, s.tile_height, imageops::FilterType::Triangle);
+            let max_diff = a.as_raw().iter().zip(b.as_raw()).map(|(x, y)| x.abs_diff(*y)).max().unwrap_or(0);
+            println!(
+                "{}",
+                serde_json::json!({"bench": "compose_tile", "size": size, "frames_per_window": n,
+                    "resize_isa": std::env::var("FAILRAG_RESIZE_ISA").unwrap_or_else(|_| "best".into()),
+                    "tile": format!("{}x{}", s.tile_width, s.tile_height), "fast_image_resize_ms": fir,
+                    "image_triangle_ms": image_crate, "ratio": fir / image_crate, "max_pixel_difference": max_diff,
+                    "window_ms_at_close_before": image_crate * n as f64})
+            );
+        }
+    }
+}

@@ -1,0 +1,15 @@
+//! The Fail-RAG method, shared by the live agent and the offline tools: how a window becomes an image
+//! ([`compose`]), a vector ([`embedder`]) and a retrieval-only verdict ([`retrieve`]); the one TOML config
+//! ([`config`]) and what must hold before a camera is served ([`preflight`]); the files the method names and
+//! writes ([`files`]) and the bounded drop-oldest channel its threads are joined by ([`channel`]).
+//!
+//! It knows nothing of shared memory, threads per stage or HTTP: the live pipeline (`failrag-agent`) and the offline
+//! tools (`failrag-tools`) are built on it, and it depends on neither.
+
+pub mod channel;
+pub mod compose;
+pub mod config;
+pub mod embedder;
+pub mod files;
+pub mod preflight;
+pub mod retrieve;
