@@ -7,27 +7,32 @@
 //! the graph rewrites applied at load (patch embedding as a matmul, fused int8 steps, row softmax) and the agent's own
 //! matmul kernels — is private to this crate. Errors are [`ClipError`].
 
-mod attention;
-mod dense;
-mod dense_i8;
-mod encoder;
-mod error;
-mod int8_ops;
-mod layer_norm;
-mod onnx_proto;
-mod onnx_read;
-mod patchify;
-mod preprocess;
-mod quantize;
-mod row_softmax;
+//!
+//! Inside, in layers, each importing only those below it:
+//! - `loader/` — the encoder: reads the file, applies the rewrites, runs the plan; CLIP's preprocessing;
+//! - `quantize.rs` — `model quantize`, on the ONNX protobuf (beside the loader, sharing `model_file.rs`);
+//! - `ops/` — the engine's tract operators (f32 and int8 GEMM, attention cores, layer norms, row softmax, the fused
+//!   int8 steps), each with its substitution into the graph and its own SIMD kernels;
+//! - `rewrite/` — the graph surgery the substitutions share (one node in place of a pattern, the QuickGELU fold);
+//! - `onnx/` — reading the protobuf through a window, its helpers, and the patch embedding rewritten as a matmul
+//!   before tract parses; `kernels/` — the CPU's kernel family, the pool, the int8 arithmetic, the activations.
 
-pub use dense_i8::IsaI8;
-pub use encoder::{
+mod error;
+mod kernels;
+mod loader;
+mod model_file;
+mod onnx;
+mod ops;
+mod quantize;
+mod rewrite;
+
+pub use error::{ClipError, Result};
+pub use loader::encoder::{
     configure_threads, l2_normalise, sha256_file, ClipEncoder, EncoderIdentity, LoadOptions, ModelInfo, OpTime,
     Rewrites, TensorInfo,
 };
-pub use error::{ClipError, Result};
-pub use preprocess::{resize_and_crop, to_clip_tensor, CLIP_MEAN, CLIP_STD};
+pub use loader::preprocess::{resize_and_crop, to_clip_tensor, CLIP_MEAN, CLIP_STD};
+pub use ops::dense_i8::IsaI8;
 pub use quantize::{
     metadata_value as quantization_mark, quantize_file, quantize_file_with, QuantizeOptions, QuantizeSummary,
 };
@@ -36,5 +41,5 @@ pub use quantize::{
 /// it does not, they run on tract's. Set `FAILRAG_DENSE_ISA=avx2` to pick the AVX2 kernels on an AVX-512 CPU,
 /// `=portable` for the portable int8 kernel (and tract's f32 matmuls).
 pub fn own_matmul_kernel_available() -> bool {
-    dense::available()
+    kernels::cpu::available()
 }

@@ -24,7 +24,8 @@
 //! The result is a different model: its SHA-256 differs, so an index must be built with it.
 
 use crate::error::{ClipError, Result};
-use crate::onnx_proto::{
+use crate::model_file::METADATA_KEY;
+use crate::onnx::proto::{
     attr, default_domain, drop_unread_initializers, f32_values, int_attribute, node, read_names, tensor,
 };
 use prost::Message;
@@ -32,8 +33,6 @@ use std::collections::{HashMap, HashSet};
 use std::path::Path;
 use tract_onnx::pb::{tensor_proto::DataType, ModelProto, NodeProto, StringStringEntryProto, TensorProto};
 
-/// Written into the model's `metadata_props` so `model info` and people can tell a quantized file.
-pub(crate) const METADATA_KEY: &str = "failrag.quantization";
 /// The mark's value, which [`ModelInfo::quantization`](crate::ModelInfo::quantization) reports for such a file, for
 /// weights of `weight_bits` (7: within ±63; 8: within ±127).
 pub fn metadata_value(weight_bits: u8) -> String {
@@ -232,7 +231,7 @@ pub(crate) fn quantize_model(
     if opset < 13 {
         return Err(format!("the model's ONNX opset is {opset}; the int8 rewrite needs 13 or later"));
     }
-    let patch_embeddings = crate::patchify::patchify(model, crate::encoder::DEFAULT_INPUT_SIZE.into());
+    let patch_embeddings = crate::onnx::patchify::patchify(model, crate::model_file::DEFAULT_INPUT_SIZE.into());
     let graph = model.graph.as_mut().ok_or("the model has no graph")?;
     let is_matmul =
         |n: &NodeProto| n.op_type == "MatMul" && default_domain(n) && n.input.len() == 2 && n.output.len() == 1;

@@ -20,6 +20,10 @@
 //! a bias `Add` that follows, and puts a [`DenseF32`] in their place. The summation order differs from tract's, so
 //! results differ in the last bits (the conformance tests hold both to the exporters' reference outputs).
 
+use crate::kernels::activation::Activation;
+use crate::kernels::cpu::{available, cpu_isas, isa, Isa};
+use crate::kernels::pool::{on_pool, pool_threads, SendPtr};
+use crate::rewrite::{substitute_node, ActivatedMatmul};
 use std::sync::Arc;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -31,140 +35,6 @@ const NR: usize = 32;
 const MR: usize = 10;
 /// k per block: a panel block is KB × NR × 4 = 8 KB.
 const KB: usize = 64;
-
-/// Whether this CPU runs the kernel (checked once; [`substitute`] does nothing without it).
-pub fn available() -> bool {
-    isa().is_some()
-}
-
-/// The instruction sets the agent's kernel is written for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Isa {
-    /// A 10 × 32 tile in 20 of the 32 zmm registers.
-    Avx512,
-    /// 3 × 32 tiles in 12 of the 16 ymm registers (most industrial PCs: no AVX-512).
-    Avx2Fma,
-}
-
-/// The kernel this CPU runs: AVX-512F where present, else AVX2 with FMA, else none (tract's matmul stays).
-/// `FAILRAG_DENSE_ISA=avx2` picks the AVX2 kernel on an AVX-512 CPU, to measure what an AVX2 machine gets;
-/// `portable` leaves the f32 matmuls to tract (there is no portable f32 kernel of the agent's) and runs the int8 ones
-/// on the portable kernel of dense_i8.rs, as a CPU without AVX2 would.
-pub fn isa() -> Option<Isa> {
-    static CHOSEN: std::sync::OnceLock<Option<Isa>> = std::sync::OnceLock::new();
-    *CHOSEN.get_or_init(|| {
-        let (avx512, avx2) = cpu_isas();
-        match (requested_isa().as_deref(), avx512, avx2) {
-            (Some("portable"), _, _) => None,
-            (Some("avx2"), _, true) => Some(Isa::Avx2Fma),
-            (_, true, _) => Some(Isa::Avx512),
-            (_, _, true) => Some(Isa::Avx2Fma),
-            _ => None,
-        }
-    })
-}
-
-/// `FAILRAG_DENSE_ISA`, lowercase, if set: the kernel a benchmark asks for instead of the best this CPU has.
-pub(crate) fn requested_isa() -> Option<String> {
-    std::env::var("FAILRAG_DENSE_ISA").ok().map(|v| v.to_ascii_lowercase())
-}
-
-/// The threads of tract's pool the current inference may use (1 without one).
-pub(crate) fn pool_threads() -> usize {
-    match tract_linalg::multithread::current_tract_executor() {
-        tract_linalg::multithread::Executor::MultiThread(pool) => pool.current_num_threads(),
-        _ => 1,
-    }
-}
-
-/// Rewires `model` so that what read `last`'s output reads `op` of `inputs` instead, `op` named `name`; the nodes
-/// it replaces are left for tract's pruning. The one graph rewrite of every operator the agent substitutes.
-pub(crate) fn substitute_node(
-    model: &mut TypedModel,
-    inputs: &[OutletId],
-    last: usize,
-    name: String,
-    op: impl Into<Box<dyn TypedOp>>,
-) -> TractResult<()> {
-    let mut patch = TypedModelPatch::default();
-    let wired: TVec<OutletId> = inputs.iter().map(|i| patch.tap_model(model, *i)).collect::<TractResult<_>>()?;
-    let y = patch.wire_node(name, op, &wired)?[0];
-    patch.shunt_outside(model, OutletId::new(last, 0), y)?;
-    patch.apply(model)
-}
-
-/// Runs `worker` on up to `threads` threads of tract's pool at once (this one included), or once on this thread
-/// when there is no pool or `parts` is 1. The workers share the work through a counter of their own.
-pub(crate) fn on_pool(threads: usize, parts: usize, worker: impl Fn() + Sync) {
-    match tract_linalg::multithread::current_tract_executor() {
-        tract_linalg::multithread::Executor::MultiThread(pool) if threads > 1 && parts > 1 => pool.install(|| {
-            rayon::in_place_scope(|s| {
-                for _ in 1..threads.min(parts) {
-                    s.spawn(|_| worker());
-                }
-                worker();
-            })
-        }),
-        _ => worker(),
-    }
-}
-
-/// [`on_pool`] after a first phase: `prepare(i)` for each `i` in `0..prepared`, taken by the workers as they come,
-/// then `worker()` on each of them once every `prepare` has returned (the second phase reads what the first wrote).
-/// Why: the activations' copy (and for int8 their quantization) ran on the one thread that runs the pass while the
-/// pool's other threads waited for the panels.
-pub(crate) fn on_pool_prepared(
-    threads: usize,
-    parts: usize,
-    prepared: usize,
-    prepare: impl Fn(usize) + Sync,
-    worker: impl Fn() + Sync,
-) {
-    use std::sync::atomic::{AtomicUsize, Ordering};
-    /// Counts a part as done when its call ends, returning or unwinding: a worker never waits on a part whose
-    /// thread panicked (the panic comes out of the pool's scope afterwards).
-    struct Done<'a>(&'a AtomicUsize);
-    impl Drop for Done<'_> {
-        fn drop(&mut self) {
-            self.0.fetch_add(1, Ordering::Release);
-        }
-    }
-    let (next, done) = (AtomicUsize::new(0), AtomicUsize::new(0));
-    on_pool(threads, parts, || {
-        loop {
-            let i = next.fetch_add(1, Ordering::Relaxed);
-            if i >= prepared {
-                break;
-            }
-            let _done = Done(&done);
-            prepare(i);
-        }
-        // Only parts some worker has taken are left, and each is being run: the wait is a part's time at most.
-        let mut spins = 0u32;
-        while done.load(Ordering::Acquire) < prepared {
-            if spins < 4096 {
-                std::hint::spin_loop();
-                spins += 1;
-            } else {
-                std::thread::yield_now();
-            }
-        }
-        worker();
-    });
-}
-
-/// (AVX-512F, AVX2 + FMA) on this CPU.
-fn cpu_isas() -> (bool, bool) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::is_x86_feature_detected as has;
-        (has!("avx512f"), has!("avx2") && has!("fma"))
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        (false, false)
-    }
-}
 
 /// A `k × n` weight in panels of [`NR`] columns (the last one zero-padded), each `k × NR`, k-major; and the bias,
 /// padded the same way.
@@ -214,35 +84,6 @@ impl std::hash::Hash for PackedWeights {
 }
 
 impl Eq for PackedWeights {}
-
-/// What is applied to each output value as it leaves the kernel.
-#[derive(Debug, Clone, Copy, Default, Hash, PartialEq, Eq)]
-pub enum Activation {
-    #[default]
-    None,
-    /// `y · sigmoid(α y)` (CLIP's QuickGELU, α = 1.702), α as its f32 bits. In the graph it is three nodes after the
-    /// MLP's first matmul, each a pass over 50 × 3072 values on one thread; here it is done on the tile while it is
-    /// in cache, on every worker.
-    QuickGelu { alpha_bits: u32 },
-}
-
-impl Activation {
-    #[inline(always)]
-    pub(crate) fn apply(self, y: f32) -> f32 {
-        match self {
-            Activation::None => y,
-            Activation::QuickGelu { alpha_bits } => y * sigmoid(f32::from_bits(alpha_bits) * y),
-        }
-    }
-}
-
-/// `1 / (1 + e^-z)` from `e^-|z|` (the exp of the softmax, for arguments ≤ 0), branch-free so that loops vectorise.
-#[inline(always)]
-fn sigmoid(z: f32) -> f32 {
-    let e = crate::row_softmax::exp(-z.abs());
-    let numerator = if z >= 0.0 { 1.0 } else { e };
-    numerator / (1.0 + e)
-}
 
 /// `out[rows × n] = activation(x[rows × k] · W (+ bias))`, row-major, on `threads` of tract's pool (1: on this
 /// thread).
@@ -382,20 +223,6 @@ fn pack_rows(x: &[f32], rows: usize, k: usize, packed: &mut Vec<f32>) {
             }
         }
         r0 += rr;
-    }
-}
-
-/// An output buffer shared by the workers of one operator (dense.rs, dense_i8.rs, attention.rs), each of which
-/// writes a part no other touches (a panel's columns, a head's elements) while nothing reads it.
-#[derive(Clone, Copy)]
-pub(crate) struct SendPtr<T = f32>(pub(crate) *mut T);
-// SAFETY: the workers of an operator write disjoint parts of the buffer (see the type's comment and each user).
-unsafe impl<T> Send for SendPtr<T> {}
-// SAFETY: as for Send: no two threads write the same element through it, and nothing reads it meanwhile.
-unsafe impl<T> Sync for SendPtr<T> {}
-impl<T> SendPtr<T> {
-    pub(crate) fn get(self) -> *mut T {
-        self.0
     }
 }
 
@@ -1030,11 +857,9 @@ fn folded_bias(model: &TypedModel, node: &TypedNode, n: usize) -> TractResult<Op
 /// Puts a [`DenseF32`] in place of every f32 matmul with a constant operand (and of the bias `Add` after it) in a
 /// decluttered model, and folds a QuickGELU after one into it; returns how many of each. Does nothing where the CPU
 /// has neither AVX-512F nor AVX2 with FMA.
-pub fn substitute(model: &mut TypedModel) -> TractResult<Substituted> {
+pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
     if !available() {
-        // The int8 matmuls (dense_i8.rs) have a portable kernel, so they may be there without this one.
-        let quick_gelus = fuse_quick_gelus::<crate::dense_i8::DenseI8>(model)?;
-        return Ok(Substituted { matmuls: 0, quick_gelus });
+        return Ok(0);
     }
     let (mut done, started, mut packing) = (0, std::time::Instant::now(), std::time::Duration::ZERO);
     for id in model.eval_order()? {
@@ -1072,30 +897,13 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<Substituted> {
         substitute_node(model, &[gemm.activation], last, name, op)?;
         done += 1;
     }
-    let quick_gelus = fuse_quick_gelus::<DenseF32>(model)? + fuse_quick_gelus::<crate::dense_i8::DenseI8>(model)?;
     tracing::debug!(
         matmuls = done,
-        quick_gelus,
         packing_ms = packing.as_secs_f64() * 1e3,
         total_ms = started.elapsed().as_secs_f64() * 1e3,
         "constant-weight matmuls moved to the agent's kernel"
     );
-    Ok(Substituted { matmuls: done, quick_gelus })
-}
-
-/// What [`substitute`] did.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct Substituted {
-    /// Matmuls now run by [`DenseF32`].
-    pub matmuls: usize,
-    /// QuickGELUs (`y · sigmoid(α y)`, three nodes) folded into the matmul before them.
-    pub quick_gelus: usize,
-}
-
-/// A matmul operator of the agent's, which can apply an activation to each value it writes.
-pub(crate) trait ActivatedMatmul: TypedOp + Clone {
-    fn activation(&self) -> Activation;
-    fn then(&self, activation: Activation) -> Self;
+    Ok(done)
 }
 
 impl ActivatedMatmul for DenseF32 {
@@ -1106,77 +914,6 @@ impl ActivatedMatmul for DenseF32 {
     fn then(&self, activation: Activation) -> Self {
         DenseF32 { activation, ..self.clone() }
     }
-}
-
-/// Folds `Mul(y, Sigmoid(Mul(y, α)))` after a matmul of type `T` into it (the three nodes read nothing else and
-/// nothing else reads them but the last).
-fn fuse_quick_gelus<T: ActivatedMatmul>(model: &mut TypedModel) -> TractResult<usize> {
-    let denses: Vec<usize> = model.nodes().iter().filter(|n| n.op_is::<T>()).map(|n| n.id).collect();
-    let mut fused = 0;
-    for id in denses {
-        let Some((alpha, last)) = quick_gelu_after(model, id)? else { continue };
-        let node = model.node(id);
-        let Some(op) = node.op_as::<T>() else { continue };
-        if op.activation() != Activation::None {
-            continue;
-        }
-        let op = op.then(Activation::QuickGelu { alpha_bits: alpha.to_bits() });
-        let (input, name) = (node.inputs[0], format!("{}.quick_gelu", node.name));
-        substitute_node(model, &[input], last, name, op)?;
-        fused += 1;
-    }
-    Ok(fused)
-}
-
-/// `(α, the last Mul)` if the output of node `id` goes only into a QuickGELU.
-fn quick_gelu_after(model: &TypedModel, id: usize) -> TractResult<Option<(f32, usize)>> {
-    let y = OutletId::new(id, 0);
-    let outputs = model.output_outlets()?;
-    let readers = &model.node(id).outputs[0].successors;
-    if readers.len() != 2 || outputs.contains(&y) {
-        return Ok(None);
-    }
-    let fact = model.outlet_fact(y)?;
-    let alike = |node: usize| -> TractResult<bool> {
-        let f = model.outlet_fact(OutletId::new(node, 0))?;
-        Ok(f.shape == fact.shape && f.datum_type == f32::datum_type() && !outputs.iter().any(|o| o.node == node))
-    };
-    for (scale, last) in [(readers[0].node, readers[1].node), (readers[1].node, readers[0].node)] {
-        let (scale, last) = (model.node(scale), model.node(last));
-        if scale.op().name() != "Mul" || last.op().name() != "Mul" || scale.inputs.len() != 2 || last.inputs.len() != 2
-        {
-            continue;
-        }
-        let Some(alpha) = scalar_beside(model, scale, y)? else { continue };
-        let [sigmoid] = scale.outputs[0].successors.as_slice() else { continue };
-        let sigmoid = model.node(sigmoid.node);
-        let to_last = matches!(sigmoid.outputs[0].successors.as_slice(), [only] if only.node == last.id);
-        if sigmoid.op().name() != "Sigmoid"
-            || !to_last
-            || !last.inputs.contains(&y)
-            || !last.inputs.contains(&OutletId::new(sigmoid.id, 0))
-        {
-            continue;
-        }
-        if alike(scale.id)? && alike(sigmoid.id)? && alike(last.id)? {
-            return Ok(Some((alpha, last.id)));
-        }
-    }
-    Ok(None)
-}
-
-/// The f32 scalar constant that `node` (a binary op) takes beside `x`.
-fn scalar_beside(model: &TypedModel, node: &TypedNode, x: OutletId) -> TractResult<Option<f32>> {
-    let other = match (node.inputs[0] == x, node.inputs[1] == x) {
-        (true, false) => node.inputs[1],
-        (false, true) => node.inputs[0],
-        _ => return Ok(None),
-    };
-    let Some(k) = &model.outlet_fact(other)?.konst else { return Ok(None) };
-    if k.datum_type() != f32::datum_type() || k.len() != 1 {
-        return Ok(None);
-    }
-    Ok(k.try_as_plain_ram()?.as_slice::<f32>()?.first().copied())
 }
 
 #[cfg(test)]

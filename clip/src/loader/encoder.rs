@@ -7,6 +7,10 @@
 //! embedding size are read from the graph.
 
 use crate::error::{ClipError, Result};
+use crate::model_file::DEFAULT_INPUT_SIZE;
+use crate::ops::dense::DenseF32;
+use crate::ops::dense_i8::DenseI8;
+use crate::rewrite::fuse_quick_gelus;
 use image::RgbImage;
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
@@ -79,7 +83,7 @@ pub struct Rewrites {
     /// The integer kernel those run on: `avx512-vnni`, `avx512-bw`, `avx-vnni`, `avx2` or `portable` (a VNNI kernel
     /// only once it computed a test product exactly on this CPU).
     #[serde(default)]
-    pub agent_int8_kernel: Option<crate::dense_i8::IsaI8>,
+    pub agent_int8_kernel: Option<crate::ops::dense_i8::IsaI8>,
 }
 
 /// How [`ClipEncoder::load_with`] builds the plan.
@@ -129,9 +133,6 @@ pub fn configure_threads(threads: usize) {
 fn shape_text(fact: &InferenceFact) -> String {
     format!("{:?}", fact.shape)
 }
-
-/// The input side assumed where a graph leaves its spatial size symbolic (CLIP's own).
-pub(crate) const DEFAULT_INPUT_SIZE: u32 = 224;
 
 /// A CLIP image encoder loaded and optimised for this CPU; shared between threads (`&self` everywhere).
 pub struct ClipEncoder {
@@ -200,16 +201,20 @@ impl ClipEncoder {
         // After the cache store: the cache holds tract's graph, and the agent's operators (which have no NNEF form)
         // are put in on every load.
         let mut model = model;
-        let substituted = if options.tract_matmul {
-            Default::default()
-        } else {
-            info.rewrites.attention_cores = crate::attention::substitute(&mut model).map_err(ClipError::onnx(path))?;
-            info.rewrites.layer_norms = crate::layer_norm::substitute(&mut model).map_err(ClipError::onnx(path))?;
-            crate::dense::substitute(&mut model).map_err(ClipError::onnx(path))?
-        };
-        (info.rewrites.agent_matmuls, info.rewrites.quick_gelus_fused) = (substituted.matmuls, substituted.quick_gelus);
+        if !options.tract_matmul {
+            info.rewrites.attention_cores =
+                crate::ops::attention::substitute(&mut model).map_err(ClipError::onnx(path))?;
+            info.rewrites.layer_norms =
+                crate::ops::layer_norm::substitute(&mut model).map_err(ClipError::onnx(path))?;
+            info.rewrites.agent_matmuls = crate::ops::dense::substitute(&mut model).map_err(ClipError::onnx(path))?;
+            // The int8 matmuls (dense_i8.rs) have a portable kernel, so they may be there without the f32 one.
+            info.rewrites.quick_gelus_fused = fuse_quick_gelus::<DenseF32>(&mut model)
+                .and_then(|f32s| Ok(f32s + fuse_quick_gelus::<DenseI8>(&mut model)?))
+                .map_err(ClipError::onnx(path))?;
+        }
         let mut optimised = model.into_optimized().map_err(ClipError::onnx(path))?;
-        info.rewrites.row_softmaxes = crate::row_softmax::substitute(&mut optimised).map_err(ClipError::onnx(path))?;
+        info.rewrites.row_softmaxes =
+            crate::ops::row_softmax::substitute(&mut optimised).map_err(ClipError::onnx(path))?;
         let plan = optimised.into_runnable().map_err(ClipError::onnx(path))?;
         tracing::debug!(from_cache, rewrites = ?info.rewrites, read_and_digest_ms = read_ms, optimise_ms = t.elapsed().as_secs_f64() * 1e3 - read_ms,
             "model load phases");
@@ -223,10 +228,10 @@ impl ClipEncoder {
     fn decluttered_from_onnx(path: &Path, tract_matmul: bool) -> Result<(TypedModel, ModelInfo)> {
         // What `Onnx::model_for_path` does, in two steps, to read the metadata on the way.
         let mut onnx = tract_onnx::onnx().with_ignore_value_info(true);
-        crate::int8_ops::register(&mut onnx);
+        crate::ops::int8_ops::register(&mut onnx);
         let tract_error = || ClipError::onnx(path);
         let unsupported = |reason: String| ClipError::unsupported(path, reason);
-        let mut proto = match crate::onnx_read::read_model_proto(path) {
+        let mut proto = match crate::onnx::read::read_model_proto(path) {
             Ok(proto) => proto,
             // A file that is not there is an I/O error, not a bad model.
             Err(_) if !path.is_file() => {
@@ -236,17 +241,17 @@ impl ClipEncoder {
             Err(detail) => return Err(ClipError::Onnx { path: path.to_path_buf(), detail }),
         };
         let quantization =
-            proto.metadata_props.iter().find(|p| p.key == crate::quantize::METADATA_KEY).map(|p| p.value.clone());
+            proto.metadata_props.iter().find(|p| p.key == crate::model_file::METADATA_KEY).map(|p| p.value.clone());
         let mut rewrites = Rewrites {
-            patch_embeddings: crate::patchify::patchify(&mut proto, DEFAULT_INPUT_SIZE.into()),
+            patch_embeddings: crate::onnx::patchify::patchify(&mut proto, DEFAULT_INPUT_SIZE.into()),
             ..Rewrites::default()
         };
         if quantization.is_some() {
-            let fused = crate::int8_ops::fuse(&mut proto);
+            let fused = crate::ops::int8_ops::fuse(&mut proto);
             (rewrites.int8_quantize_fused, rewrites.int8_dequantize_fused) = (fused.quantize, fused.dequantize);
-            if !tract_matmul && crate::dense_i8::isa().is_some() {
-                rewrites.agent_int8_matmuls = crate::int8_ops::fuse_dense(&mut proto);
-                rewrites.agent_int8_kernel = crate::dense_i8::isa().filter(|_| rewrites.agent_int8_matmuls > 0);
+            if !tract_matmul && crate::ops::dense_i8::isa().is_some() {
+                rewrites.agent_int8_matmuls = crate::ops::int8_ops::fuse_dense(&mut proto);
+                rewrites.agent_int8_kernel = crate::ops::dense_i8::isa().filter(|_| rewrites.agent_int8_matmuls > 0);
             }
         }
         // The weights are taken out of the protobuf before tract parses the graph, and turned into tensors one at a
@@ -316,7 +321,7 @@ impl ClipEncoder {
             .map_err(|e| unsupported(format!("cannot infer the model's shapes for a 1x3x{side}x{side} input: {e:#}")))?
             .into_decluttered()
             .map_err(tract_error())?;
-        rewrites.agent_int8_matmuls_u8 = crate::dense_i8::count_unsigned(&model);
+        rewrites.agent_int8_matmuls_u8 = crate::ops::dense_i8::count_unsigned(&model);
         let out_fact = model.output_fact(0).map_err(tract_error())?.clone();
         let dims: Vec<usize> = out_fact
             .shape
@@ -382,7 +387,7 @@ impl ClipEncoder {
 
     /// The model's output for `image` after CLIP's preprocessing, unscaled; an error if any value is not finite.
     pub fn embed_raw(&self, image: &RgbImage) -> Result<Vec<f32>> {
-        let data = crate::preprocess::to_clip_tensor(image, self.identity.input_size);
+        let data = crate::loader::preprocess::to_clip_tensor(image, self.identity.input_size);
         let raw = self.run_preprocessed(data)?;
         if raw.iter().any(|v| !v.is_finite()) {
             return Err(ClipError::Inference("the model produced a non-finite embedding".into()));

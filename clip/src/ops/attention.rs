@@ -16,8 +16,9 @@
 //! tract. The summation order differs from tract's (results differ in the last bits; the conformance tests hold
 //! both to the exporters' reference outputs).
 
-use crate::dense::{on_pool, pool_threads, SendPtr};
-use crate::row_softmax::softmax_row;
+use crate::kernels::pool::{on_pool, pool_threads, SendPtr};
+use crate::ops::row_softmax::softmax_row;
+use crate::rewrite::sole_reader;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::Slice;
@@ -410,15 +411,6 @@ fn strides_of(model: &TypedModel, outlet: OutletId) -> TractResult<Option<Vec<us
     Ok(shape.map(|s| Tensor::natural_strides(&s).iter().map(|&x| x as usize).collect()))
 }
 
-/// The only node reading `outlet`, if there is one and `outlet` is not a model output.
-pub(crate) fn sole_reader(model: &TypedModel, outlet: OutletId) -> TractResult<Option<usize>> {
-    let readers = &model.node(outlet.node).outputs[outlet.slot].successors;
-    Ok(match readers.as_slice() {
-        [only] if !model.output_outlets()?.contains(&outlet) => Some(only.node),
-        _ => None,
-    })
-}
-
 /// The attention core starting at `scores` (an `EinSum` node), if the pattern is there: the op, its inputs Q, K, V,
 /// and the node whose output it replaces.
 fn attention_at(
@@ -590,9 +582,9 @@ fn attention_at(
 
 /// Puts an [`AttentionCore`] in place of every attention core found in a decluttered model; returns how many.
 pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
-    let isa = match crate::dense::isa() {
-        Some(crate::dense::Isa::Avx512) => Isa::Avx512,
-        Some(crate::dense::Isa::Avx2Fma) => Isa::Avx2Fma,
+    let isa = match crate::kernels::cpu::isa() {
+        Some(crate::kernels::cpu::Isa::Avx512) => Isa::Avx512,
+        Some(crate::kernels::cpu::Isa::Avx2Fma) => Isa::Avx2Fma,
         None => Isa::Portable,
     };
     let mut done = 0;
@@ -600,7 +592,7 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
         let Some(node) = model.nodes().get(id) else { continue };
         let Some((core, inputs, last)) = attention_at(model, node, isa)? else { continue };
         let name = format!("{}.attention", model.node(last).name);
-        crate::dense::substitute_node(model, &inputs, last, name, core)?;
+        crate::rewrite::substitute_node(model, &inputs, last, name, core)?;
         done += 1;
     }
     Ok(done)
@@ -668,7 +660,8 @@ mod tests {
             scale_bits: Some(0.4f32.to_bits()),
             isa,
         };
-        let (avx512, avx2) = (crate::dense::isa() == Some(crate::dense::Isa::Avx512), crate::dense::available());
+        let (avx512, avx2) =
+            (crate::kernels::cpu::isa() == Some(crate::kernels::cpu::Isa::Avx512), crate::kernels::cpu::available());
         for (isa, here) in [(Isa::Portable, true), (Isa::Avx2Fma, avx2), (Isa::Avx512, avx512)] {
             if !here {
                 continue;

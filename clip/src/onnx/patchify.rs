@@ -8,7 +8,7 @@
 //! before tract parses it, so the NNEF cache and `model quantize` files get the same graph; the result is the same
 //! function (standard ONNX operators only).
 
-use crate::onnx_proto::{attr, default_domain, drop_unread_initializers, f32_values, ints_attribute, node, tensor};
+use crate::onnx::proto::{attr, default_domain, drop_unread_initializers, f32_values, ints_attribute, node, tensor};
 use tract_onnx::pb::{tensor_proto::DataType, type_proto, ModelProto, NodeProto};
 
 fn ints<'a>(n: &'a NodeProto, name: &str) -> Option<&'a [i64]> {

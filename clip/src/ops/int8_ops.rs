@@ -10,7 +10,8 @@
 //! division, round half to even, the scale product before the multiply), so the fused plan computes what the file says.
 //! A group that does not have exactly the shape `model quantize` writes is left as it is.
 
-use crate::onnx_proto::{attr, default_domain, f32_values};
+use crate::kernels::int8::symmetric_quantize;
+use crate::onnx::proto::{attr, default_domain, f32_values};
 use std::collections::{HashMap, HashSet};
 use tract_onnx::pb::{tensor_proto::DataType, GraphProto, ModelProto, NodeProto, TensorProto};
 use tract_onnx::tract_hir::internal::*;
@@ -110,7 +111,7 @@ fn dense_group(wiring: &Wiring, nodes: &[NodeProto], rescale: &NodeProto) -> Opt
     Some((matmul_i, quantize_i, node))
 }
 
-/// The parsed form of a [`DENSE`] node: typed, it becomes a [`DenseI8`](crate::dense_i8::DenseI8) holding the
+/// The parsed form of a [`DENSE`] node: typed, it becomes a [`DenseI8`](crate::ops::dense_i8::DenseI8) holding the
 /// packed weight (its inputs other than the activation must be constants).
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
 struct DenseI8Node {
@@ -156,7 +157,7 @@ impl Expansion for DenseI8Node {
         let shape = model.outlet_fact(inputs[0])?.shape.as_concrete().map(|s| s.to_vec());
         let shape = shape.with_context(|| format!("{DENSE}: the activation's shape is not concrete"))?;
         let eps = f32::from_bits(self.eps_bits);
-        let op = crate::dense_i8::DenseI8::new(&wq, &ws, bias.as_deref(), eps, &shape)?;
+        let op = crate::ops::dense_i8::DenseI8::new(&wq, &ws, bias.as_deref(), eps, &shape)?;
         model.wire_node(prefix, op, &[inputs[0]])
     }
 }
@@ -400,61 +401,6 @@ pub struct SymmetricQuantizeI8 {
     eps_bits: u32,
 }
 
-/// One pass for the largest magnitude, one for the quantization (the arithmetic of the ONNX nodes it replaces).
-pub fn symmetric_quantize(x: &[f32], eps: f32, out: &mut [i8]) -> f32 {
-    let scale = symmetric_scale_inline(x, eps);
-    quantize_with_inline(x, scale, out);
-    scale
-}
-
-/// The scale of [`symmetric_quantize`] (its two steps are inlined where callers compile them for a wider
-/// instruction set, dense_i8.rs: the same arithmetic, maxima and one division per value, nothing reassociated): the
-/// largest magnitude of `x` (at least `eps`) over 127, NaN if `x` holds a
-/// NaN, infinite if it holds an infinity.
-#[inline(always)]
-pub(crate) fn symmetric_scale_inline(x: &[f32], eps: f32) -> f32 {
-    const LANES: usize = 16;
-    let mut lanes = [0f32; LANES];
-    let mut nan = [false; LANES];
-    let mut chunks = x.chunks_exact(LANES);
-    for c in &mut chunks {
-        for ((m, n), v) in lanes.iter_mut().zip(&mut nan).zip(c) {
-            let a = v.abs();
-            *m = if a > *m { a } else { *m };
-            *n |= v.is_nan();
-        }
-    }
-    let mut amax = 0f32;
-    let mut any_nan = nan.contains(&true);
-    for v in chunks.remainder() {
-        amax = if v.abs() > amax { v.abs() } else { amax };
-        any_nan |= v.is_nan();
-    }
-    for m in lanes {
-        amax = if m > amax { m } else { amax };
-    }
-    // A NaN activation gives a NaN scale, so the product is NaN too (the comparisons above skip NaN).
-    let amax = if any_nan { f32::NAN } else { amax.max(eps) };
-    amax / 127.0
-}
-
-/// The quantization step of [`symmetric_quantize`] with its scale known: any slice of `x` (here `x` and `out` are
-/// that slice), since each value is quantized on its own.
-#[inline(always)]
-pub(crate) fn quantize_with_inline(x: &[f32], scale: f32, out: &mut [i8]) {
-    if !scale.is_finite() {
-        // A NaN or an infinity in x: x / scale is 0 or NaN everywhere, which tract's Cast<i8> makes 0.
-        out.fill(0);
-        return;
-    }
-    // |x / scale| ≤ 127 here, so adding 1.5·2^23 rounds half to even in the float unit and leaves the integer in
-    // the low mantissa bits: no call to a rounding function, no saturating conversion, and the loop vectorises.
-    const ROUND: f32 = 12_582_912.0;
-    for (q, v) in out.iter_mut().zip(x) {
-        *q = ((v / scale + ROUND).to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32) as i8;
-    }
-}
-
 impl Op for SymmetricQuantizeI8 {
     fn name(&self) -> StaticName {
         QUANTIZE.into()
@@ -694,7 +640,7 @@ mod tests {
     #[test]
     fn the_agents_int8_matmul_computes_what_tracts_matmul_integer_computes() {
         use tract_onnx::prelude::*;
-        if crate::dense_i8::isa().is_none() {
+        if crate::ops::dense_i8::isa().is_none() {
             eprintln!("no int8 kernel for this CPU: the group stays with tract, nothing to compare");
             return;
         }
@@ -844,7 +790,7 @@ mod file_tests {
 
         let agent = crate::ClipEncoder::load(&out).expect("loads fused");
         let rewrites = agent.info().rewrites;
-        if crate::dense_i8::isa().is_some() {
+        if crate::ops::dense_i8::isa().is_some() {
             assert_eq!(rewrites.agent_int8_matmuls, summary.quantized, "every int8 matmul on the agent's kernel");
         }
         assert_eq!(

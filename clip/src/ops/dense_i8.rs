@@ -6,7 +6,7 @@
 //! int8 weight, rescale, add the bias — by one [`DenseI8`], which does the same arithmetic:
 //!
 //! - the activation is quantized per tensor exactly as the fused prologue does
-//!   ([`crate::int8_ops::symmetric_quantize`]), a row at a time on every pool worker once its scale is known;
+//!   ([`crate::kernels::int8::symmetric_quantize`]), a row at a time on every pool worker once its scale is known;
 //! - the product is exact in i32, as `MatMulInteger`'s, by one of three kinds of kernel (the weight's layout,
 //!   chosen at load):
 //!   - *pairs*: int8 values sign-extended to i16, pairs of k multiplied and added by `vpmaddwd` (AVX-512BW, AVX2);
@@ -29,10 +29,12 @@
 //! bit for bit as the portable kernel does on the CPU itself, so an error in the one untested instruction falls back
 //! to the AVX-512BW or AVX2 kernel with a warning instead of wrong embeddings.
 
-use crate::dense::{on_pool_prepared, pool_threads, ActivatedMatmul, Activation, SendPtr};
+use crate::kernels::activation::Activation;
 #[cfg(test)]
-use crate::int8_ops::symmetric_quantize;
-use crate::int8_ops::{quantize_with_inline, symmetric_scale_inline};
+use crate::kernels::int8::symmetric_quantize;
+use crate::kernels::int8::{quantize_with_inline, symmetric_scale_inline};
+use crate::kernels::pool::{on_pool_prepared, pool_threads, SendPtr};
+use crate::rewrite::ActivatedMatmul;
 use std::sync::Arc;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -94,7 +96,7 @@ pub fn isa() -> Option<IsaI8> {
                     agrees
                 })
         };
-        match crate::dense::requested_isa().as_deref() {
+        match crate::kernels::cpu::requested_isa().as_deref() {
             Some("portable") => Some(IsaI8::Portable),
             Some("avx2") if runs_here(IsaI8::Avx2) => Some(IsaI8::Avx2),
             _ => [IsaI8::Avx512Vnni, IsaI8::Avx512Bw, IsaI8::AvxVnni, IsaI8::Avx2].into_iter().find(|i| usable(*i)),
@@ -560,24 +562,24 @@ fn panel_portable(q: &[i8], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32
 mod x86 {
     use super::{PackedI8, MR, NR, STEP_BLOCK_BYTES};
 
-    /// [`crate::int8_ops::symmetric_scale_inline`] compiled for AVX2.
+    /// [`crate::kernels::int8::symmetric_scale_inline`] compiled for AVX2.
     ///
     /// # Safety
     ///
     /// The CPU must have AVX2.
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn scale(x: &[f32], eps: f32) -> f32 {
-        crate::int8_ops::symmetric_scale_inline(x, eps)
+        crate::kernels::int8::symmetric_scale_inline(x, eps)
     }
 
-    /// [`crate::int8_ops::quantize_with_inline`] compiled for AVX2.
+    /// [`crate::kernels::int8::quantize_with_inline`] compiled for AVX2.
     ///
     /// # Safety
     ///
     /// The CPU must have AVX2.
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn quantize_with(x: &[f32], scale: f32, out: &mut [i8]) {
-        crate::int8_ops::quantize_with_inline(x, scale, out)
+        crate::kernels::int8::quantize_with_inline(x, scale, out)
     }
 
     /// [`super::dequantize_panel`] compiled for AVX2 (never the portable kernel's tile).
@@ -593,7 +595,7 @@ mod x86 {
         j: usize,
         scales: &[f32],
         out: *mut f32,
-        activation: crate::dense::Activation,
+        activation: crate::kernels::activation::Activation,
     ) {
         // SAFETY: the caller's contract.
         unsafe { super::dequantize_panel(tile, rows, w, j, scales, out, activation, false) }

@@ -125,7 +125,7 @@ fn per_feature(model: &TypedModel, node: &TypedNode, x: OutletId, dim: usize) ->
 
 /// The only node reading `outlet` (not a model output), if that node is the op `name`.
 fn sole_reader_named(model: &TypedModel, outlet: OutletId, name: &str) -> TractResult<Option<usize>> {
-    Ok(crate::attention::sole_reader(model, outlet)?.filter(|&n| model.node(n).op().name() == name))
+    Ok(crate::rewrite::sole_reader(model, outlet)?.filter(|&n| model.node(n).op().name() == name))
 }
 
 /// Puts a [`LayerNormAffine`] in place of every last-axis f32 `LayerNorm` (and its scale and shift) in a decluttered
@@ -156,7 +156,7 @@ pub fn substitute(model: &mut TypedModel) -> TractResult<usize> {
             }
         }
         let name = format!("{}.layer_norm", model.node(last).name);
-        crate::dense::substitute_node(model, &[node.inputs[0]], last, name, op)?;
+        crate::rewrite::substitute_node(model, &[node.inputs[0]], last, name, op)?;
         done += 1;
     }
     Ok(done)
