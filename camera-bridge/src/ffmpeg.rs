@@ -12,6 +12,7 @@
 //! and converts it, which a crate would leave to us.
 
 use crate::source::{Frame, FrameSource, Next, SourceError};
+use crate::url::{redact_url, HiddenUrl, UrlFileError};
 use std::io::{BufRead, BufReader, Read};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -118,8 +119,33 @@ impl Default for FfmpegOptions {
     }
 }
 
+/// Why `ffprobe` gave no size.
+#[derive(Debug, thiserror::Error)]
+pub enum ProbeError {
+    #[error("cannot run ffprobe (install ffmpeg): {0}")]
+    Spawn(std::io::Error),
+    #[error("ffprobe did not read {target} within {seconds:.0} s")]
+    Timeout { target: String, seconds: f64 },
+    #[error("ffprobe: {0}")]
+    Wait(std::io::Error),
+    #[error("ffprobe found no video stream in {target}: {detail}")]
+    NoVideo { target: String, detail: String },
+}
+
+impl From<ProbeError> for SourceError {
+    fn from(e: ProbeError) -> Self {
+        Self::Backend(Box::new(e))
+    }
+}
+
+impl From<UrlFileError> for SourceError {
+    fn from(e: UrlFileError) -> Self {
+        Self::Backend(Box::new(e))
+    }
+}
+
 /// The stream's size as `ffprobe` reports it for the first video stream.
-pub fn probe_size(input: &Input, opts: &FfmpegOptions, hidden: Option<&HiddenUrl>) -> Result<(u32, u32), String> {
+pub fn probe_size(input: &Input, opts: &FfmpegOptions, hidden: Option<&HiddenUrl>) -> Result<(u32, u32), ProbeError> {
     let timeout = opts.probe_timeout;
     let mut cmd = Command::new("ffprobe");
     cmd.args(["-v", "error", "-select_streams", "v:0", "-show_entries", "stream=width,height", "-of", "csv=p=0:s=x"]);
@@ -137,7 +163,7 @@ pub fn probe_size(input: &Input, opts: &FfmpegOptions, hidden: Option<&HiddenUrl
         cmd.arg(input.target());
     }
     cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
-    let mut child = cmd.spawn().map_err(|e| format!("cannot run ffprobe (install ffmpeg): {e}"))?;
+    let mut child = cmd.spawn().map_err(ProbeError::Spawn)?;
     let until = Instant::now() + timeout;
     loop {
         match child.try_wait() {
@@ -146,13 +172,9 @@ pub fn probe_size(input: &Input, opts: &FfmpegOptions, hidden: Option<&HiddenUrl
             Ok(None) => {
                 let _ = child.kill();
                 let _ = child.wait();
-                return Err(format!(
-                    "ffprobe did not read {} within {:.0} s",
-                    input.target_for_logs(),
-                    timeout.as_secs_f64()
-                ));
+                return Err(ProbeError::Timeout { target: input.target_for_logs(), seconds: timeout.as_secs_f64() });
             }
-            Err(e) => return Err(format!("ffprobe: {e}")),
+            Err(e) => return Err(ProbeError::Wait(e)),
         }
     }
     let mut out = String::new();
@@ -167,107 +189,11 @@ pub fn probe_size(input: &Input, opts: &FfmpegOptions, hidden: Option<&HiddenUrl
     let parsed = line.split_once('x').and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)));
     match parsed {
         Some((w, h)) if w > 0 && h > 0 => Ok((w, h)),
-        _ => Err(format!(
-            "ffprobe found no video stream in {}: {}",
-            input.target_for_logs(),
-            redact_url(err.trim().lines().last().unwrap_or("no output"))
-        )),
+        _ => Err(ProbeError::NoVideo {
+            target: input.target_for_logs(),
+            detail: redact_url(err.trim().lines().last().unwrap_or("no output")),
+        }),
     }
-}
-
-/// A network camera's URL with its password, handed to ffmpeg and ffprobe in a file instead of on their command
-/// lines: `/proc/PID/cmdline` is readable by every user of the machine, a file of mode 0600 in the service's runtime
-/// directory only by the service. The file is an ffconcat script of one entry (ffmpeg's concat demuxer opens the URL
-/// as its only input, with the input's options as `option` lines); it is removed when the source is dropped.
-#[derive(Debug)]
-pub struct HiddenUrl {
-    path: std::path::PathBuf,
-}
-
-impl HiddenUrl {
-    /// What goes before the file's path in place of the input's own options and URL.
-    const DEMUXER_ARGS: [&'static str; 6] = [
-        "-f",
-        "concat",
-        "-safe",
-        "0",
-        "-protocol_whitelist",
-        "file,rtsp,rtsps,rtp,srtp,udp,tcp,tls,http,https,httpproxy,crypto",
-    ];
-
-    /// For a network input: the URL with `password` put in, or the URL as given if it carries a password itself
-    /// (so that at least ffmpeg's command line does not show it). `None` for anything else.
-    pub fn for_input(input: &Input, opts: &FfmpegOptions) -> Result<Option<Self>, String> {
-        let Input::Network { url } = input else { return Ok(None) };
-        let full = match &opts.password {
-            Some(pw) => with_password(url, pw)?,
-            None if redact_url(url) != *url => url.clone(),
-            None => return Ok(None),
-        };
-        let mut script = format!("ffconcat version 1.0\nfile '{}'\n", full.replace('\'', "'\\''"));
-        if url.starts_with("rtsp") {
-            script.push_str("option timeout 5000000\n");
-            if let Some(t) = &opts.rtsp_transport {
-                script.push_str(&format!("option rtsp_transport {t}\n"));
-            }
-        } else {
-            script.push_str("option rw_timeout 5000000\n");
-        }
-        let dir = std::env::var_os("RUNTIME_DIRECTORY")
-            .and_then(|d| std::env::split_paths(&d).next())
-            .unwrap_or_else(std::env::temp_dir);
-        remove_stale_url_files(&dir);
-        static COUNT: AtomicU64 = AtomicU64::new(0);
-        let n = COUNT.fetch_add(1, Ordering::Relaxed);
-        let path = dir.join(format!("failrag-source-{}-{n}.ffconcat", std::process::id()));
-        use std::io::Write;
-        use std::os::unix::fs::OpenOptionsExt;
-        let mut file = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .mode(0o600)
-            .open(&path)
-            .map_err(|e| format!("cannot write the camera's URL file {}: {e}", path.display()))?;
-        file.write_all(script.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))?;
-        Ok(Some(Self { path }))
-    }
-}
-
-/// Removes the URL files of bridges that are gone (killed with SIGKILL, they could not remove their own): a file
-/// whose process id is no longer running. Other cameras' bridges share the directory, so only dead ones' go.
-fn remove_stale_url_files(dir: &std::path::Path) {
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
-    for e in entries.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let Some(pid) = name.strip_prefix("failrag-source-").and_then(|r| r.split('-').next()) else { continue };
-        if pid.parse::<u32>().is_ok() && !std::path::Path::new("/proc").join(pid).exists() {
-            let _ = std::fs::remove_file(e.path());
-        }
-    }
-}
-
-impl Drop for HiddenUrl {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.path);
-    }
-}
-
-/// `scheme://user@host/…` with `:password` put after the user. The password is taken as it is (no percent-encoding),
-/// so characters that would end the user part are refused.
-pub fn with_password(url: &str, password: &str) -> Result<String, String> {
-    if password.is_empty() || password.chars().any(|c| matches!(c, '@' | '/' | '?' | '#') || c.is_whitespace()) {
-        return Err("the camera password is empty or holds one of @ / ? # or a space, which a URL cannot carry".into());
-    }
-    let (scheme, rest) = url.split_once("://").ok_or("the source is not a URL")?;
-    let authority_end = rest.find(['/', '?', '#']).unwrap_or(rest.len());
-    let (authority, path) = rest.split_at(authority_end);
-    let Some((user, host)) = authority.rsplit_once('@') else {
-        return Err(format!("the source URL names no user ({scheme}://USER@{authority}/…); the password needs one"));
-    };
-    if user.contains(':') {
-        return Err("the source URL carries a password already; give it in one place only".into());
-    }
-    Ok(format!("{scheme}://{user}:{password}@{host}{path}"))
 }
 
 /// The output size for a native size and an optional width: the aspect kept, both sides even (as RGB scaling and
@@ -314,12 +240,15 @@ impl FfmpegSource {
     /// unwatched for good. Meanwhile systemd hears READY with a STATUS naming the wait, and the watchdog is fed.
     /// A recorded file that cannot be probed is an error at once.
     pub fn open(input: Input, opts: FfmpegOptions, stop: Arc<AtomicBool>) -> Result<Self, SourceError> {
-        let hidden = HiddenUrl::for_input(&input, &opts).map_err(SourceError::Ffmpeg)?;
+        let hidden = match &input {
+            Input::Network { url } => {
+                HiddenUrl::for_network(url, opts.password.as_deref(), opts.rtsp_transport.as_deref())?
+            }
+            _ => None,
+        };
         let native = match probe_size(&input, &opts, hidden.as_ref()) {
             Ok(size) => size,
-            Err(e) if !input.restarts_at_end() || matches!(input, Input::File { .. }) => {
-                return Err(SourceError::Ffmpeg(e))
-            }
+            Err(e) if !input.restarts_at_end() || matches!(input, Input::File { .. }) => return Err(e.into()),
             Err(first) => match wait_for_source(&input, &opts, hidden.as_ref(), &stop, first)? {
                 Some(size) => size,
                 None => return Err(SourceError::Ffmpeg("stopped while waiting for the source".into())),
@@ -460,46 +389,16 @@ impl FfmpegSource {
     }
 }
 
-/// `scheme://user:password@host/…` with the password replaced by `***`; anything else unchanged. ffmpeg and ffprobe
-/// also print the URL they were given in their errors, so their lines pass through here too.
-pub fn redact_url(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    let mut rest = text;
-    while let Some(i) = rest.find("://") {
-        let (head, tail) = rest.split_at(i + 3);
-        out.push_str(head);
-        let authority_end = tail.find(['/', '?', '#', ' ', '\'', '"']).unwrap_or(tail.len());
-        let authority = &tail[..authority_end];
-        match authority.rfind('@') {
-            Some(at) => {
-                let userinfo = &authority[..at];
-                match userinfo.find(':') {
-                    Some(colon) => {
-                        out.push_str(&userinfo[..colon]);
-                        out.push_str(":***");
-                    }
-                    None => out.push_str(userinfo),
-                }
-                out.push_str(&authority[at..]);
-            }
-            None => out.push_str(authority),
-        }
-        rest = &tail[authority_end..];
-    }
-    out.push_str(rest);
-    out
-}
-
 /// Probes a live source until it answers (its size), with the backoff between attempts; `None` if asked to stop.
 fn wait_for_source(
     input: &Input,
     opts: &FfmpegOptions,
     hidden: Option<&HiddenUrl>,
     stop: &AtomicBool,
-    first_error: String,
+    first_error: ProbeError,
 ) -> Result<Option<(u32, u32)>, SourceError> {
-    if first_error.contains("install ffmpeg") {
-        return Err(SourceError::Ffmpeg(first_error)); // no ffprobe: waiting will not help
+    if matches!(first_error, ProbeError::Spawn(_)) {
+        return Err(first_error.into()); // no ffprobe: waiting will not help
     }
     let target = input.target_for_logs();
     let started = Instant::now();
@@ -631,55 +530,6 @@ impl Drop for FfmpegSource {
 
 #[cfg(test)]
 mod tests {
-    #[test]
-    fn a_password_goes_into_the_url_and_the_url_into_a_private_file() {
-        use super::*;
-        assert_eq!(with_password("rtsp://viewer@cam:554/s1", "pw").expect("ok"), "rtsp://viewer:pw@cam:554/s1");
-        assert!(with_password("rtsp://cam/s1", "pw").expect_err("no user").contains("names no user"));
-        assert!(with_password("rtsp://v:x@cam/s1", "pw").expect_err("twice").contains("already"));
-        assert!(with_password("rtsp://v@cam/s1", "a@b").is_err());
-        let input = Input::parse("rtsp://viewer@cam/s1", false).expect("rtsp");
-        let opts =
-            FfmpegOptions { password: Some("it's".into()), rtsp_transport: Some("tcp".into()), ..Default::default() };
-        let hidden = HiddenUrl::for_input(&input, &opts).expect("written").expect("a password");
-        let text = std::fs::read_to_string(&hidden.path).expect("read");
-        assert!(text.starts_with("ffconcat version 1.0\nfile 'rtsp://viewer:it'\\''s@cam/s1'\n"), "{text}");
-        assert!(text.contains("option rtsp_transport tcp"), "{text}");
-        use std::os::unix::fs::PermissionsExt;
-        let mode = std::fs::metadata(&hidden.path).expect("meta").permissions().mode();
-        assert_eq!(mode & 0o777, 0o600, "only the service reads it");
-        let path = hidden.path.clone();
-        drop(hidden);
-        assert!(!path.exists(), "removed with the source");
-        // A file left by a bridge that was killed is removed by the next one; a live bridge's is kept.
-        let dir = std::env::temp_dir();
-        let dead = dir.join("failrag-source-4194300-0.ffconcat");
-        let alive = dir.join(format!("failrag-source-{}-999.ffconcat", std::process::id()));
-        std::fs::write(&dead, "x").expect("write");
-        std::fs::write(&alive, "x").expect("write");
-        let again = HiddenUrl::for_input(&input, &opts).expect("written").expect("a password");
-        assert!(!dead.exists() && alive.exists());
-        drop(again);
-        let _ = std::fs::remove_file(&alive);
-        let plain = FfmpegOptions::default();
-        assert!(HiddenUrl::for_input(&input, &plain).expect("ok").is_none(), "no password, no file");
-        let v4l2 = Input::parse("v4l2:/dev/video0", false).expect("v4l2");
-        assert!(HiddenUrl::for_input(&v4l2, &opts).expect("ok").is_none());
-    }
-
-    #[test]
-    fn passwords_in_urls_are_redacted_wherever_they_appear() {
-        use super::redact_url;
-        assert_eq!(redact_url("rtsp://admin:s3cr:et@10.0.0.21:554/stream1"), "rtsp://admin:***@10.0.0.21:554/stream1");
-        assert_eq!(redact_url("rtsp://10.0.0.21/stream"), "rtsp://10.0.0.21/stream");
-        assert_eq!(redact_url("http://user@cam/x"), "http://user@cam/x");
-        assert_eq!(
-            redact_url("rtsp://a:b@h/1: Connection refused, then 'rtsp://c:d@h2'"),
-            "rtsp://a:***@h/1: Connection refused, then 'rtsp://c:***@h2'"
-        );
-        assert_eq!(redact_url("/dev/video0"), "/dev/video0");
-    }
-
     use super::*;
 
     #[test]

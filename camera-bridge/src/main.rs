@@ -1,7 +1,7 @@
 //! `failrag-camera-bridge`: one camera source in, zero-copy frames out.
 
 use clap::Parser;
-use failrag_camera_bridge::{publish, source};
+use failrag_camera_bridge::publish;
 use failrag_process as process;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -90,7 +90,7 @@ fn main() -> ExitCode {
     let result = (|| -> anyhow::Result<publish::Counters> {
         let stop = process::install_stop_flag()?;
         let password = source_password(cli.source_password_file.as_deref())?;
-        if failrag_camera_bridge::ffmpeg::redact_url(&cli.source) != cli.source {
+        if failrag_camera_bridge::url::redact_url(&cli.source) != cli.source {
             tracing::warn!(
                 "the --source URL carries a password, which every user of this machine can read in /proc/PID/cmdline; \
                  give it with --source-password-file or the systemd credential source-password instead"
@@ -104,7 +104,8 @@ fn main() -> ExitCode {
             retry_max: Duration::from_secs_f64(cli.retry_max),
             ..Default::default()
         };
-        let mut src = source::open_source(&cli.source, cli.looping, &ffmpeg, std::sync::Arc::clone(&stop))?;
+        let mut src =
+            failrag_camera_bridge::open::open_source(&cli.source, cli.looping, &ffmpeg, std::sync::Arc::clone(&stop))?;
         let opts = publish::PublishOptions {
             camera: cli.camera.clone(),
             fps: cli.fps,

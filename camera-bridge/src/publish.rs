@@ -141,7 +141,7 @@ pub fn free_bytes(dir: &Path) -> Result<u64> {
 
 /// Publishes frames from `source` until it ends, `max_frames` is reached or `stop` is set.
 pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBool) -> Result<Counters> {
-    failrag_ipc::names::validate_camera_id(&opts.camera).map_err(anyhow::Error::msg)?;
+    failrag_ipc::names::validate_camera_id(&opts.camera)?;
     anyhow::ensure!(
         opts.fps.is_finite() && opts.fps > 0.0 && opts.fps <= 240.0,
         "--fps must be in (0, 240], got {}",

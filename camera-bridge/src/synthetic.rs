@@ -2,6 +2,7 @@
 //! source and by the generator of the bundled labelled dataset, which renders the same scene with scripted failures.
 //! Nothing here depends on randomness from outside: the same seed and phase always give the same pixels.
 
+use crate::source::{FrameSource, Next, SourceError};
 use image::{Rgb, RgbImage};
 
 pub const WIDTH: u32 = 320;
@@ -131,6 +132,30 @@ impl SyntheticScene {
     pub fn frame(&self, index: u64) -> RgbImage {
         let phase = (index % Self::CYCLE_FRAMES) as f32 / (Self::CYCLE_FRAMES - 1) as f32;
         render(Scenario::Normal, self.variation, phase)
+    }
+}
+
+/// Deterministic moving shapes, endless.
+pub struct SyntheticSource {
+    scene: SyntheticScene,
+    index: u64,
+}
+
+impl SyntheticSource {
+    pub fn new(seed: u64) -> Self {
+        Self { scene: SyntheticScene::new(seed), index: 0 }
+    }
+}
+
+impl FrameSource for SyntheticSource {
+    fn next(&mut self) -> Result<Next, SourceError> {
+        let frame = self.scene.frame(self.index);
+        self.index += 1;
+        Ok(Next::Frame(frame))
+    }
+
+    fn describe(&self) -> String {
+        format!("synthetic:{}", self.scene.seed())
     }
 }
 
