@@ -6,13 +6,13 @@
 //!        └──── probe fails ────┴──────────── probe ok ◀── backoff elapsed ◀──┘
 //! ```
 //!
-//! A probe is `/api/version`, `/api/show` (the model must have the `vision` capability) and a warm-up load with the
-//! agent's `num_ctx`. It runs on the monitor's own thread, never on a camera's, so windows keep their
+//! A probe is the backend's check of the server and the model (for Ollama: `/api/version`, `/api/show` and the
+//! `vision` capability) and a warm-up load with the context the cameras' chats need. It runs on the monitor's own thread, never on a camera's, so windows keep their
 //! retrieval-only verdicts while the host is down; when a probe succeeds the cameras resume by themselves. Backoff
 //! doubles from `retry_initial` to `retry_max`.
 
-use crate::client::{OllamaClient, VlmError};
-use crate::prompt::ContextBudget;
+use crate::backend::{VlmBackend, VlmError};
+use crate::budget::ContextBudget;
 use failrag_ipc::VlmState;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -42,11 +42,11 @@ struct Inner {
 
 /// The shared host state.
 pub struct VlmHost {
-    pub client: OllamaClient,
+    /// The server's protocol.
+    pub backend: Arc<dyn VlmBackend>,
     pub model: String,
-    pub keep_alive: String,
-    /// A configured `num_ctx` (0 = sized from the budget and the server's version at each probe).
-    num_ctx_override: u32,
+    /// A configured context size (`num_ctx`; 0 = sized from the budget and the server at each probe).
+    context_override: u32,
     budget: ContextBudget,
     breaker: BreakerSettings,
     inner: Mutex<Inner>,
@@ -62,18 +62,16 @@ pub enum HostSummary {
 
 impl VlmHost {
     pub fn new(
-        client: OllamaClient,
+        backend: Arc<dyn VlmBackend>,
         model: String,
-        keep_alive: String,
-        num_ctx_override: u32,
+        context_override: u32,
         budget: ContextBudget,
         breaker: BreakerSettings,
     ) -> Self {
         Self {
-            client,
+            backend,
             model,
-            keep_alive,
-            num_ctx_override,
+            context_override,
             budget,
             breaker,
             inner: Mutex::new(Inner { health: Health::Unverified, consecutive_failures: 0 }),
@@ -118,7 +116,7 @@ impl VlmHost {
         let refused = matches!(error.state(), VlmState::Refused);
         if refused || inner.consecutive_failures >= self.breaker.failures_to_open {
             let backoff = self.breaker.retry_initial;
-            tracing::warn!(model = %self.model, host = %self.client.base_url(), failures = inner.consecutive_failures,
+            tracing::warn!(model = %self.model, host = %self.backend.base_url(), failures = inner.consecutive_failures,
                 retry_in_s = backoff.as_secs_f32(), "{}: {error}; verdicts are retrieval-only until the host answers a probe", failrag_process::log_events::VLM_CIRCUIT_OPENED);
             inner.health = Health::Open {
                 until: Instant::now() + backoff,
@@ -146,7 +144,7 @@ impl VlmHost {
         let mut inner = self.lock();
         match result {
             Ok((version, num_ctx)) => {
-                tracing::info!(model = %self.model, host = %self.client.base_url(), version = %version, num_ctx,
+                tracing::info!(model = %self.model, host = %self.backend.base_url(), version = %version, num_ctx,
                     "{}", failrag_process::log_events::VLM_HOST_READY);
                 inner.health = Health::Ready { num_ctx };
                 inner.consecutive_failures = 0;
@@ -156,7 +154,7 @@ impl VlmHost {
                     Health::Open { backoff, .. } => (*backoff * 2).min(self.breaker.retry_max),
                     _ => self.breaker.retry_initial,
                 };
-                tracing::warn!(model = %self.model, host = %self.client.base_url(), retry_in_s = backoff.as_secs_f32(),
+                tracing::warn!(model = %self.model, host = %self.backend.base_url(), retry_in_s = backoff.as_secs_f32(),
                     "{}: {e}", failrag_process::log_events::VLM_PROBE_FAILED);
                 inner.health =
                     Health::Open { until: Instant::now() + backoff, backoff, state: e.state(), reason: e.to_string() };
@@ -166,27 +164,14 @@ impl VlmHost {
     }
 
     fn probe(&self) -> Result<(String, u32), VlmError> {
-        let version = self.client.version()?;
-        let show = self.client.show(&self.model)?;
-        match &show.capabilities {
-            Some(caps) if !caps.iter().any(|c| c == "vision") => {
-                return Err(VlmError::Unsuitable(format!(
-                    "model {} on {} cannot see images (capabilities: {}); pull a vision model such as qwen2.5vl:7b",
-                    self.model,
-                    self.client.base_url(),
-                    caps.join(", ")
-                )));
-            }
-            Some(_) => {}
-            None => tracing::warn!(model = %self.model, version = %version,
-                "the VLM host does not report model capabilities; cannot check that the model sees images"),
-        }
-        let num_ctx = if self.num_ctx_override > 0 { self.num_ctx_override } else { self.budget.num_ctx(&version) };
-        let done_reason = self.client.load(&self.model, &self.keep_alive, num_ctx)?;
-        if done_reason != "load" {
-            tracing::debug!(done_reason = %done_reason, "warm-up answered without done_reason load");
-        }
-        Ok((version, num_ctx))
+        let server = self.backend.probe(&self.model)?;
+        let context = if self.context_override > 0 {
+            self.context_override
+        } else {
+            self.backend.context_for(&self.budget, &server)
+        };
+        self.backend.warm_up(&self.model, context)?;
+        Ok((server.version, context))
     }
 }
 

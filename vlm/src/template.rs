@@ -21,6 +21,57 @@ pub const OVERALL: &str = "overall_operation";
 /// The statuses the paper allows, in the schema's enum order.
 pub const STATUSES: [&str; 3] = ["normal", "anomalous", "unknown"];
 
+/// Why a template is refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum TemplateError {
+    #[error("template is not JSON: {0}")]
+    NotJson(String),
+    #[error("template must be a JSON object of failure objects")]
+    NotAnObject,
+    #[error("template names no failure objects")]
+    Empty,
+}
+
+/// Why a scenario's ground truth does not fill its template.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum GroundTruthError {
+    #[error("ground truth is not JSON: {0}")]
+    NotJson(String),
+    #[error("ground truth must be a JSON object")]
+    NotAnObject,
+    #[error("ground truth lacks failure object {0:?}")]
+    MissingObject(String),
+    #[error("{0}.status missing")]
+    MissingStatus(String),
+    #[error("{object}.status is {found:?}; expected normal, anomalous or unknown")]
+    BadStatus { object: String, found: String },
+    #[error("ground truth has failure object {0:?}, which the template does not name")]
+    ExtraObject(String),
+}
+
+/// Why a VLM's answer does not fill the template, in words the repair request quotes back to the model.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum AnswerError {
+    #[error("the answer is not valid JSON ({0})")]
+    NotJson(String),
+    #[error("the answer must be a JSON object with one key per failure object")]
+    NotAnObject,
+    #[error("failure object {0:?} is missing")]
+    MissingObject(String),
+    #[error("{0:?} must be an object")]
+    ObjectNotAnObject(String),
+    #[error("{object}.{field} is missing")]
+    MissingField { object: String, field: &'static str },
+    #[error("{object}.{field} must be a string")]
+    NotAString { object: String, field: &'static str },
+    #[error("{object}.status is {found:?}; it must be one of normal, anomalous, unknown")]
+    BadStatus { object: String, found: String },
+    #[error("{object}.sub_failure is {found:?}; it must be one of {options}")]
+    BadSubFailure { object: String, found: String, options: String },
+    #[error("{0:?} is not a failure object of this template")]
+    ExtraObject(String),
+}
+
 /// One failure object of a template.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FailureObject {
@@ -39,11 +90,11 @@ pub struct AnswerTemplate {
 
 impl AnswerTemplate {
     /// Parses a template (`{"robot_arm": {"status": "…", "sub_failure": "none | collision", "reason": "…"}, …}`).
-    pub fn parse(template_json: &str) -> Result<Self, String> {
-        let value: Value = serde_json::from_str(template_json).map_err(|e| format!("template is not JSON: {e}"))?;
-        let map = value.as_object().ok_or("template must be a JSON object of failure objects")?;
+    pub fn parse(template_json: &str) -> Result<Self, TemplateError> {
+        let value: Value = serde_json::from_str(template_json).map_err(|e| TemplateError::NotJson(e.to_string()))?;
+        let map = value.as_object().ok_or(TemplateError::NotAnObject)?;
         if map.is_empty() {
-            return Err("template names no failure objects".into());
+            return Err(TemplateError::Empty);
         }
         let mut objects = Vec::new();
         for (name, spec) in map {
@@ -66,18 +117,23 @@ impl AnswerTemplate {
 
     /// Parses a scenario's ground truth (`ground_truth.json`) and checks it fills exactly this template's objects with
     /// valid statuses; `sub_failure` and `reason` may be left out (empty).
-    pub fn parse_ground_truth(&self, ground_truth_json: &str) -> Result<BTreeMap<String, ObjectVerdict>, String> {
+    pub fn parse_ground_truth(
+        &self,
+        ground_truth_json: &str,
+    ) -> Result<BTreeMap<String, ObjectVerdict>, GroundTruthError> {
         let value: Value =
-            serde_json::from_str(ground_truth_json).map_err(|e| format!("ground truth is not JSON: {e}"))?;
-        let map = value.as_object().ok_or("ground truth must be a JSON object")?;
+            serde_json::from_str(ground_truth_json).map_err(|e| GroundTruthError::NotJson(e.to_string()))?;
+        let map = value.as_object().ok_or(GroundTruthError::NotAnObject)?;
         let mut out = BTreeMap::new();
         for o in &self.objects {
             let name = &o.name;
-            let obj = map.get(name).ok_or_else(|| format!("ground truth lacks failure object {name:?}"))?;
-            let status_text =
-                obj.get("status").and_then(Value::as_str).ok_or_else(|| format!("{name}.status missing"))?;
+            let obj = map.get(name).ok_or_else(|| GroundTruthError::MissingObject(name.clone()))?;
+            let status_text = obj
+                .get("status")
+                .and_then(Value::as_str)
+                .ok_or_else(|| GroundTruthError::MissingStatus(name.clone()))?;
             let status = Status::parse(status_text)
-                .ok_or_else(|| format!("{name}.status is {status_text:?}; expected normal, anomalous or unknown"))?;
+                .ok_or_else(|| GroundTruthError::BadStatus { object: name.clone(), found: status_text.to_string() })?;
             let text = |k: &str| obj.get(k).and_then(Value::as_str).unwrap_or("").to_string();
             out.insert(
                 name.clone(),
@@ -85,7 +141,7 @@ impl AnswerTemplate {
             );
         }
         if let Some(extra) = map.keys().find(|k| !self.objects.iter().any(|o| &o.name == *k)) {
-            return Err(format!("ground truth has failure object {extra:?}, which the template does not name"));
+            return Err(GroundTruthError::ExtraObject(extra.clone()));
         }
         Ok(out)
     }
@@ -123,37 +179,35 @@ impl AnswerTemplate {
 
     /// Validates a VLM answer against the template; the error names the first problem, in words the repair request
     /// can quote back to the model.
-    pub fn validate(&self, answer: &str) -> Result<BTreeMap<String, ObjectVerdict>, String> {
+    pub fn validate(&self, answer: &str) -> Result<BTreeMap<String, ObjectVerdict>, AnswerError> {
         let text = strip_code_fence(answer.trim());
-        let value: Value = serde_json::from_str(text).map_err(|e| format!("the answer is not valid JSON ({e})"))?;
-        let map = value.as_object().ok_or("the answer must be a JSON object with one key per failure object")?;
+        let value: Value = serde_json::from_str(text).map_err(|e| AnswerError::NotJson(e.to_string()))?;
+        let map = value.as_object().ok_or(AnswerError::NotAnObject)?;
         let mut out = BTreeMap::new();
         for o in &self.objects {
-            let obj = map.get(&o.name).ok_or_else(|| format!("failure object {:?} is missing", o.name))?;
-            let obj = obj.as_object().ok_or_else(|| format!("{:?} must be an object", o.name))?;
-            let field = |key: &str| -> Result<&str, String> {
+            let obj = map.get(&o.name).ok_or_else(|| AnswerError::MissingObject(o.name.clone()))?;
+            let obj = obj.as_object().ok_or_else(|| AnswerError::ObjectNotAnObject(o.name.clone()))?;
+            let field = |key: &'static str| -> Result<&str, AnswerError> {
                 obj.get(key)
-                    .ok_or_else(|| format!("{}.{key} is missing", o.name))?
+                    .ok_or_else(|| AnswerError::MissingField { object: o.name.clone(), field: key })?
                     .as_str()
-                    .ok_or_else(|| format!("{}.{key} must be a string", o.name))
+                    .ok_or_else(|| AnswerError::NotAString { object: o.name.clone(), field: key })
             };
             let status_text = field("status")?;
             let status = match status_text {
                 "normal" => Status::Normal,
                 "anomalous" => Status::Anomalous,
                 "unknown" => Status::Unknown,
-                other => {
-                    return Err(format!("{}.status is {other:?}; it must be one of normal, anomalous, unknown", o.name))
-                }
+                other => return Err(AnswerError::BadStatus { object: o.name.clone(), found: other.to_string() }),
             };
             let sub_failure = field("sub_failure")?;
             if let Some(options) = &o.sub_failures {
                 if !options.iter().any(|x| x == sub_failure) {
-                    return Err(format!(
-                        "{}.sub_failure is {sub_failure:?}; it must be one of {}",
-                        o.name,
-                        options.join(", ")
-                    ));
+                    return Err(AnswerError::BadSubFailure {
+                        object: o.name.clone(),
+                        found: sub_failure.to_string(),
+                        options: options.join(", "),
+                    });
                 }
             }
             let reason = field("reason")?;
@@ -163,7 +217,7 @@ impl AnswerTemplate {
             );
         }
         if let Some(extra) = map.keys().find(|k| !self.objects.iter().any(|o| &o.name == *k)) {
-            return Err(format!("{extra:?} is not a failure object of this template"));
+            return Err(AnswerError::ExtraObject(extra.clone()));
         }
         Ok(out)
     }
@@ -248,7 +302,7 @@ mod tests {
             ),
         ];
         for (answer, expected) in cases {
-            let err = t.validate(answer).expect_err(answer);
+            let err = t.validate(answer).expect_err(answer).to_string();
             assert!(err.contains(expected), "{answer}: {err}");
         }
     }
@@ -264,9 +318,12 @@ mod tests {
         assert_eq!(gt["payload"].sub_failure, "dropped");
         assert_eq!(overall_status(&gt), Status::Anomalous);
         let missing = r#"{"payload": {"status": "normal"}}"#;
-        assert!(template.parse_ground_truth(missing).expect_err("missing").contains("overall_operation"));
+        assert_eq!(
+            template.parse_ground_truth(missing).expect_err("missing"),
+            GroundTruthError::MissingObject("overall_operation".into())
+        );
         let bad = r#"{"payload": {"status": "fine"}, "overall_operation": {"status": "normal"}}"#;
-        assert!(template.parse_ground_truth(bad).expect_err("bad status").contains("fine"));
+        assert!(template.parse_ground_truth(bad).expect_err("bad status").to_string().contains("fine"));
         let extra = r#"{"payload": {"status": "normal"}, "overall_operation": {"status": "normal"}, "x": {}}"#;
         assert!(template.parse_ground_truth(extra).is_err());
     }
