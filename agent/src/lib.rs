@@ -7,6 +7,8 @@
 //!
 //! - [`pipeline`] — the live path: one thread per stage, joined by bounded drop-oldest channels, one camera's
 //!   stages wired by `pipeline::start`.
+//! - [`supervisor`] — `failrag-agent run`: prepares the model, the index and every camera's plan, starts the
+//!   pipelines and supervises them for systemd.
 //! - [`operator`] — the operator's loop, off the hot path: the capture store the pipeline hands windows to, teaching
 //!   a label into the index, and the review page.
 //!
@@ -15,3 +17,4 @@
 
 pub mod operator;
 pub mod pipeline;
+pub mod supervisor;

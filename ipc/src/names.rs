@@ -3,13 +3,22 @@
 /// Longest camera id: it must fit in [`crate::FrameHeader::camera_id`].
 pub const MAX_CAMERA_ID_LEN: usize = 32;
 
+/// Why a camera id is refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum CameraIdError {
+    #[error("camera id must be 1..={MAX_CAMERA_ID_LEN} bytes, got {} ({id:?})", id.len())]
+    Length { id: String },
+    #[error("camera id {id:?} contains {found:?}; allowed are letters, digits, '_', '-', '.'")]
+    Character { id: String, found: char },
+}
+
 /// A camera id is 1–32 bytes of `[A-Za-z0-9_.-]`, so that it is safe in a service name, a log line and a file name.
-pub fn validate_camera_id(camera: &str) -> Result<(), String> {
+pub fn validate_camera_id(camera: &str) -> Result<(), CameraIdError> {
     if camera.is_empty() || camera.len() > MAX_CAMERA_ID_LEN {
-        return Err(format!("camera id must be 1..={MAX_CAMERA_ID_LEN} bytes, got {} ({camera:?})", camera.len()));
+        return Err(CameraIdError::Length { id: camera.to_string() });
     }
     if let Some(c) = camera.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))) {
-        return Err(format!("camera id {camera:?} contains {c:?}; allowed are letters, digits, '_', '-', '.'"));
+        return Err(CameraIdError::Character { id: camera.to_string(), found: c });
     }
     Ok(())
 }
@@ -37,8 +46,8 @@ mod tests {
     #[test]
     fn camera_ids_are_checked() {
         assert!(validate_camera_id("cell-1.top_cam").is_ok());
-        assert!(validate_camera_id("").is_err());
-        assert!(validate_camera_id("a/b").is_err());
-        assert!(validate_camera_id(&"x".repeat(33)).is_err());
+        assert!(matches!(validate_camera_id(""), Err(CameraIdError::Length { .. })));
+        assert_eq!(validate_camera_id("a/b"), Err(CameraIdError::Character { id: "a/b".into(), found: '/' }));
+        assert!(matches!(validate_camera_id(&"x".repeat(33)), Err(CameraIdError::Length { .. })));
     }
 }

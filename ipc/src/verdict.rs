@@ -328,14 +328,23 @@ pub enum VerdictDecodeError {
     SchemaVersion { found: u32 },
 }
 
+/// Why a verdict has no body: it cannot be serialised, or is too long even with its free text cut to nothing.
+#[derive(Debug, thiserror::Error)]
+pub enum VerdictBodyError {
+    #[error("verdict body: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("verdict body of {bytes} bytes exceeds {MAX_VERDICT_BODY_BYTES} even without its free text")]
+    TooLong { bytes: usize },
+}
+
 impl Verdict {
     /// The JSON body, within [`MAX_VERDICT_BODY_BYTES`]. Free text that would make it longer — the VLM's reasons and
     /// sub-failures, the VLM stage's detail (an error body), instance names — is cut to a shrinking length per field,
     /// at a character boundary and marked with `…`, until the body fits: a verdict is never lost to its words. Errs
     /// only if the body does not fit with every such text cut to nothing (the names of the configuration itself are
     /// too long), which [`Self::FREE_TEXT_LIMITS`] makes unreachable for any template that fits a body at all.
-    pub fn to_body(&self) -> Result<Vec<u8>, String> {
-        let body = serde_json::to_vec(self).map_err(|e| e.to_string())?;
+    pub fn to_body(&self) -> Result<Vec<u8>, VerdictBodyError> {
+        let body = serde_json::to_vec(self)?;
         if body.len() <= MAX_VERDICT_BODY_BYTES {
             return Ok(body);
         }
@@ -343,12 +352,12 @@ impl Verdict {
         for limit in Self::FREE_TEXT_LIMITS {
             let mut cut = self.clone();
             cut.cut_free_text(limit);
-            let body = serde_json::to_vec(&cut).map_err(|e| e.to_string())?;
+            let body = serde_json::to_vec(&cut)?;
             if body.len() <= MAX_VERDICT_BODY_BYTES {
                 return Ok(body);
             }
         }
-        Err(format!("verdict body of {whole} bytes exceeds {MAX_VERDICT_BODY_BYTES} even without its free text"))
+        Err(VerdictBodyError::TooLong { bytes: whole })
     }
 
     /// Byte lengths each free-text field is cut to, in turn, until the body fits.
@@ -532,7 +541,9 @@ mod tests {
         // A body whose configured names alone are too long is the one error left.
         let mut names = sample();
         names.camera = "c".repeat(MAX_VERDICT_BODY_BYTES);
-        assert!(names.to_body().expect_err("cannot fit").contains("even without its free text"));
+        let error = names.to_body().expect_err("cannot fit");
+        assert!(matches!(error, VerdictBodyError::TooLong { .. }));
+        assert!(error.to_string().contains("even without its free text"), "{error}");
     }
 
     #[test]

@@ -326,7 +326,7 @@ impl AgentConfig {
             if v.model.trim().is_empty() {
                 bail!("vlm.model is empty");
             }
-            failrag_vlm::client::normalise_url(&v.url).map_err(|e| anyhow::anyhow!("vlm.url: {e}"))?;
+            failrag_vlm::http::normalise_url(&v.url).map_err(|e| anyhow::anyhow!("vlm.url: {e}"))?;
             if v.failures_to_open == 0 {
                 bail!("vlm.failures_to_open must be at least 1");
             }
@@ -359,10 +359,10 @@ impl AgentConfig {
     }
 
     /// The VLM host's timeouts, if a `[vlm]` section is present.
-    pub fn vlm_timeouts(&self) -> Option<failrag_vlm::client::Timeouts> {
+    pub fn vlm_timeouts(&self) -> Option<failrag_vlm::backend::Timeouts> {
         let v = self.vlm.as_ref()?;
         let s = |x: f64| std::time::Duration::from_secs_f64(x.clamp(0.001, 1e6));
-        Some(failrag_vlm::client::Timeouts {
+        Some(failrag_vlm::backend::Timeouts {
             connect: s(v.connect_timeout_s),
             first_byte: s(v.first_byte_timeout_s),
             between_chunks: s(v.chunk_timeout_s),

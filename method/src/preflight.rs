@@ -104,8 +104,9 @@ pub fn check_compositor(index: &Index) -> Result<()> {
     Ok(())
 }
 
-/// Everything `run` checks before it starts a camera, given the model's digest and the opened index; `config` is the
-/// file the keys come from, for the messages.
+/// What `run` checks of the whole config before it plans the cameras (`crate::plan::plan_cameras`, which runs the
+/// per-camera checks above), given the model's digest and the opened index; `config` is the file the keys come from,
+/// for the messages.
 pub fn check(config: &Path, cfg: &AgentConfig, model_sha256: &str, index: &Index) -> Result<()> {
     let at = config.display();
     index.check_model(model_sha256).with_context(|| {
@@ -117,18 +118,9 @@ pub fn check(config: &Path, cfg: &AgentConfig, model_sha256: &str, index: &Index
         )
     })?;
     check_compositor(index).with_context(|| format!("{at}: key `index`"))?;
-    for camera in &cfg.cameras {
-        let composition =
-            composition_for(index, camera).with_context(|| format!("{at}: [[camera]] {}", camera.name))?;
-        stride_for(camera, &composition).with_context(|| format!("{at}: [[camera]] {}", camera.name))?;
-        check_retrieval(index, camera, cfg.retrieval_of(&camera.operation).0)
-            .with_context(|| format!("{at}: [operation.{}] retrieval", camera.operation))?;
-        answer_template(index, &camera.operation, cfg.operations.get(&camera.operation))
-            .with_context(|| format!("{at}: [operation.{}]", camera.operation))?;
-    }
     if let Some(t) = cfg.vlm.as_ref().and_then(|v| v.token_file.as_ref()) {
         failrag_vlm::secret::Secret::from_file(t)
-            .map_err(anyhow::Error::msg)
+            .map_err(anyhow::Error::from)
             .with_context(|| format!("{at}: key `vlm.token_file`"))?;
     }
     Ok(())

@@ -171,8 +171,8 @@ pub fn vote(
 fn ground_truth(index: &Index, reference: &Reference) -> Result<BTreeMap<String, ObjectVerdict>> {
     let rec = index.records().get(reference.entry as usize).context("reference outside the index")?;
     let op = index.meta().operation(&rec.operation).context("entry of an unknown operation")?;
-    let template = AnswerTemplate::parse(&op.template_json).map_err(anyhow::Error::msg)?;
-    template.parse_ground_truth(&rec.ground_truth_json).map_err(anyhow::Error::msg)
+    let template = AnswerTemplate::parse(&op.template_json)?;
+    template.parse_ground_truth(&rec.ground_truth_json).map_err(anyhow::Error::from)
 }
 
 #[cfg(test)]

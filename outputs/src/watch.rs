@@ -59,7 +59,7 @@ pub struct WatchOptions {
 
 /// Returns the number of verdicts printed.
 pub fn run(opts: &WatchOptions, stop: &AtomicBool) -> Result<u64> {
-    names::validate_camera_id(&opts.camera).map_err(anyhow::Error::msg)?;
+    names::validate_camera_id(&opts.camera)?;
     let config = services::ipc_config(opts.ipc_prefix.as_deref())?;
     let node = services::create_node(&config, &format!("failrag-watch-{}-{}", opts.camera, std::process::id()))?;
     let service = services::verdict_service(&node, &opts.camera)?;

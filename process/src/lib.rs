@@ -62,26 +62,38 @@ pub const MAX_IMAGE_ALLOC: u64 = 256 << 20;
 /// Decodes an image file as RGB, refusing one whose header declares more than [`MAX_IMAGE_SIDE`] on a side (or would
 /// need more than [`MAX_IMAGE_ALLOC`]) before any pixel is allocated: a 60-byte PNG can claim 100 000 × 100 000 pixels
 /// and take 30 GB to decode.
-pub fn read_image(path: &Path) -> Result<image::RgbImage, String> {
+pub fn read_image(path: &Path) -> Result<image::RgbImage, ImageReadError> {
+    let what = || path.display().to_string();
     let reader = image::ImageReader::open(path)
-        .map_err(|e| format!("{}: {e}", path.display()))?
+        .map_err(|source| ImageReadError::Open { what: what(), source })?
         .with_guessed_format()
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    decode_limited(reader, &path.display().to_string())
+        .map_err(|source| ImageReadError::Open { what: what(), source })?;
+    decode_limited(reader, &what())
+}
+
+/// Why an image file (or an image in memory) cannot be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ImageReadError {
+    #[error("{what}: {source}")]
+    Open { what: String, source: std::io::Error },
+    #[error("{what}: {source} (at most {MAX_IMAGE_SIDE} × {MAX_IMAGE_SIDE} pixels are read)")]
+    TooLarge { what: String, source: image::error::LimitError },
+    #[error("decoding {what}: {source}")]
+    Decode { what: String, source: image::ImageError },
 }
 
 /// [`read_image`] for an image in memory (a thumbnail from an index file), `what` naming it in errors.
-pub fn decode_image(bytes: &[u8], what: &str) -> Result<image::RgbImage, String> {
+pub fn decode_image(bytes: &[u8], what: &str) -> Result<image::RgbImage, ImageReadError> {
     let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
-        .map_err(|e| format!("{what}: {e}"))?;
+        .map_err(|source| ImageReadError::Open { what: what.to_string(), source })?;
     decode_limited(reader, what)
 }
 
 fn decode_limited<R: std::io::BufRead + std::io::Seek>(
     mut reader: image::ImageReader<R>,
     what: &str,
-) -> Result<image::RgbImage, String> {
+) -> Result<image::RgbImage, ImageReadError> {
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_IMAGE_SIDE);
     limits.max_image_height = Some(MAX_IMAGE_SIDE);
@@ -89,10 +101,8 @@ fn decode_limited<R: std::io::BufRead + std::io::Seek>(
     reader.limits(limits);
     match reader.decode() {
         Ok(img) => Ok(img.to_rgb8()),
-        Err(image::ImageError::Limits(e)) => {
-            Err(format!("{what}: {e} (at most {MAX_IMAGE_SIDE} × {MAX_IMAGE_SIDE} pixels are read)"))
-        }
-        Err(e) => Err(format!("decoding {what}: {e}")),
+        Err(image::ImageError::Limits(source)) => Err(ImageReadError::TooLarge { what: what.to_string(), source }),
+        Err(source) => Err(ImageReadError::Decode { what: what.to_string(), source }),
     }
 }
 
@@ -102,17 +112,26 @@ pub const MAX_SECONDS: f64 = 30.0 * 24.0 * 3600.0;
 
 /// Checks a duration in seconds from a config file or a command line: finite, ≥ 0 and ≤ [`MAX_SECONDS`]. The error
 /// names the value; callers put the key or flag in front of it.
-pub fn check_seconds(value: f64) -> Result<std::time::Duration, String> {
+pub fn check_seconds(value: f64) -> Result<std::time::Duration, SecondsError> {
     if value.is_finite() && (0.0..=MAX_SECONDS).contains(&value) {
         Ok(std::time::Duration::from_secs_f64(value))
     } else {
-        Err(format!("{value} s is not a duration: it must be a number of seconds from 0 to {MAX_SECONDS}"))
+        Err(SecondsError::OutOfRange(value))
     }
 }
 
+/// Why a duration in seconds is refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SecondsError {
+    #[error("{0:?} is not a number of seconds")]
+    NotANumber(String),
+    #[error("{0} s is not a duration: it must be a number of seconds from 0 to {MAX_SECONDS}")]
+    OutOfRange(f64),
+}
+
 /// A clap value parser for seconds (`--stall-timeout 5`), refusing what [`check_seconds`] refuses.
-pub fn parse_seconds(text: &str) -> Result<f64, String> {
-    let value: f64 = text.trim().parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
+pub fn parse_seconds(text: &str) -> Result<f64, SecondsError> {
+    let value: f64 = text.trim().parse().map_err(|_| SecondsError::NotANumber(text.to_string()))?;
     check_seconds(value).map(|_| value)
 }
 
@@ -264,7 +283,10 @@ mod tests {
         }
         assert_eq!(super::parse_seconds("2.5"), Ok(2.5));
         assert_eq!(super::parse_seconds("0"), Ok(0.0));
-        assert!(super::check_seconds(f64::INFINITY).unwrap_err().contains("not a duration"));
+        assert!(matches!(super::parse_seconds("abc"), Err(super::SecondsError::NotANumber(_))));
+        let error = super::check_seconds(f64::INFINITY).expect_err("infinite");
+        assert!(matches!(error, super::SecondsError::OutOfRange(_)));
+        assert!(error.to_string().contains("not a duration"), "{error}");
     }
 
     /// A PNG whose header claims 100 000 × 100 000 pixels: refused from the header, nothing allocated; a sound one
@@ -285,9 +307,10 @@ mod tests {
         let bomb_path = dir.join("bomb.png");
         std::fs::write(&bomb_path, &bomb).expect("write");
         let err = super::read_image(&bomb_path).expect_err("a decompression bomb");
-        assert!(err.contains("8192"), "{err}");
+        assert!(matches!(err, super::ImageReadError::TooLarge { .. }), "{err}");
+        assert!(err.to_string().contains("8192"), "{err}");
         std::fs::write(&bomb_path, b"not an image").expect("write");
-        assert!(super::read_image(&bomb_path).is_err());
+        assert!(matches!(super::read_image(&bomb_path), Err(super::ImageReadError::Decode { .. })));
         let _ = std::fs::remove_dir_all(&dir);
     }
 

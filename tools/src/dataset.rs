@@ -95,7 +95,7 @@ fn sorted_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
 }
 
 fn read_image(p: &Path) -> Result<RgbImage> {
-    failrag_process::read_image(p).map_err(anyhow::Error::msg)
+    failrag_process::read_image(p).map_err(anyhow::Error::from)
 }
 
 impl Dataset {
@@ -120,7 +120,7 @@ impl Dataset {
             let template_json = std::fs::read_to_string(op_dir.join("template.json"))
                 .with_context(|| format!("operation {op}: reading template.json"))?;
             let template = AnswerTemplate::parse(&template_json)
-                .map_err(anyhow::Error::msg)
+                .map_err(anyhow::Error::from)
                 .with_context(|| format!("operation {op}: template.json"))?;
             let mut first_frame: Option<PathBuf> = None;
             for sc_dir in sorted_dirs(&op_dir)? {
@@ -130,7 +130,7 @@ impl Dataset {
                     .with_context(|| format!("{op}/{scenario}: reading ground_truth.json"))?;
                 template
                     .parse_ground_truth(&ground_truth_json)
-                    .map_err(anyhow::Error::msg)
+                    .map_err(anyhow::Error::from)
                     .with_context(|| format!("{op}/{scenario}/ground_truth.json"))?;
                 for rate_dir in sorted_dirs(&sc_dir)? {
                     let rate_name = name_of(&rate_dir);

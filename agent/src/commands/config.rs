@@ -23,12 +23,12 @@ pub fn run(cmd: ConfigCommand) -> Result<()> {
     }
 }
 
-/// Every check `run` makes before it serves a camera (`run::prepare`): the config, the model loaded into tract, the
+/// Every check `run` makes before it serves a camera (`supervisor::prepare`): the config, the model loaded into tract, the
 /// index against both, the encoder's time for frame-by-frame cameras, the VLM's token and CA files, the iceoryx2
 /// settings. It does not open shared memory or call the VLM host.
 fn check(path: &Path) -> Result<()> {
     let cfg = AgentConfig::load(path)?;
-    let prepared = super::run::prepare(path, &cfg)?;
+    let prepared = failrag_agent::supervisor::prepare(path, &cfg)?;
     println!(
         "{}: ok ({} cameras, model {}, index {} with {} entries{})",
         path.display(),

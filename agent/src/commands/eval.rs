@@ -8,10 +8,14 @@ use failrag_method::retrieve::RetrievalMode;
 use failrag_tools::dataset::Dataset;
 use failrag_tools::eval::vlm::VlmEval;
 use failrag_tools::eval::{self, EvalOptions};
-use failrag_vlm::client::{OllamaClient, Timeouts};
+use failrag_vlm::backend::Timeouts;
+use failrag_vlm::ollama::OllamaBackend;
 use failrag_vlm::secret::Secret;
 use std::path::PathBuf;
 use std::time::Duration;
+
+/// How long the VLM server keeps the model loaded between the evaluation's requests.
+const EVAL_KEEP_ALIVE: &str = "10m";
 
 /// Evaluate retrieval on a labelled dataset (the layout `index build` reads), as the paper does: per operation,
 /// scenario and rate a seeded split into references and held-out instances; each held-out instance retrieved
@@ -137,14 +141,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 between_chunks: timeout,
                 metadata: Duration::from_secs(10),
             };
-            let client = OllamaClient::new(
-                url,
-                Secret::from_credentials().transpose().map_err(anyhow::Error::msg)?,
-                timeouts,
-                None,
-            )
-            .map_err(|e| anyhow::anyhow!("--vlm: {e}"))?;
-            let v = VlmEval { client, model: model.clone(), k: args.vlm_k.max(1), timeout };
+            let token = Secret::from_credentials().transpose()?;
+            let backend = OllamaBackend::new(url, token, timeouts, None, EVAL_KEEP_ALIVE.into())
+                .map_err(|e| anyhow::anyhow!("--vlm: {e}"))?;
+            let v = VlmEval { backend: Box::new(backend), model: model.clone(), k: args.vlm_k.max(1), timeout };
             let bar = super::progress_bar(0, "asking the VLM");
             let summary = failrag_tools::eval::vlm::compare(&dataset, &result, &v, &args.out, |done, total| {
                 bar.set_length(total as u64);

@@ -16,7 +16,7 @@ use std::path::PathBuf;
 
 #[derive(clap::Subcommand, Debug)]
 pub enum IndexCommand {
-    /// Embed every instance of a labelled dataset folder into a new index (layout: README.md, "Dataset layout").
+    /// Embed every instance of a labelled dataset folder into a new index (layout: docs/operator-manual.md, "Dataset layout").
     Build {
         #[arg(long)]
         dataset: PathBuf,
@@ -361,12 +361,12 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             idx.check_padding().with_context(|| format!("{} is not sound", file.display()))?;
             for (i, e) in idx.records().iter().enumerate() {
                 let op = idx.meta().operation(&e.operation).context("entry of an unknown operation")?;
-                AnswerTemplate::parse(&op.template_json)
-                    .and_then(|t| t.parse_ground_truth(&e.ground_truth_json))
-                    .map_err(anyhow::Error::msg)
-                    .with_context(|| {
-                        format!("entry {i} ({}/{}/{}): ground truth", e.operation, e.scenario, e.instance)
-                    })?;
+                let entry = || format!("entry {i} ({}/{}/{})", e.operation, e.scenario, e.instance);
+                let template = AnswerTemplate::parse(&op.template_json)
+                    .with_context(|| format!("{}: the template of its operation", entry()))?;
+                template
+                    .parse_ground_truth(&e.ground_truth_json)
+                    .with_context(|| format!("{}: ground truth", entry()))?;
             }
             if let Some(i) = (0..idx.len()).find(|&i| idx.vector(i).is_none_or(|v| v.iter().any(|x| !x.is_finite()))) {
                 bail!("entry {i} has a non-finite vector");
@@ -411,12 +411,12 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 let decoded = frames
                     .iter()
                     .take(n)
-                    .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::msg))
+                    .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::from))
                     .collect::<Result<Vec<_>>>()?;
                 let refs: Vec<&image::RgbImage> = decoded.iter().collect();
                 compose(&refs, composition)
             } else {
-                failrag_process::read_image(&input).map_err(anyhow::Error::msg)?
+                failrag_process::read_image(&input)?
             };
             if let Some(png) = &save_composite {
                 image.save(png).with_context(|| format!("writing {}", png.display()))?;

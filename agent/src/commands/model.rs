@@ -141,7 +141,7 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
         ModelCommand::Embed { model, images, threads } => {
             let m = load_encoder(&model, threads, &LoadOptions::default())?;
             for p in &images {
-                let img = failrag_process::read_image(p).map_err(anyhow::Error::msg)?;
+                let img = failrag_process::read_image(p)?;
                 let v = m.embed(&img).with_context(|| format!("embedding {}", p.display()))?;
                 println!("{}", serde_json::to_string(&v)?);
             }

@@ -25,8 +25,8 @@ pub struct ServeArgs {
 pub fn run(args: ServeArgs) -> Result<()> {
     let stop = failrag_process::install_stop_flag()?;
     let token = match &args.token_file {
-        Some(p) => Some(Secret::from_file(p).map_err(anyhow::Error::msg)?),
-        None => Secret::from_credential("serve-token").transpose().map_err(anyhow::Error::msg)?,
+        Some(p) => Some(Secret::from_file(p)?),
+        None => Secret::from_credential("serve-token").transpose()?,
     };
     serve::run(ServeOptions { config_path: args.config, listen: args.listen, token }, stop)
 }

@@ -324,7 +324,7 @@ impl Writer {
     fn revision(&mut self, pos: usize, verdict: Verdict, policy: CapturePolicy, c: &CaptureCounters) -> Result<()> {
         let p = &mut self.pending[pos];
         let name = format!("verdict-{}.json", verdict.revision);
-        let body = verdict.to_body().map_err(anyhow::Error::msg)?;
+        let body = verdict.to_body()?;
         p.revisions.push(verdict);
         if p.written {
             let (camera, key) = (p.window.meta.camera.clone(), p.key.clone());
@@ -394,7 +394,7 @@ fn window_files(w: &WindowCapture, revisions: &[Verdict]) -> Result<Vec<(String,
         files.push((format!("frame-{i:02}.jpg"), jpeg));
     }
     for v in revisions {
-        files.push((format!("verdict-{}.json", v.revision), v.to_body().map_err(anyhow::Error::msg)?));
+        files.push((format!("verdict-{}.json", v.revision), v.to_body()?));
     }
     Ok(files)
 }
@@ -425,7 +425,7 @@ pub struct StoredWindow {
 impl StoredWindow {
     /// Reads `<store>/<camera>/<key>`.
     pub fn read(store: &Path, camera: &str, key: &str) -> Result<Self> {
-        failrag_ipc::names::validate_camera_id(camera).map_err(anyhow::Error::msg)?;
+        failrag_ipc::names::validate_camera_id(camera)?;
         if !valid_key(key) {
             bail!("{key:?} is not a captured window's name (like 1765895412345-17)");
         }

@@ -102,12 +102,12 @@ fn prepare(index: &Index, source: &Source, name: Option<&str>) -> Result<Prepare
                     describe(&settings)
                 );
             }
-            let composite = failrag_process::read_image(&w.composite_path()).map_err(anyhow::Error::msg)?;
+            let composite = failrag_process::read_image(&w.composite_path())?;
             check_canvas(&composite, &settings)?;
             let frames = w
                 .frame_paths()
                 .iter()
-                .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::msg))
+                .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::from))
                 .collect::<Result<Vec<_>>>()?;
             let instance = name.map(str::to_string).unwrap_or_else(|| format!("{}-{}", w.meta.camera, w.key));
             Ok(Prepared { operation, rate_hz, composite, frames, instance })
@@ -129,13 +129,13 @@ fn prepare(index: &Index, source: &Source, name: Option<&str>) -> Result<Prepare
                 let frames = paths
                     .iter()
                     .take(n)
-                    .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::msg))
+                    .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::from))
                     .collect::<Result<Vec<_>>>()?;
                 let refs: Vec<&RgbImage> = frames.iter().collect();
                 let composite = compose(&refs, &settings);
                 Ok(Prepared { operation, rate_hz, composite, frames, instance })
             } else {
-                let composite = failrag_process::read_image(path).map_err(anyhow::Error::msg)?;
+                let composite = failrag_process::read_image(path)?;
                 check_canvas(&composite, &settings)?;
                 Ok(Prepared { operation, rate_hz, composite, frames: Vec::new(), instance })
             }
@@ -168,7 +168,7 @@ fn check_canvas(img: &RgbImage, settings: &CompositionSettings) -> Result<()> {
 fn ground_truth(index: &Index, operation: &str, scenario: &str, answer: Option<&str>) -> Result<(String, bool)> {
     let existing = index.records().iter().find(|r| r.operation == operation && r.scenario == scenario);
     let template_json = index.meta().operation(operation).map(|o| o.template_json.as_str()).unwrap_or("{}");
-    let template = AnswerTemplate::parse(template_json).map_err(anyhow::Error::msg)?;
+    let template = AnswerTemplate::parse(template_json)?;
     match (answer, existing) {
         (Some(json), _) => {
             template

@@ -3,34 +3,16 @@
 //! releases the sample). The full-size frame is copied out only when the camera needs it (frame-by-frame
 //! retrieval, capture): a window otherwise holds only its tiles, and a 4K frame is never copied.
 
-use crate::pipeline::planner::{Frame, RateGate};
+use super::stage::{spawn, IntakeCounters, PipelineCounters, Shared, Stage};
+use super::window::{Frame, RateGate};
 use anyhow::Result;
 use failrag_index::CompositionSettings;
 use failrag_ipc::{limits, names, services, FrameError};
 use failrag_method::channel::DropOldestSender;
 use iceoryx2::config::Config;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
-
-/// Frame counters of one camera, readable from any thread.
-#[derive(Debug, Default)]
-pub struct IntakeCounters {
-    pub received: AtomicU64,
-    pub sampled: AtomicU64,
-    /// Header disagrees with itself or its payload.
-    pub rejected_invalid: AtomicU64,
-    /// Header names another camera.
-    pub rejected_camera: AtomicU64,
-    pub receive_errors: AtomicU64,
-    /// CLOCK_MONOTONIC ns of the intake loop's last turn (at least every 100 ms while it runs).
-    pub heartbeat_mono_ns: AtomicU64,
-    /// For the sampled frames (each is tiled): the time spent tiling them (and copying the full frame where it is
-    /// kept), and the sum of each one's lag from its capture by the bridge to its tile being ready (the bridge's
-    /// copy into shared memory, the notification, the tile).
-    pub tile_ns: AtomicU64,
-    pub capture_to_tile_ns: AtomicU64,
-}
 
 /// What the intake makes of each sampled frame before it releases the shared-memory sample.
 #[derive(Debug, Clone)]
@@ -170,6 +152,24 @@ pub fn run(
 
 fn log_rejection(camera: &str, sequence: u64, e: &FrameError) {
     tracing::warn!(camera, sequence, error = %e, "{}", failrag_process::log_events::FRAME_REJECTED);
+}
+
+/// Stage 1: frames out of shared memory, sampled at the camera's rate and tiled there. A failure stops the agent.
+pub(super) fn spawn_intake(
+    camera: &str,
+    rate_hz: f32,
+    preparation: Preparation,
+    shared: &Shared,
+    counters: &Arc<PipelineCounters>,
+    frames_tx: DropOldestSender<Frame>,
+) -> anyhow::Result<Stage> {
+    let (cam, ipc, stop, c) = (camera.to_string(), shared.ipc.clone(), Arc::clone(&shared.stop), Arc::clone(counters));
+    let fatal = Arc::clone(&shared.fatal);
+    spawn("intake", camera, &shared.fatal, move || {
+        if let Err(e) = run(&cam, &ipc, rate_hz, &preparation, frames_tx, Arc::clone(&stop), Arc::clone(&c.intake)) {
+            fatal.fail(&cam, format!("frame intake failed: {e:#}"));
+        }
+    })
 }
 
 #[cfg(test)]

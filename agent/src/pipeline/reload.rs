@@ -8,9 +8,7 @@
 
 use anyhow::{bail, Context, Result};
 use failrag_index::Index;
-use failrag_method::config::CameraConfig;
-use failrag_method::preflight::{check_retrieval, composition_for};
-use failrag_method::retrieve::RetrievalMode;
+use failrag_method::plan::CameraPlan;
 use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, RwLock};
@@ -65,20 +63,15 @@ fn identity(path: &Path) -> Option<FileIdentity> {
 pub struct IndexReloader {
     path: PathBuf,
     slot: Arc<IndexSlot>,
-    /// Each camera with the retrieval mode of its operation (a new index must still serve it).
-    cameras: Vec<(CameraConfig, RetrievalMode)>,
+    /// Each camera's plan, as its pipeline serves it (a new index must still serve it so).
+    plans: Vec<CameraPlan>,
     model_sha256: String,
     seen: Option<FileIdentity>,
 }
 
 impl IndexReloader {
-    pub fn new(
-        path: &Path,
-        slot: Arc<IndexSlot>,
-        cameras: Vec<(CameraConfig, RetrievalMode)>,
-        model_sha256: String,
-    ) -> Self {
-        Self { path: path.to_path_buf(), seen: identity(path), slot, cameras, model_sha256 }
+    pub fn new(path: &Path, slot: Arc<IndexSlot>, plans: Vec<CameraPlan>, model_sha256: String) -> Self {
+        Self { path: path.to_path_buf(), seen: identity(path), slot, plans, model_sha256 }
     }
 
     /// Checks the path; `force` (SIGHUP) reopens even an unchanged file. Returns true if the index was replaced.
@@ -117,18 +110,81 @@ impl IndexReloader {
                 old.embeddings().name()
             );
         }
-        for (camera, mode) in &self.cameras {
-            check_retrieval(&new, camera, *mode)?;
-            let now = composition_for(&new, camera)?;
-            let before = composition_for(&old, camera)?;
-            if now != before {
-                bail!(
-                    "camera {}: the new index composes {:?} windows differently; that needs a restart",
-                    camera.name,
-                    camera.operation
-                );
-            }
+        for plan in &self.plans {
+            plan.still_served_by(&new)?;
         }
         Ok(new)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use failrag_index::{ElementType, EntryRecord, IndexWriter, ModelIdentity, OperationSettings};
+    use failrag_method::compose::{plan_composition, COMPOSITOR_VERSION};
+    use failrag_method::config::AgentConfig;
+
+    const TEMPLATE: &str = r#"{"overall_operation": {"status": "normal | anomalous | unknown"}}"#;
+
+    /// An index of `entries` entries of operation `pick` at `rate_hz`, composed `frames` to a window, by `model`.
+    fn write(path: &Path, model: &str, frames: u32, rate_hz: f32, entries: usize) {
+        let model = ModelIdentity { name: "m".into(), sha256: model.repeat(32), input_size: 224, embedding_dim: 2 };
+        let op = OperationSettings {
+            name: "pick".into(),
+            template_json: TEMPLATE.into(),
+            composition: plan_composition(frames, 64, 48, 64),
+        };
+        let mut w = IndexWriter::create(path, model, vec![op], ElementType::F32)
+            .expect("create")
+            .with_compositor(COMPOSITOR_VERSION);
+        for i in 0..entries {
+            let record = EntryRecord {
+                operation: "pick".into(),
+                scenario: "normal".into(),
+                rate_hz,
+                instance: format!("i{i}"),
+                ground_truth_json: r#"{"overall_operation": {"status": "normal"}}"#.into(),
+            };
+            w.push(record, &[1.0, i as f32], None).expect("push");
+        }
+        w.finish().expect("finish");
+    }
+
+    /// The reloader takes a sound replacement between windows and refuses, keeping the old index in service, one
+    /// of another model, one without the camera's rate, and one that composes the camera's windows differently.
+    #[test]
+    fn a_replacement_is_taken_only_if_it_still_serves_every_plan() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("index.fidx");
+        write(&path, "ab", 4, 1.0, 2);
+        let config = dir.path().join("agent.toml");
+        std::fs::write(
+            &config,
+            "model = \"m.onnx\"\nindex = \"index.fidx\"\n[[camera]]\nname = \"cell1\"\noperation = \"pick\"\nrate_hz = 1.0\n",
+        )
+        .expect("write config");
+        let cfg = AgentConfig::load(&config).expect("config");
+        let index = Index::read(&path).expect("index");
+        let plans = failrag_method::plan::plan_cameras(&config, &cfg, &index).expect("plans");
+        assert_eq!(plans[0].composition.frames_per_window, 4);
+        let slot = Arc::new(IndexSlot::new(index));
+        let mut reloader = IndexReloader::new(&path, Arc::clone(&slot), plans, "ab".repeat(32));
+        assert!(!reloader.poll(false), "an unchanged file is left alone");
+
+        let refused =
+            [("cd", 4, 1.0, "another model"), ("ab", 4, 2.0, "no entries at the rate"), ("ab", 6, 1.0, "N = 6")];
+        for (model, frames, rate, what) in refused {
+            write(&path, model, frames, rate, 3);
+            assert!(!reloader.poll(false), "{what}: refused");
+            assert_eq!(slot.current().len(), 2, "{what}: the old index stays in service");
+        }
+        let why = reloader.load().err().expect("N = 6 is still at the path");
+        assert!(format!("{why:#}").contains("composes"), "{why:#}");
+
+        write(&path, "ab", 4, 1.0, 5);
+        assert!(reloader.poll(false), "a sound replacement is taken");
+        assert_eq!(slot.current().len(), 5);
+        assert!(!reloader.poll(false), "and taken once");
+        assert!(reloader.poll(true), "SIGHUP reopens even an unchanged file");
     }
 }

@@ -209,7 +209,7 @@ fn a_wedged_stage_starves_the_watchdog_with_the_vlm_on() {
     }
 }
 
-/// The test hook's variable (agent/src/stage_clock.rs), spelled here so that the test does not link the agent.
+/// The test hook's variable (agent/src/pipeline/stage_clock.rs), spelled here so that the test does not link the agent.
 fn failrag_agent_wedge_env() -> &'static str {
     "FAILRAG_TEST_WEDGE_STAGE"
 }

@@ -353,11 +353,7 @@ impl<V: Serialize + serde::de::DeserializeOwned + Clone> JsonlCache<V> {
 
 /// Each operation's answer template, parsed once.
 pub(crate) fn templates(dataset: &Dataset) -> Result<HashMap<&str, AnswerTemplate>> {
-    dataset
-        .operations
-        .iter()
-        .map(|o| Ok((o.name.as_str(), AnswerTemplate::parse(&o.template_json).map_err(anyhow::Error::msg)?)))
-        .collect()
+    dataset.operations.iter().map(|o| Ok((o.name.as_str(), AnswerTemplate::parse(&o.template_json)?))).collect()
 }
 
 /// The cache key of an instance: the model, the composition, and the bytes of every image it is made of. The cache
@@ -469,7 +465,7 @@ pub fn run(
                     let raw = match cache.get(&key) {
                         Some(v) => v.clone(),
                         None => {
-                            let img = failrag_process::read_image(p).map_err(anyhow::Error::msg)?;
+                            let img = failrag_process::read_image(p)?;
                             let v = embedder.embed_raw(&img).with_context(|| format!("embedding {}", p.display()))?;
                             cache.store(key, v.clone())?;
                             v
@@ -511,7 +507,7 @@ pub fn run(
         }
         let r = &inst.record;
         let template = templates.get(r.operation.as_str()).context("instance of an unknown operation")?;
-        let truth = template.parse_ground_truth(&r.ground_truth_json).map_err(anyhow::Error::msg)?;
+        let truth = template.parse_ground_truth(&r.ground_truth_json)?;
         let frames_per_window = dataset.composition_of(r)?.frames_per_window;
         let query = WindowQuery { composite: v, frames };
         for (&mode, &metric) in options.modes.iter().flat_map(|m| options.metrics.iter().map(move |x| (m, x))) {

@@ -12,7 +12,7 @@ use anyhow::{Context, Result};
 use failrag_index::{Index, Metric};
 use failrag_method::files::{encode_jpeg, thumbnail_jpeg};
 use failrag_method::retrieve::retrieve;
-use failrag_vlm::client::{chat_body, ChatOptions, OllamaClient};
+use failrag_vlm::backend::{ChatRequest, Generation, VlmBackend};
 use failrag_vlm::prompt::{self, ReferenceExample, WindowDescription};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
@@ -20,9 +20,12 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+/// The context window of every evaluation chat (a few references and their thumbnails fit).
+pub const EVAL_CONTEXT_TOKENS: u32 = 8192;
+
 /// The VLM to compare with.
 pub struct VlmEval {
-    pub client: OllamaClient,
+    pub backend: Box<dyn VlmBackend>,
     pub model: String,
     /// References sent to VLM-RAG.
     pub k: usize,
@@ -92,7 +95,7 @@ pub fn compare(
     // The answer's text, or why there is none.
     let mut cache: JsonlCache<Result<String, String>> = JsonlCache::open(out.join("cache/vlm.jsonl"), |_| true)?;
     let templates = templates(dataset)?;
-    let options = ChatOptions { temperature: 0.0, num_ctx: 8192, num_predict: 512, keep_alive: "10m".into() };
+    let generation = Generation { temperature: 0.0, max_tokens: 512, seed: 0 };
     let mut tally: BTreeMap<(String, &'static str), Tally> = BTreeMap::new();
     let (mut failures, mut asked, mut from_cache) = (Vec::new(), 0, 0);
     let held: Vec<_> = run.windows.iter().filter(|w| !w.is_reference).collect();
@@ -103,7 +106,7 @@ pub fn compare(
     for w in held {
         let (record, vector) = (&w.record, &w.vector);
         let template = templates.get(record.operation.as_str()).context("instance of an unknown operation")?;
-        let truth = template.parse_ground_truth(&record.ground_truth_json).map_err(anyhow::Error::msg)?;
+        let truth = template.parse_ground_truth(&record.ground_truth_json)?;
         let inst = &dataset.instances[w.instance];
         let settings = dataset.composition_of(record)?;
         let image = instance_image(inst, settings)?;
@@ -138,7 +141,15 @@ pub fn compare(
         };
         for (mode, context) in [("plain", &[][..]), ("rag", &examples[..])] {
             let messages = prompt::messages("", template, &window, jpeg.clone(), context);
-            let body = chat_body(&vlm.model, &messages, &template.json_schema(), &options);
+            let schema = template.json_schema();
+            let request = ChatRequest {
+                model: &vlm.model,
+                messages: &messages,
+                schema: &schema,
+                generation: &generation,
+                context_tokens: EVAL_CONTEXT_TOKENS,
+            };
+            let body = vlm.backend.chat_body(&request);
             let key: String = Sha256::digest(&body).iter().map(|b| format!("{b:02x}")).collect();
             let answer = match cache.get(&key) {
                 Some(a) => {
@@ -148,7 +159,7 @@ pub fn compare(
                 None => {
                     asked += 1;
                     let a = vlm
-                        .client
+                        .backend
                         .chat_stream(&body, Instant::now() + vlm.timeout, &|_| {})
                         .map(|a| a.content)
                         .map_err(|e| e.to_string());
@@ -156,7 +167,7 @@ pub fn compare(
                     a
                 }
             };
-            let objects = answer.and_then(|text| template.validate(&text));
+            let objects = answer.and_then(|text| template.validate(&text).map_err(|e| e.to_string()));
             let name = format!("{}/{}/{}hz/{}", record.operation, record.scenario, record.rate_hz, record.instance);
             if let Err(e) = &objects {
                 failures.push(VlmFailure { instance: name, mode, error: e.clone() });

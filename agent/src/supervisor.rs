@@ -1,0 +1,271 @@
+//! The agent's supervisor, what `failrag-agent run` is: it prepares everything a start needs (the model in tract, the
+//! index, the cameras' plans, the encoder's time, the VLM host, the iceoryx2 settings; `config check` runs the same),
+//! starts one pipeline per camera, the VLM host's monitor and the capture store's writer, and then keeps systemd
+//! informed (READY, STATUS, the watchdog fed only while every pipeline makes progress) and the index current until a
+//! stop; windows in flight are finished before it returns.
+
+use crate::operator::capture::CaptureCounters;
+use crate::pipeline::reload::{IndexReloader, IndexSlot};
+use crate::pipeline::{self, CameraPipeline};
+use anyhow::{Context, Result};
+use failrag_clip::LoadOptions;
+use failrag_index::Index;
+use failrag_method::config::AgentConfig;
+use failrag_method::embedder::load_encoder;
+use failrag_method::plan::{plan_cameras, CameraPlan};
+use failrag_method::preflight;
+use failrag_method::retrieve::RetrievalMode;
+use failrag_process::sd_notify;
+use failrag_vlm::host::{self, HostSummary, VlmHost};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// With a frame-by-frame camera, times one embedding here and refuses a config the encoder cannot keep up with.
+fn check_encoder_time(plans: &[CameraPlan], embedder: &failrag_clip::ClipEncoder) -> Result<()> {
+    let cameras: Vec<(String, f32, u32, RetrievalMode)> = plans
+        .iter()
+        .map(|p| (p.camera.name.clone(), p.camera.rate_hz, p.composition.frames_per_window, p.retrieval))
+        .collect();
+    if !cameras.iter().any(|c| c.3.needs_frames()) {
+        return Ok(());
+    }
+    let probe = image::RgbImage::from_pixel(320, 240, image::Rgb([120, 120, 120]));
+    let mut times = Vec::new();
+    for _ in 0..3 {
+        let t = Instant::now();
+        embedder.embed(&probe).context("timing one embedding")?;
+        times.push(t.elapsed().as_secs_f64() * 1000.0);
+    }
+    // The first run warms caches and the pool; the better of the other two is the steady state.
+    let embed_ms = times[1].min(times[2]);
+    tracing::info!(embed_ms, "one embedding timed for the frame-by-frame budget");
+    preflight::check_encoder_budget(&cameras, embed_ms)
+}
+
+/// Everything `run` loads and checks before it serves a camera; `config check` goes through the same.
+pub struct Prepared {
+    pub embedder: failrag_clip::ClipEncoder,
+    pub index: Index,
+    pub ipc: iceoryx2::config::Config,
+    pub vlm: Option<pipeline::VlmShared>,
+    /// Every camera's plan, in config order.
+    pub plans: Vec<CameraPlan>,
+}
+
+/// Loads the model into tract and the index, checks them against the config and each other, times the encoder for
+/// frame-by-frame cameras, reads the VLM's token and CA files and the iceoryx2 settings. Touches no camera, no shared
+/// memory and no network.
+pub fn prepare(config_path: &std::path::Path, cfg: &AgentConfig) -> Result<Prepared> {
+    let options = LoadOptions { cache_dir: cfg.model_cache_dir(), tract_matmul: cfg.tract_matmul };
+    let embedder = load_encoder(&cfg.model, cfg.threads, &options)
+        .with_context(|| format!("{}: key `model`", config_path.display()))?;
+    let index = preflight::open_index(config_path, cfg)?;
+    preflight::check(config_path, cfg, &embedder.identity().sha256, &index)?;
+    let plans = plan_cameras(config_path, cfg, &index)?;
+    check_encoder_time(&plans, &embedder)?;
+    let ipc = failrag_ipc::services::ipc_config(cfg.ipc_prefix.as_deref())
+        .with_context(|| format!("{}: key `ipc_prefix`", config_path.display()))?;
+    let vlm = vlm_shared(cfg, &index, &plans).with_context(|| format!("{}: section [vlm]", config_path.display()))?;
+    Ok(Prepared { embedder, index, ipc, vlm, plans })
+}
+
+/// Runs the agent of `cfg` until `stop`: the prepared model and index, a pipeline per camera, the VLM monitor, the
+/// capture store's writer, and the supervision loop (systemd's READY, STATUS and watchdog; index replacement; the
+/// counters). Windows in flight are finished before it returns; a stage's fatal error is its error.
+pub fn run(config_path: &Path, cfg: &AgentConfig, stop: Arc<AtomicBool>) -> Result<()> {
+    let Prepared { embedder, index, ipc, vlm, plans } = prepare(config_path, cfg)?;
+    let model_sha256 = embedder.identity().sha256.clone();
+    tracing::info!(index = %cfg.index.display(), entries = index.len(), content_id = %index.content_id(), "index loaded");
+    let slot = Arc::new(IndexSlot::new(index));
+    let mut reloader = IndexReloader::new(&cfg.index, Arc::clone(&slot), plans.clone(), model_sha256);
+    let reload = failrag_process::install_reload_flag()?;
+    if let Some(v) = &vlm {
+        host::spawn_monitor(Arc::clone(&v.host), Arc::clone(&stop)).context("starting the VLM monitor")?;
+    }
+    let host = vlm.as_ref().map(|v| Arc::clone(&v.host));
+    let (capture_sink, capture_writer) = match &cfg.capture {
+        Some(c) => {
+            let policies = cfg.cameras.iter().map(|cam| (cam.name.clone(), cam.capture)).collect();
+            let (sink, writer) = crate::operator::capture::start(c, policies)
+                .with_context(|| format!("{}: section [capture]", config_path.display()))?;
+            (Some(sink), Some(writer))
+        }
+        None => (None, None),
+    };
+    let shared = pipeline::Shared {
+        embedder: Arc::new(embedder),
+        index: slot,
+        ipc,
+        stop: Arc::clone(&stop),
+        fatal: Arc::new(pipeline::Fatal::new(Arc::clone(&stop))),
+        vlm,
+        capture: capture_sink,
+    };
+    let mut pipelines = Vec::new();
+    for plan in plans {
+        match pipeline::start(plan, &shared) {
+            Ok(p) => pipelines.push(p),
+            Err(e) => {
+                stop.store(true, Ordering::Relaxed);
+                pipelines.into_iter().for_each(CameraPipeline::join);
+                return Err(e);
+            }
+        }
+    }
+    tracing::info!(cameras = pipelines.len(), "{}", failrag_process::log_events::AGENT_RUNNING);
+    let capture_counters = capture_writer.as_ref().map(|w| Arc::clone(&w.counters));
+    supervise(cfg, &pipelines, host.as_deref(), capture_counters.as_deref(), &mut reloader, (&stop, &reload));
+    tracing::info!("stop requested; finishing windows in flight");
+    sd_notify::stopping();
+    for p in &pipelines {
+        p.log_counters();
+    }
+    pipelines.into_iter().for_each(CameraPipeline::join);
+    // The pipelines' sinks are gone with their threads; this last one ends the writer after its queue.
+    drop(shared.capture);
+    if let Some(w) = capture_writer {
+        if w.handle.join().is_err() {
+            tracing::error!("the capture thread panicked");
+        }
+        log_capture(&w.counters);
+    }
+    if let Some(why) = shared.fatal.first() {
+        anyhow::bail!("a stage could not go on: {why}");
+    }
+    tracing::info!("{}", failrag_process::log_events::AGENT_STOPPED);
+    Ok(())
+}
+
+/// The main loop while the pipelines run: the watchdog (fed only while every pipeline makes progress), the STATUS
+/// line, index replacement and the periodic counters.
+fn supervise(
+    cfg: &AgentConfig,
+    pipelines: &[CameraPipeline],
+    host: Option<&VlmHost>,
+    capture: Option<&CaptureCounters>,
+    reloader: &mut IndexReloader,
+    (stop, reload): (&std::sync::atomic::AtomicBool, &std::sync::atomic::AtomicBool),
+) {
+    let started = Instant::now();
+    let status = || {
+        let cams = pipelines.iter().map(|p| p.status_line(started)).collect::<Vec<_>>().join("; ");
+        match host.map(VlmHost::summary) {
+            None => format!("{cams}; VLM off"),
+            Some(HostSummary::Ready) => format!("{cams}; VLM ready"),
+            Some(HostSummary::Unverified) => format!("{cams}; VLM connecting"),
+            Some(HostSummary::Open(why)) => format!("{cams}; VLM down ({why}), retrieval-only"),
+        }
+    };
+    sd_notify::ready(&status());
+    let watchdog = sd_notify::watchdog_interval();
+    let mut wedged: Option<String> = None;
+    let stats_every = Duration::from_secs_f64(cfg.stats_every_s.max(1.0));
+    let (mut last_stats, mut last_check, mut last_status) = (Instant::now(), Instant::now(), Instant::now());
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(100));
+        if let Some(interval) = watchdog {
+            // Only a pipeline that makes progress keeps systemd's watchdog fed; a wedged one gets the agent restarted.
+            let limit = interval.max(Duration::from_secs(2));
+            let health =
+                pipelines.iter().try_for_each(|p| p.health(limit).map_err(|why| format!("{}: {why}", p.camera)));
+            match (health, &wedged) {
+                (Ok(()), None) => sd_notify::watchdog_ping(),
+                (Ok(()), Some(_)) => {
+                    tracing::info!("every stage makes progress again; feeding the watchdog");
+                    wedged = None;
+                    sd_notify::watchdog_ping();
+                }
+                (Err(why), seen) if seen.as_deref() != Some(why.as_str()) => {
+                    // Once per state change: systemd restarts the agent when the watchdog interval passes.
+                    tracing::error!(
+                        "{}: camera {why}; systemd restarts the agent when its watchdog interval passes",
+                        failrag_process::log_events::WATCHDOG_STARVED
+                    );
+                    wedged = Some(why);
+                }
+                (Err(_), _) => {}
+            }
+        }
+        if last_status.elapsed() >= Duration::from_secs(5) {
+            last_status = Instant::now();
+            sd_notify::status(&status());
+        }
+        let forced = reload.swap(false, Ordering::Relaxed);
+        if forced || last_check.elapsed() >= Duration::from_secs(1) {
+            last_check = Instant::now();
+            reloader.poll(forced);
+        }
+        if last_stats.elapsed() >= stats_every {
+            last_stats = Instant::now();
+            pipelines.iter().for_each(CameraPipeline::log_counters);
+            capture.into_iter().for_each(log_capture);
+        }
+    }
+}
+
+fn log_capture(c: &CaptureCounters) {
+    let r = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    tracing::info!(
+        windows = r(&c.windows),
+        bytes = r(&c.bytes),
+        written = r(&c.windows_written),
+        revisions = r(&c.revisions_written),
+        evicted = r(&c.evicted),
+        failed = r(&c.failed),
+        dropped = r(&c.dropped),
+        "capture counters"
+    );
+}
+
+/// The VLM host of a config with a `[vlm]` section: the client, its token, and the context budget of the largest
+/// camera's chat.
+fn vlm_shared(cfg: &AgentConfig, index: &Index, plans: &[CameraPlan]) -> Result<Option<pipeline::VlmShared>> {
+    use failrag_vlm::{backend::VlmBackend, budget::ContextBudget, ollama::OllamaBackend, secret::Secret};
+    let (Some(v), Some(timeouts)) = (cfg.vlm.as_ref(), cfg.vlm_timeouts()) else { return Ok(None) };
+    let token = match &v.token_file {
+        Some(path) => Some(Secret::from_file(path)?),
+        None => Secret::from_credentials().transpose()?,
+    };
+    let ca = match &v.ca_file {
+        Some(p) => Some(std::fs::read(p).with_context(|| format!("vlm.ca_file {}", p.display()))?),
+        None => None,
+    };
+    let backend = OllamaBackend::new(&v.url, token.clone(), timeouts, ca.as_deref(), v.keep_alive.clone())
+        .map_err(|e| anyhow::anyhow!("vlm: {e}"))?;
+    if let Some(warning) = failrag_vlm::http::plain_http_token_warning(backend.base_url(), token.is_some()) {
+        tracing::warn!("{warning}");
+    }
+    let mut budget = ContextBudget::default();
+    for plan in plans.iter().filter(|p| p.vlm) {
+        let (cam, settings, template) = (&plan.camera, &plan.composition, &plan.template);
+        let longest_answer = index
+            .records()
+            .iter()
+            .filter(|r| r.operation == cam.operation)
+            .map(|r| r.ground_truth_json.len())
+            .max()
+            .unwrap_or(0);
+        let references = if v.with_context { cam.top_k } else { 0 };
+        let prompt_chars = plan.prompt.len();
+        // System text ~1 kB + the template twice (as given and as schema) + per reference its answer and a line.
+        let text_chars = 1200 + prompt_chars + 3 * template.text.len() + references * (longest_answer + 250);
+        let side = settings.canvas_side.max(if v.with_context { 336 } else { 0 });
+        budget = budget.max(ContextBudget {
+            image_size: (side, side),
+            images: references as u32 + 1,
+            text_chars,
+            num_predict: v.num_predict,
+        });
+    }
+    let breaker = host::BreakerSettings {
+        failures_to_open: v.failures_to_open,
+        retry_initial: Duration::from_secs_f64(v.retry_initial_s),
+        retry_max: Duration::from_secs_f64(v.retry_max_s.max(v.retry_initial_s)),
+    };
+    tracing::info!(url = %backend.base_url(), protocol = backend.protocol(), model = %v.model, token = token.is_some(), with_context = v.with_context,
+        deadline_s = v.deadline_s, "VLM stage configured; probing the host");
+    let host = VlmHost::new(Arc::new(backend), v.model.clone(), v.num_ctx, budget, breaker);
+    Ok(Some(pipeline::VlmShared { host: Arc::new(host), config: v.clone() }))
+}

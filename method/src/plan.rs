@@ -1,0 +1,84 @@
+//! One camera's plan: everything about how it is served, resolved once from the config and the index by the
+//! preflight, and then used as it is by `run`, `config check`, the pipeline and the index reloader — so that no two of
+//! them can read a camera's configuration differently.
+
+use crate::config::{AgentConfig, CameraConfig};
+use crate::preflight::{answer_template, check_retrieval, composition_for, stride_for};
+use crate::retrieve::RetrievalMode;
+use anyhow::{Context, Result};
+use failrag_index::{CompositionSettings, Index};
+use failrag_vlm::AnswerTemplate;
+use std::path::Path;
+
+/// How one camera is served.
+#[derive(Debug, Clone)]
+pub struct CameraPlan {
+    /// The camera's own `[[camera]]` section.
+    pub camera: CameraConfig,
+    /// How its windows are composed: N frames at its rate, the grid and the canvas (the index's).
+    pub composition: CompositionSettings,
+    /// A window every `stride` sampled frames (N: tumbling windows).
+    pub stride: usize,
+    /// Its operation's retrieval mode and the frames' weight in `both`.
+    pub retrieval: RetrievalMode,
+    pub frames_weight: f32,
+    /// Its operation's answer template: the config's, else the index's.
+    pub template: AnswerTemplate,
+    /// Its operation's VLM prompt (empty when none is configured).
+    pub prompt: String,
+    /// Whether its windows go to the VLM: the config has a `[vlm]` section and the camera has `vlm = true`.
+    pub vlm: bool,
+}
+
+impl CameraPlan {
+    /// Resolves `camera` of `cfg` against `index`; an error names what does not hold.
+    pub fn resolve(cfg: &AgentConfig, index: &Index, camera: &CameraConfig) -> Result<Self> {
+        let key = || format!("[[camera]] {}", camera.name);
+        let composition = composition_for(index, camera).with_context(key)?;
+        let stride = stride_for(camera, &composition).with_context(key)?;
+        let (retrieval, frames_weight) = cfg.retrieval_of(&camera.operation);
+        check_retrieval(index, camera, retrieval)
+            .with_context(|| format!("[operation.{}] retrieval", camera.operation))?;
+        let operation = cfg.operations.get(&camera.operation);
+        let template = answer_template(index, &camera.operation, operation)
+            .with_context(|| format!("[operation.{}]", camera.operation))?;
+        Ok(Self {
+            camera: camera.clone(),
+            composition,
+            stride,
+            retrieval,
+            frames_weight,
+            template,
+            prompt: operation.map(|o| o.prompt.clone()).unwrap_or_default(),
+            vlm: cfg.vlm.is_some() && camera.vlm,
+        })
+    }
+
+    /// The camera's name.
+    pub fn name(&self) -> &str {
+        &self.camera.name
+    }
+
+    /// Checks that `index` (a replacement) still serves this plan as it is: the camera's operation and rate, its
+    /// retrieval mode, and the same composition (a different one needs a restart).
+    pub fn still_served_by(&self, index: &Index) -> Result<()> {
+        check_retrieval(index, &self.camera, self.retrieval)?;
+        let now = composition_for(index, &self.camera)?;
+        if now != self.composition {
+            anyhow::bail!(
+                "camera {}: the new index composes {:?} windows differently; that needs a restart",
+                self.camera.name,
+                self.camera.operation
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Every camera's plan, in config order; `config` is the file the keys come from, for the messages.
+pub fn plan_cameras(config: &Path, cfg: &AgentConfig, index: &Index) -> Result<Vec<CameraPlan>> {
+    cfg.cameras
+        .iter()
+        .map(|camera| CameraPlan::resolve(cfg, index, camera).with_context(|| config.display().to_string()))
+        .collect()
+}
