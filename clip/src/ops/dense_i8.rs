@@ -78,8 +78,8 @@ impl IsaI8 {
 /// The int8 kernel this CPU runs: AVX-512 VNNI, AVX-512BW, AVX-VNNI, AVX2, in that order of preference, else none
 /// (tract's `MatMulInteger` stays: on other architectures tract has integer kernels of its own).
 /// `FAILRAG_DENSE_ISA=avx2` or `=portable` picks that kernel. A VNNI kernel is taken only once it has computed a
-/// test product exactly as the portable kernel does on this CPU ([`agrees_with_portable`]): no machine these
-/// kernels were built on had VNNI, so the first one that has it checks them before trusting them.
+/// test product exactly as the portable kernel does on this CPU ([`agrees_with_portable`]): the VNNI kernels were
+/// written on machines without VNNI (first run on an AMD Zen 5 EPYC), so every CPU checks them before trusting them.
 pub fn isa() -> Option<IsaI8> {
     static CHOSEN: std::sync::OnceLock<Option<IsaI8>> = std::sync::OnceLock::new();
     *CHOSEN.get_or_init(|| {
