@@ -10,15 +10,23 @@ pub enum CameraIdError {
     Length { id: String },
     #[error("camera id {id:?} contains {found:?}; allowed are letters, digits, '_', '-', '.'")]
     Character { id: String, found: char },
+    /// `.` and `..` are made of allowed characters but name a folder's self and parent wherever the id becomes a
+    /// path (the capture store keeps a folder per camera).
+    #[error("camera id {id:?} is a path's self or parent, not a name")]
+    Dots { id: String },
 }
 
-/// A camera id is 1–32 bytes of `[A-Za-z0-9_.-]`, so that it is safe in a service name, a log line and a file name.
+/// A camera id is 1–32 bytes of `[A-Za-z0-9_.-]`, and not `.` or `..`, so that it is safe in a service name, a log
+/// line and a file name.
 pub fn validate_camera_id(camera: &str) -> Result<(), CameraIdError> {
     if camera.is_empty() || camera.len() > MAX_CAMERA_ID_LEN {
         return Err(CameraIdError::Length { id: camera.to_string() });
     }
     if let Some(c) = camera.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))) {
         return Err(CameraIdError::Character { id: camera.to_string(), found: c });
+    }
+    if camera == "." || camera == ".." {
+        return Err(CameraIdError::Dots { id: camera.to_string() });
     }
     Ok(())
 }
@@ -49,5 +57,9 @@ mod tests {
         assert!(matches!(validate_camera_id(""), Err(CameraIdError::Length { .. })));
         assert_eq!(validate_camera_id("a/b"), Err(CameraIdError::Character { id: "a/b".into(), found: '/' }));
         assert!(matches!(validate_camera_id(&"x".repeat(33)), Err(CameraIdError::Length { .. })));
+        for dots in [".", ".."] {
+            assert_eq!(validate_camera_id(dots), Err(CameraIdError::Dots { id: dots.into() }), "{dots}");
+        }
+        assert!(validate_camera_id("...").is_ok() && validate_camera_id(".cam").is_ok());
     }
 }
