@@ -156,8 +156,13 @@ impl Index {
     pub fn open(path: &Path) -> Result<Self, IndexError> {
         let io = |source| IndexError::Io { path: path.to_path_buf(), source };
         let file = File::open(path).map_err(io)?;
-        // SAFETY: the mapping is read-only. Modifying the file in place while mapped is outside the contract
-        // (writers replace by rename); every byte read is validated, so content changes cannot cause UB in our code.
+        // SAFETY: the mapping is read-only and every byte is validated before a slice is handed out. What that does
+        // not cover: a file changed in place while mapped changes memory behind slices already handed out, which
+        // Rust's memory model calls undefined behaviour (in practice wrong values, never an access out of bounds:
+        // every bound comes from the checked header and is kept), and a file truncated under the mapping turns the
+        // next access of a page past its end into SIGBUS, which kills the process. The product's writers
+        // replace by rename, which neither does; a long-running reader (the agent) uses `Index::read`, its own
+        // anonymous copy, so that nobody else's write to the file can reach it.
         let map = unsafe { Mmap::map(&file) }.map_err(io)?;
         // A hint, so its failure changes nothing: page the file in as 2 MiB folios where the file system can, so
         // the search's pass over every vector is not slowed by a TLB miss per 4 KiB page (see `HugeChunks` in the
