@@ -13,8 +13,7 @@ use failrag_index::Index;
 use failrag_method::config::AgentConfig;
 use failrag_method::embedder::load_encoder;
 use failrag_method::plan::{plan_cameras, CameraPlan};
-use failrag_method::preflight;
-use failrag_method::retrieve::RetrievalMode;
+use failrag_method::preflight::{self, EncoderLoad};
 use failrag_process::sd_notify;
 use failrag_vlm::host::{self, HostSummary, VlmHost};
 use std::path::Path;
@@ -22,15 +21,19 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-/// With a frame-by-frame camera, times one embedding here and refuses a config the encoder cannot keep up with.
+/// Times one embedding here and refuses a config the encoder cannot keep up with (every window's composite, every
+/// sampled frame frame by frame).
 fn check_encoder_time(plans: &[CameraPlan], embedder: &failrag_clip::ClipEncoder) -> Result<()> {
-    let cameras: Vec<(String, f32, u32, RetrievalMode)> = plans
+    let cameras: Vec<EncoderLoad> = plans
         .iter()
-        .map(|p| (p.camera.name.clone(), p.camera.rate_hz, p.composition.frames_per_window, p.retrieval))
+        .map(|p| EncoderLoad {
+            camera: p.camera.name.clone(),
+            rate_hz: p.camera.rate_hz,
+            frames_per_window: p.composition.frames_per_window,
+            stride: p.stride,
+            mode: p.retrieval,
+        })
         .collect();
-    if !cameras.iter().any(|c| c.3.needs_frames()) {
-        return Ok(());
-    }
     let probe = image::RgbImage::from_pixel(320, 240, image::Rgb([120, 120, 120]));
     let mut times = Vec::new();
     for _ in 0..3 {
@@ -40,7 +43,7 @@ fn check_encoder_time(plans: &[CameraPlan], embedder: &failrag_clip::ClipEncoder
     }
     // The first run warms caches and the pool; the better of the other two is the steady state.
     let embed_ms = times[1].min(times[2]);
-    tracing::info!(embed_ms, "one embedding timed for the frame-by-frame budget");
+    tracing::info!(embed_ms, "one embedding timed for the encoder budget");
     preflight::check_encoder_budget(&cameras, embed_ms)
 }
 

@@ -142,37 +142,50 @@ pub fn open_index(config: &Path, cfg: &AgentConfig) -> Result<Index> {
     Index::read(&cfg.index).with_context(|| format!("{}: key `index` ({})", config.display(), cfg.index.display()))
 }
 
-/// The share of the encoder's time one camera needs: a composite per window, and in `frames`/`both` mode an
-/// embedding per sampled frame as well (`frames`: the frames only).
-pub fn encoder_share(rate_hz: f32, frames_per_window: u32, mode: RetrievalMode, embed_ms: f64) -> f64 {
-    let per_second = match mode {
-        RetrievalMode::Composite => rate_hz as f64 / frames_per_window.max(1) as f64,
-        RetrievalMode::Frames => rate_hz as f64,
-        RetrievalMode::Both => rate_hz as f64 * (1.0 + 1.0 / frames_per_window.max(1) as f64),
-    };
-    per_second * embed_ms / 1000.0
+/// What one camera asks of the (shared) encoder.
+#[derive(Debug, Clone)]
+pub struct EncoderLoad {
+    pub camera: String,
+    pub rate_hz: f32,
+    pub frames_per_window: u32,
+    /// A window every `stride` sampled frames (N: tumbling windows).
+    pub stride: usize,
+    pub mode: RetrievalMode,
+}
+
+impl EncoderLoad {
+    /// The share of the encoder's time this camera needs, given one embedding's time: a composite per window — and a
+    /// window closes every `stride` sampled frames, so stride 1 embeds a composite per frame — and in
+    /// `frames`/`both` mode an embedding per sampled frame as well (`frames`: the frames only).
+    pub fn share(&self, embed_ms: f64) -> f64 {
+        let rate = self.rate_hz as f64;
+        let windows_per_second = rate / self.stride.clamp(1, self.frames_per_window.max(1) as usize) as f64;
+        let per_second = match self.mode {
+            RetrievalMode::Composite => windows_per_second,
+            RetrievalMode::Frames => rate,
+            RetrievalMode::Both => rate + windows_per_second,
+        };
+        per_second * embed_ms / 1000.0
+    }
 }
 
 /// The most of the encoder's time the cameras may need together: the rest absorbs jitter and the VLM stage's image
 /// encoding, so windows are not dropped in steady state.
 pub const ENCODER_BUDGET: f64 = 0.8;
 
-/// Refuses a config whose frame-by-frame cameras would need more of the (shared) encoder than [`ENCODER_BUDGET`],
-/// given one embedding's measured time; `cameras` are (name, rate, N, mode). Configs without a frame-by-frame
-/// camera are not judged here (a composite window's embedding is a small share at the paper's rates).
-pub fn check_encoder_budget(cameras: &[(String, f32, u32, RetrievalMode)], embed_ms: f64) -> Result<()> {
-    if !cameras.iter().any(|c| c.3.needs_frames()) {
-        return Ok(());
-    }
-    let shares: Vec<(String, f64)> =
-        cameras.iter().map(|(name, rate, n, mode)| (name.clone(), encoder_share(*rate, *n, *mode, embed_ms))).collect();
+/// Refuses a config whose cameras would need more of the (shared) encoder than [`ENCODER_BUDGET`], given one
+/// embedding's measured time. Every config is judged: composite cameras with a short stride, or many cameras, can
+/// need as much as frame-by-frame ones.
+pub fn check_encoder_budget(cameras: &[EncoderLoad], embed_ms: f64) -> Result<()> {
+    let shares: Vec<(&str, f64)> = cameras.iter().map(|c| (c.camera.as_str(), c.share(embed_ms))).collect();
     let total: f64 = shares.iter().map(|s| s.1).sum();
     if total > ENCODER_BUDGET {
         let each: Vec<String> = shares.iter().map(|(n, s)| format!("{n} {:.0} %", 100.0 * s)).collect();
         bail!(
             "the cameras need {:.0} % of the encoder's time ({}), more than {:.0} %: one embedding takes {embed_ms:.0} ms \
-             here, and retrieval frame by frame embeds every sampled frame. Lower rate_hz, use retrieval = \"composite\" \
-             for some operations, give the agent more threads or a faster (quantized) model",
+             here, a composite is embedded every `stride` sampled frames and retrieval frame by frame embeds every \
+             sampled frame. Lower rate_hz, raise stride, use retrieval = \"composite\" for some operations, give the \
+             agent more threads or a faster (quantized) model",
             100.0 * total,
             each.join(", "),
             100.0 * ENCODER_BUDGET
@@ -185,20 +198,40 @@ pub fn check_encoder_budget(cameras: &[(String, f32, u32, RetrievalMode)], embed
 mod budget_tests {
     use super::*;
 
+    fn cam(name: &str, stride: usize, mode: RetrievalMode) -> EncoderLoad {
+        EncoderLoad { camera: name.into(), rate_hz: 2.5, frames_per_window: 25, stride, mode }
+    }
+
     #[test]
     fn frame_by_frame_costs_an_embedding_per_frame_and_an_overload_is_refused_with_the_numbers() {
-        // 2.5 Hz, N = 25, 100 ms per embedding: composite 1 % of the encoder, frames 25 %, both 26 %.
-        assert!((encoder_share(2.5, 25, RetrievalMode::Composite, 100.0) - 0.01).abs() < 1e-12);
-        assert!((encoder_share(2.5, 25, RetrievalMode::Frames, 100.0) - 0.25).abs() < 1e-12);
-        assert!((encoder_share(2.5, 25, RetrievalMode::Both, 100.0) - 0.26).abs() < 1e-12);
-        let cam = |name: &str, mode| (name.to_string(), 2.5f32, 25u32, mode);
-        // Composite only: never judged, whatever the numbers.
-        assert!(check_encoder_budget(&[cam("a", RetrievalMode::Composite)], 10_000.0).is_ok());
+        // 2.5 Hz, N = 25, tumbling, 100 ms per embedding: composite 1 % of the encoder, frames 25 %, both 26 %.
+        assert!((cam("a", 25, RetrievalMode::Composite).share(100.0) - 0.01).abs() < 1e-12);
+        assert!((cam("a", 25, RetrievalMode::Frames).share(100.0) - 0.25).abs() < 1e-12);
+        assert!((cam("a", 25, RetrievalMode::Both).share(100.0) - 0.26).abs() < 1e-12);
         // Three frame-by-frame cameras at 100 ms: 75 %, accepted; at 120 ms: 90 %, refused, with each share named.
-        let three = [cam("a", RetrievalMode::Frames), cam("b", RetrievalMode::Frames), cam("c", RetrievalMode::Frames)];
+        let three = [
+            cam("a", 25, RetrievalMode::Frames),
+            cam("b", 25, RetrievalMode::Frames),
+            cam("c", 25, RetrievalMode::Frames),
+        ];
         assert!(check_encoder_budget(&three, 100.0).is_ok());
         let err = format!("{:#}", check_encoder_budget(&three, 120.0).expect_err("over budget"));
         assert!(err.contains("90 %") && err.contains("a 30 %") && err.contains("120 ms"), "{err}");
+    }
+
+    /// A composite camera with stride 1 embeds a composite per sampled frame: it costs what frames mode costs, and a
+    /// config of only such cameras is judged and refused like one of frame-by-frame cameras.
+    #[test]
+    fn the_stride_counts_and_composite_only_configs_are_judged() {
+        assert!((cam("a", 1, RetrievalMode::Composite).share(100.0) - 0.25).abs() < 1e-12);
+        assert!((cam("a", 5, RetrievalMode::Composite).share(100.0) - 0.05).abs() < 1e-12);
+        assert!((cam("a", 1, RetrievalMode::Both).share(100.0) - 0.50).abs() < 1e-12);
+        let four: Vec<EncoderLoad> = ["a", "b", "c", "d"].iter().map(|n| cam(n, 1, RetrievalMode::Composite)).collect();
+        let err = format!("{:#}", check_encoder_budget(&four, 100.0).expect_err("four stride-1 cameras: 100 %"));
+        assert!(err.contains("100 %") && err.contains("stride"), "{err}");
+        assert!(check_encoder_budget(&four[..3], 100.0).is_ok(), "three: 75 %");
+        // Tumbling composite windows at the paper's rates stay a small share, even on a slow encoder.
+        assert!(check_encoder_budget(&[cam("a", 25, RetrievalMode::Composite)], 2000.0).is_ok());
     }
 }
 
