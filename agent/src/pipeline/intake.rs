@@ -10,6 +10,7 @@ use failrag_index::CompositionSettings;
 use failrag_ipc::{limits, names, services, FrameError};
 use failrag_method::channel::DropOldestSender;
 use iceoryx2::config::Config;
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -79,6 +80,11 @@ pub fn run(
     let listener = events.listener_builder().create().map_err(|e| anyhow::anyhow!("frame listener: {e:?}"))?;
     let mut gate = RateGate::new(rate_hz);
     let mut last_sequence: Option<u64> = None;
+    // A broken or hostile producer can send thousands of bad frames a second: each is counted, but for each kind of
+    // fault a line is logged only for the first and then once per interval, with how many were not logged, so
+    // journald keeps up and a new kind of fault is still seen at once.
+    let mut invalid_logs: HashMap<std::mem::Discriminant<FrameError>, RejectionLog> = HashMap::new();
+    let mut camera_log = RejectionLog::default();
     tracing::info!(camera, service = %names::frame_service(camera), rate_hz, "subscribed to frames");
 
     while !stop.load(Ordering::Relaxed) {
@@ -105,18 +111,27 @@ pub fn run(
                 Ok(g) => g,
                 Err(e) => {
                     counters.rejected_invalid.fetch_add(1, Ordering::Relaxed);
-                    log_rejection(camera, header.sequence, &e);
+                    let log = invalid_logs.entry(std::mem::discriminant(&e)).or_default();
+                    if let Some(suppressed) = log.admit(failrag_ipc::clock::monotonic_ns()) {
+                        log_rejection(camera, header.sequence, &e, suppressed);
+                    }
                     continue;
                 }
             };
             if let Err(e) = header.check_times(failrag_ipc::clock::monotonic_ns()) {
                 counters.rejected_invalid.fetch_add(1, Ordering::Relaxed);
-                log_rejection(camera, header.sequence, &e);
+                let log = invalid_logs.entry(std::mem::discriminant(&e)).or_default();
+                if let Some(suppressed) = log.admit(failrag_ipc::clock::monotonic_ns()) {
+                    log_rejection(camera, header.sequence, &e, suppressed);
+                }
                 continue;
             }
             if header.camera_id.as_str() != Some(camera) {
                 counters.rejected_camera.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(camera, header_camera = %header.camera_id.to_string_lossy(), "frame names another camera; rejected");
+                if let Some(suppressed) = camera_log.admit(failrag_ipc::clock::monotonic_ns()) {
+                    tracing::warn!(camera, header_camera = %header.camera_id.to_string_lossy(), suppressed,
+                        "frame names another camera; rejected");
+                }
                 continue;
             }
             // A new bridge process restarts its sequence: restart the sampling schedule with it.
@@ -150,8 +165,36 @@ pub fn run(
     Ok(())
 }
 
-fn log_rejection(camera: &str, sequence: u64, e: &FrameError) {
-    tracing::warn!(camera, sequence, error = %e, "{}", failrag_process::log_events::FRAME_REJECTED);
+fn log_rejection(camera: &str, sequence: u64, e: &FrameError, suppressed: u64) {
+    tracing::warn!(camera, sequence, error = %e, suppressed, "{}", failrag_process::log_events::FRAME_REJECTED);
+}
+
+/// How often one kind of rejected frame may be logged: the first at once, then one line per interval.
+const REJECTION_LOG_INTERVAL_NS: u64 = 10_000_000_000;
+
+/// The rate limit of one kind of rejection's log lines.
+#[derive(Debug, Default)]
+struct RejectionLog {
+    /// CLOCK_MONOTONIC ns of the last line logged (`None`: none yet).
+    last_ns: Option<u64>,
+    /// Rejections since that line that were not logged.
+    suppressed: u64,
+}
+
+impl RejectionLog {
+    /// Whether this rejection, at `now_ns`, gets a line; if so, how many were not logged since the last one.
+    fn admit(&mut self, now_ns: u64) -> Option<u64> {
+        match self.last_ns {
+            Some(last) if now_ns.saturating_sub(last) < REJECTION_LOG_INTERVAL_NS => {
+                self.suppressed += 1;
+                None
+            }
+            _ => {
+                self.last_ns = Some(now_ns);
+                Some(std::mem::take(&mut self.suppressed))
+            }
+        }
+    }
 }
 
 /// Stage 1: frames out of shared memory, sampled at the camera's rate and tiled there. A failure stops the agent.
@@ -175,6 +218,20 @@ pub(super) fn spawn_intake(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A flood of bad frames gets its first line at once and then one per interval, each saying how many went
+    /// unlogged; a rejection after a quiet interval is logged at once.
+    #[test]
+    fn rejections_are_logged_first_then_once_per_interval() {
+        let mut log = RejectionLog::default();
+        let t0 = 5 * REJECTION_LOG_INTERVAL_NS;
+        assert_eq!(log.admit(t0), Some(0));
+        let logged = (1..=1000u64).filter_map(|i| log.admit(t0 + i * 1_000_000)).count();
+        assert_eq!(logged, 0, "1000 rejections in one second: no line after the first");
+        assert_eq!(log.admit(t0 + REJECTION_LOG_INTERVAL_NS), Some(1000));
+        assert_eq!(log.admit(t0 + REJECTION_LOG_INTERVAL_NS + 1), None);
+        assert_eq!(log.admit(t0 + 5 * REJECTION_LOG_INTERVAL_NS), Some(1));
+    }
 
     #[test]
     fn copies_padded_rows_tightly() {

@@ -1,5 +1,6 @@
 //! A frame whose header disagrees with its payload, or whose capture time is from the future, reaches the real agent:
-//! it is rejected, counted and logged, and the agent keeps running and exits cleanly.
+//! it is rejected, counted and logged (each kind of fault once per interval, however many frames have it), and the
+//! agent keeps running and exits cleanly.
 
 use failrag_ipc::{clock, event, limits, names, services, FixedStr, FrameGeometry, FrameHeader};
 use failrag_process::log_events;
@@ -49,20 +50,37 @@ fn the_agent_rejects_frames_that_lie_about_their_size() {
         sample.write_from_fn(|_| 0u8).send().expect("send");
         notifier.notify_with_custom_event_id(EventId::new(event::FRAME)).expect("notify");
         agent.wait_for_log("unknown pixel format code 77", Duration::from_secs(5)).expect("named reason");
-        // Capture times from the future, and near the integer limit, are refused and counted too.
-        for (sequence, mono, reason) in [
-            (2, clock::monotonic_ns() + 3_600_000_000_000, "ahead of this machine's monotonic clock"),
-            (3, u64::MAX - 1, "ahead of this machine's monotonic clock"),
-        ] {
+        // Capture times from the future, and near the integer limit, are refused and counted too; the second of
+        // that kind within the log interval is counted, not logged.
+        for (sequence, mono) in [(2, clock::monotonic_ns() + 3_600_000_000_000), (3, u64::MAX - 1)] {
             let h = FrameHeader::new(FixedStr::new(&camera).expect("id"), sequence, geometry, clock::wall_ns(), mono);
             let mut sample = publisher.loan_slice_uninit(geometry.payload_len()).expect("loan");
             *sample.user_header_mut() = h;
             sample.write_from_fn(|_| 0u8).send().expect("send");
             notifier.notify_with_custom_event_id(EventId::new(event::FRAME)).expect("notify");
-            agent.wait_for_logged(reason, sequence as usize - 1, Duration::from_secs(5)).expect("named reason");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        agent.wait_for_log("ahead of this machine's monotonic clock", Duration::from_secs(5)).expect("named reason");
+        // A flood of the first kind: every frame counted, none logged again within the interval.
+        for sequence in 4..24 {
+            let mut h = FrameHeader::new(
+                FixedStr::new(&camera).expect("id"),
+                sequence,
+                geometry,
+                clock::wall_ns(),
+                clock::monotonic_ns(),
+            );
+            h.height = 480;
+            let mut sample = publisher.loan_slice_uninit(geometry.payload_len()).expect("loan");
+            *sample.user_header_mut() = h;
+            sample.write_from_fn(|_| 0u8).send().expect("send");
+            notifier.notify_with_custom_event_id(EventId::new(event::FRAME)).expect("notify");
+            std::thread::sleep(Duration::from_millis(20));
         }
     }
-    agent.wait_for_log("frames_rejected=4", Duration::from_secs(5)).expect("all four counted");
+    agent.wait_for_log("frames_rejected=24", Duration::from_secs(10)).expect("all 24 counted");
+    agent.drain();
+    assert_eq!(agent.count_logged(log_events::FRAME_REJECTED), 3, "one line per kind of fault within the interval");
     agent.terminate().expect("SIGTERM");
     assert!(agent.wait(Duration::from_secs(15)).expect("exits").success());
     assert!(!agent.all_lines().iter().any(|l| l.contains(" verdict camera=")), "no verdict from rejected frames");
