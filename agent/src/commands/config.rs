@@ -1,6 +1,6 @@
 //! `failrag-agent config check | example`.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use failrag_method::config::AgentConfig;
 use std::path::{Path, PathBuf};
 
@@ -24,13 +24,22 @@ pub fn run(cmd: ConfigCommand) -> Result<()> {
 }
 
 /// Every check `run` makes before it serves a camera (`supervisor::prepare`): the config, the model loaded into tract, the
-/// index against both, the encoder's time for frame-by-frame cameras, the VLM's token and CA files, the iceoryx2
-/// settings. It does not open shared memory or call the VLM host.
+/// index against both, the encoder's time against the cameras' budget, the VLM's token and CA files, the iceoryx2
+/// settings, and the capture store's folder (readable, writable; `operator::capture::check`). It changes nothing,
+/// does not open shared memory and does not call the VLM host.
 fn check(path: &Path) -> Result<()> {
     let cfg = AgentConfig::load(path)?;
     let prepared = failrag_agent::supervisor::prepare(path, &cfg)?;
+    let capture = match &cfg.capture {
+        Some(c) => {
+            let (windows, bytes) = failrag_agent::operator::capture::check(c)
+                .with_context(|| format!("{}: section [capture]", path.display()))?;
+            format!(", capture store {} with {windows} windows ({:.1} MB)", c.dir.display(), bytes as f64 / 1e6)
+        }
+        None => String::new(),
+    };
     println!(
-        "{}: ok ({} cameras, model {}, index {} with {} entries{})",
+        "{}: ok ({} cameras, model {}, index {} with {} entries{}{capture})",
         path.display(),
         cfg.cameras.len(),
         cfg.model.display(),

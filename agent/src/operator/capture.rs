@@ -138,6 +138,71 @@ pub fn start(
     Ok((Arc::new(CaptureSink { tx, policies }), CaptureWriter { counters, handle }))
 }
 
+/// What `config check` asks of the capture store before `run` opens it, without changing it: the folder (or, when it
+/// does not exist yet, the folder it would be made in) is a folder this process can write, and the windows already
+/// there can be read. Returns how many windows and bytes are there.
+pub fn check(config: &CaptureConfig) -> Result<(usize, u64)> {
+    let dir = &config.dir;
+    let (writable, found) = if dir.exists() {
+        anyhow::ensure!(dir.is_dir(), "the capture folder {} is not a folder", dir.display());
+        (dir.as_path(), scan(dir, false)?)
+    } else {
+        let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        anyhow::ensure!(
+            parent.is_dir(),
+            "the capture folder {} does not exist and neither does {}, where it would be made",
+            dir.display(),
+            parent.display()
+        );
+        (parent, Vec::new())
+    };
+    // A file made and removed at once: the only sure test that this user may write there.
+    let probe = writable.join(format!(".failrag-config-check-{}", std::process::id()));
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+        .with_context(|| format!("the capture folder {}: cannot write in {}", dir.display(), writable.display()))?;
+    let _ = std::fs::remove_file(&probe);
+    Ok((found.len(), found.iter().map(|e| e.bytes).sum()))
+}
+
+/// The windows in the store, oldest first. A half-written window of a crash (`.tmp-`) is removed when `tidy`, never
+/// counted. A camera folder that cannot be read is logged and skipped, so that one bad folder (wrong owner, a disk
+/// error) costs its windows' accounting, not the agent's start.
+fn scan(dir: &Path, tidy: bool) -> Result<Vec<Entry>> {
+    let mut found: Vec<Entry> = Vec::new();
+    for cam in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let Ok(cam) = cam.map(|c| c.path()) else { continue };
+        if !cam.is_dir() {
+            continue;
+        }
+        let camera = name_of(&cam);
+        let windows = match std::fs::read_dir(&cam) {
+            Ok(w) => w,
+            Err(e) => {
+                tracing::warn!(folder = %cam.display(), error = %e, "cannot read a camera's captured windows; skipped");
+                continue;
+            }
+        };
+        for w in windows.flatten() {
+            let w = w.path();
+            let key = name_of(&w);
+            if key.starts_with(".tmp-") {
+                if tidy {
+                    let _ = std::fs::remove_dir_all(&w);
+                }
+                continue;
+            }
+            if w.is_dir() {
+                found.push(Entry { camera: camera.clone(), bytes: folder_bytes(&w), key });
+            }
+        }
+    }
+    found.sort_by(|a, b| a.key.cmp(&b.key).then_with(|| a.camera.cmp(&b.camera)));
+    Ok(found)
+}
+
 /// A window's folder name: sorts by start time, unique per camera.
 pub fn window_key(start_wall_ns: u64, window_id: u64) -> String {
     format!("{:013}-{window_id}", start_wall_ns / 1_000_000)
@@ -162,27 +227,7 @@ struct Store {
 impl Store {
     fn open(dir: &Path, max_bytes: u64, max_windows: usize) -> Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating the capture folder {}", dir.display()))?;
-        let mut found: Vec<Entry> = Vec::new();
-        for cam in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
-            let cam = cam?.path();
-            if !cam.is_dir() {
-                continue;
-            }
-            let camera = name_of(&cam);
-            for w in std::fs::read_dir(&cam)? {
-                let w = w?.path();
-                let key = name_of(&w);
-                if key.starts_with(".tmp-") {
-                    // A window a crash interrupted: never shown, never counted.
-                    let _ = std::fs::remove_dir_all(&w);
-                    continue;
-                }
-                if w.is_dir() {
-                    found.push(Entry { camera: camera.clone(), bytes: folder_bytes(&w), key });
-                }
-            }
-        }
-        found.sort_by(|a, b| a.key.cmp(&b.key).then_with(|| a.camera.cmp(&b.camera)));
+        let found = scan(dir, true)?;
         let bytes = found.iter().map(|e| e.bytes).sum();
         let mut store = Self { dir: dir.to_path_buf(), max_bytes, max_windows, entries: found.into(), bytes };
         // A smaller budget than last run's: trim now.
@@ -634,6 +679,33 @@ mod tests {
         w.handle(verdict("cam", 4, 1, Status::Normal, true), &c);
         assert!(w.failing.is_none(), "recovered");
         assert_eq!(list(dir.path(), "cam", 10).len(), 1);
+    }
+
+    /// `config check`'s look at the store counts what is there and changes nothing (a crash's half window stays for
+    /// `run` to remove); a folder that is a file, or one whose parent does not exist, is refused with the path.
+    #[test]
+    fn checking_the_store_counts_its_windows_and_changes_nothing() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let config = |d: &Path| CaptureConfig { dir: d.to_path_buf(), max_mb: 512.0, max_windows: 2000 };
+        let store = dir.path().join("capture");
+        assert_eq!(check(&config(&store)).expect("missing folder in a writable parent"), (0, 0));
+        assert!(!store.exists(), "checking does not make the folder");
+        {
+            let mut w = writer(&store, 10_000_000, 100, CapturePolicy::All);
+            let c = CaptureCounters::default();
+            w.handle(window("cam", 1), &c);
+            w.handle(verdict("cam", 1, 1, Status::Normal, true), &c);
+        }
+        std::fs::create_dir_all(store.join("cam/.tmp-0000000000001-9")).expect("mkdir");
+        let (windows, bytes) = check(&config(&store)).expect("existing store");
+        assert_eq!((windows, bytes), (1, du(&store)));
+        assert!(store.join("cam/.tmp-0000000000001-9").exists(), "the half window is left for run");
+        assert!(std::fs::read_dir(&store).expect("dir").flatten().all(|e| !name_of(&e.path()).starts_with(".failrag")));
+        std::fs::write(dir.path().join("file"), b"x").expect("write");
+        let err = format!("{:#}", check(&config(&dir.path().join("file"))).expect_err("a file"));
+        assert!(err.contains("is not a folder"), "{err}");
+        let err = format!("{:#}", check(&config(&dir.path().join("no/such/capture"))).expect_err("no parent"));
+        assert!(err.contains("does not exist") && err.contains("no/such"), "{err}");
     }
 
     #[test]

@@ -130,6 +130,12 @@ fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
         ("ipc.toml", text.replace("ipc_prefix = \"", "ipc_prefix = \"bad/"), "ipc_prefix"),
         ("ca.toml", text.replace("[[camera]]", &format!("{vlm}[[camera]]")), "vlm.ca_file"),
         ("model.toml", text.replacen(&format!("{:?}", fixture_model()), &format!("{garbage_model:?}"), 1), "model"),
+        // The capture store `run` would open, in a folder that cannot exist (its parent is a file).
+        (
+            "capture.toml",
+            text.replace("[[camera]]", &format!("[capture]\ndir = {:?}\n[[camera]]", garbage_model.join("capture"))),
+            "section [capture]",
+        ),
     ] {
         let file = dir.path().join(name);
         std::fs::write(&file, &config).expect("write");
@@ -139,6 +145,16 @@ fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
         assert!(!out.status.success(), "{name}: accepted");
         assert!(err.contains(expected), "{name}: {err}");
     }
+
+    // A sound capture store is looked at, not changed: `config check` names it and makes no folder.
+    let store = dir.path().join("capture-store");
+    let with_capture = dir.path().join("with-capture.toml");
+    std::fs::write(&with_capture, text.replace("[[camera]]", &format!("[capture]\ndir = {store:?}\n[[camera]]")))
+        .expect("write");
+    let out = agent().args(["config", "check"]).arg(&with_capture).output().expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("capture store"), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(!store.exists(), "config check made the capture folder");
 
     let example = agent().args(["config", "example"]).output().expect("runs");
     let example: toml::Value = toml::from_str(&String::from_utf8_lossy(&example.stdout)).expect("the example parses");
