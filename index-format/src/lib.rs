@@ -10,6 +10,7 @@
 
 mod format;
 mod kernels;
+mod lock;
 pub(crate) mod reader;
 mod search;
 mod writer;
@@ -21,6 +22,7 @@ pub use format::{
     kind, same_rate, CompositionSettings, ElementType, Embeddings, EntryRecord, IndexMeta, IndexSettings,
     ModelIdentity, OperationSettings, RateComposition, FLAG_REQUIRED, FORMAT_MAJOR, FORMAT_MINOR, MAGIC,
 };
+pub use lock::{LockError, WriteLock};
 pub use reader::{Index, IndexError, Vectors};
 pub use search::{Hit, Metric, SearchFilter};
 pub use writer::{IndexWriter, WriteError};

@@ -7,13 +7,16 @@
 
 use crate::operator::capture::StoredWindow;
 use anyhow::{bail, Context, Result};
-use failrag_index::{same_rate, CompositionSettings, EntryRecord, Index, IndexWriter};
+use failrag_index::{same_rate, CompositionSettings, EntryRecord, Index, IndexWriter, WriteLock};
 use failrag_method::compose::compose;
 use failrag_method::embedder::Embedder;
 use failrag_method::files::{parse_rate, thumbnail_jpeg, write_file_atomically};
 use failrag_vlm::AnswerTemplate;
 use image::RgbImage;
 use std::path::{Path, PathBuf};
+
+/// How long a writer waits for another writer of the same index (a label, `index add | remove | build`).
+pub const WRITER_WAIT: std::time::Duration = std::time::Duration::from_secs(60);
 
 /// Where the new instance comes from.
 pub enum Source {
@@ -198,6 +201,8 @@ fn ground_truth(index: &Index, operation: &str, scenario: &str, answer: Option<&
 /// composition, an unknown operation or rate, a ground truth that does not fit the template, a duplicate name.
 pub fn add(index_path: &Path, embedder: &dyn Embedder, addition: &Addition) -> Result<Added> {
     check_name("scenario", &addition.scenario)?;
+    // Held from the read to the rename: another writer's change in between would be lost.
+    let _lock = WriteLock::acquire(index_path, WRITER_WAIT)?;
     let index = Index::read(index_path).with_context(|| format!("index {}", index_path.display()))?;
     let model = embedder.identity();
     if index.meta().model.sha256 != model.sha256 {
@@ -221,6 +226,24 @@ pub fn add(index_path: &Path, embedder: &dyn Embedder, addition: &Addition) -> R
         instance: p.instance.clone(),
         ground_truth_json,
     };
+    // A captured window is one instance whatever it is labelled: taught once, under one scenario (a dataset's
+    // instance names are per scenario folder, so there only the same scenario clashes).
+    let window = matches!(addition.source, Source::Window(_));
+    if let Some(taught) = index.records().iter().find(|r| {
+        window
+            && r.operation == record.operation
+            && same_rate(r.rate_hz, record.rate_hz)
+            && r.instance == record.instance
+            && r.scenario != record.scenario
+    }) {
+        bail!(
+            "{}/{}: this window is already taught as {:?}; remove that entry first to label it {:?}",
+            record.operation,
+            record.instance,
+            taught.scenario,
+            record.scenario
+        );
+    }
     if index.records().iter().any(|r| {
         r.operation == record.operation
             && r.scenario == record.scenario
@@ -372,6 +395,7 @@ pub struct Removed {
 /// Writes the index at `index_path` without one entry (the others copied as stored). Refuses to take out the last
 /// entry of an operation at a rate: cameras sampling at that rate would have nothing to retrieve.
 pub fn remove(index_path: &Path, selector: &Selector, dataset: Option<&Path>) -> Result<Removed> {
+    let _lock = WriteLock::acquire(index_path, WRITER_WAIT)?;
     let index = Index::read(index_path).with_context(|| format!("index {}", index_path.display()))?;
     let at = match selector {
         Selector::Entry(i) if *i < index.len() => *i,
@@ -452,6 +476,91 @@ fn remove_if_empty(dir: &Path, besides: &[&str]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn fixture(rel: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures").join(rel)
+    }
+
+    /// Writers of one index at the same moment — labels on the page, `index add`, `index remove` — each read the
+    /// index, write a copy with their change and rename it into place; without the writers' lock the last rename
+    /// wins and the others' changes are lost while each reports success. With it, every change survives.
+    #[test]
+    fn concurrent_writers_of_one_index_all_keep_their_change() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let index_path = dir.path().join("cell.fidx");
+        let embedder = failrag_method::embedder::load_encoder(
+            &fixture("models/clip-vit-tiny-untrained-random-init.onnx"),
+            1,
+            &failrag_clip::LoadOptions::default(),
+        )
+        .expect("fixture model");
+        let dataset = failrag_tools::dataset::Dataset::scan(&fixture("dataset")).expect("fixture dataset");
+        failrag_tools::dataset::build_index(
+            &dataset,
+            &embedder,
+            &index_path,
+            failrag_index::ElementType::F32,
+            failrag_index::Embeddings::Unit,
+            false,
+            |_| {},
+        )
+        .expect("build");
+        let before = Index::read(&index_path).expect("read").len();
+        let embedder: std::sync::Arc<dyn Embedder> = std::sync::Arc::new(embedder);
+        let writers: Vec<_> = (0..4)
+            .map(|i| {
+                let (index_path, embedder) = (index_path.clone(), std::sync::Arc::clone(&embedder));
+                let source = fixture(&format!("dataset/pick_place/normal/2.5hz/i{}", i % 3));
+                std::thread::spawn(move || {
+                    let addition = Addition {
+                        source: Source::Instance { path: source, operation: "pick_place".into(), rate_hz: 2.5 },
+                        scenario: "normal".into(),
+                        answer_json: None,
+                        instance: Some(format!("taught{i}")),
+                        dataset: None,
+                    };
+                    add(&index_path, embedder.as_ref(), &addition).map(|_| ())
+                })
+            })
+            .collect();
+        for w in writers {
+            w.join().expect("writer thread").expect("added");
+        }
+        let after = Index::read(&index_path).expect("read");
+        assert_eq!(after.len(), before + 4, "every writer's entry survives");
+        for i in 0..4 {
+            assert!(after.records().iter().any(|r| r.instance == format!("taught{i}")), "taught{i} lost");
+        }
+        // A remove beside another add: both changes stay.
+        let remover = {
+            let index_path = index_path.clone();
+            std::thread::spawn(move || {
+                let selector = Selector::Named {
+                    operation: "pick_place".into(),
+                    scenario: "normal".into(),
+                    instance: "taught0".into(),
+                };
+                remove(&index_path, &selector, None).map(|_| ())
+            })
+        };
+        let addition = Addition {
+            source: Source::Instance {
+                path: fixture("dataset/pick_place/box_dropped/2.5hz/i0"),
+                operation: "pick_place".into(),
+                rate_hz: 2.5,
+            },
+            scenario: "box_dropped".into(),
+            answer_json: None,
+            instance: Some("taught4".into()),
+            dataset: None,
+        };
+        add(&index_path, embedder.as_ref(), &addition).expect("added");
+        remover.join().expect("remover thread").expect("removed");
+        let last = Index::read(&index_path).expect("read");
+        let names: Vec<&str> = last.records().iter().map(|r| r.instance.as_str()).collect();
+        assert!(!names.contains(&"taught0") && names.contains(&"taught4"), "{names:?}");
+        assert_eq!(last.len(), before + 4);
+    }
 
     #[test]
     fn names_are_folder_safe() {

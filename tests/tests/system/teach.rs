@@ -256,6 +256,20 @@ fn a_captured_window_taught_with_index_add_is_retrieved_by_the_running_agent() {
     let added: serde_json::Value = serde_json::from_str(out.trim()).expect("JSON");
     assert_eq!(added["instance"], format!("{}-{key}", d.camera));
     assert!(dataset.join(format!("pick_place/box_dropped/2.5hz/{}-{key}.png", d.camera)).is_file());
+    // The same window labelled as another scenario is refused: one window, one label.
+    let (ok, _, err) = agent_cli(&[
+        os("index"),
+        os("add"),
+        os("--config"),
+        d.config.as_os_str(),
+        os("--window"),
+        os(&window),
+        os("--scenario"),
+        os("normal"),
+    ])
+    .expect("runs");
+    assert!(!ok && err.contains("already taught as \"box_dropped\""), "{err}");
+    assert!(!dataset.join(format!("pick_place/normal/2.5hz/{}-{key}.png", d.camera)).exists());
     agent.wait_for_log(log_events::INDEX_REPLACED, Duration::from_secs(10)).expect("the agent takes the new index");
 
     // The next box_dropped windows (every third) retrieve the taught entry, at distance ~0: the replay repeats.

@@ -405,7 +405,9 @@ fn label(app: &App, request: &Request, camera: &str, key: &str) -> Routed {
         Ok(added) => {
             let record = serde_json::json!({"action": action, "scenario": scenario, "entry": added.entry,
                 "content_id": added.content_id, "labelled_wall_ns": failrag_ipc::clock::wall_ns()});
-            if let Err(e) = std::fs::write(w.dir.join("label.json"), record.to_string()) {
+            // Whole or not at all: the page reads it back to show the label, and a cut file would hide it.
+            let label = w.dir.join("label.json");
+            if let Err(e) = failrag_method::files::write_file_atomically(&label, record.to_string().as_bytes()) {
                 tracing::warn!(window = %key, "label not kept beside the window: {e}");
             }
             tracing::info!(camera, window = %key, action = %action, scenario = %scenario, entry = added.entry,
