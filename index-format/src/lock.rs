@@ -34,11 +34,14 @@ impl WriteLock {
     /// Takes the lock of `index_path`, waiting up to `wait` for another writer to finish.
     pub fn acquire(index_path: &Path, wait: Duration) -> Result<Self, LockError> {
         let path = Self::path_for(index_path);
+        // flock needs no write access: a lock file another user made (root running `index add` by hand) is opened
+        // read-only by the service account and locks all the same.
         let file = OpenOptions::new()
             .create(true)
             .truncate(false)
             .write(true)
             .open(&path)
+            .or_else(|e| if e.kind() == std::io::ErrorKind::PermissionDenied { File::open(&path) } else { Err(e) })
             .map_err(|source| LockError::Io { path: path.clone(), source })?;
         let started = Instant::now();
         loop {
@@ -73,6 +76,14 @@ mod tests {
         assert_eq!(first.path(), dir.path().join(".cell.fidx.lock"));
         let busy = WriteLock::acquire(&index, Duration::from_millis(60)).expect_err("held");
         assert!(matches!(busy, LockError::Busy { .. }) && busy.to_string().contains("another writer"), "{busy}");
+        // A lock file without write permission (another user's) still locks.
+        let read_only = dir.path().join("ro.fidx");
+        drop(WriteLock::acquire(&read_only, Duration::ZERO).expect("made"));
+        let lock_file = WriteLock::path_for(&read_only);
+        std::fs::set_permissions(&lock_file, std::os::unix::fs::PermissionsExt::from_mode(0o444)).expect("chmod");
+        let held = WriteLock::acquire(&read_only, Duration::ZERO).expect("read-only lock file");
+        assert!(matches!(WriteLock::acquire(&read_only, Duration::ZERO), Err(LockError::Busy { .. })));
+        drop(held);
         // Another index in the same folder has its own lock.
         drop(WriteLock::acquire(&dir.path().join("other.fidx"), Duration::ZERO).expect("other index"));
         // A waiting writer gets it as soon as the holder is done.
