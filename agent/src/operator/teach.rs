@@ -49,6 +49,7 @@ pub struct Added {
     pub rate_hz: f32,
     pub instance: String,
     pub new_scenario: bool,
+    /// The new index's content id; empty when the file, written and in place, could not be read back.
     pub content_id: String,
     /// Where the instance went in the dataset folder, if one was given.
     pub dataset_path: Option<PathBuf>,
@@ -268,8 +269,9 @@ pub fn add(index_path: &Path, embedder: &dyn Embedder, addition: &Addition) -> R
     } else {
         Vec::new()
     };
-    // The dataset first: if the index cannot be written, the instance is taken out of it again.
-    let dataset_path = match &dataset_target {
+    // The dataset first: if the index cannot be written, the instance (and whatever folder and ground truth it
+    // needed) is taken out of it again.
+    let dataset_written = match &dataset_target {
         Some(t) => Some(write_dataset_instance(t, &record, &p.composite)?),
         None => None,
     };
@@ -283,24 +285,33 @@ pub fn add(index_path: &Path, embedder: &dyn Embedder, addition: &Addition) -> R
         Ok(())
     })();
     if let Err(e) = written {
-        if let Some(path) = &dataset_path {
-            let _ = std::fs::remove_file(path);
+        if let Some(d) = &dataset_written {
+            d.undo();
         }
         return Err(e.context(format!("writing {}", index_path.display())));
     }
-    let out = Index::read(index_path)?;
+    // The new file is in place: the entry is taught whatever follows. Reading it back only tells its content id; a
+    // failure there is logged, not reported as a failed label.
+    let (entries, content_id) = match Index::read(index_path) {
+        Ok(out) => (out.len(), out.content_id()),
+        Err(e) => {
+            tracing::warn!(index = %index_path.display(), error = %e, "entry added, but the new index could not be read back");
+            (index.len() + 1, String::new())
+        }
+    };
     tracing::info!(index = %index_path.display(), operation = %record.operation, scenario = %record.scenario,
-        rate_hz = record.rate_hz, instance = %record.instance, entries = out.len(), content_id = %out.content_id(),
+        rate_hz = record.rate_hz, instance = %record.instance, entries, content_id = %content_id,
         "entry added to the index");
+    let dataset_path = dataset_written.map(|d| d.image);
     Ok(Added {
         entry: index.len(),
-        entries: out.len(),
+        entries,
         operation: record.operation,
         scenario: record.scenario,
         rate_hz: record.rate_hz,
         instance: record.instance,
         new_scenario,
-        content_id: out.content_id(),
+        content_id,
         dataset_path,
     })
 }
@@ -355,21 +366,58 @@ fn dataset_target(dataset: &Path, record: &EntryRecord) -> Result<DatasetTarget>
     Ok(DatasetTarget { scenario_dir, rate_dir, write_ground_truth })
 }
 
-/// Writes the composite as `<rate>hz/<instance>.png` (the layout's composed form: a later build embeds exactly
-/// this image) and a new scenario's ground truth.
-fn write_dataset_instance(t: &DatasetTarget, record: &EntryRecord, composite: &RgbImage) -> Result<PathBuf> {
-    std::fs::create_dir_all(&t.rate_dir).with_context(|| format!("creating {}", t.rate_dir.display()))?;
-    if t.write_ground_truth {
-        let text =
-            serde_json::to_string_pretty(&serde_json::from_str::<serde_json::Value>(&record.ground_truth_json)?)?;
-        let path = t.scenario_dir.join("ground_truth.json");
-        write_file_atomically(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
+/// What writing an instance into the dataset made, so that a label whose index write fails can take all of it out
+/// again: a scenario or rate folder left behind without its instance would make the next `index build` refuse the
+/// dataset.
+struct DatasetWritten {
+    /// The instance's image.
+    image: PathBuf,
+    /// The new scenario's ground truth, when this write made it.
+    ground_truth: Option<PathBuf>,
+    /// The folders this write made, deepest first.
+    made_dirs: Vec<PathBuf>,
+}
+
+impl DatasetWritten {
+    /// Takes out what the write made (and only that), deepest first.
+    fn undo(&self) {
+        let _ = std::fs::remove_file(&self.image);
+        if let Some(gt) = &self.ground_truth {
+            let _ = std::fs::remove_file(gt);
+        }
+        for dir in &self.made_dirs {
+            // Only if empty: another instance written meanwhile keeps its folder.
+            let _ = std::fs::remove_dir(dir);
+        }
     }
-    let path = t.rate_dir.join(format!("{}.png", record.instance));
-    let mut png = Vec::new();
-    composite.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
-    write_file_atomically(&path, &png).with_context(|| format!("writing {}", path.display()))?;
-    Ok(path)
+}
+
+/// Writes the composite as `<rate>hz/<instance>.png` (the layout's composed form: a later build embeds exactly
+/// this image) and a new scenario's ground truth. A failure part-way takes out what it had made.
+fn write_dataset_instance(t: &DatasetTarget, record: &EntryRecord, composite: &RgbImage) -> Result<DatasetWritten> {
+    let made_dirs: Vec<PathBuf> = [&t.rate_dir, &t.scenario_dir].into_iter().filter(|d| !d.exists()).cloned().collect();
+    let mut written =
+        DatasetWritten { image: t.rate_dir.join(format!("{}.png", record.instance)), ground_truth: None, made_dirs };
+    let result = (|| -> Result<()> {
+        std::fs::create_dir_all(&t.rate_dir).with_context(|| format!("creating {}", t.rate_dir.display()))?;
+        if t.write_ground_truth {
+            let text =
+                serde_json::to_string_pretty(&serde_json::from_str::<serde_json::Value>(&record.ground_truth_json)?)?;
+            let path = t.scenario_dir.join("ground_truth.json");
+            write_file_atomically(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
+            written.ground_truth = Some(path);
+        }
+        let mut png = Vec::new();
+        composite.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+        write_file_atomically(&written.image, &png).with_context(|| format!("writing {}", written.image.display()))
+    })();
+    match result {
+        Ok(()) => Ok(written),
+        Err(e) => {
+            written.undo();
+            Err(e)
+        }
+    }
 }
 
 /// Which entry to take out.
@@ -429,10 +477,16 @@ pub fn remove(index_path: &Path, selector: &Selector, dataset: Option<&Path>) ->
         Some(d) => remove_dataset_instance(d, &record)?,
         None => None,
     };
-    let out = Index::read(index_path)?;
+    let (entries, content_id) = match Index::read(index_path) {
+        Ok(out) => (out.len(), out.content_id()),
+        Err(e) => {
+            tracing::warn!(index = %index_path.display(), error = %e, "entry removed, but the new index could not be read back");
+            (index.len() - 1, String::new())
+        }
+    };
     tracing::info!(index = %index_path.display(), operation = %record.operation, scenario = %record.scenario,
-        instance = %record.instance, entries = out.len(), "entry removed from the index");
-    Ok(Removed { record, entries: out.len(), content_id: out.content_id(), dataset_path })
+        instance = %record.instance, entries, "entry removed from the index");
+    Ok(Removed { record, entries, content_id, dataset_path })
 }
 
 /// Takes the instance out of the dataset folder (a composed image or a frame folder), and then empty rate and
@@ -481,13 +535,53 @@ mod tests {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures").join(rel)
     }
 
-    /// Writers of one index at the same moment — labels on the page, `index add`, `index remove` — each read the
-    /// index, write a copy with their change and rename it into place; without the writers' lock the last rename
-    /// wins and the others' changes are lost while each reports success. With it, every change survives.
+    /// An encoder of the index's model whose vectors have the wrong length: the index write fails after the
+    /// dataset write, the fault a full disk or a bad model file would cause at that point.
+    struct WrongLength(failrag_clip::ClipEncoder);
+
+    impl Embedder for WrongLength {
+        fn embed_raw(&self, image: &RgbImage) -> Result<Vec<f32>> {
+            let mut v = Embedder::embed_raw(&self.0, image)?;
+            v.pop();
+            Ok(v)
+        }
+        fn identity(&self) -> failrag_index::ModelIdentity {
+            Embedder::identity(&self.0)
+        }
+    }
+
+    /// A label whose index write fails leaves the dataset as it was: no image, and no new scenario folder, rate
+    /// folder or ground truth that would make the next `index build` refuse the dataset.
     #[test]
-    fn concurrent_writers_of_one_index_all_keep_their_change() {
+    fn a_label_that_fails_leaves_the_dataset_as_it_was() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let index_path = dir.path().join("cell.fidx");
+        let (index_path, encoder) = fixture_index(dir.path());
+        let dataset = dir.path().join("dataset");
+        copy_dir(&fixture("dataset"), &dataset);
+        let before = listing(&dataset);
+        let answer =
+            std::fs::read_to_string(fixture("dataset/pick_place/box_dropped/ground_truth.json")).expect("ground truth");
+        let addition = Addition {
+            source: Source::Instance {
+                path: fixture("dataset/pick_place/normal/2.5hz/i0"),
+                operation: "pick_place".into(),
+                rate_hz: 2.5,
+            },
+            scenario: "pallet_tipped".into(),
+            answer_json: Some(answer),
+            instance: Some("taught".into()),
+            dataset: Some(dataset.clone()),
+        };
+        let index_before = std::fs::read(&index_path).expect("index");
+        let err = format!("{:#}", add(&index_path, &WrongLength(encoder), &addition).expect_err("write fails"));
+        assert!(err.contains("dimensions"), "{err}");
+        assert_eq!(listing(&dataset), before, "the dataset changed");
+        assert_eq!(std::fs::read(&index_path).expect("index"), index_before, "the index changed");
+        failrag_tools::dataset::Dataset::scan(&dataset).expect("the dataset still builds");
+    }
+
+    fn fixture_index(dir: &Path) -> (PathBuf, failrag_clip::ClipEncoder) {
+        let index_path = dir.join("cell.fidx");
         let embedder = failrag_method::embedder::load_encoder(
             &fixture("models/clip-vit-tiny-untrained-random-init.onnx"),
             1,
@@ -505,6 +599,46 @@ mod tests {
             |_| {},
         )
         .expect("build");
+        (index_path, embedder)
+    }
+
+    fn copy_dir(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).expect("mkdir");
+        for e in std::fs::read_dir(from).expect("dir").flatten() {
+            let target = to.join(e.file_name());
+            if e.path().is_dir() {
+                copy_dir(&e.path(), &target);
+            } else {
+                std::fs::copy(e.path(), target).expect("copy");
+            }
+        }
+    }
+
+    /// Every path below `dir` with its size, sorted.
+    fn listing(dir: &Path) -> Vec<(PathBuf, u64)> {
+        let mut out = Vec::new();
+        let mut stack = vec![dir.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).expect("dir").flatten() {
+                let p = e.path();
+                let len = e.metadata().map(|m| m.len()).unwrap_or(0);
+                if p.is_dir() {
+                    stack.push(p.clone());
+                }
+                out.push((p, len));
+            }
+        }
+        out.sort();
+        out
+    }
+
+    /// Writers of one index at the same moment — labels on the page, `index add`, `index remove` — each read the
+    /// index, write a copy with their change and rename it into place; without the writers' lock the last rename
+    /// wins and the others' changes are lost while each reports success. With it, every change survives.
+    #[test]
+    fn concurrent_writers_of_one_index_all_keep_their_change() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (index_path, embedder) = fixture_index(dir.path());
         let before = Index::read(&index_path).expect("read").len();
         let embedder: std::sync::Arc<dyn Embedder> = std::sync::Arc::new(embedder);
         let writers: Vec<_> = (0..4)
