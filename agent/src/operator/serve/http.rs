@@ -5,7 +5,7 @@
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Longest request head (request line and headers) accepted.
 const MAX_HEAD: usize = 16 * 1024;
@@ -40,9 +40,37 @@ pub fn query(target: &str) -> Vec<(String, String)> {
     target.split_once('?').map(|(_, q)| form_urlencoded::parse(q.as_bytes()).into_owned().collect()).unwrap_or_default()
 }
 
-/// Reads one request, or the status to refuse it with.
-pub fn read_request(stream: &mut TcpStream) -> Result<Request, (u16, String)> {
-    stream.set_read_timeout(Some(Duration::from_secs(10))).map_err(|e| (500, e.to_string()))?;
+/// How long a client has, from its connection being accepted, to send its whole request (head and body).
+pub const REQUEST_DEADLINE: Duration = Duration::from_secs(10);
+/// How long one write to a client may block (a reply, or an event of a stream) before the connection is dropped.
+pub const WRITE_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Makes an accepted connection blocking, with `write_timeout` on every write: a client that stops reading (a
+/// reply never read, a stalled event stream) gives its connection back instead of holding a thread forever.
+pub fn prepare(stream: &TcpStream, write_timeout: Duration) -> std::io::Result<()> {
+    stream.set_nonblocking(false)?;
+    stream.set_write_timeout(Some(write_timeout))
+}
+
+/// One read, within what is left of `deadline`.
+fn read_by(stream: &mut TcpStream, chunk: &mut [u8], deadline: Instant, what: &str) -> Result<usize, (u16, String)> {
+    let left = deadline.saturating_duration_since(Instant::now());
+    if left.is_zero() {
+        return Err((408, format!("the request was not complete within {} s ({what})", REQUEST_DEADLINE.as_secs())));
+    }
+    stream.set_read_timeout(Some(left)).map_err(|e| (500, e.to_string()))?;
+    match stream.read(chunk) {
+        Ok(n) => Ok(n),
+        Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+            Err((408, format!("the request was not complete within {} s ({what})", REQUEST_DEADLINE.as_secs())))
+        }
+        Err(e) => Err((400, format!("reading the request: {e}"))),
+    }
+}
+
+/// Reads one request, or the status to refuse it with. Head and body must both arrive by `deadline` (set from the
+/// connection's accept): a client dribbling a byte at a time cannot hold its slot past it.
+pub fn read_request(stream: &mut TcpStream, deadline: Instant) -> Result<Request, (u16, String)> {
     let mut buf = Vec::with_capacity(1024);
     let mut chunk = [0u8; 4096];
     let head_end = loop {
@@ -52,10 +80,9 @@ pub fn read_request(stream: &mut TcpStream) -> Result<Request, (u16, String)> {
         if buf.len() > MAX_HEAD {
             return Err((431, "request head too large".into()));
         }
-        match stream.read(&mut chunk) {
-            Ok(0) => return Err((400, "connection closed mid-request".into())),
-            Ok(n) => buf.extend_from_slice(&chunk[..n]),
-            Err(e) => return Err((408, format!("reading the request: {e}"))),
+        match read_by(stream, &mut chunk, deadline, "head")? {
+            0 => return Err((400, "connection closed mid-request".into())),
+            n => buf.extend_from_slice(&chunk[..n]),
         }
     };
     let mut headers = [httparse::EMPTY_HEADER; 64];
@@ -83,10 +110,9 @@ pub fn read_request(stream: &mut TcpStream) -> Result<Request, (u16, String)> {
     }
     let mut body = buf[head_end..].to_vec();
     while body.len() < length {
-        match stream.read(&mut chunk) {
-            Ok(0) => return Err((400, "connection closed mid-body".into())),
-            Ok(n) => body.extend_from_slice(&chunk[..n]),
-            Err(e) => return Err((408, format!("reading the body: {e}"))),
+        match read_by(stream, &mut chunk, deadline, "body")? {
+            0 => return Err((400, "connection closed mid-body".into())),
+            n => body.extend_from_slice(&chunk[..n]),
         }
     }
     body.truncate(length);
@@ -185,7 +211,7 @@ mod tests {
             let _ = s.read_to_end(&mut sink);
         });
         let (mut stream, _) = listener.accept().expect("accept");
-        let parsed = read_request(&mut stream);
+        let parsed = read_request(&mut stream, Instant::now() + REQUEST_DEADLINE);
         drop(stream);
         writer.join().expect("writer");
         parsed
@@ -210,5 +236,53 @@ mod tests {
         let mut huge = b"GET / HTTP/1.1\r\n".to_vec();
         huge.extend(std::iter::repeat_n(b'a', MAX_HEAD + 10));
         assert_eq!(status(&huge), Some(431));
+    }
+
+    /// A client that sends a byte of its head every 50 ms keeps every single read within any per-read timeout; the
+    /// deadline from accept ends it anyway, with 408, at the deadline and not a read later.
+    #[test]
+    fn a_request_dribbled_past_its_deadline_is_refused_at_the_deadline() {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let dribbler = std::thread::spawn({
+            let stop = std::sync::Arc::clone(&stop);
+            move || {
+                let mut s = TcpStream::connect(addr).expect("connect");
+                for b in
+                    b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa"
+                {
+                    if stop.load(std::sync::atomic::Ordering::Relaxed) || s.write_all(&[*b]).is_err() {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+            }
+        });
+        let (mut stream, _) = listener.accept().expect("accept");
+        let started = Instant::now();
+        let err = read_request(&mut stream, started + Duration::from_millis(400)).err().expect("refused");
+        let took = started.elapsed();
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        drop(stream);
+        dribbler.join().expect("dribbler");
+        assert_eq!(err.0, 408, "{err:?}");
+        assert!(took >= Duration::from_millis(390) && took < Duration::from_millis(1500), "{took:?}");
+    }
+
+    /// A client that never reads its reply: with the write timeout, writing a large reply fails after it, instead of
+    /// blocking the connection's thread for as long as the client stays connected.
+    #[test]
+    fn a_reply_never_read_gives_the_connection_back_after_the_write_timeout() {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let client = TcpStream::connect(addr).expect("connect");
+        let (mut stream, _) = listener.accept().expect("accept");
+        prepare(&stream, Duration::from_millis(300)).expect("prepare");
+        let reply = Reply::new(200, "application/octet-stream", vec![0u8; 64 * 1024 * 1024]);
+        let started = Instant::now();
+        assert!(write_reply(&mut stream, &reply, false).is_err(), "64 MB into a socket nobody reads");
+        assert!(started.elapsed() < Duration::from_secs(5), "{:?}", started.elapsed());
+        drop(client);
     }
 }

@@ -25,12 +25,63 @@ use live::{Hub, Latest};
 use std::io::Write;
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// Requests served at once; more get 503 (each holds a thread; event streams are capped separately).
 const MAX_CONNECTIONS: usize = 48;
+/// Of those, the most one peer address may hold, so that one remote client cannot take every slot. (On loopback
+/// every local client is 127.0.0.1: there the deadlines are what frees slots.)
+const MAX_PER_PEER: usize = 16;
+
+/// The connection slots: how many are held, in all and per peer. A slot is a [`Slot`], given back when dropped —
+/// when its handler returns, panics, or its thread could not be started.
+#[derive(Default)]
+struct Slots {
+    held: Mutex<(usize, std::collections::HashMap<std::net::IpAddr, usize>)>,
+}
+
+struct Slot {
+    slots: Arc<Slots>,
+    peer: std::net::IpAddr,
+}
+
+impl Slots {
+    /// A slot for `peer`, or why not.
+    fn take(self: &Arc<Self>, peer: std::net::IpAddr) -> Result<Slot, &'static str> {
+        let mut held = self.held.lock().unwrap_or_else(|p| p.into_inner());
+        let (total, per_peer) = &mut *held;
+        if *total >= MAX_CONNECTIONS {
+            return Err("too many connections");
+        }
+        let mine = per_peer.entry(peer).or_default();
+        if *mine >= MAX_PER_PEER {
+            return Err("too many connections from this address");
+        }
+        *mine += 1;
+        *total += 1;
+        Ok(Slot { slots: Arc::clone(self), peer })
+    }
+
+    fn held(&self) -> usize {
+        self.held.lock().unwrap_or_else(|p| p.into_inner()).0
+    }
+}
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        let mut held = self.slots.held.lock().unwrap_or_else(|p| p.into_inner());
+        let (total, per_peer) = &mut *held;
+        *total = total.saturating_sub(1);
+        if let Some(n) = per_peer.get_mut(&self.peer) {
+            *n -= 1;
+            if *n == 0 {
+                per_peer.remove(&self.peer);
+            }
+        }
+    }
+}
 /// Windows listed in a camera's history.
 const HISTORY: usize = 60;
 
@@ -94,10 +145,12 @@ pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
     tracing::info!(address = %listen, url = %format!("http://{listen}/"), cameras = cameras.len(),
         "{}", failrag_process::log_events::SERVING);
     failrag_process::sd_notify::ready(&format!("serving http://{listen}/"));
-    let active = Arc::new(AtomicUsize::new(0));
+    let slots = Arc::new(Slots::default());
     while !stop.load(Ordering::Relaxed) {
-        let mut stream = match listener.accept() {
-            Ok((s, _)) => s,
+        // systemd's watchdog (WatchdogSec= in failrag-serve.service): fed while the accept loop turns.
+        failrag_process::sd_notify::watchdog_ping();
+        let (mut stream, peer) = match listener.accept() {
+            Ok((s, peer)) => (s, peer),
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
                 std::thread::sleep(Duration::from_millis(20));
                 continue;
@@ -108,18 +161,24 @@ pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
                 continue;
             }
         };
-        if stream.set_nonblocking(false).is_err() {
+        let accepted = Instant::now();
+        if http::prepare(&stream, http::WRITE_TIMEOUT).is_err() {
             continue;
         }
-        if active.fetch_add(1, Ordering::Relaxed) >= MAX_CONNECTIONS {
-            active.fetch_sub(1, Ordering::Relaxed);
-            let _ = http::write_reply(&mut stream, &text(503, "too many connections"), false);
-            continue;
-        }
-        let (app, active) = (Arc::clone(&app), Arc::clone(&active));
+        let slot = match slots.take(peer.ip()) {
+            Ok(slot) => slot,
+            Err(why) => {
+                tracing::debug!(peer = %peer, held = slots.held(), "connection refused: {why}");
+                let _ = http::write_reply(&mut stream, &text(503, why), false);
+                continue;
+            }
+        };
+        let app = Arc::clone(&app);
+        // The slot moves into the thread and is given back when the handler ends, however it ends; if the thread
+        // cannot start, the closure is dropped and the slot with it.
         let spawned = std::thread::Builder::new().name("serve-request".into()).spawn(move || {
-            handle(&app, stream);
-            active.fetch_sub(1, Ordering::Relaxed);
+            let _slot = slot;
+            handle(&app, stream, accepted + http::REQUEST_DEADLINE);
         });
         if let Err(e) = spawned {
             tracing::warn!("no thread for a request: {e}");
@@ -179,9 +238,9 @@ fn access(app: &App, request: &Request) -> Access {
     Access::Denied(401, "a token is needed: open the page once as /?token=…, or send Authorization: Bearer …")
 }
 
-fn handle(app: &App, mut stream: TcpStream) {
+fn handle(app: &App, mut stream: TcpStream, deadline: Instant) {
     let started = Instant::now();
-    let request = match http::read_request(&mut stream) {
+    let request = match http::read_request(&mut stream, deadline) {
         Ok(r) => r,
         Err((status, why)) => {
             tracing::debug!(status, "unreadable request: {why}");
@@ -254,7 +313,7 @@ fn current_index(app: &App) -> Option<Arc<Index>> {
         use std::os::unix::fs::MetadataExt;
         (m.ino(), m.len(), m.mtime_nsec() + m.mtime() * 1_000_000_000)
     });
-    let mut view = app.index.lock().ok()?;
+    let mut view = app.index.lock().unwrap_or_else(|p| p.into_inner());
     if view.stamp != stamp || view.index.is_none() {
         match Index::read(path) {
             Ok(i) => {
@@ -426,7 +485,9 @@ fn teach_window(
     scenario: &str,
     answer_json: Option<String>,
 ) -> Result<teach::Added, String> {
-    let mut embedder = app.embedder.lock().map_err(|_| "the model lock is poisoned".to_string())?;
+    // A panic in another label's handler (a bug) must not lock every later label out: the encoder holds no state
+    // between calls, so what the poisoned lock guards is still sound.
+    let mut embedder = app.embedder.lock().unwrap_or_else(|p| p.into_inner());
     if embedder.is_none() {
         let options =
             failrag_clip::LoadOptions { cache_dir: app.cfg.model_cache_dir(), tract_matmul: app.cfg.tract_matmul };
@@ -448,6 +509,39 @@ fn teach_window(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// One peer gets at most its share of the slots and the rest go to others, up to the total; a slot comes back
+    /// when its holder ends, also when the holder panics or its thread is never started.
+    #[test]
+    fn slots_are_shared_between_peers_and_come_back_however_a_handler_ends() {
+        let slots = Arc::new(Slots::default());
+        let (a, b): (std::net::IpAddr, std::net::IpAddr) =
+            ("10.0.0.1".parse().expect("ip"), "10.0.0.2".parse().expect("ip"));
+        let mine: Vec<Slot> = (0..MAX_PER_PEER).map(|_| slots.take(a).expect("within the peer's share")).collect();
+        assert_eq!(slots.take(a).err(), Some("too many connections from this address"));
+        let others: Vec<Slot> = (0..MAX_CONNECTIONS - MAX_PER_PEER)
+            .map(|i| slots.take(format!("10.1.0.{i}").parse().expect("ip")).expect("slot"))
+            .collect();
+        assert_eq!(slots.take(b).err(), Some("too many connections"));
+        drop(others);
+        let held = slots.take(b).expect("a slot given back");
+        // A handler that panics gives its slot back as it unwinds.
+        let panicking = std::thread::spawn(move || {
+            let _slot = held;
+            panic!("a bug in a handler");
+        });
+        assert!(panicking.join().is_err());
+        // A closure that holds a slot and is never run (its thread could not start) gives it back when dropped.
+        let never_run = {
+            let slot = slots.take(b).expect("slot");
+            move || drop(slot)
+        };
+        drop(never_run);
+        assert_eq!(slots.held(), MAX_PER_PEER);
+        drop(mine);
+        assert_eq!(slots.held(), 0);
+        assert!(slots.held.lock().expect("lock").1.is_empty(), "no peer left counted");
+    }
 
     #[test]
     fn secrets_compare_whole() {
