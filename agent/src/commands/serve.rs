@@ -17,7 +17,7 @@ pub struct ServeArgs {
     /// credential named serve-token.
     #[arg(long, default_value = "127.0.0.1:8080")]
     listen: SocketAddr,
-    /// File holding the page's token (first line), for a non-loopback --listen.
+    /// File holding the page's token (first line, 32 bytes or more: `openssl rand -hex 32`), for a non-loopback --listen.
     #[arg(long)]
     token_file: Option<PathBuf>,
 }

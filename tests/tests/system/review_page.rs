@@ -120,13 +120,16 @@ fn a_window_labelled_in_the_browser_is_retrieved_as_the_new_entry_next_time() {
             .map(|e| e.file_name().to_string_lossy().into_owned())
             .find(|k| k.ends_with(&format!("-{id}")))
     };
+    // As a browser does: the window's page first (its session cookie and the form token in its forms), then the post.
     let post = |key: &str, form: &str| {
-        use std::io::{Read, Write};
-        let mut s = std::net::TcpStream::connect(&listen).expect("connect");
-        write!(s, "POST /window/{}/{key}/label HTTP/1.1\r\nHost: {listen}\r\nOrigin: http://{listen}\r\nContent-Type: application/x-www-form-urlencoded\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{form}", d.camera, form.len()).expect("write");
-        let mut text = String::new();
-        s.read_to_string(&mut text).expect("read");
-        text
+        let page = raw(
+            &listen,
+            &format!("GET /window/{}/{key} HTTP/1.1\r\nHost: {listen}\r\nConnection: close\r\n\r\n", d.camera),
+        );
+        let session = set_cookie(&page, "failrag_session").expect("a session");
+        let csrf = page.split("name=\"csrf\" value=\"").nth(1).and_then(|v| v.split('"').next()).expect("a form token");
+        let form = format!("{form}&csrf={csrf}");
+        raw(&listen, &format!("POST /window/{}/{key}/label HTTP/1.1\r\nHost: {listen}\r\nOrigin: http://{listen}\r\nCookie: failrag_session={session}\r\nContent-Type: application/x-www-form-urlencoded\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{form}", d.camera, form.len()))
     };
     let first = key(1).expect("window 1 kept");
     let answer = post(&first, "action=right&scenario=normal");
@@ -147,6 +150,44 @@ fn a_window_labelled_in_the_browser_is_retrieved_as_the_new_entry_next_time() {
     );
 }
 
+/// One raw HTTP/1.1 exchange: the whole response, head and body.
+fn raw(addr: &str, request: &str) -> String {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(10))).expect("timeout");
+    s.write_all(request.as_bytes()).expect("write");
+    let mut text = String::new();
+    if let Err(e) = s.read_to_string(&mut text) {
+        panic!("reading the answer to {:?}: {e}; read so far: {text:?}", request.lines().next());
+    }
+    text
+}
+
+fn status_of(response: &str) -> u16 {
+    response.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0)
+}
+
+/// The value of the response's `Set-Cookie` header for `name`, if it sets one.
+fn set_cookie(response: &str, name: &str) -> Option<String> {
+    response
+        .split("\r\n\r\n")
+        .next()?
+        .lines()
+        .filter_map(|l| l.strip_prefix("Set-Cookie: "))
+        .find_map(|c| c.split(';').next()?.strip_prefix(&format!("{name}=")).map(str::to_string))
+}
+
+/// A label's POST with the given extra headers and form.
+fn label_post(addr: &str, host: &str, camera: &str, headers: &str, form: &str) -> String {
+    raw(
+        addr,
+        &format!(
+            "POST /window/{camera}/1-1/label HTTP/1.1\r\nHost: {host}\r\n{headers}Content-Type: application/x-www-form-urlencoded\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{form}",
+            form.len()
+        ),
+    )
+}
+
 #[test]
 fn the_page_answers_only_its_own_address_and_elsewhere_needs_its_token() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -162,10 +203,35 @@ fn the_page_answers_only_its_own_address_and_elsewhere_needs_its_token() {
     for path in ["/capture/x/../../etc/passwd", "/window/nope/1-1", "/reference/zz.jpg", "/card/nope"] {
         assert_eq!(http_with_host(&listen, &listen, "GET", path, "").expect("http").0, 404, "{path}");
     }
+    // On loopback too, a label needs the page: a local process that only names the Host is refused, and so is one
+    // that adds an Origin, a session it was given, or a made-up form token.
+    let form = "action=new&scenario=x&answer=%7B%7D";
+    let origin = format!("Origin: http://{listen}\r\n");
+    let refused = |response: String, why: &str| {
+        assert_eq!(status_of(&response), 403, "{why}: {}", response.lines().next().unwrap_or(""));
+    };
+    refused(label_post(&listen, &listen, &d.camera, "", form), "Host alone");
+    refused(label_post(&listen, &listen, &d.camera, &origin, form), "no session");
+    let page =
+        raw(&listen, &format!("GET /window/{}/1-1 HTTP/1.1\r\nHost: {listen}\r\nConnection: close\r\n\r\n", d.camera));
+    let session = set_cookie(&page, "failrag_session").expect("a window page gives its viewer a session");
+    assert_eq!(session.len(), 64, "32 random bytes");
+    let with_session = format!("{origin}Cookie: failrag_session={session}\r\n");
+    refused(label_post(&listen, &listen, &d.camera, &with_session, form), "no form token");
+    refused(label_post(&listen, &listen, &d.camera, &with_session, &format!("{form}&csrf={session}")), "a wrong token");
+    let other_site = format!("Origin: http://attacker.example\r\nCookie: failrag_session={session}\r\n");
+    refused(label_post(&listen, &listen, &d.camera, &other_site, form), "another site's page");
+    // Five refusals so far; five more and this address is refused outright for a minute.
+    for _ in 0..5 {
+        refused(label_post(&listen, &listen, &d.camera, "", form), "Host alone");
+    }
+    let blocked = raw(&listen, &format!("GET /healthz HTTP/1.1\r\nHost: {listen}\r\nConnection: close\r\n\r\n"));
+    assert_eq!(status_of(&blocked), 429, "too many failed attempts: {blocked}");
     local.terminate().expect("SIGTERM");
     assert!(local.wait(Duration::from_secs(10)).expect("exits").success());
 
-    // Any other address: refused without a token; with one, only requests that carry it.
+    // Any other address: refused without a token, and with a short one; with a long one, only requests that carry
+    // it, and the token is exchanged for a session, never set as a cookie itself.
     let out = Command::new(binary("failrag-agent").expect("agent"))
         .args(["serve", "--config"])
         .arg(&d.config)
@@ -174,36 +240,54 @@ fn the_page_answers_only_its_own_address_and_elsewhere_needs_its_token() {
         .expect("runs");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("needs a token"), "{}", String::from_utf8_lossy(&out.stderr));
+    let short = dir.path().join("short-token");
+    std::fs::write(&short, "s3cret-token\n").expect("write");
+    let out = Command::new(binary("failrag-agent").expect("agent"))
+        .args(["serve", "--config"])
+        .arg(&d.config)
+        .args(["--listen", "0.0.0.0:0", "--token-file"])
+        .arg(&short)
+        .output()
+        .expect("runs");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("fewer than 32"), "{}", String::from_utf8_lossy(&out.stderr));
+    let secret = "7c1f0e2b9a4d63e5f8a1b2c3d4e5f60718293a4b5c6d7e8f9a0b1c2d3e4f5a6b";
     let token = dir.path().join("token");
-    std::fs::write(&token, "s3cret-token\n").expect("write");
+    std::fs::write(&token, format!("{secret}\n")).expect("write");
     let port = free_port().expect("port");
     let mut remote = serve(&d.config, &format!("0.0.0.0:{port}"), &["--token-file", token.to_str().expect("utf-8")]);
     assert!(remote.seen.iter().any(|l| l.contains("every request needs the token")), "the log says so");
     let addr = format!("127.0.0.1:{port}");
     assert_eq!(http(&addr, "GET", "/", "").expect("http").0, 401);
     assert_eq!(http(&addr, "GET", "/?token=wrong", "").expect("http").0, 401);
-    let (status, _) = http(&addr, "GET", "/?token=s3cret-token", "").expect("http");
-    assert_eq!(status, 303, "the token in the query becomes a cookie");
-    use std::io::{Read, Write};
-    let mut s = std::net::TcpStream::connect(&addr).expect("connect");
-    write!(s, "GET / HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer s3cret-token\r\nConnection: close\r\n\r\n")
-        .expect("write");
-    let mut text = String::new();
-    s.read_to_string(&mut text).expect("read");
-    assert!(text.starts_with("HTTP/1.1 200"), "{}", text.lines().next().unwrap_or(""));
-    let mut s = std::net::TcpStream::connect(&addr).expect("connect");
-    write!(s, "GET / HTTP/1.1\r\nHost: x\r\nCookie: failrag_token=s3cret-token\r\nConnection: close\r\n\r\n")
-        .expect("write");
-    let mut text = String::new();
-    s.read_to_string(&mut text).expect("read");
-    assert!(text.starts_with("HTTP/1.1 200"), "{}", text.lines().next().unwrap_or(""));
-    // A form post from another site's page: refused before anything is read or taught.
-    let form = "action=new&scenario=x&answer=%7B%7D";
-    let mut s = std::net::TcpStream::connect(&addr).expect("connect");
-    write!(s, "POST /window/{}/1-1/label HTTP/1.1\r\nHost: {addr}\r\nOrigin: http://attacker.example\r\nAuthorization: Bearer s3cret-token\r\nContent-Type: application/x-www-form-urlencoded\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{form}", d.camera, form.len()).expect("write");
-    let mut text = String::new();
-    s.read_to_string(&mut text).expect("read");
-    assert!(text.starts_with("HTTP/1.1 403"), "{}", text.lines().next().unwrap_or(""));
+    let exchanged = raw(&addr, &format!("GET /?token={secret} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"));
+    assert_eq!(status_of(&exchanged), 303, "the token in the query is exchanged for a session");
+    let session = set_cookie(&exchanged, "failrag_session").expect("a session cookie");
+    assert!(!exchanged.contains(secret.get(8..40).expect("part")), "the token itself is never sent back");
+    assert!(set_cookie(&exchanged, "failrag_token").is_none());
+    let with_session = raw(
+        &addr,
+        &format!("GET / HTTP/1.1\r\nHost: x\r\nCookie: failrag_session={session}\r\nConnection: close\r\n\r\n"),
+    );
+    assert_eq!(status_of(&with_session), 200);
+    let bearer = raw(
+        &addr,
+        &format!("GET / HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {secret}\r\nConnection: close\r\n\r\n"),
+    );
+    assert_eq!(status_of(&bearer), 200);
+    let token_cookie = raw(
+        &addr,
+        &format!("GET / HTTP/1.1\r\nHost: x\r\nCookie: failrag_token={secret}\r\nConnection: close\r\n\r\n"),
+    );
+    assert_eq!(status_of(&token_cookie), 401, "the raw token is no cookie");
+    // A label with the token but not from the page (a script, or another site's page): refused before anything is
+    // read or taught.
+    refused(
+        label_post(&addr, &addr, &d.camera, &format!("Authorization: Bearer {secret}\r\n"), form),
+        "bearer, no page",
+    );
+    let other_site = format!("Origin: http://attacker.example\r\nCookie: failrag_session={session}\r\n");
+    refused(label_post(&addr, &addr, &d.camera, &other_site, form), "another site's page");
     remote.terminate().expect("SIGTERM");
     assert!(remote.wait(Duration::from_secs(10)).expect("exits").success());
 }

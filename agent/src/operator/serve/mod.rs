@@ -7,12 +7,16 @@
 //! `POST /window/<camera>/<key>/label`.
 //!
 //! Access: on a loopback address the page needs no token, but every request must name that address as its `Host`
-//! (a page elsewhere cannot reach it by DNS rebinding) and a form post must come from the page itself (`Origin`).
-//! On any other address a token is required: `Authorization: Bearer`, or `?token=` once, which sets a cookie.
+//! (a page elsewhere cannot reach it by DNS rebinding). On any other address a token (32 bytes or more) is required:
+//! `Authorization: Bearer`, or `?token=` once, which is exchanged for a session. A label — the one request that
+//! changes anything — must, on either kind of address, come from the page a person opened: the session's cookie,
+//! the form token of that session's page and an `Origin` naming the page ([`session`]). A peer whose requests fail
+//! these checks too often is refused for a minute.
 
 mod http;
 mod live;
 pub mod page;
+pub mod session;
 
 use crate::operator::capture::{self, StoredWindow};
 use crate::operator::teach::{self, Addition, Source};
@@ -108,7 +112,12 @@ struct App {
     token: Option<Secret>,
     listen: SocketAddr,
     stop: Arc<AtomicBool>,
+    sessions: session::Sessions,
+    failures: session::Failures,
 }
+
+/// The shortest serve token accepted: 32 bytes, as many as the page's own session ids.
+pub const MIN_TOKEN_LEN: usize = 32;
 
 /// Runs the page until `stop`.
 pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
@@ -119,6 +128,14 @@ pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
             "{} is not a loopback address: the page then needs a token (--token-file, or a systemd credential named serve-token)",
             opts.listen
         );
+    }
+    if let Some(t) = &opts.token {
+        if t.expose().len() < MIN_TOKEN_LEN {
+            bail!(
+                "the serve token has {} bytes, fewer than {MIN_TOKEN_LEN}: make a long random one, e.g. `openssl rand -hex 32 > /etc/failrag/serve-token`",
+                t.expose().len()
+            );
+        }
     }
     let listener = TcpListener::bind(opts.listen).with_context(|| format!("listening on {}", opts.listen))?;
     let listen = listener.local_addr()?;
@@ -134,6 +151,8 @@ pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
         listen,
         stop: Arc::clone(&stop),
         cfg,
+        sessions: session::Sessions::default(),
+        failures: session::Failures::default(),
     });
     let subscribers = live::spawn_subscribers(&cameras, app.cfg.ipc_prefix.as_deref(), &app.latest, &app.hub, &stop)?;
     if app.token.is_some() {
@@ -178,7 +197,7 @@ pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
         // cannot start, the closure is dropped and the slot with it.
         let spawned = std::thread::Builder::new().name("serve-request".into()).spawn(move || {
             let _slot = slot;
-            handle(&app, stream, accepted + http::REQUEST_DEADLINE);
+            handle(&app, stream, accepted + http::REQUEST_DEADLINE, peer.ip());
         });
         if let Err(e) = spawned {
             tracing::warn!("no thread for a request: {e}");
@@ -204,13 +223,16 @@ fn same_secret(a: &str, b: &str) -> bool {
 }
 
 enum Access {
-    Granted,
-    /// The token came in the query: set it as a cookie and send the browser to the same path without it.
-    SetCookie(String),
+    /// With the browser's session, when its cookie names a live one.
+    Granted(Option<session::SessionRef>),
+    /// The token came in the query: a new session, set as a cookie, and the browser sent to the same path without
+    /// the token.
+    Exchanged(session::SessionRef),
     Denied(u16, &'static str),
 }
 
 fn access(app: &App, request: &Request) -> Access {
+    let session = app.sessions.from_cookie(request.header("Cookie"));
     let Some(token) = &app.token else {
         // Loopback: the Host must be this address, by number or as localhost (DNS rebinding gets another name).
         let port = app.listen.port();
@@ -220,25 +242,28 @@ fn access(app: &App, request: &Request) -> Access {
         if !allowed.iter().any(|a| a == host) {
             return Access::Denied(421, "this page answers only to its own loopback address");
         }
-        return Access::Granted;
+        return Access::Granted(session);
     };
+    if session.is_some() {
+        return Access::Granted(session);
+    }
     let expected = token.expose();
     let bearer = request.header("Authorization").and_then(|v| v.strip_prefix("Bearer "));
-    let cookie = request
-        .header("Cookie")
-        .and_then(|c| c.split(';').map(str::trim).find_map(|kv| kv.strip_prefix("failrag_token=")));
-    if bearer.or(cookie).is_some_and(|t| same_secret(t, expected)) {
-        return Access::Granted;
+    if bearer.is_some_and(|t| same_secret(t, expected)) {
+        return Access::Granted(None);
     }
     if let Some((_, t)) = request.query().into_iter().find(|(k, _)| k == "token") {
         if same_secret(&t, expected) {
-            return Access::SetCookie(t);
+            return match app.sessions.create() {
+                Ok(s) => Access::Exchanged(s),
+                Err(_) => Access::Denied(503, "no session could be made (no randomness)"),
+            };
         }
     }
     Access::Denied(401, "a token is needed: open the page once as /?token=…, or send Authorization: Bearer …")
 }
 
-fn handle(app: &App, mut stream: TcpStream, deadline: Instant) {
+fn handle(app: &App, mut stream: TcpStream, deadline: Instant, peer: std::net::IpAddr) {
     let started = Instant::now();
     let request = match http::read_request(&mut stream, deadline) {
         Ok(r) => r,
@@ -248,21 +273,47 @@ fn handle(app: &App, mut stream: TcpStream, deadline: Instant) {
             return;
         }
     };
-    let reply = match access(app, &request) {
-        Access::Granted => None,
-        Access::SetCookie(t) => Some(
-            text(303, "token accepted")
-                .with("Set-Cookie", format!("failrag_token={t}; HttpOnly; SameSite=Strict; Path=/"))
-                .with("Location", request.path().to_string()),
-        ),
-        Access::Denied(status, why) => {
-            tracing::warn!(method = %request.method, path = %request.path(), status, "request refused: {why}");
-            Some(text(status, why))
-        }
-    };
+    // Read first, so that the refusal reaches the client rather than a reset of a connection with unread bytes.
+    if app.failures.blocked(peer) {
+        let _ = http::write_reply(
+            &mut stream,
+            &text(429, "too many failed attempts from this address; wait a minute"),
+            false,
+        );
+        return;
+    }
     let path = request.path().to_string();
     let parts: Vec<&str> = path.trim_matches('/').split('/').filter(|s| !s.is_empty()).collect();
     let method = request.method.as_str();
+    let (reply, mut session) = match access(app, &request) {
+        Access::Granted(session) => (None, session),
+        Access::Exchanged(s) => (
+            Some(
+                text(303, "token accepted")
+                    .with("Set-Cookie", session::cookie(&s))
+                    .with("Location", request.path().to_string()),
+            ),
+            None,
+        ),
+        Access::Denied(status, why) => {
+            tracing::warn!(method = %request.method, path = %request.path(), status, peer = %peer, "request refused: {why}");
+            if status == 401 {
+                app.failures.record(peer);
+            }
+            (Some(text(status, why)), None)
+        }
+    };
+    // A page with label forms needs its viewer's session: a browser without one gets one with the page.
+    let mut new_session = None;
+    if reply.is_none() && session.is_none() && method == "GET" && matches!(parts.as_slice(), ["window", _, _]) {
+        match app.sessions.create() {
+            Ok(s) => {
+                new_session = Some(s.clone());
+                session = Some(s);
+            }
+            Err(e) => tracing::warn!("no session for a page: {e}"),
+        }
+    }
     if reply.is_none() && method == "GET" && parts == ["events"] {
         stream_events(app, stream);
         return;
@@ -272,15 +323,28 @@ fn handle(app: &App, mut stream: TcpStream, deadline: Instant) {
             ("GET" | "HEAD", []) => Ok(html(overview(app, &request.query()))),
             ("GET" | "HEAD", ["healthz"]) => Ok(text(200, "ok")),
             ("GET" | "HEAD", ["card", camera]) => card(app, camera),
-            ("GET" | "HEAD", ["window", camera, key]) => window(app, camera, key),
+            ("GET" | "HEAD", ["window", camera, key]) => {
+                window(app, camera, key, session.as_ref().map(|s| s.form_token.as_str()).unwrap_or(""))
+            }
             ("GET" | "HEAD", ["capture", camera, key, file]) => capture_file(app, camera, key, file),
             ("GET" | "HEAD", ["reference", file]) => reference(app, file),
-            ("POST", ["window", camera, key, "label"]) => label(app, &request, camera, key),
+            ("POST", ["window", camera, key, "label"]) => match from_the_page(&request, session.as_ref()) {
+                Ok(()) => label(app, &request, camera, key),
+                Err(why) => {
+                    app.failures.record(peer);
+                    tracing::warn!(path = %request.path(), peer = %peer, "label refused: {why}");
+                    Err((403, why))
+                }
+            },
             ("GET" | "HEAD" | "POST", _) => Err((404, "no such page".to_string())),
             _ => Err((405, "method not allowed".to_string())),
         };
         routed.unwrap_or_else(|(status, why)| text(status, &why))
     });
+    let reply = match new_session {
+        Some(s) => reply.with("Set-Cookie", session::cookie(&s)),
+        None => reply,
+    };
     if let Err(e) = http::write_reply(&mut stream, &reply, method == "HEAD") {
         tracing::debug!("response not delivered: {e}");
     }
@@ -374,7 +438,7 @@ fn stored(app: &App, camera: &str, key: &str) -> Result<StoredWindow, (u16, Stri
     StoredWindow::read(s, camera, key).map_err(|e| (404, format!("{e:#}")))
 }
 
-fn window(app: &App, camera: &str, key: &str) -> Routed {
+fn window(app: &App, camera: &str, key: &str, form_token: &str) -> Routed {
     let w = stored(app, camera, key)?;
     let index = current_index(app).ok_or((503, "the index cannot be read".to_string()))?;
     let mut scenarios: Vec<String> =
@@ -385,7 +449,7 @@ fn window(app: &App, camera: &str, key: &str) -> Routed {
     let pretty = serde_json::from_str::<serde_json::Value>(&template)
         .and_then(|v| serde_json::to_string_pretty(&v))
         .unwrap_or(template);
-    Ok(html(page::window_page(&w, &scenarios, &pretty, &index.content_id())))
+    Ok(html(page::window_page(&w, &scenarios, &pretty, &index.content_id(), form_token)))
 }
 
 fn capture_file(app: &App, camera: &str, key: &str, file: &str) -> Routed {
@@ -438,15 +502,27 @@ fn stream_events(app: &App, mut out: TcpStream) {
     }
 }
 
+/// Whether a label comes from the page a person opened: an `Origin` naming this page (a browser sends it with every
+/// form post; another site's page names itself, a script none), the session's cookie, and that session's form token
+/// in the form. Any local process could fake the `Host`; none can know another browser's session.
+fn from_the_page(request: &Request, session: Option<&session::SessionRef>) -> Result<(), String> {
+    let host = request.header("Host").unwrap_or("");
+    match request.header("Origin") {
+        Some(o) if o == format!("http://{host}") || o == format!("https://{host}") => {}
+        Some(o) => return Err(format!("a label must come from this page, not from {o}")),
+        None => return Err("a label must come from the page (a form post names its Origin)".into()),
+    }
+    let session = session.ok_or("a label needs the page's session: open the window's page and label it there")?;
+    let form = request_form(request).map_err(|(_, why)| why)?;
+    let sent = form.iter().find(|(k, _)| k == "csrf").map(|(_, v)| v.as_str()).unwrap_or("");
+    if !same_secret(sent, &session.form_token) {
+        return Err("the label's form token is not this session's: reload the window's page and label it there".into());
+    }
+    Ok(())
+}
+
 /// A label: teaches the window as the scenario it names, and keeps the label beside the window.
 fn label(app: &App, request: &Request, camera: &str, key: &str) -> Routed {
-    // A form post from another site (the operator's browser has the page open): refused.
-    if let Some(origin) = request.header("Origin") {
-        let host = request.header("Host").unwrap_or("");
-        if origin != format!("http://{host}") && origin != format!("https://{host}") {
-            return Err((403, format!("a label must come from this page, not from {origin}")));
-        }
-    }
     let form = request_form(request)?;
     let field = |k: &str| form.iter().find(|(n, _)| n == k).map(|(_, v)| v.trim().to_string());
     let w = stored(app, camera, key)?;

@@ -249,7 +249,14 @@ pub fn read_label(dir: &Path) -> Option<String> {
 }
 
 /// One window: its images, every revision, and the three ways to label it.
-pub fn window_page(w: &StoredWindow, scenarios: &[String], template_json: &str, content_id: &str) -> String {
+/// `form_token` is the viewer's session's: every label form carries it, and a label without it is refused.
+pub fn window_page(
+    w: &StoredWindow,
+    scenarios: &[String],
+    template_json: &str,
+    content_id: &str,
+    form_token: &str,
+) -> String {
     let cam = &w.meta.camera;
     let mut body = format!(
         "<p><a href=\"/\">← all cameras</a></p><h1>Window {} of {} · {} at {} Hz</h1><p class=\"muted\">{} · {} frames · key {}</p>",
@@ -288,6 +295,8 @@ pub fn window_page(w: &StoredWindow, scenarios: &[String], template_json: &str, 
         );
     }
     let action = format!("/window/{}/{}/label", seg(cam), seg(&w.key));
+    // The form token is hex (the session's random bytes): safe in an attribute as it is.
+    let csrf = format!("<input type=\"hidden\" name=\"csrf\" value=\"{}\">", esc(form_token));
     let nearest = w.latest().and_then(|v| v.references.first()).map(|r| r.scenario.clone());
     body.push_str("<h2>Label this window</h2>");
     if let Some(label) = read_label(&w.dir) {
@@ -296,7 +305,7 @@ pub fn window_page(w: &StoredWindow, scenarios: &[String], template_json: &str, 
     if let Some(n) = &nearest {
         let _ = write!(
             body,
-            "<form class=\"label\" method=\"post\" action=\"{action}\"><input type=\"hidden\" name=\"action\" value=\"right\">\
+            "<form class=\"label\" method=\"post\" action=\"{action}\">{csrf}<input type=\"hidden\" name=\"action\" value=\"right\">\
 <input type=\"hidden\" name=\"scenario\" value=\"{0}\"><button id=\"label-right\">This is right: it is {0}</button> \
 <span class=\"muted\">adds the window to the memory as one more {0}</span></form>",
             esc(n)
@@ -305,9 +314,9 @@ pub fn window_page(w: &StoredWindow, scenarios: &[String], template_json: &str, 
     let options: String = scenarios.iter().map(|s| format!("<option value=\"{0}\">{0}</option>", esc(s))).collect();
     let _ = write!(
         body,
-        "<form class=\"label\" method=\"post\" action=\"{action}\"><input type=\"hidden\" name=\"action\" value=\"other\">\
+        "<form class=\"label\" method=\"post\" action=\"{action}\">{csrf}<input type=\"hidden\" name=\"action\" value=\"other\">\
 This is wrong, it is <select name=\"scenario\" id=\"other-scenario\">{options}</select> <button id=\"label-other\">teach it</button></form>\
-<form class=\"label\" method=\"post\" action=\"{action}\"><input type=\"hidden\" name=\"action\" value=\"new\">\
+<form class=\"label\" method=\"post\" action=\"{action}\">{csrf}<input type=\"hidden\" name=\"action\" value=\"new\">\
 New scenario <input name=\"scenario\" id=\"new-scenario\" pattern=\"[A-Za-z0-9_.\\-]{{1,64}}\" required> with this answer (the operation's template filled in):\
 <textarea name=\"answer\" id=\"new-answer\" rows=\"10\">{}</textarea><button id=\"label-new\">teach the new scenario</button></form>",
         esc(template_json)
