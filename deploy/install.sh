@@ -41,9 +41,23 @@ else
   owner=()
 fi
 
-dir() { # dir MODE PATH: create with mode, owned by the service user on a real install
-  install -d -m "$1" "$DESTDIR$2"
-  if [ ${#owner[@]} -gt 0 ]; then chown "${owner[0]}:${owner[1]}" "$DESTDIR$2"; fi
+# dir MODE PATH: a folder the service account owns on a real install. Made only when missing, never followed: the
+# service account controls what is inside /var/lib/failrag, and a link it put there (models -> /etc/systemd/system)
+# must not make root change the owner or mode of the link's target. An existing folder is left as it is.
+dir() {
+  local p="$DESTDIR$2"
+  if [ -L "$p" ]; then
+    echo "install.sh: $p is a symbolic link; refusing to touch it (remove it, or make it a real folder)" >&2
+    exit 1
+  fi
+  if [ -d "$p" ]; then return 0; fi
+  if [ -e "$p" ]; then
+    echo "install.sh: $p exists and is not a folder" >&2
+    exit 1
+  fi
+  # mkdir fails, rather than following it, if something appeared at the path meanwhile.
+  mkdir -m "$1" "$p"
+  if [ ${#owner[@]} -gt 0 ]; then chown -h "${owner[0]}:${owner[1]}" "$p"; fi
 }
 
 install -d -m 0755 "$DESTDIR/usr/local/bin" "$DESTDIR/etc/systemd/system" "$DESTDIR/usr/local/share/doc/failrag"
@@ -67,6 +81,7 @@ for f in agent.toml iceoryx2.toml; do
     install -m 0644 "$src" "$DESTDIR/etc/failrag/$f"
   fi
 done
+install -d -m 0755 "$DESTDIR/var/lib"   # root's (it exists on a real system; a staging root needs it)
 dir 0750 /var/lib/failrag
 dir 0750 /var/lib/failrag/models
 dir 0750 /var/lib/failrag/index

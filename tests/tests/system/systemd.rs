@@ -85,6 +85,37 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
     assert!(cfg.is_file() && root.join("var/lib/failrag/index/cell.fidx").is_file());
 }
 
+/// The service account controls what is inside /var/lib/failrag: a folder there replaced by a link to somewhere
+/// else makes the installer stop, and the link's target is left as it was (mode and contents).
+#[test]
+fn the_installer_refuses_a_symlinked_state_folder_and_leaves_its_target_alone() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path().join("root");
+    assert!(install(&root).status.success());
+    let victim = dir.path().join("etc-systemd-system");
+    std::fs::create_dir_all(&victim).expect("mkdir");
+    std::fs::write(victim.join("unit.service"), b"[Unit]\n").expect("write");
+    std::fs::set_permissions(&victim, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    let models = root.join("var/lib/failrag/models");
+    std::fs::remove_dir(&models).expect("rm models");
+    std::os::unix::fs::symlink(&victim, &models).expect("symlink");
+    let out = install(&root);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "an upgrade over a symlinked folder went on: {err}");
+    assert!(err.contains("symbolic link"), "{err}");
+    let mode = std::fs::metadata(&victim).expect("victim").permissions().mode() & 0o777;
+    assert_eq!(mode, 0o755, "the link's target changed mode");
+    assert_eq!(std::fs::read_dir(&victim).expect("dir").count(), 1, "the link's target changed");
+    assert!(std::fs::symlink_metadata(&models).expect("link").file_type().is_symlink());
+    // An existing folder is kept as the operator left it, not reset.
+    std::fs::remove_file(&models).expect("rm link");
+    std::fs::create_dir(&models).expect("mkdir");
+    std::fs::set_permissions(&models, std::fs::Permissions::from_mode(0o700)).expect("chmod");
+    assert!(install(&root).status.success());
+    assert_eq!(std::fs::metadata(&models).expect("models").permissions().mode() & 0o777, 0o700);
+}
+
 #[test]
 fn the_units_verify_and_their_exposure_is_ok() {
     if !have_systemd_analyze() {

@@ -162,7 +162,7 @@ pub fn reason(status: u16) -> &'static str {
 /// Headers every answer carries: nothing cached, no sniffing, no framing by other sites, scripts and styles only the
 /// page's own.
 const COMMON: &str = "Cache-Control: no-store\r\nX-Content-Type-Options: nosniff\r\nReferrer-Policy: same-origin\r\n\
-Content-Security-Policy: default-src 'self'; script-src 'unsafe-inline' 'self'; style-src 'unsafe-inline'; img-src 'self'; frame-ancestors 'none'\r\n\
+Content-Security-Policy: default-src 'self'; script-src 'unsafe-inline' 'self'; style-src 'unsafe-inline'; img-src 'self'; frame-ancestors 'none'; form-action 'self'; base-uri 'none'\r\n\
 Connection: close\r\n";
 
 pub fn write_reply(stream: &mut TcpStream, reply: &Reply, head_only: bool) -> std::io::Result<()> {
