@@ -86,6 +86,12 @@ pub fn tile_rgb8(pixels: &[u8], width: u32, height: u32, settings: &CompositionS
     resize_rgb8(pixels, width, height, tw, th, forced_isa())
 }
 
+/// `img` scaled to `w`×`h` with the compositor's filter and SIMD paths (the capture store shrinks kept frames with
+/// it: ~30 times faster than `image`'s triangle filter); `None` if a side is 0.
+pub fn resize(img: &RgbImage, w: u32, h: u32) -> Option<RgbImage> {
+    resize_rgb8(img.as_raw(), img.width(), img.height(), w, h, forced_isa())
+}
+
 /// The SIMD path `FAILRAG_RESIZE_ISA` asks for (`avx2`, `sse4.1`, `neon` or `none` for the portable code), if the CPU
 /// has it; `None`: the best the CPU has. For measuring what another CPU gets; every path gives the same pixels.
 fn forced_isa() -> Option<fast_image_resize::CpuExtensions> {

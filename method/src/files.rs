@@ -51,9 +51,46 @@ pub fn write_file_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     result
 }
 
+/// Removes from `dir` the temporary files of [`write_file_atomically`] (`.tmp-<name>.<pid>`) whose writer is gone (a
+/// process killed between its write and its rename); another process's write still under way keeps its file.
+/// Returns how many went.
+pub fn remove_atomic_leftovers(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(pid) = name.strip_prefix(".tmp-").and_then(|t| t.rsplit_once('.')).and_then(|(_, p)| p.parse().ok())
+        else {
+            continue;
+        };
+        let is_file = e.file_type().is_ok_and(|t| t.is_file());
+        if is_file
+            && pid != std::process::id()
+            && failrag_index::leftovers::process_is_gone(pid)
+            && std::fs::remove_file(e.path()).is_ok()
+        {
+            removed += 1;
+        }
+    }
+    removed
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_killed_writers_temporary_file_goes_and_a_living_ones_stays() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let gone = dir.path().join(".tmp-verdict-2.json.9999999");
+        let living = dir.path().join(format!(".tmp-label.json.{}", std::os::unix::process::parent_id()));
+        let kept = ["verdict-1.json", ".tmp-odd"].map(|n| dir.path().join(n));
+        for f in [&gone, &living].into_iter().chain(&kept) {
+            std::fs::write(f, b"x").expect("write");
+        }
+        assert_eq!(remove_atomic_leftovers(dir.path()), 1);
+        assert!(!gone.exists() && living.exists() && kept.iter().all(|f| f.exists()));
+    }
 
     #[test]
     fn a_file_written_atomically_replaces_the_old_one_whole_and_leaves_no_temporary_name() {

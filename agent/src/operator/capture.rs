@@ -10,12 +10,14 @@
 //!       frame-00.jpg …     each frame, longest side at most FRAME_SIDE
 //!       verdict-1.json …   every revision's body, as published
 //!     .tmp-<key>/          a window being written; renamed into place when complete, removed at start
+//!     .tmp-evicted-<key>/  a window being evicted (renamed first, then removed), removed at start
 //! ```
 //!
 //! One thread writes for every camera, fed by a drop-oldest channel: a slow or full disk drops captures (counted,
 //! logged once per change of state), never frames or verdicts. A window is written into a `.tmp-` folder and renamed
 //! when whole, a revision into a temporary file renamed over its name: after a crash a window is there whole or not
-//! at all. Files are encoded in memory first, so the oldest windows are evicted *before* a write would take the store
+//! at all (and a revision's temporary file left by a killed process is removed at the next start). Files are
+//! encoded in memory first, so the oldest windows are evicted *before* a write would take the store
 //! over its byte or window budget.
 
 use anyhow::{bail, Context, Result};
@@ -37,6 +39,14 @@ pub const FRAME_SIDE: u32 = 480;
 const FRAME_JPEG_QUALITY: u8 = 85;
 /// Windows held in memory until their final revision, when only not-normal ones are kept.
 const MAX_PENDING: usize = 32;
+/// The most those windows may take in memory (their frames already shrunk to [`FRAME_SIDE`]): with a slow disk, or
+/// revisions that never come, the oldest go first rather than the agent growing until it is killed.
+const MAX_PENDING_BYTES: u64 = 256 * 1024 * 1024;
+/// The most the full-size frames of windows queued for the writer (not yet shrunk) may take: a window that would pass
+/// it is not captured (counted as dropped), so a writer that falls behind costs captures, never the agent's memory.
+const MAX_QUEUED_BYTES: u64 = 512 * 1024 * 1024;
+/// Events queued for the writer.
+const QUEUE: usize = 16;
 
 /// What `window.json` holds: everything `index add --window` needs besides the images.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -90,8 +100,41 @@ pub struct CaptureCounters {
 
 /// The sending side the pipelines hold.
 pub struct CaptureSink {
-    tx: DropOldestSender<CaptureEvent>,
+    tx: DropOldestSender<Queued>,
     policies: BTreeMap<String, CapturePolicy>,
+    /// Bytes of the full-size images of the windows in the queue.
+    queued_bytes: Arc<AtomicU64>,
+    /// The counters' `dropped`: a window refused for [`MAX_QUEUED_BYTES`] counts there too.
+    dropped: Arc<AtomicU64>,
+}
+
+/// An event in the writer's queue. A window's images are counted in the sink's `queued_bytes` while it is queued,
+/// and uncounted when it leaves the queue, whether the writer takes it or the queue drops it (its guard's drop).
+struct Queued {
+    event: CaptureEvent,
+    _bytes: Option<QueuedBytes>,
+}
+
+struct QueuedBytes {
+    n: u64,
+    total: Arc<AtomicU64>,
+}
+
+impl Drop for QueuedBytes {
+    fn drop(&mut self) {
+        self.total.fetch_sub(self.n, Ordering::Relaxed);
+    }
+}
+
+/// Bytes of an RGB image's pixels.
+fn image_bytes(img: &image::RgbImage) -> u64 {
+    img.as_raw().len() as u64
+}
+
+impl WindowCapture {
+    fn bytes(&self) -> u64 {
+        image_bytes(&self.composite) + self.frames.iter().map(|f| image_bytes(f)).sum::<u64>()
+    }
 }
 
 impl CaptureSink {
@@ -100,9 +143,27 @@ impl CaptureSink {
         self.policies.get(camera).is_some_and(|p| *p != CapturePolicy::None)
     }
 
-    /// Queues an event; never blocks (the oldest queued event is dropped when the writer is behind).
+    /// Queues an event; never blocks (the oldest queued event is dropped when the writer is behind, and a window
+    /// whose images would pass [`MAX_QUEUED_BYTES`] is not queued).
     pub fn send(&self, event: CaptureEvent) {
-        self.tx.send(event);
+        let bytes = match &event {
+            CaptureEvent::Window(w) => {
+                let n = w.bytes();
+                if self.queued_bytes.fetch_add(n, Ordering::Relaxed) + n > MAX_QUEUED_BYTES {
+                    self.queued_bytes.fetch_sub(n, Ordering::Relaxed);
+                    self.dropped.fetch_add(1, Ordering::Relaxed);
+                    return;
+                }
+                Some(QueuedBytes { n, total: Arc::clone(&self.queued_bytes) })
+            }
+            CaptureEvent::Revision(_) => None,
+        };
+        self.tx.send(Queued { event, _bytes: bytes });
+    }
+
+    /// Bytes of full-size images waiting in the writer's queue.
+    pub fn queued_bytes(&self) -> u64 {
+        self.queued_bytes.load(Ordering::Relaxed)
     }
 }
 
@@ -119,8 +180,8 @@ pub fn start(
     policies: BTreeMap<String, CapturePolicy>,
 ) -> Result<(Arc<CaptureSink>, CaptureWriter)> {
     let store = Store::open(&config.dir, config.max_bytes(), config.max_windows)?;
-    let (tx, rx, dropped) = drop_oldest::<CaptureEvent>(16);
-    let counters = Arc::new(CaptureCounters { dropped, ..Default::default() });
+    let (tx, rx, dropped) = drop_oldest::<Queued>(QUEUE);
+    let counters = Arc::new(CaptureCounters { dropped: Arc::clone(&dropped), ..Default::default() });
     store.publish_counts(&counters);
     tracing::info!(dir = %config.dir.display(), windows = store.entries.len(), bytes = store.bytes,
         max_bytes = store.max_bytes, max_windows = store.max_windows, "capture store opened");
@@ -129,13 +190,16 @@ pub fn start(
     let handle = std::thread::Builder::new()
         .name("capture".into())
         .spawn(move || {
-            let mut writer = Writer { store, policies: policies_w, pending: VecDeque::new(), failing: None };
-            for event in rx.iter() {
+            let mut writer = Writer::new(store, policies_w);
+            for queued in rx.iter() {
+                // The window's full-size images leave the queue's count here, once the writer has shrunk them.
+                let Queued { event, _bytes } = queued;
                 writer.handle(event, &c);
             }
         })
         .context("spawning the capture thread")?;
-    Ok((Arc::new(CaptureSink { tx, policies }), CaptureWriter { counters, handle }))
+    let sink = CaptureSink { tx, policies, queued_bytes: Arc::new(AtomicU64::new(0)), dropped };
+    Ok((Arc::new(sink), CaptureWriter { counters, handle }))
 }
 
 /// What `config check` asks of the capture store before `run` opens it, without changing it: the folder (or, when it
@@ -195,6 +259,10 @@ fn scan(dir: &Path, tidy: bool) -> Result<Vec<Entry>> {
                 continue;
             }
             if w.is_dir() {
+                if tidy {
+                    // A revision or label written atomically by a process killed before its rename.
+                    failrag_method::files::remove_atomic_leftovers(&w);
+                }
                 found.push(Entry { camera: camera.clone(), bytes: folder_bytes(&w), key });
             }
         }
@@ -249,10 +317,18 @@ impl Store {
         {
             let Some(old) = self.entries.pop_front() else { break };
             let path = self.dir.join(&old.camera).join(&old.key);
-            if let Err(e) = std::fs::remove_dir_all(&path) {
-                if e.kind() != std::io::ErrorKind::NotFound {
-                    tracing::warn!(path = %path.display(), error = %e, "could not evict a captured window");
+            // Renamed out of the store's names first, at once: a label being written into the window meanwhile fails
+            // (its folder is gone) instead of leaving a half-removed folder that the next start would count as a
+            // window; a removal cut short leaves a `.tmp-` folder, which the next start removes.
+            let doomed = self.dir.join(&old.camera).join(format!(".tmp-evicted-{}", old.key));
+            match std::fs::rename(&path, &doomed) {
+                Ok(()) => {
+                    if let Err(e) = std::fs::remove_dir_all(&doomed) {
+                        tracing::warn!(path = %doomed.display(), error = %e, "could not remove an evicted window; the next start does");
+                    }
                 }
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => tracing::warn!(path = %path.display(), error = %e, "could not evict a captured window"),
             }
             self.bytes = self.bytes.saturating_sub(old.bytes);
             evicted += 1;
@@ -327,26 +403,52 @@ struct Pending {
     key: String,
     revisions: Vec<Verdict>,
     written: bool,
+    /// Its images' bytes, frames shrunk.
+    bytes: u64,
 }
 
 struct Writer {
     store: Store,
     policies: BTreeMap<String, CapturePolicy>,
     pending: VecDeque<Pending>,
+    /// Bytes of the pending windows' images.
+    pending_bytes: u64,
     /// Why writes fail, while they do (logged once per change of state).
     failing: Option<String>,
 }
 
 impl Writer {
+    fn new(store: Store, policies: BTreeMap<String, CapturePolicy>) -> Self {
+        Self { store, policies, pending: VecDeque::new(), pending_bytes: 0, failing: None }
+    }
+
+    fn take_pending(&mut self, pos: usize) {
+        if let Some(p) = self.pending.remove(pos) {
+            self.pending_bytes = self.pending_bytes.saturating_sub(p.bytes);
+        }
+    }
+
     fn handle(&mut self, event: CaptureEvent, c: &CaptureCounters) {
         match event {
-            CaptureEvent::Window(window) => {
+            CaptureEvent::Window(mut window) => {
+                // Shrunk on arrival, to what is stored: a window waits for its final revision as ~10 MB, not as its
+                // full-size frames (25 of 4K are 622 MB).
+                window.frames = window
+                    .frames
+                    .iter()
+                    .map(|f| shrink(f, FRAME_SIDE).map(Arc::new).unwrap_or_else(|| Arc::clone(f)))
+                    .collect();
+                let bytes = window.bytes();
                 let key = window_key(window.meta.start_wall_ns, window.meta.window_id);
-                if self.pending.len() >= MAX_PENDING {
-                    // Windows whose final revision never came (the VLM stage lost them): let them go.
-                    self.pending.pop_front();
+                // Windows whose final revision never came (the VLM stage lost them), or too many bytes of them:
+                // the oldest go.
+                while !self.pending.is_empty()
+                    && (self.pending.len() >= MAX_PENDING || self.pending_bytes + bytes > MAX_PENDING_BYTES)
+                {
+                    self.take_pending(0);
                 }
-                self.pending.push_back(Pending { window, key, revisions: Vec::new(), written: false });
+                self.pending_bytes += bytes;
+                self.pending.push_back(Pending { window, key, revisions: Vec::new(), written: false, bytes });
             }
             CaptureEvent::Revision(verdict) => {
                 let Some(pos) = self.pending.iter().position(|p| {
@@ -359,7 +461,7 @@ impl Writer {
                 let result = self.revision(pos, *verdict, policy, c);
                 self.note(result, c);
                 if is_final {
-                    self.pending.remove(pos);
+                    self.take_pending(pos);
                 }
                 self.store.publish_counts(c);
             }
@@ -454,7 +556,9 @@ fn shrink(img: &image::RgbImage, side: u32) -> Option<image::RgbImage> {
     }
     let scale = side as f64 / w.max(h) as f64;
     let (nw, nh) = (((w as f64 * scale).round() as u32).max(1), ((h as f64 * scale).round() as u32).max(1));
-    Some(image::imageops::resize(img, nw, nh, image::imageops::FilterType::Triangle))
+    // Every window's frames are shrunk as they arrive (most are never kept): the SIMD resize, not `image`'s filter.
+    failrag_method::compose::resize(img, nw, nh)
+        .or_else(|| Some(image::imageops::resize(img, nw, nh, image::imageops::FilterType::Triangle)))
 }
 
 /// One stored window, read back (by `serve` and `index add --window`).
@@ -593,11 +697,110 @@ mod tests {
     }
 
     fn writer(dir: &Path, max_bytes: u64, max_windows: usize, policy: CapturePolicy) -> Writer {
-        Writer {
-            store: Store::open(dir, max_bytes, max_windows).expect("open"),
-            policies: [("cam".to_string(), policy), ("other".to_string(), policy)].into(),
-            pending: VecDeque::new(),
-            failing: None,
+        Writer::new(
+            Store::open(dir, max_bytes, max_windows).expect("open"),
+            [("cam".to_string(), policy), ("other".to_string(), policy)].into(),
+        )
+    }
+
+    /// A window of `frames` full-HD frames (shared, as the pipeline's windows share a camera's frames).
+    fn big_window(camera: &str, id: u64, frames: usize) -> CaptureEvent {
+        let frame = Arc::new(image::RgbImage::new(1920, 1080));
+        CaptureEvent::Window(Box::new(WindowCapture {
+            meta: meta(camera, id),
+            composite: noisy(id as u32),
+            frames: vec![frame; frames],
+        }))
+    }
+
+    /// Windows whose revisions never come (a not-normal policy waits for a final one): each waits with its frames
+    /// shrunk to the stored size, and the waiting windows stay within their byte budget, oldest out first.
+    #[test]
+    fn windows_whose_revisions_never_come_stay_within_their_memory_budget() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut w = writer(dir.path(), 10_000_000, 100, CapturePolicy::NotNormal);
+        let c = CaptureCounters::default();
+        // 26 windows of 25 shrunk full-HD frames fill the byte budget, before the 32 of the count's.
+        for id in 1..=60 {
+            w.handle(big_window("cam", id, 25), &c);
+            assert!(w.pending_bytes <= MAX_PENDING_BYTES, "window {id}: {} bytes pending", w.pending_bytes);
+        }
+        assert!(w.pending.len() <= MAX_PENDING);
+        assert!(w.pending.len() < MAX_PENDING, "the bytes bound it: {} windows", w.pending.len());
+        assert_eq!(w.pending.back().map(|p| p.window.meta.window_id), Some(60), "the newest waits");
+        let p = w.pending.back().expect("pending");
+        assert!(p.window.frames.iter().all(|f| f.width().max(f.height()) <= FRAME_SIDE), "frames shrunk on arrival");
+        assert_eq!(w.pending_bytes, w.pending.iter().map(|p| p.bytes).sum::<u64>());
+        // Their final revisions take them out of memory, and the count with them.
+        let ids: Vec<u64> = w.pending.iter().map(|p| p.window.meta.window_id).collect();
+        for id in ids {
+            w.handle(verdict("cam", id, 1, Status::Normal, true), &c);
+        }
+        assert!(w.pending.is_empty() && w.pending_bytes == 0);
+    }
+
+    /// A writer that does not keep up (here: not running at all): full-size windows are queued only up to the
+    /// queue's byte bound, the rest counted as dropped; what leaves the queue, by the writer or by drop-oldest, leaves
+    /// the count.
+    #[test]
+    fn the_writers_queue_is_bounded_in_bytes_whatever_becomes_of_its_windows() {
+        let (tx, rx, dropped) = drop_oldest::<Queued>(QUEUE);
+        let sink = CaptureSink {
+            tx,
+            policies: [("cam".to_string(), CapturePolicy::All)].into(),
+            queued_bytes: Arc::new(AtomicU64::new(0)),
+            dropped: Arc::clone(&dropped),
+        };
+        let one = 1920 * 1080 * 3 * 25 + 64 * 64 * 3;
+        for id in 1..=12 {
+            sink.send(big_window("cam", id, 25));
+            assert!(sink.queued_bytes() <= MAX_QUEUED_BYTES, "{} bytes queued", sink.queued_bytes());
+        }
+        let queued = (MAX_QUEUED_BYTES / one) as usize;
+        assert_eq!(sink.queued_bytes(), queued as u64 * one);
+        assert_eq!(dropped.load(Ordering::Relaxed) as usize, 12 - queued, "the windows over the bound");
+        // Revisions are always queued; when the queue is full the oldest event goes, and its bytes with it.
+        for id in 1..=QUEUE as u64 {
+            sink.send(verdict("cam", id, 1, Status::Normal, true));
+        }
+        assert_eq!(sink.queued_bytes(), 0, "the windows dropped from the queue are no longer counted");
+        drop(rx);
+    }
+
+    /// The review page writes `label.json` into a window while the writer evicts it: the window leaves the store's
+    /// names whole, never as a half-removed folder that a restart would count as a window (the label fails instead,
+    /// its folder gone).
+    #[test]
+    fn a_window_evicted_while_it_is_labelled_is_gone_not_half_there() {
+        for round in 0..20 {
+            let dir = tempfile::tempdir().expect("tempdir");
+            let c = CaptureCounters::default();
+            let mut w = writer(dir.path(), 10_000_000, 1, CapturePolicy::All);
+            w.handle(window("cam", 1), &c);
+            w.handle(verdict("cam", 1, 1, Status::Normal, true), &c);
+            let first = dir.path().join("cam").join(list(dir.path(), "cam", 10).first().expect("window 1"));
+            let labeller = {
+                let first = first.clone();
+                std::thread::spawn(move || {
+                    let mut written = 0;
+                    for i in 0..400 {
+                        written += usize::from(
+                            write_file_atomically(&first.join("label.json"), &[b'x'; 64][..i % 64]).is_ok(),
+                        );
+                    }
+                    written
+                })
+            };
+            // Window 2 takes the only place: window 1 is evicted while the labeller writes into it.
+            w.handle(window("cam", 2), &c);
+            w.handle(verdict("cam", 2, 1, Status::Normal, true), &c);
+            labeller.join().expect("labeller");
+            assert!(!first.exists(), "round {round}: the evicted window is still there");
+            let reopened = Store::open(dir.path(), 10_000_000, 10).expect("reopen");
+            assert_eq!(reopened.entries.len(), 1, "round {round}: only window 2 counts");
+            let names: Vec<String> =
+                std::fs::read_dir(dir.path().join("cam")).expect("dir").flatten().map(|e| name_of(&e.path())).collect();
+            assert_eq!(names.len(), 1, "round {round}: nothing else is left after a start: {names:?}");
         }
     }
 
@@ -661,10 +864,27 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         std::fs::create_dir_all(dir.path().join("cam/.tmp-0000000000001-1")).expect("mkdir");
         std::fs::write(dir.path().join("cam/.tmp-0000000000001-1/composite.png"), b"half").expect("write");
+        // An eviction cut short, and a whole window whose revision 2 was being written when the agent was killed
+        // (its temporary file, of a process that is gone) next to a label another process is writing right now.
+        std::fs::create_dir_all(dir.path().join("cam/.tmp-evicted-0000000000000-9")).expect("mkdir");
+        std::fs::write(dir.path().join("cam/.tmp-evicted-0000000000000-9/frame-00.jpg"), b"rest").expect("write");
+        let whole = dir.path().join("cam/0000000000002-2");
+        std::fs::create_dir_all(&whole).expect("mkdir");
+        std::fs::write(whole.join("verdict-1.json"), b"{}").expect("write");
+        std::fs::write(whole.join(".tmp-verdict-2.json.9999999"), b"{\"cut").expect("write");
+        let labelling = whole.join(format!(".tmp-label.json.{}", std::os::unix::process::parent_id()));
+        std::fs::write(&labelling, b"{").expect("write");
         let c = CaptureCounters::default();
         let mut w = writer(dir.path(), 10_000_000, 100, CapturePolicy::All);
         assert!(!dir.path().join("cam/.tmp-0000000000001-1").exists());
-        assert_eq!(w.store.bytes, 0);
+        assert!(!dir.path().join("cam/.tmp-evicted-0000000000000-9").exists(), "a cut eviction is finished");
+        assert!(!whole.join(".tmp-verdict-2.json.9999999").exists(), "a killed writer's temporary file goes");
+        assert!(labelling.exists(), "a living writer's stays");
+        assert_eq!(w.store.entries.len(), 1, "the whole window only");
+        assert_eq!(w.store.bytes, 2 + 1, "verdict-1.json and the label being written");
+        std::fs::remove_dir_all(&whole).expect("rm");
+        w.store.entries.clear();
+        w.store.bytes = 0;
         // The camera's folder turned into a file: every write fails, and each failure is counted.
         std::fs::remove_dir_all(dir.path().join("cam")).expect("rm");
         std::fs::write(dir.path().join("cam"), b"not a folder").expect("write");
