@@ -10,6 +10,7 @@
 
 mod format;
 mod kernels;
+pub mod leftovers;
 mod lock;
 pub(crate) mod reader;
 mod search;

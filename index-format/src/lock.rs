@@ -22,6 +22,7 @@ pub enum LockError {
 pub struct WriteLock {
     _file: File,
     path: PathBuf,
+    leftovers: Vec<PathBuf>,
 }
 
 impl WriteLock {
@@ -46,7 +47,11 @@ impl WriteLock {
         let started = Instant::now();
         loop {
             match file.try_lock() {
-                Ok(()) => return Ok(Self { _file: file, path }),
+                Ok(()) => {
+                    // The lock's holder is the one writer of this index now: what gone ones left can go.
+                    let leftovers = crate::leftovers::remove_index_leftovers(index_path);
+                    return Ok(Self { _file: file, path, leftovers });
+                }
                 Err(TryLockError::WouldBlock) if started.elapsed() < wait => {
                     std::thread::sleep(Duration::from_millis(20));
                 }
@@ -61,6 +66,11 @@ impl WriteLock {
     /// The lock file's path.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// The files of killed writers this lock's taking removed ([`crate::leftovers`]), for the holder to log.
+    pub fn leftovers_removed(&self) -> &[PathBuf] {
+        &self.leftovers
     }
 }
 

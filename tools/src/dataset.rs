@@ -10,6 +10,7 @@
 //!       ground_truth.json     the template filled for this scenario
 //!       <rate>hz/             sampling rate, e.g. 2hz, 0.5hz, 0.05hz
 //!         <instance>/         a folder of frames (.png/.jpg) sampled at that rate, in name order
+//!                             (with a composite.png in it: a captured window, see [`INSTANCE_COMPOSITE`])
 //!         <instance>.png      or one already composed time-sequence image
 //! ```
 
@@ -70,8 +71,27 @@ pub struct InstanceSource {
 
 #[derive(Debug, Clone)]
 pub enum InstanceKind {
+    /// A folder of frames, composed as the index composes the operation's windows.
     Frames(Vec<PathBuf>),
+    /// One already composed image.
     Composed(PathBuf),
+    /// A window the agent captured and was taught: a folder of its frames (as the capture store kept them, for
+    /// frame vectors) and its composite exactly as the live encoder saw it, [`INSTANCE_COMPOSITE`], which a build
+    /// embeds as it is rather than composing the kept frames again (they were shrunk and JPEG-encoded).
+    Captured { composite: PathBuf, frames: Vec<PathBuf> },
+}
+
+/// The file in an instance folder that makes it a captured window: the composite as the live encoder saw it.
+pub const INSTANCE_COMPOSITE: &str = "composite.png";
+
+impl InstanceKind {
+    /// The instance's frames, one by one (none for a composed image).
+    pub fn frames(&self) -> &[PathBuf] {
+        match self {
+            Self::Frames(f) | Self::Captured { frames: f, .. } => f,
+            Self::Composed(_) => &[],
+        }
+    }
 }
 
 /// The dataset, read and checked, before any embedding.
@@ -82,6 +102,37 @@ pub struct Dataset {
     /// The compositions of the rates that `frames_per_rate` gives another N.
     pub rate_compositions: Vec<RateComposition>,
     pub instances: Vec<InstanceSource>,
+}
+
+/// A digest of a dataset folder as it is on disk: every file below `root` (its path relative to `root`, its length
+/// and its bytes' SHA-256), in path order, and how many files that is. Two evaluations with the same digest read the
+/// same images, labels and templates; eval's `manifest.json` records it, so a figure can be traced to its data.
+pub fn dataset_digest(root: &Path) -> Result<(String, usize)> {
+    use sha2::{Digest, Sha256};
+    let mut files = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        for e in std::fs::read_dir(&dir).with_context(|| format!("reading {}", dir.display()))? {
+            let e = e.with_context(|| format!("reading {}", dir.display()))?;
+            let kind = e.file_type().with_context(|| format!("reading {}", e.path().display()))?;
+            if kind.is_dir() {
+                stack.push(e.path());
+            } else {
+                files.push(e.path());
+            }
+        }
+    }
+    files.sort();
+    let mut h = Sha256::new();
+    for f in &files {
+        let bytes = std::fs::read(f).with_context(|| format!("reading {}", f.display()))?;
+        let rel = f.strip_prefix(root).unwrap_or(f);
+        h.update(rel.to_string_lossy().as_bytes());
+        h.update([0]);
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(Sha256::digest(&bytes));
+    }
+    Ok((h.finalize().iter().map(|b| format!("{b:02x}")).collect(), files.len()))
 }
 
 fn sorted_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
@@ -146,10 +197,16 @@ impl Dataset {
                     entries.sort();
                     let mut in_rate = 0usize;
                     for inst in entries {
+                        // Hidden names are not instances: a writer's folder being made, an editor's backup.
+                        if inst.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.')) {
+                            continue;
+                        }
                         let instance = inst.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
                         let kind = if inst.is_dir() {
-                            let frames = failrag_process::list_images(&inst)
-                                .with_context(|| format!("listing {}", inst.display()))?;
+                            let (composite, frames): (Vec<PathBuf>, Vec<PathBuf>) = failrag_process::list_images(&inst)
+                                .with_context(|| format!("listing {}", inst.display()))?
+                                .into_iter()
+                                .partition(|p| p.file_name().is_some_and(|n| n == INSTANCE_COMPOSITE));
                             if frames.len() < n {
                                 bail!(
                                     "{}: {} frames, the operation needs {n} per window",
@@ -163,7 +220,10 @@ impl Dataset {
                             }
                             let frames: Vec<PathBuf> = frames.into_iter().take(n).collect();
                             first_frame.get_or_insert_with(|| frames[0].clone());
-                            InstanceKind::Frames(frames)
+                            match composite.into_iter().next() {
+                                Some(composite) => InstanceKind::Captured { composite, frames },
+                                None => InstanceKind::Frames(frames),
+                            }
                         } else if failrag_process::is_image(&inst) {
                             InstanceKind::Composed(inst.clone())
                         } else {
@@ -229,7 +289,7 @@ impl Dataset {
 /// The composed image of an instance, exactly as live windows are composed.
 pub fn instance_image(inst: &InstanceSource, settings: &CompositionSettings) -> Result<RgbImage> {
     match &inst.kind {
-        InstanceKind::Composed(p) => read_image(p),
+        InstanceKind::Composed(p) | InstanceKind::Captured { composite: p, .. } => read_image(p),
         InstanceKind::Frames(paths) => {
             let frames = paths.iter().map(|p| read_image(p)).collect::<Result<Vec<_>>>()?;
             let refs: Vec<&RgbImage> = frames.iter().collect();
@@ -260,8 +320,8 @@ pub fn build_index(
             format!("embedding {}/{}/{}", inst.record.operation, inst.record.scenario, inst.record.instance)
         })?;
         let mut frames = Vec::new();
-        if let (true, InstanceKind::Frames(paths)) = (frame_vectors, &inst.kind) {
-            for p in paths {
+        if frame_vectors {
+            for p in inst.kind.frames() {
                 let v = embedder
                     .embed(&read_image(p)?, embeddings)
                     .with_context(|| format!("embedding {}", p.display()))?;

@@ -266,7 +266,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             let bar = super::progress_bar(ds.instances.len() as u64, "embedding");
             let element = if f16 { failrag_index::ElementType::F16 } else { failrag_index::ElementType::F32 };
             // A label taught while the index is rebuilt would be overwritten by the build, or the build by it.
-            let _lock = failrag_index::WriteLock::acquire(&out, teach::WRITER_WAIT)?;
+            let _lock = teach::lock_index(&out)?;
             build_index(&ds, &embedder, &out, element, embeddings, frame_vectors, |rec| {
                 bar.set_message(format!("{}/{}/{}", rec.operation, rec.scenario, rec.instance));
                 bar.inc(1);

@@ -18,6 +18,15 @@ use std::path::{Path, PathBuf};
 /// How long a writer waits for another writer of the same index (a label, `index add | remove | build`).
 pub const WRITER_WAIT: std::time::Duration = std::time::Duration::from_secs(60);
 
+/// Takes the writers' lock of `index_path` (see [`WriteLock`]), logging what killed writers had left beside it.
+pub fn lock_index(index_path: &Path) -> Result<WriteLock> {
+    let lock = WriteLock::acquire(index_path, WRITER_WAIT)?;
+    for f in lock.leftovers_removed() {
+        tracing::info!(file = %f.display(), "removed what a killed writer of the index left");
+    }
+    Ok(lock)
+}
+
 /// Where the new instance comes from.
 pub enum Source {
     /// A window of the capture store: its composite exactly as the encoder saw it, and its stored frames.
@@ -73,6 +82,10 @@ struct Prepared {
     rate_hz: f32,
     composite: RgbImage,
     frames: Vec<RgbImage>,
+    /// The files `frames` were read from, copied into a dataset folder as they are.
+    frame_files: Vec<PathBuf>,
+    /// The composite is the live encoder's (a captured window), kept beside the frames rather than composed again.
+    captured: bool,
     instance: String,
 }
 
@@ -108,13 +121,13 @@ fn prepare(index: &Index, source: &Source, name: Option<&str>) -> Result<Prepare
             }
             let composite = failrag_process::read_image(&w.composite_path())?;
             check_canvas(&composite, &settings)?;
-            let frames = w
-                .frame_paths()
+            let frame_files = w.frame_paths();
+            let frames = frame_files
                 .iter()
                 .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::from))
                 .collect::<Result<Vec<_>>>()?;
             let instance = name.map(str::to_string).unwrap_or_else(|| format!("{}-{}", w.meta.camera, w.key));
-            Ok(Prepared { operation, rate_hz, composite, frames, instance })
+            Ok(Prepared { operation, rate_hz, composite, frames, frame_files, captured: true, instance })
         }
         Source::Instance { path, .. } => {
             let stem = path.file_stem().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
@@ -130,18 +143,19 @@ fn prepare(index: &Index, source: &Source, name: Option<&str>) -> Result<Prepare
                         paths.len()
                     );
                 }
-                let frames = paths
+                let frame_files: Vec<PathBuf> = paths.into_iter().take(n).collect();
+                let frames = frame_files
                     .iter()
-                    .take(n)
                     .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::from))
                     .collect::<Result<Vec<_>>>()?;
                 let refs: Vec<&RgbImage> = frames.iter().collect();
                 let composite = compose(&refs, &settings);
-                Ok(Prepared { operation, rate_hz, composite, frames, instance })
+                Ok(Prepared { operation, rate_hz, composite, frames, frame_files, captured: false, instance })
             } else {
                 let composite = failrag_process::read_image(path)?;
                 check_canvas(&composite, &settings)?;
-                Ok(Prepared { operation, rate_hz, composite, frames: Vec::new(), instance })
+                let (frames, frame_files) = (Vec::new(), Vec::new());
+                Ok(Prepared { operation, rate_hz, composite, frames, frame_files, captured: false, instance })
             }
         }
     }
@@ -203,7 +217,7 @@ fn ground_truth(index: &Index, operation: &str, scenario: &str, answer: Option<&
 pub fn add(index_path: &Path, embedder: &dyn Embedder, addition: &Addition) -> Result<Added> {
     check_name("scenario", &addition.scenario)?;
     // Held from the read to the rename: another writer's change in between would be lost.
-    let _lock = WriteLock::acquire(index_path, WRITER_WAIT)?;
+    let _lock = lock_index(index_path)?;
     let index = Index::read(index_path).with_context(|| format!("index {}", index_path.display()))?;
     let model = embedder.identity();
     if index.meta().model.sha256 != model.sha256 {
@@ -272,7 +286,7 @@ pub fn add(index_path: &Path, embedder: &dyn Embedder, addition: &Addition) -> R
     // The dataset first: if the index cannot be written, the instance (and whatever folder and ground truth it
     // needed) is taken out of it again.
     let dataset_written = match &dataset_target {
-        Some(t) => Some(write_dataset_instance(t, &record, &p.composite)?),
+        Some(t) => Some(write_dataset_instance(t, &record, &p)?),
         None => None,
     };
     let written = (|| -> Result<()> {
@@ -302,7 +316,7 @@ pub fn add(index_path: &Path, embedder: &dyn Embedder, addition: &Addition) -> R
     tracing::info!(index = %index_path.display(), operation = %record.operation, scenario = %record.scenario,
         rate_hz = record.rate_hz, instance = %record.instance, entries, content_id = %content_id,
         "entry added to the index");
-    let dataset_path = dataset_written.map(|d| d.image);
+    let dataset_path = dataset_written.map(|d| d.instance);
     Ok(Added {
         entry: index.len(),
         entries,
@@ -370,8 +384,8 @@ fn dataset_target(dataset: &Path, record: &EntryRecord) -> Result<DatasetTarget>
 /// again: a scenario or rate folder left behind without its instance would make the next `index build` refuse the
 /// dataset.
 struct DatasetWritten {
-    /// The instance's image.
-    image: PathBuf,
+    /// The instance: its composed image, or its folder of frames.
+    instance: PathBuf,
     /// The new scenario's ground truth, when this write made it.
     ground_truth: Option<PathBuf>,
     /// The folders this write made, deepest first.
@@ -381,7 +395,12 @@ struct DatasetWritten {
 impl DatasetWritten {
     /// Takes out what the write made (and only that), deepest first.
     fn undo(&self) {
-        let _ = std::fs::remove_file(&self.image);
+        if self.instance.is_dir() {
+            // A folder this write made (the name was free: `dataset_target`).
+            let _ = std::fs::remove_dir_all(&self.instance);
+        } else {
+            let _ = std::fs::remove_file(&self.instance);
+        }
         if let Some(gt) = &self.ground_truth {
             let _ = std::fs::remove_file(gt);
         }
@@ -392,12 +411,18 @@ impl DatasetWritten {
     }
 }
 
-/// Writes the composite as `<rate>hz/<instance>.png` (the layout's composed form: a later build embeds exactly
-/// this image) and a new scenario's ground truth. A failure part-way takes out what it had made.
-fn write_dataset_instance(t: &DatasetTarget, record: &EntryRecord, composite: &RgbImage) -> Result<DatasetWritten> {
+/// Writes the instance in the dataset layout, and a new scenario's ground truth. An instance with frames becomes a
+/// folder `<rate>hz/<instance>/` of its frame files, copied as they are, so that a later `index build
+/// --frame-vectors` gives the entry frame vectors (frames mode retrieves it); a captured window's folder also keeps
+/// its composite as the live encoder saw it (`composite.png`, which the build embeds as it is). One without frames is
+/// `<rate>hz/<instance>.png`. A failure part-way takes out what it had made.
+fn write_dataset_instance(t: &DatasetTarget, record: &EntryRecord, p: &Prepared) -> Result<DatasetWritten> {
     let made_dirs: Vec<PathBuf> = [&t.rate_dir, &t.scenario_dir].into_iter().filter(|d| !d.exists()).cloned().collect();
-    let mut written =
-        DatasetWritten { image: t.rate_dir.join(format!("{}.png", record.instance)), ground_truth: None, made_dirs };
+    let instance = match p.frame_files.is_empty() {
+        true => t.rate_dir.join(format!("{}.png", record.instance)),
+        false => t.rate_dir.join(&record.instance),
+    };
+    let mut written = DatasetWritten { instance, ground_truth: None, made_dirs };
     let result = (|| -> Result<()> {
         std::fs::create_dir_all(&t.rate_dir).with_context(|| format!("creating {}", t.rate_dir.display()))?;
         if t.write_ground_truth {
@@ -407,9 +432,37 @@ fn write_dataset_instance(t: &DatasetTarget, record: &EntryRecord, composite: &R
             write_file_atomically(&path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))?;
             written.ground_truth = Some(path);
         }
-        let mut png = Vec::new();
-        composite.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
-        write_file_atomically(&written.image, &png).with_context(|| format!("writing {}", written.image.display()))
+        let png = |img: &RgbImage| -> Result<Vec<u8>> {
+            let mut png = Vec::new();
+            img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+            Ok(png)
+        };
+        if p.frame_files.is_empty() {
+            return write_file_atomically(&written.instance, &png(&p.composite)?)
+                .with_context(|| format!("writing {}", written.instance.display()));
+        }
+        // Made whole beside the rate folder's instances, then renamed into place: a build never sees half of it.
+        let partial = t.rate_dir.join(format!(".{}.partial-{}", record.instance, std::process::id()));
+        let _ = std::fs::remove_dir_all(&partial);
+        let made = (|| -> Result<()> {
+            std::fs::create_dir(&partial).with_context(|| format!("creating {}", partial.display()))?;
+            for (i, f) in p.frame_files.iter().enumerate() {
+                // The frames' order is their names' order, whatever the source called them.
+                let ext = f.extension().and_then(|e| e.to_str()).unwrap_or("png");
+                let to = partial.join(format!("frame-{i:02}.{ext}"));
+                std::fs::copy(f, &to).with_context(|| format!("copying {} to {}", f.display(), to.display()))?;
+            }
+            if p.captured {
+                let to = partial.join(failrag_tools::dataset::INSTANCE_COMPOSITE);
+                std::fs::write(&to, png(&p.composite)?).with_context(|| format!("writing {}", to.display()))?;
+            }
+            std::fs::rename(&partial, &written.instance)
+                .with_context(|| format!("renaming {} to {}", partial.display(), written.instance.display()))
+        })();
+        if made.is_err() {
+            let _ = std::fs::remove_dir_all(&partial);
+        }
+        made
     })();
     match result {
         Ok(()) => Ok(written),
@@ -443,7 +496,7 @@ pub struct Removed {
 /// Writes the index at `index_path` without one entry (the others copied as stored). Refuses to take out the last
 /// entry of an operation at a rate: cameras sampling at that rate would have nothing to retrieve.
 pub fn remove(index_path: &Path, selector: &Selector, dataset: Option<&Path>) -> Result<Removed> {
-    let _lock = WriteLock::acquire(index_path, WRITER_WAIT)?;
+    let _lock = lock_index(index_path)?;
     let index = Index::read(index_path).with_context(|| format!("index {}", index_path.display()))?;
     let at = match selector {
         Selector::Entry(i) if *i < index.len() => *i,
@@ -694,6 +747,25 @@ mod tests {
         let names: Vec<&str> = last.records().iter().map(|r| r.instance.as_str()).collect();
         assert!(!names.contains(&"taught0") && names.contains(&"taught4"), "{names:?}");
         assert_eq!(last.len(), before + 4);
+    }
+
+    /// Entries go one by one until one is left of the operation at its rate: that one stays, the refusal names the
+    /// rate, and the index file is not touched.
+    #[test]
+    fn the_last_entry_of_a_rate_is_not_removed() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (index_path, _) = fixture_index(dir.path());
+        let start = Index::read(&index_path).expect("read").len();
+        assert!(start >= 2, "the fixture has {start} entries");
+        for left in (2..=start).rev() {
+            let removed = remove(&index_path, &Selector::Entry(0), None).expect("not the last yet");
+            assert_eq!(removed.entries, left - 1);
+        }
+        let before = std::fs::read(&index_path).expect("index");
+        let err = format!("{:#}", remove(&index_path, &Selector::Entry(0), None).expect_err("the last one"));
+        assert!(err.contains("is the last of pick_place at 2.5 Hz"), "{err}");
+        assert_eq!(std::fs::read(&index_path).expect("index"), before, "a refused remove wrote the index");
+        assert_eq!(Index::read(&index_path).expect("read").len(), 1);
     }
 
     #[test]

@@ -131,8 +131,10 @@ fn index_add_and_remove_keep_the_other_entries_and_the_dataset_in_step() {
     let top = query_top(&index, &instance);
     assert_eq!((top["scenario"].as_str(), top["entry"].as_u64()), (Some("box_dropped"), added["entry"].as_u64()));
     assert!(top["distance"].as_f64().expect("distance") < 1e-4, "{top}");
-    let written = dataset.join("pick_place/box_dropped/2.5hz/i1.png");
-    assert!(written.is_file() && dataset.join("pick_place/box_dropped/ground_truth.json").is_file());
+    // A folder of frames was taught: its frames go into the dataset as they are (a folder, not only the composite).
+    let written = dataset.join("pick_place/box_dropped/2.5hz/i1");
+    assert!(written.join("frame-05.png").is_file() || written.join("frame-05.jpg").is_file(), "{}", written.display());
+    assert!(dataset.join("pick_place/box_dropped/ground_truth.json").is_file());
 
     // A full build of the dataset now holds the taught instance, embedded to the same place.
     let rebuilt = dir.path().join("rebuilt.fidx");
@@ -255,7 +257,19 @@ fn a_captured_window_taught_with_index_add_is_retrieved_by_the_running_agent() {
     assert!(ok, "{err}");
     let added: serde_json::Value = serde_json::from_str(out.trim()).expect("JSON");
     assert_eq!(added["instance"], format!("{}-{key}", d.camera));
-    assert!(dataset.join(format!("pick_place/box_dropped/2.5hz/{}-{key}.png", d.camera)).is_file());
+    // The window goes into the dataset with its frames and its live composite, so a full build with frame vectors
+    // gives the taught entry frame vectors (frames mode retrieves it) and the composite vector it was taught with.
+    let taught = dataset.join(format!("pick_place/box_dropped/2.5hz/{}-{key}", d.camera));
+    for f in ["composite.png", "frame-00.jpg", "frame-05.jpg"] {
+        assert!(taught.join(f).is_file(), "{f} of {}", taught.display());
+    }
+    let rebuilt = dir.path().join("rebuilt.fidx");
+    build_index(&dataset, &rebuilt, &["--frame-vectors"]).expect("rebuild with frame vectors");
+    let (ok, out, err) = agent_cli(&[os("index"), os("inspect"), rebuilt.as_os_str(), os("--json")]).expect("runs");
+    assert!(ok, "{err}");
+    let report: serde_json::Value = serde_json::from_str(&out).expect("JSON");
+    assert_eq!(report["entries"], 7, "two scenarios of three and the taught window");
+    assert_eq!(report["frame_vectors"], 7 * 6, "every entry has its six frame vectors, the taught one too");
     // The same window labelled as another scenario is refused: one window, one label.
     let (ok, _, err) = agent_cli(&[
         os("index"),
@@ -269,7 +283,7 @@ fn a_captured_window_taught_with_index_add_is_retrieved_by_the_running_agent() {
     ])
     .expect("runs");
     assert!(!ok && err.contains("already taught as \"box_dropped\""), "{err}");
-    assert!(!dataset.join(format!("pick_place/normal/2.5hz/{}-{key}.png", d.camera)).exists());
+    assert!(!dataset.join(format!("pick_place/normal/2.5hz/{}-{key}", d.camera)).exists());
     agent.wait_for_log(log_events::INDEX_REPLACED, Duration::from_secs(10)).expect("the agent takes the new index");
 
     // The next box_dropped windows (every third) retrieve the taught entry, at distance ~0: the replay repeats.

@@ -22,7 +22,7 @@ use failrag_vlm::AnswerTemplate;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::{BTreeMap, HashMap};
-use std::io::{BufRead, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 pub mod report;
@@ -317,17 +317,30 @@ struct CacheLine<V> {
 }
 
 impl<V: Serialize + serde::de::DeserializeOwned + Clone> JsonlCache<V> {
-    /// Reads the file if there is one; lines that do not parse (a line cut by an interrupted run) or that `keep`
-    /// refuses are dropped, and their entries made again.
+    /// Reads the file if there is one; lines that do not parse or that `keep` refuses are dropped, and their entries
+    /// made again. A last line without its newline (cut by a killed run) is cut off the file first: appended to, it
+    /// would swallow the next entry into one line that never parses.
     pub(crate) fn open(path: PathBuf, keep: impl Fn(&V) -> bool) -> Result<Self> {
         let mut entries = HashMap::new();
-        if let Ok(file) = std::fs::File::open(&path) {
-            for line in std::io::BufReader::new(file).lines() {
-                let line = line.with_context(|| format!("reading {}", path.display()))?;
-                if let Ok(l) = serde_json::from_str::<CacheLine<V>>(&line) {
-                    if keep(&l.value) {
-                        entries.insert(l.key, l.value);
-                    }
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+            Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+        };
+        let whole = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+        if whole < bytes.len() {
+            tracing::warn!(cache = %path.display(), bytes = bytes.len() - whole,
+                "the cache's last line was cut (an interrupted run); dropping it, its entry is made again");
+            let file = std::fs::OpenOptions::new()
+                .write(true)
+                .open(&path)
+                .with_context(|| format!("opening {}", path.display()))?;
+            file.set_len(whole as u64).with_context(|| format!("cutting {}", path.display()))?;
+        }
+        for line in bytes[..whole].split(|&b| b == b'\n') {
+            if let Ok(l) = serde_json::from_slice::<CacheLine<V>>(line) {
+                if keep(&l.value) {
+                    entries.insert(l.key, l.value);
                 }
             }
         }
@@ -365,7 +378,7 @@ fn cache_key(model_sha256: &str, composition: &impl Serialize, inst: &InstanceSo
     h.update(serde_json::to_vec(composition)?);
     let files: Vec<&PathBuf> = match &inst.kind {
         InstanceKind::Frames(paths) => paths.iter().collect(),
-        InstanceKind::Composed(p) => vec![p],
+        InstanceKind::Composed(p) | InstanceKind::Captured { composite: p, .. } => vec![p],
     };
     for f in files {
         let bytes = std::fs::read(f).with_context(|| format!("reading {}", f.display()))?;
@@ -459,20 +472,18 @@ pub fn run(
         vectors.push(options.embeddings.prepare(raw));
         let mut frames = Vec::new();
         if options.modes.iter().any(|m| m.needs_frames()) {
-            if let InstanceKind::Frames(paths) = &inst.kind {
-                for p in paths {
-                    let key = frame_key(&identity.sha256, p)?;
-                    let raw = match cache.get(&key) {
-                        Some(v) => v.clone(),
-                        None => {
-                            let img = failrag_process::read_image(p)?;
-                            let v = embedder.embed_raw(&img).with_context(|| format!("embedding {}", p.display()))?;
-                            cache.store(key, v.clone())?;
-                            v
-                        }
-                    };
-                    frames.push(options.embeddings.prepare(raw));
-                }
+            for p in inst.kind.frames() {
+                let key = frame_key(&identity.sha256, p)?;
+                let raw = match cache.get(&key) {
+                    Some(v) => v.clone(),
+                    None => {
+                        let img = failrag_process::read_image(p)?;
+                        let v = embedder.embed_raw(&img).with_context(|| format!("embedding {}", p.display()))?;
+                        cache.store(key, v.clone())?;
+                        v
+                    }
+                };
+                frames.push(options.embeddings.prepare(raw));
             }
         }
         frame_vectors.push(frames);
