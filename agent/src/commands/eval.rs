@@ -94,6 +94,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         anyhow::bail!("--frames-weight {}: must be within 0..=1", args.frames_weight);
     }
     let dataset = Dataset::scan(&args.dataset)?;
+    let (dataset_sha256, dataset_files) = failrag_tools::dataset::dataset_digest(&args.dataset)?;
     let embedder = load_encoder(&args.model, args.threads, &LoadOptions::default())?;
     let options = EvalOptions {
         references: args.references,
@@ -119,6 +120,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "command": std::env::args().collect::<Vec<_>>(),
         "version": env!("CARGO_PKG_VERSION"),
         "dataset": args.dataset.display().to_string(),
+        "dataset_sha256": dataset_sha256, "dataset_files": dataset_files,
         "model": identity.name, "model_sha256": identity.sha256,
         "untrained": is_untrained,
         "seed": args.seed, "references_per_set": args.references,
@@ -128,7 +130,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "frames_per_window": result.summary.frames_per_window,
         "embedded": result.embedded, "from_cache": result.from_cache,
     });
-    std::fs::write(args.out.join("manifest.json"), serde_json::to_vec_pretty(&manifest)?)?;
+    failrag_method::files::write_file_atomically(
+        &args.out.join("manifest.json"),
+        &serde_json::to_vec_pretty(&manifest)?,
+    )
+    .with_context(|| format!("writing {}", args.out.join("manifest.json").display()))?;
     let vlm = match (&args.vlm, &args.vlm_model) {
         (Some(url), Some(model)) => {
             let timeout = Duration::try_from_secs_f64(args.vlm_timeout)

@@ -194,8 +194,33 @@ fn eval_on_the_bundled_dataset_writes_the_report() {
         serde_json::from_slice(&std::fs::read(out.join("manifest.json")).expect("manifest")).expect("json");
     assert_eq!(manifest["untrained"], true);
     assert_eq!(manifest["model_sha256"].as_str().map(str::len), Some(64));
+    let digest = manifest["dataset_sha256"].as_str().expect("the dataset's digest").to_string();
+    assert!(digest.len() == 64 && digest.bytes().all(|b| b.is_ascii_hexdigit()), "{digest}");
+    assert!(manifest["dataset_files"].as_u64().is_some_and(|n| n >= 9), "{manifest}");
     let second = run("2");
     assert!(String::from_utf8_lossy(&second.stdout).contains("0 embedded, 9 from the cache"));
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).expect("manifest")).expect("json");
+    assert_eq!(manifest["dataset_sha256"], digest.as_str(), "the same dataset, the same digest");
+    // A run killed while it appends leaves the cache's last line cut: the resumed run makes that entry again and
+    // the one after it still finds all nine (appended to the cut line, the new entry would be lost with it).
+    let cache = out.join("cache/embeddings.jsonl");
+    let bytes = std::fs::read(&cache).expect("cache");
+    let last_start = bytes[..bytes.len() - 1].iter().rposition(|&b| b == b'\n').expect("lines") + 1;
+    std::fs::write(&cache, &bytes[..last_start + (bytes.len() - last_start) / 2]).expect("cut the last line");
+    let resumed = run("2");
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    assert!(
+        String::from_utf8_lossy(&resumed.stdout).contains("1 embedded, 8 from the cache"),
+        "{}",
+        String::from_utf8_lossy(&resumed.stdout)
+    );
+    let after = run("2");
+    assert!(
+        String::from_utf8_lossy(&after.stdout).contains("0 embedded, 9 from the cache"),
+        "{}",
+        String::from_utf8_lossy(&after.stdout)
+    );
     let refused = run("5");
     assert!(!refused.status.success());
     assert!(String::from_utf8_lossy(&refused.stderr).contains("lower --references"));
