@@ -12,9 +12,12 @@
 //! - [`operator`] — the operator's loop, off the hot path: the capture store the pipeline hands windows to, teaching
 //!   a label into the index, and the review page.
 //!
+//! - [`test_hooks`] — what the system tests can ask of a `test-hooks` build; nothing in a release build.
+//!
 //! Both are built on the method (`failrag-method`: compose, embed, retrieve, config, preflight); the offline tools
 //! are `failrag-tools` and the verdict clients `failrag-outputs`. `ARCHITECTURE.md` walks one frame through them.
 
 pub mod operator;
 pub mod pipeline;
 pub mod supervisor;
+pub mod test_hooks;

@@ -78,6 +78,11 @@ pub fn prepare(config_path: &std::path::Path, cfg: &AgentConfig) -> Result<Prepa
 /// capture store's writer, and the supervision loop (systemd's READY, STATUS and watchdog; index replacement; the
 /// counters). Windows in flight are finished before it returns; a stage's fatal error is its error.
 pub fn run(config_path: &Path, cfg: &AgentConfig, stop: Arc<AtomicBool>) -> Result<()> {
+    if crate::test_hooks::TEST_HOOKS {
+        tracing::warn!(
+            "this build reads the FAILRAG_TEST_* hooks (feature test-hooks): a test build, not for production"
+        );
+    }
     let Prepared { embedder, index, ipc, vlm, plans } = prepare(config_path, cfg)?;
     let model_sha256 = embedder.identity().sha256.clone();
     tracing::info!(index = %cfg.index.display(), entries = index.len(), content_id = %index.content_id(), "index loaded");

@@ -21,7 +21,7 @@ pub(super) fn spawn_embedder(
     emb_tx: DropOldestSender<Embedded>,
 ) -> anyhow::Result<Stage> {
     let (embedder, c, cam) = (Arc::clone(&shared.embedder), Arc::clone(counters), camera.to_string());
-    let throttle = crate::pipeline::stage_clock::test_embed_delay();
+    let throttle = crate::test_hooks::test_embed_delay();
     spawn("embedder", camera, &shared.fatal, move || {
         for composed in images_rx.iter() {
             if let Some(extra) = throttle {

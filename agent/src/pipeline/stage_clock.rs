@@ -9,21 +9,6 @@ use failrag_ipc::clock;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-/// Environment variable of the test-only hook: the named stage stops for good on its second item, as a stage
-/// stuck in a driver call or a lock would (the watchdog test; never set in production).
-pub const TEST_WEDGE_ENV: &str = "FAILRAG_TEST_WEDGE_STAGE";
-
-/// Environment variable of the second test-only hook: every composite embedding takes this many milliseconds more,
-/// an encoder slower than the camera's windows (the overload test; never set in production).
-pub const TEST_EMBED_DELAY_ENV: &str = "FAILRAG_TEST_EMBED_DELAY_MS";
-
-/// The extra time per embedding the overload test asks for, if any.
-pub fn test_embed_delay() -> Option<Duration> {
-    let ms: u64 = std::env::var(TEST_EMBED_DELAY_ENV).ok()?.parse().ok()?;
-    tracing::warn!("{TEST_EMBED_DELAY_ENV}: every embedding takes {ms} ms more (test hook)");
-    Some(Duration::from_millis(ms))
-}
-
 /// One stage's clock.
 #[derive(Debug)]
 pub struct StageClock {
@@ -54,12 +39,7 @@ impl StageClock {
     fn start(&self) {
         self.busy_since_ns.store(clock::monotonic_ns().max(1), Ordering::Relaxed);
         let item = self.items.fetch_add(1, Ordering::Relaxed);
-        if item == 1 && std::env::var(TEST_WEDGE_ENV).is_ok_and(|s| s == self.name) {
-            tracing::warn!(stage = self.name, "{TEST_WEDGE_ENV}: this stage now stops for good (test hook)");
-            loop {
-                std::thread::park();
-            }
-        }
+        crate::test_hooks::on_stage_item(self.name, item);
     }
 
     fn idle(&self) {

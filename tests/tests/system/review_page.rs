@@ -36,7 +36,17 @@ fn a_window_labelled_in_the_browser_is_retrieved_as_the_new_entry_next_time() {
             .expect("deployment");
     let mut agent = d.agent().expect("agent");
     let listen = format!("127.0.0.1:{}", free_port().expect("port"));
-    let _serve = serve(&d.config, &listen, &[]);
+    // Every label waits 1.5 s (a test hook) so that the last one can be caught in flight by a stop.
+    let mut serve = Process::spawn(
+        "serve",
+        Command::new(binary("failrag-agent").expect("agent"))
+            .args(["serve", "--config"])
+            .arg(&d.config)
+            .args(["--listen", &listen])
+            .env("FAILRAG_TEST_LABEL_DELAY_MS", "1500"),
+    )
+    .expect("serve starts");
+    serve.wait_for_log(log_events::SERVING, Duration::from_secs(20)).expect("serving");
     let browser = Browser::start(&chromium, &driver).expect("browser");
     let card = format!("#cam-{}", d.camera);
 
@@ -148,6 +158,24 @@ fn a_window_labelled_in_the_browser_is_retrieved_as_the_new_entry_next_time() {
         window_page.contains("id=\"labelled\"") && window_page.contains("other box_upside_down"),
         "the label is kept"
     );
+
+    // SIGTERM while a label is in flight: the page finishes it (answered, taught, kept beside its window) before it
+    // exits, rather than being cut off between the dataset's write and the index's.
+    let fourth = key(4).expect("window 4 kept");
+    serve.drain();
+    let waits_before = serve.count_logged("a label waits (test hook)");
+    let answer = std::thread::scope(|s| {
+        let in_flight = s.spawn(|| post(&fourth, "action=right&scenario=normal"));
+        serve
+            .wait_for_logged("a label waits (test hook)", waits_before + 1, Duration::from_secs(10))
+            .expect("the label is in flight");
+        serve.terminate().expect("SIGTERM");
+        in_flight.join().expect("the label's client")
+    });
+    assert!(answer.contains("id=\"added\""), "the label in flight was finished: {answer}");
+    assert!(serve.wait(Duration::from_secs(30)).expect("serve exits").success());
+    let fourth = key(4).expect("window 4");
+    assert!(capture.join(&d.camera).join(&fourth).join("label.json").is_file(), "its label is kept");
 }
 
 /// One raw HTTP/1.1 exchange: the whole response, head and body.

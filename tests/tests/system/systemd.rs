@@ -244,3 +244,34 @@ fn a_wedged_stage_starves_the_watchdog_with_the_vlm_on() {
 fn failrag_agent_wedge_env() -> &'static str {
     "FAILRAG_TEST_WEDGE_STAGE"
 }
+
+/// A stage that panics (the test hook `FAILRAG_TEST_PANIC_STAGE`, on its second item: a bug, since input errors are
+/// handled where they occur) ends `run` by itself, non-zero and naming the camera and the stage, so that systemd's
+/// `Restart=always` starts a whole agent again rather than one that silently lacks a stage.
+#[test]
+fn a_panicking_stage_ends_run_non_zero_naming_it() {
+    for stage in ["retriever", "publisher"] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let index = build_fixture_index(dir.path()).expect("index");
+        let d = Deployment::new(dir.path(), "pan", &index, "").expect("deployment");
+        let mut cmd = Command::new(binary("failrag-agent").expect("agent"));
+        cmd.args(["run", "--config"]).arg(&d.config).env("FAILRAG_TEST_PANIC_STAGE", stage);
+        let mut agent = Process::spawn("agent", &mut cmd).expect("agent");
+        agent.wait_for_log(failrag_process::log_events::AGENT_RUNNING, Duration::from_secs(30)).expect("runs");
+        assert!(
+            agent.count_logged("test-hooks") > 0,
+            "this agent was built without the tests' hooks: run the README's test command \
+             (cargo test --workspace --features failrag-agent/test-hooks)"
+        );
+        let _bridge = d.replay_bridge().expect("bridge");
+        let status = agent.wait(Duration::from_secs(60)).expect("the agent exits by itself");
+        assert!(!status.success(), "{stage}: a panicked stage must not end run with 0: {status:?}");
+        let lines = agent.all_lines();
+        let named = format!("camera {}: the {stage} stage panicked", d.camera);
+        assert!(
+            lines.iter().any(|l| l.contains("a stage could not go on") && l.contains(&named)),
+            "{stage}: {lines:#?}"
+        );
+        assert!(lines.iter().any(|l| l.contains("revision=1")), "{stage}: the first window was published before");
+    }
+}

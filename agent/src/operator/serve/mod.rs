@@ -203,10 +203,33 @@ pub fn run(opts: ServeOptions, stop: Arc<AtomicBool>) -> Result<()> {
             tracing::warn!("no thread for a request: {e}");
         }
     }
+    // Request threads are not joined one by one, but a stop waits for them: a label cut by the process's exit could
+    // leave its dataset half-written. Event streams end with the stop; reads end by their deadline.
+    finish_requests(&slots, STOP_WAIT);
     subscribers.into_iter().for_each(|t| {
         let _ = t.join();
     });
     Ok(())
+}
+
+/// How long a stop waits for requests in flight (a label: reading the window, embedding, writing dataset and index).
+const STOP_WAIT: Duration = Duration::from_secs(30);
+
+/// Waits until no connection holds a slot, or `wait` has passed; says what it waits for, and what it gave up on.
+fn finish_requests(slots: &Slots, wait: Duration) {
+    let until = Instant::now() + wait;
+    let mut said = false;
+    while slots.held() > 0 {
+        if !said {
+            tracing::info!(requests = slots.held(), "stop requested; finishing the requests in flight");
+            said = true;
+        }
+        if Instant::now() >= until {
+            tracing::warn!(requests = slots.held(), wait_s = wait.as_secs(), "requests still in flight at exit");
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 fn text(status: u16, body: &str) -> Reply {
@@ -535,6 +558,10 @@ fn label(app: &App, request: &Request, camera: &str, key: &str) -> Routed {
         ),
         other => return Err((400, format!("unknown label {other:?}"))),
     };
+    if let Some(delay) = crate::test_hooks::label_delay() {
+        tracing::warn!(delay_ms = delay.as_millis() as u64, "a label waits (test hook)");
+        std::thread::sleep(delay);
+    }
     let outcome = teach_window(app, w.clone(), &scenario, answer_json);
     match &outcome {
         Ok(added) => {
