@@ -106,15 +106,16 @@ fn raw_vectors_and_the_frames_of_the_camera_rate_reach_the_live_pipeline() {
 }
 
 /// Retrieval frame by frame, live: an index with frame vectors, the operation configured `retrieval = "frames"`;
-/// every sampled frame is embedded as it arrives and each window names the replayed scenario exactly. Without frame
-/// vectors the same config is refused before anything starts.
+/// every sampled frame is embedded as it arrives and each window names the replayed scenario exactly. Then
+/// `retrieval = "both"`: the frames' distance mixed with the composite's, which is embedded at window close too.
+/// Without frame vectors the same config is refused before anything starts.
 #[test]
 fn frame_by_frame_retrieval_runs_live_and_is_refused_without_frame_vectors() {
     let dir = tempfile::tempdir().expect("tempdir");
     let plain = build_fixture_index(dir.path()).expect("index without frame vectors");
     let d = Deployment::new(dir.path(), "frm", &plain, "threads = 2\n").expect("deployment");
-    let config = std::fs::read_to_string(&d.config).expect("config");
-    std::fs::write(&d.config, format!("{config}[operation.pick_place]\nretrieval = \"frames\"\n")).expect("config");
+    let base = std::fs::read_to_string(&d.config).expect("config");
+    std::fs::write(&d.config, format!("{base}[operation.pick_place]\nretrieval = \"frames\"\n")).expect("config");
     let check = Command::new(binary("failrag-agent").expect("agent"))
         .args(["config", "check"])
         .arg(&d.config)
@@ -126,26 +127,43 @@ fn frame_by_frame_retrieval_runs_live_and_is_refused_without_frame_vectors() {
 
     let framed = dir.path().join("frames.fidx");
     build_fixture_index_at(&framed, &["--frame-vectors"]).expect("index with frame vectors");
-    let config = std::fs::read_to_string(&d.config).expect("config");
-    std::fs::write(&d.config, config.replace(&format!("{plain:?}"), &format!("{framed:?}"))).expect("config");
-    let mut agent = d.agent().expect("agent starts");
-    assert!(agent.seen.iter().any(|l| l.contains("retrieval=\"frames\"") || l.contains("retrieval=frames")));
-    let watch_out = dir.path().join("watch.jsonl");
-    let mut watch = d.watch(3, 60, &watch_out).expect("watch starts");
-    let mut bridge = d.replay_bridge().expect("bridge");
-    assert!(watch.wait(Duration::from_secs(70)).expect("watch exits").success());
-    let verdicts = read_verdicts(&watch_out).expect("verdicts");
-    assert_eq!(verdicts.len(), 3);
-    for (v, scenario) in verdicts.iter().zip(SCENARIOS) {
-        assert_eq!(v["retrieval"]["mode"], "frames", "{v}");
-        assert_eq!(v["references"][0]["scenario"], scenario);
-        assert!(v["references"][0]["distance"].as_f64().expect("distance") < 1e-4, "the replayed frames: {v}");
-        assert_eq!(v["latency"]["embed_ms"], 0.0, "no composite embedding at window close");
+    let base = base.replace(&format!("{plain:?}"), &format!("{framed:?}"));
+    for mode in ["frames", "both"] {
+        std::fs::write(&d.config, format!("{base}[operation.pick_place]\nretrieval = \"{mode}\"\n")).expect("config");
+        let mut agent = d.agent().expect("agent starts");
+        assert!(
+            agent
+                .seen
+                .iter()
+                .any(|l| l.contains(&format!("retrieval=\"{mode}\"")) || l.contains(&format!("retrieval={mode}"))),
+            "{mode}: the plan is logged"
+        );
+        let watch_out = dir.path().join(format!("watch-{mode}.jsonl"));
+        let mut watch = d.watch(3, 60, &watch_out).expect("watch starts");
+        let mut bridge = d.replay_bridge().expect("bridge");
+        assert!(watch.wait(Duration::from_secs(70)).expect("watch exits").success());
+        let verdicts = read_verdicts(&watch_out).expect("verdicts");
+        assert_eq!(verdicts.len(), 3);
+        for (v, scenario) in verdicts.iter().zip(SCENARIOS) {
+            assert_eq!(v["retrieval"]["mode"], mode, "{v}");
+            assert_eq!(v["references"][0]["scenario"], scenario, "{mode}: {v}");
+            // The composite's part is the live composition of the replayed frames (as close as the composite test's).
+            let limit = if mode == "frames" { 1e-4 } else { 1e-3 };
+            assert!(
+                v["references"][0]["distance"].as_f64().expect("distance") < limit,
+                "{mode}, the replayed frames: {v}"
+            );
+            let embed_ms = v["latency"]["embed_ms"].as_f64().expect("embed_ms");
+            match mode {
+                "frames" => assert_eq!(embed_ms, 0.0, "no composite embedding at window close"),
+                _ => assert!(embed_ms > 0.0, "both: the composite is embedded at window close: {v}"),
+            }
+        }
+        bridge.terminate().expect("SIGTERM bridge");
+        let _ = bridge.wait(Duration::from_secs(10));
+        agent.terminate().expect("SIGTERM agent");
+        assert!(agent.wait(Duration::from_secs(15)).expect("agent exits").success());
     }
-    bridge.terminate().expect("SIGTERM bridge");
-    let _ = bridge.wait(Duration::from_secs(10));
-    agent.terminate().expect("SIGTERM agent");
-    assert!(agent.wait(Duration::from_secs(15)).expect("agent exits").success());
 }
 
 #[test]

@@ -547,12 +547,20 @@ fn windows_faster_than_the_encoder_are_dropped_oldest_first_with_bounded_latency
     let _ = tail.next(Duration::from_secs(20)).expect("first verdict");
     let rss_start = rss_kb(agent.child.id());
     let started = Instant::now();
-    let (mut worst, mut verdicts) = (0.0f64, 0u32);
+    let (mut worst, mut verdicts, mut ids) = (0.0f64, 0u32, Vec::new());
     while started.elapsed() < Duration::from_secs(15) {
         let (_, v) = tail.next(Duration::from_secs(10)).expect("verdicts keep coming under overload");
         worst = worst.max(v["latency"]["total_ms"].as_f64().expect("latency"));
+        ids.push(v["window_id"].as_u64().expect("window id"));
         verdicts += 1;
     }
+    // Oldest first: published windows come in order, and each is the newest of those completed while the previous
+    // one was embedded. At 0.6 s a window and 1.5 s an embedding at least two complete meanwhile, so the next
+    // published id is at least 2 on; dropping the newest instead would publish the one right after (+1), which
+    // waited longest.
+    assert!(ids.windows(2).all(|w| w[0] < w[1]), "published windows in order: {ids:?}");
+    let steps: Vec<u64> = ids.windows(2).skip(2).map(|w| w[1] - w[0]).collect();
+    assert!(steps.iter().all(|&s| s >= 2), "each published window is the newest waiting one: ids {ids:?}");
     let rss_end = rss_kb(agent.child.id());
     // The counters written after the measurement, not an early line still queued.
     agent.drain();
@@ -564,7 +572,7 @@ fn windows_faster_than_the_encoder_are_dropped_oldest_first_with_bounded_latency
     };
     let (windows, published, dropped) = (field("windows"), field("verdicts"), field("dropped_windows"));
     eprintln!(
-        "overload: {verdicts} verdicts in 15 s, {windows} windows, {dropped} dropped, worst latency {worst:.0} ms, \
+        "overload: {verdicts} verdicts in 15 s (windows {ids:?}), {windows} windows, {dropped} dropped, worst latency {worst:.0} ms, \
          resident {rss_start} → {rss_end} kB"
     );
     // 1.5 s per embedding: at most ~11 in 16 s; windows come every 0.6 s, ~27 of them.
