@@ -41,10 +41,13 @@ def cpu_name():
 
 
 # What `--isa` sets for the agent (never for onnxruntime, which has no such switch): the agent's kernels and tract's
-# on their AVX2 paths, or the agent's portable int8 kernel, on a CPU that has more.
+# on their AVX2 paths; an x86-64 CPU without AVX (tract told its CPU has only SSE2, the agent's int8 matmuls on its
+# SSE2 kernel, the rest on tract's); or the agent's portable int8 kernel, on a CPU that has more.
+NO_AVX = "-avx,-avx2,-fma,-f16c,-avx512f,-avx512vnni,-avx512fp16,-avxvnni,-amx-int8,-amx-bf16"
 ISA_ENV = {
     "best": {},
     "avx2": {"FAILRAG_DENSE_ISA": "avx2", "TRACT_CPU_ISA": "-avx512f,-avx512vnni,-avx512fp16,-amx-int8,-amx-bf16"},
+    "sse2": {"FAILRAG_DENSE_ISA": "sse2", "TRACT_CPU_ISA": NO_AVX},
     "portable": {"FAILRAG_DENSE_ISA": "portable"},
 }
 AGENT_ENV = {}
@@ -98,6 +101,7 @@ def main():
     ap.add_argument("--json-out", help="also write the figures here")
     ap.add_argument("--isa", choices=sorted(ISA_ENV), default="best",
                     help="the agent's kernels (and tract's) on this path: avx2 is what most industrial PCs have; "
+                         "sse2 what one without AVX has (tract too); "
                          "portable runs the int8 matmuls on the plain-Rust kernel and the f32 ones on tract's")
     a = ap.parse_args()
     AGENT_ENV.update(ISA_ENV[a.isa])

@@ -18,13 +18,15 @@ pub enum Isa {
 /// The kernel this CPU runs: AVX-512F where present, else AVX2 with FMA, else none (tract's matmul stays).
 /// `FAILRAG_DENSE_ISA=avx2` picks the AVX2 kernel on an AVX-512 CPU, to measure what an AVX2 machine gets;
 /// `portable` leaves the f32 matmuls to tract (there is no portable f32 kernel of the agent's) and runs the int8 ones
-/// on the portable kernel of dense_i8.rs, as a CPU without AVX2 would.
+/// on the portable kernel of dense_i8.rs; `sse2` the same with the int8 ones on its SSE2 kernel, as an x86-64 CPU
+/// without AVX2 does.
 pub fn isa() -> Option<Isa> {
     static CHOSEN: std::sync::OnceLock<Option<Isa>> = std::sync::OnceLock::new();
     *CHOSEN.get_or_init(|| {
         let (avx512, avx2) = cpu_isas();
         match (requested_isa().as_deref(), avx512, avx2) {
-            (Some("portable"), _, _) => None,
+            // Either names a CPU without AVX2: no f32 kernel of the agent's runs there.
+            (Some("portable" | "sse2"), _, _) => None,
             (Some("avx2"), _, true) => Some(Isa::Avx2Fma),
             (_, true, _) => Some(Isa::Avx512),
             (_, _, true) => Some(Isa::Avx2Fma),

@@ -63,6 +63,8 @@ pub enum IsaI8 {
     AvxVnni,
     /// `vpmaddwd` on ymm: 3 × 32 tiles in 12 registers.
     Avx2,
+    /// SSE2's `pmaddwd` on xmm, 4 rows × 8 columns (x86-64 without AVX2: SSE2 is in every x86-64 CPU).
+    Sse2,
     /// Plain Rust, for any CPU (what the others are tested against).
     Portable,
 }
@@ -75,11 +77,14 @@ impl IsaI8 {
     }
 }
 
-/// The int8 kernel this CPU runs: AVX-512 VNNI, AVX-512BW, AVX-VNNI, AVX2, in that order of preference, else none
-/// (tract's `MatMulInteger` stays: on other architectures tract has integer kernels of its own).
-/// `FAILRAG_DENSE_ISA=avx2` or `=portable` picks that kernel. A VNNI kernel is taken only once it has computed a
-/// test product exactly as the portable kernel does on this CPU ([`agrees_with_portable`]): the VNNI kernels were
-/// written on machines without VNNI (first run on an AMD Zen 5 EPYC), so every CPU checks them before trusting them.
+/// The int8 kernel this CPU runs: AVX-512 VNNI, AVX-512BW, AVX-VNNI, AVX2, then SSE2 on any other x86-64 CPU, in
+/// that order of preference; elsewhere none (tract's `MatMulInteger` stays: on aarch64 tract has NEON integer
+/// kernels of its own, and the portable kernel is slower than tract's plain loop). On x86-64 without AVX2 the SSE2
+/// kernel is 2.4× faster than tract's int8 loop (and faster than the f32 file on tract), measured in BENCHMARKS.md.
+/// `FAILRAG_DENSE_ISA=avx2`, `=sse2` or `=portable` picks that kernel. A VNNI kernel is taken only once it has
+/// computed a test product exactly as the portable kernel does on this CPU ([`agrees_with_portable`]): the VNNI
+/// kernels were written on machines without VNNI (first run on an AMD Zen 5 EPYC), so every CPU checks them before
+/// trusting them.
 pub fn isa() -> Option<IsaI8> {
     static CHOSEN: std::sync::OnceLock<Option<IsaI8>> = std::sync::OnceLock::new();
     *CHOSEN.get_or_init(|| {
@@ -96,12 +101,20 @@ pub fn isa() -> Option<IsaI8> {
                     agrees
                 })
         };
-        match crate::kernels::cpu::requested_isa().as_deref() {
-            Some("portable") => Some(IsaI8::Portable),
-            Some("avx2") if runs_here(IsaI8::Avx2) => Some(IsaI8::Avx2),
-            _ => [IsaI8::Avx512Vnni, IsaI8::Avx512Bw, IsaI8::AvxVnni, IsaI8::Avx2].into_iter().find(|i| usable(*i)),
-        }
+        choose(crate::kernels::cpu::requested_isa().as_deref(), usable)
     })
+}
+
+/// The kernel [`isa`] takes, given what `FAILRAG_DENSE_ISA` asks for and which kernels are usable here.
+fn choose(requested: Option<&str>, usable: impl Fn(IsaI8) -> bool) -> Option<IsaI8> {
+    match requested {
+        Some("portable") => Some(IsaI8::Portable),
+        Some("avx2") if usable(IsaI8::Avx2) => Some(IsaI8::Avx2),
+        Some("sse2") if usable(IsaI8::Sse2) => Some(IsaI8::Sse2),
+        _ => [IsaI8::Avx512Vnni, IsaI8::Avx512Bw, IsaI8::AvxVnni, IsaI8::Avx2, IsaI8::Sse2]
+            .into_iter()
+            .find(|i| usable(*i)),
+    }
 }
 
 /// Whether `isa` computes a product of every int8 weight value (−128 and ±127 included), over k with a tail and
@@ -154,6 +167,7 @@ fn runs_here(isa: IsaI8) -> bool {
         IsaI8::Avx512Bw => cpu.avx512bw,
         IsaI8::AvxVnni => cpu.avxvnni,
         IsaI8::Avx2 => cpu.avx2,
+        IsaI8::Sse2 => cfg!(target_arch = "x86_64"),
         IsaI8::Portable => true,
     }
 }
@@ -308,7 +322,10 @@ pub(crate) fn matmul_on(
     ensure!(w.scales.len() == w.n && w.bias.as_ref().is_none_or(|b| b.len() == w.n), "int8 matmul: {} scales", w.n);
     ensure!(runs_here(isa), "this CPU has no {isa:?}");
     ensure!(
-        w.layout == Layout::Pairs || w.exact_on_maddubs || isa.has_vnni() || isa == IsaI8::Portable,
+        w.layout == Layout::Pairs
+            || w.exact_on_maddubs
+            || isa.has_vnni()
+            || matches!(isa, IsaI8::Portable | IsaI8::Sse2),
         "int8 matmul: a weight packed for VNNI (pairs that would saturate vpmaddubsw) on the {isa:?} kernel"
     );
     if rows == 0 || w.n == 0 {
@@ -345,7 +362,8 @@ fn multiply(
     // Outside the portable kernel (the only one off x86-64) the steps around the kernel are compiled for AVX2: the
     // SIMD kernels run only where `runs_here` found their instruction set, and each of those CPUs has AVX2 (AVX-512BW
     // implies it, AVX-VNNI is checked with it); 8 lanes where the baseline build has SSE2's 4. They were a fifth of the int8 pass on one thread.
-    let portable = isa == IsaI8::Portable;
+    // (SSE2's kernel reads the rows as the portable one does, and runs on CPUs without AVX2.)
+    let portable = matches!(isa, IsaI8::Portable | IsaI8::Sse2);
     // SAFETY: AVX2 is on this CPU when the kernel is not the portable one (above).
     #[cfg(target_arch = "x86_64")]
     let s_x = if portable { symmetric_scale_inline(x, eps) } else { unsafe { x86::scale(x, eps) } };
@@ -407,6 +425,8 @@ fn multiply(
             #[cfg(target_arch = "x86_64")]
             match (isa, w.layout) {
                 (IsaI8::Portable, _) => panel_portable(q, rows, w, j, &mut tile),
+                // SAFETY: SSE2 is part of x86-64 itself: every CPU this build runs on has it.
+                (IsaI8::Sse2, _) => unsafe { x86::panel_sse2(q, rows, w, j, &mut tile) },
                 // SAFETY: as above.
                 (IsaI8::Avx512Bw | IsaI8::Avx512Vnni, Layout::Pairs) => unsafe {
                     x86::panel_avx512(packed, rows, w, j, &mut tile)
@@ -543,24 +563,115 @@ unsafe fn pack_row(values: &[i8], first: usize, steps: usize, r: usize, rows: us
     }
 }
 
-/// Panel `j`'s i32 products for all rows, in plain Rust from the unpacked int8 activations (either layout).
+/// Panel `j`'s i32 products for all rows, in plain Rust from the unpacked int8 activations (either layout): the
+/// reference every other kernel is tested against, and the kernel of CPUs that have none of theirs.
 fn panel_portable(q: &[i8], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
-    let group = w.layout.group();
     let panel = &w.panels[j * w.panel_len()..(j + 1) * w.panel_len()];
     for (r, acc) in tile.chunks_exact_mut(NR).take(rows).enumerate() {
-        acc.fill(0);
         let row = &q[r * w.k..(r + 1) * w.k];
-        for (x, step) in row.chunks(group).zip(panel.chunks_exact(NR * group)) {
-            for (a, wc) in acc.iter_mut().zip(step.chunks_exact(group)) {
-                *a += x.iter().zip(wc).map(|(&x, &w)| x as i32 * w as i32).sum::<i32>();
+        let acc: &mut [i32; NR] = acc.try_into().expect("a tile row is NR values");
+        match w.layout {
+            Layout::Pairs => portable_row::<2>(row, panel, acc),
+            Layout::Quads => portable_row::<4>(row, panel, acc),
+        }
+    }
+}
+
+/// One row of a panel's tile, `G` k values per step, on fixed-size steps and a column loop of constant length
+/// (which the compiler unrolls; twice the speed of the same sums over iterators of slices). A row shorter than the
+/// panel's steps (k padded to a whole step) reads zeros there.
+fn portable_row<const G: usize>(row: &[i8], panel: &[i8], acc: &mut [i32; NR]) {
+    acc.fill(0);
+    for (x, step) in row.chunks(G).zip(panel.chunks_exact(NR * G)) {
+        let mut xs = [0i32; G];
+        for (d, s) in xs.iter_mut().zip(x) {
+            *d = *s as i32;
+        }
+        for (c, a) in acc.iter_mut().enumerate() {
+            let w = &step[c * G..c * G + G];
+            let mut sum = 0i32;
+            for g in 0..G {
+                sum += xs[g] * w[g] as i32;
             }
+            *a += sum;
         }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{PackedI8, MR, NR, STEP_BLOCK_BYTES};
+    use super::{Layout, PackedI8, MR, NR, STEP_BLOCK_BYTES};
+
+    /// The SSE2 kernel's tile of panel `j` (as [`super::panel_portable`], from the rows `q` as they are): blocks of
+    /// 4 rows × 8 columns; the weights sign-extended to i16 once per step and used by the four rows, each row's step
+    /// broadcast, `pmaddwd` for the products summed in pairs. A quads step is two pairs: its two halves' sums are
+    /// kept apart in the accumulators and added at the end (addition does not mind when). SSE2 is in every x86-64
+    /// CPU, so this needs no detection; it is the int8 kernel of the x86-64 CPUs without AVX2.
+    #[target_feature(enable = "sse2")]
+    pub(super) fn panel_sse2(q: &[i8], rows: usize, w: &PackedI8, j: usize, tile: &mut [i32]) {
+        use std::arch::x86_64::*;
+        const ROWS: usize = 4;
+        let g = w.layout.group();
+        let panel = &w.panels[j * w.panel_len()..(j + 1) * w.panel_len()];
+        let steps = w.steps;
+        // Columns per block: 8 for pairs (16 weight bytes a step), 4 for quads (16 bytes too).
+        let cols = 16 / g;
+        // Each row's steps as broadcastable i32 (pairs: two i16) or i64 (quads: four i16), zero past k.
+        let mut xs = vec![0i64; ROWS * steps];
+        for r0 in (0..rows).step_by(ROWS) {
+            let n = (rows - r0).min(ROWS);
+            xs.fill(0);
+            for i in 0..n {
+                let row = &q[(r0 + i) * w.k..(r0 + i + 1) * w.k];
+                for (s, x) in row.chunks(g).enumerate() {
+                    let mut v = 0u64;
+                    for (l, &b) in x.iter().enumerate() {
+                        v |= (b as i16 as u16 as u64) << (16 * l);
+                    }
+                    xs[i * steps + s] = v as i64;
+                }
+            }
+            for c0 in (0..NR).step_by(cols) {
+                // Two accumulators a row: the block's columns' sums (pairs), or its halves' (quads).
+                let mut acc = [[_mm_setzero_si128(); 2]; ROWS];
+                for s in 0..steps {
+                    let at = s * NR * g + c0 * g;
+                    // SAFETY: 16 bytes of the panel from `at`: a block of `cols` columns × g of one step, inside
+                    // the panel (NR is a multiple of `cols`); an unaligned load.
+                    let wb = unsafe { _mm_loadu_si128(panel[at..at + 16].as_ptr().cast()) };
+                    // Sign-extended to i16: each byte in the high half of its lane, shifted down arithmetically.
+                    let lo = _mm_srai_epi16(_mm_unpacklo_epi8(wb, wb), 8);
+                    let hi = _mm_srai_epi16(_mm_unpackhi_epi8(wb, wb), 8);
+                    for (i, a) in acc.iter_mut().enumerate().take(n) {
+                        let x = xs[i * steps + s];
+                        let xv = match w.layout {
+                            Layout::Pairs => _mm_set1_epi32(x as i32),
+                            Layout::Quads => _mm_set1_epi64x(x),
+                        };
+                        a[0] = _mm_add_epi32(a[0], _mm_madd_epi16(xv, lo));
+                        a[1] = _mm_add_epi32(a[1], _mm_madd_epi16(xv, hi));
+                    }
+                }
+                for (i, a) in acc.iter().enumerate().take(n) {
+                    let mut sums = [0i32; 8];
+                    // SAFETY: 8 i32 of `sums`, unaligned stores.
+                    unsafe {
+                        _mm_storeu_si128(sums.as_mut_ptr().cast(), a[0]);
+                        _mm_storeu_si128(sums.as_mut_ptr().add(4).cast(), a[1]);
+                    }
+                    let out = &mut tile[(r0 + i) * NR + c0..(r0 + i) * NR + c0 + cols];
+                    match w.layout {
+                        Layout::Pairs => out.copy_from_slice(&sums),
+                        Layout::Quads => {
+                            for (c, o) in out.iter_mut().enumerate() {
+                                *o = sums[2 * c] + sums[2 * c + 1];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 
     /// [`crate::kernels::int8::symmetric_scale_inline`] compiled for AVX2.
     ///
@@ -1218,8 +1329,23 @@ mod tests {
         out
     }
 
+    /// Without AVX2 an x86-64 CPU gets the SSE2 kernel, not tract's int8 loop; elsewhere (no kernel usable) none,
+    /// and tract's own stays; a request names its kernel where it runs.
+    #[test]
+    fn a_cpu_without_avx2_gets_the_sse2_kernel_and_one_without_any_gets_tracts() {
+        let only = |have: &'static [IsaI8]| move |i: IsaI8| have.contains(&i);
+        assert_eq!(choose(None, only(&[IsaI8::Sse2, IsaI8::Portable])), Some(IsaI8::Sse2));
+        assert_eq!(choose(None, only(&[IsaI8::Portable])), None, "aarch64: tract's NEON kernels");
+        assert_eq!(choose(None, only(&[IsaI8::Avx2, IsaI8::Sse2, IsaI8::Portable])), Some(IsaI8::Avx2));
+        let all = only(&[IsaI8::Avx512Vnni, IsaI8::Avx512Bw, IsaI8::Avx2, IsaI8::Sse2, IsaI8::Portable]);
+        assert_eq!(choose(None, all), Some(IsaI8::Avx512Vnni));
+        assert_eq!(choose(Some("sse2"), all), Some(IsaI8::Sse2));
+        assert_eq!(choose(Some("portable"), only(&[])), Some(IsaI8::Portable));
+        assert_eq!(choose(Some("sse2"), only(&[IsaI8::Portable])), None, "not an x86-64 CPU");
+    }
+
     fn isas_here() -> Vec<IsaI8> {
-        [IsaI8::Avx512Vnni, IsaI8::Avx512Bw, IsaI8::AvxVnni, IsaI8::Avx2, IsaI8::Portable]
+        [IsaI8::Avx512Vnni, IsaI8::Avx512Bw, IsaI8::AvxVnni, IsaI8::Avx2, IsaI8::Sse2, IsaI8::Portable]
             .into_iter()
             .filter(|i| runs_here(*i))
             .collect()
@@ -1254,7 +1380,7 @@ mod tests {
                         packed.exact_on_maddubs
                             || packed.layout == Layout::Pairs
                             || i.has_vnni()
-                            || *i == IsaI8::Portable
+                            || matches!(*i, IsaI8::Portable | IsaI8::Sse2)
                     };
                     for (isa, threads) in isas_here().into_iter().filter(runs).flat_map(|i| [(i, 1), (i, 3)]) {
                         let mut got = vec![f32::NAN; rows * n];
@@ -1410,7 +1536,7 @@ mod tests {
         let mut out = [0.0f32];
         for isa in isas_here() {
             let r = matmul_on(isa, &[1.0; 4], 1, 1e-12, &packed, &mut out, 1, Activation::None);
-            assert_eq!(r.is_ok(), isa.has_vnni() || isa == IsaI8::Portable, "{isa:?}: {r:?}");
+            assert_eq!(r.is_ok(), isa.has_vnni() || matches!(isa, IsaI8::Portable | IsaI8::Sse2), "{isa:?}: {r:?}");
         }
     }
 

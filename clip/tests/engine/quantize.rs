@@ -50,7 +50,8 @@ fn seven_bit_weights_take_the_unsigned_kernel() {
         let kernel = m7.info().rewrites.agent_int8_kernel.expect("the int8 kernel is named");
         let named = serde_json::to_value(kernel).expect("serializes");
         assert!(
-            ["avx512-vnni", "avx512-bw", "avx-vnni", "avx2", "portable"].contains(&named.as_str().unwrap_or("")),
+            ["avx512-vnni", "avx512-bw", "avx-vnni", "avx2", "sse2", "portable"]
+                .contains(&named.as_str().unwrap_or("")),
             "{named}"
         );
     }
