@@ -189,11 +189,29 @@ fn eval_on_the_bundled_dataset_writes_the_report() {
         assert!(out.join(f).is_file(), "{f}");
     }
     let figures = std::fs::read_dir(out.join("figures")).expect("figures").count();
-    assert_eq!(figures, 3, "accuracy vs rate, one heatmap, distance vs accuracy");
+    assert_eq!(figures, 4, "accuracy vs rate, one heatmap, the alarm's ROC, distance vs accuracy");
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("manifest.json")).expect("manifest")).expect("json");
     assert_eq!(manifest["untrained"], true);
     assert_eq!(manifest["model_sha256"].as_str().map(str::len), Some(64));
+    // The alarm as a plant counts it: of the 3 held-out windows 2 are failures (box dropped, box upside down) and 1
+    // normal; per operation and over all, for each k; false alarms per hour at 2.5 Hz and 6 frames a window (1500
+    // windows an hour).
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).expect("summary")).expect("json");
+    let alarms = summary["alarms"].as_array().expect("alarm figures");
+    assert_eq!(alarms.len(), 3 * 2 * 2, "three metrics, k = 1 and 3, pick_place and all");
+    for a in alarms {
+        assert_eq!((a["failures"].as_u64(), a["normal_windows"].as_u64()), (Some(2), Some(1)), "{a}");
+        assert_eq!(a["recall"]["n"], 2);
+        let rate = a["false_alarm_rate"]["accuracy"].as_f64().expect("rate");
+        let per_hour = a["false_alarms_per_hour"]["per_hour"].as_f64().expect("per hour");
+        assert!((per_hour - rate * 1500.0).abs() < 1e-6, "{a}");
+        let curve = a["curve"].as_array().expect("curve");
+        assert!(curve.len() >= 2 && curve[0]["recall"] == 0.0 && curve[curve.len() - 1]["recall"] == 1.0, "{a}");
+    }
+    let csv = std::fs::read_to_string(out.join("results.csv")).expect("results.csv");
+    assert!(csv.lines().next().is_some_and(|h| h.contains(",alarm_score,")), "the score is a column");
     let digest = manifest["dataset_sha256"].as_str().expect("the dataset's digest").to_string();
     assert!(digest.len() == 64 && digest.bytes().all(|b| b.is_ascii_hexdigit()), "{digest}");
     assert!(manifest["dataset_files"].as_u64().is_some_and(|n| n >= 9), "{manifest}");

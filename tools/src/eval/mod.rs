@@ -25,6 +25,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+pub mod alarms;
 pub mod report;
 pub mod vlm;
 
@@ -196,6 +197,10 @@ pub struct InstanceResult {
     pub top1_scenario: String,
     pub top1_distance: f32,
     pub vote_scenario: String,
+    /// How much nearer the window is to an anomalous reference than to a normal one (`d_normal − d_anomalous`, over
+    /// every reference of its operation and rate; not a number when either kind is missing): the alarm curves'
+    /// score ([`alarms`]).
+    pub alarm_score: f32,
     /// Per failure object: (true status, predicted status, true sub-failure, predicted sub-failure).
     pub objects: BTreeMap<String, (Status, Status, String, String)>,
 }
@@ -276,6 +281,8 @@ pub struct Summary {
     pub skipped: Vec<SkippedSet>,
     pub operations: Vec<OperationSummary>,
     pub macro_averages: Vec<MacroSummary>,
+    /// The anomaly alarm as a detector, per operation and over all ([`alarms`]).
+    pub alarms: Vec<alarms::AlarmSummary>,
 }
 
 /// One window of the evaluation.
@@ -508,6 +515,16 @@ pub fn run(
 
     let templates = templates(dataset)?;
     let k_max = options.ks.iter().copied().max().unwrap_or(1);
+    // Whether each reference's overall status is anomalous, for the alarm score.
+    let anomalous_entry: Vec<bool> = index
+        .records()
+        .iter()
+        .map(|rec| {
+            let template = templates.get(rec.operation.as_str()).context("reference of an unknown operation")?;
+            let truth = template.parse_ground_truth(&rec.ground_truth_json)?;
+            Ok(failrag_vlm::overall_status(&truth) == Status::Anomalous)
+        })
+        .collect::<Result<_>>()?;
     let mut results = Vec::new();
     if options.modes.is_empty() {
         bail!("no retrieval mode to evaluate");
@@ -532,8 +549,25 @@ pub fn run(
                     mode.name()
                 );
             }
-            let all =
-                retrieve_window(&index, &query, mode, options.frames_weight, &r.operation, r.rate_hz, k_max, metric);
+            // Every reference of the operation and rate, nearest first: the first k_max vote, all give the score.
+            let every = retrieve_window(
+                &index,
+                &query,
+                mode,
+                options.frames_weight,
+                &r.operation,
+                r.rate_hz,
+                index.len(),
+                metric,
+            );
+            let nearest = |anomalous: bool| {
+                every.iter().find(|h| anomalous_entry.get(h.entry as usize) == Some(&anomalous)).map(|h| h.distance)
+            };
+            let alarm_score = match (nearest(false), nearest(true)) {
+                (Some(normal), Some(anomalous)) => normal - anomalous,
+                _ => f32::NAN,
+            };
+            let all = &every[..k_max.min(every.len())];
             for &k in &options.ks {
                 let refs = &all[..k.min(all.len())];
                 let (objects, ballot) = vote(&index, refs, options.unknown_margin)?;
@@ -559,6 +593,7 @@ pub fn run(
                     top1_scenario: top1.map(|t| t.scenario.clone()).unwrap_or_default(),
                     top1_distance: top1.map(|t| t.distance).unwrap_or(f32::NAN),
                     vote_scenario: ballot.map(|b| b.winner).unwrap_or_default(),
+                    alarm_score,
                     objects,
                 });
             }
@@ -694,6 +729,7 @@ fn summarise(
         references,
         skipped: split.skipped.clone(),
         recommended_modes,
+        alarms: alarms::summarise(results),
         operations,
         macro_averages,
     }
@@ -710,7 +746,7 @@ fn csv_field(s: &str) -> String {
 
 fn write_csv(path: &Path, results: &[InstanceResult]) -> Result<()> {
     let mut out = String::from(
-        "operation,rate_hz,frames_per_window,scenario,instance,mode,metric,k,top1_scenario,top1_distance,vote_scenario,object,true_status,predicted_status,true_sub_failure,predicted_sub_failure\n",
+        "operation,rate_hz,frames_per_window,scenario,instance,mode,metric,k,top1_scenario,top1_distance,vote_scenario,alarm_score,object,true_status,predicted_status,true_sub_failure,predicted_sub_failure\n",
     );
     for r in results {
         for (name, (want, got, want_sub, got_sub)) in &r.objects {
@@ -726,6 +762,7 @@ fn write_csv(path: &Path, results: &[InstanceResult]) -> Result<()> {
                 r.top1_scenario.clone(),
                 r.top1_distance.to_string(),
                 r.vote_scenario.clone(),
+                r.alarm_score.to_string(),
                 name.clone(),
                 want.name().to_string(),
                 got.name().to_string(),

@@ -1,9 +1,11 @@
 //! The figures and the report of `failrag-agent eval`, after the paper's: accuracy against sampling rate per metric
 //! (its Fig. 4), the cosine distances of each operation × rate over references and held-out instances on one shared
-//! colour scale (Fig. 6), and mean distance against accuracy with a least-squares line (Fig. 7); and `report.html`,
+//! colour scale (Fig. 6), and mean distance against accuracy with a least-squares line (Fig. 7); the anomaly alarm's
+//! ROC per operation with the vote's operating point marked; and `report.html`,
 //! one self-contained page (the PNGs inlined) with the tables.
 
 use crate::analysis::{cosine_matrix, draw_heatmap_scaled, plot_err, register_font, render_png, Separability};
+use crate::eval::alarms::AlarmSummary;
 use crate::eval::{Accuracy, EvalRun, Scores};
 use anyhow::{Context, Result};
 use base64::Engine;
@@ -195,6 +197,57 @@ fn draw_distance_vs_accuracy(points: &[SetPoint], title: &str, out: &Path) -> Re
     Ok(fit)
 }
 
+/// The alarm's ROC: per operation (and over all), recall of failures against the false-alarm rate on normal windows
+/// as the score's threshold moves; a filled dot marks where the agent's vote stands.
+fn draw_alarm_roc(curves: &[&AlarmSummary], title: &str, out: &Path) -> Result<()> {
+    use plotters::prelude::*;
+    let (w, h) = (900u32, 600u32);
+    let text = register_font();
+    render_png(w, h, out, |root| {
+        let mut builder = ChartBuilder::on(root);
+        builder.margin(20);
+        if text {
+            builder.caption(title, ("sans-serif", 14)).x_label_area_size(40).y_label_area_size(50);
+        }
+        let mut chart = builder.build_cartesian_2d(0f64..1.0f64, 0f64..1.02f64).map_err(plot_err)?;
+        if text {
+            chart
+                .configure_mesh()
+                .x_desc("false-alarm rate (normal windows alarmed)")
+                .y_desc("recall (failures alarmed)")
+                .draw()
+                .map_err(plot_err)?;
+        }
+        chart
+            .draw_series(std::iter::once(PathElement::new(vec![(0.0, 0.0), (1.0, 1.0)], BLACK.mix(0.3))))
+            .map_err(plot_err)?;
+        for (i, a) in curves.iter().enumerate() {
+            let colour = Palette99::pick(i).to_rgba();
+            let line: Vec<(f64, f64)> = a.figures.curve.iter().map(|p| (p.false_alarm_rate, p.recall)).collect();
+            let auc = if a.figures.auc.is_finite() { format!(", AUC {:.2}", a.figures.auc) } else { String::new() };
+            let series =
+                chart.draw_series(std::iter::once(PathElement::new(line, colour.stroke_width(2)))).map_err(plot_err)?;
+            if text {
+                series
+                    .label(format!("{}{auc}", a.operation))
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+            }
+            let vote = (a.figures.false_alarm_rate.accuracy, a.figures.recall.accuracy);
+            chart.draw_series(std::iter::once(Circle::new(vote, 6, colour.filled()))).map_err(plot_err)?;
+        }
+        if text {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(plot_err)?;
+        }
+        Ok(())
+    })
+}
+
 /// Fig. 5: per operation and failure object, status accuracy of plain VLM and VLM-RAG side by side, with intervals.
 fn draw_vlm_comparison(v: &crate::eval::vlm::VlmSummary, title: &str, out: &Path) -> Result<()> {
     use plotters::prelude::*;
@@ -342,6 +395,20 @@ pub fn write(
             })
         })
         .collect();
+    // The alarm's ROC per operation, at the first mode, cosine and the smallest k, with the vote's operating point.
+    let first_mode = run.summary.operations.first().map(|o| o.mode.clone()).unwrap_or_else(|| "composite".into());
+    let curves: Vec<&AlarmSummary> = run
+        .summary
+        .alarms
+        .iter()
+        .filter(|a| a.mode == first_mode && a.metric == Metric::Cosine.name() && a.k == k_min)
+        .collect();
+    if !curves.is_empty() {
+        let path = dir.join("alarm-roc.png");
+        let title = format!("Anomaly alarm, {first_mode} cosine k={k_min}: recall vs false alarms, {model_label}");
+        draw_alarm_roc(&curves, &title, &path)?;
+        figures.push(path);
+    }
     let fit_path = dir.join("distance-vs-accuracy.png");
     let fit = draw_distance_vs_accuracy(&points, &format!("Mean distance vs accuracy, {model_label}"), &fit_path)?;
     figures.push(fit_path);
@@ -491,6 +558,38 @@ fn render_html(
             }
             let _ = write!(h, "</table>");
         }
+    }
+    if !s.alarms.is_empty() {
+        let _ = write!(
+            h,
+            "<h2>The anomaly alarm</h2><p>The verdict's overall status as a detector of failed operations: a window \
+             alarms when it is not <code>normal</code> (anomalous or unknown), and is a failure when its ground truth \
+             is anomalous. False alarms per hour: the false-alarm rate times the windows an hour at the operation's \
+             rates (a window every N / rate seconds). AUC: area under recall against false-alarm rate as the score \
+             <code>d_normal − d_anomalous</code> (nearest normal minus nearest anomalous reference) moves past a \
+             threshold; the figure marks the vote's own point.</p><table><tr><th>operation</th><th>mode, metric, k</th>\
+             <th>failures caught (recall)</th><th>false-alarm rate</th><th>false alarms per hour</th><th>precision</th>\
+             <th>AUC</th></tr>"
+        );
+        for a in &s.alarms {
+            let f = &a.figures;
+            let _ = write!(
+                h,
+                "<tr><td>{}</td><td>{} {} k={}</td><td>{}</td><td>{}</td><td>{:.1} [{:.1}, {:.1}]</td><td>{}</td><td>{}</td></tr>",
+                esc(&a.operation),
+                esc(&a.mode),
+                esc(&a.metric),
+                a.k,
+                pct(&f.recall),
+                pct(&f.false_alarm_rate),
+                f.false_alarms_per_hour.per_hour,
+                f.false_alarms_per_hour.ci95_low,
+                f.false_alarms_per_hour.ci95_high,
+                pct(&f.precision),
+                if f.auc.is_finite() { format!("{:.3}", f.auc) } else { "–".into() }
+            );
+        }
+        let _ = write!(h, "</table>");
     }
     let _ = write!(h, "<h2>Mean distance and accuracy</h2><table><tr><th>operation</th><th>rate</th><th>mean cosine distance</th><th>top-1 (cosine)</th></tr>");
     for p in points {
