@@ -144,7 +144,7 @@ impl CaptureSink {
     }
 
     /// Queues an event; never blocks (the oldest queued event is dropped when the writer is behind, and a window
-    /// whose images would pass [`MAX_QUEUED_BYTES`] is not queued).
+    /// whose images would pass `MAX_QUEUED_BYTES` is not queued).
     pub fn send(&self, event: CaptureEvent) {
         let bytes = match &event {
             CaptureEvent::Window(w) => {
@@ -765,6 +765,62 @@ mod tests {
         }
         assert_eq!(sink.queued_bytes(), 0, "the windows dropped from the queue are no longer counted");
         drop(rx);
+    }
+
+    /// Takes CAP_DAC_OVERRIDE and CAP_DAC_READ_SEARCH out of this thread's effective capabilities (Linux keeps them
+    /// per thread), so that a test running as root meets file permissions on this thread as the service account
+    /// would. Whether it could.
+    fn meet_file_permissions_on_this_thread() -> bool {
+        #[repr(C)]
+        struct Header {
+            version: u32,
+            pid: i32,
+        }
+        #[repr(C)]
+        #[derive(Clone, Copy, Default)]
+        struct Data {
+            effective: u32,
+            permitted: u32,
+            inheritable: u32,
+        }
+        const VERSION_3: u32 = 0x2008_0522;
+        const DAC: u32 = (1 << 1) | (1 << 2);
+        let mut header = Header { version: VERSION_3, pid: 0 };
+        let mut data = [Data::default(); 2];
+        // SAFETY: capget/capset with a version-3 header and the two data words that version reads and writes;
+        // pid 0 is the calling thread.
+        unsafe {
+            if libc::syscall(libc::SYS_capget, &mut header, data.as_mut_ptr()) != 0 {
+                return false;
+            }
+            data[0].effective &= !DAC;
+            libc::syscall(libc::SYS_capset, &mut header, data.as_ptr()) == 0
+        }
+    }
+
+    /// A camera folder the agent cannot read (another owner, mode 000) costs its windows' accounting, not the start:
+    /// the store opens with the other camera's windows, and leaves that folder as it is.
+    #[test]
+    fn a_camera_folder_that_cannot_be_read_is_skipped() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().expect("tempdir");
+        for cam in ["readable", "locked"] {
+            std::fs::create_dir_all(dir.path().join(cam).join("0000000000001-1")).expect("mkdir");
+            std::fs::write(dir.path().join(cam).join("0000000000001-1/verdict-1.json"), b"{}").expect("write");
+        }
+        let locked = dir.path().join("locked");
+        std::fs::set_permissions(&locked, std::fs::Permissions::from_mode(0o000)).expect("chmod");
+        let store = dir.path().to_path_buf();
+        let opened = std::thread::spawn(move || {
+            assert!(meet_file_permissions_on_this_thread(), "capset on the test's own thread");
+            assert!(std::fs::read_dir(store.join("locked")).is_err(), "the folder is unreadable on this thread");
+            Store::open(&store, 10_000_000, 100).map(|s| s.entries.iter().map(|e| e.camera.clone()).collect::<Vec<_>>())
+        })
+        .join()
+        .expect("thread");
+        std::fs::set_permissions(&locked, std::fs::Permissions::from_mode(0o755)).expect("chmod back");
+        assert_eq!(opened.expect("the store opens"), ["readable"]);
+        assert!(locked.join("0000000000001-1/verdict-1.json").is_file(), "the unreadable camera's window is left");
     }
 
     /// The review page writes `label.json` into a window while the writer evicts it: the window leaves the store's

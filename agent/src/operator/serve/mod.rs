@@ -508,9 +508,15 @@ fn stream_events(app: &App, mut out: TcpStream) {
     if http::write_event_stream_head(&mut out).is_err() {
         return;
     }
+    pump_events(&mut out, &stream.events, &app.stop);
+}
+
+/// Writes each event of `events` to `out` until the stop, the hub's end, or a write fails — a client that stopped
+/// reading fails one within the connection's write timeout (`http::prepare`), and its stream slot goes back.
+fn pump_events(out: &mut TcpStream, events: &crossbeam_channel::Receiver<String>, stop: &AtomicBool) {
     let mut last = Instant::now();
-    while !app.stop.load(Ordering::Relaxed) {
-        let msg = match stream.events.recv_timeout(Duration::from_millis(500)) {
+    while !stop.load(Ordering::Relaxed) {
+        let msg = match events.recv_timeout(Duration::from_millis(500)) {
             Ok(data) => format!("event: verdict\ndata: {data}\n\n"),
             Err(crossbeam_channel::RecvTimeoutError::Timeout) if last.elapsed() >= Duration::from_secs(15) => {
                 ": keep-alive\n\n".to_string()
@@ -612,6 +618,36 @@ fn teach_window(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A page whose event stream stalls (its browser tab frozen, a proxy that stopped reading): the stream's writes
+    /// fail within the connection's write timeout once the socket's buffers are full, and the pump returns (the
+    /// stream's slot with it) while events keep coming — not when the client finally goes.
+    #[test]
+    fn a_stalled_event_stream_ends_by_the_write_timeout() {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+        let client = TcpStream::connect(listener.local_addr().expect("addr")).expect("connect");
+        let (mut out, _) = listener.accept().expect("accept");
+        http::prepare(&out, Duration::from_millis(300)).expect("prepare");
+        let (tx, rx) = crossbeam_channel::unbounded::<String>();
+        let stop = Arc::new(AtomicBool::new(false));
+        let feeder = {
+            let stop = Arc::clone(&stop);
+            std::thread::spawn(move || {
+                let verdict = "x".repeat(64 * 1024);
+                while !stop.load(Ordering::Relaxed) && tx.send(verdict.clone()).is_ok() {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            })
+        };
+        let started = Instant::now();
+        pump_events(&mut out, &rx, &AtomicBool::new(false));
+        let took = started.elapsed();
+        stop.store(true, Ordering::Relaxed);
+        drop(rx);
+        feeder.join().expect("feeder");
+        assert!(took < Duration::from_secs(10), "the stalled stream held its thread for {took:?}");
+        drop(client);
+    }
 
     /// One peer gets at most its share of the slots and the rest go to others, up to the total; a slot comes back
     /// when its holder ends, also when the holder panics or its thread is never started.
