@@ -60,6 +60,11 @@ pub struct EvalArgs {
     /// The frames' share of the distance in `both` mode (0..=1).
     #[arg(long, default_value_t = 0.5)]
     frames_weight: f32,
+    /// Also measure failures never seen before: each anomalous scenario in turn left out of the memory, its
+    /// windows flagged (farther than the open-set threshold calibrated from the references), misnamed as a known
+    /// failure, or called normal; and how often the threshold flags normal windows.
+    #[arg(long)]
+    leave_out_scenario: bool,
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL.
@@ -106,6 +111,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         embeddings: args.embeddings,
         modes,
         frames_weight: args.frames_weight,
+        leave_out_scenario: args.leave_out_scenario,
     };
     let bar = super::progress_bar(0, "embedding");
     let result = eval::run(&dataset, &embedder, &options, &args.out, |done, total| {
@@ -208,6 +214,19 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 o.difference_pp
             );
         }
+    }
+    for n in result.summary.novelty.iter().filter(|n| n.scenario == "all") {
+        println!(
+            "never seen ({} {} {}): {:.1} % flagged, {:.1} % misnamed, {:.1} % called normal of {} windows; {:.1} % of normal windows flagged",
+            n.operation,
+            n.mode,
+            n.metric,
+            100.0 * n.flagged.accuracy,
+            100.0 * n.misnamed.accuracy,
+            100.0 * n.called_normal.accuracy,
+            n.windows,
+            100.0 * n.normal_flagged.accuracy
+        );
     }
     for (op, mode, low) in &result.summary.recommended_modes {
         println!("recommended for {op}: retrieval = {mode:?} (vote accuracy at least {:.1} % at 95 %)", 100.0 * low);

@@ -239,6 +239,30 @@ fn eval_on_the_bundled_dataset_writes_the_report() {
         "{}",
         String::from_utf8_lossy(&after.stdout)
     );
+    // Never-seen failures: each anomalous scenario left out in turn, its windows counted as flagged, misnamed or
+    // called normal (from the cache: nothing embedded again).
+    let never_seen = agent()
+        .arg("eval")
+        .arg("--dataset")
+        .arg(workspace_root().join("tests/fixtures/dataset"))
+        .arg("--model")
+        .arg(fixture_model())
+        .arg("--out")
+        .arg(&out)
+        .args(["--references", "2", "--k", "1", "--metric", "cosine", "--leave-out-scenario"])
+        .output()
+        .expect("runs");
+    let stdout = String::from_utf8_lossy(&never_seen.stdout);
+    assert!(never_seen.status.success(), "{}", String::from_utf8_lossy(&never_seen.stderr));
+    assert!(stdout.contains("never seen (pick_place composite cosine)") && stdout.contains("of 2 windows"), "{stdout}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).expect("summary")).expect("json");
+    let left_out: Vec<&str> =
+        summary["novelty"].as_array().expect("novelty").iter().filter_map(|n| n["scenario"].as_str()).collect();
+    assert_eq!(left_out, ["box_dropped", "box_upside_down", "all"]);
+    assert!(
+        String::from_utf8_lossy(&std::fs::read(out.join("report.html")).expect("report")).contains("never seen before")
+    );
     let refused = run("5");
     assert!(!refused.status.success());
     assert!(String::from_utf8_lossy(&refused.stderr).contains("lower --references"));

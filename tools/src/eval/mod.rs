@@ -26,6 +26,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 pub mod alarms;
+pub mod novelty;
 pub mod report;
 pub mod vlm;
 
@@ -47,6 +48,9 @@ pub struct EvalOptions {
     pub modes: Vec<RetrievalMode>,
     /// The frames' share of the distance in `both` mode.
     pub frames_weight: f32,
+    /// Also measure failures never seen before: each anomalous scenario left out of the memory in turn
+    /// ([`novelty`]), at the smallest k.
+    pub leave_out_scenario: bool,
 }
 
 /// One {operation, scenario, rate} set of the split.
@@ -283,6 +287,10 @@ pub struct Summary {
     pub macro_averages: Vec<MacroSummary>,
     /// The anomaly alarm as a detector, per operation and over all ([`alarms`]).
     pub alarms: Vec<alarms::AlarmSummary>,
+    /// Failures never seen before, with `--leave-out-scenario` ([`novelty`]).
+    pub novelty: Vec<novelty::NoveltySummary>,
+    /// The open-set thresholds calibrated from the references: (mode, metric, operation, rate, distance).
+    pub novelty_thresholds: Vec<(String, String, String, f32, f32)>,
 }
 
 /// One window of the evaluation.
@@ -529,6 +537,36 @@ pub fn run(
     if options.modes.is_empty() {
         bail!("no retrieval mode to evaluate");
     }
+    let k_min = options.ks.iter().copied().min().unwrap_or(1);
+    // Per mode and metric, each reference's distance to the nearest other reference of its scenario (the open-set
+    // threshold's calibration, from the references alone).
+    let mut nearest_same: HashMap<(&str, &str), Vec<Option<f32>>> = HashMap::new();
+    if options.leave_out_scenario {
+        let references = used.iter().zip(&vectors).zip(&frame_vectors).filter(|(((_, _, r), _), _)| *r);
+        for (&mode, &metric) in options.modes.iter().flat_map(|m| options.metrics.iter().map(move |x| (m, x))) {
+            let per_entry = references
+                .clone()
+                .enumerate()
+                .map(|(entry, (((_, inst, _), v), frames))| {
+                    let rec = &inst.record;
+                    let query = WindowQuery { composite: v, frames };
+                    let hits = retrieve_window(
+                        &index,
+                        &query,
+                        mode,
+                        options.frames_weight,
+                        &rec.operation,
+                        rec.rate_hz,
+                        index.len(),
+                        metric,
+                    );
+                    hits.iter().find(|h| h.entry as usize != entry && h.scenario == rec.scenario).map(|h| h.distance)
+                })
+                .collect();
+            nearest_same.insert((mode.name(), metric.name()), per_entry);
+        }
+    }
+    let mut novel = Vec::new();
     for (((_, inst, is_ref), v), frames) in used.iter().zip(&vectors).zip(&frame_vectors) {
         if *is_ref {
             continue;
@@ -567,6 +605,33 @@ pub fn run(
                 (Some(normal), Some(anomalous)) => normal - anomalous,
                 _ => f32::NAN,
             };
+            if let Some(nearest_same) = nearest_same.get(&(mode.name(), metric.name())) {
+                // As if the window's scenario had never been labelled: the memory without it, the threshold from the
+                // references that are left. A normal window meets the whole memory.
+                let left_out = !anomalous_entry.is_empty()
+                    && truth.get(failrag_vlm::OVERALL).is_some_and(|o| o.status == Status::Anomalous);
+                let without = left_out.then_some(r.scenario.as_str());
+                let remaining: Vec<failrag_ipc::Reference> =
+                    every.iter().filter(|h| Some(h.scenario.as_str()) != without).cloned().collect();
+                let in_set = index.records().iter().zip(nearest_same).filter(|(rec, _)| {
+                    rec.operation == r.operation && failrag_index::same_rate(rec.rate_hz, r.rate_hz)
+                });
+                let threshold = novelty::threshold(in_set.map(|(rec, d)| (rec.scenario.as_str(), *d)), without);
+                let (objects, _) = vote(&index, &remaining[..k_min.min(remaining.len())], options.unknown_margin)?;
+                let voted_normal = failrag_vlm::overall_status(&objects) == Status::Normal;
+                let nearest_distance = remaining.first().map_or(f32::NAN, |h| h.distance);
+                novel.push(novelty::NoveltyResult {
+                    operation: r.operation.clone(),
+                    rate_hz: r.rate_hz,
+                    scenario: r.scenario.clone(),
+                    mode: mode.name().to_string(),
+                    metric: metric.name().to_string(),
+                    left_out,
+                    nearest_distance,
+                    threshold,
+                    called: novelty::call(nearest_distance, threshold, voted_normal && !remaining.is_empty()),
+                });
+            }
             let all = &every[..k_max.min(every.len())];
             for &k in &options.ks {
                 let refs = &all[..k.min(all.len())];
@@ -602,6 +667,20 @@ pub fn run(
     let mut summary =
         summarise(&identity.name, &identity.sha256, &split, &results, &options.modes, &options.metrics, &options.ks);
     summary.embeddings = options.embeddings.name();
+    summary.novelty = novelty::summarise(&novel);
+    let mut thresholds: Vec<(String, String, String, f32, f32)> = Vec::new();
+    for ((mode, metric), per_entry) in &nearest_same {
+        for set in &split.sets {
+            let in_set = index.records().iter().zip(per_entry).filter(|(rec, _)| {
+                rec.operation == set.operation && failrag_index::same_rate(rec.rate_hz, set.rate_hz)
+            });
+            let t = novelty::threshold(in_set.map(|(rec, d)| (rec.scenario.as_str(), *d)), None);
+            thresholds.push((mode.to_string(), metric.to_string(), set.operation.clone(), set.rate_hz, t));
+        }
+    }
+    thresholds.sort_by(|a, b| (&a.0, &a.1, &a.2).cmp(&(&b.0, &b.1, &b.2)).then(a.3.total_cmp(&b.3)));
+    thresholds.dedup_by(|a, b| a.0 == b.0 && a.1 == b.1 && a.2 == b.2 && a.3 == b.3);
+    summary.novelty_thresholds = thresholds;
     summary.frames_per_window = split
         .sets
         .iter()
@@ -730,6 +809,8 @@ fn summarise(
         skipped: split.skipped.clone(),
         recommended_modes,
         alarms: alarms::summarise(results),
+        novelty: Vec::new(),
+        novelty_thresholds: Vec::new(),
         operations,
         macro_averages,
     }

@@ -591,6 +591,33 @@ fn render_html(
         }
         let _ = write!(h, "</table>");
     }
+    if !s.novelty.is_empty() {
+        let _ = write!(
+            h,
+            "<h2>Failures never seen before</h2><p>Each anomalous scenario in turn taken out of the memory, its held-out \
+             windows retrieved against what is left (smallest k): <b>flagged</b> when the nearest reference is farther \
+             than the open-set threshold (the largest distance from a reference to the nearest other of its own \
+             scenario, from the references alone), <b>misnamed</b> when called a known failure, <b>called normal</b> \
+             when missed. The last column: normal windows the threshold flags against the whole memory.</p><table>\
+             <tr><th>operation</th><th>left out</th><th>mode, metric</th><th>flagged</th><th>misnamed</th>\
+             <th>called normal</th><th>normal windows flagged</th></tr>"
+        );
+        for n in &s.novelty {
+            let _ = write!(
+                h,
+                "<tr><td>{}</td><td>{}</td><td>{} {}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                esc(&n.operation),
+                esc(&n.scenario),
+                esc(&n.mode),
+                esc(&n.metric),
+                pct(&n.flagged),
+                pct(&n.misnamed),
+                pct(&n.called_normal),
+                pct(&n.normal_flagged)
+            );
+        }
+        let _ = write!(h, "</table>");
+    }
     let _ = write!(h, "<h2>Mean distance and accuracy</h2><table><tr><th>operation</th><th>rate</th><th>mean cosine distance</th><th>top-1 (cosine)</th></tr>");
     for p in points {
         let _ = write!(

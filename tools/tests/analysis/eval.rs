@@ -76,6 +76,7 @@ fn options(split: Option<PathBuf>) -> EvalOptions {
         embeddings: Embeddings::Unit,
         modes: vec![RetrievalMode::Composite],
         frames_weight: 0.5,
+        leave_out_scenario: false,
     }
 }
 
@@ -131,16 +132,29 @@ fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
     assert_eq!(fields[2], "1", "frames per window");
     assert_eq!(fields[8], "normal", "top-1 scenario");
     assert_eq!(fields[10], "normal", "vote");
-    assert_eq!(&fields[11..], ["payload", "anomalous", "normal", "tilted", "none"]);
+    assert!(fields[11].parse::<f32>().is_ok(), "the alarm score");
+    assert_eq!(&fields[12..], ["payload", "anomalous", "normal", "tilted", "none"]);
     for f in ["split.json", "summary.json"] {
         assert!(out.join(f).is_file(), "{f}");
     }
 
-    // The report: Fig. 4 for the operation, one heatmap per operation × rate, Fig. 7, and the page naming the
-    // untrained model.
+    // The alarm: 6 failures (dropped, caught; lookalike, voted normal: missed), 3 normal windows, none alarmed.
+    for a in &run.summary.alarms {
+        let f = &a.figures;
+        assert_eq!((f.failures, f.normal_windows), (6, 3), "{} {} k={}", a.operation, a.metric, a.k);
+        assert_eq!((f.recall.hits, f.recall.n), (3, 6));
+        assert_eq!((f.false_alarm_rate.hits, f.false_alarm_rate.n), (0, 3));
+        assert_eq!(f.false_alarms_per_hour.per_hour, 0.0);
+        assert_eq!((f.precision.hits, f.precision.n), (3, 3));
+    }
+    assert_eq!(run.summary.alarms.len(), 3 * 2 * 2, "pick and all, three metrics, two k");
+    assert!(run.summary.novelty.is_empty(), "only with --leave-out-scenario");
+
+    // The report: Fig. 4 for the operation, one heatmap per operation × rate, the alarm's ROC, Fig. 7, and the page
+    // naming the untrained model.
     let report = failrag_tools::eval::report::write(&run, None, "clip-vit-tiny-untrained-random-init.onnx", true, &out)
         .expect("report");
-    assert_eq!(report.figures.len(), 3, "{:?}", report.figures);
+    assert_eq!(report.figures.len(), 4, "{:?}", report.figures);
     for f in &report.figures {
         let png = image::open(f).expect("a PNG");
         assert!(png.width() > 100 && png.height() > 100);
@@ -155,6 +169,43 @@ fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
     let again = eval::run(&dataset, &model, &options(Some(split_path)), &out, |_, _| {}).expect("again");
     assert_eq!((again.embedded, again.from_cache), (0, 24));
     assert_eq!(again.summary.macro_averages.len(), run.summary.macro_averages.len());
+}
+
+/// Never-seen failures on the hand-made dataset: with `dropped` left out, its blue windows are farther from every
+/// reference left than any reference lies from its own kind (identical images: 0), so all three are flagged; with
+/// `lookalike` left out, its red held-out windows sit on the normal references and are called normal (missed); the
+/// normal windows meet their references at 0 and are never flagged.
+#[test]
+fn never_seen_failures_are_flagged_or_missed_as_computed_by_hand() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    make_dataset(&data, |scenario, i| match (scenario, i) {
+        ("normal", _) => RED,
+        ("dropped", _) => BLUE,
+        (_, 0..=4) => GREEN,
+        _ => RED,
+    });
+    let split_path = tmp.path().join("split.json");
+    std::fs::write(&split_path, serde_json::to_vec(&fixed_split()).expect("json")).expect("write");
+    let dataset = Dataset::scan(&data).expect("scan");
+    let model = ClipEncoder::load(&fixture_model()).expect("model");
+    let options = EvalOptions {
+        leave_out_scenario: true,
+        metrics: vec![Metric::Cosine],
+        ks: vec![1],
+        ..options(Some(split_path))
+    };
+    let run = eval::run(&dataset, &model, &options, &tmp.path().join("out"), |_, _| {}).expect("eval");
+    let by = |scenario: &str| run.summary.novelty.iter().find(|n| n.scenario == scenario).expect(scenario);
+    let dropped = by("dropped");
+    assert_eq!((dropped.flagged.hits, dropped.windows), (3, 3), "{dropped:?}");
+    let lookalike = by("lookalike");
+    assert_eq!((lookalike.called_normal.hits, lookalike.flagged.hits, lookalike.windows), (3, 0, 3), "{lookalike:?}");
+    let all = by("all");
+    assert_eq!((all.flagged.hits, all.misnamed.hits, all.called_normal.hits, all.windows), (3, 0, 3, 6));
+    assert_eq!((all.normal_flagged.hits, all.normal_flagged.n), (0, 3));
+    assert_eq!(run.summary.novelty_thresholds.len(), 1, "one operation and rate: {:?}", run.summary.novelty_thresholds);
+    assert!(run.summary.novelty_thresholds[0].4.abs() < 1e-6, "identical references: a threshold of 0");
 }
 
 #[test]

@@ -1,0 +1,162 @@
+//! Failures never seen before (`eval --leave-out-scenario`): each anomalous scenario in turn is taken out of the
+//! memory, and its held-out windows are retrieved against what is left, as a failure nobody has labelled yet would
+//! be. Each is then **flagged** (its nearest reference is farther than anything in memory is from its own kind: the
+//! open-set threshold below), **misnamed** (within reach of a known scenario, and called that one's failure: an alarm,
+//! but the wrong reason) or **called normal** (missed). The normal windows are retrieved against the whole memory to
+//! count how often the threshold flags them (false flags).
+//!
+//! The threshold is calibrated from the references alone, per operation and rate: the largest distance from a
+//! reference to the nearest other reference of its own scenario — how far apart the memory's own examples of one
+//! thing lie. A window farther than that from every reference is unlike anything in memory.
+
+use super::Accuracy;
+use serde::Serialize;
+
+/// What became of one held-out window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Called {
+    /// Farther than the threshold from every reference left: nothing in memory matched.
+    Flagged,
+    /// Within reach of a known scenario and called a failure (not normal).
+    Misnamed,
+    /// Within reach and called normal.
+    Normal,
+}
+
+/// One held-out window under one mode and metric.
+#[derive(Debug, Clone, Serialize)]
+pub struct NoveltyResult {
+    pub operation: String,
+    pub rate_hz: f32,
+    pub scenario: String,
+    pub mode: String,
+    pub metric: String,
+    /// True for a window of an anomalous scenario retrieved without its scenario; false for a normal window against
+    /// the whole memory.
+    pub left_out: bool,
+    pub nearest_distance: f32,
+    pub threshold: f32,
+    pub called: Called,
+}
+
+/// The never-seen figures of one anomalous scenario (or `"all"` of them) of an operation, under one mode and metric.
+#[derive(Debug, Clone, Serialize)]
+pub struct NoveltySummary {
+    pub operation: String,
+    /// The scenario left out, or `"all"`.
+    pub scenario: String,
+    pub mode: String,
+    pub metric: String,
+    pub windows: usize,
+    pub flagged: Accuracy,
+    pub misnamed: Accuracy,
+    pub called_normal: Accuracy,
+    /// Normal windows of the operation flagged by the threshold against the whole memory.
+    pub normal_flagged: Accuracy,
+}
+
+/// The threshold of one operation and rate: the largest of `nearest_same` (each reference's distance to the nearest
+/// other reference of its scenario, `None` where it is alone), over the references not of `without`.
+pub fn threshold<'a>(references: impl Iterator<Item = (&'a str, Option<f32>)>, without: Option<&str>) -> f32 {
+    references
+        .filter(|(scenario, _)| Some(*scenario) != without)
+        .filter_map(|(_, d)| d.filter(|d| d.is_finite()))
+        .fold(0.0, f32::max)
+}
+
+/// What a window is called: flagged beyond the threshold, else by the vote's overall status.
+pub fn call(nearest_distance: f32, threshold: f32, voted_normal: bool) -> Called {
+    if !nearest_distance.is_finite() || nearest_distance > threshold {
+        Called::Flagged
+    } else if voted_normal {
+        Called::Normal
+    } else {
+        Called::Misnamed
+    }
+}
+
+/// Per operation, mode and metric: each left-out scenario, then `"all"` of them.
+pub fn summarise(results: &[NoveltyResult]) -> Vec<NoveltySummary> {
+    let mut keys: Vec<(&str, &str, &str)> =
+        results.iter().map(|r| (r.operation.as_str(), r.mode.as_str(), r.metric.as_str())).collect();
+    keys.sort();
+    keys.dedup();
+    let mut out = Vec::new();
+    for (op, mode, metric) in keys {
+        let group: Vec<&NoveltyResult> =
+            results.iter().filter(|r| r.operation == op && r.mode == mode && r.metric == metric).collect();
+        let normals: Vec<&&NoveltyResult> = group.iter().filter(|r| !r.left_out).collect();
+        let normal_flagged =
+            Accuracy::of(normals.iter().filter(|r| r.called == Called::Flagged).count(), normals.len());
+        let mut scenarios: Vec<&str> = group.iter().filter(|r| r.left_out).map(|r| r.scenario.as_str()).collect();
+        scenarios.sort();
+        scenarios.dedup();
+        let named = scenarios.iter().map(|s| (s.to_string(), Some(*s)));
+        for (scenario, only) in named.chain(std::iter::once(("all".to_string(), None))) {
+            let of: Vec<&&NoveltyResult> =
+                group.iter().filter(|r| r.left_out && only.is_none_or(|s| r.scenario == s)).collect();
+            if of.is_empty() {
+                continue;
+            }
+            let count = |c: Called| Accuracy::of(of.iter().filter(|r| r.called == c).count(), of.len());
+            out.push(NoveltySummary {
+                operation: op.to_string(),
+                scenario,
+                mode: mode.to_string(),
+                metric: metric.to_string(),
+                windows: of.len(),
+                flagged: count(Called::Flagged),
+                misnamed: count(Called::Misnamed),
+                called_normal: count(Called::Normal),
+                normal_flagged,
+            });
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_threshold_is_the_farthest_a_reference_lies_from_its_own_kind_without_the_left_out_one() {
+        let refs = [("normal", Some(0.1)), ("normal", Some(0.3)), ("dropped", Some(0.5)), ("alone", None)];
+        assert_eq!(threshold(refs.iter().copied(), None), 0.5);
+        assert_eq!(threshold(refs.iter().copied(), Some("dropped")), 0.3);
+        assert_eq!(threshold(std::iter::empty(), None), 0.0);
+    }
+
+    #[test]
+    fn windows_are_flagged_beyond_the_threshold_and_counted_per_scenario_and_over_all() {
+        assert_eq!(call(0.6, 0.5, true), Called::Flagged);
+        assert_eq!(call(f32::NAN, 0.5, false), Called::Flagged, "nothing left to compare with");
+        assert_eq!(call(0.4, 0.5, true), Called::Normal);
+        assert_eq!(call(0.4, 0.5, false), Called::Misnamed);
+        let r = |scenario: &str, left_out: bool, called: Called| NoveltyResult {
+            operation: "pick_place".into(),
+            rate_hz: 1.0,
+            scenario: scenario.into(),
+            mode: "composite".into(),
+            metric: "cosine".into(),
+            left_out,
+            nearest_distance: 0.0,
+            threshold: 0.0,
+            called,
+        };
+        let results = [
+            r("dropped", true, Called::Flagged),
+            r("dropped", true, Called::Misnamed),
+            r("upside_down", true, Called::Normal),
+            r("normal", false, Called::Normal),
+            r("normal", false, Called::Flagged),
+        ];
+        let s = summarise(&results);
+        let names: Vec<&str> = s.iter().map(|x| x.scenario.as_str()).collect();
+        assert_eq!(names, ["dropped", "upside_down", "all"]);
+        assert_eq!((s[0].flagged.hits, s[0].misnamed.hits, s[0].called_normal.hits, s[0].windows), (1, 1, 0, 2));
+        assert_eq!((s[2].flagged.hits, s[2].called_normal.hits, s[2].windows), (1, 1, 3));
+        assert_eq!((s[2].normal_flagged.hits, s[2].normal_flagged.n), (1, 2));
+    }
+}
