@@ -80,11 +80,11 @@ fn options(split: Option<PathBuf>) -> EvalOptions {
     }
 }
 
-#[test]
-fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
+/// The hand-made dataset of the module text with its fixed split written beside it, and the fixture encoder: the
+/// lookalike's references are green, its held-out instances red like every normal instance.
+fn lookalike_dataset() -> (tempfile::TempDir, Dataset, ClipEncoder, PathBuf) {
     let tmp = tempfile::tempdir().expect("tempdir");
     let data = tmp.path().join("data");
-    // The lookalike's references are green, its held-out instances red like every normal instance.
     make_dataset(&data, |scenario, i| match (scenario, i) {
         ("normal", _) => RED,
         ("dropped", _) => BLUE,
@@ -95,6 +95,12 @@ fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
     std::fs::write(&split_path, serde_json::to_vec(&fixed_split()).expect("json")).expect("write");
     let dataset = Dataset::scan(&data).expect("scan");
     let model = ClipEncoder::load(&fixture_model()).expect("model");
+    (tmp, dataset, model, split_path)
+}
+
+#[test]
+fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
+    let (tmp, dataset, model, split_path) = lookalike_dataset();
     let out = tmp.path().join("out");
     let mut calls = 0;
     let run = eval::run(&dataset, &model, &options(Some(split_path.clone())), &out, |_, _| calls += 1).expect("eval");
@@ -177,18 +183,7 @@ fn the_accuracies_intervals_and_rows_are_the_ones_computed_by_hand() {
 /// normal windows meet their references at 0 and are never flagged.
 #[test]
 fn never_seen_failures_are_flagged_or_missed_as_computed_by_hand() {
-    let tmp = tempfile::tempdir().expect("tempdir");
-    let data = tmp.path().join("data");
-    make_dataset(&data, |scenario, i| match (scenario, i) {
-        ("normal", _) => RED,
-        ("dropped", _) => BLUE,
-        (_, 0..=4) => GREEN,
-        _ => RED,
-    });
-    let split_path = tmp.path().join("split.json");
-    std::fs::write(&split_path, serde_json::to_vec(&fixed_split()).expect("json")).expect("write");
-    let dataset = Dataset::scan(&data).expect("scan");
-    let model = ClipEncoder::load(&fixture_model()).expect("model");
+    let (tmp, dataset, model, split_path) = lookalike_dataset();
     let options = EvalOptions {
         leave_out_scenario: true,
         metrics: vec![Metric::Cosine],
