@@ -167,7 +167,8 @@ fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
 fn eval_on_the_bundled_dataset_writes_the_report() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("eval");
-    let run = |references: &str| {
+    // `eval` of the bundled dataset into `out`, with the flags given (the others as a user leaves them).
+    let eval = |flags: &[&str]| {
         agent()
             .arg("eval")
             .arg("--dataset")
@@ -176,10 +177,11 @@ fn eval_on_the_bundled_dataset_writes_the_report() {
             .arg(fixture_model())
             .arg("--out")
             .arg(&out)
-            .args(["--references", references, "--k", "1,3"])
+            .args(flags)
             .output()
             .expect("runs")
     };
+    let run = |references: &str| eval(&["--references", references, "--k", "1,3"]);
     let first = run("2");
     let stdout = String::from_utf8_lossy(&first.stdout);
     assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
@@ -241,17 +243,7 @@ fn eval_on_the_bundled_dataset_writes_the_report() {
     );
     // Never-seen failures: each anomalous scenario left out in turn, its windows counted as flagged, misnamed or
     // called normal (from the cache: nothing embedded again).
-    let never_seen = agent()
-        .arg("eval")
-        .arg("--dataset")
-        .arg(workspace_root().join("tests/fixtures/dataset"))
-        .arg("--model")
-        .arg(fixture_model())
-        .arg("--out")
-        .arg(&out)
-        .args(["--references", "2", "--k", "1", "--metric", "cosine", "--leave-out-scenario"])
-        .output()
-        .expect("runs");
+    let never_seen = eval(&["--references", "2", "--k", "1", "--metric", "cosine", "--leave-out-scenario"]);
     let stdout = String::from_utf8_lossy(&never_seen.stdout);
     assert!(never_seen.status.success(), "{}", String::from_utf8_lossy(&never_seen.stderr));
     assert!(stdout.contains("never seen (pick_place composite cosine)") && stdout.contains("of 2 windows"), "{stdout}");
