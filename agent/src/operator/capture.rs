@@ -162,7 +162,8 @@ impl CaptureSink {
     }
 
     /// Bytes of full-size images waiting in the writer's queue.
-    pub fn queued_bytes(&self) -> u64 {
+    #[cfg(test)]
+    fn queued_bytes(&self) -> u64 {
         self.queued_bytes.load(Ordering::Relaxed)
     }
 }
@@ -534,10 +535,9 @@ fn window_files(w: &WindowCapture, revisions: &[Verdict]) -> Result<Vec<(String,
     .write_image(w.composite.as_raw(), w.composite.width(), w.composite.height(), image::ExtendedColorType::Rgb8)
     .context("encoding the composite")?;
     files.push(("composite.png".into(), png));
+    // The frames were shrunk to FRAME_SIDE when the window reached the writer (`Writer::handle`).
     for (i, frame) in w.frames.iter().enumerate() {
-        let small = shrink(frame, FRAME_SIDE);
-        let jpeg = failrag_method::files::encode_jpeg(small.as_ref().unwrap_or(frame), FRAME_JPEG_QUALITY)
-            .context("encoding a frame")?;
+        let jpeg = failrag_method::files::encode_jpeg(frame, FRAME_JPEG_QUALITY).context("encoding a frame")?;
         files.push((format!("frame-{i:02}.jpg"), jpeg));
     }
     for v in revisions {

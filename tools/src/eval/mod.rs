@@ -566,6 +566,16 @@ pub fn run(
             nearest_same.insert((mode.name(), metric.name()), per_entry);
         }
     }
+    // The open-set threshold of one operation and rate, from the references' distances to their own kind
+    // (`nearest_same`, by entry), without the scenario left out if one is.
+    let set_threshold = |per_entry: &[Option<f32>], operation: &str, rate_hz: f32, without: Option<&str>| {
+        let in_set = index
+            .records()
+            .iter()
+            .zip(per_entry)
+            .filter(|(rec, _)| rec.operation == operation && failrag_index::same_rate(rec.rate_hz, rate_hz));
+        novelty::threshold(in_set.map(|(rec, d)| (rec.scenario.as_str(), *d)), without)
+    };
     let mut novel = Vec::new();
     for (((_, inst, is_ref), v), frames) in used.iter().zip(&vectors).zip(&frame_vectors) {
         if *is_ref {
@@ -608,15 +618,11 @@ pub fn run(
             if let Some(nearest_same) = nearest_same.get(&(mode.name(), metric.name())) {
                 // As if the window's scenario had never been labelled: the memory without it, the threshold from the
                 // references that are left. A normal window meets the whole memory.
-                let left_out = !anomalous_entry.is_empty()
-                    && truth.get(failrag_vlm::OVERALL).is_some_and(|o| o.status == Status::Anomalous);
+                let left_out = truth.get(failrag_vlm::OVERALL).is_some_and(|o| o.status == Status::Anomalous);
                 let without = left_out.then_some(r.scenario.as_str());
                 let remaining: Vec<failrag_ipc::Reference> =
                     every.iter().filter(|h| Some(h.scenario.as_str()) != without).cloned().collect();
-                let in_set = index.records().iter().zip(nearest_same).filter(|(rec, _)| {
-                    rec.operation == r.operation && failrag_index::same_rate(rec.rate_hz, r.rate_hz)
-                });
-                let threshold = novelty::threshold(in_set.map(|(rec, d)| (rec.scenario.as_str(), *d)), without);
+                let threshold = set_threshold(nearest_same, &r.operation, r.rate_hz, without);
                 let (objects, _) = vote(&index, &remaining[..k_min.min(remaining.len())], options.unknown_margin)?;
                 let voted_normal = failrag_vlm::overall_status(&objects) == Status::Normal;
                 let nearest_distance = remaining.first().map_or(f32::NAN, |h| h.distance);
@@ -671,10 +677,7 @@ pub fn run(
     let mut thresholds: Vec<(String, String, String, f32, f32)> = Vec::new();
     for ((mode, metric), per_entry) in &nearest_same {
         for set in &split.sets {
-            let in_set = index.records().iter().zip(per_entry).filter(|(rec, _)| {
-                rec.operation == set.operation && failrag_index::same_rate(rec.rate_hz, set.rate_hz)
-            });
-            let t = novelty::threshold(in_set.map(|(rec, d)| (rec.scenario.as_str(), *d)), None);
+            let t = set_threshold(per_entry, &set.operation, set.rate_hz, None);
             thresholds.push((mode.to_string(), metric.to_string(), set.operation.clone(), set.rate_hz, t));
         }
     }
