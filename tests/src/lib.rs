@@ -9,9 +9,12 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-/// The workspace root.
+/// The workspace root. Read when the test runs (cargo sets `CARGO_MANIFEST_DIR` for it), not only when it was
+/// compiled: a target directory shared by two clones (CI's and a developer's) may hand one clone's test binary to
+/// the other, and it must read its own checkout's fixtures.
 pub fn workspace_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+    PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+        .join("..")
 }
 
 /// The bundled untrained encoder.

@@ -585,7 +585,9 @@ mod tests {
     use super::*;
 
     fn fixture(rel: &str) -> PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures").join(rel)
+        PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+            .join("../tests/fixtures")
+            .join(rel)
     }
 
     /// An encoder of the index's model whose vectors have the wrong length: the index write fails after the

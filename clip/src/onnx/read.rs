@@ -102,8 +102,10 @@ mod tests {
     /// than the file's fields.
     #[test]
     fn windowed_decoding_equals_whole_file_decoding() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx");
+        let path = std::path::PathBuf::from(
+            std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()),
+        )
+        .join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx");
         let bytes = std::fs::read(&path).expect("fixture");
         let whole = ModelProto::decode(bytes.as_slice()).expect("decodes");
         assert_eq!(read_model_proto(&path).expect("windowed"), whole);

@@ -761,8 +761,10 @@ mod tests {
 #[cfg(test)]
 mod file_tests {
     fn fixture_model() -> std::path::PathBuf {
-        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
+        std::path::PathBuf::from(
+            std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()),
+        )
+        .join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
     }
 
     fn cosine(a: &[f32], b: &[f32]) -> f32 {

@@ -6,7 +6,9 @@ use failrag_clip::{l2_normalise, to_clip_tensor, ClipEncoder, LoadOptions};
 use std::path::{Path, PathBuf};
 
 fn conformance_dir() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/conformance/clip");
+    let dir =
+        PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+            .join("../../shared/conformance/clip");
     if dir.join("golden.json").is_file() {
         Some(dir)
     } else {

@@ -11,7 +11,8 @@ use std::path::PathBuf;
 
 /// The bundled untrained encoder (tests/fixtures/models/).
 pub fn fixture_model() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
+    PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+        .join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
 }
 
 pub fn cosine(a: &[f32], b: &[f32]) -> f32 {

@@ -39,7 +39,9 @@ fn round_trip(model: &Path) {
 #[test]
 fn the_cache_serves_the_same_model() {
     round_trip(&fixture_model());
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/conformance/clip");
+    let dir =
+        PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+            .join("../../shared/conformance/clip");
     match std::fs::read_dir(&dir) {
         Ok(d) => {
             let mut graphs: Vec<PathBuf> =

@@ -6,7 +6,8 @@ use failrag_clip::{ClipEncoder, LoadOptions};
 use std::path::PathBuf;
 
 fn model() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/efficientnet-lite0-imagenet-not-clip.onnx")
+    PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+        .join("../tests/fixtures/models/efficientnet-lite0-imagenet-not-clip.onnx")
 }
 
 #[test]

@@ -13,7 +13,8 @@ use image::{Rgb, RgbImage};
 use std::path::{Path, PathBuf};
 
 fn fixture_model() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
+    PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+        .join("../tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx")
 }
 
 const TEMPLATE: &str = r#"{"payload": {"status": "normal | anomalous | unknown", "sub_failure": "none | dropped | tilted", "reason": ""},
