@@ -257,8 +257,10 @@ fn vlm_shared(cfg: &AgentConfig, index: &Index, plans: &[CameraPlan]) -> Result<
             .unwrap_or(0);
         let references = if v.with_context { cam.top_k } else { 0 };
         let prompt_chars = plan.prompt.len();
-        // System text ~1 kB + the template twice (as given and as schema) + per reference its answer and a line.
-        let text_chars = 1200 + prompt_chars + 3 * template.text.len() + references * (longest_answer + 250);
+        // System text ~1 kB + the template twice (as given and as schema) + per reference its answer and a line, and
+        // the open-set note when the camera has a threshold.
+        let note = if plan.open_set.is_some() { failrag_vlm::prompt::UNMATCHED_NOTE_CHARS } else { 0 };
+        let text_chars = 1200 + prompt_chars + 3 * template.text.len() + references * (longest_answer + 250) + note;
         let side = settings.canvas_side.max(if v.with_context { 336 } else { 0 });
         budget = budget.max(ContextBudget {
             image_size: (side, side),

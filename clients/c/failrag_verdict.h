@@ -15,6 +15,8 @@
 #define FAILRAG_VERDICT_SCHEMA_VERSION 1u
 #define FAILRAG_VERDICT_HEADER_TYPE_NAME "failrag::VerdictHeader/v1"
 #define FAILRAG_VERDICT_FLAG_FINAL 1u
+/* Nothing in memory matched the window (beyond the camera's open-set threshold): every object unknown. */
+#define FAILRAG_VERDICT_FLAG_UNMATCHED 2u
 #define FAILRAG_EVENT_VERDICT 2u
 
 enum failrag_status { FAILRAG_STATUS_NORMAL = 0, FAILRAG_STATUS_ANOMALOUS = 1, FAILRAG_STATUS_UNKNOWN = 2 };

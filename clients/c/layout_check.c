@@ -26,8 +26,9 @@ int main(int argc, char **argv) {
             fprintf(stderr, "verdict layout version %u, this client reads %u\n", h.layout_version, FAILRAG_VERDICT_LAYOUT_VERSION);
             return 2;
         }
-        printf("window_id=%llu\nrevision=%u\nfinal=%u\nstatus=%u\nmode=%u\ndistance=%.6f\n", (unsigned long long)h.window_id,
-               h.revision, h.flags & FAILRAG_VERDICT_FLAG_FINAL, h.overall_status, h.mode, h.nearest_distance);
+        printf("window_id=%llu\nrevision=%u\nfinal=%u\nunmatched=%u\nstatus=%u\nmode=%u\ndistance=%.6f\n",
+               (unsigned long long)h.window_id, h.revision, h.flags & FAILRAG_VERDICT_FLAG_FINAL,
+               (h.flags & FAILRAG_VERDICT_FLAG_UNMATCHED) != 0, h.overall_status, h.mode, h.nearest_distance);
         text("camera", h.camera_id, sizeof h.camera_id);
         text("operation", h.operation, sizeof h.operation);
         text("nearest", h.nearest_scenario, sizeof h.nearest_scenario);

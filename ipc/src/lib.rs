@@ -25,8 +25,8 @@ pub mod verdict;
 pub use fixed_str::FixedStr;
 pub use frame::{FrameError, FrameGeometry, FrameHeader, PixelFormat};
 pub use verdict::{
-    IndexIdentity, Mode, ModelIdentity, ObjectVerdict, Reference, RetrievalVote, StageLatencies, Status, Verdict,
-    VerdictHeader, VlmOutcome, VlmState, WindowSpan, VERDICT_FLAG_FINAL,
+    IndexIdentity, Mode, ModelIdentity, ObjectVerdict, OpenSetCheck, Reference, RetrievalVote, StageLatencies, Status,
+    Verdict, VerdictHeader, VlmOutcome, VlmState, WindowSpan, VERDICT_FLAG_FINAL, VERDICT_FLAG_UNMATCHED,
 };
 
 /// Event ids sent on the event service that shares a name with each publish-subscribe service.

@@ -83,6 +83,11 @@ impl Mode {
 /// [`VerdictHeader::flags`] bit: no later revision of this window will follow.
 pub const VERDICT_FLAG_FINAL: u32 = 1;
 
+/// [`VerdictHeader::flags`] bit: nothing in memory matched the window — its nearest reference lies beyond the
+/// camera's open-set threshold ([`OpenSetCheck`]), so the retrieval names no scenario and every object is `unknown`.
+/// A failure nobody has labelled yet looks like this.
+pub const VERDICT_FLAG_UNMATCHED: u32 = 2;
+
 /// Fixed header of a verdict sample; the payload is the UTF-8 JSON of [`Verdict`].
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[type_name("failrag::VerdictHeader/v1")]
@@ -123,7 +128,8 @@ impl VerdictHeader {
             nearest_distance: nearest.map(|r| r.distance).unwrap_or(f32::NAN),
             overall_status: verdict.overall_status as u32,
             mode: verdict.mode as u32,
-            flags: if verdict.is_final { VERDICT_FLAG_FINAL } else { 0 },
+            flags: if verdict.is_final { VERDICT_FLAG_FINAL } else { 0 }
+                | if verdict.is_unmatched() { VERDICT_FLAG_UNMATCHED } else { 0 },
             camera_id: FixedStr::truncated(&verdict.camera),
             operation: FixedStr::truncated(&verdict.operation),
             nearest_scenario: FixedStr::truncated(nearest.map(|r| r.scenario.as_str()).unwrap_or("")),
@@ -282,6 +288,28 @@ pub struct RetrievalVote {
     /// `both`. Absent in verdicts of earlier agents, which meant `composite`.
     #[serde(default = "composite_mode")]
     pub mode: String,
+    /// The open-set check, when the camera has a threshold (`[[operation.<name>.open_set]]`); absent otherwise and in
+    /// verdicts of earlier agents.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_set: Option<OpenSetCheck>,
+}
+
+/// Whether anything in memory is near enough to the window to name it: the nearest reference's distance against the
+/// threshold `failrag-agent eval --leave-out-scenario` calibrated from the references (the farthest any reference
+/// lies from the nearest other one of its own scenario).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OpenSetCheck {
+    /// False when the nearest reference is farther than `max_distance` (or nothing was retrieved): the window is
+    /// unlike anything labelled, every object is `unknown` with sub-failure `unmatched`, and the header carries
+    /// [`VERDICT_FLAG_UNMATCHED`].
+    pub matched: bool,
+    /// The threshold, in the metric's units.
+    pub max_distance: f32,
+    /// The nearest reference's distance; absent when nothing was retrieved.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nearest_distance: Option<f32>,
+    /// The nearest reference's scenario, named even when it did not match (empty when nothing was retrieved).
+    pub nearest_scenario: String,
 }
 
 fn composite_mode() -> String {
@@ -338,6 +366,11 @@ pub enum VerdictBodyError {
 }
 
 impl Verdict {
+    /// True when the open-set check found nothing in memory near the window ([`OpenSetCheck::matched`] false).
+    pub fn is_unmatched(&self) -> bool {
+        self.retrieval.as_ref().and_then(|r| r.open_set.as_ref()).is_some_and(|o| !o.matched)
+    }
+
     /// The JSON body, within [`MAX_VERDICT_BODY_BYTES`]. Free text that would make it longer — the VLM's reasons and
     /// sub-failures, the VLM stage's detail (an error body), instance names — is cut to a shrinking length per field,
     /// at a character boundary and marked with `…`, until the body fits: a verdict is never lost to its words. Errs
@@ -456,6 +489,7 @@ mod tests {
                 margin: 0.0,
                 contested: vec![],
                 mode: "frames".into(),
+                open_set: None,
             }),
             vlm: Some(VlmOutcome {
                 state: VlmState::Timeout,
@@ -476,8 +510,31 @@ mod tests {
         assert_eq!(Status::from_code(h.overall_status), Some(Status::Anomalous));
         assert_eq!(Mode::from_code(h.mode), Some(Mode::RetrievalOnly));
         assert_eq!(h.flags & VERDICT_FLAG_FINAL, VERDICT_FLAG_FINAL);
+        assert_eq!(h.flags & VERDICT_FLAG_UNMATCHED, 0, "no open-set check, nothing unmatched");
         let body = v.to_body().expect("small");
         assert_eq!(Verdict::decode(&h, &body).expect("decodes"), v);
+        assert!(!String::from_utf8_lossy(&body).contains("open_set"), "absent when the camera has no threshold");
+    }
+
+    #[test]
+    fn an_unmatched_window_says_so_in_the_header_and_the_body() {
+        let mut v = sample();
+        let check = |matched: bool| OpenSetCheck {
+            matched,
+            max_distance: 0.2,
+            nearest_distance: Some(0.31),
+            nearest_scenario: "box_dropped".into(),
+        };
+        v.retrieval.as_mut().expect("vote").open_set = Some(check(false));
+        let h = VerdictHeader::summarise(&v);
+        assert_eq!(h.flags, VERDICT_FLAG_FINAL | VERDICT_FLAG_UNMATCHED);
+        let body = v.to_body().expect("small");
+        let json: serde_json::Value = serde_json::from_slice(&body).expect("json");
+        assert_eq!(json["retrieval"]["open_set"]["matched"], false);
+        assert_eq!(json["retrieval"]["open_set"]["nearest_scenario"], "box_dropped");
+        assert_eq!(Verdict::decode(&h, &body).expect("decodes"), v);
+        v.retrieval.as_mut().expect("vote").open_set = Some(check(true));
+        assert_eq!(VerdictHeader::summarise(&v).flags, VERDICT_FLAG_FINAL);
     }
 
     #[test]

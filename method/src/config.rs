@@ -128,6 +128,23 @@ pub struct OperationConfig {
     /// The frames' share of the distance in `both` mode, 0..=1.
     #[serde(default = "default_frames_weight")]
     pub frames_weight: f32,
+    /// Open-set thresholds, one per rate, metric and mode (`[[operation.<name>.open_set]]`): a window farther than
+    /// `max_distance` from every reference matches nothing in memory. `failrag-agent eval --leave-out-scenario`
+    /// writes them as `open-set.toml`. Without one for a camera, the nearest scenario is always named.
+    #[serde(default)]
+    pub open_set: Vec<OpenSetThreshold>,
+}
+
+/// One calibrated open-set threshold.
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct OpenSetThreshold {
+    pub rate_hz: f32,
+    pub metric: Metric,
+    #[serde(default = "default_retrieval")]
+    pub mode: RetrievalMode,
+    /// In the metric's units, as the verdict's distances.
+    pub max_distance: f32,
 }
 
 fn default_retrieval() -> RetrievalMode {
@@ -142,6 +159,41 @@ impl AgentConfig {
     /// How the cameras of `operation` retrieve: its mode and the frames' weight (the defaults without a section).
     pub fn retrieval_of(&self, operation: &str) -> (RetrievalMode, f32) {
         self.operations.get(operation).map_or((RetrievalMode::Composite, 0.5), |o| (o.retrieval, o.frames_weight))
+    }
+
+    /// The open-set threshold of `camera`: its operation's entry for the camera's rate, metric and the operation's
+    /// retrieval mode. `Ok(None)` when the operation has none at all; an error when it has some but none of them fits
+    /// (a threshold calibrated for another metric or mode means nothing here).
+    pub fn open_set_of(&self, camera: &CameraConfig) -> Result<Option<f32>> {
+        let Some(op) = self.operations.get(&camera.operation) else { return Ok(None) };
+        if op.open_set.is_empty() {
+            return Ok(None);
+        }
+        let fits = op.open_set.iter().find(|t| {
+            failrag_index::same_rate(t.rate_hz, camera.rate_hz) && t.metric == camera.metric && t.mode == op.retrieval
+        });
+        match fits {
+            Some(t) => Ok(Some(t.max_distance)),
+            None => {
+                let have: Vec<String> = op
+                    .open_set
+                    .iter()
+                    .map(|t| format!("{} Hz {} {}", t.rate_hz, t.metric.name(), t.mode.name()))
+                    .collect();
+                bail!(
+                    "[operation.{}] open_set has thresholds for {} but none for camera {:?} ({} Hz, metric {}, mode {}): \
+                     run `failrag-agent eval --leave-out-scenario --metric {} --mode {}` and take its open-set.toml",
+                    camera.operation,
+                    have.join(", "),
+                    camera.name,
+                    camera.rate_hz,
+                    camera.metric.name(),
+                    op.retrieval.name(),
+                    camera.metric.name(),
+                    op.retrieval.name()
+                )
+            }
+        }
     }
 }
 
@@ -304,6 +356,23 @@ impl AgentConfig {
             }
             if !(0.0..=1.0).contains(&op.frames_weight) {
                 bail!("operation.{name}.frames_weight must be within 0..=1, got {}", op.frames_weight);
+            }
+            for (i, t) in op.open_set.iter().enumerate() {
+                // Finite, not ≥ 0: the dot metric's distances are negated products.
+                if !t.max_distance.is_finite() {
+                    bail!("operation.{name}.open_set: max_distance must be a finite number, got {}", t.max_distance);
+                }
+                if op.open_set[..i]
+                    .iter()
+                    .any(|o| failrag_index::same_rate(o.rate_hz, t.rate_hz) && o.metric == t.metric && o.mode == t.mode)
+                {
+                    bail!(
+                        "operation.{name}.open_set: two thresholds for {} Hz, metric {}, mode {}",
+                        t.rate_hz,
+                        t.metric.name(),
+                        t.mode.name()
+                    );
+                }
             }
             if let Some(json) = op.template_json() {
                 failrag_vlm::AnswerTemplate::parse(&json)
@@ -468,6 +537,42 @@ mod tests {
         .expect("write");
         assert!(format!("{:#}", AgentConfig::load(&p).expect_err("unknown key")).contains("bogus"));
     }
+
+    /// The open-set thresholds as `eval` writes them: one per rate, metric and mode; a camera takes the one of its
+    /// own rate, metric and mode, and one that has none of its own is refused by name.
+    #[test]
+    fn a_camera_takes_the_open_set_threshold_of_its_rate_metric_and_mode() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("agent.toml");
+        let base = "model = \"m\"\nindex = \"i\"\n[[camera]]\nname = \"a\"\noperation = \"x\"\nrate_hz = 2.5\n";
+        let entry = |rate: f32, metric: &str, mode: &str, d: &str| {
+            format!(
+                "[[operation.x.open_set]]\nrate_hz = {rate}\nmetric = \"{metric}\"\nmode = \"{mode}\"\nmax_distance = {d}\n"
+            )
+        };
+        let load = |extra: &str| {
+            std::fs::write(&p, format!("{base}{extra}")).expect("write");
+            AgentConfig::load(&p)
+        };
+        let cfg = load("").expect("no open_set");
+        assert_eq!(cfg.open_set_of(&cfg.cameras[0]).expect("fine"), None);
+        let both = format!("{}{}", entry(1.0, "cosine", "composite", "0.5"), entry(2.5, "cosine", "composite", "0.25"));
+        let cfg = load(&both).expect("two rates");
+        assert_eq!(cfg.open_set_of(&cfg.cameras[0]).expect("fits"), Some(0.25));
+        let cfg = load(&entry(2.5, "l2", "composite", "0.3")).expect("valid");
+        let err = format!("{:#}", cfg.open_set_of(&cfg.cameras[0]).expect_err("another metric"));
+        assert!(err.contains("none for camera \"a\"") && err.contains("2.5 Hz l2 composite"), "{err}");
+        let cfg = load(&entry(2.5, "dot", "composite", "-0.7")).expect("dot distances are negative");
+        assert!(cfg.open_set_of(&cfg.cameras[0]).is_err(), "the camera measures cosine");
+        for (bad, want) in [
+            (entry(2.5, "cosine", "composite", "nan"), "max_distance must be a finite number"),
+            (format!("{0}{0}", entry(2.5, "cosine", "composite", "0.1")), "two thresholds for 2.5 Hz"),
+            (entry(2.5, "cosine", "diagonal", "0.1"), "diagonal"),
+        ] {
+            let err = format!("{:#}", load(&bad).expect_err(&bad));
+            assert!(err.contains(want), "{bad}: {err}");
+        }
+    }
 }
 
 #[cfg(test)]
@@ -475,7 +580,10 @@ mod shipped_examples {
     use super::*;
 
     fn load(rel: &str) -> AgentConfig {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel);
+        let p =
+            PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+                .join("..")
+                .join(rel);
         AgentConfig::load(&p).unwrap_or_else(|e| panic!("{rel}: {e:#}"))
     }
 

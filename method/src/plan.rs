@@ -28,6 +28,8 @@ pub struct CameraPlan {
     pub prompt: String,
     /// Whether its windows go to the VLM: the config has a `[vlm]` section and the camera has `vlm = true`.
     pub vlm: bool,
+    /// Its open-set threshold (`[[operation.<name>.open_set]]` for its rate, metric and mode), if calibrated.
+    pub open_set: Option<f32>,
 }
 
 impl CameraPlan {
@@ -42,6 +44,7 @@ impl CameraPlan {
         let operation = cfg.operations.get(&camera.operation);
         let template = answer_template(index, &camera.operation, operation)
             .with_context(|| format!("[operation.{}]", camera.operation))?;
+        let open_set = cfg.open_set_of(camera)?;
         Ok(Self {
             camera: camera.clone(),
             composition,
@@ -51,6 +54,7 @@ impl CameraPlan {
             template,
             prompt: operation.map(|o| o.prompt.clone()).unwrap_or_default(),
             vlm: cfg.vlm.is_some() && camera.vlm,
+            open_set,
         })
     }
 

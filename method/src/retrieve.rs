@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use failrag_index::{Hit, Index, Metric, SearchFilter};
-use failrag_ipc::{ObjectVerdict, Reference, RetrievalVote, Status};
+use failrag_ipc::{ObjectVerdict, OpenSetCheck, Reference, RetrievalVote, Status};
 use failrag_vlm::AnswerTemplate;
 use std::collections::BTreeMap;
 
@@ -164,9 +164,57 @@ pub fn vote(
         contested,
         // The caller that knows the mode sets it; `vote` alone is the composite's.
         mode: RetrievalMode::Composite.name().to_string(),
+        open_set: None,
     };
     Ok((objects, Some(vote)))
 }
+
+/// The open-set rule: a window whose nearest reference is farther than `max_distance` (or that has none) matches
+/// nothing in memory. The one definition, used by the agent and by `eval --leave-out-scenario`.
+pub fn is_unmatched(nearest_distance: f32, max_distance: f32) -> bool {
+    !nearest_distance.is_finite() || nearest_distance > max_distance
+}
+
+/// Applies the open-set rule to a retrieval-only answer: records the check in the vote, and when nothing matched sets
+/// every object to `unknown` (sub-failure `unmatched`) with a reason naming the nearest scenario — without the VLM,
+/// the agent never names a scenario it has not seen.
+pub fn apply_open_set(
+    references: &[Reference],
+    max_distance: f32,
+    objects: &mut BTreeMap<String, ObjectVerdict>,
+    vote: Option<&mut RetrievalVote>,
+) -> OpenSetCheck {
+    let nearest = references.first();
+    let distance = nearest.map_or(f32::NAN, |r| r.distance);
+    let check = OpenSetCheck {
+        matched: !is_unmatched(distance, max_distance),
+        max_distance,
+        nearest_distance: nearest.map(|r| r.distance),
+        nearest_scenario: nearest.map(|r| r.scenario.clone()).unwrap_or_default(),
+    };
+    if !check.matched {
+        let reason = match nearest {
+            Some(r) => format!(
+                "nothing in memory matched: the nearest labelled scenario, {}, is at distance {:.4}, beyond the \
+                 open-set threshold {max_distance:.4}",
+                r.scenario, r.distance
+            ),
+            None => "nothing in memory to compare with".to_string(),
+        };
+        for verdict in objects.values_mut() {
+            verdict.status = Status::Unknown;
+            verdict.sub_failure = UNMATCHED.into();
+            verdict.reason = reason.clone();
+        }
+    }
+    if let Some(vote) = vote {
+        vote.open_set = Some(check.clone());
+    }
+    check
+}
+
+/// The sub-failure of every object of a window that matched nothing in memory.
+pub const UNMATCHED: &str = "unmatched";
 
 fn ground_truth(index: &Index, reference: &Reference) -> Result<BTreeMap<String, ObjectVerdict>> {
     let rec = index.records().get(reference.entry as usize).context("reference outside the index")?;
@@ -269,5 +317,35 @@ mod tests {
         let v = v.expect("vote");
         assert!(v.runner_up.is_none() && (v.margin - 0.04).abs() < 1e-6);
         assert!(vote(&idx, &[], 0.01).expect("empty").1.is_none());
+    }
+
+    #[test]
+    fn a_window_beyond_the_threshold_matches_nothing_and_names_the_nearest_scenario() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let idx = index(dir.path());
+        let refs = [r(0, 2, "dropped", 0.30), r(1, 0, "normal", 0.31)];
+        let (mut objects, mut v) = vote(&idx, &refs, 0.0).expect("vote");
+        let check = apply_open_set(&refs, 0.25, &mut objects, v.as_mut());
+        assert!(!check.matched);
+        assert_eq!((check.nearest_scenario.as_str(), check.nearest_distance), ("dropped", Some(0.30)));
+        assert_eq!(v.expect("vote").open_set, Some(check));
+        for (name, o) in &objects {
+            assert_eq!((o.status, o.sub_failure.as_str()), (Status::Unknown, UNMATCHED), "{name}");
+            assert!(o.reason.contains("nothing in memory matched") && o.reason.contains("dropped"), "{}", o.reason);
+        }
+
+        // Within the threshold (and exactly at it) the vote's answer stands.
+        for max in [0.30, 0.5] {
+            let (mut objects, mut v) = vote(&idx, &refs, 0.0).expect("vote");
+            let check = apply_open_set(&refs, max, &mut objects, v.as_mut());
+            assert!(check.matched, "{max}");
+            assert_eq!(objects["payload"].status, Status::Anomalous);
+        }
+
+        // Nothing retrieved at all matches nothing.
+        let mut none = BTreeMap::new();
+        let check = apply_open_set(&[], 1.0, &mut none, None);
+        assert!(!check.matched && check.nearest_distance.is_none() && check.nearest_scenario.is_empty());
+        assert!(is_unmatched(f32::NAN, 1.0) && is_unmatched(0.5, 0.4) && !is_unmatched(0.4, 0.4));
     }
 }

@@ -32,6 +32,41 @@ pub struct WindowDescription<'a> {
     pub columns: u32,
     pub rows: u32,
     pub rate_hz: f32,
+    /// Set when nothing in memory matched the window (the retrieval's open-set check): the VLM is told so.
+    pub unmatched: Option<Unmatched<'a>>,
+}
+
+/// What the retrieval found for a window that matched nothing in memory.
+#[derive(Debug, Clone, Copy)]
+pub struct Unmatched<'a> {
+    /// The nearest reference's scenario, which did not match.
+    pub nearest_scenario: &'a str,
+    /// Its distance; `None` when nothing was retrieved.
+    pub distance: Option<f32>,
+    /// The open-set threshold.
+    pub max_distance: f32,
+}
+
+/// Characters the open-set note adds at most (scenario names are cut to 64 bytes in it), for the context budget.
+pub const UNMATCHED_NOTE_CHARS: usize = 480;
+
+impl Unmatched<'_> {
+    /// The sentence appended to the live window's request.
+    pub fn note(&self) -> String {
+        let scenario: String = self.nearest_scenario.chars().take(64).collect();
+        let nearest = match self.distance {
+            Some(d) => format!(
+                "its nearest reference, of the scenario \"{scenario}\", is at embedding distance {d:.4}, beyond {:.4}, \
+                 the farthest the memory's own examples of one scenario lie apart",
+                self.max_distance
+            ),
+            None => "the memory holds no reference to compare with".to_string(),
+        };
+        format!(
+            " Nothing in the labelled memory matched this window: {nearest}. It may be a failure nobody has labelled yet: \
+             judge it from its own frames, do not copy a reference's answer, and name what you see as the sub-failure."
+        )
+    }
 }
 
 /// The whole chat for one window.
@@ -84,8 +119,11 @@ pub fn messages(
     out.push(ChatMessage {
         role: "user",
         content: format!(
-            "Live window from camera \"{}\" ({} frames).{context} Fill the template for this window. Answer with JSON only.",
-            window.camera, window.frames
+            "Live window from camera \"{}\" ({} frames).{context}{novel} Fill the template for this window. Answer with JSON \
+             only.",
+            window.camera,
+            window.frames,
+            novel = window.unmatched.map(|u| u.note()).unwrap_or_default(),
         ),
         images: vec![window_jpeg],
     });
@@ -129,6 +167,7 @@ mod tests {
             columns: 3,
             rows: 2,
             rate_hz: 2.5,
+            unmatched: None,
         };
         let m = messages("Boxes go on a pallet.", &t, &w, vec![9], &refs);
         assert_eq!(m.len(), 5);
@@ -142,5 +181,29 @@ mod tests {
         let r = repair(plain, "{bad", "the answer is not valid JSON");
         assert_eq!(r[2].role, "assistant");
         assert!(r[3].content.contains("not valid JSON") && r[3].images.is_empty());
+    }
+
+    #[test]
+    fn a_window_that_matched_nothing_is_told_as_such_and_the_note_fits_its_budget() {
+        let t = AnswerTemplate::parse(r#"{"payload": {"status": "", "sub_failure": "", "reason": ""}}"#).expect("t");
+        let long = "x".repeat(300);
+        let unmatched = Unmatched { nearest_scenario: &long, distance: Some(0.4123), max_distance: 0.25 };
+        let w = WindowDescription {
+            camera: "cell1",
+            operation: "pick_place",
+            frames: 6,
+            columns: 3,
+            rows: 2,
+            rate_hz: 2.5,
+            unmatched: Some(unmatched),
+        };
+        let m = messages("", &t, &w, vec![9], &[]);
+        let last = &m.last().expect("window").content;
+        assert!(last.contains("Nothing in the labelled memory matched") && last.contains("0.4123"), "{last}");
+        assert!(unmatched.note().len() <= UNMATCHED_NOTE_CHARS, "{}", unmatched.note().len());
+        let none = Unmatched { nearest_scenario: "", distance: None, max_distance: 0.25 };
+        assert!(none.note().contains("no reference") && none.note().len() <= UNMATCHED_NOTE_CHARS);
+        let matched = WindowDescription { unmatched: None, ..w };
+        assert!(!messages("", &t, &matched, vec![9], &[]).last().expect("w").content.contains("Nothing in"));
     }
 }

@@ -47,5 +47,21 @@ fn check(path: &Path) -> Result<()> {
         prepared.index.len(),
         if prepared.vlm.is_some() { ", VLM configured" } else { "" }
     );
+    for plan in &prepared.plans {
+        let c = &plan.camera;
+        let open_set = match plan.open_set {
+            Some(d) => format!("open-set threshold {d}: farther windows match nothing in memory"),
+            None => "no open-set threshold: the nearest scenario is always named".to_string(),
+        };
+        println!(
+            "  camera {}: {} at {} Hz, {} retrieval, metric {}, top {}; {open_set}",
+            c.name,
+            c.operation,
+            c.rate_hz,
+            plan.retrieval.name(),
+            c.metric.name(),
+            c.top_k
+        );
+    }
     Ok(())
 }

@@ -228,6 +228,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
             100.0 * n.normal_flagged.accuracy
         );
     }
+    if !result.summary.novelty_thresholds.is_empty() {
+        println!(
+            "open-set thresholds for agent.toml: {}",
+            args.out.join(failrag_tools::eval::novelty::OPEN_SET_FILE).display()
+        );
+    }
     for (op, mode, low) in &result.summary.recommended_modes {
         println!("recommended for {op}: retrieval = {mode:?} (vote accuracy at least {:.1} % at 95 %)", 100.0 * low);
     }

@@ -11,7 +11,7 @@ use failrag_ipc::verdict::VERDICT_SCHEMA_VERSION;
 use failrag_ipc::{IndexIdentity, Mode, StageLatencies, Status, Verdict, VlmOutcome, VlmState, WindowSpan};
 use failrag_method::channel::DropOldestSender;
 use failrag_method::config::CameraConfig;
-use failrag_method::retrieve::{retrieve_window, vote, RetrievalMode, WindowQuery};
+use failrag_method::retrieve::{apply_open_set, retrieve_window, vote, RetrievalMode, WindowQuery};
 use failrag_vlm::overall_status;
 use failrag_vlm::prompt::ReferenceExample;
 use std::sync::atomic::Ordering;
@@ -26,6 +26,8 @@ pub(super) struct Retriever {
     pub(super) vlm: Option<CameraVlm>,
     pub(super) mode: RetrievalMode,
     pub(super) frames_weight: f32,
+    /// The open-set threshold: beyond it, nothing in memory matched.
+    pub(super) open_set: Option<f32>,
     pub(super) composition: CompositionSettings,
     /// Where the window's images go for review, if this camera's windows are captured.
     pub(super) capture: Option<Arc<crate::operator::capture::CaptureSink>>,
@@ -75,7 +77,8 @@ pub(super) fn spawn_retriever(
             );
             let retrieve_ms = ms_since(t);
             let last_capture_mono_ns = embedded.composed.window.frames.last().map(|f| f.capture_mono_ns).unwrap_or(0);
-            let mut verdict = match retrieval_verdict(&index, cam, &r.model, &embedded, references, retrieve_ms) {
+            let verdict = retrieval_verdict(&index, cam, &r.model, &embedded, references, retrieve_ms, r.open_set);
+            let mut verdict = match verdict {
                 Ok(mut v) => {
                     if let Some(vote) = v.retrieval.as_mut() {
                         vote.mode = r.mode.name().to_string();
@@ -200,13 +203,17 @@ fn retrieval_verdict(
     embedded: &Embedded,
     references: Vec<failrag_ipc::Reference>,
     retrieve_ms: f32,
+    open_set: Option<f32>,
 ) -> Result<Verdict> {
     let window = &embedded.composed.window;
     let (first, last) = match (window.frames.first(), window.frames.last()) {
         (Some(f), Some(l)) => (f, l),
         _ => bail!("empty window"),
     };
-    let (objects, retrieval) = vote(index, &references, cam.unknown_margin)?;
+    let (mut objects, mut retrieval) = vote(index, &references, cam.unknown_margin)?;
+    if let Some(max_distance) = open_set {
+        apply_open_set(&references, max_distance, &mut objects, retrieval.as_mut());
+    }
     let overall = if objects.is_empty() { Status::Unknown } else { overall_status(&objects) };
     Ok(Verdict {
         schema_version: VERDICT_SCHEMA_VERSION,

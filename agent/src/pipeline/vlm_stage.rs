@@ -129,6 +129,13 @@ fn refine(vlm: &CameraVlm, job: &VlmJob, queue: &mut Queue<'_>) -> Outcome {
         columns: job.grid.0,
         rows: job.grid.1,
         rate_hz: job.verdict.window.rate_hz,
+        unmatched: job.verdict.retrieval.as_ref().and_then(|r| r.open_set.as_ref()).filter(|o| !o.matched).map(|o| {
+            prompt::Unmatched {
+                nearest_scenario: &o.nearest_scenario,
+                distance: o.nearest_distance,
+                max_distance: o.max_distance,
+            }
+        }),
     };
     let mut chat = prompt::messages(&vlm.prompt, &vlm.template, &desc, jpeg, refs);
     let schema = vlm.template.json_schema();

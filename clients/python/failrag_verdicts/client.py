@@ -33,6 +33,8 @@ class Verdict:
     nearest_scenario: str
     nearest_distance: float
     objects: Dict[str, ObjectVerdict]
+    #: Nothing in memory matched the window (``FLAG_UNMATCHED``; the body's ``retrieval.open_set`` says how far).
+    unmatched: bool
     #: The JSON body as received (every field, including those this client does not model).
     body: Dict[str, Any] = field(repr=False)
 
@@ -71,6 +73,7 @@ def decode(header: VerdictHeader, payload: bytes) -> Verdict:
         nearest_scenario=contract.fixed_str(header.nearest_scenario),
         nearest_distance=header.nearest_distance,
         objects=objects,
+        unmatched=bool(header.flags & contract.FLAG_UNMATCHED),
         body=body,
     )
 

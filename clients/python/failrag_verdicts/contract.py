@@ -14,6 +14,9 @@ SCHEMA_VERSION = 1
 HEADER_TYPE_NAME = "failrag::VerdictHeader/v1"
 #: Header flag: no later revision of this window will follow.
 FLAG_FINAL = 1
+#: Header flag: nothing in memory matched the window (beyond the camera's open-set threshold); the retrieval names no
+#: scenario, every object is ``unknown`` with sub-failure ``unmatched``, ``nearest_scenario`` is the nearest anyway.
+FLAG_UNMATCHED = 2
 
 STATUS = {0: "normal", 1: "anomalous", 2: "unknown"}
 MODE = {0: "retrieval_only", 1: "vlm"}

@@ -142,7 +142,12 @@ struct Stats {
     last_prompt_eval_count: u64,
     unauthorised: u64,
     loaded: Option<(String, u64)>,
+    /// The text of the last user message of the most recent chats (the live window's request), oldest first.
+    recent_requests: std::collections::VecDeque<String>,
 }
+
+/// Chats whose last user message `/emulator/stats` keeps.
+const RECENT_REQUESTS: usize = 32;
 
 struct Emulator {
     cli: Cli,
@@ -342,6 +347,7 @@ fn handle(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<
                 "answered": s.answered, "truncated": s.truncated, "last_num_ctx": s.last_num_ctx,
                 "last_images": s.last_images, "last_messages": s.last_messages,
                 "last_prompt_eval_count": s.last_prompt_eval_count, "unauthorised": s.unauthorised,
+                "recent_requests": s.recent_requests,
             });
             drop(s);
             json_response(out, 200, &v)?
@@ -615,6 +621,12 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
         s.last_messages = input.messages.len();
         s.last_prompt_eval_count = prompt_eval_count;
         s.loaded = Some((input.base.clone(), input.num_ctx));
+        if let Some(last) = input.messages.iter().rev().find(|m| m.0 == "user") {
+            if s.recent_requests.len() == RECENT_REQUESTS {
+                s.recent_requests.pop_front();
+            }
+            s.recent_requests.push_back(last.1.clone());
+        }
     }
     let fault = input.fault.as_str();
     match fault {

@@ -100,7 +100,10 @@ fn sample_verdict() -> Verdict {
             "first_sequence": 10, "last_sequence": 15, "frames": 6, "rate_hz": 0.2},
         "latency": {"compose_ms": 1.0, "embed_ms": 2.0, "retrieve_ms": 0.1, "total_ms": 4.0},
         "model": {"name": "m", "sha256": "00", "input_size": 224, "embedding_dim": 512},
-        "index": {"path": "x.fidx", "content_id": "ab", "entries": 9, "metric": "cosine"}
+        "index": {"path": "x.fidx", "content_id": "ab", "entries": 9, "metric": "cosine"},
+        "retrieval": {"winner": "box_dropped_at_the_flipping_station", "votes": 1, "margin": 0.0, "mode": "composite",
+            "open_set": {"matched": false, "max_distance": 0.1, "nearest_distance": 0.125,
+                "nearest_scenario": "box_dropped_at_the_flipping_station"}}
     }))
     .expect("a verdict")
 }
@@ -124,6 +127,7 @@ out = {"size": ctypes.sizeof(contract.VerdictHeader), "align": ctypes.alignment(
 try:
     h = contract.decode_header(open(sys.argv[1], "rb").read())
     out["header"] = {"window_id": h.window_id, "revision": h.revision, "final": bool(h.flags & contract.FLAG_FINAL),
+                     "unmatched": bool(h.flags & contract.FLAG_UNMATCHED),
                      "status": contract.STATUS[h.overall_status], "mode": contract.MODE[h.mode],
                      "distance": h.nearest_distance, "start": h.window_start_wall_ns, "end": h.window_end_wall_ns,
                      "camera": contract.fixed_str(h.camera_id), "operation": contract.fixed_str(h.operation),
@@ -159,6 +163,7 @@ fn a_rust_header_reads_the_same_in_python_and_c_and_a_changed_layout_is_refused(
     assert_eq!(py_layout, rust_names, "Python fields, offsets and sizes are Rust's");
     let h = &py["header"];
     assert_eq!((h["window_id"].clone(), h["revision"].clone(), h["final"].clone()), (42.into(), 2.into(), true.into()));
+    assert_eq!(h["unmatched"], true, "the open-set flag");
     assert_eq!((h["status"].as_str(), h["mode"].as_str()), (Some("anomalous"), Some("vlm")));
     assert_eq!(h["distance"], 0.125);
     assert_eq!(h["start"], 1_700_000_000_000_000_000u64);
@@ -187,6 +192,7 @@ fn a_rust_header_reads_the_same_in_python_and_c_and_a_changed_layout_is_refused(
         "window_id=42",
         "revision=2",
         "final=1",
+        "unmatched=1",
         "status=1",
         "mode=1",
         "distance=0.125000",

@@ -94,6 +94,11 @@ fn separability_draws_a_heatmap_per_operation() {
     assert!(png.width() >= 300);
 }
 
+/// An open-set threshold for the fixture camera's operation and rate, under `metric`, as eval writes it.
+fn open_set(metric: &str) -> String {
+    format!("[[operation.pick_place.open_set]]\nrate_hz = 2.5\nmetric = {metric:?}\nmode = \"composite\"\nmax_distance = 0.0125\n")
+}
+
 #[test]
 fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -102,6 +107,7 @@ fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
     let ok = agent().args(["config", "check"]).arg(&d.config).output().expect("runs");
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     assert!(String::from_utf8_lossy(&ok.stdout).contains("ok (1 cameras"));
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("no open-set threshold"));
 
     let text = std::fs::read_to_string(&d.config).expect("read");
     let bad_rate = dir.path().join("bad-rate.toml");
@@ -128,6 +134,12 @@ fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
     for (name, config, expected) in [
         ("stride.toml", format!("{text}stride = 7\n"), "stride 7 must be 1..=6"),
         ("ipc.toml", text.replace("ipc_prefix = \"", "ipc_prefix = \"bad/"), "ipc_prefix"),
+        // eval calibrated a threshold for l2; the camera measures cosine.
+        (
+            "open-set.toml",
+            text.replace("[[camera]]", &format!("{}[[camera]]", open_set("l2"))),
+            "open_set has thresholds for 2.5 Hz l2 composite but none for camera",
+        ),
         ("ca.toml", text.replace("[[camera]]", &format!("{vlm}[[camera]]")), "vlm.ca_file"),
         ("model.toml", text.replacen(&format!("{:?}", fixture_model()), &format!("{garbage_model:?}"), 1), "model"),
         // The capture store `run` would open, in a folder that cannot exist (its parent is a file).
@@ -155,6 +167,17 @@ fn config_check_accepts_a_sound_config_and_names_the_key_at_fault() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("capture store"), "{}", String::from_utf8_lossy(&out.stdout));
     assert!(!store.exists(), "config check made the capture folder");
+
+    let with_open_set = dir.path().join("with-open-set.toml");
+    std::fs::write(&with_open_set, text.replace("[[camera]]", &format!("{}[[camera]]", open_set("cosine"))))
+        .expect("write");
+    let out = agent().args(["config", "check"]).arg(&with_open_set).output().expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("open-set threshold 0.0125"),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
 
     let example = agent().args(["config", "example"]).output().expect("runs");
     let example: toml::Value = toml::from_str(&String::from_utf8_lossy(&example.stdout)).expect("the example parses");
@@ -254,6 +277,19 @@ fn eval_on_the_bundled_dataset_writes_the_report() {
     assert_eq!(left_out, ["box_dropped", "box_upside_down", "all"]);
     assert!(
         String::from_utf8_lossy(&std::fs::read(out.join("report.html")).expect("report")).contains("never seen before")
+    );
+    // The calibrated threshold, written in the config's form: the agent's `config check` takes it for the camera.
+    let threshold = summary["novelty_thresholds"][0][4].as_f64().expect("a threshold") as f32;
+    let open_set = std::fs::read_to_string(out.join("open-set.toml")).expect("open-set.toml");
+    assert!(open_set.contains("[[operation.pick_place.open_set]]") && open_set.contains("rate_hz = 2.5"), "{open_set}");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "evalopenset", &index, &open_set).expect("deployment");
+    let check = agent().args(["config", "check"]).arg(&d.config).output().expect("runs");
+    assert!(check.status.success(), "{}", String::from_utf8_lossy(&check.stderr));
+    assert!(
+        String::from_utf8_lossy(&check.stdout).contains(&format!("open-set threshold {threshold}")),
+        "{threshold}: {}",
+        String::from_utf8_lossy(&check.stdout)
     );
     let refused = run("5");
     assert!(!refused.status.success());

@@ -8,6 +8,7 @@ mod hot_reload;
 mod index_cli;
 mod malformed_frames;
 mod model_fetch;
+mod open_set;
 mod review_page;
 mod systemd;
 mod teach;

@@ -290,7 +290,7 @@ pub struct Summary {
     /// Failures never seen before, with `--leave-out-scenario` ([`novelty`]).
     pub novelty: Vec<novelty::NoveltySummary>,
     /// The open-set thresholds calibrated from the references: (mode, metric, operation, rate, distance).
-    pub novelty_thresholds: Vec<(String, String, String, f32, f32)>,
+    pub novelty_thresholds: Vec<novelty::Threshold>,
 }
 
 /// One window of the evaluation.
@@ -674,7 +674,7 @@ pub fn run(
         summarise(&identity.name, &identity.sha256, &split, &results, &options.modes, &options.metrics, &options.ks);
     summary.embeddings = options.embeddings.name();
     summary.novelty = novelty::summarise(&novel);
-    let mut thresholds: Vec<(String, String, String, f32, f32)> = Vec::new();
+    let mut thresholds: Vec<novelty::Threshold> = Vec::new();
     for ((mode, metric), per_entry) in &nearest_same {
         for set in &split.sets {
             let t = set_threshold(per_entry, &set.operation, set.rate_hz, None);
@@ -683,6 +683,18 @@ pub fn run(
     }
     thresholds.sort_by(|a, b| (&a.0, &a.1, &a.2).cmp(&(&b.0, &b.1, &b.2)).then(a.3.total_cmp(&b.3)));
     thresholds.dedup_by(|a, b| a.0 == b.0 && a.1 == b.1 && a.2 == b.2 && a.3 == b.3);
+    if !thresholds.is_empty() {
+        let provenance = [
+            format!("model {} (sha256 {})", identity.name, identity.sha256),
+            format!(
+                "{} references of the split (seed {}, {} per scenario and rate)",
+                reference_instances.len(),
+                split.seed,
+                split.references_per_set
+            ),
+        ];
+        std::fs::write(out.join(novelty::OPEN_SET_FILE), novelty::open_set_toml(&thresholds, &provenance))?;
+    }
     summary.novelty_thresholds = thresholds;
     summary.frames_per_window = split
         .sets

@@ -65,14 +65,54 @@ pub fn threshold<'a>(references: impl Iterator<Item = (&'a str, Option<f32>)>, w
         .fold(0.0, f32::max)
 }
 
-/// What a window is called: flagged beyond the threshold, else by the vote's overall status.
+/// What a window is called: flagged beyond the threshold (the agent's rule,
+/// [`failrag_method::retrieve::is_unmatched`]), else by the vote's overall status.
 pub fn call(nearest_distance: f32, threshold: f32, voted_normal: bool) -> Called {
-    if !nearest_distance.is_finite() || nearest_distance > threshold {
+    if failrag_method::retrieve::is_unmatched(nearest_distance, threshold) {
         Called::Flagged
     } else if voted_normal {
         Called::Normal
     } else {
         Called::Misnamed
+    }
+}
+
+/// Name of the file `eval --leave-out-scenario` writes the thresholds to, in the agent config's form.
+pub const OPEN_SET_FILE: &str = "open-set.toml";
+
+/// One calibrated threshold: (mode, metric, operation, rate, distance), as `summary.json` lists them.
+pub type Threshold = (String, String, String, f32, f32);
+
+/// The thresholds as `[[operation.<name>.open_set]]` sections of `agent.toml`, under a comment saying where they come
+/// from (`provenance`, one line per entry) and what to do with them.
+pub fn open_set_toml(thresholds: &[Threshold], provenance: &[String]) -> String {
+    let mut out = String::from(
+        "# Open-set thresholds calibrated by `failrag-agent eval --leave-out-scenario` from the references alone: for each\n\
+         # operation, rate, metric and retrieval mode, the farthest any reference lies from the nearest other reference\n\
+         # of its own scenario. A live window farther than max_distance from every reference matches nothing in memory:\n\
+         # its verdict names no scenario (every object unknown, sub-failure \"unmatched\", retrieval.open_set.matched\n\
+         # false). Copy the sections of the operations you serve into agent.toml; a camera takes the one of its rate,\n\
+         # metric and its operation's mode. Calibrate again after teaching many new examples.\n",
+    );
+    for line in provenance {
+        out.push_str(&format!("# {line}\n"));
+    }
+    for (mode, metric, operation, rate_hz, max_distance) in thresholds {
+        // `{:?}` of a float keeps every digit: the agent compares exactly the distance eval measured.
+        out.push_str(&format!(
+            "\n[[operation.{}.open_set]]\nrate_hz = {rate_hz:?}\nmetric = {metric:?}\nmode = {mode:?}\nmax_distance = {max_distance:?}\n",
+            toml_key(operation)
+        ));
+    }
+    out
+}
+
+/// An operation name as a TOML key: bare when it can be, quoted otherwise.
+fn toml_key(name: &str) -> String {
+    if !name.is_empty() && name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-') {
+        name.to_string()
+    } else {
+        format!("{name:?}")
     }
 }
 
@@ -158,5 +198,28 @@ mod tests {
         assert_eq!((s[0].flagged.hits, s[0].misnamed.hits, s[0].called_normal.hits, s[0].windows), (1, 1, 0, 2));
         assert_eq!((s[2].flagged.hits, s[2].called_normal.hits, s[2].windows), (1, 1, 3));
         assert_eq!((s[2].normal_flagged.hits, s[2].normal_flagged.n), (1, 2));
+    }
+
+    /// What eval writes is what the agent's config takes: each camera finds the threshold of its rate, metric and
+    /// mode, with every digit.
+    #[test]
+    fn the_written_thresholds_are_a_config_the_agent_takes() {
+        let thresholds: Vec<Threshold> = vec![
+            ("composite".into(), "cosine".into(), "pick_place".into(), 2.5, 0.013_179_898),
+            ("composite".into(), "cosine".into(), "pick_place".into(), 1.0, 0.25),
+            ("frames".into(), "l2".into(), "moma transport".into(), 0.5, 1.5),
+        ];
+        let text = open_set_toml(&thresholds, &["model m.onnx (sha256 ab…)".into()]);
+        assert!(text.contains("# model m.onnx"), "{text}");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("agent.toml");
+        let cameras = "model = \"m\"\nindex = \"i\"\n\
+            [[camera]]\nname = \"a\"\noperation = \"pick_place\"\nrate_hz = 2.5\n\
+            [[camera]]\nname = \"b\"\noperation = \"moma transport\"\nrate_hz = 0.5\nmetric = \"l2\"\n\
+            [operation.\"moma transport\"]\nretrieval = \"frames\"\n";
+        std::fs::write(&path, format!("{cameras}{text}")).expect("write");
+        let cfg = failrag_method::config::AgentConfig::load(&path).expect("the agent takes it");
+        assert_eq!(cfg.open_set_of(&cfg.cameras[0]).expect("fits"), Some(0.013_179_898));
+        assert_eq!(cfg.open_set_of(&cfg.cameras[1]).expect("fits"), Some(1.5));
     }
 }

@@ -138,6 +138,8 @@ pub fn compare(
             columns: settings.columns,
             rows: settings.rows,
             rate_hz: record.rate_hz,
+            // eval compares plain VLM with VLM-RAG on known scenarios; the open-set note is the live agent's.
+            unmatched: None,
         };
         for (mode, context) in [("plain", &[][..]), ("rag", &examples[..])] {
             let messages = prompt::messages("", template, &window, jpeg.clone(), context);
