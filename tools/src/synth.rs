@@ -3,10 +3,13 @@
 //!
 //! Each {operation, scenario, rate} gets `instances` recordings. A recording is one operation cycle sampled at the
 //! rate's N frames (the paper's gradations: 5 rates per operation from Table I's range, N = 5, 10, 15, 20, 25, so a
-//! window spans the same cycle at every rate). What tells the scenarios apart is motion over the cycle — where the
-//! box ends, whether the stack stays on the base — not one frame. Instances differ as recordings do: lighting and
-//! tint, camera offset, zoom and tilt, object colours and sizes, sensor noise, timing jitter and phase, and sometimes
-//! a partial occlusion, so retrieval is never a pixel-identity test.
+//! window spans the same cycle at every rate). What tells Table I's scenarios apart is motion over the cycle — where
+//! the box ends, whether the stack stays on the base; the time-only scenarios ([`Timing::Warp`]: a pause, a slow
+//! motion, a retried grasp) are the normal scene on a disturbed clock, so that only the sequence tells them apart.
+//! Instances differ as recordings do: lighting and tint, camera offset, zoom and tilt, object colours and sizes,
+//! sensor noise, timing jitter and phase, and sometimes a partial occlusion, motion blur, mains flicker, a person
+//! passing behind the cell, and JPEG quality, so retrieval is never a pixel-identity test. [`LookSet::Reserved`]
+//! draws another camera, room and kit, for figures nothing was tuned on.
 //!
 //! The operations' prompts and answer templates are those of `deploy/examples/paper-operations.toml` (compiled in),
 //! so the generated dataset and that example config cannot disagree. Besides the dataset, `replay/` holds fresh
@@ -34,6 +37,46 @@ pub struct ScenarioSpec {
     /// The anomalous objects and their sub-failures; every other object of the template is normal.
     pub faults: &'static [Fault],
     pub reason: &'static str,
+    /// How the scenario is drawn: its own scene, or the normal scene on a disturbed clock.
+    pub timing: Timing,
+}
+
+/// Whether a scenario shows in a single frame or only in time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Timing {
+    /// The scenario's own scene: some frame of it is unlike any frame of the normal cycle (a box upside down, a
+    /// stack on the floor). Table I's variations.
+    Scene,
+    /// The normal scene on a disturbed clock: every frame is one the normal cycle also shows, only the course in
+    /// time differs — a failure only the sequence (the composite, or the frames in order) can reveal.
+    Warp(Warp),
+}
+
+/// A disturbed clock: maps the recording's time `t` in [0, 1] to the normal cycle's time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Warp {
+    /// The motion stops at `at` for `len` of the cycle, then goes on where it stopped (the cycle runs late).
+    Pause { at: f32, len: f32 },
+    /// The motion runs at `factor` of its speed.
+    Slow { factor: f32 },
+    /// At `at` the motion backs off for `back` of the cycle and comes again (a retried grasp).
+    Retry { at: f32, back: f32 },
+}
+
+impl Warp {
+    pub fn apply(self, t: f32) -> f32 {
+        let w = match self {
+            Self::Pause { at, .. } if t < at => t,
+            Self::Pause { at, len } if t < at + len => at,
+            Self::Pause { len, .. } => t - len,
+            Self::Slow { factor } => t * factor,
+            Self::Retry { at, .. } if t < at => t,
+            Self::Retry { at, back } if t < at + back => at - (t - at),
+            Self::Retry { at, back } if t < at + 2.0 * back => at - back + (t - at - back),
+            Self::Retry { back, .. } => t - 2.0 * back,
+        };
+        w.clamp(0.0, 1.0)
+    }
 }
 
 pub struct OperationSpec {
@@ -44,10 +87,16 @@ pub struct OperationSpec {
 }
 
 const fn sc(name: &'static str, faults: &'static [Fault], reason: &'static str) -> ScenarioSpec {
-    ScenarioSpec { name, faults, reason }
+    ScenarioSpec { name, faults, reason, timing: Timing::Scene }
 }
 
-/// The paper's five operations with their variations (Table I: 6, 3, 3, 2, 2).
+/// A time-only scenario: the normal scene on the clock `warp`.
+const fn timed(name: &'static str, warp: Warp, faults: &'static [Fault], reason: &'static str) -> ScenarioSpec {
+    ScenarioSpec { name, faults, reason, timing: Timing::Warp(warp) }
+}
+
+/// The paper's five operations with their variations (Table I: 6, 3, 3, 2, 2), and after them one time-only
+/// scenario each (a pause, a slow motion, a retried grasp), which no single frame tells from normal.
 pub const OPERATIONS: [OperationSpec; 5] = [
     OperationSpec {
         name: "palletizing",
@@ -83,6 +132,13 @@ pub const OPERATIONS: [OperationSpec; 5] = [
                 &[("robot_arm", "joint_limit"), ("overall_operation", "incomplete")],
                 "The arm stops half-way at a joint limit with the box still held.",
             ),
+            timed(
+                "arm_paused",
+                Warp::Pause { at: 0.35, len: 0.3 },
+                &[("robot_arm", "paused"), ("overall_operation", "delayed")],
+                "The arm stops mid-carry with the box held, then goes on; the box is still not on the pallet when the \
+                 cycle should end.",
+            ),
         ],
     },
     OperationSpec {
@@ -99,6 +155,12 @@ pub const OPERATIONS: [OperationSpec; 5] = [
                 "stack_fallen",
                 &[("mobile_base", "harsh_acceleration"), ("payload", "fallen"), ("overall_operation", "payload_lost")],
                 "The top box slides off the platform on acceleration and is left on the floor.",
+            ),
+            timed(
+                "slow_transport",
+                Warp::Slow { factor: 0.6 },
+                &[("mobile_base", "slow"), ("overall_operation", "delayed")],
+                "The base drives at a fraction of its speed; the stack is far from the goal when the cycle should end.",
             ),
         ],
     },
@@ -117,6 +179,12 @@ pub const OPERATIONS: [OperationSpec; 5] = [
                 &[("robot_arm", "loose_grasp"), ("payload", "dropped"), ("overall_operation", "incomplete")],
                 "The grasp loosens and the package falls between pallet and conveyor.",
             ),
+            timed(
+                "retried_pick",
+                Warp::Retry { at: 0.15, back: 0.12 },
+                &[("robot_arm", "retried_grasp"), ("overall_operation", "delayed")],
+                "The first grasp does not hold: the arm backs off and grasps again before it carries the package.",
+            ),
         ],
     },
     OperationSpec {
@@ -133,6 +201,12 @@ pub const OPERATIONS: [OperationSpec; 5] = [
                 ],
                 "A crate not in the map stands in the aisle; the base runs into it and stops.",
             ),
+            timed(
+                "stop_and_go",
+                Warp::Pause { at: 0.3, len: 0.35 },
+                &[("mobile_base", "unexpected_stop"), ("overall_operation", "delayed")],
+                "The base stops in the open aisle for no visible reason, then drives on and arrives late.",
+            ),
         ],
     },
     OperationSpec {
@@ -144,6 +218,12 @@ pub const OPERATIONS: [OperationSpec; 5] = [
                 "fixture_shifted",
                 &[("fixture", "shifted"), ("component", "misplaced"), ("overall_operation", "wrong_assembly")],
                 "The fixture is shifted; the components are put where the slots should be, beside them.",
+            ),
+            timed(
+                "paused_between_steps",
+                Warp::Pause { at: 0.33, len: 0.3 },
+                &[("robot_arm", "paused"), ("overall_operation", "delayed")],
+                "The arm waits after the first component before it takes the next; the last is not placed in time.",
             ),
         ],
     },
@@ -160,9 +240,50 @@ pub struct SynthOptions {
     pub height: u32,
     /// How many of the five rate gradations, from the slowest.
     pub gradations: usize,
+    /// The family of looks ([`LookSet`]).
+    pub look: LookSet,
+}
+
+/// Which family of looks recordings are drawn from. `Tuned` is the look every figure and every choice of the method
+/// is made on; `Reserved` differs in camera pose, lighting, palette, clutter and object shapes and is kept for
+/// reporting only: nothing is ever tuned on it, so its figures say whether a gain carries over to recordings that
+/// look different.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LookSet {
+    #[default]
+    Tuned,
+    Reserved,
+}
+
+impl LookSet {
+    pub fn parse(text: &str) -> Option<Self> {
+        match text.trim() {
+            "tuned" => Some(Self::Tuned),
+            "reserved" => Some(Self::Reserved),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Tuned => "tuned",
+            Self::Reserved => "reserved",
+        }
+    }
+}
+
+/// A person walking behind the cell: a moving shape the scenarios do not depend on, on the real clock.
+#[derive(Debug, Clone, Copy)]
+struct Distractor {
+    /// Where it enters (world x at t = 0) and how far it walks in a cycle (negative: right to left).
+    x0: f32,
+    speed: f32,
+    height: f32,
+    rgb: [f32; 3],
 }
 
 /// How one recording differs from another of the same scenario.
+#[derive(Debug, Clone)]
 struct Look {
     brightness: f32,
     tint: [f32; 3],
@@ -175,20 +296,60 @@ struct Look {
     /// Object colour shift per channel and size scale.
     colour_shift: [f32; 3],
     size: f32,
+    /// Boxes' width over height (1: square).
+    aspect: f32,
+    /// Wall (top, bottom of its gradient) and floor colours.
+    wall: [[f32; 3]; 2],
+    floor: [f32; 3],
+    /// Static objects behind the cell (cabinets, bins): centre x, centre y, width, height, colour.
+    clutter: Vec<Shape>,
     /// Cycle phase offset and per-frame timing jitter (fractions of the cycle / of a frame period).
     phase: f32,
     jitter: f32,
+    /// Exposure as a share of the cycle: each frame is the mean of the scene at t − e, t, t + e (motion blur).
+    blur: Option<f32>,
+    /// Mains flicker: brightness × (1 + amplitude · sin(2π · cycles · frame / N + phase)).
+    flicker: Option<(f32, f32, f32)>,
+    distractor: Option<Distractor>,
+    /// JPEG quality the recording is stored at.
+    jpeg_quality: u8,
 }
 
 impl Look {
-    fn draw(rng: &mut Rng) -> Self {
+    /// No variation at all: the scene as drawn, for tests that compare scenes.
+    fn plain() -> Self {
+        Self {
+            brightness: 1.0,
+            tint: [1.0; 3],
+            offset: (0.0, 0.0),
+            zoom: 1.0,
+            tilt: 0.0,
+            noise: 0.0,
+            occluder: None,
+            colour_shift: [0.0; 3],
+            size: 1.0,
+            aspect: 1.0,
+            wall: [[200.0, 200.0, 190.0], [168.0, 172.0, 166.0]],
+            floor: [120.0, 115.0, 105.0],
+            clutter: Vec::new(),
+            phase: 0.0,
+            jitter: 0.0,
+            blur: None,
+            flicker: None,
+            distractor: None,
+            jpeg_quality: 90,
+        }
+    }
+
+    fn draw(rng: &mut Rng, set: LookSet) -> Self {
         let occluded = rng.unit() < 0.3;
         let occluder = occluded.then(|| {
             let w = rng.range(0.1, 0.2);
             let left = rng.unit() < 0.5;
             [if left { 0.0 } else { WORLD_W - w }, rng.range(0.0, 0.5), w, rng.range(0.2, 0.45)]
         });
-        Self {
+        let sign = |rng: &mut Rng| if rng.unit() < 0.5 { -1.0 } else { 1.0 };
+        let mut look = Self {
             brightness: rng.range(0.75, 1.2),
             tint: [rng.range(0.92, 1.08), rng.range(0.95, 1.05), rng.range(0.92, 1.08)],
             offset: (rng.range(-0.04, 0.04), rng.range(-0.03, 0.03)),
@@ -200,7 +361,41 @@ impl Look {
             size: rng.range(0.9, 1.1),
             phase: rng.range(-0.03, 0.03),
             jitter: rng.range(0.0, 0.3),
+            // The realism every look has: blur, flicker, a passer-by, compression.
+            blur: (rng.unit() < 0.5).then(|| rng.range(0.008, 0.025)),
+            flicker: (rng.unit() < 0.5).then(|| (rng.range(0.02, 0.08), rng.range(1.0, 4.0), rng.range(0.0, 2.0 * PI))),
+            distractor: (rng.unit() < 0.4).then(|| {
+                let leftwards = rng.unit() < 0.5;
+                Distractor {
+                    x0: if leftwards { WORLD_W + 0.1 } else { -0.1 },
+                    speed: rng.range(0.6, 1.6) * if leftwards { -1.0 } else { 1.0 },
+                    height: rng.range(0.3, 0.42),
+                    rgb: [rng.range(40.0, 160.0), rng.range(40.0, 120.0), rng.range(60.0, 170.0)],
+                }
+            }),
+            jpeg_quality: rng.range(35.0, 92.0) as u8,
+            ..Self::plain()
+        };
+        if set == LookSet::Reserved {
+            // Another camera, room and kit: drawn from ranges the tuned look never takes.
+            look.offset = (sign(rng) * rng.range(0.05, 0.09), sign(rng) * rng.range(0.035, 0.06));
+            look.zoom = if rng.unit() < 0.5 { rng.range(0.86, 0.93) } else { rng.range(1.07, 1.14) };
+            look.tilt = sign(rng) * rng.range(2.5, 5.0) * PI / 180.0;
+            look.brightness = if rng.unit() < 0.5 { rng.range(0.55, 0.72) } else { rng.range(1.22, 1.35) };
+            let warm = rng.unit() < 0.5;
+            look.tint = if warm { [1.12, 1.0, 0.85] } else { [0.88, 0.98, 1.14] };
+            look.wall =
+                [[rng.range(130.0, 160.0), rng.range(150.0, 175.0), rng.range(170.0, 200.0)], [100.0, 110.0, 125.0]];
+            look.floor = [rng.range(60.0, 85.0), rng.range(60.0, 80.0), rng.range(55.0, 75.0)];
+            look.aspect = if rng.unit() < 0.5 { rng.range(0.78, 0.88) } else { rng.range(1.15, 1.3) };
+            look.size = rng.range(0.85, 0.95) + if rng.unit() < 0.5 { 0.0 } else { 0.25 };
+            for _ in 0..2 + (rng.unit() * 3.0) as usize {
+                let (w, h) = (rng.range(0.08, 0.2), rng.range(0.12, 0.4));
+                let rgb = [rng.range(50.0, 200.0), rng.range(50.0, 200.0), rng.range(50.0, 200.0)];
+                look.clutter.push(rect(rng.range(0.0, WORLD_W), FLOOR_Y - h / 2.0, w, h, rgb));
+            }
         }
+        look
     }
 }
 
@@ -208,7 +403,7 @@ impl Look {
 const WORLD_W: f32 = 4.0 / 3.0;
 const FLOOR_Y: f32 = 0.8;
 
-#[derive(Clone, Copy)]
+#[derive(Debug, Clone, Copy)]
 enum Shape {
     /// Centre, size, angle, colour.
     Rect {
@@ -295,10 +490,11 @@ fn arm(shapes: &mut Vec<Shape>, base: (f32, f32), tool: (f32, f32)) {
 }
 
 /// A three-walled box: its open side is a dark band on top (open side up) or at the bottom.
-fn open_box(shapes: &mut Vec<Shape>, c: (f32, f32), side: f32, open_up: bool, rgb: [f32; 3]) {
-    shapes.push(rect(c.0, c.1, side, side, rgb));
+/// `aspect` widens it (the look's object shapes); its height, and so where it rests, stays `side`.
+fn open_box(shapes: &mut Vec<Shape>, c: (f32, f32), side: f32, aspect: f32, open_up: bool, rgb: [f32; 3]) {
+    shapes.push(rect(c.0, c.1, side * aspect, side, rgb));
     let band = if open_up { c.1 - side * 0.38 } else { c.1 + side * 0.38 };
-    shapes.push(rect(c.0, band, side * 0.8, side * 0.22, [40.0, 28.0, 18.0]));
+    shapes.push(rect(c.0, band, side * aspect * 0.8, side * 0.22, [40.0, 28.0, 18.0]));
 }
 
 fn conveyor(shapes: &mut Vec<Shape>, x0: f32, x1: f32, y: f32, t: f32) {
@@ -369,7 +565,7 @@ fn scene(op: &str, scenario: &str, t: f32, look: &Look) -> Vec<Shape> {
             };
             let tool = if t < 0.18 { lerp((0.7, 0.4), pick, smoothstep(t / 0.18)) } else { tool };
             arm(&mut s, (0.72, 0.16), (tool.0, tool.1 - side / 2.0));
-            open_box(&mut s, boxc, side, open_up, colour);
+            open_box(&mut s, boxc, side, look.aspect, open_up, colour);
         }
         "moma_transport" => {
             let x = 0.15 + 0.9 * smoothstep((t - 0.05) / 0.85);
@@ -394,13 +590,13 @@ fn scene(op: &str, scenario: &str, t: f32, look: &Look) -> Vec<Shape> {
                         // Left behind where it slid off.
                         let off = (0.15 + 0.9 * smoothstep(0.25 / 0.85) - 0.24, by);
                         let p = fall(off, t - 0.3, b / 2.0);
-                        s.push(rect(p.0, p.1, b, b, shade(*rgb, look)));
+                        s.push(rect(p.0, p.1, b * look.aspect, b, shade(*rgb, look)));
                         continue;
                     }
                     ("stack_fallen", 2) => bx -= 0.18 * slide,
                     _ => {}
                 }
-                s.push(rect(bx, by, b, b, shade(*rgb, look)));
+                s.push(rect(bx, by, b * look.aspect, b, shade(*rgb, look)));
             }
         }
         "depalletizing" => {
@@ -416,7 +612,7 @@ fn scene(op: &str, scenario: &str, t: f32, look: &Look) -> Vec<Shape> {
                 (0.17, pallet.1 - 0.025 - 1.5 * b),
             ];
             for (i, (px, py)) in rows.iter().enumerate() {
-                s.push(rect(*px, *py, b * 0.95, b * 0.95, if i == 1 { wrap } else { card }));
+                s.push(rect(*px, *py, b * 0.95 * look.aspect, b * 0.95, if i == 1 { wrap } else { card }));
             }
             // The picked package: top right of the stack.
             let pick = (0.33, pallet.1 - 0.025 - 1.5 * b);
@@ -441,7 +637,7 @@ fn scene(op: &str, scenario: &str, t: f32, look: &Look) -> Vec<Shape> {
                 _ => ((drop_at.0 + (t - 0.65) * 0.8, drop_at.1), lerp(drop_at, home, smoothstep((t - 0.65) / 0.3))),
             };
             arm(&mut s, (0.62, 0.14), (tool.0, tool.1 - b / 2.0));
-            s.push(rect(pkg.0, pkg.1, b * 0.95, b * 0.95, wrap));
+            s.push(rect(pkg.0, pkg.1, b * 0.95 * look.aspect, b * 0.95, wrap));
         }
         "moma_traverse" => {
             for i in 0..4 {
@@ -495,11 +691,12 @@ fn scene(op: &str, scenario: &str, t: f32, look: &Look) -> Vec<Shape> {
     s
 }
 
-fn render(shapes: &[Shape], look: &Look, width: u32, height: u32, rng: &mut Rng) -> RgbImage {
-    let mut img = RgbImage::new(width, height);
+/// The scene through the look's camera, without noise or gain: linear RGB per pixel, row by row.
+fn render_clean(shapes: &[Shape], look: &Look, width: u32, height: u32) -> Vec<[f32; 3]> {
     let scale = height as f32; // world y in [0, 1] spans the image height
     let (s, c) = look.tilt.sin_cos();
     let centre = (WORLD_W / 2.0, 0.5);
+    let mut out = Vec::with_capacity((width * height) as usize);
     for py in 0..height {
         for px in 0..width {
             // Pixel -> world through the inverse camera (offset, zoom, tilt about the centre).
@@ -507,9 +704,11 @@ fn render(shapes: &[Shape], look: &Look, width: u32, height: u32, rng: &mut Rng)
             let (u, v) = ((u * c + v * s) / look.zoom, (-u * s + v * c) / look.zoom);
             let (x, y) = (u + centre.0, v + centre.1);
             let mut rgb = if y < FLOOR_Y {
-                [200.0 - 40.0 * y, 200.0 - 35.0 * y, 190.0 - 30.0 * y]
+                let k = (y / FLOOR_Y).clamp(0.0, 1.0);
+                std::array::from_fn(|ch| look.wall[0][ch] + (look.wall[1][ch] - look.wall[0][ch]) * k)
             } else {
-                [120.0 - 30.0 * (y - FLOOR_Y), 115.0, 105.0]
+                let f = look.floor;
+                [f[0] - 30.0 * (y - FLOOR_Y), f[1], f[2]]
             };
             for shape in shapes {
                 if let Some(col) = shape.contains(x, y) {
@@ -521,30 +720,83 @@ fn render(shapes: &[Shape], look: &Look, width: u32, height: u32, rng: &mut Rng)
                     rgb = [45.0, 45.0, 50.0];
                 }
             }
-            let noise = (rng.unit() + rng.unit() - 1.0) * look.noise * 1.7;
-            let px_rgb: [u8; 3] =
-                std::array::from_fn(|ch| (rgb[ch] * look.brightness * look.tint[ch] + noise).clamp(0.0, 255.0) as u8);
-            img.put_pixel(px, py, Rgb(px_rgb));
+            out.push(rgb);
         }
+    }
+    out
+}
+
+/// The sensor: gain (brightness, tint, flicker) and noise on a clean render.
+fn expose(clean: &[[f32; 3]], look: &Look, gain: f32, width: u32, height: u32, rng: &mut Rng) -> RgbImage {
+    let mut img = RgbImage::new(width, height);
+    for (i, rgb) in clean.iter().enumerate() {
+        let noise = (rng.unit() + rng.unit() - 1.0) * look.noise * 1.7;
+        let px: [u8; 3] = std::array::from_fn(|ch| {
+            (rgb[ch] * look.brightness * gain * look.tint[ch] + noise).clamp(0.0, 255.0) as u8
+        });
+        img.put_pixel(i as u32 % width, i as u32 / width, Rgb(px));
     }
     img
 }
 
-/// The frames of one recording: `n` frames over one cycle, with the look's phase and jitter.
-fn recording(op: &str, scenario: &str, n: u32, width: u32, height: u32, rng: &mut Rng) -> Vec<RgbImage> {
-    let look = Look::draw(rng);
-    (0..n)
+/// What the camera sees at real time `t`: clutter and the passer-by behind, then the scenario's scene on its clock.
+fn shapes_at(op: &str, scenario: &ScenarioSpec, t: f32, look: &Look) -> Vec<Shape> {
+    let mut shapes = look.clutter.clone();
+    if let Some(d) = look.distractor {
+        let x = d.x0 + d.speed * t;
+        let top = FLOOR_Y - d.height;
+        shapes.push(rect(x, top + 0.06 + (d.height - 0.06) / 2.0, 0.07, d.height - 0.06, d.rgb));
+        shapes.push(Shape::Disc { cx: x, cy: top + 0.035, r: 0.035, rgb: [200.0, 160.0, 130.0] });
+    }
+    let (name, clock) = match scenario.timing {
+        Timing::Scene => (scenario.name, t),
+        Timing::Warp(w) => ("normal", w.apply(t)),
+    };
+    shapes.extend(scene(op, name, clock, look));
+    shapes
+}
+
+/// The frames of one recording (`n` over one cycle, with the look's phase, jitter, blur and flicker) and the JPEG
+/// quality to store them at.
+fn recording(
+    op: &str,
+    scenario: &ScenarioSpec,
+    n: u32,
+    (width, height): (u32, u32),
+    set: LookSet,
+    rng: &mut Rng,
+) -> (Vec<RgbImage>, u8) {
+    let look = Look::draw(rng, set);
+    let frames = (0..n)
         .map(|i| {
             let step = 1.0 / (n.max(2) - 1) as f32;
             let t = (i as f32 * step + look.phase + rng.range(-0.5, 0.5) * look.jitter * step).clamp(0.0, 1.0);
-            let shapes = scene(op, scenario, t, &look);
-            render(&shapes, &look, width, height, rng)
+            let clean = match look.blur {
+                None => render_clean(&shapes_at(op, scenario, t, &look), &look, width, height),
+                Some(e) => {
+                    let subs: Vec<Vec<[f32; 3]>> = [t - e, t, t + e]
+                        .iter()
+                        .map(|&ts| {
+                            render_clean(&shapes_at(op, scenario, ts.clamp(0.0, 1.0), &look), &look, width, height)
+                        })
+                        .collect();
+                    (0..subs[0].len())
+                        .map(|p| std::array::from_fn(|ch| (subs[0][p][ch] + subs[1][p][ch] + subs[2][p][ch]) / 3.0))
+                        .collect()
+                }
+            };
+            let gain = look
+                .flicker
+                .map_or(1.0, |(a, cycles, phase)| 1.0 + a * (2.0 * PI * cycles * i as f32 / n as f32 + phase).sin());
+            expose(&clean, &look, gain, width, height, rng)
         })
-        .collect()
+        .collect();
+    (frames, look.jpeg_quality)
 }
 
-fn write_jpeg(img: &RgbImage, path: &Path) -> Result<()> {
-    let bytes = failrag_method::files::encode_jpeg(img, 90).with_context(|| format!("encoding {}", path.display()))?;
+fn write_jpeg(img: &RgbImage, quality: u8, path: &Path) -> Result<()> {
+    let bytes =
+        failrag_method::files::encode_jpeg(img, quality).with_context(|| format!("encoding {}", path.display()))?;
     std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
 }
 
@@ -607,6 +859,12 @@ pub fn generate(options: &SynthOptions, out: &Path, mut progress: impl FnMut(usi
             .collect::<Result<_>>()?
     };
     let dataset = out.join("dataset");
+    let size = (options.width, options.height);
+    // The reserved look draws from streams of its own: fresh recordings, not the tuned ones re-dressed.
+    let stream = |name: &str| match options.look {
+        LookSet::Tuned => name.to_string(),
+        LookSet::Reserved => format!("reserved/{name}"),
+    };
     let total: usize = chosen.iter().map(|o| o.scenarios.len() * (options.gradations * options.instances + 1)).sum();
     let mut done = 0;
     let mut summary = SynthSummary::default();
@@ -641,11 +899,10 @@ pub fn generate(options: &SynthOptions, out: &Path, mut progress: impl FnMut(usi
                 for i in 0..options.instances {
                     let dir = sc_dir.join(rate_folder(*rate)).join(format!("i{i}"));
                     std::fs::create_dir_all(&dir)?;
-                    let mut rng = Rng::stream(options.seed, &format!("{}/{}/{g}/{i}", op.name, scenario.name));
-                    for (f, img) in
-                        recording(op.name, scenario.name, n, options.width, options.height, &mut rng).iter().enumerate()
-                    {
-                        write_jpeg(img, &dir.join(format!("frame-{f:02}.jpg")))?;
+                    let mut rng = Rng::stream(options.seed, &stream(&format!("{}/{}/{g}/{i}", op.name, scenario.name)));
+                    let (frames, quality) = recording(op.name, scenario, n, size, options.look, &mut rng);
+                    for (f, img) in frames.iter().enumerate() {
+                        write_jpeg(img, quality, &dir.join(format!("frame-{f:02}.jpg")))?;
                         summary.frames += 1;
                     }
                     summary.instances += 1;
@@ -654,13 +911,12 @@ pub fn generate(options: &SynthOptions, out: &Path, mut progress: impl FnMut(usi
                 }
             }
             // A fresh recording for the bridge, from a stream no dataset instance uses.
-            let mut rng = Rng::stream(options.seed, &format!("replay/{}/{}", op.name, scenario.name));
+            let mut rng = Rng::stream(options.seed, &stream(&format!("replay/{}/{}", op.name, scenario.name)));
             let n = FRAMES_PER_GRADATION[fastest];
             let w = replay_windows.len();
-            for (f, img) in
-                recording(op.name, scenario.name, n, options.width, options.height, &mut rng).iter().enumerate()
-            {
-                write_jpeg(img, &replay_dir.join(format!("w{w:02}-f{f:02}.jpg")))?;
+            let (frames, quality) = recording(op.name, scenario, n, size, options.look, &mut rng);
+            for (f, img) in frames.iter().enumerate() {
+                write_jpeg(img, quality, &replay_dir.join(format!("w{w:02}-f{f:02}.jpg")))?;
             }
             replay_windows.push(scenario.name);
             done += 1;
@@ -711,50 +967,151 @@ mod tests {
                 }
             }
         }
-        let counts: Vec<usize> = OPERATIONS.iter().map(|o| o.scenarios.len()).collect();
-        assert_eq!(counts, [6, 3, 3, 2, 2], "Table I's variations");
+        let paper: Vec<usize> =
+            OPERATIONS.iter().map(|o| o.scenarios.iter().filter(|s| s.timing == Timing::Scene).count()).collect();
+        assert_eq!(paper, [6, 3, 3, 2, 2], "Table I's variations");
+        for op in &OPERATIONS {
+            assert!(op.scenarios.iter().any(|s| s.timing != Timing::Scene), "{}: a time-only scenario", op.name);
+        }
     }
 
     #[test]
     fn recordings_are_deterministic_and_instances_differ() {
-        let frames = |stream: &str| recording("palletizing", "normal", 5, 64, 48, &mut Rng::stream(7, stream));
-        assert_eq!(frames("a"), frames("a"), "same seed and name, same pixels");
-        assert_ne!(frames("a"), frames("b"), "another instance looks different");
-        let f = frames("a");
+        let normal = &OPERATIONS[0].scenarios[0];
+        let frames = |stream: &str, set: LookSet| {
+            recording("palletizing", normal, 5, (64, 48), set, &mut Rng::stream(7, stream)).0
+        };
+        assert_eq!(frames("a", LookSet::Tuned), frames("a", LookSet::Tuned), "same seed and name, same pixels");
+        assert_ne!(frames("a", LookSet::Tuned), frames("b", LookSet::Tuned), "another instance looks different");
+        assert_ne!(frames("a", LookSet::Tuned), frames("a", LookSet::Reserved), "another look");
+        let f = frames("a", LookSet::Tuned);
         assert_ne!(f[0], f[4], "the cycle moves");
+    }
+
+    /// Pixels of `a` and `b` that differ by more than 40 levels in some channel.
+    fn differing(a: &[[f32; 3]], b: &[[f32; 3]]) -> usize {
+        a.iter().zip(b).filter(|(p, q)| (0..3).any(|c| (p[c] - q[c]).abs() > 40.0)).count()
+    }
+
+    /// The scene without variation, 128×96, averaged over 4×4 cells: what a frame shows, with the sub-pixel edge
+    /// flicker of rendering a moving shape averaged away.
+    fn clean(op: &str, scenario: &ScenarioSpec, t: f32) -> Vec<[f32; 3]> {
+        let (w, h) = (128, 96);
+        let px = render_clean(&shapes_at(op, scenario, t, &Look::plain()), &Look::plain(), w, h);
+        let mut cells = vec![[0.0f32; 3]; (w / 4 * h / 4) as usize];
+        for (i, p) in px.iter().enumerate() {
+            let (x, y) = (i as u32 % w / 4, i as u32 / w / 4);
+            let cell = &mut cells[(y * (w / 4) + x) as usize];
+            for c in 0..3 {
+                cell[c] += p[c] / 16.0;
+            }
+        }
+        cells
     }
 
     #[test]
     fn scenarios_end_differently() {
-        // Without any variation, the last frames of the scenarios of each operation differ.
+        // Without any variation, the last frames of Table I's scenarios of each operation differ.
         for op in &OPERATIONS {
-            let look = Look {
-                brightness: 1.0,
-                tint: [1.0; 3],
-                offset: (0.0, 0.0),
-                zoom: 1.0,
-                tilt: 0.0,
-                noise: 0.0,
-                occluder: None,
-                colour_shift: [0.0; 3],
-                size: 1.0,
-                phase: 0.0,
-                jitter: 0.0,
-            };
-            let ends: Vec<RgbImage> = op
-                .scenarios
-                .iter()
-                .map(|s| render(&scene(op.name, s.name, 1.0, &look), &look, 96, 72, &mut Rng::stream(0, "x")))
-                .collect();
+            let paper: Vec<&ScenarioSpec> = op.scenarios.iter().filter(|s| s.timing == Timing::Scene).collect();
+            let ends: Vec<Vec<[f32; 3]>> = paper.iter().map(|s| clean(op.name, s, 1.0)).collect();
             for i in 0..ends.len() {
                 for j in i + 1..ends.len() {
-                    assert_ne!(
-                        ends[i], ends[j],
+                    assert!(
+                        differing(&ends[i], &ends[j]) > 0,
                         "{}: {} and {} end alike",
-                        op.name, op.scenarios[i].name, op.scenarios[j].name
+                        op.name,
+                        paper[i].name,
+                        paper[j].name
                     );
                 }
             }
         }
+    }
+
+    /// A time-only scenario shows nothing a normal cycle does not: every frame of it has a frame of the normal cycle
+    /// (rendered on a fine grid of times) that differs from it by no more than a normal frame half a grid step off
+    /// differs from the grid (the sampling noise), plus one cell — while its sequence differs from the normal one. Checked against a scenario of Table I, which has frames no normal
+    /// one comes near, so the measure can tell.
+    #[test]
+    fn every_frame_of_a_time_only_scenario_has_a_normal_lookalike() {
+        const GRID: usize = 250;
+        const N: u32 = 10;
+        for op in &OPERATIONS {
+            let normal = &op.scenarios[0];
+            let grid: Vec<Vec<[f32; 3]>> = (0..=GRID).map(|i| clean(op.name, normal, i as f32 / GRID as f32)).collect();
+            let nearest = |frame: &[[f32; 3]]| grid.iter().map(|g| differing(frame, g)).min().unwrap_or(usize::MAX);
+            // The sampling noise: normal frames half a grid step off the grid, against the grid.
+            let noise = (0..GRID)
+                .step_by(5)
+                .map(|i| nearest(&clean(op.name, normal, (i as f32 + 0.5) / GRID as f32)))
+                .max()
+                .unwrap_or(0);
+            let bound = noise + 1;
+            let times: Vec<f32> = (0..N).map(|i| i as f32 / (N - 1) as f32).collect();
+            let normal_frames: Vec<Vec<[f32; 3]>> = times.iter().map(|&t| clean(op.name, normal, t)).collect();
+            for scenario in op.scenarios.iter().filter(|s| s.timing != Timing::Scene) {
+                let frames: Vec<Vec<[f32; 3]>> = times.iter().map(|&t| clean(op.name, scenario, t)).collect();
+                for (i, f) in frames.iter().enumerate() {
+                    let d = nearest(f);
+                    assert!(
+                        d <= bound,
+                        "{}/{} frame {i}: {d} pixels from every normal frame (noise {noise})",
+                        op.name,
+                        scenario.name
+                    );
+                }
+                let unlike = frames.iter().zip(&normal_frames).map(|(a, b)| differing(a, b)).max().unwrap_or(0);
+                assert!(
+                    unlike > 2 * bound,
+                    "{}/{}: its sequence is the normal one ({unlike} pixels at most)",
+                    op.name,
+                    scenario.name
+                );
+            }
+            // The contrast: a Table I failure with a frame of its own.
+            let own = op.scenarios.iter().find(|s| s.timing == Timing::Scene && s.name != "normal").expect("a failure");
+            let farthest = times.iter().map(|&t| nearest(&clean(op.name, own, t))).max().unwrap_or(0);
+            assert!(
+                farthest > bound,
+                "{}/{}: every frame has a normal lookalike ({farthest} ≤ {bound})",
+                op.name,
+                own.name
+            );
+        }
+    }
+
+    /// The clock of a time-only scenario stays in the cycle and is what its name says.
+    #[test]
+    fn the_disturbed_clocks_pause_slow_down_and_retry() {
+        let pause = Warp::Pause { at: 0.3, len: 0.2 };
+        let round = |x: f32| (x * 100.0).round() / 100.0;
+        let p: Vec<f32> = [0.2, 0.4, 0.6, 1.0].iter().map(|&t| round(pause.apply(t))).collect();
+        assert_eq!(p, [0.2, 0.3, 0.4, 0.8]);
+        assert_eq!(Warp::Slow { factor: 0.5 }.apply(1.0), 0.5);
+        let retry = Warp::Retry { at: 0.2, back: 0.1 };
+        let r: Vec<f32> =
+            [0.1, 0.25, 0.3, 0.35, 0.5].iter().map(|&t| (retry.apply(t) * 100.0).round() / 100.0).collect();
+        assert_eq!(r, [0.1, 0.15, 0.1, 0.15, 0.3]);
+        for w in [pause, retry, Warp::Slow { factor: 0.6 }] {
+            assert!((0..=100).all(|i| (0.0..=1.0).contains(&w.apply(i as f32 / 100.0))));
+        }
+    }
+
+    /// The reserved look's camera, light and room lie outside the tuned look's ranges.
+    #[test]
+    fn the_reserved_look_is_drawn_from_ranges_the_tuned_look_never_takes() {
+        for i in 0..50 {
+            let tuned = Look::draw(&mut Rng::stream(3, &format!("t{i}")), LookSet::Tuned);
+            let reserved = Look::draw(&mut Rng::stream(3, &format!("t{i}")), LookSet::Reserved);
+            assert!(tuned.offset.0.abs() <= 0.04 && reserved.offset.0.abs() >= 0.05);
+            assert!((0.94..=1.06).contains(&tuned.zoom) && !(0.93..1.07).contains(&reserved.zoom));
+            assert!(tuned.tilt.abs() <= 2.0 * PI / 180.0 && reserved.tilt.abs() >= 2.5 * PI / 180.0);
+            assert!(tuned.clutter.is_empty() && reserved.clutter.len() >= 2);
+            assert!(tuned.aspect == 1.0 && (reserved.aspect - 1.0).abs() >= 0.12);
+            assert!((35..=92).contains(&tuned.jpeg_quality));
+        }
+        assert_eq!(LookSet::parse("reserved"), Some(LookSet::Reserved));
+        assert_eq!(LookSet::parse("tuned").map(LookSet::name), Some("tuned"));
     }
 }

@@ -323,18 +323,33 @@ fn a_small_synthetic_dataset_is_deterministic_and_feeds_index_build_and_eval() {
     let replay: serde_json::Value =
         serde_json::from_slice(&std::fs::read(a.join("replay/assembly/windows.json")).expect("windows.json"))
             .expect("json");
-    assert_eq!(replay["windows"], serde_json::json!(["normal", "fixture_shifted"]));
+    assert_eq!(replay["windows"], serde_json::json!(["normal", "fixture_shifted", "paused_between_steps"]));
     assert_eq!(replay["frames_per_window"], 10);
     let replay_frames = std::fs::read_dir(a.join("replay/assembly")).expect("replay").count();
-    assert_eq!(replay_frames, 2 * 10 + 1, "two windows of 10 frames and windows.json");
+    assert_eq!(replay_frames, 3 * 10 + 1, "three windows of 10 frames and windows.json");
+    // The reserved look: other recordings of the same scenarios.
+    let reserved = dir.path().join("reserved");
+    let status = agent()
+        .args(["dataset", "synth", "--operations", "assembly", "--instances", "1", "--frame-size", "64x48"])
+        .args(["--gradations", "1", "--seed", "3", "--look", "reserved", "--out"])
+        .arg(&reserved)
+        .status()
+        .expect("runs");
+    assert!(status.success());
+    let first = "dataset/assembly/normal/0.2hz/i0/frame-00.jpg";
+    assert_ne!(
+        std::fs::read(reserved.join(first)).expect("reserved frame"),
+        std::fs::read(a.join(first)).expect("tuned frame"),
+        "the reserved look is another recording"
+    );
 
     let index = dir.path().join("synth.fidx");
     build_index(&a.join("dataset"), &index, &["--frame-vectors"]).expect("index build");
     let inspect = agent().args(["index", "inspect", "--json"]).arg(&index).output().expect("inspect");
     let report: serde_json::Value = serde_json::from_slice(&inspect.stdout).expect("json");
-    assert_eq!(report["entries"], (3 + 2) * 2 * 3, "5 scenarios x 2 rates x 3 instances");
+    assert_eq!(report["entries"], (4 + 3) * 2 * 3, "7 scenarios x 2 rates x 3 instances");
     assert_eq!(report["rate_compositions"].as_array().map(Vec::len), Some(2), "the 10-frame rate of each operation");
-    assert_eq!(report["frame_vectors"], 5 * (5 + 10) * 3, "every frame of every instance");
+    assert_eq!(report["frame_vectors"], 7 * (5 + 10) * 3, "every frame of every instance");
 
     let out = dir.path().join("eval");
     let eval = agent()
@@ -351,7 +366,7 @@ fn a_small_synthetic_dataset_is_deterministic_and_feeds_index_build_and_eval() {
     assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("summary.json")).expect("summary")).expect("json");
-    assert_eq!(summary["held_out"], 10, "one held out per set");
+    assert_eq!(summary["held_out"], 14, "one held out per set");
     let n: Vec<u64> =
         summary["frames_per_window"].as_array().expect("N").iter().filter_map(|e| e[2].as_u64()).collect();
     assert_eq!(n, [5, 10, 5, 10]);
