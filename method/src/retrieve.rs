@@ -120,18 +120,64 @@ pub fn vote(
     references: &[Reference],
     unknown_margin: f32,
 ) -> Result<(BTreeMap<String, ObjectVerdict>, Option<RetrievalVote>)> {
-    let Some(last) = references.last() else { return Ok((BTreeMap::new(), None)) };
-    // (scenario, votes, nearest distance, nearest reference), in rank order of first appearance.
-    let mut tally: Vec<(&str, u32, f32, &Reference)> = Vec::new();
-    for r in references {
-        match tally.iter_mut().find(|t| t.0 == r.scenario) {
-            Some(t) => t.1 += 1,
-            None => tally.push((&r.scenario, 1, r.distance, r)),
+    vote_weighted(index, references, unknown_margin, VoteWeighting::Majority)
+}
+
+/// How the top-k references' votes count.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VoteWeighting {
+    /// One vote each (the paper's).
+    #[default]
+    Majority,
+    /// Dudani's distance-weighted k-NN: the reference at distance d votes (d_k − d) / (d_k − d_1), from 1 for the
+    /// nearest to 0 for the k-th (all 1 when they are equally far). Shift-invariant, so it suits every metric.
+    Dudani,
+}
+
+impl VoteWeighting {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Majority => "majority",
+            Self::Dudani => "dudani",
         }
     }
-    // Stable sort: equal votes keep rank order, so the nearer scenario wins a tie.
-    tally.sort_by_key(|t| std::cmp::Reverse(t.1));
-    let (winner, votes, winner_distance, winner_ref) = tally[0];
+
+    pub fn parse(text: &str) -> Option<Self> {
+        [Self::Majority, Self::Dudani].into_iter().find(|w| w.name() == text.trim())
+    }
+}
+
+/// [`vote`] with the votes counted by `weighting`.
+pub fn vote_weighted(
+    index: &Index,
+    references: &[Reference],
+    unknown_margin: f32,
+    weighting: VoteWeighting,
+) -> Result<(BTreeMap<String, ObjectVerdict>, Option<RetrievalVote>)> {
+    let (Some(first), Some(last)) = (references.first(), references.last()) else {
+        return Ok((BTreeMap::new(), None));
+    };
+    let span = last.distance - first.distance;
+    let weight = |d: f32| match weighting {
+        VoteWeighting::Majority => 1.0,
+        VoteWeighting::Dudani if span > 0.0 && span.is_finite() => (last.distance - d) / span,
+        VoteWeighting::Dudani => 1.0,
+    };
+    // (scenario, votes, nearest distance, nearest reference, weight), in rank order of first appearance.
+    let mut tally: Vec<(&str, u32, f32, &Reference, f32)> = Vec::new();
+    for r in references {
+        match tally.iter_mut().find(|t| t.0 == r.scenario) {
+            Some(t) => {
+                t.1 += 1;
+                t.4 += weight(r.distance);
+            }
+            None => tally.push((&r.scenario, 1, r.distance, r, weight(r.distance))),
+        }
+    }
+    // Stable sort: equal weights keep rank order, so the nearer scenario wins a tie.
+    tally.sort_by(|a, b| b.4.total_cmp(&a.4));
+    let (winner, votes, winner_distance, winner_ref, _) = tally[0];
     let runner = tally.get(1);
     let margin = match runner {
         Some(r) => r.2 - winner_distance,
@@ -139,7 +185,7 @@ pub fn vote(
     };
     let mut objects = ground_truth(index, winner_ref)?;
     let mut contested = Vec::new();
-    if let Some(&(runner_name, _, _, runner_ref)) = runner {
+    if let Some(&(runner_name, _, _, runner_ref, _)) = runner {
         if margin < unknown_margin {
             let other = ground_truth(index, runner_ref)?;
             for (name, verdict) in objects.iter_mut() {
@@ -317,6 +363,30 @@ mod tests {
         let v = v.expect("vote");
         assert!(v.runner_up.is_none() && (v.margin - 0.04).abs() < 1e-6);
         assert!(vote(&idx, &[], 0.01).expect("empty").1.is_none());
+    }
+
+    #[test]
+    fn distance_weighted_votes_let_a_near_reference_outweigh_two_far_ones() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let idx = index(dir.path());
+        let refs = [r(0, 2, "dropped", 0.10), r(1, 0, "normal", 0.19), r(2, 1, "normal", 0.20), r(3, 3, "tilted", 0.4)];
+        let (_, majority) = vote(&idx, &refs, 0.0).expect("vote");
+        assert_eq!(majority.expect("vote").winner, "normal", "two votes beat one");
+        let (objects, dudani) = vote_weighted(&idx, &refs, 0.0, VoteWeighting::Dudani).expect("vote");
+        let dudani = dudani.expect("vote");
+        // Weights (0.4 − d) / 0.3: dropped 1.0, normal 0.7 + 0.67 = 1.37 — the two still win here…
+        assert_eq!((dudani.winner.as_str(), dudani.votes), ("normal", 2));
+        assert_eq!(objects["payload"].status, Status::Unknown, "the runner-up is nearer: a negative margin");
+        // …but not when they lie near the k-th.
+        let refs = [r(0, 2, "dropped", 0.10), r(1, 0, "normal", 0.35), r(2, 1, "normal", 0.36), r(3, 3, "tilted", 0.4)];
+        let (objects, dudani) = vote_weighted(&idx, &refs, 0.0, VoteWeighting::Dudani).expect("vote");
+        assert_eq!(dudani.expect("vote").winner, "dropped");
+        assert_eq!(objects["payload"].status, Status::Anomalous);
+        // Equally far: every vote counts 1, as the majority.
+        let refs = [r(0, 0, "normal", 0.2), r(1, 2, "dropped", 0.2), r(2, 1, "normal", 0.2)];
+        let (_, v) = vote_weighted(&idx, &refs, 0.0, VoteWeighting::Dudani).expect("vote");
+        assert_eq!(v.expect("vote").winner, "normal");
+        assert_eq!(VoteWeighting::parse("dudani"), Some(VoteWeighting::Dudani));
     }
 
     #[test]

@@ -4,7 +4,7 @@ use anyhow::{Context, Result};
 use failrag_clip::LoadOptions;
 use failrag_index::Metric;
 use failrag_method::embedder::load_encoder;
-use failrag_method::retrieve::RetrievalMode;
+use failrag_method::retrieve::{RetrievalMode, VoteWeighting};
 use failrag_tools::dataset::Dataset;
 use failrag_tools::eval::vlm::VlmEval;
 use failrag_tools::eval::{self, EvalOptions};
@@ -65,6 +65,10 @@ pub struct EvalArgs {
     /// failure, or called normal; and how often the threshold flags normal windows.
     #[arg(long)]
     leave_out_scenario: bool,
+    /// How the top-k references' votes count: majority (one each, the paper's) or dudani (weighted by distance, from
+    /// 1 for the nearest to 0 for the k-th).
+    #[arg(long, default_value = "majority", value_parser = ["majority", "dudani"])]
+    vote: String,
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL.
@@ -112,6 +116,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         modes,
         frames_weight: args.frames_weight,
         leave_out_scenario: args.leave_out_scenario,
+        vote_weighting: VoteWeighting::parse(&args.vote).context("--vote: majority or dudani")?,
     };
     let bar = super::progress_bar(0, "embedding");
     let result = eval::run(&dataset, &embedder, &options, &args.out, |done, total| {
@@ -131,7 +136,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "untrained": is_untrained,
         "seed": args.seed, "references_per_set": args.references,
         "split": args.split.as_ref().map(|p| p.display().to_string()),
-        "k": args.k, "metrics": args.metric, "modes": args.mode, "frames_weight": args.frames_weight, "unknown_margin": args.unknown_margin,
+        "k": args.k, "metrics": args.metric, "modes": args.mode, "frames_weight": args.frames_weight, "unknown_margin": args.unknown_margin, "vote": args.vote,
         "embeddings": result.summary.embeddings,
         "frames_per_window": result.summary.frames_per_window,
         "embedded": result.embedded, "from_cache": result.from_cache,

@@ -17,7 +17,7 @@ use anyhow::{bail, Context, Result};
 use failrag_index::{ElementType, Embeddings, EntryRecord, Index, IndexSettings, IndexWriter, Metric};
 use failrag_ipc::Status;
 use failrag_method::embedder::Embedder;
-use failrag_method::retrieve::{retrieve_window, vote, RetrievalMode, WindowQuery};
+use failrag_method::retrieve::{retrieve_window, vote_weighted, RetrievalMode, VoteWeighting, WindowQuery};
 use failrag_vlm::AnswerTemplate;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -51,6 +51,8 @@ pub struct EvalOptions {
     /// Also measure failures never seen before: each anomalous scenario left out of the memory in turn
     /// ([`novelty`]), at the smallest k.
     pub leave_out_scenario: bool,
+    /// How the top-k references' votes count.
+    pub vote_weighting: VoteWeighting,
 }
 
 /// One {operation, scenario, rate} set of the split.
@@ -623,7 +625,8 @@ pub fn run(
                 let remaining: Vec<failrag_ipc::Reference> =
                     every.iter().filter(|h| Some(h.scenario.as_str()) != without).cloned().collect();
                 let threshold = set_threshold(nearest_same, &r.operation, r.rate_hz, without);
-                let (objects, _) = vote(&index, &remaining[..k_min.min(remaining.len())], options.unknown_margin)?;
+                let nearest_k = &remaining[..k_min.min(remaining.len())];
+                let (objects, _) = vote_weighted(&index, nearest_k, options.unknown_margin, options.vote_weighting)?;
                 let voted_normal = failrag_vlm::overall_status(&objects) == Status::Normal;
                 let nearest_distance = remaining.first().map_or(f32::NAN, |h| h.distance);
                 novel.push(novelty::NoveltyResult {
@@ -641,7 +644,7 @@ pub fn run(
             let all = &every[..k_max.min(every.len())];
             for &k in &options.ks {
                 let refs = &all[..k.min(all.len())];
-                let (objects, ballot) = vote(&index, refs, options.unknown_margin)?;
+                let (objects, ballot) = vote_weighted(&index, refs, options.unknown_margin, options.vote_weighting)?;
                 let top1 = refs.first();
                 let objects = truth
                     .iter()

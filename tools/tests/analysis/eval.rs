@@ -78,6 +78,7 @@ fn options(split: Option<PathBuf>) -> EvalOptions {
         modes: vec![RetrievalMode::Composite],
         frames_weight: 0.5,
         leave_out_scenario: false,
+        vote_weighting: Default::default(),
     }
 }
 
@@ -187,6 +188,7 @@ fn never_seen_failures_are_flagged_or_missed_as_computed_by_hand() {
     let (tmp, dataset, model, split_path) = lookalike_dataset();
     let options = EvalOptions {
         leave_out_scenario: true,
+        vote_weighting: Default::default(),
         metrics: vec![Metric::Cosine],
         ks: vec![1],
         ..options(Some(split_path))
