@@ -1,6 +1,6 @@
 //! The agent's one TOML config file (`failrag-agent run --config FILE`). See `deploy/agent.example.toml`.
 
-use crate::retrieve::RetrievalMode;
+use crate::retrieve::{RetrievalMode, VoteWeighting};
 use anyhow::{bail, Context, Result};
 use failrag_index::Metric;
 use serde::Deserialize;
@@ -223,6 +223,11 @@ pub struct CameraConfig {
     /// margin is below this (in the metric's units).
     #[serde(default = "default_unknown_margin")]
     pub unknown_margin: f32,
+    /// How the top-k references' votes count: `majority` (one each, the paper's) or `dudani` (weighted by distance,
+    /// 1 for the nearest to 0 for the k-th; with `top_k = 3` that is the nearest's answer, so use it with 5 or more).
+    /// `failrag-agent eval --vote dudani` measures it on your data.
+    #[serde(default)]
+    pub vote: VoteWeighting,
     /// Ask the VLM about this camera's windows (when `[vlm]` is configured).
     #[serde(default = "yes")]
     pub vlm: bool,
@@ -516,7 +521,10 @@ mod tests {
         assert_eq!(cfg.model, dir.path().join("m.onnx"));
         assert_eq!(cfg.cameras[0].metric, Metric::L2);
         assert_eq!(cfg.cameras[0].top_k, 3);
+        assert_eq!(cfg.cameras[0].vote, VoteWeighting::Majority);
         assert_eq!(cfg.threads, 2);
+        std::fs::write(&p, std::fs::read_to_string(&p).expect("read") + "vote = \"dudani\"\n").expect("write");
+        assert_eq!(AgentConfig::load(&p).expect("valid").cameras[0].vote, VoteWeighting::Dudani);
     }
 
     #[test]

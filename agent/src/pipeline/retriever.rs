@@ -11,7 +11,7 @@ use failrag_ipc::verdict::VERDICT_SCHEMA_VERSION;
 use failrag_ipc::{IndexIdentity, Mode, StageLatencies, Status, Verdict, VlmOutcome, VlmState, WindowSpan};
 use failrag_method::channel::DropOldestSender;
 use failrag_method::config::CameraConfig;
-use failrag_method::retrieve::{apply_open_set, retrieve_window, vote, RetrievalMode, WindowQuery};
+use failrag_method::retrieve::{apply_open_set, retrieve_window, vote_weighted, RetrievalMode, WindowQuery};
 use failrag_vlm::overall_status;
 use failrag_vlm::prompt::ReferenceExample;
 use std::sync::atomic::Ordering;
@@ -210,7 +210,7 @@ fn retrieval_verdict(
         (Some(f), Some(l)) => (f, l),
         _ => bail!("empty window"),
     };
-    let (mut objects, mut retrieval) = vote(index, &references, cam.unknown_margin)?;
+    let (mut objects, mut retrieval) = vote_weighted(index, &references, cam.unknown_margin, cam.vote)?;
     if let Some(max_distance) = open_set {
         apply_open_set(&references, max_distance, &mut objects, retrieval.as_mut());
     }
