@@ -288,14 +288,44 @@ impl Dataset {
 
 /// The composed image of an instance, exactly as live windows are composed.
 pub fn instance_image(inst: &InstanceSource, settings: &CompositionSettings) -> Result<RgbImage> {
+    instance_image_as(inst, settings, false)
+}
+
+/// [`instance_image`], or with `difference` the composite of each frame's difference from the window's first
+/// frame ([`difference_frames`]); an instance stored as one composed image has no frames to take differences of.
+pub fn instance_image_as(inst: &InstanceSource, settings: &CompositionSettings, difference: bool) -> Result<RgbImage> {
     match &inst.kind {
-        InstanceKind::Composed(p) | InstanceKind::Captured { composite: p, .. } => read_image(p),
+        InstanceKind::Composed(p) | InstanceKind::Captured { composite: p, .. } if !difference => read_image(p),
+        InstanceKind::Composed(p) | InstanceKind::Captured { composite: p, .. } => {
+            bail!("{}: one composed image has no frames to take differences of", p.display())
+        }
         InstanceKind::Frames(paths) => {
-            let frames = paths.iter().map(|p| read_image(p)).collect::<Result<Vec<_>>>()?;
+            let mut frames = paths.iter().map(|p| read_image(p)).collect::<Result<Vec<_>>>()?;
+            if difference {
+                frames = difference_frames(&frames);
+            }
             let refs: Vec<&RgbImage> = frames.iter().collect();
             Ok(compose(&refs, settings))
         }
     }
+}
+
+/// The difference channel: each frame's absolute difference from the first, per channel and doubled (what moved;
+/// the static scene, its lighting and palette, drop out). The first frame becomes black.
+pub fn difference_frames(frames: &[RgbImage]) -> Vec<RgbImage> {
+    let Some(first) = frames.first() else { return Vec::new() };
+    frames
+        .iter()
+        .map(|f| {
+            let mut out = f.clone();
+            if f.dimensions() == first.dimensions() {
+                for (o, b) in out.as_mut().iter_mut().zip(first.as_raw()) {
+                    *o = (o.abs_diff(*b) as u16 * 2).min(255) as u8;
+                }
+            }
+            out
+        })
+        .collect()
 }
 
 /// Embeds every instance (and, with `frame_vectors`, each of its frames, for retrieval frame by frame) and writes
@@ -338,6 +368,22 @@ pub fn build_index(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// What moved stays, what stood still goes black: the difference channel of three tiny frames.
+    #[test]
+    fn the_difference_channel_keeps_what_moved_and_drops_the_static_scene() {
+        let scene = |moved: u8| {
+            let mut f = RgbImage::from_pixel(4, 2, image::Rgb([100, 150, 200]));
+            f.put_pixel(moved as u32, 0, image::Rgb([160, 150, 90]));
+            f
+        };
+        let d = difference_frames(&[scene(0), scene(0), scene(3)]);
+        assert!(d[0].pixels().chain(d[1].pixels()).all(|p| p.0 == [0, 0, 0]), "nothing moved yet");
+        assert_eq!(d[2].get_pixel(0, 0).0, [120, 0, 220], "where it was: |Δ| doubled, capped at 255");
+        assert_eq!(d[2].get_pixel(3, 0).0, [120, 0, 220], "where it is");
+        assert_eq!(d[2].get_pixel(1, 1).0, [0, 0, 0]);
+        assert!(difference_frames(&[]).is_empty());
+    }
 
     #[test]
     fn scan_explains_what_is_missing() {

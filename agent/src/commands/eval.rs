@@ -69,6 +69,10 @@ pub struct EvalArgs {
     /// 1 for the nearest to 0 for the k-th).
     #[arg(long, default_value = "majority", value_parser = ["majority", "dudani"])]
     vote: String,
+    /// Compose each window from its frames' differences from its first frame (what moved; the static scene drops
+    /// out): a retrieval lever measured here, not yet in the index format or the agent.
+    #[arg(long)]
+    difference: bool,
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL.
@@ -117,6 +121,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         frames_weight: args.frames_weight,
         leave_out_scenario: args.leave_out_scenario,
         vote_weighting: VoteWeighting::parse(&args.vote).context("--vote: majority or dudani")?,
+        difference: args.difference,
     };
     let bar = super::progress_bar(0, "embedding");
     let result = eval::run(&dataset, &embedder, &options, &args.out, |done, total| {
@@ -136,7 +141,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "untrained": is_untrained,
         "seed": args.seed, "references_per_set": args.references,
         "split": args.split.as_ref().map(|p| p.display().to_string()),
-        "k": args.k, "metrics": args.metric, "modes": args.mode, "frames_weight": args.frames_weight, "unknown_margin": args.unknown_margin, "vote": args.vote,
+        "k": args.k, "metrics": args.metric, "modes": args.mode, "frames_weight": args.frames_weight, "unknown_margin": args.unknown_margin, "vote": args.vote, "difference": args.difference,
         "embeddings": result.summary.embeddings,
         "frames_per_window": result.summary.frames_per_window,
         "embedded": result.embedded, "from_cache": result.from_cache,

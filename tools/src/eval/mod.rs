@@ -11,7 +11,7 @@
 //! another metric, k, split or embeddings setting (unit or raw vectors) costs no embedding and an interrupted run
 //! resumes where it stopped.
 
-use crate::dataset::{instance_image, Dataset, InstanceKind, InstanceSource};
+use crate::dataset::{instance_image_as, Dataset, InstanceKind, InstanceSource};
 use crate::splitmix::SplitMix64;
 use anyhow::{bail, Context, Result};
 use failrag_index::{ElementType, Embeddings, EntryRecord, Index, IndexSettings, IndexWriter, Metric};
@@ -53,6 +53,8 @@ pub struct EvalOptions {
     pub leave_out_scenario: bool,
     /// How the top-k references' votes count.
     pub vote_weighting: VoteWeighting,
+    /// Compose each window from its frames' differences from its first frame ([`crate::dataset::difference_frames`]).
+    pub difference: bool,
 }
 
 /// One {operation, scenario, rate} set of the split.
@@ -469,7 +471,10 @@ pub fn run(
     let mut frame_vectors: Vec<Vec<Vec<f32>>> = Vec::with_capacity(used.len());
     for (done, (_, inst, _)) in used.iter().enumerate() {
         let settings = dataset.composition_of(&inst.record)?;
-        let key = cache_key(&identity.sha256, settings, inst)?;
+        let mut key = cache_key(&identity.sha256, settings, inst)?;
+        if options.difference {
+            key.push_str("/difference");
+        }
         let raw = match cache.get(&key) {
             Some(v) => {
                 from_cache += 1;
@@ -477,7 +482,7 @@ pub fn run(
             }
             None => {
                 let r = &inst.record;
-                let img = instance_image(inst, settings)?;
+                let img = instance_image_as(inst, settings, options.difference)?;
                 let v = embedder.embed_raw(&img).with_context(|| {
                     format!("embedding {}/{}/{}hz/{}", r.operation, r.scenario, r.rate_hz, r.instance)
                 })?;

@@ -79,6 +79,7 @@ fn options(split: Option<PathBuf>) -> EvalOptions {
         frames_weight: 0.5,
         leave_out_scenario: false,
         vote_weighting: Default::default(),
+        difference: false,
     }
 }
 
@@ -189,6 +190,7 @@ fn never_seen_failures_are_flagged_or_missed_as_computed_by_hand() {
     let options = EvalOptions {
         leave_out_scenario: true,
         vote_weighting: Default::default(),
+        difference: false,
         metrics: vec![Metric::Cosine],
         ks: vec![1],
         ..options(Some(split_path))
