@@ -4,8 +4,9 @@ use serde::{Deserialize, Serialize};
 
 pub const MAGIC: &[u8; 8] = b"FAILRAGX";
 pub const FORMAT_MAJOR: u16 = 1;
-/// 1: the optional settings section (raw embeddings, per-rate compositions).
-pub const FORMAT_MINOR: u16 = 2;
+/// 1: the optional settings section (raw embeddings, per-rate compositions). 2: the compositor section. 3: the
+/// difference section.
+pub const FORMAT_MINOR: u16 = 3;
 /// Fixed header; the section table follows at [`HEADER_LEN`].
 pub const HEADER_LEN: usize = 64;
 pub const SECTION_ENTRY_LEN: usize = 32;
@@ -84,6 +85,10 @@ pub mod kind {
     /// Since 1.2, required when present: postcard u32, the version of the compositor that composed the entries'
     /// images (its resampling). A reader that composes otherwise must refuse the file, so a 1.1 reader does.
     pub const COMPOSITOR: u32 = 8;
+    /// Since 1.3, required when present: postcard `Vec<String>`, the operations whose entries' composites are made of
+    /// each frame's difference from the window's first (what moved). A reader that composes those windows from the
+    /// plain frames would compare unlike images, so a 1.2 reader refuses the file.
+    pub const DIFFERENCE: u32 = 9;
 
     pub fn name(kind: u32) -> &'static str {
         match kind {
@@ -95,6 +100,7 @@ pub mod kind {
             SETTINGS => "settings",
             FRAME_VECTORS => "frame_vectors",
             COMPOSITOR => "compositor",
+            DIFFERENCE => "difference",
             _ => "unknown",
         }
     }

@@ -59,6 +59,8 @@ pub enum IndexError {
     BadComposition { operation: String, why: &'static str },
     #[error("the settings give a composition to operation {operation:?}, which has no settings")]
     UnknownRateOperation { operation: String },
+    #[error("the difference section names operation {operation:?}, which has no settings")]
+    UnknownDifferenceOperation { operation: String },
     #[error("the settings give operation {operation:?} two compositions for {rate_hz} Hz")]
     DuplicateRate { operation: String, rate_hz: f32 },
     #[error("entry {entry} has a non-finite vector element (NaN or infinity)")]
@@ -94,6 +96,7 @@ pub struct Index {
     meta: IndexMeta,
     settings: IndexSettings,
     compositor: Option<u32>,
+    difference: Vec<String>,
     records: Vec<EntryRecord>,
     element: ElementType,
     dim: usize,
@@ -381,6 +384,14 @@ impl Index {
             ),
             None => None,
         };
+        let difference: Vec<String> = match find(kind::DIFFERENCE) {
+            Some(e) => postcard::from_bytes(&b[e.range.clone()])
+                .map_err(|source| IndexError::Decode { section: "difference", source })?,
+            None => Vec::new(),
+        };
+        if let Some(unknown) = difference.iter().find(|o| meta.operation(o).is_none()) {
+            return Err(IndexError::UnknownDifferenceOperation { operation: unknown.clone() });
+        }
         let frame_vectors = match find(kind::FRAME_VECTORS) {
             Some(f) => Some(Self::frame_ranges(b, f.range.clone(), count, dim as u64 * element.size() as u64)?),
             None => None,
@@ -393,6 +404,7 @@ impl Index {
             meta,
             settings,
             compositor,
+            difference,
             records,
             element,
             dim: dim as usize,
@@ -588,6 +600,17 @@ impl Index {
     /// before 1.2, whose writers used the agent's compositor version 1).
     pub fn compositor_version(&self) -> Option<u32> {
         self.compositor
+    }
+
+    /// The operations whose composites are each frame's difference from the window's first (the `difference`
+    /// section; empty for a file without one).
+    pub fn difference_operations(&self) -> &[String] {
+        &self.difference
+    }
+
+    /// Whether `operation`'s windows are composed of frame differences.
+    pub fn composes_difference(&self, operation: &str) -> bool {
+        self.difference.iter().any(|o| o == operation)
     }
 
     /// The settings section (the defaults for a file without one).

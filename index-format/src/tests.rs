@@ -675,6 +675,25 @@ fn copied_entries_are_bit_exact() {
         w.finish().expect("finish");
         assert_eq!(Index::open(&copy).expect("open").compositor_version(), Some(2), "a copy keeps the version");
 
+        // The difference section: which operations compose frame differences; kept by a copy, refused for an
+        // operation the file does not have.
+        assert!(source.difference_operations().is_empty() && !source.composes_difference("pick"));
+        let diff = dir.path().join("difference.fidx");
+        let mut w = IndexWriter::like(&source, &diff).expect("like").with_difference(&["pick".into()]).expect("known");
+        (0..source.len()).for_each(|i| w.copy_entry(&source, i).expect("copy"));
+        w.finish().expect("finish");
+        let d = Index::open(&diff).expect("open");
+        assert!(d.composes_difference("pick") && !d.composes_difference("place"));
+        let copy = dir.path().join("difference-copy.fidx");
+        let mut w = IndexWriter::like(&d, &copy).expect("like");
+        w.copy_entry(&d, 1).expect("copy");
+        w.finish().expect("finish");
+        assert_eq!(Index::open(&copy).expect("open").difference_operations(), ["pick".to_string()]);
+        assert!(matches!(
+            IndexWriter::like(&source, &copy).expect("like").with_difference(&["weld".into()]),
+            Err(WriteError::UnknownDifferenceOperation(o)) if o == "weld"
+        ));
+
         let edited = dir.path().join("edited.fidx");
         let mut w = IndexWriter::like(&source, &edited).expect("like");
         w.copy_entry(&source, 0).expect("copy");

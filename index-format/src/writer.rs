@@ -20,6 +20,8 @@ pub enum WriteError {
     UnknownOperation { entry: usize, operation: String },
     #[error("a per-rate composition names operation {0:?}, which has no settings in the index")]
     UnknownRateOperation(String),
+    #[error("the difference section names operation {0:?}, which has no settings")]
+    UnknownDifferenceOperation(String),
     #[error("operation {operation:?} has two compositions for {rate_hz} Hz")]
     DuplicateRate { operation: String, rate_hz: f32 },
     #[error("embedding dimension {0} is out of range 1..={MAX_DIMENSION}")]
@@ -70,6 +72,8 @@ pub struct IndexWriter {
     meta: IndexMeta,
     settings: IndexSettings,
     compositor: Option<u32>,
+    /// Operations whose composites are frame differences (the `difference` section).
+    difference: Vec<String>,
     element: ElementType,
     dim: usize,
     records: Vec<EntryRecord>,
@@ -163,6 +167,7 @@ impl IndexWriter {
             meta: IndexMeta { model, operations },
             settings: IndexSettings::default(),
             compositor: None,
+            difference: Vec::new(),
             element,
             records: Vec::new(),
             norms: Vec::new(),
@@ -189,6 +194,19 @@ impl IndexWriter {
         Ok(self)
     }
 
+    /// Records that the composites of `operations` are each frame's difference from the window's first (the
+    /// `difference` section); entries pushed for them must be composed so.
+    pub fn with_difference(mut self, operations: &[String]) -> Result<Self, WriteError> {
+        if let Some(unknown) = operations.iter().find(|o| self.meta.operation(o).is_none()) {
+            return Err(WriteError::UnknownDifferenceOperation(unknown.clone()));
+        }
+        let mut ops = operations.to_vec();
+        ops.sort();
+        ops.dedup();
+        self.difference = ops;
+        Ok(self)
+    }
+
     /// Records the version of the compositor that composed the entries' images (the `compositor` section).
     pub fn with_compositor(mut self, version: u32) -> Self {
         self.compositor = Some(version);
@@ -202,6 +220,7 @@ impl IndexWriter {
         let mut w = Self::create(target, meta.model.clone(), meta.operations.clone(), source.element_type())?
             .with_settings(source.settings().clone())?;
         w.compositor = source.compositor_version();
+        w.difference = source.difference_operations().to_vec();
         Ok(w)
     }
 
@@ -336,6 +355,10 @@ impl IndexWriter {
         if let Some(version) = self.compositor {
             let bytes = postcard::to_allocvec(&version)?;
             sections.push(self.section(&mut pos, kind::COMPOSITOR, FLAG_REQUIRED, &bytes)?);
+        }
+        if !self.difference.is_empty() {
+            let bytes = postcard::to_allocvec(&self.difference)?;
+            sections.push(self.section(&mut pos, kind::DIFFERENCE, FLAG_REQUIRED, &bytes)?);
         }
         if self.thumb_ends.last().copied().unwrap_or(0) > 0 {
             sections.push(self.thumbnail_section(&mut pos)?);

@@ -182,15 +182,78 @@ fn place(canvas: &mut RgbImage, tile: &RgbImage, x: u32, y: u32) {
 /// Tiles `frames` (in time order) onto the canvas: [`tile`] each, then [`compose_tiles`]. Missing frames leave their
 /// cell background; extra frames beyond `frames_per_window` are ignored.
 pub fn compose(frames: &[&RgbImage], settings: &CompositionSettings) -> RgbImage {
+    compose_as(frames, settings, false)
+}
+
+/// [`compose`], or with `difference` the composite of the tiles' differences from the first ([`difference_tiles`]):
+/// what the index's `difference` section says an operation's windows are.
+pub fn compose_as(frames: &[&RgbImage], settings: &CompositionSettings, difference: bool) -> RgbImage {
     let tiles: Vec<RgbImage> =
         frames.iter().take(settings.frames_per_window as usize).map(|f| tile(f, settings)).collect();
     let refs: Vec<&RgbImage> = tiles.iter().collect();
+    compose_tiles_as(&refs, settings, difference)
+}
+
+/// [`compose_tiles`], or with `difference` of the tiles' differences from the first.
+pub fn compose_tiles_as(tiles: &[&RgbImage], settings: &CompositionSettings, difference: bool) -> RgbImage {
+    if !difference {
+        return compose_tiles(tiles, settings);
+    }
+    let diffs = difference_tiles(tiles);
+    let refs: Vec<&RgbImage> = diffs.iter().collect();
     compose_tiles(&refs, settings)
+}
+
+/// The difference channel: each tile's absolute difference from the first, per channel and doubled, capped at 255
+/// (what moved; the static scene, its lighting and palette drop out). The first tile becomes black; a tile of
+/// another size than the first is kept as it is (never the case in a window).
+pub fn difference_tiles(tiles: &[&RgbImage]) -> Vec<RgbImage> {
+    let Some(first) = tiles.first() else { return Vec::new() };
+    tiles
+        .iter()
+        .map(|t| {
+            let mut out = (*t).clone();
+            if t.dimensions() == first.dimensions() {
+                for (o, b) in out.iter_mut().zip(first.as_raw()) {
+                    *o = (u16::from(o.abs_diff(*b)) * 2).min(255) as u8;
+                }
+            }
+            out
+        })
+        .collect()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// What moved stays, what stood still goes black: the difference channel of three tiny tiles, and a composite of
+    /// it is what composing the differences gives.
+    #[test]
+    fn the_difference_channel_keeps_what_moved_and_drops_the_static_scene() {
+        let scene = |moved: u32| {
+            let mut f = RgbImage::from_pixel(4, 2, Rgb([100, 150, 200]));
+            f.put_pixel(moved, 0, Rgb([160, 150, 90]));
+            f
+        };
+        let (a, b, c) = (scene(0), scene(0), scene(3));
+        let d = difference_tiles(&[&a, &b, &c]);
+        assert!(d[0].pixels().chain(d[1].pixels()).all(|p| p.0 == [0, 0, 0]), "nothing moved yet");
+        assert_eq!(d[2].get_pixel(0, 0).0, [120, 0, 220], "where it was: |Δ| doubled, capped at 255");
+        assert_eq!(d[2].get_pixel(3, 0).0, [120, 0, 220], "where it is");
+        assert_eq!(d[2].get_pixel(1, 1).0, [0, 0, 0]);
+        assert!(difference_tiles(&[]).is_empty());
+        let s = plan_composition(3, 4, 2, 16);
+        let frames = [&a, &b, &c];
+        assert_ne!(compose_as(&frames, &s, true), compose(&frames, &s));
+        let tiles: Vec<RgbImage> = frames.iter().map(|f| tile(f, &s)).collect();
+        let tile_refs: Vec<&RgbImage> = tiles.iter().collect();
+        assert_eq!(
+            compose_tiles_as(&tile_refs, &s, true),
+            compose_as(&frames, &s, true),
+            "the live path and the offline one"
+        );
+    }
 
     #[test]
     fn grids_are_near_square_and_fit_the_canvas() {

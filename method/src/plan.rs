@@ -30,6 +30,8 @@ pub struct CameraPlan {
     pub vlm: bool,
     /// Its open-set threshold (`[[operation.<name>.open_set]]` for its rate, metric and mode), if calibrated.
     pub open_set: Option<f32>,
+    /// Whether the index composes its operation's windows of frame differences (the index's `difference` section).
+    pub difference: bool,
 }
 
 impl CameraPlan {
@@ -55,6 +57,7 @@ impl CameraPlan {
             prompt: operation.map(|o| o.prompt.clone()).unwrap_or_default(),
             vlm: cfg.vlm.is_some() && camera.vlm,
             open_set,
+            difference: index.composes_difference(&camera.operation),
         })
     }
 
@@ -68,6 +71,14 @@ impl CameraPlan {
     pub fn still_served_by(&self, index: &Index) -> Result<()> {
         check_retrieval(index, &self.camera, self.retrieval)?;
         let now = composition_for(index, &self.camera)?;
+        if index.composes_difference(&self.camera.operation) != self.difference {
+            anyhow::bail!(
+                "camera {}: the new index composes {:?} windows {} frame differences; that needs a restart",
+                self.camera.name,
+                self.camera.operation,
+                if self.difference { "without" } else { "of" }
+            );
+        }
         if now != self.composition {
             anyhow::bail!(
                 "camera {}: the new index composes {:?} windows differently; that needs a restart",

@@ -19,7 +19,7 @@ use failrag_index::{
     same_rate, CompositionSettings, ElementType, Embeddings, EntryRecord, IndexSettings, IndexWriter,
     OperationSettings, RateComposition,
 };
-use failrag_method::compose::{compose, plan_composition, DEFAULT_CANVAS_SIDE};
+use failrag_method::compose::{plan_composition, DEFAULT_CANVAS_SIDE};
 use failrag_method::embedder::Embedder;
 use failrag_method::files::{name_of, parse_rate, thumbnail_jpeg};
 use failrag_vlm::AnswerTemplate;
@@ -292,61 +292,59 @@ pub fn instance_image(inst: &InstanceSource, settings: &CompositionSettings) -> 
 }
 
 /// [`instance_image`], or with `difference` the composite of each frame's difference from the window's first
-/// frame ([`difference_frames`]); an instance stored as one composed image has no frames to take differences of.
+/// ([`failrag_method::compose::difference_tiles`]). A captured window's composite is embedded as it is (it is what the
+/// live encoder saw, differences or not); one stored as a composed image alone has no frames to take differences of.
 pub fn instance_image_as(inst: &InstanceSource, settings: &CompositionSettings, difference: bool) -> Result<RgbImage> {
     match &inst.kind {
-        InstanceKind::Composed(p) | InstanceKind::Captured { composite: p, .. } if !difference => read_image(p),
-        InstanceKind::Composed(p) | InstanceKind::Captured { composite: p, .. } => {
+        InstanceKind::Captured { composite: p, .. } => read_image(p),
+        InstanceKind::Composed(p) if !difference => read_image(p),
+        InstanceKind::Composed(p) => {
             bail!("{}: one composed image has no frames to take differences of", p.display())
         }
         InstanceKind::Frames(paths) => {
-            let mut frames = paths.iter().map(|p| read_image(p)).collect::<Result<Vec<_>>>()?;
-            if difference {
-                frames = difference_frames(&frames);
-            }
+            let frames = paths.iter().map(|p| read_image(p)).collect::<Result<Vec<_>>>()?;
             let refs: Vec<&RgbImage> = frames.iter().collect();
-            Ok(compose(&refs, settings))
+            Ok(failrag_method::compose::compose_as(&refs, settings, difference))
         }
     }
 }
 
-/// The difference channel: each frame's absolute difference from the first, per channel and doubled (what moved;
-/// the static scene, its lighting and palette, drop out). The first frame becomes black.
-pub fn difference_frames(frames: &[RgbImage]) -> Vec<RgbImage> {
-    let Some(first) = frames.first() else { return Vec::new() };
-    frames
-        .iter()
-        .map(|f| {
-            let mut out = f.clone();
-            if f.dimensions() == first.dimensions() {
-                for (o, b) in out.as_mut().iter_mut().zip(first.as_raw()) {
-                    *o = (o.abs_diff(*b) as u16 * 2).min(255) as u8;
-                }
-            }
-            out
-        })
-        .collect()
+/// How `index build` writes the index.
+#[derive(Debug, Clone, Copy)]
+pub struct BuildOptions<'a> {
+    pub element: ElementType,
+    pub embeddings: Embeddings,
+    /// Also store each frame's embedding.
+    pub frame_vectors: bool,
+    /// Operations whose windows are composed of frame differences.
+    pub difference: &'a [String],
 }
 
-/// Embeds every instance (and, with `frame_vectors`, each of its frames, for retrieval frame by frame) and writes
-/// the index atomically (nothing appears at `out` unless every instance
+/// Embeds every instance (and, with `frame_vectors`, each of its frames, for retrieval frame by frame; the
+/// operations in `difference` composed of frame differences) and writes the index atomically (nothing appears at `out` unless every instance
 /// succeeded). `progress` is called after each instance.
 pub fn build_index(
     dataset: &Dataset,
     embedder: &dyn Embedder,
     out: &Path,
-    element: ElementType,
-    embeddings: Embeddings,
-    frame_vectors: bool,
+    options: &BuildOptions<'_>,
     mut progress: impl FnMut(&EntryRecord),
 ) -> Result<()> {
+    let BuildOptions { element, embeddings, frame_vectors, difference } = *options;
     let settings = IndexSettings { embeddings, rate_compositions: dataset.rate_compositions.clone() };
     let mut writer = IndexWriter::create(out, embedder.identity(), dataset.operations.clone(), element)?
         .with_settings(settings)?
-        .with_compositor(failrag_method::compose::COMPOSITOR_VERSION);
+        .with_compositor(failrag_method::compose::COMPOSITOR_VERSION)
+        .with_difference(difference)?;
     for inst in &dataset.instances {
-        let img = instance_image(inst, dataset.composition_of(&inst.record)?)?;
-        let v = embedder.embed(&img, embeddings).with_context(|| {
+        let composition = dataset.composition_of(&inst.record)?;
+        let img = instance_image(inst, composition)?;
+        // The VLM's example is the window as a person sees it; the encoder sees what the index says.
+        let embedded = match difference.contains(&inst.record.operation) {
+            true => instance_image_as(inst, composition, true)?,
+            false => img.clone(),
+        };
+        let v = embedder.embed(&embedded, embeddings).with_context(|| {
             format!("embedding {}/{}/{}", inst.record.operation, inst.record.scenario, inst.record.instance)
         })?;
         let mut frames = Vec::new();
@@ -368,22 +366,6 @@ pub fn build_index(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// What moved stays, what stood still goes black: the difference channel of three tiny frames.
-    #[test]
-    fn the_difference_channel_keeps_what_moved_and_drops_the_static_scene() {
-        let scene = |moved: u8| {
-            let mut f = RgbImage::from_pixel(4, 2, image::Rgb([100, 150, 200]));
-            f.put_pixel(moved as u32, 0, image::Rgb([160, 150, 90]));
-            f
-        };
-        let d = difference_frames(&[scene(0), scene(0), scene(3)]);
-        assert!(d[0].pixels().chain(d[1].pixels()).all(|p| p.0 == [0, 0, 0]), "nothing moved yet");
-        assert_eq!(d[2].get_pixel(0, 0).0, [120, 0, 220], "where it was: |Δ| doubled, capped at 255");
-        assert_eq!(d[2].get_pixel(3, 0).0, [120, 0, 220], "where it is");
-        assert_eq!(d[2].get_pixel(1, 1).0, [0, 0, 0]);
-        assert!(difference_frames(&[]).is_empty());
-    }
 
     #[test]
     fn scan_explains_what_is_missing() {

@@ -5,11 +5,10 @@ use failrag_agent::operator::capture::StoredWindow;
 use failrag_agent::operator::teach::{self, Addition, Selector, Source};
 use failrag_clip::LoadOptions;
 use failrag_index::Index;
-use failrag_method::compose::compose;
 use failrag_method::config::AgentConfig;
 use failrag_method::embedder::load_encoder;
 use failrag_tools::analysis;
-use failrag_tools::dataset::{build_index, Dataset};
+use failrag_tools::dataset::{build_index, BuildOptions, Dataset};
 use failrag_vlm::AnswerTemplate;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -38,6 +37,11 @@ pub enum IndexCommand {
         /// N times the embeddings, and N forward passes per instance to build.
         #[arg(long)]
         frame_vectors: bool,
+        /// Operations (comma-separated) whose windows are composed of each frame's difference from the window's
+        /// first — what moved, with the static scene, its light and palette dropped out (`failrag-agent eval
+        /// --difference` measures whether it helps). The index records it; the agent composes those windows so.
+        #[arg(long, value_delimiter = ',')]
+        difference: Vec<String>,
     },
     /// Teach a new example without a rebuild: embed one window of the capture store (or one dataset-layout
     /// instance) and write the index anew with it, the old entries copied as they are. A running agent takes the new
@@ -204,7 +208,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                     let store = capture_dir
                         .or_else(|| cfg.as_ref().and_then(|c| c.capture.as_ref().map(|c| c.dir.clone())))
                         .context("a --window needs the capture folder: --capture-dir, or a --config with [capture]")?;
-                    Source::Window(StoredWindow::read(&store, camera, key)?)
+                    Source::Window(Box::new(StoredWindow::read(&store, camera, key)?))
                 }
                 (None, Some(path)) => Source::Instance {
                     path,
@@ -257,7 +261,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             );
             target.print(&removed, text)
         }
-        IndexCommand::Build { dataset, model, out, threads, f16, embeddings, frame_vectors } => {
+        IndexCommand::Build { dataset, model, out, threads, f16, embeddings, frame_vectors, difference } => {
             if out.extension().and_then(|e| e.to_str()) != Some("fidx") {
                 bail!("index files end in .fidx: {}", out.display());
             }
@@ -267,7 +271,12 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             let element = if f16 { failrag_index::ElementType::F16 } else { failrag_index::ElementType::F32 };
             // A label taught while the index is rebuilt would be overwritten by the build, or the build by it.
             let _lock = teach::lock_index(&out)?;
-            build_index(&ds, &embedder, &out, element, embeddings, frame_vectors, |rec| {
+            if let Some(unknown) = difference.iter().find(|o| !ds.operations.iter().any(|op| &op.name == *o)) {
+                let known: Vec<&str> = ds.operations.iter().map(|o| o.name.as_str()).collect();
+                bail!("--difference {unknown:?}: the dataset's operations are {}", known.join(", "));
+            }
+            let options = BuildOptions { element, embeddings, frame_vectors, difference: &difference };
+            build_index(&ds, &embedder, &out, &options, |rec| {
                 bar.set_message(format!("{}/{}/{}", rec.operation, rec.scenario, rec.instance));
                 bar.inc(1);
             })?;
@@ -293,6 +302,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 "element_type": idx.element_type().name(),
                 "embeddings": idx.embeddings().name(),
                 "compositor": idx.compositor_version().unwrap_or(1),
+                "difference": idx.difference_operations(),
                 "frame_vectors": (0..idx.len()).map(|i| idx.frame_count(i)).sum::<usize>(),
                 "rate_compositions": idx.settings().rate_compositions,
                 "thumbnails": thumbnails,
@@ -416,7 +426,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                     .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::from))
                     .collect::<Result<Vec<_>>>()?;
                 let refs: Vec<&image::RgbImage> = decoded.iter().collect();
-                compose(&refs, composition)
+                failrag_method::compose::compose_as(&refs, composition, idx.composes_difference(&op.name))
             } else {
                 failrag_process::read_image(&input)?
             };

@@ -63,6 +63,9 @@ pub struct CapturedMeta {
     pub composition: CompositionSettings,
     pub model_sha256: String,
     pub index_content_id: String,
+    /// The stored composite is of frame differences (its operation's index said so); absent in earlier captures.
+    #[serde(default)]
+    pub difference: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -651,6 +654,7 @@ mod tests {
             composition: failrag_method::compose::plan_composition(2, 64, 48, 64),
             model_sha256: "ab".repeat(32),
             index_content_id: "c".into(),
+            difference: false,
         }
     }
 

@@ -8,7 +8,7 @@
 use crate::operator::capture::StoredWindow;
 use anyhow::{bail, Context, Result};
 use failrag_index::{same_rate, CompositionSettings, EntryRecord, Index, IndexWriter, WriteLock};
-use failrag_method::compose::compose;
+use failrag_method::compose::compose_as;
 use failrag_method::embedder::Embedder;
 use failrag_method::files::{parse_rate, thumbnail_jpeg, write_file_atomically};
 use failrag_vlm::AnswerTemplate;
@@ -30,7 +30,7 @@ pub fn lock_index(index_path: &Path) -> Result<WriteLock> {
 /// Where the new instance comes from.
 pub enum Source {
     /// A window of the capture store: its composite exactly as the encoder saw it, and its stored frames.
-    Window(StoredWindow),
+    Window(Box<StoredWindow>),
     /// A dataset-layout instance: a folder of frames (composed as the index composes the operation's windows) or one
     /// composed image, of `operation` at `rate_hz`.
     Instance { path: PathBuf, operation: String, rate_hz: f32 },
@@ -119,6 +119,15 @@ fn prepare(index: &Index, source: &Source, name: Option<&str>) -> Result<Prepare
                     describe(&settings)
                 );
             }
+            if w.meta.difference != index.composes_difference(&operation) {
+                bail!(
+                    "window {} was composed {} frame differences and the index composes {operation} {}: it was \
+                     captured with another index; capture a window with this one",
+                    w.key,
+                    if w.meta.difference { "of" } else { "without" },
+                    if w.meta.difference { "without" } else { "of them" }
+                );
+            }
             let composite = failrag_process::read_image(&w.composite_path())?;
             check_canvas(&composite, &settings)?;
             let frame_files = w.frame_paths();
@@ -149,9 +158,16 @@ fn prepare(index: &Index, source: &Source, name: Option<&str>) -> Result<Prepare
                     .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::from))
                     .collect::<Result<Vec<_>>>()?;
                 let refs: Vec<&RgbImage> = frames.iter().collect();
-                let composite = compose(&refs, &settings);
+                let composite = compose_as(&refs, &settings, index.composes_difference(&operation));
                 Ok(Prepared { operation, rate_hz, composite, frames, frame_files, captured: false, instance })
             } else {
+                if index.composes_difference(&operation) {
+                    bail!(
+                        "{}: the index composes {operation} of frame differences; give the window's frames (a folder), \
+                         not a composed image",
+                        path.display()
+                    );
+                }
                 let composite = failrag_process::read_image(path)?;
                 check_canvas(&composite, &settings)?;
                 let (frames, frame_files) = (Vec::new(), Vec::new());
@@ -648,9 +664,12 @@ mod tests {
             &dataset,
             &embedder,
             &index_path,
-            failrag_index::ElementType::F32,
-            failrag_index::Embeddings::Unit,
-            false,
+            &failrag_tools::dataset::BuildOptions {
+                element: failrag_index::ElementType::F32,
+                embeddings: failrag_index::Embeddings::Unit,
+                frame_vectors: false,
+                difference: &[],
+            },
             |_| {},
         )
         .expect("build");

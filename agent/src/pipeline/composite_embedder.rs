@@ -34,7 +34,7 @@ pub(super) fn spawn_embedder(
                 emb_tx.send(Embedded { composed, embedding: Vec::new(), embed_ms: 0.0 });
                 continue;
             }
-            match embedder.embed(&composed.image, embeddings) {
+            match embedder.embed(composed.encoder_image(), embeddings) {
                 Ok(embedding) => emb_tx.send(Embedded { composed, embedding, embed_ms: ms_since(t) }),
                 Err(e) => {
                     c.stage_errors.fetch_add(1, Ordering::Relaxed);

@@ -123,7 +123,7 @@ fn camera_vlm(shared: &Shared, plan: &CameraPlan) -> Option<CameraVlm> {
 pub fn start(plan: CameraPlan, shared: &Shared) -> Result<CameraPipeline> {
     let embeddings = shared.index.current().embeddings();
     let vlm = camera_vlm(shared, &plan);
-    let CameraPlan { camera, composition, stride, retrieval: mode, frames_weight, open_set, .. } = plan;
+    let CameraPlan { camera, composition, stride, retrieval: mode, frames_weight, open_set, difference, .. } = plan;
     let n = composition.frames_per_window as usize;
     // Each sampled frame comes out of the intake already scaled to its tile, so a window's pixels are ready when it
     // closes.
@@ -175,6 +175,7 @@ pub fn start(plan: CameraPlan, shared: &Shared) -> Result<CameraPipeline> {
         &name,
         &shared.fatal,
         composition.clone(),
+        difference,
         &counters,
         windows_rx,
         images_tx,
@@ -201,6 +202,6 @@ pub fn start(plan: CameraPlan, shared: &Shared) -> Result<CameraPipeline> {
     threads.push(intake::spawn_intake(&name, camera.rate_hz, preparation, shared, &counters, frames_tx)?);
     tracing::info!(camera = %name, operation = %camera.operation, rate_hz = camera.rate_hz,
         frames_per_window = n, stride, embeddings = embeddings.name(), retrieval = mode.name(), grid = %format!("{}x{}", composition.columns, composition.rows),
-        open_set_max_distance = ?open_set, "pipeline started");
+        open_set_max_distance = ?open_set, difference, "pipeline started");
     Ok(CameraPipeline { camera: name, counters, threads })
 }

@@ -128,6 +128,11 @@ mod tests {
 
     /// An index of `entries` entries of operation `pick` at `rate_hz`, composed `frames` to a window, by `model`.
     fn write(path: &Path, model: &str, frames: u32, rate_hz: f32, entries: usize) {
+        write_as(path, model, frames, rate_hz, entries, false)
+    }
+
+    /// [`write`], with `pick` composed of frame differences when `difference`.
+    fn write_as(path: &Path, model: &str, frames: u32, rate_hz: f32, entries: usize, difference: bool) {
         let model = ModelIdentity { name: "m".into(), sha256: model.repeat(32), input_size: 224, embedding_dim: 2 };
         let op = OperationSettings {
             name: "pick".into(),
@@ -137,6 +142,9 @@ mod tests {
         let mut w = IndexWriter::create(path, model, vec![op], ElementType::F32)
             .expect("create")
             .with_compositor(COMPOSITOR_VERSION);
+        if difference {
+            w = w.with_difference(&["pick".into()]).expect("pick is an operation");
+        }
         for i in 0..entries {
             let record = EntryRecord {
                 operation: "pick".into(),
@@ -180,6 +188,10 @@ mod tests {
         }
         let why = reloader.load().err().expect("N = 6 is still at the path");
         assert!(format!("{why:#}").contains("composes"), "{why:#}");
+        write_as(&path, "ab", 4, 1.0, 3, true);
+        assert!(!reloader.poll(false), "frame differences: refused");
+        let why = reloader.load().err().expect("the difference index is at the path");
+        assert!(format!("{why:#}").contains("of frame differences; that needs a restart"), "{why:#}");
 
         write(&path, "ab", 4, 1.0, 5);
         assert!(reloader.poll(false), "a sound replacement is taken");

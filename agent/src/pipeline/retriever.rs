@@ -170,10 +170,11 @@ fn capture_event(
         composition: r.composition.clone(),
         model_sha256: r.model.sha256.clone(),
         index_content_id: index.content_id(),
+        difference: embedded.composed.encoded.is_some(),
     };
     CaptureEvent::Window(Box::new(WindowCapture {
         meta,
-        composite: embedded.composed.image.clone(),
+        composite: embedded.composed.encoder_image().clone(),
         // The intake keeps every frame of a captured camera.
         frames: window.frames.iter().filter_map(|f| f.image.clone()).collect(),
     }))

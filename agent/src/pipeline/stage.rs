@@ -15,8 +15,18 @@ use std::time::Instant;
 /// A composed window on its way through the later stages.
 pub(crate) struct Composed {
     pub(crate) window: Window,
+    /// The window as a person (and the VLM) sees it: its frames' tiles.
     pub(crate) image: image::RgbImage,
+    /// What the encoder sees instead, where the index composes the operation's windows of frame differences.
+    pub(crate) encoded: Option<image::RgbImage>,
     pub(crate) compose_ms: f32,
+}
+
+impl Composed {
+    /// The image the encoder embeds (and the capture store keeps, for teaching it again as it was seen).
+    pub(crate) fn encoder_image(&self) -> &image::RgbImage {
+        self.encoded.as_ref().unwrap_or(&self.image)
+    }
 }
 
 pub(crate) struct Embedded {

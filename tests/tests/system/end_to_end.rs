@@ -265,3 +265,49 @@ fn a_stride_of_one_gives_a_verdict_per_sampled_frame() {
     agent.terminate().expect("SIGTERM");
     assert!(agent.wait(Duration::from_secs(15)).expect("exits").success());
 }
+
+/// An index that composes the operation of frame differences (`index build --difference`): the agent composes its
+/// windows the same way — a replayed instance meets its own reference at distance ~0 (a plain composite against the
+/// differences' references lies 0.004 away, nearest to another scenario, with this encoder).
+#[test]
+fn an_index_of_frame_differences_is_matched_by_the_live_pipeline() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = dir.path().join("difference.fidx");
+    build_fixture_index_at(&index, &["--difference", "pick_place"]).expect("index build");
+    let inspect = Command::new(binary("failrag-agent").expect("agent"))
+        .args(["index", "inspect", "--json"])
+        .arg(&index)
+        .output()
+        .expect("inspect");
+    let report: serde_json::Value = serde_json::from_slice(&inspect.stdout).expect("json");
+    assert_eq!(report["difference"], serde_json::json!(["pick_place"]));
+    assert_eq!(report["format_version"], "1.3");
+    let refused = Command::new(binary("failrag-agent").expect("agent"))
+        .args(["index", "build", "--dataset"])
+        .arg(workspace_root().join("tests/fixtures/dataset"))
+        .arg("--model")
+        .arg(fixture_model())
+        .arg("--out")
+        .arg(dir.path().join("x.fidx"))
+        .args(["--difference", "welding"])
+        .output()
+        .expect("runs");
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--difference \"welding\""));
+
+    let d = Deployment::new(dir.path(), "diff", &index, "").expect("deployment");
+    let mut agent = d.agent().expect("agent starts");
+    agent.wait_for_log("difference=true", Duration::from_secs(20)).expect("the pipeline composes differences");
+    let watch_out = dir.path().join("watch.jsonl");
+    let mut watch = d.watch(3, 60, &watch_out).expect("watch starts");
+    let _bridge = d.replay_bridge().expect("bridge");
+    assert!(watch.wait(Duration::from_secs(70)).expect("watch exits").success());
+    let verdicts = read_verdicts(&watch_out).expect("verdicts");
+    for (v, scenario) in verdicts.iter().zip(SCENARIOS) {
+        let nearest = &v["references"][0];
+        assert_eq!(nearest["scenario"], scenario, "{v}");
+        assert!(nearest["distance"].as_f64().expect("distance") < 1e-5, "the replayed instance exactly: {v}");
+    }
+    agent.terminate().expect("SIGTERM");
+    assert!(agent.wait(Duration::from_secs(15)).expect("exits").success());
+}

@@ -606,7 +606,7 @@ fn teach_window(
     }
     let e = embedder.as_ref().ok_or("no model")?;
     let addition = Addition {
-        source: Source::Window(w),
+        source: Source::Window(Box::new(w)),
         scenario: scenario.to_string(),
         answer_json,
         instance: None,
