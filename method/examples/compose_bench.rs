@@ -1,12 +1,14 @@
 //! The compositor's resize against its peer: one frame scaled to its tile by `fast_image_resize` (the compositor,
 //! version 2) and by `image`'s triangle filter (version 1, what the agent used before), at camera resolutions and the
-//! paper's window sizes; prints one JSON line per case with both medians and their ratio.
+//! paper's window sizes; prints one JSON line per case with both medians and their ratio. Then what the difference
+//! channel adds at a window's close: placing its tiles (the plain window) against placing them and the composite of
+//! their differences too (`compose_difference` lines).
 //!
 //! `cargo run --release -p failrag-method --example compose_bench -- [--sizes 640x480,...] [--frames 5,15,25] [--runs 9]`
 //! (`FAILRAG_RESIZE_ISA=none` times the portable path, `sse4.1` or `avx2` a SIMD one; the default is the best the
 //! CPU has.)
 
-use failrag_method::compose::{plan_composition, tile, DEFAULT_CANVAS_SIDE};
+use failrag_method::compose::{compose_tiles, compose_tiles_as, plan_composition, tile, DEFAULT_CANVAS_SIDE};
 use image::{imageops, Rgb, RgbImage};
 use std::time::Instant;
 
@@ -67,6 +69,28 @@ fn main() {
                     "tile": format!("{}x{}", s.tile_width, s.tile_height), "fast_image_resize_ms": fir,
                     "image_triangle_ms": image_crate, "ratio": fir / image_crate, "max_pixel_difference": max_diff,
                     "window_ms_at_close_before": image_crate * n as f64})
+            );
+            // A window's tiles, each a little brighter than the one before, so every difference is non-zero.
+            let tiles: Vec<RgbImage> = (0..n)
+                .map(|i| {
+                    let mut t = a.clone();
+                    t.iter_mut().for_each(|p| *p = p.saturating_add(i as u8));
+                    t
+                })
+                .collect();
+            let refs: Vec<&RgbImage> = tiles.iter().collect();
+            let plain = median_ms(runs, || {
+                std::hint::black_box(compose_tiles(&refs, &s));
+            });
+            let with_difference = median_ms(runs, || {
+                std::hint::black_box(compose_tiles(&refs, &s));
+                std::hint::black_box(compose_tiles_as(&refs, &s, true));
+            });
+            println!(
+                "{}",
+                serde_json::json!({"bench": "compose_difference", "size": size, "frames_per_window": n,
+                    "plain_window_ms": plain, "plain_and_difference_ms": with_difference,
+                    "ratio": with_difference / plain.max(1e-9)})
             );
         }
     }
