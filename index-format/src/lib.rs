@@ -25,5 +25,5 @@ pub use format::{
 };
 pub use lock::{LockError, WriteLock};
 pub use reader::{Index, IndexError, Vectors};
-pub use search::{Hit, Metric, SearchFilter};
+pub use search::{FrameAlignment, Hit, Metric, SearchFilter};
 pub use writer::{IndexWriter, WriteError};

@@ -141,6 +141,17 @@ impl Index {
     /// smallest over the shifts (a window that starts a frame late still matches). `None` when the entry has no
     /// frames or no shift overlaps.
     pub fn frames_distance(&self, query: &[Vec<f32>], entry: usize, metric: Metric, max_shift: usize) -> Option<f32> {
+        self.frames_distance_aligned(query, entry, metric, FrameAlignment::Shift(max_shift))
+    }
+
+    /// [`Index::frames_distance`] under `alignment`: the best of the whole-window shifts, or dynamic time warping.
+    pub fn frames_distance_aligned(
+        &self,
+        query: &[Vec<f32>],
+        entry: usize,
+        metric: Metric,
+        alignment: FrameAlignment,
+    ) -> Option<f32> {
         let dim = self.dimension();
         // f32 rows are used in place; f16 rows are widened once per entry, not once per shift.
         let widened: Vec<f32>;
@@ -152,6 +163,10 @@ impl Index {
             }
         };
         let refs: Vec<&[f32]> = flat.chunks_exact(dim.max(1)).collect();
+        let max_shift = match alignment {
+            FrameAlignment::Shift(s) => s,
+            FrameAlignment::Dtw => return dtw(query, &refs, metric),
+        };
         let shift = max_shift as isize;
         let mut best: Option<f32> = None;
         for s in -shift..=shift {
@@ -183,6 +198,18 @@ impl Index {
         filter: &SearchFilter<'_>,
         max_shift: usize,
     ) -> Vec<Hit> {
+        self.search_frames_aligned(query, k, metric, filter, FrameAlignment::Shift(max_shift))
+    }
+
+    /// [`Index::search_frames`] under `alignment`.
+    pub fn search_frames_aligned(
+        &self,
+        query: &[Vec<f32>],
+        k: usize,
+        metric: Metric,
+        filter: &SearchFilter<'_>,
+        alignment: FrameAlignment,
+    ) -> Vec<Hit> {
         let bad = |q: &Vec<f32>| q.len() != self.dimension() || q.iter().any(|v| !v.is_finite());
         if query.is_empty() || query.iter().any(bad) || k == 0 {
             return Vec::new();
@@ -190,7 +217,7 @@ impl Index {
         let Some(keep) = self.entry_filter(filter) else { return Vec::new() };
         let mut top = TopK::new(k);
         for entry in (0..self.len()).filter(|&i| keep(i)) {
-            if let Some(distance) = self.frames_distance(query, entry, metric, max_shift) {
+            if let Some(distance) = self.frames_distance_aligned(query, entry, metric, alignment) {
                 top.push(Hit { entry, distance });
             }
         }
@@ -225,4 +252,41 @@ impl Index {
         }
         top.into_sorted()
     }
+}
+
+/// How a window's frames are set against a reference's in frame-by-frame retrieval.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameAlignment {
+    /// The whole window moved by at most this many frames either way (a window that starts late); frame i meets
+    /// frame i + s.
+    Shift(usize),
+    /// Dynamic time warping: each frame may meet any of the other's in order, so a pause or a slower motion is
+    /// aligned away. The mean distance along the cheapest monotone path from first frames to last frames.
+    Dtw,
+}
+
+/// The DTW distance of two frame sequences, Sakoe and Chiba's symmetric form: the cheapest monotone path from the
+/// first frames to the last, a diagonal step costing its cell twice and a horizontal or vertical one once, over
+/// n + m — so two equal sequences are 0 and the figure is a mean distance on the metric's scale. `None` if either is
+/// empty.
+fn dtw(query: &[Vec<f32>], refs: &[&[f32]], metric: Metric) -> Option<f32> {
+    let (n, m) = (query.len(), refs.len());
+    if n == 0 || m == 0 {
+        return None;
+    }
+    let mut prev = vec![f64::INFINITY; m];
+    let mut cur = vec![f64::INFINITY; m];
+    for (i, q) in query.iter().enumerate() {
+        for (j, r) in refs.iter().enumerate() {
+            let c = metric.distance(q, r) as f64;
+            cur[j] = match (i, j) {
+                (0, 0) => 2.0 * c,
+                (0, _) => cur[j - 1] + c,
+                (_, 0) => prev[0] + c,
+                _ => (prev[j - 1] + 2.0 * c).min(prev[j] + c).min(cur[j - 1] + c),
+            };
+        }
+        std::mem::swap(&mut prev, &mut cur);
+    }
+    Some((prev[m - 1] / (n + m) as f64) as f32)
 }

@@ -556,6 +556,16 @@ fn frame_vectors_round_trip_and_are_searched_time_aligned_with_a_shift() {
         let shifted = idx.frames_distance(&late, 0, Metric::Cosine, 1).expect("distance");
         assert!(strict > 0.5 && shifted.abs() < 1e-6, "strict {strict}, shifted {shifted}");
         assert_eq!(idx.frames_distance(&late, 2, Metric::Cosine, 1), None);
+        // Dynamic time warping aligns a window that dwells on a frame (a pause), as no whole-window shift can; the
+        // same frames are 0 apart.
+        let same = idx.frames_distance_aligned(&[e(0), e(1), e(2)], 0, Metric::Cosine, FrameAlignment::Dtw);
+        assert!(same.expect("distance").abs() < 1e-6, "{same:?}");
+        let paused = [e(0), e(0), e(0), e(1), e(2)];
+        let dtw = idx.frames_distance_aligned(&paused, 0, Metric::Cosine, FrameAlignment::Dtw).expect("distance");
+        let shift = idx.frames_distance(&paused, 0, Metric::Cosine, 1).expect("distance");
+        assert!(dtw < 0.25 * shift, "a pause is aligned away: dtw {dtw}, shift {shift}");
+        let hits = idx.search_frames_aligned(&paused, 1, Metric::Cosine, &SearchFilter::default(), FrameAlignment::Dtw);
+        assert_eq!(hits[0].entry, 0);
         assert!(idx.search_frames(&[vec![f32::NAN; 4]], 3, Metric::L2, &SearchFilter::default(), 1).is_empty());
         assert!(idx
             .search_frames(&[e(0)], 3, Metric::L2, &SearchFilter { operation: Some("weld"), rate_hz: None }, 1)

@@ -1,7 +1,7 @@
 //! The retriever and the retrieval-only verdict.
 
 use anyhow::{Context, Result};
-use failrag_index::{Hit, Index, Metric, SearchFilter};
+use failrag_index::{FrameAlignment, Hit, Index, Metric, SearchFilter};
 use failrag_ipc::{ObjectVerdict, OpenSetCheck, Reference, RetrievalVote, Status};
 use failrag_vlm::AnswerTemplate;
 use std::collections::BTreeMap;
@@ -15,7 +15,7 @@ pub fn retrieve(
     k: usize,
     metric: Metric,
 ) -> Vec<Reference> {
-    let query = WindowQuery { composite: query, frames: &[] };
+    let query = WindowQuery { composite: query, frames: &[], alignment: LIVE_ALIGNMENT };
     retrieve_window(index, &query, RetrievalMode::Composite, 0.0, operation, rate_hz, k, metric)
 }
 
@@ -52,11 +52,17 @@ impl RetrievalMode {
 /// Frames of shift the per-frame comparison tolerates either way (a window that starts one frame late).
 pub const FRAME_SHIFT: usize = 1;
 
+/// How the live agent sets a window's frames against a reference's: [`FRAME_SHIFT`] frames of shift. (Dynamic time
+/// warping, `eval --alignment dtw`, aligns a pause or a slow motion away — the time-only failures — and measured
+/// worse; BENCHMARKS.md.)
+pub const LIVE_ALIGNMENT: FrameAlignment = FrameAlignment::Shift(FRAME_SHIFT);
+
 /// A window as the retriever sees it: its composite embedding and its frames' embeddings (either may be empty when
-/// the mode does not use it).
+/// the mode does not use it), and how its frames are aligned with a reference's.
 pub struct WindowQuery<'a> {
     pub composite: &'a [f32],
     pub frames: &'a [Vec<f32>],
+    pub alignment: FrameAlignment,
 }
 
 /// Top-k references for one window under `mode`; with [`RetrievalMode::Both`], the distance is
@@ -75,15 +81,16 @@ pub fn retrieve_window(
     let filter = SearchFilter { operation: Some(operation), rate_hz: Some(rate_hz) };
     let hits = match mode {
         RetrievalMode::Composite => index.search(query.composite, k, metric, &filter),
-        RetrievalMode::Frames => index.search_frames(query.frames, k, metric, &filter, FRAME_SHIFT),
+        RetrievalMode::Frames => index.search_frames_aligned(query.frames, k, metric, &filter, query.alignment),
         RetrievalMode::Both => {
             let w = frames_weight.clamp(0.0, 1.0);
             let mut mixed: Vec<Hit> = index
                 .search(query.composite, index.len(), metric, &filter)
                 .into_iter()
                 .filter_map(|h| {
-                    let f =
-                        index.frames_distance(query.frames, h.entry, metric, FRAME_SHIFT).filter(|f| f.is_finite())?;
+                    let f = index
+                        .frames_distance_aligned(query.frames, h.entry, metric, query.alignment)
+                        .filter(|f| f.is_finite())?;
                     Some(Hit { entry: h.entry, distance: (1.0 - w) * h.distance + w * f })
                 })
                 .collect();

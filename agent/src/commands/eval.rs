@@ -73,6 +73,10 @@ pub struct EvalArgs {
     /// out): a retrieval lever measured here, not yet in the index format or the agent.
     #[arg(long)]
     difference: bool,
+    /// How frames are aligned in frames and both modes: shift (the agent's: one frame either way) or dtw (dynamic
+    /// time warping, which aligns a pause or a slow motion away).
+    #[arg(long, default_value = "shift", value_parser = ["shift", "dtw"])]
+    alignment: String,
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL.
@@ -122,6 +126,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
         leave_out_scenario: args.leave_out_scenario,
         vote_weighting: VoteWeighting::parse(&args.vote).context("--vote: majority or dudani")?,
         difference: args.difference,
+        alignment: match args.alignment.as_str() {
+            "dtw" => failrag_index::FrameAlignment::Dtw,
+            _ => failrag_method::retrieve::LIVE_ALIGNMENT,
+        },
     };
     let bar = super::progress_bar(0, "embedding");
     let result = eval::run(&dataset, &embedder, &options, &args.out, |done, total| {
@@ -141,7 +149,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "untrained": is_untrained,
         "seed": args.seed, "references_per_set": args.references,
         "split": args.split.as_ref().map(|p| p.display().to_string()),
-        "k": args.k, "metrics": args.metric, "modes": args.mode, "frames_weight": args.frames_weight, "unknown_margin": args.unknown_margin, "vote": args.vote, "difference": args.difference,
+        "k": args.k, "metrics": args.metric, "modes": args.mode, "frames_weight": args.frames_weight, "unknown_margin": args.unknown_margin, "vote": args.vote, "difference": args.difference, "alignment": args.alignment,
         "embeddings": result.summary.embeddings,
         "frames_per_window": result.summary.frames_per_window,
         "embedded": result.embedded, "from_cache": result.from_cache,

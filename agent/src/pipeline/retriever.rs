@@ -11,7 +11,9 @@ use failrag_ipc::verdict::VERDICT_SCHEMA_VERSION;
 use failrag_ipc::{IndexIdentity, Mode, StageLatencies, Status, Verdict, VlmOutcome, VlmState, WindowSpan};
 use failrag_method::channel::DropOldestSender;
 use failrag_method::config::CameraConfig;
-use failrag_method::retrieve::{apply_open_set, retrieve_window, vote_weighted, RetrievalMode, WindowQuery};
+use failrag_method::retrieve::{
+    apply_open_set, retrieve_window, vote_weighted, RetrievalMode, WindowQuery, LIVE_ALIGNMENT,
+};
 use failrag_vlm::overall_status;
 use failrag_vlm::prompt::ReferenceExample;
 use std::sync::atomic::Ordering;
@@ -64,7 +66,7 @@ pub(super) fn spawn_retriever(
             } else {
                 Vec::new()
             };
-            let query = WindowQuery { composite: &embedded.embedding, frames: &frames };
+            let query = WindowQuery { composite: &embedded.embedding, frames: &frames, alignment: LIVE_ALIGNMENT };
             let references = retrieve_window(
                 &index,
                 &query,

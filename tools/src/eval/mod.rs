@@ -53,8 +53,11 @@ pub struct EvalOptions {
     pub leave_out_scenario: bool,
     /// How the top-k references' votes count.
     pub vote_weighting: VoteWeighting,
-    /// Compose each window from its frames' differences from its first frame ([`crate::dataset::difference_frames`]).
+    /// Compose each window from its frames' differences from its first frame
+    /// ([`failrag_method::compose::difference_tiles`]).
     pub difference: bool,
+    /// How frames are aligned in `frames` and `both` modes (the agent's: [`failrag_method::retrieve::LIVE_ALIGNMENT`]).
+    pub alignment: failrag_index::FrameAlignment,
 }
 
 /// One {operation, scenario, rate} set of the split.
@@ -556,7 +559,7 @@ pub fn run(
                 .enumerate()
                 .map(|(entry, (((_, inst, _), v), frames))| {
                     let rec = &inst.record;
-                    let query = WindowQuery { composite: v, frames };
+                    let query = WindowQuery { composite: v, frames, alignment: options.alignment };
                     let hits = retrieve_window(
                         &index,
                         &query,
@@ -592,7 +595,7 @@ pub fn run(
         let template = templates.get(r.operation.as_str()).context("instance of an unknown operation")?;
         let truth = template.parse_ground_truth(&r.ground_truth_json)?;
         let frames_per_window = dataset.composition_of(r)?.frames_per_window;
-        let query = WindowQuery { composite: v, frames };
+        let query = WindowQuery { composite: v, frames, alignment: options.alignment };
         for (&mode, &metric) in options.modes.iter().flat_map(|m| options.metrics.iter().map(move |x| (m, x))) {
             if mode.needs_frames() && frames.is_empty() {
                 bail!(

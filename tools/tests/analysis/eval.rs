@@ -80,6 +80,7 @@ fn options(split: Option<PathBuf>) -> EvalOptions {
         leave_out_scenario: false,
         vote_weighting: Default::default(),
         difference: false,
+        alignment: failrag_method::retrieve::LIVE_ALIGNMENT,
     }
 }
 
@@ -191,6 +192,7 @@ fn never_seen_failures_are_flagged_or_missed_as_computed_by_hand() {
         leave_out_scenario: true,
         vote_weighting: Default::default(),
         difference: false,
+        alignment: failrag_method::retrieve::LIVE_ALIGNMENT,
         metrics: vec![Metric::Cosine],
         ks: vec![1],
         ..options(Some(split_path))
