@@ -288,25 +288,48 @@ impl Dataset {
 
 /// The composed image of an instance, exactly as live windows are composed.
 pub fn instance_image(inst: &InstanceSource, settings: &CompositionSettings) -> Result<RgbImage> {
-    instance_image_as(inst, settings, false)
+    instance_image_as(inst, settings, &FramePrep::default())
 }
 
-/// [`instance_image`], or with `difference` the composite of each frame's difference from the window's first
-/// ([`failrag_method::compose::difference_tiles`]). A captured window's composite is embedded as it is (it is what the
-/// live encoder saw, differences or not); one stored as a composed image alone has no frames to take differences of.
-pub fn instance_image_as(inst: &InstanceSource, settings: &CompositionSettings, difference: bool) -> Result<RgbImage> {
+/// How an instance's frames are prepared before they are composed: cropped to a region of interest, composed of
+/// their differences from the first.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FramePrep {
+    /// Compose each frame's difference from the window's first ([`failrag_method::compose::difference_tiles`]).
+    pub difference: bool,
+    /// Crop every frame to (x, y, width, height), fractions of the frame, before it is tiled.
+    pub roi: Option<[f32; 4]>,
+}
+
+/// [`instance_image`] with its frames prepared as `prep` says. A captured window's composite is embedded as it is
+/// (it is what the live encoder saw, differences or not); one stored as a composed image alone has no frames to
+/// prepare, so it is refused when `prep` asks for anything.
+pub fn instance_image_as(inst: &InstanceSource, settings: &CompositionSettings, prep: &FramePrep) -> Result<RgbImage> {
     match &inst.kind {
         InstanceKind::Captured { composite: p, .. } => read_image(p),
-        InstanceKind::Composed(p) if !difference => read_image(p),
+        InstanceKind::Composed(p) if *prep == FramePrep::default() => read_image(p),
         InstanceKind::Composed(p) => {
-            bail!("{}: one composed image has no frames to take differences of", p.display())
+            bail!("{}: one composed image has no frames to crop or take differences of", p.display())
         }
         InstanceKind::Frames(paths) => {
-            let frames = paths.iter().map(|p| read_image(p)).collect::<Result<Vec<_>>>()?;
+            let mut frames = paths.iter().map(|p| read_image(p)).collect::<Result<Vec<_>>>()?;
+            if let Some(roi) = prep.roi {
+                frames = frames.iter().map(|f| crop(f, roi)).collect();
+            }
             let refs: Vec<&RgbImage> = frames.iter().collect();
-            Ok(failrag_method::compose::compose_as(&refs, settings, difference))
+            Ok(failrag_method::compose::compose_as(&refs, settings, prep.difference))
         }
     }
+}
+
+/// `img` cropped to (x, y, width, height), fractions of its size; at least one pixel each way.
+pub fn crop(img: &RgbImage, [x, y, w, h]: [f32; 4]) -> RgbImage {
+    let (iw, ih) = img.dimensions();
+    let px = |f: f32, of: u32| ((f.clamp(0.0, 1.0) * of as f32).round() as u32).min(of.saturating_sub(1));
+    let (x0, y0) = (px(x, iw), px(y, ih));
+    let cw = ((w.clamp(0.0, 1.0) * iw as f32).round() as u32).clamp(1, iw - x0);
+    let ch = ((h.clamp(0.0, 1.0) * ih as f32).round() as u32).clamp(1, ih - y0);
+    image::imageops::crop_imm(img, x0, y0, cw, ch).to_image()
 }
 
 /// How `index build` writes the index.
@@ -341,7 +364,7 @@ pub fn build_index(
         let img = instance_image(inst, composition)?;
         // The VLM's example is the window as a person sees it; the encoder sees what the index says.
         let embedded = match difference.contains(&inst.record.operation) {
-            true => instance_image_as(inst, composition, true)?,
+            true => instance_image_as(inst, composition, &FramePrep { difference: true, roi: None })?,
             false => img.clone(),
         };
         let v = embedder.embed(&embedded, embeddings).with_context(|| {

@@ -77,6 +77,10 @@ pub struct EvalArgs {
     /// time warping, which aligns a pause or a slow motion away).
     #[arg(long, default_value = "shift", value_parser = ["shift", "dtw"])]
     alignment: String,
+    /// A region of interest of an operation, OPERATION=X,Y,W,H as fractions of the frame (repeatable): its frames are
+    /// cropped to it before they are composed or embedded (a lever measured here, not yet in the agent).
+    #[arg(long, value_name = "OPERATION=X,Y,W,H")]
+    roi: Vec<String>,
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL.
@@ -91,6 +95,28 @@ pub struct EvalArgs {
     /// Seconds one answer may take.
     #[arg(long, default_value_t = 300.0)]
     vlm_timeout: f64,
+}
+
+/// `OPERATION=X,Y,W,H`, fractions of the frame within 0..=1, the region inside the frame.
+fn parse_roi(text: &str) -> Result<(String, [f32; 4])> {
+    let (op, rect) = text.split_once('=').with_context(|| format!("--roi {text:?}: use OPERATION=X,Y,W,H"))?;
+    let v: Vec<f32> = rect
+        .split(',')
+        .map(|x| x.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("--roi {text:?}: X,Y,W,H are numbers"))?;
+    match v[..] {
+        [x, y, w, h]
+            if [x, y, w, h].iter().all(|f| (0.0..=1.0).contains(f))
+                && w > 0.0
+                && h > 0.0
+                && x + w <= 1.0 + 1e-6
+                && y + h <= 1.0 + 1e-6 =>
+        {
+            Ok((op.trim().to_string(), [x, y, w, h]))
+        }
+        _ => anyhow::bail!("--roi {text:?}: four fractions X,Y,W,H with the region inside the frame"),
+    }
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -126,6 +152,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         leave_out_scenario: args.leave_out_scenario,
         vote_weighting: VoteWeighting::parse(&args.vote).context("--vote: majority or dudani")?,
         difference: args.difference,
+        roi: args.roi.iter().map(|r| parse_roi(r)).collect::<Result<_>>()?,
         alignment: match args.alignment.as_str() {
             "dtw" => failrag_index::FrameAlignment::Dtw,
             _ => failrag_method::retrieve::LIVE_ALIGNMENT,
@@ -149,7 +176,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         "untrained": is_untrained,
         "seed": args.seed, "references_per_set": args.references,
         "split": args.split.as_ref().map(|p| p.display().to_string()),
-        "k": args.k, "metrics": args.metric, "modes": args.mode, "frames_weight": args.frames_weight, "unknown_margin": args.unknown_margin, "vote": args.vote, "difference": args.difference, "alignment": args.alignment,
+        "k": args.k, "metrics": args.metric, "modes": args.mode, "frames_weight": args.frames_weight, "unknown_margin": args.unknown_margin, "vote": args.vote, "difference": args.difference, "alignment": args.alignment, "roi": args.roi,
         "embeddings": result.summary.embeddings,
         "frames_per_window": result.summary.frames_per_window,
         "embedded": result.embedded, "from_cache": result.from_cache,

@@ -11,7 +11,7 @@
 //! another metric, k, split or embeddings setting (unit or raw vectors) costs no embedding and an interrupted run
 //! resumes where it stopped.
 
-use crate::dataset::{instance_image_as, Dataset, InstanceKind, InstanceSource};
+use crate::dataset::{instance_image_as, Dataset, FramePrep, InstanceKind, InstanceSource};
 use crate::splitmix::SplitMix64;
 use anyhow::{bail, Context, Result};
 use failrag_index::{ElementType, Embeddings, EntryRecord, Index, IndexSettings, IndexWriter, Metric};
@@ -56,6 +56,9 @@ pub struct EvalOptions {
     /// Compose each window from its frames' differences from its first frame
     /// ([`failrag_method::compose::difference_tiles`]).
     pub difference: bool,
+    /// Per operation, a region of interest (x, y, width, height as fractions of the frame) every frame is cropped to
+    /// before it is composed or embedded alone.
+    pub roi: std::collections::BTreeMap<String, [f32; 4]>,
     /// How frames are aligned in `frames` and `both` modes (the agent's: [`failrag_method::retrieve::LIVE_ALIGNMENT`]).
     pub alignment: failrag_index::FrameAlignment,
 }
@@ -474,9 +477,14 @@ pub fn run(
     let mut frame_vectors: Vec<Vec<Vec<f32>>> = Vec::with_capacity(used.len());
     for (done, (_, inst, _)) in used.iter().enumerate() {
         let settings = dataset.composition_of(&inst.record)?;
+        let roi = options.roi.get(&inst.record.operation).copied();
+        let prep = FramePrep { difference: options.difference, roi };
         let mut key = cache_key(&identity.sha256, settings, inst)?;
         if options.difference {
             key.push_str("/difference");
+        }
+        if let Some(r) = roi {
+            key.push_str(&format!("/roi={r:?}"));
         }
         let raw = match cache.get(&key) {
             Some(v) => {
@@ -485,7 +493,7 @@ pub fn run(
             }
             None => {
                 let r = &inst.record;
-                let img = instance_image_as(inst, settings, options.difference)?;
+                let img = instance_image_as(inst, settings, &prep)?;
                 let v = embedder.embed_raw(&img).with_context(|| {
                     format!("embedding {}/{}/{}hz/{}", r.operation, r.scenario, r.rate_hz, r.instance)
                 })?;
@@ -498,11 +506,18 @@ pub fn run(
         let mut frames = Vec::new();
         if options.modes.iter().any(|m| m.needs_frames()) {
             for p in inst.kind.frames() {
-                let key = frame_key(&identity.sha256, p)?;
+                let mut key = frame_key(&identity.sha256, p)?;
+                if let Some(r) = roi {
+                    key.push_str(&format!("/roi={r:?}"));
+                }
                 let raw = match cache.get(&key) {
                     Some(v) => v.clone(),
                     None => {
-                        let img = failrag_process::read_image(p)?;
+                        let full = failrag_process::read_image(p)?;
+                        let img = match roi {
+                            Some(r) => crate::dataset::crop(&full, r),
+                            None => full,
+                        };
                         let v = embedder.embed_raw(&img).with_context(|| format!("embedding {}", p.display()))?;
                         cache.store(key, v.clone())?;
                         v

@@ -81,6 +81,7 @@ fn options(split: Option<PathBuf>) -> EvalOptions {
         vote_weighting: Default::default(),
         difference: false,
         alignment: failrag_method::retrieve::LIVE_ALIGNMENT,
+        roi: Default::default(),
     }
 }
 
@@ -193,6 +194,7 @@ fn never_seen_failures_are_flagged_or_missed_as_computed_by_hand() {
         vote_weighting: Default::default(),
         difference: false,
         alignment: failrag_method::retrieve::LIVE_ALIGNMENT,
+        roi: Default::default(),
         metrics: vec![Metric::Cosine],
         ks: vec![1],
         ..options(Some(split_path))
