@@ -301,6 +301,29 @@ pub struct FramePrep {
     pub roi: Option<[f32; 4]>,
 }
 
+impl FramePrep {
+    /// One frame as it is prepared before it is tiled or embedded alone: cropped to the region of interest, if any.
+    pub fn frame(&self, img: RgbImage) -> RgbImage {
+        match self.roi {
+            Some(roi) => crop(&img, roi),
+            None => img,
+        }
+    }
+
+    /// What an embedding cache key adds for this preparation (empty for none), so that two preparations of the same
+    /// files never share a cached vector. A single frame is never differenced: only its region counts for it.
+    pub fn cache_tag(&self, single_frame: bool) -> String {
+        let mut tag = String::new();
+        if self.difference && !single_frame {
+            tag.push_str("/difference");
+        }
+        if let Some(r) = self.roi {
+            tag.push_str(&format!("/roi={r:?}"));
+        }
+        tag
+    }
+}
+
 /// [`instance_image`] with its frames prepared as `prep` says. A captured window's composite is embedded as it is
 /// (it is what the live encoder saw, differences or not); one stored as a composed image alone has no frames to
 /// prepare, so it is refused when `prep` asks for anything.
@@ -312,10 +335,7 @@ pub fn instance_image_as(inst: &InstanceSource, settings: &CompositionSettings, 
             bail!("{}: one composed image has no frames to crop or take differences of", p.display())
         }
         InstanceKind::Frames(paths) => {
-            let mut frames = paths.iter().map(|p| read_image(p)).collect::<Result<Vec<_>>>()?;
-            if let Some(roi) = prep.roi {
-                frames = frames.iter().map(|f| crop(f, roi)).collect();
-            }
+            let frames = paths.iter().map(|p| Ok(prep.frame(read_image(p)?))).collect::<Result<Vec<_>>>()?;
             let refs: Vec<&RgbImage> = frames.iter().collect();
             Ok(failrag_method::compose::compose_as(&refs, settings, prep.difference))
         }
@@ -363,11 +383,11 @@ pub fn build_index(
         let composition = dataset.composition_of(&inst.record)?;
         let img = instance_image(inst, composition)?;
         // The VLM's example is the window as a person sees it; the encoder sees what the index says.
-        let embedded = match difference.contains(&inst.record.operation) {
-            true => instance_image_as(inst, composition, &FramePrep { difference: true, roi: None })?,
-            false => img.clone(),
+        let differences = match difference.contains(&inst.record.operation) {
+            true => Some(instance_image_as(inst, composition, &FramePrep { difference: true, roi: None })?),
+            false => None,
         };
-        let v = embedder.embed(&embedded, embeddings).with_context(|| {
+        let v = embedder.embed(differences.as_ref().unwrap_or(&img), embeddings).with_context(|| {
             format!("embedding {}/{}/{}", inst.record.operation, inst.record.scenario, inst.record.instance)
         })?;
         let mut frames = Vec::new();

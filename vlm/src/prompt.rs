@@ -146,6 +146,19 @@ pub fn repair(mut chat: Vec<ChatMessage>, bad_answer: &str, error: &str) -> Vec<
 mod tests {
     use super::*;
 
+    /// A 6-frame pick_place window of camera cell1, told `unmatched`.
+    fn window(unmatched: Option<Unmatched<'_>>) -> WindowDescription<'_> {
+        WindowDescription {
+            camera: "cell1",
+            operation: "pick_place",
+            frames: 6,
+            columns: 3,
+            rows: 2,
+            rate_hz: 2.5,
+            unmatched,
+        }
+    }
+
     #[test]
     fn the_live_window_comes_last_and_the_nearest_reference_just_before_it() {
         let t = AnswerTemplate::parse(
@@ -160,15 +173,7 @@ mod tests {
                 thumbnail: Some(vec![i as u8]),
             })
             .collect();
-        let w = WindowDescription {
-            camera: "cell1",
-            operation: "pick_place",
-            frames: 6,
-            columns: 3,
-            rows: 2,
-            rate_hz: 2.5,
-            unmatched: None,
-        };
+        let w = window(None);
         let m = messages("Boxes go on a pallet.", &t, &w, vec![9], &refs);
         assert_eq!(m.len(), 5);
         assert_eq!(m[0].role, "system");
@@ -188,15 +193,7 @@ mod tests {
         let t = AnswerTemplate::parse(r#"{"payload": {"status": "", "sub_failure": "", "reason": ""}}"#).expect("t");
         let long = "x".repeat(300);
         let unmatched = Unmatched { nearest_scenario: &long, distance: Some(0.4123), max_distance: 0.25 };
-        let w = WindowDescription {
-            camera: "cell1",
-            operation: "pick_place",
-            frames: 6,
-            columns: 3,
-            rows: 2,
-            rate_hz: 2.5,
-            unmatched: Some(unmatched),
-        };
+        let w = window(Some(unmatched));
         let m = messages("", &t, &w, vec![9], &[]);
         let last = &m.last().expect("window").content;
         assert!(last.contains("Nothing in the labelled memory matched") && last.contains("0.4123"), "{last}");

@@ -157,21 +157,12 @@ fn roc(scored: &[(f32, bool)]) -> (Vec<CurvePoint>, f64) {
 
 /// Per group of mode, metric and k: each operation's figures, then `"all"` over every operation.
 pub fn summarise(results: &[InstanceResult]) -> Vec<AlarmSummary> {
-    let mut keys: Vec<(&str, &str, usize)> =
-        results.iter().map(|r| (r.mode.as_str(), r.metric.as_str(), r.k)).collect();
-    keys.sort();
-    keys.dedup();
     let mut out = Vec::new();
-    for (mode, metric, k) in keys {
-        let group: Vec<&InstanceResult> =
-            results.iter().filter(|r| r.mode == mode && r.metric == metric && r.k == k).collect();
-        let mut ops: Vec<&str> = group.iter().map(|r| r.operation.as_str()).collect();
-        ops.sort();
-        ops.dedup();
-        let named =
-            ops.iter().map(|op| (op.to_string(), group.iter().copied().filter(|r| r.operation == *op).collect()));
+    for ((mode, metric, k), group) in super::group_by(results, |r| (r.mode.as_str(), r.metric.as_str(), r.k)) {
+        let named = super::group_by(group.iter().copied(), |r| r.operation.as_str())
+            .into_iter()
+            .map(|(op, in_op)| (op.to_string(), in_op));
         for (operation, in_op) in named.chain(std::iter::once(("all".to_string(), group.clone()))) {
-            let in_op: Vec<&InstanceResult> = in_op;
             if let Some(figures) = figures(&in_op) {
                 out.push(AlarmSummary { operation, mode: mode.into(), metric: metric.into(), k, figures });
             }

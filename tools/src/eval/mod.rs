@@ -477,15 +477,8 @@ pub fn run(
     let mut frame_vectors: Vec<Vec<Vec<f32>>> = Vec::with_capacity(used.len());
     for (done, (_, inst, _)) in used.iter().enumerate() {
         let settings = dataset.composition_of(&inst.record)?;
-        let roi = options.roi.get(&inst.record.operation).copied();
-        let prep = FramePrep { difference: options.difference, roi };
-        let mut key = cache_key(&identity.sha256, settings, inst)?;
-        if options.difference {
-            key.push_str("/difference");
-        }
-        if let Some(r) = roi {
-            key.push_str(&format!("/roi={r:?}"));
-        }
+        let prep = FramePrep { difference: options.difference, roi: options.roi.get(&inst.record.operation).copied() };
+        let key = cache_key(&identity.sha256, settings, inst)? + &prep.cache_tag(false);
         let raw = match cache.get(&key) {
             Some(v) => {
                 from_cache += 1;
@@ -506,18 +499,11 @@ pub fn run(
         let mut frames = Vec::new();
         if options.modes.iter().any(|m| m.needs_frames()) {
             for p in inst.kind.frames() {
-                let mut key = frame_key(&identity.sha256, p)?;
-                if let Some(r) = roi {
-                    key.push_str(&format!("/roi={r:?}"));
-                }
+                let key = frame_key(&identity.sha256, p)? + &prep.cache_tag(true);
                 let raw = match cache.get(&key) {
                     Some(v) => v.clone(),
                     None => {
-                        let full = failrag_process::read_image(p)?;
-                        let img = match roi {
-                            Some(r) => crate::dataset::crop(&full, r),
-                            None => full,
-                        };
+                        let img = prep.frame(failrag_process::read_image(p)?);
                         let v = embedder.embed_raw(&img).with_context(|| format!("embedding {}", p.display()))?;
                         cache.store(key, v.clone())?;
                         v
@@ -746,6 +732,18 @@ pub fn run(
         })
         .collect();
     Ok(EvalRun { split, windows, reference_instances, results, summary, embedded, from_cache })
+}
+
+/// `items` grouped by `key`: the groups in key order, each group's items in their order.
+pub(crate) fn group_by<'a, T: 'a, K: Ord>(
+    items: impl IntoIterator<Item = &'a T>,
+    key: impl Fn(&'a T) -> K,
+) -> Vec<(K, Vec<&'a T>)> {
+    let mut groups: BTreeMap<K, Vec<&'a T>> = BTreeMap::new();
+    for item in items {
+        groups.entry(key(item)).or_default().push(item);
+    }
+    groups.into_iter().collect()
 }
 
 fn summarise(

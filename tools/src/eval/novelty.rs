@@ -118,24 +118,16 @@ fn toml_key(name: &str) -> String {
 
 /// Per operation, mode and metric: each left-out scenario, then `"all"` of them.
 pub fn summarise(results: &[NoveltyResult]) -> Vec<NoveltySummary> {
-    let mut keys: Vec<(&str, &str, &str)> =
-        results.iter().map(|r| (r.operation.as_str(), r.mode.as_str(), r.metric.as_str())).collect();
-    keys.sort();
-    keys.dedup();
     let mut out = Vec::new();
-    for (op, mode, metric) in keys {
-        let group: Vec<&NoveltyResult> =
-            results.iter().filter(|r| r.operation == op && r.mode == mode && r.metric == metric).collect();
-        let normals: Vec<&&NoveltyResult> = group.iter().filter(|r| !r.left_out).collect();
+    for ((op, mode, metric), group) in
+        super::group_by(results, |r| (r.operation.as_str(), r.mode.as_str(), r.metric.as_str()))
+    {
+        let (left_out, normals): (Vec<&NoveltyResult>, Vec<&NoveltyResult>) = group.iter().partition(|r| r.left_out);
         let normal_flagged =
             Accuracy::of(normals.iter().filter(|r| r.called == Called::Flagged).count(), normals.len());
-        let mut scenarios: Vec<&str> = group.iter().filter(|r| r.left_out).map(|r| r.scenario.as_str()).collect();
-        scenarios.sort();
-        scenarios.dedup();
-        let named = scenarios.iter().map(|s| (s.to_string(), Some(*s)));
-        for (scenario, only) in named.chain(std::iter::once(("all".to_string(), None))) {
-            let of: Vec<&&NoveltyResult> =
-                group.iter().filter(|r| r.left_out && only.is_none_or(|s| r.scenario == s)).collect();
+        let named = super::group_by(left_out.iter().copied(), |r| r.scenario.as_str());
+        let named = named.into_iter().map(|(scenario, of)| (scenario.to_string(), of));
+        for (scenario, of) in named.chain(std::iter::once(("all".to_string(), left_out.clone()))) {
             if of.is_empty() {
                 continue;
             }
