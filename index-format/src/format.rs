@@ -5,8 +5,8 @@ use serde::{Deserialize, Serialize};
 pub const MAGIC: &[u8; 8] = b"FAILRAGX";
 pub const FORMAT_MAJOR: u16 = 1;
 /// 1: the optional settings section (raw embeddings, per-rate compositions). 2: the compositor section. 3: the
-/// difference section.
-pub const FORMAT_MINOR: u16 = 3;
+/// difference section. 4: the region section.
+pub const FORMAT_MINOR: u16 = 4;
 /// Fixed header; the section table follows at [`HEADER_LEN`].
 pub const HEADER_LEN: usize = 64;
 pub const SECTION_ENTRY_LEN: usize = 32;
@@ -89,6 +89,10 @@ pub mod kind {
     /// each frame's difference from the window's first (what moved). A reader that composes those windows from the
     /// plain frames would compare unlike images, so a 1.2 reader refuses the file.
     pub const DIFFERENCE: u32 = 9;
+    /// Since 1.4, required when present: postcard `Vec<OperationRegion>`, the region of interest every frame of an
+    /// operation's entries was cropped to before it was tiled or embedded alone. A reader that does not crop live
+    /// frames alike would compare whole frames with cropped ones, so a 1.3 reader refuses the file.
+    pub const REGION: u32 = 10;
 
     pub fn name(kind: u32) -> &'static str {
         match kind {
@@ -101,6 +105,7 @@ pub mod kind {
             FRAME_VECTORS => "frame_vectors",
             COMPOSITOR => "compositor",
             DIFFERENCE => "difference",
+            REGION => "region",
             _ => "unknown",
         }
     }
@@ -224,6 +229,76 @@ impl IndexSettings {
     pub fn is_default(&self) -> bool {
         self.embeddings == Embeddings::Unit && self.rate_compositions.is_empty()
     }
+}
+
+/// A region of interest: a rectangle of a frame in fractions of its width and height, so that it means the same
+/// part of the view at any camera resolution. Every frame is cropped to it before it is tiled or embedded alone.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Region {
+    pub x: f32,
+    pub y: f32,
+    pub width: f32,
+    pub height: f32,
+}
+
+impl Region {
+    /// Why these four numbers are not a region inside the frame, if they are not.
+    pub fn check(&self) -> Result<(), &'static str> {
+        let Self { x, y, width, height } = *self;
+        if ![x, y, width, height].iter().all(|v| v.is_finite()) {
+            return Err("a number is not finite");
+        }
+        if x < 0.0 || y < 0.0 {
+            return Err("x and y are fractions from the frame's left and top edge, 0 or more");
+        }
+        if width <= 0.0 || height <= 0.0 {
+            return Err("width and height are fractions of the frame, more than 0");
+        }
+        // A little slack: 0.1 + 0.9 is not exactly 1 in binary.
+        if x + width > 1.0 + 1e-4 || y + height > 1.0 + 1e-4 {
+            return Err("the region reaches past the frame's right or bottom edge (x + width or y + height above 1)");
+        }
+        Ok(())
+    }
+
+    /// The region in pixels of a `width` x `height` frame: (left, top, width, height), at least one pixel each way
+    /// and never past the frame (for any numbers, checked or not).
+    pub fn pixels(&self, width: u32, height: u32) -> (u32, u32, u32, u32) {
+        let at = |f: f32, of: u32| ((f.clamp(0.0, 1.0) * of as f32).round() as u32).min(of.saturating_sub(1));
+        let (x0, y0) = (at(self.x, width), at(self.y, height));
+        let span = |f: f32, of: u32, from: u32| {
+            ((f.clamp(0.0, 1.0) * of as f32).round() as u32).clamp(1, of.saturating_sub(from).max(1))
+        };
+        (x0, y0, span(self.width, width, x0), span(self.height, height, y0))
+    }
+
+    /// `x,y,w,h` as a person writes it on a command line.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let numbers: Vec<f32> = text
+            .split(',')
+            .map(|v| v.trim().parse::<f32>())
+            .collect::<Result<_, _>>()
+            .map_err(|_| format!("{text:?}: X,Y,W,H are four numbers"))?;
+        let [x, y, width, height] = numbers[..] else {
+            return Err(format!("{text:?}: X,Y,W,H are four numbers, fractions of the frame"));
+        };
+        let region = Self { x, y, width, height };
+        region.check().map_err(|why| format!("{text:?}: {why}"))?;
+        Ok(region)
+    }
+}
+
+impl std::fmt::Display for Region {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{},{},{},{}", self.x, self.y, self.width, self.height)
+    }
+}
+
+/// The region of interest of one operation's entries (the `region` section).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OperationRegion {
+    pub operation: String,
+    pub region: Region,
 }
 
 /// Whether two sampling rates are the same rate (rates are written in folder names and configs as decimals).

@@ -21,7 +21,8 @@ mod tests;
 
 pub use format::{
     kind, same_rate, CompositionSettings, ElementType, Embeddings, EntryRecord, IndexMeta, IndexSettings,
-    ModelIdentity, OperationSettings, RateComposition, FLAG_REQUIRED, FORMAT_MAJOR, FORMAT_MINOR, MAGIC,
+    ModelIdentity, OperationRegion, OperationSettings, RateComposition, Region, FLAG_REQUIRED, FORMAT_MAJOR,
+    FORMAT_MINOR, MAGIC,
 };
 pub use lock::{LockError, WriteLock};
 pub use reader::{Index, IndexError, Vectors};

@@ -61,6 +61,8 @@ pub enum IndexError {
     UnknownRateOperation { operation: String },
     #[error("the difference section names operation {operation:?}, which has no settings")]
     UnknownDifferenceOperation { operation: String },
+    #[error("the region section gives operation {operation:?} a region that {why}")]
+    BadRegion { operation: String, why: &'static str },
     #[error("the settings give operation {operation:?} two compositions for {rate_hz} Hz")]
     DuplicateRate { operation: String, rate_hz: f32 },
     #[error("entry {entry} has a non-finite vector element (NaN or infinity)")]
@@ -97,6 +99,7 @@ pub struct Index {
     settings: IndexSettings,
     compositor: Option<u32>,
     difference: Vec<String>,
+    regions: Vec<OperationRegion>,
     records: Vec<EntryRecord>,
     element: ElementType,
     dim: usize,
@@ -392,6 +395,21 @@ impl Index {
         if let Some(unknown) = difference.iter().find(|o| meta.operation(o).is_none()) {
             return Err(IndexError::UnknownDifferenceOperation { operation: unknown.clone() });
         }
+        let regions: Vec<OperationRegion> = match find(kind::REGION) {
+            Some(e) => postcard::from_bytes(&b[e.range.clone()])
+                .map_err(|source| IndexError::Decode { section: "region", source })?,
+            None => Vec::new(),
+        };
+        for (i, r) in regions.iter().enumerate() {
+            let bad = |why| IndexError::BadRegion { operation: r.operation.clone(), why };
+            if meta.operation(&r.operation).is_none() {
+                return Err(bad("names no operation of the meta section"));
+            }
+            if regions[..i].iter().any(|e| e.operation == r.operation) {
+                return Err(bad("is given twice"));
+            }
+            r.region.check().map_err(bad)?;
+        }
         let frame_vectors = match find(kind::FRAME_VECTORS) {
             Some(f) => Some(Self::frame_ranges(b, f.range.clone(), count, dim as u64 * element.size() as u64)?),
             None => None,
@@ -405,6 +423,7 @@ impl Index {
             settings,
             compositor,
             difference,
+            regions,
             records,
             element,
             dim: dim as usize,
@@ -611,6 +630,16 @@ impl Index {
     /// Whether `operation`'s windows are composed of frame differences.
     pub fn composes_difference(&self, operation: &str) -> bool {
         self.difference.iter().any(|o| o == operation)
+    }
+
+    /// The regions of interest per operation (the `region` section; empty for a file without one).
+    pub fn regions(&self) -> &[OperationRegion] {
+        &self.regions
+    }
+
+    /// The region `operation`'s frames were cropped to, if any.
+    pub fn region_of(&self, operation: &str) -> Option<Region> {
+        self.regions.iter().find(|r| r.operation == operation).map(|r| r.region)
     }
 
     /// The settings section (the defaults for a file without one).

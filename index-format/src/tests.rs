@@ -723,3 +723,108 @@ fn copied_entries_are_bit_exact() {
         assert_eq!(out.records()[2].scenario, "new");
     }
 }
+
+/// The region section: each operation's region of interest, kept by a copy; a region outside the frame, twice for an
+/// operation or for an operation the file does not have is refused by the writer, and one another writer got wrong
+/// by the reader.
+#[test]
+fn regions_round_trip_are_copied_and_bad_ones_are_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let src = dir.path().join("src.fidx");
+    write_small(&src, ElementType::F32);
+    let source = Index::open(&src).expect("open");
+    assert!(source.regions().is_empty() && source.region_of("pick").is_none());
+    let region = Region { x: 0.25, y: 0.5, width: 0.5, height: 0.5 };
+    let with = |path: &Path, regions: &[OperationRegion]| {
+        let mut w = IndexWriter::like(&source, path).expect("like").with_regions(regions)?;
+        (0..source.len()).for_each(|i| w.copy_entry(&source, i).expect("copy"));
+        w.finish().expect("finish");
+        Ok::<_, WriteError>(())
+    };
+    let cropped = dir.path().join("cropped.fidx");
+    with(&cropped, &[OperationRegion { operation: "pick".into(), region }]).expect("a region inside the frame");
+    let c = Index::open(&cropped).expect("open");
+    assert_eq!(c.region_of("pick"), Some(region));
+    assert_eq!(c.region_of("place"), None);
+    assert_eq!(c.minor_version(), FORMAT_MINOR);
+    let copy = dir.path().join("copy.fidx");
+    let mut w = IndexWriter::like(&c, &copy).expect("like");
+    w.copy_entry(&c, 0).expect("copy");
+    w.finish().expect("finish");
+    assert_eq!(Index::open(&copy).expect("open").regions(), c.regions(), "a copy keeps the regions");
+
+    let refused = |regions: &[OperationRegion]| match with(&dir.path().join("refused.fidx"), regions) {
+        Err(WriteError::BadRegion { why, .. }) => why,
+        other => panic!("{regions:?}: {other:?}"),
+    };
+    let past = Region { x: 0.6, ..region };
+    assert!(refused(&[OperationRegion { operation: "pick".into(), region: past }]).contains("right or bottom edge"));
+    assert!(refused(&[OperationRegion { operation: "weld".into(), region }]).contains("without settings"));
+    let twice =
+        [OperationRegion { operation: "pick".into(), region }, OperationRegion { operation: "pick".into(), region }];
+    assert!(refused(&twice).contains("twice"));
+    assert!(!dir.path().join("refused.fidx").exists(), "nothing written");
+
+    // Another writer's region of width 0: the reader names it. The section is [1, 4, "pick", x, y, w, h].
+    let mut b = std::fs::read(&cropped).expect("read");
+    let e = entry_of(&b, kind::REGION);
+    let (off, len) = (u64_at(&b, e + 8) as usize, u64_at(&b, e + 16) as usize);
+    assert_eq!(&b[off..off + 6], &[1, 4, b'p', b'i', b'c', b'k']);
+    b[off + 14..off + 18].copy_from_slice(&0f32.to_le_bytes());
+    let crc = crc32fast::hash(&b[off..off + len]);
+    b[e + 24..e + 28].copy_from_slice(&crc.to_le_bytes());
+    let err = open_bytes(&reseal(b)).err().expect("refused");
+    assert!(matches!(&err, IndexError::BadRegion { operation, .. } if operation == "pick"), "{err}");
+    assert!(err.to_string().contains("more than 0"), "{err}");
+}
+
+#[test]
+fn regions_parse_and_map_to_pixels_inside_the_frame() {
+    let r = Region::parse("0.25, 0.5,0.5,0.5").expect("parses");
+    assert_eq!(r.pixels(640, 480), (160, 240, 320, 240));
+    assert_eq!(r.to_string(), "0.25,0.5,0.5,0.5");
+    assert_eq!(Region::parse(&r.to_string()), Ok(r));
+    // A one-pixel frame still gets a pixel; a region rounding to nothing gets one.
+    assert_eq!(r.pixels(1, 1), (0, 0, 1, 1));
+    assert_eq!(Region { x: 0.0, y: 0.0, width: 1e-6, height: 1e-6 }.pixels(100, 100), (0, 0, 1, 1));
+    // Unchecked numbers never reach past the frame.
+    let wild = Region { x: 0.9, y: -3.0, width: 7.0, height: f32::NAN };
+    let (x, y, w, h) = wild.pixels(100, 50);
+    assert!(x + w <= 100 && y + h <= 50 && w >= 1 && h >= 1, "{:?}", (x, y, w, h));
+    for bad in ["0.1,0.1,0.5", "a,b,c,d", "0.5,0,0.6,1", "0,0,0,1", "-0.1,0,0.5,0.5", "0,0,inf,1"] {
+        assert!(Region::parse(bad).is_err(), "{bad}");
+    }
+    assert!(Region::parse("0.1,0.2,0.9,0.8").is_ok(), "0.1 + 0.9 is 1 within the slack");
+}
+
+/// A file with every section this writer emits at once (per-rate settings, compositor, difference, region,
+/// thumbnails, frame vectors) reads back whole: the section table never runs into the vectors.
+#[test]
+fn a_file_with_every_section_reads_back() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("all.fidx");
+    let e = |i: usize| {
+        let mut v = vec![0.1f32; 4];
+        v[i % 4] = 0.9;
+        v
+    };
+    let region = Region { x: 0.0, y: 0.5, width: 1.0, height: 0.5 };
+    let mut w = IndexWriter::create(&p, model(4), operations(), ElementType::F16)
+        .expect("create")
+        .with_settings(per_rate_settings())
+        .expect("settings")
+        .with_compositor(2)
+        .with_difference(&["pick".into()])
+        .expect("difference")
+        .with_regions(&[OperationRegion { operation: "place".into(), region }])
+        .expect("region");
+    w.push_with_frames(record("pick", "a", 2.0), &e(0), &[e(1), e(2)], Some(&[0xFF, 0xD8, 1, 0xFF, 0xD9]))
+        .expect("push");
+    w.push_with_frames(record("place", "b", 0.5), &e(1), &[e(3)], Some(&[0xFF, 0xD8, 2, 0xFF, 0xD9])).expect("push");
+    w.finish().expect("finish");
+    let idx = Index::open(&p).expect("every section reads back");
+    idx.check_padding().expect("padding zero");
+    assert_eq!((idx.len(), idx.compositor_version(), idx.region_of("place")), (2, Some(2), Some(region)));
+    assert!(idx.composes_difference("pick") && idx.has_frame_vectors() && idx.thumbnail(1).is_some());
+    assert_eq!(idx.settings(), &per_rate_settings());
+}

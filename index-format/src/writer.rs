@@ -22,6 +22,10 @@ pub enum WriteError {
     UnknownRateOperation(String),
     #[error("the difference section names operation {0:?}, which has no settings")]
     UnknownDifferenceOperation(String),
+    #[error("{0} sections do not fit the table this writer reserves (a writer bug)")]
+    TooManySections(usize),
+    #[error("the region of operation {operation:?} {why}")]
+    BadRegion { operation: String, why: String },
     #[error("operation {operation:?} has two compositions for {rate_hz} Hz")]
     DuplicateRate { operation: String, rate_hz: f32 },
     #[error("embedding dimension {0} is out of range 1..={MAX_DIMENSION}")]
@@ -40,8 +44,10 @@ pub enum WriteError {
     Io { path: PathBuf, source: io::Error },
 }
 
-/// Where the vector section starts: after the header and a table with room for every section this writer emits.
-const WRITER_SECTIONS: usize = 8;
+/// Where the vector section starts: after the header and a table with room for every section this writer emits
+/// (vectors, norms, records, meta, settings, compositor, difference, region, thumbnails, frame vectors). `finish`
+/// refuses to write more, so the table can never run into the vectors.
+const WRITER_SECTIONS: usize = 10;
 const VECTORS_OFFSET: u64 = {
     let end = (HEADER_LEN + WRITER_SECTIONS * SECTION_ENTRY_LEN) as u64;
     end.div_ceil(SECTION_ALIGN as u64) * SECTION_ALIGN as u64
@@ -74,6 +80,8 @@ pub struct IndexWriter {
     compositor: Option<u32>,
     /// Operations whose composites are frame differences (the `difference` section).
     difference: Vec<String>,
+    /// Regions of interest per operation (the `region` section), sorted by operation.
+    regions: Vec<OperationRegion>,
     element: ElementType,
     dim: usize,
     records: Vec<EntryRecord>,
@@ -168,6 +176,7 @@ impl IndexWriter {
             settings: IndexSettings::default(),
             compositor: None,
             difference: Vec::new(),
+            regions: Vec::new(),
             element,
             records: Vec::new(),
             norms: Vec::new(),
@@ -207,6 +216,25 @@ impl IndexWriter {
         Ok(self)
     }
 
+    /// Records the region of interest each of these operations' frames were cropped to (the `region` section);
+    /// entries pushed for them must be composed (and their frames embedded) from frames cropped so.
+    pub fn with_regions(mut self, regions: &[OperationRegion]) -> Result<Self, WriteError> {
+        let mut sorted = regions.to_vec();
+        sorted.sort_by(|a, b| a.operation.cmp(&b.operation));
+        for (i, r) in sorted.iter().enumerate() {
+            let bad = |why: &str| WriteError::BadRegion { operation: r.operation.clone(), why: why.to_string() };
+            if self.meta.operation(&r.operation).is_none() {
+                return Err(bad("names an operation without settings"));
+            }
+            if i > 0 && sorted[i - 1].operation == r.operation {
+                return Err(bad("is given twice"));
+            }
+            r.region.check().map_err(|why| bad(&format!("is impossible: {why}")))?;
+        }
+        self.regions = sorted;
+        Ok(self)
+    }
+
     /// Records the version of the compositor that composed the entries' images (the `compositor` section).
     pub fn with_compositor(mut self, version: u32) -> Self {
         self.compositor = Some(version);
@@ -221,6 +249,7 @@ impl IndexWriter {
             .with_settings(source.settings().clone())?;
         w.compositor = source.compositor_version();
         w.difference = source.difference_operations().to_vec();
+        w.regions = source.regions().to_vec();
         Ok(w)
     }
 
@@ -360,6 +389,10 @@ impl IndexWriter {
             let bytes = postcard::to_allocvec(&self.difference)?;
             sections.push(self.section(&mut pos, kind::DIFFERENCE, FLAG_REQUIRED, &bytes)?);
         }
+        if !self.regions.is_empty() {
+            let bytes = postcard::to_allocvec(&self.regions)?;
+            sections.push(self.section(&mut pos, kind::REGION, FLAG_REQUIRED, &bytes)?);
+        }
         if self.thumb_ends.last().copied().unwrap_or(0) > 0 {
             sections.push(self.thumbnail_section(&mut pos)?);
         }
@@ -367,6 +400,9 @@ impl IndexWriter {
             sections.push(self.frame_vectors_section(&mut pos)?);
         }
 
+        if sections.len() > WRITER_SECTIONS {
+            return Err(WriteError::TooManySections(sections.len()));
+        }
         let mut table = Vec::with_capacity(sections.len() * SECTION_ENTRY_LEN);
         for s in &sections {
             table.extend_from_slice(&s.kind.to_le_bytes());

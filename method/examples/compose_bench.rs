@@ -2,13 +2,17 @@
 //! version 2) and by `image`'s triangle filter (version 1, what the agent used before), at camera resolutions and the
 //! paper's window sizes; prints one JSON line per case with both medians and their ratio. Then what the difference
 //! channel adds at a window's close: placing its tiles (the plain window) against placing them and the composite of
-//! their differences too (`compose_difference` lines).
+//! their differences too (`compose_difference` lines); and what a region of interest costs per frame: the frame tiled
+//! from its pixels where they lie (the intake's way) against its region copied out and tiled (`compose_region` lines;
+//! per window, N times that).
 //!
 //! `cargo run --release -p failrag-method --example compose_bench -- [--sizes 640x480,...] [--frames 5,15,25] [--runs 9]`
 //! (`FAILRAG_RESIZE_ISA=none` times the portable path, `sse4.1` or `avx2` a SIMD one; the default is the best the
 //! CPU has.)
 
-use failrag_method::compose::{compose_tiles, compose_tiles_as, plan_composition, tile, DEFAULT_CANVAS_SIDE};
+use failrag_method::compose::{
+    compose_tiles, compose_tiles_as, crop_rgb8, plan_composition, tile, tile_rgb8, DEFAULT_CANVAS_SIDE,
+};
 use image::{imageops, Rgb, RgbImage};
 use std::time::Instant;
 
@@ -91,6 +95,21 @@ fn main() {
                 serde_json::json!({"bench": "compose_difference", "size": size, "frames_per_window": n,
                     "plain_window_ms": plain, "plain_and_difference_ms": with_difference,
                     "ratio": with_difference / plain.max(1e-9)})
+            );
+            // The lower three quarters of the view, the whole width: a typical cell below a busy background.
+            let region = failrag_index::Region { x: 0.0, y: 0.25, width: 1.0, height: 0.75 };
+            let whole = median_ms(runs, || {
+                std::hint::black_box(tile_rgb8(frame.as_raw(), w, h, &s));
+            });
+            let cropped = median_ms(runs, || {
+                let c = crop_rgb8(frame.as_raw(), w, h, w * 3, &region).expect("inside");
+                std::hint::black_box(tile(&c, &s));
+            });
+            println!(
+                "{}",
+                serde_json::json!({"bench": "compose_region", "size": size, "frames_per_window": n,
+                    "region": region.to_string(), "whole_frame_tile_ms": whole, "region_crop_and_tile_ms": cropped,
+                    "ratio": cropped / whole.max(1e-9), "per_window_added_ms": (cropped - whole) * n as f64})
             );
         }
     }

@@ -9,7 +9,7 @@
 //! The settings are computed once per operation when the index is built, stored in the index, and reused
 //! unchanged for live windows, so index entries and queries are composed by the same code with the same numbers.
 
-use failrag_index::CompositionSettings;
+use failrag_index::{CompositionSettings, Region};
 use image::{imageops, Rgb, RgbImage};
 
 /// CLIP's normalisation mean as 8-bit RGB: padding in this colour becomes ~0 after normalisation.
@@ -84,6 +84,28 @@ pub fn tile_rgb8(pixels: &[u8], width: u32, height: u32, settings: &CompositionS
         return RgbImage::from_raw(tw, th, pixels.to_vec());
     }
     resize_rgb8(pixels, width, height, tw, th, forced_isa())
+}
+
+/// The part of `frame` inside `region`, copied: what a frame is before it is tiled or embedded alone where its
+/// operation has a region of interest (the index's `region` section). [`crop_rgb8`] of the frame's pixels.
+pub fn crop(frame: &RgbImage, region: &Region) -> RgbImage {
+    let (w, h) = frame.dimensions();
+    crop_rgb8(frame.as_raw(), w, h, w * 3, region).unwrap_or_else(|| frame.clone())
+}
+
+/// The part inside `region` of a frame given as RGB8 rows `stride` bytes apart (the agent crops straight from the
+/// shared-memory sample, so only the region is copied); `None` if `pixels` does not hold the rows or a side is 0.
+pub fn crop_rgb8(pixels: &[u8], width: u32, height: u32, stride: u32, region: &Region) -> Option<RgbImage> {
+    if width == 0 || height == 0 || (stride as usize) < width as usize * 3 {
+        return None;
+    }
+    let (x, y, w, h) = region.pixels(width, height);
+    let (from, row) = (x as usize * 3, w as usize * 3);
+    let mut data = Vec::with_capacity(row * h as usize);
+    for r in y as usize..(y + h) as usize {
+        data.extend_from_slice(pixels.get(r * stride as usize + from..r * stride as usize + from + row)?);
+    }
+    RgbImage::from_raw(w, h, data)
 }
 
 /// `img` scaled to `w`×`h` with the compositor's filter and SIMD paths (the capture store shrinks kept frames with
@@ -226,6 +248,26 @@ pub fn difference_tiles(tiles: &[&RgbImage]) -> Vec<RgbImage> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A region is cropped alike from a decoded frame and from padded rows, and is exactly the pixels inside it.
+    #[test]
+    fn a_region_is_cropped_alike_from_a_frame_and_from_padded_rows() {
+        let (w, h) = (40u32, 30u32);
+        let frame = RgbImage::from_fn(w, h, |x, y| Rgb([x as u8, y as u8, 7]));
+        let region = Region { x: 0.25, y: 0.5, width: 0.5, height: 0.25 };
+        let c = crop(&frame, &region);
+        assert_eq!(c.dimensions(), (20, 8));
+        assert!(c.enumerate_pixels().all(|(x, y, p)| p.0 == [x as u8 + 10, y as u8 + 15, 7]));
+        let stride = w * 3 + 4;
+        let mut padded = vec![0xEE; (stride * h) as usize];
+        for y in 0..h as usize {
+            padded[y * stride as usize..][..w as usize * 3]
+                .copy_from_slice(&frame.as_raw()[y * w as usize * 3..][..w as usize * 3]);
+        }
+        assert_eq!(crop_rgb8(&padded, w, h, stride, &region), Some(c));
+        assert_eq!(crop_rgb8(&padded[..100], w, h, stride, &region), None, "rows missing");
+        assert_eq!(crop_rgb8(&padded, w, h, w * 3 - 1, &region), None, "a stride shorter than a row");
+    }
 
     /// What moved stays, what stood still goes black: the difference channel of three tiny tiles, and a composite of
     /// it is what composing the differences gives.

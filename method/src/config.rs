@@ -238,6 +238,12 @@ pub struct CameraConfig {
     /// Which windows the capture store keeps (with a `[capture]` section): `all` (default), `not-normal`, `none`.
     #[serde(default)]
     pub capture: CapturePolicy,
+    /// The region of interest in this camera's frames, `[x, y, width, height]` in fractions of the frame: every
+    /// frame is cropped to it before it is tiled or embedded. Only where the index's references of the operation
+    /// were cropped too (`index build --roi`); absent, the index's region is taken as it is. Set it when this camera
+    /// frames the cell otherwise than the recordings the index was built from.
+    #[serde(default)]
+    pub roi: Option<failrag_index::Region>,
 }
 
 fn yes() -> bool {
@@ -335,6 +341,9 @@ impl AgentConfig {
             }
             if !(c.unknown_margin.is_finite() && c.unknown_margin >= 0.0) {
                 bail!("camera {:?}: unknown_margin must be ≥ 0, got {}", c.name, c.unknown_margin);
+            }
+            if let Some(r) = &c.roi {
+                r.check().map_err(|why| anyhow::anyhow!("camera {:?}: roi = [{r}]: {why}", c.name))?;
             }
         }
         if let Some(sha) = &self.model_sha256 {

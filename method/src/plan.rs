@@ -32,6 +32,9 @@ pub struct CameraPlan {
     pub open_set: Option<f32>,
     /// Whether the index composes its operation's windows of frame differences (the index's `difference` section).
     pub difference: bool,
+    /// The region every frame is cropped to before it is tiled or embedded: the camera's `roi`, else the index's
+    /// region of its operation (the `region` section); `None`: whole frames.
+    pub region: Option<failrag_index::Region>,
 }
 
 impl CameraPlan {
@@ -47,6 +50,7 @@ impl CameraPlan {
         let template = answer_template(index, &camera.operation, operation)
             .with_context(|| format!("[operation.{}]", camera.operation))?;
         let open_set = cfg.open_set_of(camera)?;
+        let region = region_for(index, camera).with_context(key)?;
         Ok(Self {
             camera: camera.clone(),
             composition,
@@ -58,6 +62,7 @@ impl CameraPlan {
             vlm: cfg.vlm.is_some() && camera.vlm,
             open_set,
             difference: index.composes_difference(&camera.operation),
+            region,
         })
     }
 
@@ -79,6 +84,13 @@ impl CameraPlan {
                 if self.difference { "without" } else { "of" }
             );
         }
+        if region_for(index, &self.camera)? != self.region {
+            anyhow::bail!(
+                "camera {}: the new index crops {:?} frames to another region of interest; that needs a restart",
+                self.camera.name,
+                self.camera.operation
+            );
+        }
         if now != self.composition {
             anyhow::bail!(
                 "camera {}: the new index composes {:?} windows differently; that needs a restart",
@@ -87,6 +99,20 @@ impl CameraPlan {
             );
         }
         Ok(())
+    }
+}
+
+/// The region `camera`'s frames are cropped to: its own `roi`, else its operation's in `index`. A camera `roi`
+/// over references of whole frames is refused: its windows would never look like them.
+fn region_for(index: &Index, camera: &CameraConfig) -> Result<Option<failrag_index::Region>> {
+    match (camera.roi, index.region_of(&camera.operation)) {
+        (Some(_), None) => anyhow::bail!(
+            "roi is set, but the index's references of {:?} are whole frames: build the index with \
+             `failrag-agent index build --roi {}=X,Y,W,H` (or remove roi)",
+            camera.operation,
+            camera.operation
+        ),
+        (own, of_index) => Ok(own.or(of_index)),
     }
 }
 

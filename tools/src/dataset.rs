@@ -16,8 +16,8 @@
 
 use anyhow::{bail, Context, Result};
 use failrag_index::{
-    same_rate, CompositionSettings, ElementType, Embeddings, EntryRecord, IndexSettings, IndexWriter,
-    OperationSettings, RateComposition,
+    same_rate, CompositionSettings, ElementType, Embeddings, EntryRecord, IndexSettings, IndexWriter, OperationRegion,
+    OperationSettings, RateComposition, Region,
 };
 use failrag_method::compose::{plan_composition, DEFAULT_CANVAS_SIDE};
 use failrag_method::embedder::Embedder;
@@ -297,15 +297,15 @@ pub fn instance_image(inst: &InstanceSource, settings: &CompositionSettings) -> 
 pub struct FramePrep {
     /// Compose each frame's difference from the window's first ([`failrag_method::compose::difference_tiles`]).
     pub difference: bool,
-    /// Crop every frame to (x, y, width, height), fractions of the frame, before it is tiled.
-    pub roi: Option<[f32; 4]>,
+    /// Crop every frame to this region of interest before it is tiled or embedded alone.
+    pub region: Option<Region>,
 }
 
 impl FramePrep {
     /// One frame as it is prepared before it is tiled or embedded alone: cropped to the region of interest, if any.
     pub fn frame(&self, img: RgbImage) -> RgbImage {
-        match self.roi {
-            Some(roi) => crop(&img, roi),
+        match &self.region {
+            Some(region) => failrag_method::compose::crop(&img, region),
             None => img,
         }
     }
@@ -317,8 +317,8 @@ impl FramePrep {
         if self.difference && !single_frame {
             tag.push_str("/difference");
         }
-        if let Some(r) = self.roi {
-            tag.push_str(&format!("/roi={r:?}"));
+        if let Some(r) = self.region {
+            tag.push_str(&format!("/roi={r}"));
         }
         tag
     }
@@ -342,16 +342,6 @@ pub fn instance_image_as(inst: &InstanceSource, settings: &CompositionSettings, 
     }
 }
 
-/// `img` cropped to (x, y, width, height), fractions of its size; at least one pixel each way.
-pub fn crop(img: &RgbImage, [x, y, w, h]: [f32; 4]) -> RgbImage {
-    let (iw, ih) = img.dimensions();
-    let px = |f: f32, of: u32| ((f.clamp(0.0, 1.0) * of as f32).round() as u32).min(of.saturating_sub(1));
-    let (x0, y0) = (px(x, iw), px(y, ih));
-    let cw = ((w.clamp(0.0, 1.0) * iw as f32).round() as u32).clamp(1, iw - x0);
-    let ch = ((h.clamp(0.0, 1.0) * ih as f32).round() as u32).clamp(1, ih - y0);
-    image::imageops::crop_imm(img, x0, y0, cw, ch).to_image()
-}
-
 /// How `index build` writes the index.
 #[derive(Debug, Clone, Copy)]
 pub struct BuildOptions<'a> {
@@ -361,10 +351,12 @@ pub struct BuildOptions<'a> {
     pub frame_vectors: bool,
     /// Operations whose windows are composed of frame differences.
     pub difference: &'a [String],
+    /// Operations whose frames are cropped to a region of interest before they are tiled or embedded alone.
+    pub regions: &'a [OperationRegion],
 }
 
 /// Embeds every instance (and, with `frame_vectors`, each of its frames, for retrieval frame by frame; the
-/// operations in `difference` composed of frame differences) and writes the index atomically (nothing appears at `out` unless every instance
+/// operations in `difference` composed of frame differences, every frame of those in `regions` cropped) and writes the index atomically (nothing appears at `out` unless every instance
 /// succeeded). `progress` is called after each instance.
 pub fn build_index(
     dataset: &Dataset,
@@ -373,18 +365,21 @@ pub fn build_index(
     options: &BuildOptions<'_>,
     mut progress: impl FnMut(&EntryRecord),
 ) -> Result<()> {
-    let BuildOptions { element, embeddings, frame_vectors, difference } = *options;
+    let BuildOptions { element, embeddings, frame_vectors, difference, regions } = *options;
     let settings = IndexSettings { embeddings, rate_compositions: dataset.rate_compositions.clone() };
     let mut writer = IndexWriter::create(out, embedder.identity(), dataset.operations.clone(), element)?
         .with_settings(settings)?
         .with_compositor(failrag_method::compose::COMPOSITOR_VERSION)
-        .with_difference(difference)?;
+        .with_difference(difference)?
+        .with_regions(regions)?;
     for inst in &dataset.instances {
         let composition = dataset.composition_of(&inst.record)?;
-        let img = instance_image(inst, composition)?;
+        let region = regions.iter().find(|r| r.operation == inst.record.operation).map(|r| r.region);
+        let plain = FramePrep { difference: false, region };
+        let img = instance_image_as(inst, composition, &plain)?;
         // The VLM's example is the window as a person sees it; the encoder sees what the index says.
         let differences = match difference.contains(&inst.record.operation) {
-            true => Some(instance_image_as(inst, composition, &FramePrep { difference: true, roi: None })?),
+            true => Some(instance_image_as(inst, composition, &FramePrep { difference: true, region })?),
             false => None,
         };
         let v = embedder.embed(differences.as_ref().unwrap_or(&img), embeddings).with_context(|| {
@@ -394,7 +389,7 @@ pub fn build_index(
         if frame_vectors {
             for p in inst.kind.frames() {
                 let v = embedder
-                    .embed(&read_image(p)?, embeddings)
+                    .embed(&plain.frame(read_image(p)?), embeddings)
                     .with_context(|| format!("embedding {}", p.display()))?;
                 frames.push(v);
             }

@@ -62,6 +62,10 @@ fn check(path: &Path) -> Result<()> {
             c.metric.name(),
             c.top_k
         );
+        if let Some(r) = plan.region {
+            let whose = if c.roi.is_some() { "the camera's roi" } else { "the index's" };
+            println!("    frames cropped to the region {r} (x,y,width,height; {whose})");
+        }
     }
     Ok(())
 }

@@ -78,7 +78,7 @@ pub struct EvalArgs {
     #[arg(long, default_value = "shift", value_parser = ["shift", "dtw"])]
     alignment: String,
     /// A region of interest of an operation, OPERATION=X,Y,W,H as fractions of the frame (repeatable): its frames are
-    /// cropped to it before they are composed or embedded (a lever measured here, not yet in the agent).
+    /// cropped to it before they are composed or embedded (`index build --roi` writes it into an index, the agent then crops alike).
     #[arg(long, value_name = "OPERATION=X,Y,W,H")]
     roi: Vec<String>,
     #[arg(long, default_value_t = 2)]
@@ -95,28 +95,6 @@ pub struct EvalArgs {
     /// Seconds one answer may take.
     #[arg(long, default_value_t = 300.0)]
     vlm_timeout: f64,
-}
-
-/// `OPERATION=X,Y,W,H`, fractions of the frame within 0..=1, the region inside the frame.
-fn parse_roi(text: &str) -> Result<(String, [f32; 4])> {
-    let (op, rect) = text.split_once('=').with_context(|| format!("--roi {text:?}: use OPERATION=X,Y,W,H"))?;
-    let v: Vec<f32> = rect
-        .split(',')
-        .map(|x| x.trim().parse::<f32>())
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("--roi {text:?}: X,Y,W,H are numbers"))?;
-    match v[..] {
-        [x, y, w, h]
-            if [x, y, w, h].iter().all(|f| (0.0..=1.0).contains(f))
-                && w > 0.0
-                && h > 0.0
-                && x + w <= 1.0 + 1e-6
-                && y + h <= 1.0 + 1e-6 =>
-        {
-            Ok((op.trim().to_string(), [x, y, w, h]))
-        }
-        _ => anyhow::bail!("--roi {text:?}: four fractions X,Y,W,H with the region inside the frame"),
-    }
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -152,7 +130,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         leave_out_scenario: args.leave_out_scenario,
         vote_weighting: VoteWeighting::parse(&args.vote).context("--vote: majority or dudani")?,
         difference: args.difference,
-        roi: args.roi.iter().map(|r| parse_roi(r)).collect::<Result<_>>()?,
+        roi: args
+            .roi
+            .iter()
+            .map(|r| super::parse_operation_region("--roi", r).map(|o| (o.operation, o.region)))
+            .collect::<Result<_>>()?,
         alignment: match args.alignment.as_str() {
             "dtw" => failrag_index::FrameAlignment::Dtw,
             _ => failrag_method::retrieve::LIVE_ALIGNMENT,

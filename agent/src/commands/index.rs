@@ -42,6 +42,12 @@ pub enum IndexCommand {
         /// --difference` measures whether it helps). The index records it; the agent composes those windows so.
         #[arg(long, value_delimiter = ',')]
         difference: Vec<String>,
+        /// A region of interest of an operation, OPERATION=X,Y,W,H in fractions of the frame (repeatable): every
+        /// frame of its instances is cropped to it before it is composed or embedded (`failrag-agent eval --roi`
+        /// measures whether it helps). The index records it; the agent crops live frames alike, or to the camera's
+        /// own `roi` where its view is framed otherwise.
+        #[arg(long, value_name = "OPERATION=X,Y,W,H")]
+        roi: Vec<String>,
     },
     /// Teach a new example without a rebuild: embed one window of the capture store (or one dataset-layout
     /// instance) and write the index anew with it, the old entries copied as they are. A running agent takes the new
@@ -261,7 +267,7 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             );
             target.print(&removed, text)
         }
-        IndexCommand::Build { dataset, model, out, threads, f16, embeddings, frame_vectors, difference } => {
+        IndexCommand::Build { dataset, model, out, threads, f16, embeddings, frame_vectors, difference, roi } => {
             if out.extension().and_then(|e| e.to_str()) != Some("fidx") {
                 bail!("index files end in .fidx: {}", out.display());
             }
@@ -275,7 +281,13 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 let known: Vec<&str> = ds.operations.iter().map(|o| o.name.as_str()).collect();
                 bail!("--difference {unknown:?}: the dataset's operations are {}", known.join(", "));
             }
-            let options = BuildOptions { element, embeddings, frame_vectors, difference: &difference };
+            let regions = roi.iter().map(|r| super::parse_operation_region("--roi", r)).collect::<Result<Vec<_>>>()?;
+            if let Some(unknown) = regions.iter().find(|r| !ds.operations.iter().any(|op| op.name == r.operation)) {
+                let known: Vec<&str> = ds.operations.iter().map(|o| o.name.as_str()).collect();
+                bail!("--roi {:?}: the dataset's operations are {}", unknown.operation, known.join(", "));
+            }
+            let options =
+                BuildOptions { element, embeddings, frame_vectors, difference: &difference, regions: &regions };
             build_index(&ds, &embedder, &out, &options, |rec| {
                 bar.set_message(format!("{}/{}/{}", rec.operation, rec.scenario, rec.instance));
                 bar.inc(1);
@@ -303,6 +315,13 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 "embeddings": idx.embeddings().name(),
                 "compositor": idx.compositor_version().unwrap_or(1),
                 "difference": idx.difference_operations(),
+                "regions": idx.regions().iter().map(|r| {
+                    // As written (0.2, not the f32's 0.20000000298…), like window.json's.
+                    let n = |v: f32| v.to_string().parse::<f64>().unwrap_or(f64::NAN);
+                    let g = r.region;
+                    serde_json::json!({"operation": r.operation,
+                        "region": {"x": n(g.x), "y": n(g.y), "width": n(g.width), "height": n(g.height)}})
+                }).collect::<Vec<_>>(),
                 "frame_vectors": (0..idx.len()).map(|i| idx.frame_count(i)).sum::<usize>(),
                 "rate_compositions": idx.settings().rate_compositions,
                 "thumbnails": thumbnails,
@@ -354,6 +373,12 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                     "  operation {}: {} frames, grid {}x{} of {}x{} tiles on a {} px canvas",
                     o.name, c.frames_per_window, c.columns, c.rows, c.tile_width, c.tile_height, c.canvas_side
                 );
+                if let Some(r) = idx.region_of(&o.name) {
+                    println!("    frames cropped to the region {r} (x,y,width,height of the frame)");
+                }
+                if idx.composes_difference(&o.name) {
+                    println!("    composed of frame differences");
+                }
                 for rc in idx.settings().rate_compositions.iter().filter(|rc| rc.operation == o.name) {
                     let c = &rc.composition;
                     println!(
@@ -420,10 +445,18 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
                 if frames.len() < n {
                     bail!("{} holds {} frames; a {} window has {n}", input.display(), frames.len(), op.name);
                 }
+                // Cropped as the index's entries of the operation were, if they were.
+                let region = idx.region_of(&op.name);
                 let decoded = frames
                     .iter()
                     .take(n)
-                    .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::from))
+                    .map(|p| {
+                        let frame = failrag_process::read_image(p)?;
+                        Ok(match &region {
+                            Some(r) => failrag_method::compose::crop(&frame, r),
+                            None => frame,
+                        })
+                    })
                     .collect::<Result<Vec<_>>>()?;
                 let refs: Vec<&image::RgbImage> = decoded.iter().collect();
                 failrag_method::compose::compose_as(&refs, composition, idx.composes_difference(&op.name))

@@ -28,6 +28,15 @@ pub fn parse_embeddings(text: &str) -> Result<failrag_index::Embeddings, String>
     failrag_index::Embeddings::parse(text).ok_or_else(|| format!("{text:?}: use unit or raw"))
 }
 
+/// `OPERATION=X,Y,W,H` of `flag` (`index build --roi`, `eval --roi`): a region of interest of an operation, in
+/// fractions of the frame, inside it.
+pub fn parse_operation_region(flag: &str, text: &str) -> anyhow::Result<failrag_index::OperationRegion> {
+    let (operation, rect) =
+        text.split_once('=').ok_or_else(|| anyhow::anyhow!("{flag} {text:?}: use OPERATION=X,Y,W,H"))?;
+    let region = failrag_index::Region::parse(rect).map_err(|why| anyhow::anyhow!("{flag} {why}"))?;
+    Ok(failrag_index::OperationRegion { operation: operation.trim().to_string(), region })
+}
+
 /// The help of `--embeddings`, shared by `index build` and `eval`.
 pub const EMBEDDINGS_HELP: &str =
     "unit: vectors scaled to length 1 (the default; cosine, L2 and dot then rank alike). \

@@ -66,6 +66,10 @@ pub struct CapturedMeta {
     /// The stored composite is of frame differences (its operation's index said so); absent in earlier captures.
     #[serde(default)]
     pub difference: bool,
+    /// The region of interest the encoder's frames were cropped to (the camera's or its index's); the stored frames
+    /// are whole, the composite is of the region. Absent: whole frames (and in earlier captures).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub region: Option<failrag_index::Region>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -655,6 +659,7 @@ mod tests {
             model_sha256: "ab".repeat(32),
             index_content_id: "c".into(),
             difference: false,
+            region: None,
         }
     }
 

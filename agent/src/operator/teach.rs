@@ -128,12 +128,26 @@ fn prepare(index: &Index, source: &Source, name: Option<&str>) -> Result<Prepare
                     if w.meta.difference { "without" } else { "of them" }
                 );
             }
+            // The camera may crop to its own region (its `roi`) where the index has one: then both crop. Whole
+            // frames against cropped references, or the other way round, are never alike.
+            let region = index.region_of(&operation);
+            if w.meta.region.is_some() != region.is_some() {
+                bail!(
+                    "window {} was {} and the index's {operation} references {}: it was captured with another \
+                     index; capture a window with this one",
+                    w.key,
+                    if w.meta.region.is_some() { "cropped to a region of interest" } else { "of whole frames" },
+                    if region.is_some() { "are cropped" } else { "are whole frames" }
+                );
+            }
             let composite = failrag_process::read_image(&w.composite_path())?;
             check_canvas(&composite, &settings)?;
             let frame_files = w.frame_paths();
+            // The store keeps whole frames (the review page shows the region on them): crop them as the live frame
+            // embedder did.
             let frames = frame_files
                 .iter()
-                .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::from))
+                .map(|p| Ok(crop_to(failrag_process::read_image(p)?, w.meta.region.as_ref())))
                 .collect::<Result<Vec<_>>>()?;
             let instance = name.map(str::to_string).unwrap_or_else(|| format!("{}-{}", w.meta.camera, w.key));
             Ok(Prepared { operation, rate_hz, composite, frames, frame_files, captured: true, instance })
@@ -153,9 +167,10 @@ fn prepare(index: &Index, source: &Source, name: Option<&str>) -> Result<Prepare
                     );
                 }
                 let frame_files: Vec<PathBuf> = paths.into_iter().take(n).collect();
+                let region = index.region_of(&operation);
                 let frames = frame_files
                     .iter()
-                    .map(|p| failrag_process::read_image(p).map_err(anyhow::Error::from))
+                    .map(|p| Ok(crop_to(failrag_process::read_image(p)?, region.as_ref())))
                     .collect::<Result<Vec<_>>>()?;
                 let refs: Vec<&RgbImage> = frames.iter().collect();
                 let composite = compose_as(&refs, &settings, index.composes_difference(&operation));
@@ -168,12 +183,27 @@ fn prepare(index: &Index, source: &Source, name: Option<&str>) -> Result<Prepare
                         path.display()
                     );
                 }
+                if index.region_of(&operation).is_some() {
+                    bail!(
+                        "{}: the index crops {operation}'s frames to a region of interest; give the window's frames \
+                         (a folder), not a composed image",
+                        path.display()
+                    );
+                }
                 let composite = failrag_process::read_image(path)?;
                 check_canvas(&composite, &settings)?;
                 let (frames, frame_files) = (Vec::new(), Vec::new());
                 Ok(Prepared { operation, rate_hz, composite, frames, frame_files, captured: false, instance })
             }
         }
+    }
+}
+
+/// `frame` cropped to `region`, or as it is.
+fn crop_to(frame: RgbImage, region: Option<&failrag_index::Region>) -> RgbImage {
+    match region {
+        Some(r) => failrag_method::compose::crop(&frame, r),
+        None => frame,
     }
 }
 
@@ -669,6 +699,7 @@ mod tests {
                 embeddings: failrag_index::Embeddings::Unit,
                 frame_vectors: false,
                 difference: &[],
+                regions: &[],
             },
             |_| {},
         )

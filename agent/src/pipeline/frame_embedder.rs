@@ -11,11 +11,12 @@ use std::sync::Arc;
 
 /// Stage 1b (frame-by-frame retrieval): each sampled frame through the encoder as it arrives, so that at window close
 /// only the last frame's embedding and the search remain. A frame that fails to embed travels on without one, and
-/// its window is then not retrieved (counted as a stage error).
+/// its window is then not retrieved (counted as a stage error). With a region of interest the frame is cropped to it
+/// first (the intake keeps it whole for the capture store).
 pub(super) fn spawn_frame_embedder(
     camera: &str,
     shared: &Shared,
-    embeddings: Embeddings,
+    (embeddings, region): (Embeddings, Option<failrag_index::Region>),
     counters: &Arc<PipelineCounters>,
     frames_rx: DropOldestReceiver<Frame>,
     frames_tx: DropOldestSender<Frame>,
@@ -31,7 +32,8 @@ pub(super) fn spawn_frame_embedder(
                 frames_tx.send(frame);
                 continue;
             };
-            match embedder.embed(image, embeddings) {
+            let cropped = region.map(|r| failrag_method::compose::crop(image, &r));
+            match embedder.embed(cropped.as_ref().unwrap_or(image), embeddings) {
                 Ok(v) => frame.embedding = Some(Arc::new(v)),
                 Err(e) => {
                     c.stage_errors.fetch_add(1, Ordering::Relaxed);

@@ -22,13 +22,21 @@ pub struct Preparation {
     pub composition: CompositionSettings,
     /// Keep a copy of the full-size frame as well (frame-by-frame retrieval embeds it; the capture stores it).
     pub keep_frame: bool,
+    /// The region of interest the tile is made of (the kept frame stays whole).
+    pub region: Option<failrag_index::Region>,
 }
 
 impl Preparation {
     /// The tile of a validated RGB8 payload, and the full-size frame if it is to be kept; `None` if the payload
     /// does not hold the rows its geometry says.
     fn prepare(&self, payload: &[u8], width: u32, height: u32, stride: u32) -> Option<Prepared> {
+        use failrag_method::compose::{crop, crop_rgb8, tile};
         let tight = stride as usize == width as usize * 3;
+        if let (Some(region), false) = (&self.region, self.keep_frame) {
+            // Only the region is copied out of shared memory.
+            let cropped = crop_rgb8(payload, width, height, stride, region)?;
+            return Some(Prepared { tile: tile(&cropped, &self.composition), image: None });
+        }
         if tight && !self.keep_frame {
             let pixels = payload.get(..width as usize * height as usize * 3)?;
             let tile = failrag_method::compose::tile_rgb8(pixels, width, height, &self.composition)?;
@@ -36,7 +44,10 @@ impl Preparation {
         }
         // Padded rows (no bridge of ours writes them) or a frame to keep: one tight copy, tiled from there.
         let image = copy_frame(payload, width, height, stride)?;
-        let tile = failrag_method::compose::tile(&image, &self.composition);
+        let tile = match &self.region {
+            Some(region) => tile(&crop(&image, region), &self.composition),
+            None => tile(&image, &self.composition),
+        };
         Some(Prepared { tile, image: self.keep_frame.then_some(image) })
     }
 }
@@ -250,8 +261,8 @@ mod tests {
         let frame = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 5 % 256) as u8, (y * 3 % 256) as u8, 77]));
         let composition = failrag_method::compose::plan_composition(5, w, h, 64);
         let expected = failrag_method::compose::tile(&frame, &composition);
-        let tight = Preparation { composition: composition.clone(), keep_frame: false };
-        let keeping = Preparation { composition, keep_frame: true };
+        let tight = Preparation { composition: composition.clone(), keep_frame: false, region: None };
+        let keeping = Preparation { composition: composition.clone(), keep_frame: true, region: None };
 
         let in_place = tight.prepare(frame.as_raw(), w, h, w * 3).expect("tight");
         assert!(in_place.tile == expected && in_place.image.is_none());
@@ -269,5 +280,20 @@ mod tests {
         // A payload short of its rows is refused, not read past.
         assert!(tight.prepare(&frame.as_raw()[..100], w, h, w * 3).is_none());
         assert!(keeping.prepare(&padded[..200], w, h, stride).is_none());
+
+        // With a region of interest the tile is the tile of the cropped frame — the index builder's crop, then its
+        // tile — from shared memory or from padded rows; a kept frame stays whole (the capture store shows the region
+        // on it).
+        let region = failrag_index::Region { x: 0.1, y: 0.2, width: 0.5, height: 0.6 };
+        let expected = failrag_method::compose::tile(&failrag_method::compose::crop(&frame, &region), &composition);
+        assert!(expected != tight.prepare(frame.as_raw(), w, h, w * 3).expect("tight").tile, "the region changes it");
+        for keep_frame in [false, true] {
+            let cropping = Preparation { composition: composition.clone(), keep_frame, region: Some(region) };
+            let p = cropping.prepare(frame.as_raw(), w, h, w * 3).expect("tight");
+            assert!(p.tile == expected, "keep_frame {keep_frame}");
+            assert_eq!(p.image.as_ref(), keep_frame.then_some(&frame));
+            assert!(cropping.prepare(&padded, w, h, stride).expect("padded").tile == expected);
+            assert!(cropping.prepare(&padded[..200], w, h, stride).is_none(), "rows missing");
+        }
     }
 }

@@ -123,7 +123,9 @@ fn camera_vlm(shared: &Shared, plan: &CameraPlan) -> Option<CameraVlm> {
 pub fn start(plan: CameraPlan, shared: &Shared) -> Result<CameraPipeline> {
     let embeddings = shared.index.current().embeddings();
     let vlm = camera_vlm(shared, &plan);
-    let CameraPlan { camera, composition, stride, retrieval: mode, frames_weight, open_set, difference, .. } = plan;
+    let CameraPlan {
+        camera, composition, stride, retrieval: mode, frames_weight, open_set, difference, region, ..
+    } = plan;
     let n = composition.frames_per_window as usize;
     // Each sampled frame comes out of the intake already scaled to its tile, so a window's pixels are ready when it
     // closes.
@@ -148,8 +150,11 @@ pub fn start(plan: CameraPlan, shared: &Shared) -> Result<CameraPipeline> {
     });
     let name = camera.name.clone();
     let capture = shared.capture.as_ref().filter(|c| c.wants(&name)).map(Arc::clone);
-    let preparation =
-        intake::Preparation { composition: composition.clone(), keep_frame: mode.needs_frames() || capture.is_some() };
+    let preparation = intake::Preparation {
+        composition: composition.clone(),
+        keep_frame: mode.needs_frames() || capture.is_some(),
+        region,
+    };
     let mut threads = vec![publish::spawn_publisher(&name, shared, &counters, verdicts_rx, capture.clone())?];
     if let Some(vlm) = vlm.clone() {
         threads.push(vlm_stage::spawn_vlm(&name, shared, vlm, &counters, jobs_rx, Arc::clone(&verdicts_tx))?);
@@ -165,6 +170,7 @@ pub fn start(plan: CameraPlan, shared: &Shared) -> Result<CameraPipeline> {
         frames_weight,
         open_set,
         composition: composition.clone(),
+        region,
         capture,
     };
     threads.push(retriever::spawn_retriever(retriever, shared, &counters, emb_rx, verdicts_tx, jobs_tx)?);
@@ -197,11 +203,12 @@ pub fn start(plan: CameraPlan, shared: &Shared) -> Result<CameraPipeline> {
         windows_tx,
     )?);
     if let Some((rx, tx)) = frame_embedder {
-        threads.push(frame_embedder::spawn_frame_embedder(&name, shared, embeddings, &counters, rx, tx)?);
+        threads.push(frame_embedder::spawn_frame_embedder(&name, shared, (embeddings, region), &counters, rx, tx)?);
     }
     threads.push(intake::spawn_intake(&name, camera.rate_hz, preparation, shared, &counters, frames_tx)?);
     tracing::info!(camera = %name, operation = %camera.operation, rate_hz = camera.rate_hz,
         frames_per_window = n, stride, embeddings = embeddings.name(), retrieval = mode.name(), grid = %format!("{}x{}", composition.columns, composition.rows),
-        open_set_max_distance = ?open_set, difference, "pipeline started");
+        open_set_max_distance = ?open_set, difference, region = %region.map(|r| r.to_string()).unwrap_or_else(|| "whole frame".into()),
+        "pipeline started");
     Ok(CameraPipeline { camera: name, counters, threads })
 }

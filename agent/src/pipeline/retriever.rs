@@ -31,6 +31,8 @@ pub(super) struct Retriever {
     /// The open-set threshold: beyond it, nothing in memory matched.
     pub(super) open_set: Option<f32>,
     pub(super) composition: CompositionSettings,
+    /// The region every frame is cropped to (recorded with a captured window).
+    pub(super) region: Option<failrag_index::Region>,
     /// Where the window's images go for review, if this camera's windows are captured.
     pub(super) capture: Option<Arc<crate::operator::capture::CaptureSink>>,
 }
@@ -173,6 +175,7 @@ fn capture_event(
         model_sha256: r.model.sha256.clone(),
         index_content_id: index.content_id(),
         difference: embedded.composed.encoded.is_some(),
+        region: r.region,
     };
     CaptureEvent::Window(Box::new(WindowCapture {
         meta,

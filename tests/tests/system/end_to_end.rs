@@ -79,7 +79,7 @@ fn raw_vectors_and_the_frames_of_the_camera_rate_reach_the_live_pipeline() {
         .expect("inspect runs");
     let report: serde_json::Value = serde_json::from_slice(&inspect.stdout).expect("inspect JSON");
     assert_eq!(report["embeddings"], "raw");
-    assert_eq!(report["format_version"], "1.3");
+    assert_eq!(report["format_version"], "1.4");
     assert_eq!(report["compositor"], 2, "the compositor that made the entries is recorded");
     assert_eq!(report["operations"][0]["composition"]["frames_per_window"], 3);
     assert_eq!(report["rate_compositions"][0]["composition"]["frames_per_window"], 6);
@@ -281,7 +281,7 @@ fn an_index_of_frame_differences_is_matched_by_the_live_pipeline() {
         .expect("inspect");
     let report: serde_json::Value = serde_json::from_slice(&inspect.stdout).expect("json");
     assert_eq!(report["difference"], serde_json::json!(["pick_place"]));
-    assert_eq!(report["format_version"], "1.3");
+    assert_eq!(report["format_version"], "1.4");
     let refused = Command::new(binary("failrag-agent").expect("agent"))
         .args(["index", "build", "--dataset"])
         .arg(workspace_root().join("tests/fixtures/dataset"))

@@ -9,6 +9,7 @@ mod index_cli;
 mod malformed_frames;
 mod model_fetch;
 mod open_set;
+mod region;
 mod review_page;
 mod systemd;
 mod teach;

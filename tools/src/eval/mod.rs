@@ -56,9 +56,8 @@ pub struct EvalOptions {
     /// Compose each window from its frames' differences from its first frame
     /// ([`failrag_method::compose::difference_tiles`]).
     pub difference: bool,
-    /// Per operation, a region of interest (x, y, width, height as fractions of the frame) every frame is cropped to
-    /// before it is composed or embedded alone.
-    pub roi: std::collections::BTreeMap<String, [f32; 4]>,
+    /// Per operation, a region of interest every frame is cropped to before it is composed or embedded alone.
+    pub roi: std::collections::BTreeMap<String, failrag_index::Region>,
     /// How frames are aligned in `frames` and `both` modes (the agent's: [`failrag_method::retrieve::LIVE_ALIGNMENT`]).
     pub alignment: failrag_index::FrameAlignment,
 }
@@ -477,7 +476,8 @@ pub fn run(
     let mut frame_vectors: Vec<Vec<Vec<f32>>> = Vec::with_capacity(used.len());
     for (done, (_, inst, _)) in used.iter().enumerate() {
         let settings = dataset.composition_of(&inst.record)?;
-        let prep = FramePrep { difference: options.difference, roi: options.roi.get(&inst.record.operation).copied() };
+        let prep =
+            FramePrep { difference: options.difference, region: options.roi.get(&inst.record.operation).copied() };
         let key = cache_key(&identity.sha256, settings, inst)? + &prep.cache_tag(false);
         let raw = match cache.get(&key) {
             Some(v) => {

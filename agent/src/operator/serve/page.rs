@@ -47,6 +47,7 @@ img.composite{width:320px;height:320px;border:1px solid #aaa;image-rendering:aut
 figure{margin:0;font-size:.8rem;text-align:center} figure img{width:160px;height:160px;border:1px solid #aaa}
 table{border-collapse:collapse;font-size:.9rem} td,th{border-bottom:1px solid #ddd;padding:.2rem .5rem;text-align:left;vertical-align:top}
 .muted{color:#666;font-size:.85rem} .frames img{height:90px;margin-right:2px;border:1px solid #aaa}
+.framebox{position:relative;display:inline-block} .roi{position:absolute;border:2px solid #1565c0;box-sizing:border-box;pointer-events:none}
 form.label{border:1px solid #ddd;padding:.5rem;margin:.4rem 0;background:#fff} textarea{width:100%;font-family:monospace}
 .ok{background:#e8f5e9;border:1px solid #2e7d32;padding:.6rem} .err{background:#ffebee;border:1px solid #c62828;padding:.6rem}
 ";
@@ -277,9 +278,30 @@ pub fn window_page(
     if let Some(v) = w.latest() {
         body.push_str(&references(v, content_id));
     }
-    body.push_str("</div><p class=\"frames\">");
+    body.push_str("</div>");
+    // The frames are stored whole; the encoder saw only the region of interest, drawn on each.
+    let region = w.meta.region.map(|r| {
+        let pc = |f: f32| format!("{:.2}%", f.clamp(0.0, 1.0) * 100.0);
+        format!(
+            "<span class=\"roi\" title=\"region of interest {r}\" style=\"left:{};top:{};width:{};height:{}\"></span>",
+            pc(r.x),
+            pc(r.y),
+            pc(r.width),
+            pc(r.height)
+        )
+    });
+    if let Some(r) = w.meta.region {
+        let _ = write!(body, "<p class=\"muted\">Frames cropped to the region of interest {r} (x,y,width,height) before they were tiled or embedded: the blue box.</p>");
+    }
+    body.push_str("<p class=\"frames\">");
     for i in 0..w.frame_paths().len() {
-        let _ = write!(body, "<img alt=\"frame {i}\" src=\"/capture/{}/{}/frame-{i:02}.jpg\">", seg(cam), seg(&w.key));
+        let _ = write!(
+            body,
+            "<span class=\"framebox\"><img alt=\"frame {i}\" src=\"/capture/{}/{}/frame-{i:02}.jpg\">{}</span>",
+            seg(cam),
+            seg(&w.key),
+            region.as_deref().unwrap_or("")
+        );
     }
     body.push_str("</p>");
     for v in &w.revisions {
@@ -361,5 +383,38 @@ mod tests {
         assert_eq!(seg("cell 1/../x"), "cell%201%2F..%2Fx");
         assert_eq!(wall_time(0), "1970-01-01 00:00:00 UTC");
         assert_eq!(wall_time(1_765_895_412_000_000_000), "2025-12-16 14:30:12 UTC");
+    }
+
+    /// A window whose frames were cropped gets the region drawn on each of its (whole) frames, in percent of the
+    /// frame; one of whole frames gets no box.
+    #[test]
+    fn the_region_of_interest_is_drawn_on_every_frame() {
+        use crate::operator::capture::{CapturedFrame, CapturedMeta, StoredWindow};
+        let dir = tempfile::tempdir().expect("tempdir");
+        for i in 0..2 {
+            std::fs::write(dir.path().join(format!("frame-{i:02}.jpg")), b"").expect("write");
+        }
+        let frames = (0..2).map(|i| CapturedFrame { sequence: i, capture_wall_ns: i * 1000 }).collect();
+        let meta = CapturedMeta {
+            camera: "cell1".into(),
+            operation: "pick".into(),
+            rate_hz: 1.0,
+            window_id: 7,
+            start_wall_ns: 0,
+            end_wall_ns: 1000,
+            frames,
+            composition: failrag_method::compose::plan_composition(2, 64, 48, 448),
+            model_sha256: "ab".repeat(32),
+            index_content_id: "id".into(),
+            difference: false,
+            region: Some(failrag_index::Region { x: 0.1, y: 0.2, width: 0.5, height: 0.6 }),
+        };
+        let mut w = StoredWindow { dir: dir.path().to_path_buf(), key: "1-7".into(), meta, revisions: Vec::new() };
+        let page = window_page(&w, &[], "{}", "id", "00");
+        let drawn = "style=\"left:10.00%;top:20.00%;width:50.00%;height:60.00%\"";
+        assert_eq!(page.matches(drawn).count(), 2, "{page}");
+        assert!(page.contains("region of interest 0.1,0.2,0.5,0.6"), "{page}");
+        w.meta.region = None;
+        assert!(!window_page(&w, &[], "{}", "id", "00").contains("class=\"roi\""));
     }
 }
