@@ -28,6 +28,9 @@ pub enum ClipError {
     /// `quantize` cannot rewrite this file.
     #[error("cannot quantize {}: {reason}", path.display())]
     Quantize { path: PathBuf, reason: String },
+    /// `spatial_grid_file` cannot pool this file's feature map on a grid.
+    #[error("cannot make a spatial encoder of {}: {reason}", path.display())]
+    Spatial { path: PathBuf, reason: String },
 }
 
 impl ClipError {

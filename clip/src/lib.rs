@@ -25,6 +25,7 @@ mod onnx;
 mod ops;
 mod quantize;
 mod rewrite;
+mod spatial;
 
 pub use error::{ClipError, Result};
 pub use loader::encoder::{
@@ -36,6 +37,7 @@ pub use ops::dense_i8::IsaI8;
 pub use quantize::{
     metadata_value as quantization_mark, quantize_file, quantize_file_with, QuantizeOptions, QuantizeSummary,
 };
+pub use spatial::{spatial_grid_file, SpatialSummary};
 
 /// Whether this CPU runs the constant-weight matmuls on the engine's own kernel (AVX-512F, or AVX2 with FMA); where
 /// it does not, they run on tract's. Set `FAILRAG_DENSE_ISA=avx2` to pick the AVX2 kernels on an AVX-512 CPU,

@@ -362,7 +362,7 @@ pub fn quantize_file_with(input: &Path, output: &Path, options: &QuantizeOptions
 }
 
 /// Temporary file beside the target, fsync, rename, fsync of the directory: a reader never sees half a model.
-fn write_atomically(target: &Path, bytes: &[u8]) -> std::io::Result<()> {
+pub(crate) fn write_atomically(target: &Path, bytes: &[u8]) -> std::io::Result<()> {
     use std::io::Write;
     let dir = match target.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),

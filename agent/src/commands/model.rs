@@ -1,4 +1,4 @@
-//! `failrag-agent model info | embed | fetch | quantize | bench`: the CLIP image encoder.
+//! `failrag-agent model info | embed | fetch | quantize | spatial | bench`: the CLIP image encoder.
 
 use anyhow::{bail, Context, Result};
 use failrag_clip::{ClipEncoder, LoadOptions};
@@ -54,6 +54,20 @@ pub enum ModelCommand {
         /// Check retrieval on your own windows either way.
         #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u8).range(7..=8))]
         weight_bits: u8,
+    },
+    /// Write a copy of a convolutional image encoder whose embedding is its last feature map pooled on a GRID x
+    /// GRID grid instead of globally (the cells side by side): spatial features, which compare the same region of
+    /// two windows (`failrag-agent eval --model` of both files measures it; on the synthetic set a 3 x 3 grid raised
+    /// every operation). An encoder ending in GlobalAveragePool -> Flatten only (a ViT is refused). It is a
+    /// different model, with its own SHA-256 and GRID² times the embedding: build the index with it.
+    Spatial {
+        model: PathBuf,
+        /// Where to write the spatial encoder (replaced atomically).
+        #[arg(long, short)]
+        output: PathBuf,
+        /// Cells each way.
+        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=16))]
+        grid: u32,
     },
     /// Time the forward pass (for bench/embed_vs_onnxruntime.py): prints one JSON object with per-run times.
     Bench {
@@ -131,6 +145,22 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
                 "model quantized"
             );
             println!("{}", serde_json::to_string(&summary)?);
+            Ok(())
+        }
+        ModelCommand::Spatial { model, output, grid } => {
+            if model == output {
+                anyhow::bail!("the output would replace the model it is made from; give another path");
+            }
+            let input_size = ClipEncoder::load(&model)?.identity().input_size as usize;
+            let s = failrag_clip::spatial_grid_file(&model, &output, grid as usize, input_size)?;
+            tracing::info!(input = %model.display(), output = %output.display(), grid, map_side = s.map_side,
+                channels = s.channels, kernel = s.kernel, stride = s.stride, embedding_dim = s.embedding_dim,
+                "spatial encoder written");
+            println!(
+                "{}",
+                serde_json::json!({"grid": grid, "map_side": s.map_side, "channels": s.channels,
+                "kernel": s.kernel, "stride": s.stride, "embedding_dim": s.embedding_dim})
+            );
             Ok(())
         }
         ModelCommand::Info { model } => {
