@@ -41,6 +41,13 @@ pub fn verdict_service(camera: &str) -> String {
     format!("failrag/{camera}/verdicts")
 }
 
+/// A window's folder in the capture store (`<capture dir>/<camera>/<key>/`): its start wall time in ms since 1970,
+/// 13 digits, then its id, so names sort by time. Written by the agent, read by the review page and by verdict
+/// clients that publish the window's composite (`failrag-mqtt`), so it is defined once, here.
+pub fn capture_window_key(start_wall_ns: u64, window_id: u64) -> String {
+    format!("{:013}-{window_id}", start_wall_ns / 1_000_000)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

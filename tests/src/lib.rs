@@ -1,6 +1,7 @@
 //! Helpers for tests that run the real `failrag-camera-bridge` and `failrag-agent` processes.
 
 pub mod browser;
+pub mod mosquitto;
 
 use anyhow::{bail, Context, Result};
 use std::io::{BufRead, BufReader};
@@ -503,4 +504,56 @@ pub fn agent_cli(args: &[&std::ffi::OsStr]) -> Result<(bool, String, String)> {
         String::from_utf8_lossy(&out.stdout).into_owned(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
     ))
+}
+
+/// A throwaway CA and a server certificate it signed for `localhost` and 127.0.0.1 (P-256, two days), made with
+/// openssl in a test's directory: for the TLS servers the tests start (the Ollama emulator, Mosquitto).
+pub struct TestCa {
+    pub ca: PathBuf,
+    pub cert: PathBuf,
+    pub key: PathBuf,
+}
+
+impl TestCa {
+    pub fn create(dir: &Path) -> Result<Self> {
+        std::fs::write(
+            dir.join("ext.cnf"),
+            "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth\n",
+        )?;
+        let ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"];
+        let steps: [Vec<&str>; 3] = [
+            [
+                &["req", "-x509"][..],
+                &ec,
+                &["-keyout", "ca.key", "-out", "ca.pem", "-days", "2", "-subj", "/CN=failrag test CA"],
+            ]
+            .concat(),
+            [&["req"][..], &ec, &["-keyout", "key.pem", "-out", "req.csr", "-subj", "/CN=localhost"]].concat(),
+            [
+                "x509",
+                "-req",
+                "-in",
+                "req.csr",
+                "-CA",
+                "ca.pem",
+                "-CAkey",
+                "ca.key",
+                "-CAcreateserial",
+                "-out",
+                "cert.pem",
+                "-days",
+                "2",
+                "-extfile",
+                "ext.cnf",
+            ]
+            .to_vec(),
+        ];
+        for args in steps {
+            let out = Command::new("openssl").args(&args).current_dir(dir).output().context("openssl")?;
+            if !out.status.success() {
+                bail!("openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+            }
+        }
+        Ok(Self { ca: dir.join("ca.pem"), cert: dir.join("cert.pem"), key: dir.join("key.pem") })
+    }
 }

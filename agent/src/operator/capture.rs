@@ -279,10 +279,9 @@ fn scan(dir: &Path, tidy: bool) -> Result<Vec<Entry>> {
     Ok(found)
 }
 
-/// A window's folder name: sorts by start time, unique per camera.
-pub fn window_key(start_wall_ns: u64, window_id: u64) -> String {
-    format!("{:013}-{window_id}", start_wall_ns / 1_000_000)
-}
+/// A window's folder name: sorts by start time, unique per camera (defined with the IPC names, which verdict clients
+/// share).
+pub use failrag_ipc::names::capture_window_key as window_key;
 
 struct Entry {
     camera: String,

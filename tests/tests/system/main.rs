@@ -8,6 +8,7 @@ mod hot_reload;
 mod index_cli;
 mod malformed_frames;
 mod model_fetch;
+mod mqtt;
 mod open_set;
 mod region;
 mod review_page;

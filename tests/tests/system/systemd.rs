@@ -8,7 +8,8 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-const UNITS: [&str; 3] = ["failrag-agent.service", "failrag-camera-bridge@.service", "failrag-serve.service"];
+const UNITS: [&str; 4] =
+    ["failrag-agent.service", "failrag-camera-bridge@.service", "failrag-serve.service", "failrag-mqtt.service"];
 
 fn have_systemd_analyze() -> bool {
     let ok = Command::new("systemd-analyze").arg("--version").output().is_ok_and(|o| o.status.success());
@@ -38,10 +39,13 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
         "usr/local/bin/failrag-agent",
         "usr/local/bin/failrag-camera-bridge",
         "usr/local/bin/failrag-watch",
+        "usr/local/bin/failrag-mqtt",
         "etc/systemd/system/failrag-agent.service",
         "etc/systemd/system/failrag-camera-bridge@.service",
         "etc/systemd/system/failrag-serve.service",
+        "etc/systemd/system/failrag-mqtt.service",
         "etc/failrag/agent.toml",
+        "etc/failrag/mqtt.toml",
         "etc/failrag/iceoryx2.toml",
         "usr/local/share/doc/failrag/README.md",
     ] {
@@ -82,6 +86,8 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
     assert!(!root.join("usr/local/bin/failrag-watch").exists());
     assert!(!root.join("etc/systemd/system/failrag-agent.service").exists());
     assert!(!root.join("etc/systemd/system/failrag-serve.service").exists());
+    assert!(!root.join("etc/systemd/system/failrag-mqtt.service").exists());
+    assert!(!root.join("usr/local/bin/failrag-mqtt").exists());
     assert!(cfg.is_file() && root.join("var/lib/failrag/index/cell.fidx").is_file());
 }
 

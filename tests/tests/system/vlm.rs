@@ -402,45 +402,9 @@ fn stopping_never_waits_for_a_hung_host() {
 #[test]
 fn https_with_a_plant_ca_is_trusted_only_through_ca_file() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let p = |name: &str| dir.path().join(name);
-    std::fs::write(
-        p("ext.cnf"),
-        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth\n",
-    )
-    .expect("ext");
-    let ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"];
-    let steps: [Vec<&str>; 3] = [
-        [
-            &["req", "-x509"][..],
-            &ec,
-            &["-keyout", "ca.key", "-out", "ca.pem", "-days", "2", "-subj", "/CN=failrag test CA"],
-        ]
-        .concat(),
-        [&["req"][..], &ec, &["-keyout", "key.pem", "-out", "req.csr", "-subj", "/CN=localhost"]].concat(),
-        vec![
-            "x509",
-            "-req",
-            "-in",
-            "req.csr",
-            "-CA",
-            "ca.pem",
-            "-CAkey",
-            "ca.key",
-            "-CAcreateserial",
-            "-out",
-            "cert.pem",
-            "-days",
-            "2",
-            "-extfile",
-            "ext.cnf",
-        ],
-    ];
-    for args in steps {
-        let out = Command::new("openssl").args(&args).current_dir(dir.path()).output().expect("openssl");
-        assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
-    }
-    let cert = p("cert.pem").display().to_string();
-    let key = p("key.pem").display().to_string();
+    let ca = TestCa::create(dir.path()).expect("a test CA");
+    let cert = ca.cert.display().to_string();
+    let key = ca.key.display().to_string();
     let emu = OllamaEmulator::start(0, &["--tls-cert", &cert, "--tls-key", &key]).expect("https emulator");
     let port = emu.addr.rsplit(':').next().expect("port").to_string();
     let url = format!("https://localhost:{port}");
@@ -450,7 +414,7 @@ fn https_with_a_plant_ca_is_trusted_only_through_ca_file() {
     assert!(untrusted.agent.count_logged("vlm.ca_file") > 0, "the probe's error names the fix");
     drop(untrusted);
 
-    let mut c = cell("vtls", &vlm_section(&url, &format!("ca_file = {:?}\n", p("ca.pem"))));
+    let mut c = cell("vtls", &vlm_section(&url, &format!("ca_file = {:?}\n", ca.ca)));
     c.agent.wait_for_log(log_events::VLM_HOST_READY, Duration::from_secs(15)).expect("ready over https");
     let (_, last, _) = c.tail.next_window(Duration::from_secs(30)).expect("window");
     assert_eq!(last["mode"], "vlm", "{last}");
