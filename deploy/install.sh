@@ -68,9 +68,10 @@ for b in failrag-agent failrag-camera-bridge failrag-watch failrag-mqtt; do
   fi
 done
 install -m 0755 "$BIN_DIR/failrag-agent" "$BIN_DIR/failrag-camera-bridge" "$BIN_DIR/failrag-watch" "$BIN_DIR/failrag-mqtt" \
-  "$DESTDIR/usr/local/bin/"
+  "$here/failrag-alarm" "$DESTDIR/usr/local/bin/"
 install -m 0644 "$here/systemd/failrag-agent.service" "$here/systemd/failrag-camera-bridge@.service" \
-  "$here/systemd/failrag-serve.service" "$here/systemd/failrag-mqtt.service" "$DESTDIR/etc/systemd/system/"
+  "$here/systemd/failrag-serve.service" "$here/systemd/failrag-mqtt.service" "$here/systemd/failrag-alarm@.service" \
+  "$DESTDIR/etc/systemd/system/"
 install -m 0644 "$root/README.md" "$root/ARCHITECTURE.md" "$DESTDIR/usr/local/share/doc/failrag/"
 install -d -m 0755 "$DESTDIR/etc/failrag"
 # Configuration is the operator's: installed once, never overwritten (the shipped version goes beside it).

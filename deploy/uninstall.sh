@@ -10,9 +10,10 @@ fi
 rm -f "$DESTDIR/usr/local/bin/failrag-agent" "$DESTDIR/usr/local/bin/failrag-camera-bridge" \
       "$DESTDIR/usr/local/bin/failrag-watch" "$DESTDIR/usr/local/bin/failrag-watch.prev" \
       "$DESTDIR/usr/local/bin/failrag-agent.prev" "$DESTDIR/usr/local/bin/failrag-camera-bridge.prev" \
-      "$DESTDIR/usr/local/bin/failrag-mqtt" "$DESTDIR/usr/local/bin/failrag-mqtt.prev" \
+      "$DESTDIR/usr/local/bin/failrag-mqtt" "$DESTDIR/usr/local/bin/failrag-mqtt.prev" "$DESTDIR/usr/local/bin/failrag-alarm" \
       "$DESTDIR/etc/systemd/system/failrag-agent.service" "$DESTDIR/etc/systemd/system/failrag-camera-bridge@.service" \
-      "$DESTDIR/etc/systemd/system/failrag-serve.service" "$DESTDIR/etc/systemd/system/failrag-mqtt.service"
+      "$DESTDIR/etc/systemd/system/failrag-serve.service" "$DESTDIR/etc/systemd/system/failrag-mqtt.service" \
+      "$DESTDIR/etc/systemd/system/failrag-alarm@.service"
 rm -rf "$DESTDIR/usr/local/share/doc/failrag"
 if [ "$purge" = yes ]; then
   rm -rf "$DESTDIR/etc/failrag" "$DESTDIR/var/lib/failrag"

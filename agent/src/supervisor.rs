@@ -85,6 +85,14 @@ pub fn run(config_path: &Path, cfg: &AgentConfig, stop: Arc<AtomicBool>) -> Resu
     }
     let Prepared { embedder, index, ipc, vlm, plans } = prepare(config_path, cfg)?;
     let model_sha256 = embedder.identity().sha256.clone();
+    let id = embedder.identity();
+    let model = failrag_ipc::ModelIdentity {
+        name: id.name.clone(),
+        sha256: id.sha256.clone(),
+        input_size: id.input_size,
+        embedding_dim: id.embedding_dim,
+    };
+    let mut metrics = cfg.metrics.as_ref().map(|m| (m.listen, pipeline::metrics::agent_registry(&model)));
     tracing::info!(index = %cfg.index.display(), entries = index.len(), content_id = %index.content_id(), "index loaded");
     let slot = Arc::new(IndexSlot::new(index));
     let mut reloader = IndexReloader::new(&cfg.index, Arc::clone(&slot), plans.clone(), model_sha256);
@@ -110,6 +118,7 @@ pub fn run(config_path: &Path, cfg: &AgentConfig, stop: Arc<AtomicBool>) -> Resu
         fatal: Arc::new(pipeline::Fatal::new(Arc::clone(&stop))),
         vlm,
         capture: capture_sink,
+        metrics: metrics.as_ref().map(|(_, (_, verdicts))| Arc::clone(verdicts)),
     };
     let mut pipelines = Vec::new();
     for plan in plans {
@@ -122,6 +131,25 @@ pub fn run(config_path: &Path, cfg: &AgentConfig, stop: Arc<AtomicBool>) -> Resu
             }
         }
     }
+    let endpoint = match metrics.take() {
+        Some((listen, (mut registry, _))) => {
+            registry.register_collector(Box::new(pipeline::metrics::PipelineCollector {
+                cameras: pipelines.iter().map(|p| (p.camera.clone(), Arc::clone(&p.counters))).collect(),
+                index: Arc::clone(&shared.index),
+                vlm: host.clone(),
+            }));
+            let render = move || pipeline::metrics::render(&registry);
+            match failrag_process::metrics_http::serve(listen, render, Arc::clone(&stop)) {
+                Ok(endpoint) => Some(endpoint),
+                Err(e) => {
+                    stop.store(true, Ordering::Relaxed);
+                    pipelines.into_iter().for_each(CameraPipeline::join);
+                    return Err(anyhow::anyhow!("{}: [metrics] listen = {listen}: {e}", config_path.display()));
+                }
+            }
+        }
+        None => None,
+    };
     tracing::info!(cameras = pipelines.len(), "{}", failrag_process::log_events::AGENT_RUNNING);
     let capture_counters = capture_writer.as_ref().map(|w| Arc::clone(&w.counters));
     supervise(cfg, &pipelines, host.as_deref(), capture_counters.as_deref(), &mut reloader, (&stop, &reload));
@@ -131,6 +159,11 @@ pub fn run(config_path: &Path, cfg: &AgentConfig, stop: Arc<AtomicBool>) -> Resu
         p.log_counters();
     }
     pipelines.into_iter().for_each(CameraPipeline::join);
+    if let Some(endpoint) = endpoint {
+        if endpoint.handle.join().is_err() {
+            tracing::error!("the metrics thread panicked");
+        }
+    }
     // The pipelines' sinks are gone with their threads; this last one ends the writer after its queue.
     drop(shared.capture);
     if let Some(w) = capture_writer {

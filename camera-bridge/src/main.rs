@@ -62,6 +62,10 @@ struct Cli {
     /// Seconds between counter log lines.
     #[arg(long, default_value_t = 30.0, value_parser = process::parse_seconds)]
     stats_every: f64,
+    /// Serve Prometheus metrics (frames received, published and dropped, reconnects, the last frame's time) on
+    /// `http://ADDR/metrics`; loopback only, e.g. `127.0.0.1:9465`. Off by default.
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<std::net::SocketAddr>,
 }
 
 /// The camera's password: the first line of `file`, or of the systemd credential `source-password`.
@@ -104,6 +108,19 @@ fn main() -> ExitCode {
             retry_max: Duration::from_secs_f64(cli.retry_max),
             ..Default::default()
         };
+        // The endpoint first: a refused address is a config error, before any camera is touched.
+        let shared_counters = match cli.metrics {
+            Some(listen) => {
+                let counters = std::sync::Arc::new(std::sync::Mutex::new(publish::Counters::default()));
+                let registry =
+                    failrag_camera_bridge::metrics::registry(&cli.camera, cli.fps, std::sync::Arc::clone(&counters));
+                let render = move || failrag_camera_bridge::metrics::render(&registry);
+                process::metrics_http::serve(listen, render, std::sync::Arc::clone(&stop))
+                    .map_err(|e| anyhow::anyhow!("--metrics {listen}: {e}"))?;
+                Some(counters)
+            }
+            None => None,
+        };
         let mut src =
             failrag_camera_bridge::open::open_source(&cli.source, cli.looping, &ffmpeg, std::sync::Arc::clone(&stop))?;
         let opts = publish::PublishOptions {
@@ -113,6 +130,7 @@ fn main() -> ExitCode {
             wait_for_subscriber: cli.wait_for_subscriber.map(Duration::from_secs_f64),
             ipc_prefix: cli.ipc_prefix.clone(),
             stats_every: Duration::from_secs_f64(cli.stats_every.max(0.1)),
+            shared_counters,
         };
         publish::run(src.as_mut(), &opts, &stop)
     })();

@@ -22,6 +22,8 @@ pub struct PublishOptions {
     pub ipc_prefix: Option<String>,
     /// How often counters are logged.
     pub stats_every: Duration,
+    /// Where the loop leaves a copy of its counters after every frame, for the metrics endpoint (`--metrics`).
+    pub shared_counters: Option<std::sync::Arc<std::sync::Mutex<Counters>>>,
 }
 
 /// What the loop did.
@@ -39,6 +41,8 @@ pub struct Counters {
     /// `send` reached no subscriber (nobody listening yet).
     pub unheard: u64,
     pub send_errors: u64,
+    /// Wall clock (ns since the epoch) of the last frame published; 0 before the first.
+    pub last_published_wall_ns: u64,
 }
 
 /// Sleeps until `deadline` in slices, returning early (false) when `stop` is set.
@@ -97,6 +101,7 @@ fn publish_one(
                 tracing::warn!(error = ?e, "frame notify failed");
             }
             counters.published += 1;
+            counters.last_published_wall_ns = clock::wall_ns();
         }
         Err(e) => {
             counters.send_errors += 1;
@@ -261,6 +266,14 @@ pub fn run(source: &mut dyn FrameSource, opts: &PublishOptions, stop: &AtomicBoo
                 counters.dropped_rate + counters.dropped_backlog,
                 counters.reconnects
             ));
+        }
+        if let Some(shared) = &opts.shared_counters {
+            counters.reconnects = source.reconnects();
+            counters.dropped_backlog = source.dropped();
+            counters.skipped_by_source = source.skipped();
+            if let Ok(mut copy) = shared.lock() {
+                copy.clone_from(&counters);
+            }
         }
         if opts.max_frames.is_some_and(|m| sequence >= m) {
             break;

@@ -55,6 +55,17 @@ pub struct AgentConfig {
     /// review page are written into it too, so a later full `index build` contains them.
     #[serde(default)]
     pub dataset: Option<PathBuf>,
+    /// Prometheus metrics on a loopback HTTP port; off without this section.
+    #[serde(default)]
+    pub metrics: Option<MetricsConfig>,
+}
+
+/// `[metrics]`: where Prometheus scrapes the agent (`GET /metrics`, text format 0.0.4).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MetricsConfig {
+    /// A loopback address and port, e.g. `127.0.0.1:9464`.
+    pub listen: std::net::SocketAddr,
 }
 
 /// `[vlm]`: the remote Ollama host and how the agent talks to it.
@@ -360,6 +371,10 @@ impl AgentConfig {
         seconds("stats_every_s", self.stats_every_s)?;
         if let Some(c) = &self.capture {
             c.validate()?;
+        }
+        if let Some(m) = &self.metrics {
+            failrag_process::metrics_http::check_listen(m.listen)
+                .map_err(|why| anyhow::anyhow!("metrics.listen: {why}"))?;
         }
         for (name, op) in &self.operations {
             // An operation no camera watches is a typo in a name (the camera's or the section's): its prompt and

@@ -1,6 +1,8 @@
 //! Process conventions shared by the bridge, the agent and the verdict clients built with them: how they log, how
 //! they stop and reload, how they talk to systemd, and how they list a folder of images.
 
+pub mod metrics_http;
+
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;

@@ -12,6 +12,7 @@ mod composite_embedder;
 mod compositor;
 mod frame_embedder;
 pub mod intake;
+pub mod metrics;
 pub mod planner;
 pub mod publish;
 pub mod reload;

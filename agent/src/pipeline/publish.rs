@@ -55,6 +55,7 @@ pub(super) fn spawn_publisher(
 ) -> anyhow::Result<Stage> {
     let (ipc, c, cam) = (shared.ipc.clone(), Arc::clone(counters), camera.to_string());
     let fatal = Arc::clone(&shared.fatal);
+    let metrics = shared.metrics.clone();
     spawn("publisher", camera, &shared.fatal, move || {
         let publisher = match VerdictPublisher::open(&ipc, &cam) {
             Ok(p) => p,
@@ -63,7 +64,7 @@ pub(super) fn spawn_publisher(
                 return;
             }
         };
-        publish_all(&publisher, &cam, &c, verdicts_rx, capture.as_deref());
+        publish_all(&publisher, &cam, &c, verdicts_rx, capture.as_deref(), metrics.as_deref());
     })
 }
 
@@ -75,6 +76,7 @@ fn publish_all(
     c: &PipelineCounters,
     verdicts_rx: DropOldestReceiver<Outgoing>,
     capture: Option<&crate::operator::capture::CaptureSink>,
+    metrics: Option<&super::metrics::VerdictMetrics>,
 ) {
     for (mut verdict, last_capture_mono_ns) in verdicts_rx.iter() {
         let _busy = c.stages.publisher.enter();
@@ -83,6 +85,9 @@ fn publish_all(
         match publisher.publish(&verdict) {
             Ok(_) => {
                 c.verdicts.fetch_add(1, Ordering::Relaxed);
+                if let Some(m) = metrics {
+                    m.record(&verdict);
+                }
                 let nearest = verdict.references.first().map(|r| r.scenario.as_str()).unwrap_or("-");
                 if let Ok(mut last) = c.last_verdict.lock() {
                     *last = format!(
@@ -137,7 +142,7 @@ mod tests {
             }
             drop(tx);
             let counters = PipelineCounters::default();
-            publish_all(&publisher, "cell1", &counters, rx, None);
+            publish_all(&publisher, "cell1", &counters, rx, None, None);
             assert_eq!(dropped.load(Ordering::Relaxed), 2);
             assert_eq!(counters.verdicts.load(Ordering::Relaxed), 4);
             assert_eq!(counters.stage_errors.load(Ordering::Relaxed), 0);

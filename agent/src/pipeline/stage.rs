@@ -85,6 +85,8 @@ pub struct Shared {
     pub vlm: Option<VlmShared>,
     /// The capture store's sink, when the config has a `[capture]` section.
     pub capture: Option<Arc<crate::operator::capture::CaptureSink>>,
+    /// What the publisher records of each verdict for Prometheus, when the config has a `[metrics]` section.
+    pub metrics: Option<Arc<super::metrics::VerdictMetrics>>,
 }
 
 /// The first fatal error of any stage. Recording one stops the agent, and `run` then exits with it, non-zero, so that

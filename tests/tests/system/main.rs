@@ -7,6 +7,7 @@ mod end_to_end;
 mod hot_reload;
 mod index_cli;
 mod malformed_frames;
+mod metrics;
 mod model_fetch;
 mod mqtt;
 mod open_set;

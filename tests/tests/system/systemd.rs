@@ -8,8 +8,13 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-const UNITS: [&str; 4] =
-    ["failrag-agent.service", "failrag-camera-bridge@.service", "failrag-serve.service", "failrag-mqtt.service"];
+const UNITS: [&str; 5] = [
+    "failrag-agent.service",
+    "failrag-camera-bridge@.service",
+    "failrag-serve.service",
+    "failrag-mqtt.service",
+    "failrag-alarm@.service",
+];
 
 fn have_systemd_analyze() -> bool {
     let ok = Command::new("systemd-analyze").arg("--version").output().is_ok_and(|o| o.status.success());
@@ -40,6 +45,8 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
         "usr/local/bin/failrag-camera-bridge",
         "usr/local/bin/failrag-watch",
         "usr/local/bin/failrag-mqtt",
+        "usr/local/bin/failrag-alarm",
+        "etc/systemd/system/failrag-alarm@.service",
         "etc/systemd/system/failrag-agent.service",
         "etc/systemd/system/failrag-camera-bridge@.service",
         "etc/systemd/system/failrag-serve.service",
@@ -128,13 +135,26 @@ fn the_units_verify_and_their_exposure_is_ok() {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
-    let bin_dir = binary("failrag-agent").expect("agent").parent().expect("dir").display().to_string();
+    // Point ExecStart at the built binaries and the alarm script, so verify can check they exist and are executable.
+    let bin = dir.path().join("bin");
+    std::fs::create_dir(&bin).expect("bin");
+    for b in ["failrag-agent", "failrag-camera-bridge", "failrag-mqtt"] {
+        std::os::unix::fs::symlink(binary(b).expect("built"), bin.join(b)).expect("symlink");
+    }
+    std::os::unix::fs::symlink(workspace_root().join("deploy/failrag-alarm"), bin.join("failrag-alarm")).expect("link");
+    let units = dir.path().join("units");
+    std::fs::create_dir(&units).expect("units");
+    let instance = |unit: &str| unit.replace("failrag-alarm@.", "failrag-alarm@agent.").replace("@.", "@cell1.");
     for unit in UNITS {
-        // Point ExecStart at the built binaries, so verify can check they exist and are executable.
         let text = std::fs::read_to_string(workspace_root().join("deploy/systemd").join(unit)).expect("unit");
-        let name = unit.replace("@.", "@cell1.");
-        std::fs::write(dir.path().join(&name), text.replace("/usr/local/bin", &bin_dir)).expect("write");
-        let out = Command::new("systemd-analyze").arg("verify").arg(dir.path().join(&name)).output().expect("runs");
+        // The units the others name in OnFailure= must be there when those are verified.
+        let text = text.replace("/usr/local/bin", &bin.display().to_string());
+        std::fs::write(units.join(unit), &text).expect("write");
+        std::fs::write(units.join(instance(unit)), &text).expect("write");
+    }
+    for unit in UNITS {
+        let name = instance(unit);
+        let out = Command::new("systemd-analyze").arg("verify").arg(units.join(&name)).output().expect("runs");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(out.status.success() && err.trim().is_empty(), "{unit}: {err}");
 
@@ -280,4 +300,33 @@ fn a_panicking_stage_ends_run_non_zero_naming_it() {
         );
         assert!(lines.iter().any(|l| l.contains("revision=1")), "{stage}: the first window was published before");
     }
+}
+
+/// The alarm the units raise when one has failed for good: every long-running unit names it in OnFailure=, and the
+/// script logs at priority crit and runs the operator's command with the failed unit's name and the message.
+#[test]
+fn a_unit_that_fails_for_good_raises_the_alarm() {
+    for unit in ["failrag-agent.service", "failrag-camera-bridge@.service", "failrag-mqtt.service"] {
+        let text = std::fs::read_to_string(workspace_root().join("deploy/systemd").join(unit)).expect("unit");
+        assert!(text.lines().any(|l| l.starts_with("OnFailure=failrag-alarm@")), "{unit} raises no alarm");
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let seen = dir.path().join("alarm.txt");
+    let script = workspace_root().join("deploy/failrag-alarm");
+    let command = format!("printf '%s|%s' \"$FAILRAG_FAILED\" \"$FAILRAG_ALARM_MESSAGE\" > {}", seen.display());
+    let out = Command::new(&script).arg("agent").env("FAILRAG_ALARM_COMMAND", &command).output().expect("runs");
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{said}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(said.starts_with("<2>Fail-RAG agent has failed"), "priority crit for journald: {said}");
+    let got = std::fs::read_to_string(&seen).expect("the operator's command ran");
+    assert!(got.starts_with("agent|Fail-RAG agent has failed"), "{got}");
+    // A command that fails makes the alarm unit fail too (visible in systemctl --failed), with the reason.
+    let out = Command::new(&script).arg("mqtt").env("FAILRAG_ALARM_COMMAND", "exit 3").output().expect("runs");
+    assert_eq!(out.status.code(), Some(3));
+    assert!(String::from_utf8_lossy(&out.stdout)
+        .contains("<3>the alarm command (FAILRAG_ALARM_COMMAND) failed with exit 3"));
+    // Without a command it only logs.
+    let out =
+        Command::new(&script).arg("camera-bridge-cell1").env_remove("FAILRAG_ALARM_COMMAND").output().expect("runs");
+    assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("camera-bridge-cell1 has failed"));
 }
