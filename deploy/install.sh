@@ -15,7 +15,7 @@ USER_NAME=${FAILRAG_USER:-failrag}
 
 if [ "${1:-}" = "--rollback" ]; then
   rolled=0
-  for b in failrag-agent failrag-camera-bridge failrag-watch failrag-mqtt; do
+  for b in failrag-agent failrag-camera-bridge failrag-watch failrag-mqtt failrag-opcua; do
     if [ -e "$DESTDIR/usr/local/bin/$b.prev" ]; then
       mv "$DESTDIR/usr/local/bin/$b.prev" "$DESTDIR/usr/local/bin/$b"
       rolled=$((rolled + 1))
@@ -26,7 +26,7 @@ if [ "${1:-}" = "--rollback" ]; then
   exit 0
 fi
 
-for b in failrag-agent failrag-camera-bridge failrag-watch failrag-mqtt; do
+for b in failrag-agent failrag-camera-bridge failrag-watch failrag-mqtt failrag-opcua; do
   [ -x "$BIN_DIR/$b" ] || { echo "install.sh: $BIN_DIR/$b not found; build with 'cargo build --release' or set BIN_DIR" >&2; exit 1; }
 done
 
@@ -62,24 +62,26 @@ dir() {
 
 install -d -m 0755 "$DESTDIR/usr/local/bin" "$DESTDIR/etc/systemd/system" "$DESTDIR/usr/local/share/doc/failrag"
 # Keep the binaries being replaced as *.prev, for a rollback: deploy/install.sh --rollback puts them back.
-for b in failrag-agent failrag-camera-bridge failrag-watch failrag-mqtt; do
+for b in failrag-agent failrag-camera-bridge failrag-watch failrag-mqtt failrag-opcua; do
   if [ -e "$DESTDIR/usr/local/bin/$b" ] && ! cmp -s "$BIN_DIR/$b" "$DESTDIR/usr/local/bin/$b"; then
     cp -p "$DESTDIR/usr/local/bin/$b" "$DESTDIR/usr/local/bin/$b.prev"
   fi
 done
 install -m 0755 "$BIN_DIR/failrag-agent" "$BIN_DIR/failrag-camera-bridge" "$BIN_DIR/failrag-watch" "$BIN_DIR/failrag-mqtt" \
-  "$here/failrag-alarm" "$DESTDIR/usr/local/bin/"
+  "$BIN_DIR/failrag-opcua" "$here/failrag-alarm" "$DESTDIR/usr/local/bin/"
 install -m 0644 "$here/systemd/failrag-agent.service" "$here/systemd/failrag-camera-bridge@.service" \
   "$here/systemd/failrag-serve.service" "$here/systemd/failrag-mqtt.service" "$here/systemd/failrag-alarm@.service" \
+  "$here/systemd/failrag-opcua.service" \
   "$DESTDIR/etc/systemd/system/"
 install -m 0644 "$root/README.md" "$root/ARCHITECTURE.md" "$DESTDIR/usr/local/share/doc/failrag/"
 install -d -m 0755 "$DESTDIR/etc/failrag"
 # Configuration is the operator's: installed once, never overwritten (the shipped version goes beside it).
-for f in agent.toml iceoryx2.toml mqtt.toml; do
+for f in agent.toml iceoryx2.toml mqtt.toml opcua.toml; do
   case "$f" in
     agent.toml) src="$here/agent.example.toml" ;;
     iceoryx2.toml) src="$here/iceoryx2/iceoryx2.toml" ;;
     mqtt.toml) src="$here/mqtt.example.toml" ;;
+    opcua.toml) src="$here/opcua.example.toml" ;;
   esac
   if [ -e "$DESTDIR/etc/failrag/$f" ]; then
     install -m 0644 "$src" "$DESTDIR/etc/failrag/$f.dist"

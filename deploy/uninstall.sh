@@ -5,15 +5,16 @@ set -euo pipefail
 DESTDIR=${DESTDIR:-}
 purge=no; [ "${1:-}" = "--purge" ] && purge=yes
 if [ -z "$DESTDIR" ] && [ -d /run/systemd/system ]; then
-  systemctl disable --now failrag-mqtt.service failrag-serve.service failrag-agent.service 'failrag-camera-bridge@*.service' 2>/dev/null || true
+  systemctl disable --now failrag-opcua.service failrag-mqtt.service failrag-serve.service failrag-agent.service 'failrag-camera-bridge@*.service' 2>/dev/null || true
 fi
 rm -f "$DESTDIR/usr/local/bin/failrag-agent" "$DESTDIR/usr/local/bin/failrag-camera-bridge" \
       "$DESTDIR/usr/local/bin/failrag-watch" "$DESTDIR/usr/local/bin/failrag-watch.prev" \
       "$DESTDIR/usr/local/bin/failrag-agent.prev" "$DESTDIR/usr/local/bin/failrag-camera-bridge.prev" \
       "$DESTDIR/usr/local/bin/failrag-mqtt" "$DESTDIR/usr/local/bin/failrag-mqtt.prev" "$DESTDIR/usr/local/bin/failrag-alarm" \
+      "$DESTDIR/usr/local/bin/failrag-opcua" "$DESTDIR/usr/local/bin/failrag-opcua.prev" \
       "$DESTDIR/etc/systemd/system/failrag-agent.service" "$DESTDIR/etc/systemd/system/failrag-camera-bridge@.service" \
       "$DESTDIR/etc/systemd/system/failrag-serve.service" "$DESTDIR/etc/systemd/system/failrag-mqtt.service" \
-      "$DESTDIR/etc/systemd/system/failrag-alarm@.service"
+      "$DESTDIR/etc/systemd/system/failrag-alarm@.service" "$DESTDIR/etc/systemd/system/failrag-opcua.service"
 rm -rf "$DESTDIR/usr/local/share/doc/failrag"
 if [ "$purge" = yes ]; then
   rm -rf "$DESTDIR/etc/failrag" "$DESTDIR/var/lib/failrag"

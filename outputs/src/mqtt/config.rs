@@ -150,10 +150,10 @@ fn default_discovery_prefix() -> String {
 
 /// What `failrag-mqtt` takes of the agent's config (it does not link the agent).
 #[derive(Debug, Deserialize)]
-struct AgentView {
-    ipc_prefix: Option<String>,
+pub(crate) struct AgentView {
+    pub(crate) ipc_prefix: Option<String>,
     #[serde(default)]
-    camera: Vec<AgentCamera>,
+    pub(crate) camera: Vec<AgentCamera>,
     capture: Option<AgentCapture>,
 }
 
@@ -163,8 +163,8 @@ struct AgentCapture {
 }
 
 #[derive(Debug, Deserialize)]
-struct AgentCamera {
-    name: String,
+pub(crate) struct AgentCamera {
+    pub(crate) name: String,
 }
 
 /// A config checked whole, with the agent's cameras resolved and the password read.
@@ -185,6 +185,10 @@ pub struct Resolved {
 pub struct Secret(String);
 
 impl Secret {
+    pub(crate) fn new(secret: String) -> Self {
+        Self(secret)
+    }
+
     pub fn expose(&self) -> &str {
         &self.0
     }
@@ -319,7 +323,7 @@ fn credential_path() -> Option<PathBuf> {
 }
 
 /// The first line of a secret file (a trailing newline is not part of it).
-fn read_secret(path: &Path) -> Result<String> {
+pub(crate) fn read_secret(path: &Path) -> Result<String> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading the password file {}", path.display()))?;
     let line = text.lines().next().unwrap_or("").to_string();
@@ -329,7 +333,7 @@ fn read_secret(path: &Path) -> Result<String> {
     Ok(line)
 }
 
-fn hostname() -> String {
+pub(crate) fn hostname() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
         .ok()
         .map(|h| h.trim().chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-').collect::<String>())

@@ -120,29 +120,15 @@ fn read_verdicts(
     stop: &AtomicBool,
     ready: std::sync::mpsc::Sender<Result<()>>,
 ) -> Result<()> {
-    use failrag_ipc::{limits, names, services, Verdict};
-    let setup = || -> Result<_> {
-        let config = services::ipc_config(r.ipc_prefix.as_deref())?;
-        let node = services::create_node(&config, &format!("failrag-mqtt-{}", std::process::id()))?;
-        let mut ports = Vec::new();
-        for camera in &r.cameras {
-            let service = services::verdict_service(&node, camera)?;
-            let events = services::event_service(&node, &names::verdict_service(camera), limits::VERDICT_MAX_NODES)?;
-            let subscriber = service
-                .subscriber_builder()
-                .buffer_size(limits::VERDICT_SUBSCRIBER_BUFFER)
-                .create()
-                .map_err(|e| anyhow::anyhow!("verdict subscriber of {camera}: {e:?}"))?;
-            let listener =
-                events.listener_builder().create().map_err(|e| anyhow::anyhow!("verdict listener: {e:?}"))?;
-            ports.push((camera.clone(), subscriber, listener, service, events));
-        }
-        Ok((node, ports))
-    };
-    let (_node, ports) = match setup() {
-        Ok(p) => {
+    use failrag_ipc::names;
+    let reader = match crate::reader::VerdictReader::open(
+        r.ipc_prefix.as_deref(),
+        &r.cameras,
+        &format!("failrag-mqtt-{}", std::process::id()),
+    ) {
+        Ok(reader) => {
             let _ = ready.send(Ok(()));
-            p
+            reader
         }
         Err(e) => {
             let _ = ready.send(Err(anyhow::anyhow!("{e:#}")));
@@ -158,53 +144,32 @@ fn read_verdicts(
         outbox.push(messages::availability(topics.camera_availability(camera), false));
         online.insert(camera.clone(), false);
     }
-    let wait = Duration::from_millis((60 / ports.len().max(1)).max(5) as u64);
     // Final verdicts whose composite is awaited in the capture store: (camera, file, give up at).
     let mut composites: Vec<(String, std::path::PathBuf, Instant)> = Vec::new();
     while !stop.load(Ordering::Relaxed) {
-        for (camera, subscriber, listener, _, _) in &ports {
-            loop {
-                let sample = match subscriber.receive() {
-                    Ok(Some(s)) => s,
-                    Ok(None) => break,
-                    Err(e) => {
-                        tracing::warn!(camera, error = ?e, "verdict receive failed");
-                        break;
-                    }
-                };
-                let v = match Verdict::decode(sample.user_header(), sample.payload()) {
-                    Ok(v) => v,
-                    Err(e) => {
-                        counters.unreadable.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!(camera, "unreadable verdict skipped: {e}");
-                        continue;
-                    }
-                };
-                drop(sample);
-                counters.verdicts.fetch_add(1, Ordering::Relaxed);
-                last_verdict.insert(camera.clone(), Instant::now());
-                if online.insert(camera.clone(), true) != Some(true) {
-                    outbox.push(messages::availability(topics.camera_availability(camera), true));
-                }
-                let names: BTreeSet<String> = v.objects.keys().cloned().collect();
-                if let Ok(mut known) = objects.by_camera.lock() {
-                    let entry = known.entry(camera.clone()).or_default();
-                    if !names.is_subset(entry) {
-                        entry.extend(names);
-                        objects.changed.store(true, Ordering::Relaxed);
-                    }
-                }
-                for m in messages::verdict_messages(topics, &v) {
-                    outbox.push(m);
-                }
-                if let (true, true, Some(dir)) = (v.is_final, r.config.publish.composite, &r.capture_dir) {
-                    let key = names::capture_window_key(v.window.start_wall_ns, v.window_id);
-                    let png = dir.join(camera).join(key).join("composite.png");
-                    composites.push((camera.clone(), png, Instant::now() + COMPOSITE_WAIT));
+        reader.turn(&counters.unreadable, |camera, v| {
+            counters.verdicts.fetch_add(1, Ordering::Relaxed);
+            last_verdict.insert(camera.to_string(), Instant::now());
+            if online.insert(camera.to_string(), true) != Some(true) {
+                outbox.push(messages::availability(topics.camera_availability(camera), true));
+            }
+            let names: BTreeSet<String> = v.objects.keys().cloned().collect();
+            if let Ok(mut known) = objects.by_camera.lock() {
+                let entry = known.entry(camera.to_string()).or_default();
+                if !names.is_subset(entry) {
+                    entry.extend(names);
+                    objects.changed.store(true, Ordering::Relaxed);
                 }
             }
-            let _ = listener.timed_wait(|_| {}, wait);
-        }
+            for m in messages::verdict_messages(topics, &v) {
+                outbox.push(m);
+            }
+            if let (true, true, Some(dir)) = (v.is_final, r.config.publish.composite, &r.capture_dir) {
+                let key = names::capture_window_key(v.window.start_wall_ns, v.window_id);
+                let png = dir.join(camera).join(key).join("composite.png");
+                composites.push((camera.to_string(), png, Instant::now() + COMPOSITE_WAIT));
+            }
+        });
         publish_composites(&mut composites, topics, outbox);
         let now = Instant::now();
         for camera in &r.cameras {

@@ -10,6 +10,7 @@ mod malformed_frames;
 mod metrics;
 mod model_fetch;
 mod mqtt;
+mod opcua;
 mod open_set;
 mod region;
 mod review_page;

@@ -8,12 +8,13 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-const UNITS: [&str; 5] = [
+const UNITS: [&str; 6] = [
     "failrag-agent.service",
     "failrag-camera-bridge@.service",
     "failrag-serve.service",
     "failrag-mqtt.service",
     "failrag-alarm@.service",
+    "failrag-opcua.service",
 ];
 
 fn have_systemd_analyze() -> bool {
@@ -46,6 +47,9 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
         "usr/local/bin/failrag-watch",
         "usr/local/bin/failrag-mqtt",
         "usr/local/bin/failrag-alarm",
+        "usr/local/bin/failrag-opcua",
+        "etc/systemd/system/failrag-opcua.service",
+        "etc/failrag/opcua.toml",
         "etc/systemd/system/failrag-alarm@.service",
         "etc/systemd/system/failrag-agent.service",
         "etc/systemd/system/failrag-camera-bridge@.service",
@@ -138,7 +142,7 @@ fn the_units_verify_and_their_exposure_is_ok() {
     // Point ExecStart at the built binaries and the alarm script, so verify can check they exist and are executable.
     let bin = dir.path().join("bin");
     std::fs::create_dir(&bin).expect("bin");
-    for b in ["failrag-agent", "failrag-camera-bridge", "failrag-mqtt"] {
+    for b in ["failrag-agent", "failrag-camera-bridge", "failrag-mqtt", "failrag-opcua"] {
         std::os::unix::fs::symlink(binary(b).expect("built"), bin.join(b)).expect("symlink");
     }
     std::os::unix::fs::symlink(workspace_root().join("deploy/failrag-alarm"), bin.join("failrag-alarm")).expect("link");
@@ -306,7 +310,9 @@ fn a_panicking_stage_ends_run_non_zero_naming_it() {
 /// script logs at priority crit and runs the operator's command with the failed unit's name and the message.
 #[test]
 fn a_unit_that_fails_for_good_raises_the_alarm() {
-    for unit in ["failrag-agent.service", "failrag-camera-bridge@.service", "failrag-mqtt.service"] {
+    for unit in
+        ["failrag-agent.service", "failrag-camera-bridge@.service", "failrag-mqtt.service", "failrag-opcua.service"]
+    {
         let text = std::fs::read_to_string(workspace_root().join("deploy/systemd").join(unit)).expect("unit");
         assert!(text.lines().any(|l| l.starts_with("OnFailure=failrag-alarm@")), "{unit} raises no alarm");
     }
