@@ -5,7 +5,7 @@ mod commands;
 use clap::{Parser, Subcommand};
 use commands::{
     config::ConfigCommand, dataset::DatasetCommand, eval::EvalArgs, index::IndexCommand, model::ModelCommand,
-    run::RunArgs, serve::ServeArgs, watch::WatchArgs,
+    run::RunArgs, serve::ServeArgs, vlm::VlmCommand, watch::WatchArgs,
 };
 use std::process::ExitCode;
 
@@ -41,6 +41,9 @@ enum Command {
     /// Check a config file, or print a documented example.
     #[command(subcommand)]
     Config(ConfigCommand),
+    /// Check the config's VLM host (Ollama or OpenAI-compatible) as the running agent would talk to it.
+    #[command(subcommand)]
+    Vlm(VlmCommand),
 }
 
 fn main() -> ExitCode {
@@ -55,6 +58,7 @@ fn main() -> ExitCode {
         Command::Serve(args) => commands::serve::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Dataset(cmd) => commands::dataset::run(cmd),
+        Command::Vlm(cmd) => commands::vlm::run(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -263,19 +263,11 @@ fn log_capture(c: &CaptureCounters) {
 /// The VLM host of a config with a `[vlm]` section: the client, its token, and the context budget of the largest
 /// camera's chat.
 fn vlm_shared(cfg: &AgentConfig, index: &Index, plans: &[CameraPlan]) -> Result<Option<pipeline::VlmShared>> {
-    use failrag_vlm::{backend::VlmBackend, budget::ContextBudget, ollama::OllamaBackend, secret::Secret};
-    let (Some(v), Some(timeouts)) = (cfg.vlm.as_ref(), cfg.vlm_timeouts()) else { return Ok(None) };
-    let token = match &v.token_file {
-        Some(path) => Some(Secret::from_file(path)?),
-        None => Secret::from_credentials().transpose()?,
-    };
-    let ca = match &v.ca_file {
-        Some(p) => Some(std::fs::read(p).with_context(|| format!("vlm.ca_file {}", p.display()))?),
-        None => None,
-    };
-    let backend = OllamaBackend::new(&v.url, token.clone(), timeouts, ca.as_deref(), v.keep_alive.clone())
-        .map_err(|e| anyhow::anyhow!("vlm: {e}"))?;
-    if let Some(warning) = failrag_vlm::http::plain_http_token_warning(backend.base_url(), token.is_some()) {
+    use failrag_vlm::budget::ContextBudget;
+    let Some(v) = cfg.vlm.as_ref() else { return Ok(None) };
+    let Some(client) = cfg.vlm_client()? else { return Ok(None) };
+    let backend = client.backend;
+    if let Some(warning) = failrag_vlm::http::plain_http_token_warning(backend.base_url(), client.has_token) {
         tracing::warn!("{warning}");
     }
     let mut budget = ContextBudget::default();
@@ -307,8 +299,8 @@ fn vlm_shared(cfg: &AgentConfig, index: &Index, plans: &[CameraPlan]) -> Result<
         retry_initial: Duration::from_secs_f64(v.retry_initial_s),
         retry_max: Duration::from_secs_f64(v.retry_max_s.max(v.retry_initial_s)),
     };
-    tracing::info!(url = %backend.base_url(), protocol = backend.protocol(), model = %v.model, token = token.is_some(), with_context = v.with_context,
+    tracing::info!(url = %backend.base_url(), protocol = backend.protocol(), model = %v.model, token = client.has_token, with_context = v.with_context,
         deadline_s = v.deadline_s, "VLM stage configured; probing the host");
-    let host = VlmHost::new(Arc::new(backend), v.model.clone(), v.num_ctx, budget, breaker);
+    let host = VlmHost::new(backend, v.model.clone(), v.num_ctx, budget, breaker);
     Ok(Some(pipeline::VlmShared { host: Arc::new(host), config: v.clone() }))
 }

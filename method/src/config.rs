@@ -68,13 +68,39 @@ pub struct MetricsConfig {
     pub listen: std::net::SocketAddr,
 }
 
-/// `[vlm]`: the remote Ollama host and how the agent talks to it.
+/// The protocol a VLM host speaks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VlmApi {
+    /// Ollama's native API (`/api/chat`).
+    #[default]
+    Ollama,
+    /// The OpenAI chat-completions protocol (`/v1/chat/completions`): vLLM, llama.cpp's server, SGLang, LM Studio,
+    /// hosted gateways.
+    Openai,
+}
+
+impl VlmApi {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Ollama => "ollama",
+            Self::Openai => "openai",
+        }
+    }
+}
+
+/// `[vlm]`: the remote VLM host (Ollama, or an OpenAI-compatible server) and how the agent talks to it.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VlmConfig {
-    /// `http(s)://host[:port][/path]`; `host[:port]` means http and port 11434.
+    /// The host's protocol: `ollama` (the default) or `openai`.
+    #[serde(default)]
+    pub api: VlmApi,
+    /// `http(s)://host[:port][/path]`; `host[:port]` means http and port 11434 (Ollama) or 8000 (openai, vLLM's).
+    /// For `openai`, the URL without `/v1`.
     pub url: String,
-    /// A vision model pulled on the host, e.g. `qwen2.5vl:7b`.
+    /// A vision model on the host: pulled on Ollama (`qwen2.5vl:7b`), or as the OpenAI server lists it in
+    /// `/v1/models` (vLLM: `Qwen/Qwen2.5-VL-7B-Instruct`, or its `--served-model-name`).
     pub model: String,
     /// File holding the bearer token for a reverse proxy in front of Ollama. Without it, a systemd credential named
     /// `ollama-token` (`LoadCredential=`) is used if the unit passes one.
@@ -425,6 +451,11 @@ impl AgentConfig {
                 bail!("vlm.model is empty");
             }
             failrag_vlm::http::normalise_url(&v.url).map_err(|e| anyhow::anyhow!("vlm.url: {e}"))?;
+            if v.api == VlmApi::Openai && v.num_ctx > 0 {
+                bail!(
+                    "vlm.num_ctx is Ollama's; an OpenAI-compatible server's context is set when it starts                      (vLLM --max-model-len, llama.cpp -c): remove num_ctx or set api = \"ollama\""
+                );
+            }
             if v.failures_to_open == 0 {
                 bail!("vlm.failures_to_open must be at least 1");
             }
@@ -456,6 +487,32 @@ impl AgentConfig {
         })
     }
 
+    /// The client of the `[vlm]` host as the running agent talks to it: its protocol, token (the file, else the
+    /// systemd credential `ollama-token`), plant CA and timeouts. `None` without a `[vlm]` section. Makes no request.
+    pub fn vlm_client(&self) -> Result<Option<VlmClient>> {
+        use failrag_vlm::{ollama::OllamaBackend, openai::OpenAiBackend, secret::Secret};
+        let (Some(v), Some(timeouts)) = (self.vlm.as_ref(), self.vlm_timeouts()) else { return Ok(None) };
+        let token = match &v.token_file {
+            Some(path) => Some(Secret::from_file(path)?),
+            None => Secret::from_credentials().transpose()?,
+        };
+        let ca = match &v.ca_file {
+            Some(p) => Some(std::fs::read(p).with_context(|| format!("vlm.ca_file {}", p.display()))?),
+            None => None,
+        };
+        let has_token = token.is_some();
+        let backend: std::sync::Arc<dyn failrag_vlm::backend::VlmBackend> = match v.api {
+            VlmApi::Ollama => std::sync::Arc::new(
+                OllamaBackend::new(&v.url, token, timeouts, ca.as_deref(), v.keep_alive.clone())
+                    .map_err(|e| anyhow::anyhow!("vlm: {e}"))?,
+            ),
+            VlmApi::Openai => std::sync::Arc::new(
+                OpenAiBackend::new(&v.url, token, timeouts, ca.as_deref()).map_err(|e| anyhow::anyhow!("vlm: {e}"))?,
+            ),
+        };
+        Ok(Some(VlmClient { backend, has_token }))
+    }
+
     /// The VLM host's timeouts, if a `[vlm]` section is present.
     pub fn vlm_timeouts(&self) -> Option<failrag_vlm::backend::Timeouts> {
         let v = self.vlm.as_ref()?;
@@ -467,6 +524,13 @@ impl AgentConfig {
             metadata: s(v.connect_timeout_s * 2.0 + 5.0),
         })
     }
+}
+
+/// The client of a config's VLM host ([`AgentConfig::vlm_client`]).
+pub struct VlmClient {
+    pub backend: std::sync::Arc<dyn failrag_vlm::backend::VlmBackend>,
+    /// Whether requests carry a bearer token.
+    pub has_token: bool,
 }
 
 /// `[capture]`: where and how much.

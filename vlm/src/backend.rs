@@ -31,9 +31,12 @@ pub enum VlmError {
     /// 4xx: the request (or its token, or its model) is not accepted; retrying the same request will not help.
     #[error("the VLM host refused the request: HTTP {status}: {message}")]
     Refused { status: u16, message: String },
-    /// 5xx, including 503 busy.
+    /// 5xx other than 503.
     #[error("the VLM host failed the request: HTTP {status}: {message}")]
     Server { status: u16, message: String },
+    /// 429 (rate limit) or 503 (busy, overloaded): the host asks to come back, after `retry_after` where it says.
+    #[error("the VLM host is busy: HTTP {status}: {message}{}", retry_after.map(|d| format!(" (retry after {:.0} s)", d.as_secs_f64())).unwrap_or_default())]
+    Busy { status: u16, message: String, retry_after: Option<Duration> },
     /// An error in the stream after a 200, or a stream that ended without its last chunk.
     #[error("the VLM stream failed: {0}")]
     Stream(String),
@@ -49,7 +52,7 @@ impl VlmError {
             Self::Unreachable(_) => S::Unreachable,
             Self::Timeout(_) => S::Timeout,
             Self::Refused { .. } | Self::Unsuitable(_) => S::Refused,
-            Self::Server { .. } | Self::Stream(_) => S::ServerError,
+            Self::Server { .. } | Self::Busy { .. } | Self::Stream(_) => S::ServerError,
         }
     }
 }
@@ -109,7 +112,13 @@ pub enum ChatEvent {
 pub struct ServerInfo {
     /// The server's version as it reports it.
     pub version: String,
+    /// The most tokens the server takes in one request, where it says (vLLM's `max_model_len`).
+    pub context_limit: Option<u32>,
 }
+
+/// A 16 × 16 grey JPEG (220 bytes) for the requests that check a host: a server that takes no images refuses it,
+/// one that does reads it in a few tokens.
+pub const PROBE_IMAGE: &[u8] = include_bytes!("probe.jpg");
 
 /// Largest streamed line; a chat chunk is a few hundred bytes. Enforced while the line is read.
 pub const MAX_LINE_BYTES: usize = 1 << 20;
@@ -120,7 +129,7 @@ pub const MAX_ANSWER_BYTES: usize = 1 << 20;
 /// A VLM server's protocol. Implementations are cheap to share (`Arc`): the host monitor probes through one while
 /// each camera's calls run on threads of their own.
 pub trait VlmBackend: Send + Sync {
-    /// The protocol's name as the config spells it (`ollama`).
+    /// The protocol's name as the config spells it (`ollama`, `openai`).
     fn protocol(&self) -> &'static str;
     /// The server's base URL, for logs.
     fn base_url(&self) -> &str;

@@ -78,6 +78,50 @@ impl HttpClient {
             None => req,
         }
     }
+
+    /// `GET {base}{path}` within the metadata timeout.
+    pub fn get_metadata(&self, path: &str) -> Result<ureq::http::Response<ureq::Body>, VlmError> {
+        let req = self.authorised(self.agent.get(format!("{}{path}", self.base)));
+        req.config().timeout_global(Some(self.timeouts.metadata)).build().call().map_err(transport_error)
+    }
+
+    /// `POST {base}{path}` of a JSON body that is answered whole (a warm-up): the first-byte allowance, then the
+    /// metadata timeout to read it.
+    pub fn post_json(&self, path: &str, body: &[u8]) -> Result<ureq::http::Response<ureq::Body>, VlmError> {
+        let req = self.authorised(self.agent.post(format!("{}{path}", self.base)));
+        req.config()
+            .timeout_recv_response(Some(self.timeouts.first_byte))
+            .timeout_global(Some(self.timeouts.first_byte + self.timeouts.metadata))
+            .build()
+            .content_type("application/json")
+            .send(body)
+            .map_err(transport_error)
+    }
+
+    /// `POST {base}{path}` of a chat that streams its answer (`accept`: its media type), until `deadline`: the
+    /// first-byte allowance bounded by the deadline, the whole exchange by the deadline. The idle limit between
+    /// chunks, which ureq's timeouts cannot express, is the caller's.
+    pub fn post_streamed(
+        &self,
+        path: &str,
+        body: &[u8],
+        accept: &str,
+        deadline: std::time::Instant,
+    ) -> Result<ureq::http::Response<ureq::Body>, VlmError> {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        if left.is_zero() {
+            return Err(VlmError::Timeout("the window's deadline passed before the request".into()));
+        }
+        let req = self.authorised(self.agent.post(format!("{}{path}", self.base)));
+        req.config()
+            .timeout_recv_response(Some(self.timeouts.first_byte.min(left)))
+            .timeout_global(Some(left))
+            .build()
+            .content_type("application/json")
+            .header("Accept", accept)
+            .send(body)
+            .map_err(transport_error)
+    }
 }
 
 /// The warning for a bearer token sent in the clear: over `http://` to a host other than this machine, anyone on the
@@ -201,20 +245,47 @@ pub(crate) fn status_error(status: u16, message: &str) -> VlmError {
     }
 }
 
+/// The error of a response that is not 200: [`status_error`] with the body's message, and for 429 and 503
+/// [`VlmError::Busy`] with the `Retry-After` the server asks for (seconds; an HTTP date is read as unknown).
+pub(crate) fn response_error(resp: ureq::http::Response<ureq::Body>) -> VlmError {
+    let status = resp.status().as_u16();
+    let retry_after = resp
+        .headers()
+        .get("retry-after")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .filter(|s| s.is_finite() && *s >= 0.0)
+        .map(|s| std::time::Duration::from_secs_f64(s.min(3600.0)));
+    let message = error_message(resp);
+    match status {
+        429 | 503 => VlmError::Busy {
+            status,
+            message: if message.is_empty() { "(no message)".into() } else { message },
+            retry_after,
+        },
+        _ => status_error(status, &message),
+    }
+}
+
 /// The `error` of an error body (a string, or an object with a `message`), or the body's text.
 pub(crate) fn error_message(resp: ureq::http::Response<ureq::Body>) -> String {
     let mut body = resp.into_body();
     let text = body.with_config().limit(64 * 1024).read_to_string().unwrap_or_default();
     match serde_json::from_str::<Value>(&text) {
-        Ok(v) => v["error"].as_str().or_else(|| v["error"]["message"].as_str()).map(str::to_string).unwrap_or(text),
+        // Ollama: {"error": "text"}; OpenAI, vLLM, llama.cpp: {"error": {"message"}}; llama-cpp-python: {"detail"}.
+        Ok(v) => v["error"]
+            .as_str()
+            .or_else(|| v["error"]["message"].as_str())
+            .or_else(|| v["detail"].as_str())
+            .map(str::to_string)
+            .unwrap_or(text),
         Err(_) => text.trim().chars().take(300).collect(),
     }
 }
 
 pub(crate) fn read_json(resp: ureq::http::Response<ureq::Body>) -> Result<Value, VlmError> {
-    let status = resp.status().as_u16();
-    if status != 200 {
-        return Err(status_error(status, &error_message(resp)));
+    if resp.status().as_u16() != 200 {
+        return Err(response_error(resp));
     }
     let mut body = resp.into_body();
     let text = body.with_config().limit(MAX_METADATA_BYTES).read_to_string().map_err(transport_error)?;

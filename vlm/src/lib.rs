@@ -5,7 +5,8 @@
 //!   validation of the answer (the one template type of the product);
 //! - [`prompt`]: the messages of one window's chat; [`budget`]: the context size they need;
 //! - [`backend`]: the seam — [`backend::VlmBackend`], one implementation per server protocol, and the types that
-//!   cross it; [`ollama`] is Ollama's native API; [`http`] the HTTP they share (ureq, TLS, token, error mapping);
+//!   cross it; [`ollama`] is Ollama's native API, [`openai`] the OpenAI chat-completions protocol (vLLM, llama.cpp's
+//!   server, SGLang, …); [`http`] the HTTP they share (ureq, TLS, token, error mapping);
 //! - [`host`]: the host's health, probes and circuit breaker, shared by the cameras, over any backend;
 //! - [`secret`]: the bearer token.
 //!
@@ -17,6 +18,7 @@ pub mod budget;
 pub mod host;
 pub mod http;
 pub mod ollama;
+pub mod openai;
 pub mod prompt;
 pub mod secret;
 pub mod template;

@@ -8,7 +8,7 @@ use crate::backend::{
     ChatAnswer, ChatEvent, ChatRequest, ServerInfo, Timeouts, VlmBackend, VlmError, MAX_ANSWER_BYTES, MAX_LINE_BYTES,
 };
 use crate::budget::ContextBudget;
-use crate::http::{error_message, io_error, read_json, read_line_bounded, status_error, transport_error};
+use crate::http::{io_error, read_json, read_line_bounded, response_error, transport_error};
 use crate::http::{HttpClient, SetupError};
 use crate::secret::Secret;
 use base64::Engine;
@@ -77,10 +77,7 @@ impl OllamaBackend {
 
     /// `GET /api/version`.
     fn version(&self) -> Result<String, VlmError> {
-        let req = self.http.authorised(self.http.agent.get(format!("{}/api/version", self.http.base)));
-        let resp =
-            req.config().timeout_global(Some(self.http.timeouts.metadata)).build().call().map_err(transport_error)?;
-        let value = read_json(resp)?;
+        let value = read_json(self.http.get_metadata("/api/version")?)?;
         value["version"]
             .as_str()
             .map(str::to_string)
@@ -133,7 +130,7 @@ impl VlmBackend for OllamaBackend {
             None => tracing::warn!(model, version = %version,
                 "the VLM host does not report model capabilities; cannot check that the model sees images"),
         }
-        Ok(ServerInfo { version })
+        Ok(ServerInfo { version, context_limit: None })
     }
 
     /// `num_ctx` from the budget and the server's version (image tokens grew in Ollama 0.30).
@@ -148,17 +145,7 @@ impl VlmBackend for OllamaBackend {
             "options": {"num_ctx": context_tokens}
         })
         .to_string();
-        let req = self.http.authorised(self.http.agent.post(format!("{}/api/chat", self.http.base)));
-        let timeouts = self.http.timeouts;
-        let resp = req
-            .config()
-            .timeout_recv_response(Some(timeouts.first_byte))
-            .timeout_global(Some(timeouts.first_byte + timeouts.metadata))
-            .build()
-            .content_type("application/json")
-            .send(body.as_bytes())
-            .map_err(transport_error)?;
-        let value = read_json(resp)?;
+        let value = read_json(self.http.post_json("/api/chat", body.as_bytes())?)?;
         let done_reason = value["done_reason"].as_str().unwrap_or("");
         if done_reason != "load" {
             tracing::debug!(done_reason, "warm-up answered without done_reason load");
@@ -207,24 +194,10 @@ impl VlmBackend for OllamaBackend {
         deadline: Instant,
         events: &dyn Fn(ChatEvent),
     ) -> Result<ChatAnswer, VlmError> {
-        let left = deadline.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            return Err(VlmError::Timeout("the window's deadline passed before the request".into()));
-        }
-        let req = self.http.authorised(self.http.agent.post(format!("{}/api/chat", self.http.base)));
-        let resp = req
-            .config()
-            .timeout_recv_response(Some(self.http.timeouts.first_byte.min(left)))
-            .timeout_global(Some(left))
-            .build()
-            .content_type("application/json")
-            .header("Accept", "application/x-ndjson")
-            .send(request_body)
-            .map_err(transport_error)?;
+        let resp = self.http.post_streamed("/api/chat", request_body, "application/x-ndjson", deadline)?;
         events(ChatEvent::FirstByte);
-        let status = resp.status().as_u16();
-        if status != 200 {
-            return Err(status_error(status, &error_message(resp)));
+        if resp.status().as_u16() != 200 {
+            return Err(response_error(resp));
         }
         let mut reader = BufReader::new(resp.into_body().into_reader());
         let mut answer = ChatAnswer::default();

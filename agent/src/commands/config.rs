@@ -47,6 +47,15 @@ fn check(path: &Path) -> Result<()> {
         prepared.index.len(),
         if prepared.vlm.is_some() { ", VLM configured" } else { "" }
     );
+    if let Some(v) = &cfg.vlm {
+        println!(
+            "  VLM host {} ({}), model {}: not contacted here; `failrag-agent vlm check --config {}` probes it",
+            v.url,
+            v.api.name(),
+            v.model,
+            path.display()
+        );
+    }
     for plan in &prepared.plans {
         let c = &plan.camera;
         let open_set = match plan.open_set {

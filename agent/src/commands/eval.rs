@@ -6,9 +6,9 @@ use failrag_index::Metric;
 use failrag_method::embedder::load_encoder;
 use failrag_method::retrieve::{RetrievalMode, VoteWeighting};
 use failrag_tools::dataset::Dataset;
-use failrag_tools::eval::vlm::VlmEval;
+use failrag_tools::eval::vlm::{VlmEval, EVAL_CONTEXT_TOKENS};
 use failrag_tools::eval::{self, EvalOptions};
-use failrag_vlm::backend::Timeouts;
+use failrag_vlm::backend::{Generation, Timeouts};
 use failrag_vlm::ollama::OllamaBackend;
 use failrag_vlm::secret::Secret;
 use std::path::PathBuf;
@@ -83,11 +83,16 @@ pub struct EvalArgs {
     roi: Vec<String>,
     #[arg(long, default_value_t = 2)]
     threads: usize,
-    /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL.
-    #[arg(long, requires = "vlm_model")]
+    /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL (fixed settings:
+    /// temperature 0, 512 answer tokens, num_ctx 8192). For the live settings, give --config instead.
+    #[arg(long, requires = "vlm_model", conflicts_with = "config")]
     vlm: Option<String>,
+    /// Compare plain VLM with VLM-RAG through the `[vlm]` host of an agent config, as the running agent talks to it:
+    /// its api (ollama or openai), model, token, CA, timeouts, num_ctx, temperature and num_predict.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
     /// The vision model on that host (e.g. qwen2.5vl:7b).
-    #[arg(long, requires = "vlm")]
+    #[arg(long, requires = "vlm", conflicts_with = "config")]
     vlm_model: Option<String>,
     /// References sent to VLM-RAG.
     #[arg(long, default_value_t = 3)]
@@ -168,8 +173,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         &serde_json::to_vec_pretty(&manifest)?,
     )
     .with_context(|| format!("writing {}", args.out.join("manifest.json").display()))?;
-    let vlm = match (&args.vlm, &args.vlm_model) {
-        (Some(url), Some(model)) => {
+    let vlm = match (&args.vlm, &args.vlm_model, &args.config) {
+        (_, _, Some(path)) => Some(vlm_from_config(path, args.vlm_k)?),
+        (Some(url), Some(model), None) => {
             let timeout = Duration::try_from_secs_f64(args.vlm_timeout)
                 .ok()
                 .filter(|d| !d.is_zero())
@@ -183,7 +189,19 @@ pub fn run(args: EvalArgs) -> Result<()> {
             let token = Secret::from_credentials().transpose()?;
             let backend = OllamaBackend::new(url, token, timeouts, None, EVAL_KEEP_ALIVE.into())
                 .map_err(|e| anyhow::anyhow!("--vlm: {e}"))?;
-            let v = VlmEval { backend: Box::new(backend), model: model.clone(), k: args.vlm_k.max(1), timeout };
+            Some(VlmEval {
+                backend: std::sync::Arc::new(backend),
+                model: model.clone(),
+                k: args.vlm_k.max(1),
+                timeout,
+                generation: Generation { temperature: 0.0, max_tokens: 512, seed: 0 },
+                context_tokens: EVAL_CONTEXT_TOKENS,
+            })
+        }
+        _ => None,
+    };
+    let vlm = match vlm {
+        Some(v) => {
             let bar = super::progress_bar(0, "asking the VLM");
             let summary = failrag_tools::eval::vlm::compare(&dataset, &result, &v, &args.out, |done, total| {
                 bar.set_length(total as u64);
@@ -268,4 +286,25 @@ pub fn run(args: EvalArgs) -> Result<()> {
         println!("skipped {}/{}/{}hz: {}", s.operation, s.scenario, s.rate_hz, s.reason);
     }
     Ok(())
+}
+
+/// The `[vlm]` host of an agent config, probed and warmed up as the running agent does (so an OpenAI server's
+/// `json_schema` dialect is learned before the first question), with the live settings.
+fn vlm_from_config(path: &std::path::Path, k: usize) -> Result<VlmEval> {
+    let cfg = failrag_method::config::AgentConfig::load(path)?;
+    let v = cfg.vlm.clone().with_context(|| format!("{}: no [vlm] section", path.display()))?;
+    let client = cfg.vlm_client()?.with_context(|| format!("{}: no [vlm] section", path.display()))?;
+    let server = client.backend.probe(&v.model).map_err(|e| anyhow::anyhow!("{}: {e}", client.backend.base_url()))?;
+    let context_tokens = if v.num_ctx > 0 { v.num_ctx } else { EVAL_CONTEXT_TOKENS };
+    client.backend.warm_up(&v.model, context_tokens).map_err(|e| anyhow::anyhow!("warm-up: {e}"))?;
+    tracing::info!(host = %client.backend.base_url(), protocol = client.backend.protocol(), version = %server.version,
+        model = %v.model, "VLM host ready for the evaluation");
+    Ok(VlmEval {
+        backend: client.backend,
+        model: v.model.clone(),
+        k: k.max(1),
+        timeout: Duration::from_secs_f64(v.deadline_s.clamp(0.001, 1e6)),
+        generation: Generation { temperature: v.temperature, max_tokens: v.num_predict, seed: 0 },
+        context_tokens,
+    })
 }

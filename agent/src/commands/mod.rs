@@ -1,5 +1,5 @@
 //! The agent binary's subcommands, one file each: `run`, `index`, `model`, `config`, `eval`, `watch`,
-//! `dataset`, `serve`.
+//! `dataset`, `serve`, `vlm`.
 
 pub mod config;
 pub mod dataset;
@@ -8,6 +8,7 @@ pub mod index;
 pub mod model;
 pub mod run;
 pub mod serve;
+pub mod vlm;
 pub mod watch;
 
 /// A progress bar for long work, labelled `what`, with a message slot and an ETA; hidden when stderr is no terminal.

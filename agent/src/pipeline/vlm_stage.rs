@@ -363,7 +363,7 @@ mod tests {
             Timeouts { connect: s, first_byte: s, between_chunks: s, metadata: s }
         }
         fn probe(&self, _model: &str) -> Result<ServerInfo, VlmError> {
-            Ok(ServerInfo { version: "0.0.0".into() })
+            Ok(ServerInfo { version: "0.0.0".into(), context_limit: None })
         }
         fn context_for(&self, _budget: &ContextBudget, _server: &ServerInfo) -> u32 {
             4096

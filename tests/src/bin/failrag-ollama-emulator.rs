@@ -1,7 +1,12 @@
 //! `failrag-ollama-emulator`: an Ollama host for tests and the demo, speaking Ollama's native API as described in
 //! `../shared/reference/ollama-protocol.md` (checked against Ollama's source): `/`, `/api/version`, `/api/tags`,
 //! `/api/show`, `/api/ps`, `/api/chat` streamed (NDJSON, the default) or not, with Ollama's status codes and error
-//! texts, and faults on demand.
+//! texts, and faults on demand. It also speaks the OpenAI chat-completions protocol, as Ollama itself does
+//! (`GET /v1/models`, `POST /v1/chat/completions` streamed as server-sent events or not; content parts with `data:`
+//! image URLs; `response_format` `json_schema` / `json_object`; `{"error": {…}}` bodies), with the same faults:
+//! so the agent's `openai` backend is tested as its `ollama` one is. Two things there follow the other servers of
+//! `../shared/reference/vlm-servers-and-admin.md`: a model without vision refuses images with 400 (vLLM), and
+//! `--reject-json-schema` answers `json_schema` with 500 and takes `json_object` with a `schema` (llama-cpp-python).
 //!
 //! It has no model. Its answers follow one deterministic rule, so that VLM-RAG can be tested end to end: given a
 //! `format` schema, it answers the ground truth of the reference example whose image is closest, pixel by pixel at
@@ -17,7 +22,8 @@
 //! again), `huge-answer` (valid, with reasons of 40 KB each), `huge-error` (a 500 whose error text is 65 KB, just
 //! under what a client reads of an error body), `endless-line` (a 200 whose first line never ends, 64 KiB every
 //! chunk interval), `endless-stream` (valid lines of 8 KiB, without end and never `done`), `drip` (a 200 whose bytes
-//! come one every 200 ms, without end). `llama3.2:3b` is a model without vision; unknown models get 404; `--require-token` puts a bearer-token
+//! come one every 200 ms, without end), `rate-limit` (429 with `Retry-After: 1`, as a gateway's rate limit),
+//! `retry-after` (503 busy with `Retry-After: 2`). `llama3.2:3b` is a model without vision; unknown models get 404; `--require-token` puts a bearer-token
 //! proxy in front (401), `--host-guard` Ollama's 403 for a foreign Host header. `POST /emulator/fault {"fault": NAME}` changes the fault while it runs, and
 //! `GET /emulator/stats` reports what it was asked.
 
@@ -69,6 +75,20 @@ struct Cli {
     tls_cert: Option<std::path::PathBuf>,
     #[arg(long, requires = "tls_cert")]
     tls_key: Option<std::path::PathBuf>,
+    /// On `/v1/chat/completions`, answer `response_format` `json_schema` with 500 and take `json_object` with a
+    /// `schema`, as llama-cpp-python's server does.
+    #[arg(long)]
+    reject_json_schema: bool,
+    /// The context an OpenAI request may fill (a vLLM host's `--max-model-len`, reported in `/v1/models`).
+    #[arg(long, default_value_t = 32768)]
+    max_model_len: u64,
+}
+
+/// Which protocol a request came in: the answer goes back in the same.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Wire {
+    Ollama,
+    OpenAi,
 }
 
 /// A connection, plain or TLS: what the handlers write to.
@@ -108,7 +128,9 @@ fn tls_config(cert: &std::path::Path, key: &std::path::Path) -> Result<Arc<rustl
 
 const VISION_MODELS: [&str; 2] = ["qwen2.5vl:7b", "qwen2.5vl:3b"];
 const TEXT_MODEL: &str = "llama3.2:3b";
-const FAULTS: [&str; 18] = [
+const FAULTS: [&str; 20] = [
+    "rate-limit",
+    "retry-after",
     "drip",
     "huge-answer",
     "huge-error",
@@ -260,6 +282,16 @@ fn serve_connection<S: Conn>(emu: &Emulator, stream: S) -> std::io::Result<()> {
 }
 
 fn write_response(out: &mut dyn Conn, status: u16, content_type: &str, body: &[u8]) -> std::io::Result<()> {
+    write_response_with(out, status, content_type, &[], body)
+}
+
+fn write_response_with(
+    out: &mut dyn Conn,
+    status: u16,
+    content_type: &str,
+    extra_headers: &[(&str, String)],
+    body: &[u8],
+) -> std::io::Result<()> {
     let reason = match status {
         200 => "OK",
         400 => "Bad Request",
@@ -267,6 +299,7 @@ fn write_response(out: &mut dyn Conn, status: u16, content_type: &str, body: &[u
         403 => "Forbidden",
         404 => "Not Found",
         405 => "Method Not Allowed",
+        429 => "Too Many Requests",
         500 => "Internal Server Error",
         503 => "Service Unavailable",
         _ => "Status",
@@ -274,6 +307,9 @@ fn write_response(out: &mut dyn Conn, status: u16, content_type: &str, body: &[u
     let mut head = format!("HTTP/1.1 {status} {reason}\r\nDate: {}\r\nContent-Length: {}\r\n", http_date(), body.len());
     if !content_type.is_empty() {
         head.push_str(&format!("Content-Type: {content_type}\r\n"));
+    }
+    for (name, value) in extra_headers {
+        head.push_str(&format!("{name}: {value}\r\n"));
     }
     head.push_str("\r\n");
     out.write_all(head.as_bytes())?;
@@ -287,6 +323,31 @@ fn json_response(out: &mut dyn Conn, status: u16, value: &Value) -> std::io::Res
 
 fn error(out: &mut dyn Conn, status: u16, message: &str) -> std::io::Result<()> {
     json_response(out, status, &json!({"error": message}))
+}
+
+/// An error in the protocol of `wire`: Ollama's `{"error": "text"}`, or the OpenAI layer's
+/// `{"error": {"message", "type", "param", "code"}}` (types as Ollama's `middleware/openai.go` names them), with a
+/// `Retry-After` header where given.
+fn wire_error(
+    out: &mut dyn Conn,
+    wire: Wire,
+    status: u16,
+    message: &str,
+    retry_after: Option<u32>,
+) -> std::io::Result<()> {
+    let body = match wire {
+        Wire::Ollama => json!({"error": message}),
+        Wire::OpenAi => {
+            let kind = match status {
+                404 => "not_found_error",
+                400..=499 => "invalid_request_error",
+                _ => "api_error",
+            };
+            json!({"error": {"message": message, "type": kind, "param": null, "code": null}})
+        }
+    };
+    let headers: Vec<(&str, String)> = retry_after.map(|s| ("Retry-After", s.to_string())).into_iter().collect();
+    write_response_with(out, status, "application/json; charset=utf-8", &headers, body.to_string().as_bytes())
 }
 
 /// Handles one request; returns whether the connection stays usable.
@@ -326,7 +387,19 @@ fn handle(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<
             json_response(out, 200, &json!({"models": models}))?
         }
         ("POST", "/api/show") => show(req, out)?,
-        ("POST", "/api/chat") => return chat(emu, req, out),
+        ("POST", "/api/chat") => return chat(emu, req, out, Wire::Ollama),
+        ("POST", "/v1/chat/completions") => return chat(emu, req, out, Wire::OpenAi),
+        ("GET", "/v1/models") => {
+            let data: Vec<Value> = VISION_MODELS
+                .iter()
+                .chain([TEXT_MODEL].iter())
+                .map(|m| {
+                    json!({"id": m, "object": "model", "created": 1_767_348_000u64, "owned_by": "library",
+                    "max_model_len": emu.cli.max_model_len})
+                })
+                .collect();
+            json_response(out, 200, &json!({"object": "list", "data": data}))?
+        }
         ("POST", "/emulator/fault") => {
             let v: Value = serde_json::from_slice(&req.body).unwrap_or_default();
             let f = v["fault"].as_str().unwrap_or("");
@@ -352,9 +425,17 @@ fn handle(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<
             drop(s);
             json_response(out, 200, &v)?
         }
-        (_, "/" | "/api/version" | "/api/tags" | "/api/ps" | "/api/show" | "/api/chat") => {
-            write_response(out, 405, "text/plain", b"405 method not allowed")?
-        }
+        (
+            _,
+            "/"
+            | "/api/version"
+            | "/api/tags"
+            | "/api/ps"
+            | "/api/show"
+            | "/api/chat"
+            | "/v1/models"
+            | "/v1/chat/completions",
+        ) => write_response(out, 405, "text/plain", b"405 method not allowed")?,
         _ => write_response(out, 404, "text/plain", b"404 page not found")?,
     }
     Ok(true)
@@ -482,6 +563,8 @@ struct ChatInput {
     num_ctx: u64,
     num_predict: Option<i64>,
     keep_alive: f64,
+    /// OpenAI `stream_options.include_usage`: a last chunk with the usage before `[DONE]`.
+    include_usage: bool,
 }
 
 fn parse_chat(emu: &Emulator, body: &[u8]) -> Result<ChatInput, (u16, String)> {
@@ -554,6 +637,109 @@ fn parse_chat(emu: &Emulator, body: &[u8]) -> Result<ChatInput, (u16, String)> {
         num_ctx: num_ctx_opt.unwrap_or(default_ctx),
         num_predict: v["options"]["num_predict"].as_i64(),
         keep_alive,
+        include_usage: false,
+    })
+}
+
+/// A `/v1/chat/completions` body under the rules of Ollama's OpenAI layer (`middleware/openai.go`): content as a
+/// string or parts, images only as `data:` URLs, `response_format` mapped to `format`, `max_tokens` to
+/// `num_predict`, `stream` false by default.
+fn parse_openai_chat(emu: &Emulator, body: &[u8]) -> Result<ChatInput, (u16, String)> {
+    let v: Value = serde_json::from_slice(body).map_err(|e| (400, e.to_string()))?;
+    let model = v["model"].as_str().unwrap_or("").to_string();
+    let current = emu.fault.lock().map(|f| f.clone()).unwrap_or_default();
+    let (base, fault) = resolve_model(&model, &current)
+        .ok_or_else(|| (404, format!("model \"{model}\" not found, try pulling it first")))?;
+    let (base, fault) = (base.to_string(), fault.to_string());
+    let msgs = v["messages"].as_array().map(Vec::as_slice).unwrap_or(&[]);
+    if msgs.is_empty() {
+        return Err((400, "[] is too short - 'messages'".into()));
+    }
+    let b64 = base64::engine::general_purpose::STANDARD;
+    let mut messages = Vec::new();
+    for m in msgs {
+        let role = m["role"].as_str().unwrap_or("").to_string();
+        if !["system", "user", "assistant", "tool", "developer"].contains(&role.as_str()) {
+            return Err((400, format!("invalid role: {role:?}")));
+        }
+        let (mut text, mut images) = (String::new(), Vec::new());
+        match &m["content"] {
+            Value::String(t) => text.push_str(t),
+            Value::Array(parts) => {
+                for part in parts {
+                    match part["type"].as_str() {
+                        Some("text") => text.push_str(part["text"].as_str().unwrap_or("")),
+                        Some("image_url") => {
+                            let url = part["image_url"].as_str().or(part["image_url"]["url"].as_str()).unwrap_or("");
+                            if url.starts_with("http://") || url.starts_with("https://") {
+                                return Err((
+                                    400,
+                                    "image URLs are not currently supported, please use base64 encoded data instead"
+                                        .into(),
+                                ));
+                            }
+                            let data = [
+                                "data:image/jpeg;base64,",
+                                "data:image/jpg;base64,",
+                                "data:image/png;base64,",
+                                "data:image/webp;base64,",
+                                "data:;base64,",
+                            ]
+                            .iter()
+                            .find_map(|p| url.strip_prefix(p))
+                            .ok_or((400, "invalid image input".to_string()))?;
+                            images.push(b64.decode(data).map_err(|_| (400, "invalid image input".to_string()))?);
+                        }
+                        other => return Err((400, format!("invalid message content type: {other:?}"))),
+                    }
+                }
+            }
+            Value::Null => {}
+            _ => return Err((400, "invalid message content".into())),
+        }
+        messages.push((role, text, images));
+    }
+    if base == TEXT_MODEL && messages.iter().any(|m| !m.2.is_empty()) {
+        // What vLLM says of images sent to a text-only model (Ollama's own layer would drop them).
+        return Err((400, format!("{model} is not a multimodal model")));
+    }
+    let format = match v["response_format"]["type"].as_str() {
+        None | Some("text") => Value::Null,
+        Some("json_object") => match &v["response_format"]["schema"] {
+            Value::Object(o) => Value::Object(o.clone()),
+            _ => json!("json"),
+        },
+        Some("json_schema") if emu.cli.reject_json_schema => {
+            // llama-cpp-python's server: its types know only json_object.
+            return Err((
+                500,
+                "1 validation error for response_format: type 'json_schema' is not one of ['text', 'json_object']"
+                    .into(),
+            ));
+        }
+        Some("json_schema") => match &v["response_format"]["json_schema"]["schema"] {
+            Value::Object(o) => Value::Object(o.clone()),
+            _ => return Err((400, "response_format json_schema has no schema".into())),
+        },
+        Some(other) => return Err((400, format!("invalid response_format type: {other:?}"))),
+    };
+    for key in ["temperature", "top_p", "max_tokens", "max_completion_tokens", "seed"] {
+        if !v[key].is_null() && !v[key].is_number() {
+            return Err((400, format!("invalid {key}: must be a number")));
+        }
+    }
+    let num_predict = v["max_completion_tokens"].as_i64().or(v["max_tokens"].as_i64());
+    Ok(ChatInput {
+        model,
+        base,
+        fault,
+        stream: v["stream"].as_bool().unwrap_or(false),
+        messages,
+        format,
+        num_ctx: emu.cli.max_model_len,
+        num_predict,
+        keep_alive: 300.0,
+        include_usage: v["stream_options"]["include_usage"].as_bool().unwrap_or(false),
     })
 }
 
@@ -565,12 +751,16 @@ fn image_tokens(bytes: &[u8], floor: u64) -> u64 {
     t.max(floor) + 8
 }
 
-fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bool> {
+fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn, wire: Wire) -> std::io::Result<bool> {
     let started = Instant::now();
-    let mut input = match parse_chat(emu, &req.body) {
+    let parsed = match wire {
+        Wire::Ollama => parse_chat(emu, &req.body),
+        Wire::OpenAi => parse_openai_chat(emu, &req.body),
+    };
+    let mut input = match parsed {
         Ok(i) => i,
         Err((status, message)) => {
-            error(out, status, &message)?;
+            wire_error(out, wire, status, &message, None)?;
             return Ok(true);
         }
     };
@@ -602,7 +792,7 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
             .sum()
     };
     let mut truncated = false;
-    if !version_head {
+    if !version_head && wire == Wire::Ollama {
         while count(&input.messages, Some(768)) > input.num_ctx {
             let Some(pos) = input.messages.iter().position(|m| m.0 != "system") else { break };
             if pos + 1 == input.messages.len() {
@@ -613,6 +803,15 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
         }
     }
     let prompt_eval_count = count(&input.messages, None);
+    if wire == Wire::OpenAi && prompt_eval_count > input.num_ctx {
+        let message = format!(
+            "This model's maximum context length is {} tokens. However, you requested {prompt_eval_count} tokens in \
+             the messages. Please reduce the length of the messages.",
+            input.num_ctx
+        );
+        wire_error(out, wire, 400, &message, None)?;
+        return Ok(true);
+    }
     if let Ok(mut s) = emu.stats.lock() {
         s.chat_requests += 1;
         s.truncated += u64::from(truncated);
@@ -631,18 +830,26 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
     let fault = input.fault.as_str();
     match fault {
         "busy" => {
-            error(out, 503, "server busy, please try again.  maximum pending requests exceeded")?;
+            wire_error(out, wire, 503, "server busy, please try again.  maximum pending requests exceeded", None)?;
+            return Ok(true);
+        }
+        "retry-after" => {
+            wire_error(out, wire, 503, "server busy, please try again.  maximum pending requests exceeded", Some(2))?;
+            return Ok(true);
+        }
+        "rate-limit" => {
+            wire_error(out, wire, 429, "rate limit reached for requests; please retry after 1 s", Some(1))?;
             return Ok(true);
         }
         "crash" => {
-            error(out, 500, "model runner has unexpectedly stopped, this may be due to resource limitations or an internal error, check ollama server logs for details")?;
+            wire_error(out, wire, 500, "model runner has unexpectedly stopped, this may be due to resource limitations or an internal error, check ollama server logs for details", None)?;
             return Ok(true);
         }
         "huge-error" => {
-            error(out, 500, &format!("model runner failed: {}", "ø".repeat(32_500)))?;
+            wire_error(out, wire, 500, &format!("model runner failed: {}", "ø".repeat(32_500)), None)?;
             return Ok(true);
         }
-        "endless-line" | "endless-stream" | "drip" => return endless(emu, out, &input, fault),
+        "endless-line" | "endless-stream" | "drip" => return endless(emu, out, &input, fault, wire),
         "hang" => loop {
             std::thread::sleep(Duration::from_secs(3600));
         },
@@ -667,17 +874,20 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
     // Ollama streams a token or two per line; the huge answer comes in bigger pieces so that it takes no longer.
     let piece = if fault == "huge-answer" { 4096 } else { 12 };
     let chunks: Vec<String> = content.chars().collect::<Vec<_>>().chunks(piece).map(|c| c.iter().collect()).collect();
+    emu.stats.lock().map(|mut s| s.answered += 1).ok();
+    if wire == Wire::OpenAi {
+        return openai_answer(emu, out, &input, fault, &chunks, &content, done_reason, (prompt_eval_count, eval_count));
+    }
     let mut done = json!({"model": input.model, "created_at": rfc3339(SystemTime::now()),
         "message": {"role": "assistant", "content": ""}, "done": true, "done_reason": done_reason});
     add_metrics(&mut done, started, load_ns, prompt_eval_count, 2_900_000, eval_count, 1_100_000);
-    emu.stats.lock().map(|mut s| s.answered += 1).ok();
     if !input.stream {
         done["message"]["content"] = json!(content);
         json_response(out, 200, &done)?;
         return Ok(true);
     }
     // Streaming: headers go out with the first chunk; chunked transfer encoding, one JSON object per line.
-    write_stream_head(out)?;
+    write_stream_head(out, Wire::Ollama)?;
     let interval = Duration::from_secs_f64(if fault == "stall" { emu.cli.stall } else { emu.cli.chunk_interval });
     for (i, piece) in chunks.iter().enumerate() {
         if i > 0 {
@@ -707,13 +917,87 @@ fn chat(emu: &Emulator, req: &Request, out: &mut dyn Conn) -> std::io::Result<bo
     Ok(true)
 }
 
+/// The answer on `/v1/chat/completions`: one `chat.completion` object, or server-sent events of
+/// `chat.completion.chunk` (the role first, a piece of the content each, the finish reason, the usage when asked
+/// for) and `data: [DONE]`, with the faults of the stream in the same places as on the native API.
+#[allow(clippy::too_many_arguments)]
+fn openai_answer(
+    emu: &Emulator,
+    out: &mut dyn Conn,
+    input: &ChatInput,
+    fault: &str,
+    chunks: &[String],
+    content: &str,
+    finish_reason: &str,
+    (prompt_tokens, completion_tokens): (u64, u64),
+) -> std::io::Result<bool> {
+    let created = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().as_secs();
+    let id = format!("chatcmpl-{}", created % 1000 + prompt_tokens);
+    let usage = json!({"prompt_tokens": prompt_tokens, "completion_tokens": completion_tokens,
+        "total_tokens": prompt_tokens + completion_tokens});
+    if !input.stream {
+        let v = json!({"id": id, "object": "chat.completion", "created": created, "model": input.model,
+            "system_fingerprint": "fp_ollama", "choices": [{"index": 0, "message": {"role": "assistant",
+            "content": content}, "finish_reason": finish_reason}], "usage": usage});
+        json_response(out, 200, &v)?;
+        return Ok(true);
+    }
+    let chunk = |delta: Value, finish: Value| {
+        let v = json!({"id": id, "object": "chat.completion.chunk", "created": created, "model": input.model,
+            "system_fingerprint": "fp_ollama", "choices": [{"index": 0, "delta": delta, "finish_reason": finish}]});
+        format!("data: {v}\n\n")
+    };
+    write_stream_head(out, Wire::OpenAi)?;
+    let interval = Duration::from_secs_f64(if fault == "stall" { emu.cli.stall } else { emu.cli.chunk_interval });
+    for (i, piece) in chunks.iter().enumerate() {
+        if i > 0 {
+            std::thread::sleep(interval);
+        }
+        let delta = if i == 0 { json!({"role": "assistant", "content": piece}) } else { json!({"content": piece}) };
+        write_chunk(out, chunk(delta, Value::Null).as_bytes())?;
+        if i == 0 {
+            match fault {
+                "error-after-200" => {
+                    write_chunk(out, b"data: {\"error\":{\"message\":\"model runner has unexpectedly stopped, this may be due to resource limitations or an internal error, check ollama server logs for details\",\"type\":\"api_error\",\"param\":null,\"code\":null}}\n\n")?;
+                    write_chunk(out, b"")?;
+                    return Ok(true);
+                }
+                "drop-mid-stream" => {
+                    out.drop_now();
+                    return Ok(false);
+                }
+                "malformed-stream" => write_chunk(out, b"data: {\"id\": \"chatcmpl-1\", \"choices\": [\n\n")?,
+                _ => {}
+            }
+        }
+    }
+    write_chunk(out, chunk(json!({}), json!(finish_reason)).as_bytes())?;
+    if input.include_usage {
+        let v = json!({"id": id, "object": "chat.completion.chunk", "created": created, "model": input.model,
+            "system_fingerprint": "fp_ollama", "choices": [], "usage": usage});
+        write_chunk(out, format!("data: {v}\n\n").as_bytes())?;
+    }
+    write_chunk(out, b"data: [DONE]\n\n")?;
+    write_chunk(out, b"")?;
+    Ok(true)
+}
+
 /// A 200 stream that never ends, until the client goes away: one line that never ends, or valid lines that never
 /// say `done`.
-fn endless(emu: &Emulator, out: &mut dyn Conn, input: &ChatInput, fault: &str) -> std::io::Result<bool> {
-    write_stream_head(out)?;
+fn endless(emu: &Emulator, out: &mut dyn Conn, input: &ChatInput, fault: &str, wire: Wire) -> std::io::Result<bool> {
+    write_stream_head(out, wire)?;
+    let as_wire = |line: Value| match wire {
+        Wire::Ollama => format!("{line}\n"),
+        Wire::OpenAi => {
+            let content = line["message"]["content"].clone();
+            let chunk = json!({"id": "chatcmpl-0", "object": "chat.completion.chunk", "model": input.model,
+                "choices": [{"index": 0, "delta": {"content": content}, "finish_reason": null}]});
+            format!("data: {chunk}\n\n")
+        }
+    };
     if fault == "drip" {
         let line = json!({"model": input.model, "message": {"role": "assistant", "content": "x"}, "done": false});
-        for byte in format!("{line}\n").bytes().cycle() {
+        for byte in as_wire(line).bytes().cycle() {
             if write_chunk(out, &[byte]).is_err() {
                 return Ok(false);
             }
@@ -725,7 +1009,7 @@ fn endless(emu: &Emulator, out: &mut dyn Conn, input: &ChatInput, fault: &str) -
     } else {
         let line = json!({"model": input.model, "created_at": rfc3339(SystemTime::now()),
             "message": {"role": "assistant", "content": "z".repeat(8 * 1024)}, "done": false});
-        format!("{line}\n").into_bytes()
+        as_wire(line).into_bytes()
     };
     let interval = Duration::from_secs_f64(emu.cli.chunk_interval);
     loop {
@@ -736,11 +1020,16 @@ fn endless(emu: &Emulator, out: &mut dyn Conn, input: &ChatInput, fault: &str) -
     }
 }
 
-/// The headers of a streamed 200: NDJSON in chunked transfer encoding, as Ollama sends them.
-fn write_stream_head(out: &mut dyn Conn) -> std::io::Result<()> {
+/// The headers of a streamed 200 in chunked transfer encoding: NDJSON on the native API, server-sent events on the
+/// OpenAI one, as Ollama sends them.
+fn write_stream_head(out: &mut dyn Conn, wire: Wire) -> std::io::Result<()> {
+    let content_type = match wire {
+        Wire::Ollama => "application/x-ndjson",
+        Wire::OpenAi => "text/event-stream",
+    };
     out.write_all(
         format!(
-            "HTTP/1.1 200 OK\r\nContent-Type: application/x-ndjson\r\nDate: {}\r\nTransfer-Encoding: chunked\r\n\r\n",
+            "HTTP/1.1 200 OK\r\nContent-Type: {content_type}\r\nDate: {}\r\nTransfer-Encoding: chunked\r\n\r\n",
             http_date()
         )
         .as_bytes(),
@@ -757,7 +1046,7 @@ fn write_chunk(out: &mut dyn Conn, data: &[u8]) -> std::io::Result<()> {
 fn send_single_or_stream(out: &mut dyn Conn, stream: bool, _chunks: &[String], done: Value) -> std::io::Result<bool> {
     if stream {
         let line = format!("{done}\n");
-        write_stream_head(out)?;
+        write_stream_head(out, Wire::Ollama)?;
         write_chunk(out, line.as_bytes())?;
         write_chunk(out, b"")?;
     } else {
@@ -826,6 +1115,17 @@ fn valid_answer(input: &ChatInput, fault: &str, repair: bool) -> String {
         .unwrap_or_default();
     let mut out = Map::new();
     for name in &required {
+        // A property that is not a failure object (a check's `{"ok": boolean}`): the type's plain value.
+        let plain = match schema["properties"][name.as_str()]["type"].as_str() {
+            Some("boolean") => Some(json!(vision)),
+            Some("string") => Some(json!("")),
+            Some("integer" | "number") => Some(json!(0)),
+            _ => None,
+        };
+        if let Some(value) = plain {
+            out.insert(name.clone(), value);
+            continue;
+        }
         let filled = chosen.as_ref().and_then(|gt| gt.get(name)).cloned();
         let value = filled.unwrap_or_else(|| {
             let sub_enum = &schema["properties"][name.as_str()]["properties"]["sub_failure"]["enum"];

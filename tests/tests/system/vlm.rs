@@ -1,6 +1,7 @@
 //! The VLM stage through the real processes: the bridge replays labelled windows, the agent publishes a
-//! retrieval-only revision 1 and a final revision 2 per window, and `failrag-ollama-emulator` plays the Ollama host
-//! — healthy, faulty, refusing, down and back.
+//! retrieval-only revision 1 and a final revision 2 per window, and `failrag-ollama-emulator` plays the VLM host
+//! — healthy, faulty, refusing, down and back — in both protocols the agent speaks (`api = "ollama"`, Ollama's
+//! native API, and `api = "openai"`, the OpenAI chat-completions protocol), with the same faults.
 
 use failrag_process::log_events;
 use failrag_tests::*;
@@ -28,7 +29,11 @@ fn peak_rss_kb(pid: u32) -> u64 {
 }
 
 fn vlm_section(url: &str, extra: &str) -> String {
-    format!("[vlm]\nurl = {url:?}\nmodel = \"qwen2.5vl:7b\"\n{extra}")
+    vlm_section_api("ollama", url, extra)
+}
+
+fn vlm_section_api(api: &str, url: &str, extra: &str) -> String {
+    format!("[vlm]\napi = {api:?}\nurl = {url:?}\nmodel = \"qwen2.5vl:7b\"\n{extra}")
 }
 
 /// Fields drop in this order: the processes stop (SIGTERM) before the deployment removes what is left of its prefix.
@@ -52,8 +57,25 @@ fn cell(tag: &str, vlm: &str) -> Cell {
 
 #[test]
 fn vlm_rag_refines_every_window_with_the_retrieved_context() {
-    let emu = OllamaEmulator::start(0, &[]).expect("emulator");
-    let mut c = cell("vrag", &vlm_section(&emu.url(), "deadline_s = 10\n"));
+    vlm_rag_refines_every_window("vrag", "ollama", &[]);
+}
+
+#[test]
+fn vlm_rag_refines_every_window_over_the_openai_protocol() {
+    vlm_rag_refines_every_window("vragoa", "openai", &[]);
+}
+
+/// A server that refuses `response_format: json_schema` (llama-cpp-python's): the warm-up finds out once, logs it,
+/// and the windows are asked with `json_object` and the schema.
+#[test]
+fn an_openai_server_without_json_schema_gets_json_object_and_the_schema() {
+    let c = vlm_rag_refines_every_window("vragjo", "openai", &["--reject-json-schema"]);
+    assert_eq!(c.agent.count_logged("refused response_format json_schema"), 1, "detected once and logged");
+}
+
+fn vlm_rag_refines_every_window(tag: &str, api: &str, emulator_args: &[&str]) -> Cell {
+    let emu = OllamaEmulator::start(0, emulator_args).expect("emulator");
+    let mut c = cell(tag, &vlm_section_api(api, &emu.url(), "deadline_s = 10\n"));
     c.agent.wait_for_log(log_events::VLM_HOST_READY, Duration::from_secs(20)).expect("probe and warm-up");
     for _ in 0..3 {
         let (first, last, between) = c.tail.next_window(Duration::from_secs(40)).expect("a window");
@@ -87,13 +109,21 @@ fn vlm_rag_refines_every_window_with_the_retrieved_context() {
     let stats = emu.stats().expect("stats");
     assert_eq!(stats["last_images"], 4, "top-3 thumbnails and the window: {stats}");
     assert_eq!(stats["truncated"], 0, "num_ctx fits the whole chat: {stats}");
-    assert!(stats["load_requests"].as_u64() >= Some(1), "warm-up load: {stats}");
-    let ready = c.agent.seen.iter().find(|l| l.contains("VLM host ready")).cloned().expect("ready line");
-    let logged_ctx = ready.split("num_ctx=").nth(1).and_then(|s| s.split_whitespace().next()).expect("num_ctx field");
-    assert_eq!(stats["last_num_ctx"].to_string(), logged_ctx, "the sized num_ctx is what is sent");
+    if api == "ollama" {
+        assert!(stats["load_requests"].as_u64() >= Some(1), "warm-up load: {stats}");
+        let ready = c.agent.seen.iter().find(|l| l.contains("VLM host ready")).cloned().expect("ready line");
+        let logged_ctx =
+            ready.split("num_ctx=").nth(1).and_then(|s| s.split_whitespace().next()).expect("num_ctx field");
+        assert_eq!(stats["last_num_ctx"].to_string(), logged_ctx, "the sized num_ctx is what is sent");
+    } else {
+        // No load request on this protocol: the warm-up is one small constrained chat with an image.
+        assert_eq!(stats["load_requests"], 0, "{stats}");
+        assert!(stats["chat_requests"].as_u64() >= Some(4), "the warm-up and three windows: {stats}");
+    }
     assert!(stats["last_prompt_eval_count"].as_u64().expect("count") <= stats["last_num_ctx"].as_u64().expect("ctx"));
     c.agent.terminate().expect("SIGTERM");
     assert!(c.agent.wait(Duration::from_secs(20)).expect("exits").success());
+    c
 }
 
 #[test]
@@ -113,24 +143,39 @@ fn plain_vlm_mode_sends_only_the_window() {
 /// call; each window still gets its final revision by its deadline.
 #[test]
 fn every_fault_gets_a_final_verdict_with_its_reason_by_the_deadline() {
+    fault_suite("vfault", "ollama");
+}
+
+/// The same faults over the OpenAI protocol: server-sent events, `{"error": {…}}` objects, `[DONE]`.
+#[test]
+fn every_fault_over_the_openai_protocol_gets_a_final_verdict_by_the_deadline() {
+    fault_suite("vfaultoa", "openai");
+}
+
+fn fault_suite(tag: &str, api: &str) {
     let emu = OllamaEmulator::start(0, &["--delay-first-byte", "4", "--stall", "3"]).expect("emulator");
-    let vlm = vlm_section(
+    let vlm = vlm_section_api(
+        api,
         &emu.url(),
         "deadline_s = 3.5\nfirst_byte_timeout_s = 1.5\nchunk_timeout_s = 1\nfailures_to_open = 1000\nnum_predict = 60000\n",
     );
-    let mut c = cell("vfault", &vlm);
+    let mut c = cell(tag, &vlm);
     c.agent.wait_for_log(log_events::VLM_HOST_READY, Duration::from_secs(20)).expect("ready");
     let peak_before = peak_rss_kb(c.agent.child.id());
-    let cases: [(&str, &str, &str, u64); 18] = [
+    let cases: [(&str, &str, &str, u64); 20] = [
         // Answers and error texts too long for a verdict body: cut to fit, revision 2 still published.
         ("huge-answer", "answered", "", 1),
         ("huge-error", "server_error", "model runner failed: øø", 1),
         // Streams without end: bounded while read, ended long before the deadline.
         ("endless-line", "server_error", "a streamed line longer than 1048576 bytes", 1),
-        ("endless-stream", "server_error", "without done", 1),
+        ("endless-stream", "server_error", "the answer grew past 1048576 bytes", 1),
         // A byte every 200 ms: no line is ever complete, so the idle limit between chunks ends it.
         ("drip", "timeout", "between two chunks", 1),
         ("busy", "server_error", "server busy, please try again.  maximum pending requests exceeded", 1),
+        // A gateway's rate limit and a busy host that says when to come back: the wait is honoured (the suite waits
+        // it out before the next case).
+        ("rate-limit", "server_error", "HTTP 429: rate limit reached", 1),
+        ("retry-after", "server_error", "(retry after 2 s)", 1),
         ("crash", "server_error", "HTTP 500", 1),
         ("error-after-200", "server_error", "model runner has unexpectedly stopped", 1),
         ("drop-before-response", "server_error", "", 1),
@@ -167,6 +212,9 @@ fn every_fault_gets_a_final_verdict_with_its_reason_by_the_deadline() {
         }
         if fault == "huge-error" {
             assert!(last["vlm"]["detail"].as_str().expect("detail").ends_with('…'), "cut to fit");
+        }
+        if fault == "rate-limit" || fault == "retry-after" {
+            std::thread::sleep(Duration::from_secs(2));
         }
     }
     // The endless streams were read in bounded buffers: 12 MB/s for seconds did not reach the agent's memory.
@@ -268,6 +316,112 @@ fn a_proxy_that_wants_a_token_is_refused_without_one_and_served_with_it() {
     assert!(!lines.iter().any(|l| l.contains("s3cret")), "the token is never logged");
 }
 
+/// Over the OpenAI protocol: a model the server does not list, a text-only model (which `/v1/models` does not tell
+/// apart: the warm-up's image is refused), and a token the server wants.
+#[test]
+fn openai_hosts_that_will_not_serve_say_why() {
+    let emu = OllamaEmulator::start(0, &[]).expect("emulator");
+    let section = |model: &str| format!("[vlm]\napi = \"openai\"\nurl = {:?}\nmodel = {model:?}\n", emu.url());
+    drop(refused_with("voamiss", &section("qwen2.5vl:72b"), "is not served by"));
+    let text = refused_with("voatext", &section("llama3.2:3b"), "cannot take images");
+    assert!(text.agent.count_logged("is not a multimodal model") > 0, "the server's own words are kept");
+    drop(text);
+    let guarded = OllamaEmulator::start(0, &["--require-token", "s3cret-token"]).expect("emulator");
+    let section = format!("[vlm]\napi = \"openai\"\nurl = {:?}\nmodel = \"qwen2.5vl:7b\"\n", guarded.url());
+    drop(refused_with("voanotok", &section, "HTTP 401"));
+}
+
+/// `failrag-agent vlm check` against the emulator in both protocols: a healthy host passes with its latency; each
+/// problem is one line and a non-zero exit.
+#[test]
+fn vlm_check_names_each_problem_in_one_line() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("fixture index");
+    let healthy = OllamaEmulator::start(0, &[]).expect("emulator");
+    let guarded = OllamaEmulator::start(0, &["--require-token", "s3cret-token"]).expect("emulator");
+    let broken = OllamaEmulator::start(0, &["--fault", "schema-violation"]).expect("emulator");
+    let busy = OllamaEmulator::start(0, &["--fault", "rate-limit"]).expect("emulator");
+    let closed = format!("http://127.0.0.1:{}", free_port().expect("port"));
+    let check = |name: &str, section: &str| {
+        let d = Deployment::new(dir.path(), name, &index, section).expect("deployment");
+        let out = Command::new(binary("failrag-agent").expect("agent"))
+            .args(["vlm", "check", "--config"])
+            .arg(&d.config)
+            .output()
+            .expect("runs");
+        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        (out.status.success(), text)
+    };
+    // `config check` calls no host, and says which command does.
+    let d = Deployment::new(dir.path(), "vckcfg", &index, &vlm_section_api("openai", &closed, "")).expect("deployment");
+    let out = Command::new(binary("failrag-agent").expect("agent"))
+        .args(["config", "check"])
+        .arg(&d.config)
+        .output()
+        .expect("runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("(openai)") && text.contains("failrag-agent vlm check --config"), "{text}");
+    drop(d);
+    for api in ["ollama", "openai"] {
+        let (ok, text) = check(&format!("vck{api}"), &vlm_section_api(api, &healthy.url(), ""));
+        assert!(ok, "{api}: {text}");
+        assert!(text.contains("ok: reachable") && text.contains("answered valid JSON in"), "{api}: {text}");
+        assert!(!text.contains("problem:"), "{api}: {text}");
+        let cases = [
+            ("tok", guarded.url(), "qwen2.5vl:7b", "HTTP 401"),
+            ("text", healthy.url(), "llama3.2:3b", "cannot"),
+            ("miss", healthy.url(), "qwen2.5vl:72b", "not"),
+            ("down", closed.clone(), "qwen2.5vl:7b", "cannot reach the VLM host"),
+            ("schema", broken.url(), "qwen2.5vl:7b", "does not follow its schema"),
+            ("busy", busy.url(), "qwen2.5vl:7b", "HTTP 429"),
+        ];
+        for (tag, url, model, expected) in cases {
+            let section = format!("[vlm]\napi = {api:?}\nurl = {url:?}\nmodel = {model:?}\n");
+            let (ok, text) = check(&format!("vck{tag}{api}"), &section);
+            assert!(!ok, "{api} {tag}: a problem exits non-zero: {text}");
+            let problems: Vec<&str> = text.lines().filter(|l| l.starts_with("problem:")).collect();
+            assert!(!problems.is_empty() && problems.iter().any(|l| l.contains(expected)), "{api} {tag}: {text}");
+        }
+    }
+}
+
+/// The official `openai` Python client (`pip install openai`) against the emulator's OpenAI protocol: a streamed
+/// and a non-streamed chat with an image and a `json_schema` response format, and a busy host's 503.
+#[test]
+fn the_official_openai_client_gets_schema_valid_answers() {
+    let emu = OllamaEmulator::start(0, &[]).expect("emulator");
+    let image = workspace_root().join("tests/fixtures/dataset/pick_place/normal/2.5hz/i0/frame-00.png");
+    let script = r#"
+import base64, json, sys, openai
+client = openai.OpenAI(base_url=sys.argv[1] + "/v1", api_key="unused", max_retries=0)
+assert "qwen2.5vl:7b" in [m.id for m in client.models.list()]
+schema = {"type": "object", "required": ["payload"], "properties": {"payload": {"type": "object",
+    "required": ["status", "sub_failure", "reason"], "properties": {"status": {"type": "string",
+    "enum": ["normal", "anomalous", "unknown"]}, "sub_failure": {"type": "string"}, "reason": {"type": "string"}}}}}
+url = "data:image/png;base64," + base64.b64encode(open(sys.argv[2], "rb").read()).decode()
+msgs = [{"role": "user", "content": [{"type": "text", "text": "Fill the template."},
+    {"type": "image_url", "image_url": {"url": url}}]}]
+fmt = {"type": "json_schema", "json_schema": {"name": "answer_template", "schema": schema, "strict": True}}
+r = client.chat.completions.create(model="qwen2.5vl:7b", messages=msgs, response_format=fmt, temperature=0)
+answer = json.loads(r.choices[0].message.content)
+assert answer["payload"]["status"] in ("normal", "anomalous", "unknown"), answer
+assert r.choices[0].finish_reason == "stop" and r.usage.prompt_tokens > 0, r
+parts = list(client.chat.completions.create(model="qwen2.5vl:7b", messages=msgs, response_format=fmt,
+    temperature=0, stream=True, stream_options={"include_usage": True}))
+text = "".join(p.choices[0].delta.content or "" for p in parts if p.choices)
+assert json.loads(text) == answer, text
+assert parts[-1].usage is not None and parts[-1].usage.completion_tokens > 0, parts[-1]
+try:
+    client.chat.completions.create(model="qwen2.5vl:busy", messages=msgs)
+    raise SystemExit("busy host answered")
+except openai.APIStatusError as e:
+    assert e.status_code == 503, e
+print("ok", json.dumps(answer))
+"#;
+    python_says_ok(script, &emu.url(), &image);
+}
+
 #[test]
 fn the_emulator_follows_ollamas_protocol() {
     let emu = OllamaEmulator::start(0, &[]).expect("emulator");
@@ -367,14 +521,7 @@ except ollama.ResponseError as e:
     assert e.status_code == 503, e
 print("ok", json.dumps(answer))
 "#;
-    let out = Command::new("python3")
-        .args(["-c", script, &emu.url()])
-        .arg(&image)
-        .output()
-        .expect("python3 runs (the CI installs the ollama package)");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.starts_with("ok "), "{stdout}");
+    python_says_ok(script, &emu.url(), &image);
 }
 
 /// SIGTERM while a call hangs: the agent closes the window with its retrieval-only answer and exits at once, well
@@ -414,10 +561,12 @@ fn https_with_a_plant_ca_is_trusted_only_through_ca_file() {
     assert!(untrusted.agent.count_logged("vlm.ca_file") > 0, "the probe's error names the fix");
     drop(untrusted);
 
-    let mut c = cell("vtls", &vlm_section(&url, &format!("ca_file = {:?}\n", ca.ca)));
-    c.agent.wait_for_log(log_events::VLM_HOST_READY, Duration::from_secs(15)).expect("ready over https");
-    let (_, last, _) = c.tail.next_window(Duration::from_secs(30)).expect("window");
-    assert_eq!(last["mode"], "vlm", "{last}");
+    for api in ["ollama", "openai"] {
+        let mut c = cell(&format!("vtls{api}"), &vlm_section_api(api, &url, &format!("ca_file = {:?}\n", ca.ca)));
+        c.agent.wait_for_log(log_events::VLM_HOST_READY, Duration::from_secs(15)).expect("ready over https");
+        let (_, last, _) = c.tail.next_window(Duration::from_secs(30)).expect("window");
+        assert_eq!(last["mode"], "vlm", "{api}: {last}");
+    }
 }
 
 /// `eval --vlm` against the emulator, whose rule is known: without references it answers `unknown` everywhere, with
@@ -511,10 +660,47 @@ fn eval_compares_plain_vlm_with_vlm_rag() {
     let again = eval(&out, "qwen2.5vl:7b");
     assert!(String::from_utf8_lossy(&again.stdout).contains("0 asked, 18 from the cache"));
 
+    // --config: the live [vlm] settings, here the OpenAI protocol: the same answers under the emulator's rule, asked
+    // anew (another protocol's bodies are other cache keys).
+    let index = build_fixture_index(tmp.path()).expect("fixture index");
+    let d =
+        Deployment::new(tmp.path(), "vevalcfg", &index, &vlm_section_api("openai", &emu.url(), "")).expect("config");
+    let cfg_out = tmp.path().join("out-config");
+    let by_config = Command::new(binary("failrag-agent").expect("agent"))
+        .arg("eval")
+        .arg("--dataset")
+        .arg(tmp.path().join("data"))
+        .arg("--model")
+        .arg(fixture_model())
+        .arg("--out")
+        .arg(&cfg_out)
+        .arg("--split")
+        .arg(&split_path)
+        .args(["--k", "1", "--metric", "cosine", "--vlm-k", "3", "--config"])
+        .arg(&d.config)
+        .output()
+        .expect("runs");
+    let stdout = String::from_utf8_lossy(&by_config.stdout);
+    assert!(by_config.status.success(), "{stdout}{}", String::from_utf8_lossy(&by_config.stderr));
+    assert!(stdout.contains("4 asked, 14 from the cache, 0 failed"), "{stdout}");
+    assert!(stdout.contains("plain VLM 0.0 %, VLM-RAG 66.7 % (+66.7 pp)"), "{stdout}");
+
     let bad_out = tmp.path().join("bad");
     let bad = eval(&bad_out, "qwen2.5vl:schema-violation");
     assert!(bad.status.success(), "{}", String::from_utf8_lossy(&bad.stderr));
     assert!(String::from_utf8_lossy(&bad.stdout).contains("18 failed"), "{}", String::from_utf8_lossy(&bad.stdout));
     let html = std::fs::read_to_string(bad_out.join("report.html")).expect("report");
     assert!(html.contains("failed: pick/lookalike/1hz/i5 (rag)"), "failures are listed");
+}
+
+/// Runs a client script with the emulator's URL and an image; it must print `ok …`.
+fn python_says_ok(script: &str, url: &str, image: &std::path::Path) {
+    let out = Command::new("python3")
+        .args(["-c", script, url])
+        .arg(image)
+        .output()
+        .expect("python3 runs (the CI installs the ollama and openai packages)");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.starts_with("ok "), "{stdout}");
 }

@@ -25,12 +25,16 @@ pub const EVAL_CONTEXT_TOKENS: u32 = 8192;
 
 /// The VLM to compare with.
 pub struct VlmEval {
-    pub backend: Box<dyn VlmBackend>,
+    pub backend: std::sync::Arc<dyn VlmBackend>,
     pub model: String,
     /// References sent to VLM-RAG.
     pub k: usize,
     /// For one answer.
     pub timeout: Duration,
+    /// Temperature, answer cap and seed (the live `[vlm]` settings under `eval --config`).
+    pub generation: Generation,
+    /// The context of every chat (Ollama's `num_ctx`; [`EVAL_CONTEXT_TOKENS`] unless a config sets one).
+    pub context_tokens: u32,
 }
 
 /// Per failure object, the accuracy of one mode.
@@ -95,7 +99,7 @@ pub fn compare(
     // The answer's text, or why there is none.
     let mut cache: JsonlCache<Result<String, String>> = JsonlCache::open(out.join("cache/vlm.jsonl"), |_| true)?;
     let templates = templates(dataset)?;
-    let generation = Generation { temperature: 0.0, max_tokens: 512, seed: 0 };
+    let generation = vlm.generation.clone();
     let mut tally: BTreeMap<(String, &'static str), Tally> = BTreeMap::new();
     let (mut failures, mut asked, mut from_cache) = (Vec::new(), 0, 0);
     let held: Vec<_> = run.windows.iter().filter(|w| !w.is_reference).collect();
@@ -149,7 +153,7 @@ pub fn compare(
                 messages: &messages,
                 schema: &schema,
                 generation: &generation,
-                context_tokens: EVAL_CONTEXT_TOKENS,
+                context_tokens: vlm.context_tokens,
             };
             let body = vlm.backend.chat_body(&request);
             let key: String = Sha256::digest(&body).iter().map(|b| format!("{b:02x}")).collect();
