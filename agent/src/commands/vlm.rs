@@ -53,28 +53,42 @@ fn check(path: &Path) -> Result<()> {
         println!("warning: {w}");
     }
     let started = Instant::now();
-    match backend.probe(&v.model) {
-        Ok(server) => println!(
-            "ok: reachable ({}, {:.0} ms); model {} listed and able to see images as far as the host tells",
-            server.version,
-            started.elapsed().as_secs_f64() * 1e3,
-            v.model
-        ),
+    // A model that cannot see images is a problem of the model, not of the server: the rest is still checked,
+    // without an image, so that the operator knows whether swapping the model is all there is to do.
+    let with_image = match backend.probe(&v.model) {
+        Ok(server) => {
+            println!(
+                "ok: reachable ({}, {:.0} ms); model {} listed and able to see images as far as the host tells",
+                server.version,
+                started.elapsed().as_secs_f64() * 1e3,
+                v.model
+            );
+            true
+        }
+        Err(e @ VlmError::Unsuitable(_)) => {
+            println!("{}", explain("probe", &e));
+            problems += 1;
+            false
+        }
         Err(e) => {
             println!("{}", explain("probe", &e));
             anyhow::bail!("{}: the VLM host is not usable (1 problem)", path.display());
         }
-    }
+    };
     let context = if v.num_ctx > 0 { v.num_ctx } else { 8192 };
     let started = Instant::now();
-    match backend.warm_up(&v.model, context) {
-        Ok(()) => println!("ok: warm-up in {:.0} ms", started.elapsed().as_secs_f64() * 1e3),
-        Err(e) => {
-            println!("{}", explain("warm-up", &e));
-            problems += 1;
+    if with_image {
+        match backend.warm_up(&v.model, context) {
+            Ok(()) => println!("ok: warm-up in {:.0} ms", started.elapsed().as_secs_f64() * 1e3),
+            Err(e) => {
+                println!("{}", explain("warm-up", &e));
+                problems += 1;
+            }
         }
     }
-    match constrained_request(backend, &v.model, context, Duration::from_secs_f64(v.deadline_s.clamp(0.001, 1e6))) {
+    let what = if with_image { "a small request with an image" } else { "without an image, a small request" };
+    let deadline = Duration::from_secs_f64(v.deadline_s.clamp(0.001, 1e6));
+    match constrained_request(backend, &v.model, context, deadline, with_image) {
         Ok(took) if took.as_secs_f64() > v.deadline_s => {
             println!(
                 "problem: a small constrained request took {:.1} s, longer than the window deadline (vlm.deadline_s \
@@ -85,8 +99,7 @@ fn check(path: &Path) -> Result<()> {
             problems += 1;
         }
         Ok(took) => println!(
-            "ok: a small request with an image, constrained by a JSON Schema, answered valid JSON in {:.0} ms \
-             (deadline {} s)",
+            "ok: {what}, constrained by a JSON Schema, answered valid JSON in {:.0} ms (deadline {} s)",
             took.as_secs_f64() * 1e3,
             v.deadline_s
         ),
@@ -101,21 +114,24 @@ fn check(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// One streamed chat as a window's, with a 16 × 16 image and a one-field schema: its latency, or the problem line.
+/// One streamed chat as a window's, with a 16 × 16 image (or none) and a one-field schema: its latency, or the
+/// problem line.
 fn constrained_request(
     backend: &dyn VlmBackend,
     model: &str,
     context: u32,
     deadline: Duration,
+    with_image: bool,
 ) -> Result<Duration, String> {
     let schema = serde_json::json!({"type": "object", "properties": {"ok": {"type": "boolean"}}, "required": ["ok"],
         "additionalProperties": false});
     let messages = [ChatMessage {
         role: "user",
         content: "Is there an image? Answer with JSON: {\"ok\": true}.".into(),
-        images: vec![PROBE_IMAGE.to_vec()],
+        images: if with_image { vec![PROBE_IMAGE.to_vec()] } else { Vec::new() },
     }];
-    let generation = Generation { temperature: 0.0, max_tokens: 16, seed: 0 };
+    // A real model answers in under ten tokens; the cap leaves room for the whitespace a grammar allows.
+    let generation = Generation { temperature: 0.0, max_tokens: 160, seed: 0 };
     let request =
         ChatRequest { model, messages: &messages, schema: &schema, generation: &generation, context_tokens: context };
     let body = backend.chat_body(&request);

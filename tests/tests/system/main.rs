@@ -6,6 +6,7 @@ mod clients;
 mod end_to_end;
 mod hot_reload;
 mod index_cli;
+mod llama_server;
 mod malformed_frames;
 mod metrics;
 mod model_fetch;
