@@ -1,6 +1,7 @@
-//! `failrag-agent model fetch`: downloads an image-encoder ONNX file, resumably, checks its SHA-256, and moves it
-//! into place atomically. The file at the target path is either the old model or the complete, verified new one,
-//! never a partial download.
+//! `failrag-agent model fetch` and `index fetch`: download a file by digest (an image-encoder ONNX file, an index
+//! from a central store), resumably, check its SHA-256 (and, for an index, that it is a sound one), and move it into
+//! place atomically. The file at the target path is either the old one or the complete, verified new one, never a
+//! partial download.
 //!
 //! The download goes to `<target>.part`. An interrupted transfer leaves it there; the next attempt (automatic, up to
 //! `retries`, or the next run) asks the server for the rest with an HTTP `Range` request and hashes the bytes already
@@ -45,6 +46,12 @@ fn part_path(target: &Path) -> PathBuf {
 
 /// Downloads `req.url` to `req.target` (see the module docs).
 pub fn fetch(req: &FetchRequest) -> Result<Fetched> {
+    fetch_checked(req, &|_| Ok(()))
+}
+
+/// [`fetch`], with `check` run on the complete download after its checksum and before it replaces the target: a
+/// file that fails it is deleted and the target is left as it was.
+pub fn fetch_checked(req: &FetchRequest, check: &dyn Fn(&Path) -> Result<()>) -> Result<Fetched> {
     let want = normalise_sha256(&req.sha256)?;
     if req.target.is_file()
         && failrag_clip::sha256_file(&req.target).with_context(|| format!("reading {}", req.target.display()))? == want
@@ -75,6 +82,14 @@ pub fn fetch(req: &FetchRequest) -> Result<Fetched> {
                     bail!(
                         "checksum mismatch for {}: expected {want}, got {got} ({bytes} bytes); the download was deleted \
                          and {} is unchanged",
+                        req.url,
+                        req.target.display()
+                    );
+                }
+                if let Err(e) = check(&part) {
+                    let _ = std::fs::remove_file(&part);
+                    bail!(
+                        "{} has the expected checksum but is refused: {e:#}; the download was deleted and {} is unchanged",
                         req.url,
                         req.target.display()
                     );

@@ -110,6 +110,25 @@ pub enum IndexCommand {
     },
     /// Check every checksum, offset and record of an index; exit status 0 only when the file is sound.
     Verify { file: PathBuf },
+    /// Download an index built elsewhere (a central store) by digest: resumes an interrupted transfer, checks the
+    /// SHA-256, checks that the file is a sound index (as `index verify`) and, with --config, one built with the
+    /// config's model, then moves it into place atomically. A running agent's reloader swaps it in without a restart.
+    Fetch {
+        /// The agent's config: the target defaults to its `index`, and the index must match its `model`.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        url: String,
+        /// Lower-case hex SHA-256 of the index file (never installed unchecked).
+        #[arg(long)]
+        sha256: String,
+        /// Target path (default: the config's `index`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Further attempts after an interrupted transfer, each resuming where the last stopped.
+        #[arg(long, default_value_t = 3)]
+        retries: u32,
+    },
     /// Top-k entries for an image (used as the composed window) or a folder of frames (composed like a live window).
     Query {
         file: PathBuf,
@@ -394,27 +413,43 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             Ok(())
         }
         IndexCommand::Verify { file } => {
-            let idx = Index::open(&file).with_context(|| format!("{} is not sound", file.display()))?;
-            idx.check_padding().with_context(|| format!("{} is not sound", file.display()))?;
-            for (i, e) in idx.records().iter().enumerate() {
-                let op = idx.meta().operation(&e.operation).context("entry of an unknown operation")?;
-                let entry = || format!("entry {i} ({}/{}/{})", e.operation, e.scenario, e.instance);
-                let template = AnswerTemplate::parse(&op.template_json)
-                    .with_context(|| format!("{}: the template of its operation", entry()))?;
-                template
-                    .parse_ground_truth(&e.ground_truth_json)
-                    .with_context(|| format!("{}: ground truth", entry()))?;
-            }
-            if let Some(i) = (0..idx.len()).find(|&i| idx.vector(i).is_none_or(|v| v.iter().any(|x| !x.is_finite()))) {
-                bail!("entry {i} has a non-finite vector");
-            }
-            for i in 0..idx.len() {
-                if let Some(jpeg) = idx.thumbnail(i) {
-                    failrag_process::decode_image(jpeg, &format!("entry {i}'s thumbnail"))
-                        .map_err(|e| anyhow::anyhow!("{e}: not a decodable JPEG"))?;
+            let entries = verify_sound(&file)?;
+            println!("{}: ok ({entries} entries, all checksums and records valid)", file.display());
+            Ok(())
+        }
+        IndexCommand::Fetch { config, url, sha256, out, retries } => {
+            let cfg = config.as_deref().map(AgentConfig::load).transpose()?;
+            let target =
+                out.or_else(|| cfg.as_ref().map(|c| c.index.clone())).context("no target: give --out or --config")?;
+            let model_sha256 = match &cfg {
+                Some(c) => Some(
+                    failrag_clip::sha256_file(&c.model).with_context(|| format!("reading {}", c.model.display()))?,
+                ),
+                None => None,
+            };
+            let check = |part: &std::path::Path| -> Result<()> {
+                verify_sound(part)?;
+                if let Some(sha) = &model_sha256 {
+                    Index::open(part)?.check_model(sha).context("not built with the config's model")?;
+                }
+                Ok(())
+            };
+            let req = failrag_tools::fetch::FetchRequest {
+                url,
+                sha256,
+                target: target.clone(),
+                retries,
+                show_progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            };
+            match failrag_tools::fetch::fetch_checked(&req, &check)? {
+                failrag_tools::fetch::Fetched::AlreadyPresent => {
+                    tracing::info!(index = %target.display(), "index already present with the expected checksum")
+                }
+                failrag_tools::fetch::Fetched::Downloaded { bytes, resumed_from, attempts } => {
+                    tracing::info!(index = %target.display(), bytes, resumed_from, attempts,
+                        "index downloaded, verified and moved into place")
                 }
             }
-            println!("{}: ok ({} entries, all checksums and records valid)", file.display(), idx.len());
             Ok(())
         }
         IndexCommand::Query { file, model, input, operation, rate, k, metric, threads, save_composite } => {
@@ -507,4 +542,28 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// `index verify`'s checks: every checksum, offset and record, the ground truths against their templates, finite
+/// vectors, decodable thumbnails. Returns the number of entries.
+fn verify_sound(file: &std::path::Path) -> Result<usize> {
+    let idx = Index::open(file).with_context(|| format!("{} is not sound", file.display()))?;
+    idx.check_padding().with_context(|| format!("{} is not sound", file.display()))?;
+    for (i, e) in idx.records().iter().enumerate() {
+        let op = idx.meta().operation(&e.operation).context("entry of an unknown operation")?;
+        let entry = || format!("entry {i} ({}/{}/{})", e.operation, e.scenario, e.instance);
+        let template = AnswerTemplate::parse(&op.template_json)
+            .with_context(|| format!("{}: the template of its operation", entry()))?;
+        template.parse_ground_truth(&e.ground_truth_json).with_context(|| format!("{}: ground truth", entry()))?;
+    }
+    if let Some(i) = (0..idx.len()).find(|&i| idx.vector(i).is_none_or(|v| v.iter().any(|x| !x.is_finite()))) {
+        bail!("entry {i} has a non-finite vector");
+    }
+    for i in 0..idx.len() {
+        if let Some(jpeg) = idx.thumbnail(i) {
+            failrag_process::decode_image(jpeg, &format!("entry {i}'s thumbnail"))
+                .map_err(|e| anyhow::anyhow!("{e}: not a decodable JPEG"))?;
+        }
+    }
+    Ok(idx.len())
 }

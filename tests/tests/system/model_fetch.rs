@@ -1,6 +1,7 @@
 //! `failrag-agent model fetch` against a local HTTP server serving the bundled (untrained) encoder: a transfer cut
 //! half-way is resumed with a Range request, a wrong checksum never replaces the installed model, and a model that is
-//! already there is not downloaded again.
+//! already there is not downloaded again. `index fetch` takes the same path for an index from a central store, and
+//! also refuses a download that is not a sound index, or not one of the config's model.
 
 use failrag_tests::*;
 use std::io::{BufRead, BufReader, Write};
@@ -171,4 +172,63 @@ fn a_wrong_checksum_never_replaces_the_installed_model() {
     assert!(!dir.path().join("clip.onnx.part").exists(), "the bad download is deleted");
     let out = fetch(&["--url", &server.url("/x"), "--out", target.to_str().expect("utf8")]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("never installed unchecked"));
+}
+
+#[test]
+fn an_index_is_fetched_by_digest_and_refused_when_unsound_or_of_another_model() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let built = build_fixture_index(dir.path()).expect("fixture index");
+    let index = std::fs::read(&built).expect("index");
+    let server = ModelServer::start(index.clone());
+    let index_fetch = |args: &[&str]| {
+        Command::new(binary("failrag-agent").expect("agent"))
+            .args(["index", "fetch"])
+            .args(args)
+            .output()
+            .expect("runs")
+    };
+    let target = dir.path().join("live/cell.fidx");
+    std::fs::create_dir_all(target.parent().expect("parent")).expect("mkdir");
+    std::fs::write(&target, b"the index in service").expect("old index");
+    let t = target.to_str().expect("utf8");
+
+    // Bytes that are not a sound index, under their own (matching) checksum: refused, the old index stays.
+    let mut broken = index.clone();
+    let mid = broken.len() / 2;
+    broken[mid] ^= 0xff;
+    let out = index_fetch(&["--url", &server.url("/corrupt/cell.fidx"), "--sha256", &sha256_hex(&broken), "--out", t]);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && log.contains("has the expected checksum but is refused"), "{log}");
+    assert_eq!(std::fs::read(&target).expect("old"), b"the index in service", "untouched");
+    assert!(!dir.path().join("live/cell.fidx.part").exists(), "the refused download is deleted");
+
+    // With a config whose model is another encoder: refused as built with another model.
+    let other = workspace_root().join("tests/fixtures/models/efficientnet-lite0-imagenet-not-clip.onnx");
+    let config = dir.path().join("agent.toml");
+    std::fs::write(
+        &config,
+        format!("model = {other:?}\nindex = {target:?}\n[[camera]]\nname = \"c\"\noperation = \"pick_place\"\nrate_hz = 2.5\n"),
+    )
+    .expect("config");
+    let sha = sha256_hex(&index);
+    let out = index_fetch(&[
+        "--config",
+        config.to_str().expect("utf8"),
+        "--url",
+        &server.url("/cell.fidx"),
+        "--sha256",
+        &sha,
+    ]);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && log.contains("not built with the config's model"), "{log}");
+    assert_eq!(std::fs::read(&target).expect("old"), b"the index in service", "untouched");
+
+    // The right index, cut half-way and resumed: in place byte for byte, and sound.
+    let out = index_fetch(&["--url", &server.url("/cut/cell.fidx"), "--sha256", &sha, "--out", t]);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && log.contains("index downloaded, verified and moved into place"), "{log}");
+    assert_eq!(std::fs::read(&target).expect("installed"), index, "byte for byte");
+    let verify =
+        Command::new(binary("failrag-agent").expect("agent")).args(["index", "verify", t]).output().expect("runs");
+    assert!(verify.status.success(), "{}", String::from_utf8_lossy(&verify.stderr));
 }
