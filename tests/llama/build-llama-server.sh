@@ -23,8 +23,10 @@ src="$work/llama_cpp_python-$version/vendor/llama.cpp"
 started=$(date +%s)
 # Portable code (no -march=native), static, only the server: what the test needs, no network features.
 cmake -S "$src" -B "$work/build" -DCMAKE_BUILD_TYPE=Release -DLLAMA_CURL=OFF -DLLAMA_OPENSSL=OFF -DGGML_NATIVE=OFF \
-  -DLLAMA_BUILD_TESTS=OFF -DLLAMA_BUILD_EXAMPLES=OFF -DBUILD_SHARED_LIBS=OFF > "$work/cmake.log"
-cmake --build "$work/build" --target llama-server -j "$(nproc)" >> "$work/cmake.log" || { tail -30 "$work/cmake.log"; exit 1; }
+  -DLLAMA_BUILD_TESTS=OFF -DLLAMA_BUILD_EXAMPLES=OFF -DBUILD_SHARED_LIBS=OFF > "$work/cmake.log" 2>&1 ||
+  { tail -30 "$work/cmake.log"; exit 1; }
+cmake --build "$work/build" --target llama-server -j "$(nproc)" >> "$work/cmake.log" 2>&1 ||
+  { tail -30 "$work/cmake.log"; exit 1; }
 mkdir -p "$dir"
 install -m 0755 "$work/build/bin/llama-server" "$bin"
 echo "llama-server $version built in $(( $(date +%s) - started )) s: $bin"

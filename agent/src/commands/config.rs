@@ -8,7 +8,10 @@ use std::path::{Path, PathBuf};
 pub enum ConfigCommand {
     /// Parse and validate a config: every key, the model and index files, and that the index serves every camera.
     /// Exit status 0 only when the agent would start with it.
-    Check { file: PathBuf },
+    Check {
+        /// The agent's config file (TOML).
+        file: PathBuf,
+    },
     /// Print the documented example config (deploy/agent.example.toml).
     Example,
 }

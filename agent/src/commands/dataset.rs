@@ -15,8 +15,10 @@ pub enum DatasetCommand {
     /// OUT/replay/<operation>/ with fresh recordings, one window per scenario, for
     /// `failrag-camera-bridge --source dir:...`. Synthetic scenes, not camera footage.
     Synth {
+        /// Where to write the dataset (OUT/dataset) and the replay recordings (OUT/replay).
         #[arg(long)]
         out: PathBuf,
+        /// Seed of the generator: the same seed writes the same files.
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Operations, comma-separated (default: all five): palletizing, moma_transport, depalletizing,

@@ -24,6 +24,7 @@ const EVAL_KEEP_ALIVE: &str = "10m";
 /// manifest.json, the figures (figures/*.png) and report.html into --out; embeddings are cached there, so a rerun (other metrics, k, split) embeds nothing twice.
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
+    /// The labelled dataset folder (layout: docs/operator-manual.md, "Dataset layout").
     #[arg(long)]
     dataset: PathBuf,
     /// The encoder (ONNX).
@@ -81,6 +82,7 @@ pub struct EvalArgs {
     /// cropped to it before they are composed or embedded (`index build --roi` writes it into an index, the agent then crops alike).
     #[arg(long, value_name = "OPERATION=X,Y,W,H")]
     roi: Vec<String>,
+    /// Threads for the encoder's inference.
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Also compare plain VLM with VLM-RAG on the held-out instances: the Ollama host's URL (fixed settings:

@@ -17,6 +17,7 @@ use std::path::PathBuf;
 pub enum IndexCommand {
     /// Embed every instance of a labelled dataset folder into a new index (layout: docs/operator-manual.md, "Dataset layout").
     Build {
+        /// The labelled dataset folder (one subfolder per operation).
         #[arg(long)]
         dataset: PathBuf,
         /// ONNX CLIP image encoder; live queries must use the same file.
@@ -66,8 +67,10 @@ pub enum IndexCommand {
         /// A dataset-layout instance instead: a folder of frames or one composed image (needs --operation and --rate).
         #[arg(long, requires_all = ["operation", "rate"])]
         instance: Option<PathBuf>,
+        /// The operation of that instance.
         #[arg(long)]
         operation: Option<String>,
+        /// Its sampling rate in Hz (the dataset's `<rate>hz` folder).
         #[arg(long)]
         rate: Option<f32>,
         /// The scenario the example shows: one the index has, or a new one (then --answer is needed).
@@ -83,6 +86,7 @@ pub enum IndexCommand {
         /// ONNX image encoder (default: the config's `model`); must be the index's model.
         #[arg(long)]
         model: Option<PathBuf>,
+        /// Threads for the encoder's inference.
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
@@ -96,20 +100,26 @@ pub enum IndexCommand {
         /// Or the entry by name: operation, scenario and instance.
         #[arg(long, requires_all = ["scenario", "instance"])]
         operation: Option<String>,
+        /// The scenario of the entry to take out.
         #[arg(long, requires = "instance")]
         scenario: Option<String>,
+        /// The instance of the entry to take out.
         #[arg(long, requires = "operation")]
         instance: Option<String>,
     },
     /// Print an index's header, model identity, sizes and entry counts per operation, scenario and rate.
     Inspect {
+        /// The index file (.fidx).
         file: PathBuf,
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
     },
     /// Check every checksum, offset and record of an index; exit status 0 only when the file is sound.
-    Verify { file: PathBuf },
+    Verify {
+        /// The index file (.fidx).
+        file: PathBuf,
+    },
     /// Download an index built elsewhere (a central store) by digest: resumes an interrupted transfer, checks the
     /// SHA-256, checks that the file is a sound index (as `index verify`) and, with --config, one built with the
     /// config's model, then moves it into place atomically. A running agent's reloader swaps it in without a restart.
@@ -117,6 +127,7 @@ pub enum IndexCommand {
         /// The agent's config: the target defaults to its `index`, and the index must match its `model`.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Where the index is served (http or https).
         #[arg(long)]
         url: String,
         /// Lower-case hex SHA-256 of the index file (never installed unchecked).
@@ -131,6 +142,7 @@ pub enum IndexCommand {
     },
     /// Top-k entries for an image (used as the composed window) or a folder of frames (composed like a live window).
     Query {
+        /// The index file (.fidx).
         file: PathBuf,
         /// The model the index was built with.
         #[arg(long)]
@@ -143,11 +155,13 @@ pub enum IndexCommand {
         /// Restrict to this sampling rate.
         #[arg(long)]
         rate: Option<f32>,
+        /// How many entries to print, nearest first.
         #[arg(long, default_value_t = 5)]
         k: usize,
         /// cosine, l2 or dot.
         #[arg(long, default_value = "cosine")]
         metric: String,
+        /// Threads for the encoder's inference.
         #[arg(long, default_value_t = 2)]
         threads: usize,
         /// Also write the composed window, as the encoder sees it, to this PNG file.
@@ -157,6 +171,7 @@ pub enum IndexCommand {
     /// The paper's embedding analysis: per operation a PNG heatmap of cosine distances between all entries, the mean
     /// distance, and a warning for every scenario whose entries are nearest to another scenario.
     Separability {
+        /// The index file (.fidx).
         file: PathBuf,
         /// Folder for the heatmaps (<operation>.png; in the file name, characters other than letters, digits, - and _ become _).
         #[arg(long, default_value = ".")]

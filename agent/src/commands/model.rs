@@ -11,12 +11,18 @@ use std::time::Instant;
 #[derive(clap::Subcommand, Debug)]
 pub enum ModelCommand {
     /// Print the model's inputs, outputs, chosen embedding output, input size and embedding size (JSON).
-    Info { model: PathBuf },
+    Info {
+        /// The ONNX image encoder.
+        model: PathBuf,
+    },
     /// For each image, print the L2-normalised embedding after the agent's own preprocessing (one JSON array per line).
     Embed {
+        /// The ONNX image encoder.
         model: PathBuf,
+        /// Images to embed (PNG or JPEG).
         #[arg(required = true)]
         images: Vec<PathBuf>,
+        /// Threads for the encoder's inference.
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
@@ -24,10 +30,13 @@ pub enum ModelCommand {
     /// Takes the URL, checksum and target path from the config (`model_url`, `model_sha256`, `model`), or from the
     /// flags, which override it.
     Fetch {
+        /// The agent's config: `model_url`, `model_sha256` and `model` (the flags override them).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Where the model is served (http or https).
         #[arg(long)]
         url: Option<String>,
+        /// Lower-case hex SHA-256 of the model file (never installed unchecked).
         #[arg(long)]
         sha256: Option<String>,
         /// Target path (default: the config's `model`).
@@ -44,6 +53,7 @@ pub enum ModelCommand {
     /// `model embed` of both files on your own images before deploying, and build the index with the quantized file
     /// (it is a different model, with its own SHA-256).
     Quantize {
+        /// The ONNX image encoder to quantize.
         model: PathBuf,
         /// Where to write the quantized model (replaced atomically).
         #[arg(long, short)]
@@ -61,6 +71,7 @@ pub enum ModelCommand {
     /// every operation). An encoder ending in GlobalAveragePool -> Flatten only (a ViT is refused). It is a
     /// different model, with its own SHA-256 and GRID² times the embedding: build the index with it.
     Spatial {
+        /// The convolutional ONNX image encoder to rewrite.
         model: PathBuf,
         /// Where to write the spatial encoder (replaced atomically).
         #[arg(long, short)]
@@ -71,15 +82,19 @@ pub enum ModelCommand {
     },
     /// Time the forward pass (for bench/embed_vs_onnxruntime.py): prints one JSON object with per-run times.
     Bench {
+        /// The ONNX image encoder to time.
         model: PathBuf,
         /// Preprocessed input, 1x3xSxS float32 little-endian; default: a synthetic frame through the agent's
         /// preprocessing.
         #[arg(long)]
         input_f32le: Option<PathBuf>,
+        /// Timed runs.
         #[arg(long, default_value_t = 10)]
         runs: usize,
+        /// Untimed runs before them.
         #[arg(long, default_value_t = 2)]
         warmup: usize,
+        /// Threads for the encoder's inference.
         #[arg(long, default_value_t = 2)]
         threads: usize,
         /// NNEF cache directory for the decluttered model (as the agent's `model_cache_dir`); default: no cache.

@@ -73,6 +73,7 @@ struct Cli {
     /// Serve HTTPS with this PEM certificate chain (and --tls-key), as a TLS-terminating proxy does.
     #[arg(long, requires = "tls_key")]
     tls_cert: Option<std::path::PathBuf>,
+    /// The PEM private key of --tls-cert.
     #[arg(long, requires = "tls_cert")]
     tls_key: Option<std::path::PathBuf>,
     /// On `/v1/chat/completions`, answer `response_format` `json_schema` with 500 and take `json_object` with a
