@@ -17,6 +17,7 @@
 //! Both are built on the method (`failrag-method`: compose, embed, retrieve, config, preflight); the offline tools
 //! are `failrag-tools` and the verdict clients `failrag-outputs`. `ARCHITECTURE.md` walks one frame through them.
 
+pub mod build_info;
 pub mod operator;
 pub mod pipeline;
 pub mod supervisor;

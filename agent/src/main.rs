@@ -13,7 +13,12 @@ use std::process::ExitCode;
 /// anomalous, which part failed and why: frames are tiled into a time-sequence image, embedded with a CLIP image
 /// encoder, and matched against an index of labelled failure scenarios.
 #[derive(Parser, Debug)]
-#[command(version, propagate_version = true)]
+#[command(
+    version = failrag_agent::build_info::VERSION,
+    long_version = leak(failrag_agent::build_info::long_version()),
+    propagate_version = true,
+    after_long_help = after_help()
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -46,6 +51,22 @@ enum Command {
     Vlm(VlmCommand),
 }
 
+/// The environment (shared with the other binaries) and the agent's own kernel overrides, under `--help`.
+fn after_help() -> String {
+    format!(
+        "{}\nKernel overrides (to compare paths; the default is the best the CPU has, `--version` names it):
+  FAILRAG_DENSE_ISA   the encoder's matmul kernels: avx2, sse2 or portable
+  FAILRAG_NO_AVX512   set: the index search runs its AVX2 loop
+  FAILRAG_RESIZE_ISA  the compositor's resize: avx2, sse4.1, neon or none",
+        failrag_process::ENVIRONMENT_HELP
+    )
+}
+
+/// clap keeps `&'static str`s; the long version is built once per process.
+fn leak(text: String) -> &'static str {
+    Box::leak(text.into_boxed_str())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     failrag_process::init_logging();
@@ -64,7 +85,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");
-            ExitCode::FAILURE
+            failrag_process::exit_status(e.downcast_ref::<failrag_process::Refused>().is_some())
         }
     }
 }

@@ -83,7 +83,8 @@ pub fn run(config_path: &Path, cfg: &AgentConfig, stop: Arc<AtomicBool>) -> Resu
             "this build reads the FAILRAG_TEST_* hooks (feature test-hooks): a test build, not for production"
         );
     }
-    let Prepared { embedder, index, ipc, vlm, plans } = prepare(config_path, cfg)?;
+    // What `prepare` refuses (the model, the index, a plan, the VLM section) is a config error: exit 78.
+    let Prepared { embedder, index, ipc, vlm, plans } = prepare(config_path, cfg).context(failrag_process::Refused)?;
     let model_sha256 = embedder.identity().sha256.clone();
     let id = embedder.identity();
     let model = failrag_ipc::ModelIdentity {

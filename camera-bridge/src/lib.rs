@@ -10,6 +10,7 @@
 //! Several cameras run as several bridge processes (the systemd template unit `failrag-camera-bridge@<camera>`):
 //! one camera's stalled stream, crash or restart then never touches another's frames.
 
+pub mod config;
 pub mod dir;
 pub mod ffmpeg;
 pub mod metrics;

@@ -39,6 +39,25 @@ pub use quantize::{
 };
 pub use spatial::{spatial_grid_file, SpatialSummary};
 
+/// The matmul kernels this CPU runs, after `FAILRAG_DENSE_ISA`: the f32 family and the int8 one (`--version`).
+pub fn kernels_in_use() -> (&'static str, &'static str) {
+    let f32_kernel = match kernels::cpu::isa() {
+        Some(kernels::cpu::Isa::Avx512) => "avx512f",
+        Some(kernels::cpu::Isa::Avx2Fma) => "avx2+fma",
+        None => "tract's own",
+    };
+    let int8_kernel = match ops::dense_i8::isa() {
+        Some(IsaI8::Avx512Vnni) => "avx512-vnni",
+        Some(IsaI8::Avx512Bw) => "avx512-bw",
+        Some(IsaI8::AvxVnni) => "avx-vnni",
+        Some(IsaI8::Avx2) => "avx2",
+        Some(IsaI8::Sse2) => "sse2",
+        Some(IsaI8::Portable) => "portable",
+        None => "tract's own",
+    };
+    (f32_kernel, int8_kernel)
+}
+
 /// Whether this CPU runs the constant-weight matmuls on the engine's own kernel (AVX-512F, or AVX2 with FMA); where
 /// it does not, they run on tract's. Set `FAILRAG_DENSE_ISA=avx2` to pick the AVX2 kernels on an AVX-512 CPU,
 /// `=portable` for the portable int8 kernel (and tract's f32 matmuls).

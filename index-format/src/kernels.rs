@@ -484,6 +484,20 @@ mod avx512 {
     }
 }
 
+/// The search loop this CPU runs, after `FAILRAG_NO_AVX512` (`--version`).
+pub fn search_kernel() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx512f() {
+            return "avx512f";
+        }
+        if has_avx2_fma() {
+            return "avx2+fma";
+        }
+    }
+    "portable"
+}
+
 #[cfg(target_arch = "x86_64")]
 fn has_avx512f() -> bool {
     static USE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();

@@ -10,6 +10,7 @@
 
 mod format;
 mod kernels;
+pub use kernels::search_kernel;
 pub mod leftovers;
 mod lock;
 pub(crate) mod reader;

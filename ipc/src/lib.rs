@@ -14,6 +14,7 @@
 //! Every iceoryx2 limit is set explicitly in [`limits`]; the shared-memory cost is computed from them
 //! ([`limits::frame_segment_bytes`]) so a process can log its budget at start.
 
+pub mod camera_source;
 pub mod clock;
 pub mod fixed_str;
 pub mod frame;

@@ -281,6 +281,10 @@ pub struct CameraConfig {
     /// frames the cell otherwise than the recordings the index was built from.
     #[serde(default)]
     pub roi: Option<failrag_index::Region>,
+    /// `[camera.source]`: where this camera's bridge reads its frames (`failrag-camera-bridge --config FILE
+    /// --camera NAME`), so one file names each camera once. Absent, the bridge takes its flags or its env file.
+    #[serde(default)]
+    pub source: Option<failrag_ipc::camera_source::CameraSource>,
 }
 
 fn yes() -> bool {
@@ -381,6 +385,18 @@ impl AgentConfig {
             }
             if let Some(r) = &c.roi {
                 r.check().map_err(|why| anyhow::anyhow!("camera {:?}: roi = [{r}]: {why}", c.name))?;
+            }
+            if let Some(source) = &c.source {
+                let mut problems = source.problems();
+                if source.fps < f64::from(c.rate_hz) {
+                    problems.push(format!(
+                        "fps = {}: below the camera's rate_hz = {} (the windows would wait for frames)",
+                        source.fps, c.rate_hz
+                    ));
+                }
+                if !problems.is_empty() {
+                    bail!("camera {:?}: [camera.source] {}", c.name, problems.join("; "));
+                }
             }
         }
         if let Some(sha) = &self.model_sha256 {

@@ -8,16 +8,117 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use tracing_subscriber::EnvFilter;
 
-/// Logs to stderr at `FAILRAG_LOG` (default `info`). Under systemd (`JOURNAL_STREAM` set) journald adds its own
-/// timestamps, so none are printed, and no colours.
+/// How log lines leave the process, from `FAILRAG_LOG_FORMAT`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LogFormat {
+    /// Text on stderr, with times and colours on a terminal.
+    Text,
+    /// One JSON object per line on stderr (time, level, fields, message) for collectors other than journald.
+    Json,
+    /// journald's native protocol: each line with its priority (ERROR 3, WARN 4, INFO 5, DEBUG 6, TRACE 7) and its
+    /// fields as journal fields (`CAMERA=cell1`, `WINDOW=17`), so `journalctl -p warning` and
+    /// `journalctl CAMERA=cell1` select them.
+    Journal,
+}
+
+/// The environment variables every Fail-RAG binary reads, for the `--help` texts.
+pub const ENVIRONMENT_HELP: &str = "Environment:
+  FAILRAG_LOG         log filter: error, warn, info (default), debug, trace, or per module (failrag_vlm=debug)
+  FAILRAG_LOG_FORMAT  auto (default: journal when stderr is systemd's journal, else text), text, json, journal
+  FAILRAG_IPC_CONFIG  iceoryx2 config file (root folder, prefix); the agent, bridges and clients must name the same
+  FAILRAG_IPC_PREFIX  (bridge, watch) iceoryx2 prefix isolating a deployment; must match the agent's ipc_prefix
+  JOURNAL_STREAM      set by systemd when stderr goes to the journal (then no times nor colours are printed)
+  CREDENTIALS_DIRECTORY  set by systemd's LoadCredential=: secrets (VLM token, camera and broker passwords)
+Exit status: 0 done, 1 failed (systemd restarts), 2 bad command line, 78 refused config, model or index (EX_CONFIG;
+  the units carry RestartPreventExitStatus=78, so they stop with the reason instead of restarting).";
+
+impl LogFormat {
+    /// `FAILRAG_LOG_FORMAT`: `text`, `json` or `journal`; unset or `auto` is journal when stderr is the journal
+    /// (systemd's `JOURNAL_STREAM` names stderr's device and inode), text otherwise.
+    pub fn from_env() -> Result<LogFormat, String> {
+        match std::env::var("FAILRAG_LOG_FORMAT").ok().as_deref().map(str::trim) {
+            None | Some("" | "auto") => Ok(if stderr_is_journal() { LogFormat::Journal } else { LogFormat::Text }),
+            Some("text") => Ok(LogFormat::Text),
+            Some("json") => Ok(LogFormat::Json),
+            Some("journal") => Ok(LogFormat::Journal),
+            Some(other) => Err(format!("FAILRAG_LOG_FORMAT={other:?}: use auto, text, json or journal")),
+        }
+    }
+}
+
+/// Whether stderr is the stream systemd connected to journald: `JOURNAL_STREAM` is `DEVICE:INODE` of it (a child
+/// that inherited the variable but writes elsewhere does not match).
+fn stderr_is_journal() -> bool {
+    use std::os::fd::AsFd;
+    use std::os::unix::fs::MetadataExt;
+    let Some(stream) = std::env::var_os("JOURNAL_STREAM") else { return false };
+    let Some((dev, ino)) = stream.to_str().and_then(|s| s.split_once(':')) else { return false };
+    let Ok(fd) = std::io::stderr().as_fd().try_clone_to_owned() else { return false };
+    let Ok(meta) = std::fs::File::from(fd).metadata() else { return false };
+    dev.parse() == Ok(meta.dev()) && ino.parse() == Ok(meta.ino())
+}
+
+/// Logs at `FAILRAG_LOG` (default `info`) in the format of `FAILRAG_LOG_FORMAT` ([`LogFormat::from_env`]). Under
+/// journald no times are printed (the journal has its own); when the journal's socket cannot be opened the lines go
+/// to stderr as text, and a bad `FAILRAG_LOG_FORMAT` is said on the first line rather than refusing to start.
 pub fn init_logging() {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    let filter = || EnvFilter::try_from_env("FAILRAG_LOG").unwrap_or_else(|_| EnvFilter::new("info"));
+    let (format, format_problem) = match LogFormat::from_env() {
+        Ok(f) => (f, None),
+        Err(why) => (LogFormat::Text, Some(why)),
+    };
     let under_journald = std::env::var_os("JOURNAL_STREAM").is_some();
+    let mut journal_problem = None;
+    if format == LogFormat::Journal {
+        // Field names as the code writes them (`camera` → CAMERA), without tracing-journald's `F_` prefix.
+        match tracing_journald::layer() {
+            Ok(layer) => {
+                let _ = tracing_subscriber::registry().with(filter()).with(layer.with_field_prefix(None)).try_init();
+                return;
+            }
+            Err(e) => journal_problem = Some(format!("journald's socket cannot be opened ({e}); logging to stderr")),
+        }
+    }
     let builder = tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_from_env("FAILRAG_LOG").unwrap_or_else(|_| EnvFilter::new("info")))
+        .with_env_filter(filter())
         .with_writer(std::io::stderr)
         .with_ansi(!under_journald && std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_target(false);
-    let _ = if under_journald { builder.without_time().try_init() } else { builder.try_init() };
+    let _ = match (format, under_journald) {
+        (LogFormat::Json, _) => builder.json().flatten_event(true).try_init(),
+        (_, true) => builder.without_time().try_init(),
+        (_, false) => builder.try_init(),
+    };
+    for problem in [format_problem, journal_problem].into_iter().flatten() {
+        tracing::warn!("{problem}");
+    }
+}
+
+/// EX_CONFIG of sysexits.h: the exit status of a binary that refuses its config, model or index. The units carry
+/// `RestartPreventExitStatus=78`: restarting would not fix it, so systemd stops the unit with the reason.
+pub const EX_CONFIG: u8 = 78;
+
+/// Marks an error as a refusal of the config, model or index (exit [`EX_CONFIG`]), as the context of the error
+/// that says why: `result.context(Refused)`.
+#[derive(Debug, Clone, Copy)]
+pub struct Refused;
+
+impl std::fmt::Display for Refused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("refused at start-up (exit 78; systemd does not restart it until this is fixed)")
+    }
+}
+
+/// The exit status of a failed run: [`EX_CONFIG`] when it was `refused` (the error's [`Refused`] context), 1
+/// otherwise: `exit_status(error.downcast_ref::<Refused>().is_some())`.
+pub fn exit_status(refused: bool) -> std::process::ExitCode {
+    if refused {
+        std::process::ExitCode::from(EX_CONFIG)
+    } else {
+        std::process::ExitCode::FAILURE
+    }
 }
 
 /// A flag set by SIGTERM or SIGINT; a second signal exits at once (for an operator whose process hangs).

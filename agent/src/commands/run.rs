@@ -1,6 +1,6 @@
 //! `failrag-agent run`: the agent itself, a thin command over the library's supervisor (`supervisor::run`).
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use failrag_agent::supervisor;
 use failrag_method::config::AgentConfig;
 use std::path::PathBuf;
@@ -14,7 +14,9 @@ pub struct RunArgs {
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
-    let cfg = AgentConfig::load(&args.config)?;
+    // A config the agent refuses exits 78: restarting would not fix it (the model and index are refused in
+    // `supervisor::prepare`, the same way).
+    let cfg = AgentConfig::load(&args.config).context(failrag_process::Refused)?;
     let stop = failrag_process::install_stop_flag()?;
     supervisor::run(&args.config, &cfg, stop)
 }

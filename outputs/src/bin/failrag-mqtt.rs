@@ -13,7 +13,7 @@ use std::process::ExitCode;
 /// last will) and `BASE/CAMERA/availability`. The password comes from broker.password_file or the systemd
 /// credential mqtt-password, never from the command line.
 #[derive(Parser, Debug)]
-#[command(version)]
+#[command(version, after_long_help = failrag_process::ENVIRONMENT_HELP)]
 struct Cli {
     /// The MQTT config (deploy/mqtt.example.toml explains every key).
     #[arg(long, value_name = "FILE")]
@@ -30,13 +30,13 @@ fn main() -> ExitCode {
         Ok(r) => r,
         Err(e) => {
             tracing::error!("{e:#}");
-            return ExitCode::from(78);
+            return ExitCode::from(failrag_process::EX_CONFIG);
         }
     };
     if let Some(tls) = &resolved.config.broker.tls {
         if let Err(e) = mqtt::link::tls_config(tls) {
             tracing::error!("{}: {e:#}", cli.config.display());
-            return ExitCode::from(78);
+            return ExitCode::from(failrag_process::EX_CONFIG);
         }
     }
     if cli.check {

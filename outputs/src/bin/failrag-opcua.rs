@@ -9,7 +9,7 @@ use std::process::ExitCode;
 /// verdicts over iceoryx2 as `failrag-agent watch` does, so a PLC that polls hard or a client that hangs changes
 /// nothing for the agent. User name and password only, over encrypted endpoints; see deploy/opcua.example.toml.
 #[derive(Parser, Debug)]
-#[command(version)]
+#[command(version, after_long_help = failrag_process::ENVIRONMENT_HELP)]
 struct Cli {
     /// The config (deploy/opcua.example.toml explains every key).
     #[arg(long, value_name = "FILE")]
@@ -20,7 +20,7 @@ struct Cli {
 }
 
 /// EX_CONFIG: the units carry RestartPreventExitStatus=78, so a refused config stops at once with its reason.
-const EX_CONFIG: u8 = 78;
+const EX_CONFIG: u8 = failrag_process::EX_CONFIG;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();

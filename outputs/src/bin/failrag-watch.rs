@@ -7,7 +7,7 @@ use std::process::ExitCode;
 
 /// Print each verdict of a camera as one JSON line, as it arrives (a verdict client of the Fail-RAG agent).
 #[derive(Parser, Debug)]
-#[command(version)]
+#[command(version, after_long_help = failrag_process::ENVIRONMENT_HELP)]
 struct Cli {
     #[command(flatten)]
     args: WatchArgs,

@@ -2,6 +2,7 @@
 //! CLI tools, the VLM stage against the Ollama emulator, video sources through ffmpeg, the verdict clients, and the
 //! deployment files. Helpers are in `failrag_tests` (tests/src/lib.rs).
 
+mod admin;
 mod cli_help;
 mod clients;
 mod end_to_end;
