@@ -36,29 +36,10 @@ if [ -z "$DESTDIR" ]; then
   getent group "$USER_NAME" >/dev/null || groupadd --system "$USER_NAME"
   getent passwd "$USER_NAME" >/dev/null ||
     useradd --system --gid "$USER_NAME" --home-dir /var/lib/failrag --no-create-home --shell /usr/sbin/nologin "$USER_NAME"
-  owner=("$USER_NAME" "$USER_NAME")
+  owner=$USER_NAME
 else
-  owner=()
+  owner=""
 fi
-
-# dir MODE PATH: a folder the service account owns on a real install. Made only when missing, never followed: the
-# service account controls what is inside /var/lib/failrag, and a link it put there (models -> /etc/systemd/system)
-# must not make root change the owner or mode of the link's target. An existing folder is left as it is.
-dir() {
-  local p="$DESTDIR$2"
-  if [ -L "$p" ]; then
-    echo "install.sh: $p is a symbolic link; refusing to touch it (remove it, or make it a real folder)" >&2
-    exit 1
-  fi
-  if [ -d "$p" ]; then return 0; fi
-  if [ -e "$p" ]; then
-    echo "install.sh: $p exists and is not a folder" >&2
-    exit 1
-  fi
-  # mkdir fails, rather than following it, if something appeared at the path meanwhile.
-  mkdir -m "$1" "$p"
-  if [ ${#owner[@]} -gt 0 ]; then chown -h "${owner[0]}:${owner[1]}" "$p"; fi
-}
 
 install -d -m 0755 "$DESTDIR/usr/local/bin" "$DESTDIR/etc/systemd/system" "$DESTDIR/usr/local/share/doc/failrag"
 # Keep the binaries being replaced as *.prev, for a rollback: deploy/install.sh --rollback puts them back.
@@ -73,7 +54,12 @@ install -m 0644 "$here/systemd/failrag-agent.service" "$here/systemd/failrag-cam
   "$here/systemd/failrag-serve.service" "$here/systemd/failrag-mqtt.service" "$here/systemd/failrag-alarm@.service" \
   "$here/systemd/failrag-opcua.service" \
   "$DESTDIR/etc/systemd/system/"
-install -m 0644 "$root/README.md" "$root/ARCHITECTURE.md" "$DESTDIR/usr/local/share/doc/failrag/"
+install -m 0644 "$root/README.md" "$root/ARCHITECTURE.md" "$root/CHANGELOG.md" "$root/docs/operator-manual.md" \
+  "$root/docs/verdict-contract.md" "$root/docs/verdict.schema.json" "$DESTDIR/usr/local/share/doc/failrag/"
+# The helpers an upgrade and an uninstall need, beside the binaries' tree.
+install -d -m 0755 "$DESTDIR/usr/local/libexec/failrag"
+install -m 0755 "$here/failrag-state-dirs" "$here/failrag-restart-checked" "$DESTDIR/usr/local/libexec/failrag/"
+install -m 0755 "$here/uninstall.sh" "$DESTDIR/usr/local/libexec/failrag/uninstall.sh"
 install -d -m 0755 "$DESTDIR/etc/failrag"
 # Configuration is the operator's: installed once, never overwritten (the shipped version goes beside it).
 for f in agent.toml iceoryx2.toml mqtt.toml opcua.toml; do
@@ -89,11 +75,8 @@ for f in agent.toml iceoryx2.toml mqtt.toml opcua.toml; do
     install -m 0644 "$src" "$DESTDIR/etc/failrag/$f"
   fi
 done
-install -d -m 0755 "$DESTDIR/var/lib"   # root's (it exists on a real system; a staging root needs it)
-dir 0750 /var/lib/failrag
-dir 0750 /var/lib/failrag/models
-dir 0750 /var/lib/failrag/index
-dir 0750 /var/lib/failrag/capture
+# The state folders, made where missing and never through a link (the script says why).
+"$here/failrag-state-dirs" "$DESTDIR" "$owner"
 
 if [ -z "$DESTDIR" ] && ! { command -v ffmpeg && command -v ffprobe; } >/dev/null 2>&1; then
   echo "install.sh: ffmpeg/ffprobe not found: bridges on rtsp://, http(s)://, v4l2: and file: sources need them" >&2
@@ -102,6 +85,13 @@ fi
 
 if [ -z "$DESTDIR" ] && [ -d /run/systemd/system ]; then
   systemctl daemon-reload
+  # What runs is restarted only once the new binaries accept the configs; when they do not, the previous binaries
+  # come back (the units keep running the old version) and the install fails with the reason.
+  if ! "$here/failrag-restart-checked" /usr/local/bin /etc/failrag; then
+    "$0" --rollback
+    echo "install.sh: the new binaries refuse the config (above); rolled back, nothing restarted" >&2
+    exit 1
+  fi
   echo "installed; next: put the model and index in /var/lib/failrag, edit /etc/failrag/agent.toml, then" >&2
   echo "  systemctl enable --now failrag-agent failrag-camera-bridge@<camera>" >&2
 else

@@ -68,6 +68,7 @@ fn leak(text: String) -> &'static str {
 }
 
 fn main() -> ExitCode {
+    failrag_process::cli_docs::write_if_asked(<Cli as clap::CommandFactory>::command);
     let cli = Cli::parse();
     failrag_process::init_logging();
     let result = match cli.command {

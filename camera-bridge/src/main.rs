@@ -170,6 +170,7 @@ fn prepare(
 }
 
 fn main() -> ExitCode {
+    failrag_process::cli_docs::write_if_asked(<Cli as clap::CommandFactory>::command);
     let cli = Cli::parse();
     process::init_logging();
     let result = (|| -> anyhow::Result<publish::Counters> {

@@ -1,6 +1,7 @@
 //! Process conventions shared by the bridge, the agent and the verdict clients built with them: how they log, how
 //! they stop and reload, how they talk to systemd, and how they list a folder of images.
 
+pub mod cli_docs;
 pub mod metrics_http;
 
 use std::path::{Path, PathBuf};

@@ -24,6 +24,7 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
+    failrag_process::cli_docs::write_if_asked(<Cli as clap::CommandFactory>::command);
     let cli = Cli::parse();
     failrag_process::init_logging();
     let resolved = match mqtt::config::MqttConfig::load(&cli.config) {

@@ -23,6 +23,7 @@ struct Cli {
 const EX_CONFIG: u8 = failrag_process::EX_CONFIG;
 
 fn main() -> ExitCode {
+    failrag_process::cli_docs::write_if_asked(<Cli as clap::CommandFactory>::command);
     let cli = Cli::parse();
     failrag_process::init_logging();
     let resolved = match OpcuaConfig::load(&cli.config) {

@@ -14,6 +14,7 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
+    failrag_process::cli_docs::write_if_asked(<Cli as clap::CommandFactory>::command);
     let cli = Cli::parse();
     failrag_process::init_logging();
     match run_args(cli.args) {

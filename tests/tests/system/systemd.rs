@@ -48,6 +48,11 @@ fn the_installer_lays_out_a_staging_root_and_keeps_operator_files() {
         "usr/local/bin/failrag-mqtt",
         "usr/local/bin/failrag-alarm",
         "usr/local/bin/failrag-opcua",
+        "usr/local/libexec/failrag/failrag-state-dirs",
+        "usr/local/libexec/failrag/failrag-restart-checked",
+        "usr/local/libexec/failrag/uninstall.sh",
+        "usr/local/share/doc/failrag/operator-manual.md",
+        "usr/local/share/doc/failrag/CHANGELOG.md",
         "etc/systemd/system/failrag-opcua.service",
         "etc/failrag/opcua.toml",
         "etc/systemd/system/failrag-alarm@.service",
@@ -335,4 +340,66 @@ fn a_unit_that_fails_for_good_raises_the_alarm() {
     let out =
         Command::new(&script).arg("camera-bridge-cell1").env_remove("FAILRAG_ALARM_COMMAND").output().expect("runs");
     assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("camera-bridge-cell1 has failed"));
+}
+
+/// An upgrade restarts what runs only when the new binaries accept the configs (`deploy/failrag-restart-checked`,
+/// called by install.sh — which rolls back on a refusal — and by the package's postinst): with a sound agent.toml
+/// every running unit, the review page included, is restarted after a daemon-reload; with one the new agent refuses,
+/// nothing is. systemd cannot run as PID 1 here, so `systemctl` is a script of the test's that answers
+/// `list-units` with the running units and records every other call.
+#[test]
+fn an_upgrade_restarts_only_what_the_new_binaries_accept() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "upg", &index, "").expect("deployment");
+    let etc = dir.path().join("etc");
+    std::fs::create_dir(&etc).expect("etc");
+    std::fs::copy(&d.config, etc.join("agent.toml")).expect("config");
+    let fake = dir.path().join("fakebin");
+    std::fs::create_dir(&fake).expect("fakebin");
+    let calls = dir.path().join("calls.txt");
+    let running = "failrag-agent.service loaded active running\nfailrag-serve.service loaded active running\n\
+                   failrag-camera-bridge@cell1.service loaded active running\n";
+    std::fs::write(
+        fake.join("systemctl"),
+        format!(
+            "#!/bin/sh\nif [ \"$1\" = list-units ]; then printf '{}'; exit 0; fi\necho \"$*\" >> {}\n",
+            running.replace('\n', "\\n"),
+            calls.display()
+        ),
+    )
+    .expect("fake systemctl");
+    std::fs::set_permissions(fake.join("systemctl"), std::os::unix::fs::PermissionsExt::from_mode(0o755))
+        .expect("chmod");
+    let bin_dir = binary("failrag-agent").expect("agent").parent().expect("dir").to_path_buf();
+    let run = || {
+        Command::new(workspace_root().join("deploy/failrag-restart-checked"))
+            .arg(&bin_dir)
+            .arg(&etc)
+            .env("PATH", format!("{}:{}", fake.display(), std::env::var("PATH").unwrap_or_default()))
+            .env("FAILRAG_SYSTEMD_RUNTIME_DIR", dir.path())
+            .output()
+            .expect("runs")
+    };
+    let out = run();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let said = std::fs::read_to_string(&calls).expect("systemctl was called");
+    assert_eq!(
+        said.lines().collect::<Vec<_>>(),
+        [
+            "daemon-reload",
+            "try-restart failrag-agent.service failrag-serve.service failrag-camera-bridge@cell1.service"
+        ],
+        "{said}"
+    );
+    // The new release refuses the config (here: a key it does not know): nothing is restarted, the reason is said.
+    std::fs::remove_file(&calls).expect("rm");
+    let text = std::fs::read_to_string(etc.join("agent.toml")).expect("config");
+    std::fs::write(etc.join("agent.toml"), format!("renamed_key = 1\n{text}")).expect("write");
+    let out = run();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("refuses the config") && err.contains("renamed_key"), "{err}");
+    assert!(err.contains("nothing restarted"), "{err}");
+    assert!(!calls.exists(), "systemctl was asked to act: {:?}", std::fs::read_to_string(&calls));
 }
