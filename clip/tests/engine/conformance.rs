@@ -147,3 +147,51 @@ fn int8_conformance_graphs_load_and_agree_with_the_f32_reference() {
     // dynamo's, whose attention weights reach their matmuls through Split and Transpose nodes.
     assert!(quantized.iter().all(|(_, n)| *n == quantized[0].1 && *n > 0), "{quantized:?}");
 }
+
+/// The two real CLIP ViT-B/32 exports the operator's manual names, in their layouts with random weights (made by
+/// `clip/tests/layouts/named_exports.py` from the conformance graphs, with onnxruntime's embedding of each):
+/// Transformers.js's `onnx/vision_model.onnx` (optimum's `CLIPVisionModelWithProjection`: `pixel_values` with all
+/// four dimensions symbolic, `image_embeds` first of two outputs) and Immich's `visual/model.onnx` (open_clip's
+/// tower as `image` → `embedding`, batch fixed at 1, the L2 normalisation inside the graph). Each loads, takes the
+/// 224 input and the right output, and matches onnxruntime.
+#[test]
+fn the_named_real_exports_layouts_load_and_match_onnxruntime() {
+    let Some(dir) = conformance_dir() else { return };
+    let have_python = std::process::Command::new("python3")
+        .args(["-c", "import onnx, onnxruntime"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !have_python {
+        crate::skip("python3 with onnx and onnxruntime is needed to build the named exports' layouts");
+        return;
+    }
+    let out = tempfile::tempdir().expect("tempdir");
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/layouts/named_exports.py");
+    let made = std::process::Command::new("python3").arg(script).arg(&dir).arg(out.path()).output().expect("runs");
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    let reference: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.path().join("reference.json")).expect("reference"))
+            .expect("json");
+    let input = preprocessed(&dir);
+    for (file, input_name, output_name, tolerance) in [
+        ("transformers-js-vision_model.onnx", "pixel_values", "image_embeds", 1e-4),
+        ("transformers-js-vision_model_quantized.onnx", "pixel_values", "image_embeds", 1e-4),
+        ("immich-visual-model.onnx", "image", "embedding", 1e-4),
+    ] {
+        let r = &reference[file];
+        assert_eq!((r["input"].as_str(), r["output"].as_str()), (Some(input_name), Some(output_name)), "{file}");
+        let encoder = ClipEncoder::load(&out.path().join(file)).unwrap_or_else(|e| panic!("{file}: {e:#}"));
+        let info = encoder.info();
+        assert_eq!(info.embedding_output, output_name, "{file}");
+        assert_eq!(info.inputs[0].name, input_name, "{file}");
+        assert_eq!((info.input_size, info.embedding_dim), (224, 32), "{file}");
+        let want: Vec<f32> =
+            r["embedding"].as_array().expect("array").iter().map(|v| v.as_f64().expect("number") as f32).collect();
+        let got = encoder.run_preprocessed(input.clone()).expect("runs");
+        let max_err = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(max_err <= tolerance, "{file}: max abs error {max_err} > {tolerance}");
+        let similarity = cosine(&l2_normalise(got), &l2_normalise(want));
+        assert!(similarity > 0.9999, "{file}: cosine {similarity}");
+        eprintln!("{file}: max abs error {max_err:.2e}, cosine to onnxruntime {similarity:.7}");
+    }
+}
