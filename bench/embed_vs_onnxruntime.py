@@ -130,7 +130,7 @@ def main():
     ort_int8 = os.path.join(work, "ort-int8.onnx")
     agent_int8_w7 = os.path.join(work, "agent-int8-w7.onnx")
     for path, bits in ((agent_int8, "8"), (agent_int8_w7, "7")):
-        subprocess.run([a.agent, "model", "quantize", model, "--output", path, "--weight-bits", bits], check=True,
+        subprocess.run([a.agent, "model", "quantize", model, "--output", path, "--weight-bits", bits, "--json"], check=True,
                        capture_output=True, env={**os.environ, "FAILRAG_LOG": "warn"})
     kernels = {bits: int8_kernel(a.agent, path) for path, bits in ((agent_int8, "8"), (agent_int8_w7, "7"))}
     from onnxruntime.quantization import QuantType, quantize_dynamic

@@ -35,7 +35,8 @@ pub use loader::encoder::{
 pub use loader::preprocess::{resize_and_crop, to_clip_tensor, CLIP_MEAN, CLIP_STD};
 pub use ops::dense_i8::IsaI8;
 pub use quantize::{
-    metadata_value as quantization_mark, quantize_file, quantize_file_with, QuantizeOptions, QuantizeSummary,
+    metadata_value as quantization_mark, quantize_file, quantize_file_reporting, quantize_file_with, QuantizeOptions,
+    QuantizeSummary, QUANTIZE_STEPS,
 };
 pub use spatial::{spatial_grid_file, SpatialSummary};
 

@@ -345,10 +345,25 @@ pub fn quantize_file(input: &Path, output: &Path) -> Result<QuantizeSummary> {
 
 /// Reads `input`, rewrites it and writes `output` atomically (temporary file, fsync, rename).
 pub fn quantize_file_with(input: &Path, output: &Path, options: &QuantizeOptions) -> Result<QuantizeSummary> {
+    quantize_file_reporting(input, output, options, &mut |_| {})
+}
+
+/// The steps of [`quantize_file_reporting`], in order, for a progress bar.
+pub const QUANTIZE_STEPS: [&str; 4] = ["reading", "rewriting the weights", "encoding", "writing"];
+
+/// [`quantize_file_with`], calling `step` with each of [`QUANTIZE_STEPS`] as it starts.
+pub fn quantize_file_reporting(
+    input: &Path,
+    output: &Path,
+    options: &QuantizeOptions,
+    step: &mut dyn FnMut(&'static str),
+) -> Result<QuantizeSummary> {
     let refuse = |reason: String| ClipError::Quantize { path: input.to_path_buf(), reason };
+    step(QUANTIZE_STEPS[0]);
     let bytes = std::fs::read(input).map_err(ClipError::io(input))?;
     let mut model = ModelProto::decode(bytes.as_slice()).map_err(|e| refuse(format!("not an ONNX model ({e})")))?;
     drop(bytes);
+    step(QUANTIZE_STEPS[1]);
     let summary = quantize_model(&mut model, options).map_err(refuse)?;
     if summary.quantized == 0 {
         return Err(refuse(format!(
@@ -356,7 +371,9 @@ pub fn quantize_file_with(input: &Path, output: &Path, options: &QuantizeOptions
             summary.matmuls
         )));
     }
+    step(QUANTIZE_STEPS[2]);
     let encoded = model.encode_to_vec();
+    step(QUANTIZE_STEPS[3]);
     write_atomically(output, &encoded).map_err(ClipError::io(output))?;
     Ok(summary)
 }

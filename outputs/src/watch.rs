@@ -57,6 +57,9 @@ pub struct WatchOptions {
     pub history: usize,
 }
 
+/// How long watch waits for an agent's publisher before it says that none is there.
+pub const NO_PUBLISHER_WARNING: Duration = Duration::from_secs(3);
+
 /// Returns the number of verdicts printed.
 pub fn run(opts: &WatchOptions, stop: &AtomicBool) -> Result<u64> {
     names::validate_camera_id(&opts.camera)?;
@@ -75,6 +78,7 @@ pub fn run(opts: &WatchOptions, stop: &AtomicBool) -> Result<u64> {
 
     let started = Instant::now();
     let mut printed = 0u64;
+    let mut warned_alone = false;
     let stdout = std::io::stdout();
     loop {
         while let Some(sample) = subscriber.receive().map_err(|e| anyhow::anyhow!("verdict receive: {e:?}"))? {
@@ -94,6 +98,19 @@ pub fn run(opts: &WatchOptions, stop: &AtomicBool) -> Result<u64> {
         }
         if stop.load(Ordering::Relaxed) {
             return Ok(printed);
+        }
+        // No publisher on the service after a few seconds: no agent serves this camera under this IPC config (its
+        // own prefix or FAILRAG_IPC_CONFIG differs, or it runs as another user), and nothing would ever arrive.
+        if !warned_alone && printed == 0 && started.elapsed() >= NO_PUBLISHER_WARNING {
+            warned_alone = true;
+            if iceoryx2::service::port_factory::PortFactory::dynamic_config(&service).number_of_publishers() == 0 {
+                tracing::warn!(
+                    service = %names::verdict_service(&opts.camera),
+                    prefix = opts.ipc_prefix.as_deref().unwrap_or("(the config's)"),
+                    ipc_config = std::env::var(services::IPC_CONFIG_ENV).as_deref().unwrap_or("(none: iceoryx2's defaults)"),
+                    "{}", failrag_process::log_events::WATCH_NO_PUBLISHER
+                );
+            }
         }
         if let Some(t) = opts.timeout {
             if started.elapsed() >= t {

@@ -368,6 +368,9 @@ pub mod log_events {
     pub const WAITING_FOR_SOURCE: &str = "waiting for the source";
     /// A verdict client subscribed.
     pub const WATCHING: &str = "watching verdicts";
+    /// A verdict client sees no agent publishing after a few seconds: its IPC prefix or config differs.
+    pub const WATCH_NO_PUBLISHER: &str = "no agent publishes this camera's verdicts here: check that the agent \
+        runs as this user with the same ipc_prefix (--ipc-prefix) and iceoryx2 config (FAILRAG_IPC_CONFIG)";
     /// A stage is wedged (or the intake stopped turning): the agent stops feeding systemd's watchdog.
     pub const WATCHDOG_STARVED: &str = "watchdog starved";
     /// Captured windows cannot be written (disk full or failing): they are dropped, verdicts are not.

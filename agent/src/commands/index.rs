@@ -119,6 +119,9 @@ pub enum IndexCommand {
     Verify {
         /// The index file (.fidx).
         file: PathBuf,
+        /// Print one JSON object (`file`, `ok`, `entries`, or `problem`) instead of text; the exit status is the same.
+        #[arg(long)]
+        json: bool,
     },
     /// Download an index built elsewhere (a central store) by digest: resumes an interrupted transfer, checks the
     /// SHA-256, checks that the file is a sound index (as `index verify`) and, with --config, one built with the
@@ -427,11 +430,22 @@ pub fn run(cmd: IndexCommand) -> Result<()> {
             }
             Ok(())
         }
-        IndexCommand::Verify { file } => {
-            let entries = verify_sound(&file)?;
-            println!("{}: ok ({entries} entries, all checksums and records valid)", file.display());
-            Ok(())
-        }
+        IndexCommand::Verify { file, json } => match verify_sound(&file) {
+            Ok(entries) if json => {
+                println!("{}", serde_json::json!({ "file": file, "ok": true, "entries": entries }));
+                Ok(())
+            }
+            Ok(entries) => {
+                println!("{}: ok ({entries} entries, all checksums and records valid)", file.display());
+                Ok(())
+            }
+            Err(e) => {
+                if json {
+                    println!("{}", serde_json::json!({ "file": file, "ok": false, "problem": format!("{e:#}") }));
+                }
+                Err(e)
+            }
+        },
         IndexCommand::Fetch { config, url, sha256, out, retries } => {
             let cfg = config.as_deref().map(AgentConfig::load).transpose()?;
             let target =

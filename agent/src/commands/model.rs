@@ -45,6 +45,9 @@ pub enum ModelCommand {
         /// Further attempts after an interrupted transfer, each resuming where the last stopped.
         #[arg(long, default_value_t = 3)]
         retries: u32,
+        /// Print one JSON object (target, outcome, bytes, resumed_from, attempts) instead of text.
+        #[arg(long)]
+        json: bool,
     },
     /// Write a copy of an ONNX image encoder with int8 weights: every MatMul whose weight is a 2-D f32 tensor in
     /// the file, and the ViT patch embedding's convolution (written as the matmul it is), runs as an int8 product
@@ -64,6 +67,10 @@ pub enum ModelCommand {
         /// Check retrieval on your own windows either way.
         #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u8).range(7..=8))]
         weight_bits: u8,
+        /// Print the summary as one JSON object (matmuls, quantized, what was left in f32, weight bytes) instead of
+        /// text.
+        #[arg(long)]
+        json: bool,
     },
     /// Write a copy of a convolutional image encoder whose embedding is its last feature map pooled on a GRID x
     /// GRID grid instead of globally (the cells side by side): spatial features, which compare the same region of
@@ -112,7 +119,7 @@ pub enum ModelCommand {
 
 pub fn run(cmd: ModelCommand) -> Result<()> {
     match cmd {
-        ModelCommand::Fetch { config, url, sha256, out, retries } => {
+        ModelCommand::Fetch { config, url, sha256, out, retries, json } => {
             let cfg = config.as_deref().map(AgentConfig::load).transpose()?;
             let from_cfg = |f: fn(&AgentConfig) -> Option<String>| cfg.as_ref().and_then(f);
             let url = url
@@ -130,22 +137,43 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
                 retries,
                 show_progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
             };
-            match fetch::fetch(&req)? {
+            let fetched = fetch::fetch(&req)?;
+            let (outcome, bytes, resumed_from, attempts) = match fetched {
                 fetch::Fetched::AlreadyPresent => {
-                    tracing::info!(model = %target.display(), "model already present with the expected checksum")
+                    tracing::info!(model = %target.display(), "model already present with the expected checksum");
+                    ("already-present", 0, 0, 0)
                 }
                 fetch::Fetched::Downloaded { bytes, resumed_from, attempts } => {
-                    tracing::info!(model = %target.display(), bytes, resumed_from, attempts, "model downloaded and verified")
+                    tracing::info!(model = %target.display(), bytes, resumed_from, attempts, "model downloaded and verified");
+                    ("downloaded", bytes, resumed_from, attempts)
                 }
+            };
+            if json {
+                let line = serde_json::json!({
+                    "target": target, "sha256": req.sha256, "outcome": outcome, "bytes": bytes,
+                    "resumed_from": resumed_from, "attempts": attempts,
+                });
+                println!("{line}");
+            } else {
+                println!("{}: {outcome}, SHA-256 {} verified", target.display(), req.sha256);
             }
             Ok(())
         }
-        ModelCommand::Quantize { model, output, weight_bits } => {
+        ModelCommand::Quantize { model, output, weight_bits, json } => {
             if model == output {
                 anyhow::bail!("the output would replace the model it is made from; give another path");
             }
             let options = failrag_clip::QuantizeOptions { weight_bits };
-            let summary = failrag_clip::quantize_file_with(&model, &output, &options)?;
+            // A ViT-B/32 file is read, rewritten and written in several seconds on an industrial PC: show the step.
+            let bar = super::progress_bar(failrag_clip::QUANTIZE_STEPS.len() as u64, "quantizing");
+            let mut started = 0;
+            let summary = failrag_clip::quantize_file_reporting(&model, &output, &options, &mut |step| {
+                bar.set_position(started);
+                bar.set_message(step);
+                started += 1;
+            });
+            bar.finish_and_clear();
+            let summary = summary?;
             tracing::info!(
                 input = %model.display(),
                 output = %output.display(),
@@ -159,7 +187,22 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
                 weight_bits,
                 "model quantized"
             );
-            println!("{}", serde_json::to_string(&summary)?);
+            if json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                println!(
+                    "{}: {} of {} MatMuls int8 ({} patch embedding), weights {:.1} MB -> {:.1} MB ({weight_bits}-bit); \
+                     left in f32: {} computed at run time, {} unsupported",
+                    output.display(),
+                    summary.quantized,
+                    summary.matmuls,
+                    summary.patch_embeddings,
+                    summary.weight_bytes_f32 as f64 / 1e6,
+                    summary.weight_bytes_int8 as f64 / 1e6,
+                    summary.dynamic_operand,
+                    summary.unsupported_weight
+                );
+            }
             Ok(())
         }
         ModelCommand::Spatial { model, output, grid } => {

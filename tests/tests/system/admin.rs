@@ -216,3 +216,81 @@ fn under_journald_each_line_carries_its_priority_and_camera() {
     assert_eq!(line["level"], "INFO");
     assert_eq!(line["camera"], camera.as_str());
 }
+
+/// `--json` on `config check`, `index verify` and `model quantize` (and `model fetch`, in model_fetch.rs): one JSON
+/// object on stdout, the same exit status as the text form, the problem named on failure.
+#[test]
+fn the_checks_speak_json_when_asked() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "json", &index, "").expect("deployment");
+    let json = |out: &std::process::Output| -> serde_json::Value {
+        serde_json::from_slice(&out.stdout)
+            .unwrap_or_else(|e| panic!("{e}: {:?} {}", out.stdout, String::from_utf8_lossy(&out.stderr)))
+    };
+    let out = agent().args(["config", "check", "--json"]).arg(&d.config).output().expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let said = json(&out);
+    assert_eq!(said["ok"], true);
+    assert_eq!(said["cameras"][0]["name"], d.camera.as_str(), "{said}");
+    assert_eq!(said["cameras"][0]["operation"], "pick_place", "{said}");
+    assert!(said["index"]["entries"].as_u64().is_some_and(|n| n > 0), "{said}");
+    let broken = dir.path().join("broken.toml");
+    std::fs::write(
+        &broken,
+        std::fs::read_to_string(&d.config).expect("config").replace("rate_hz = 2.5", "rate_hz = 0"),
+    )
+    .expect("write");
+    let out = agent().args(["config", "check", "--json"]).arg(&broken).output().expect("runs");
+    assert!(!out.status.success());
+    let said = json(&out);
+    assert_eq!(said["ok"], false);
+    assert!(said["problem"].as_str().is_some_and(|p| p.contains("rate_hz")), "{said}");
+
+    let out = agent().args(["index", "verify", "--json"]).arg(&index).output().expect("runs");
+    assert!(out.status.success());
+    let said = json(&out);
+    assert_eq!((said["ok"].as_bool(), said["entries"].as_u64().is_some()), (Some(true), true), "{said}");
+    let mut bytes = std::fs::read(&index).expect("index");
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0xff;
+    let damaged = dir.path().join("damaged.fidx");
+    std::fs::write(&damaged, bytes).expect("write");
+    let out = agent().args(["index", "verify", "--json"]).arg(&damaged).output().expect("runs");
+    assert!(!out.status.success());
+    let said = json(&out);
+    assert_eq!(said["ok"], false, "{said}");
+    assert!(said["problem"].as_str().is_some_and(|p| p.contains("not sound")), "{said}");
+
+    let int8 = dir.path().join("int8.onnx");
+    let out =
+        agent().args(["model", "quantize"]).arg(fixture_model()).arg("--output").arg(&int8).arg("--json").output();
+    let out = out.expect("runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let said = json(&out);
+    assert!(said["quantized"].as_u64().is_some_and(|n| n > 0) && said["matmuls"].as_u64().is_some(), "{said}");
+    let out = agent().args(["model", "quantize"]).arg(fixture_model()).arg("--output").arg(&int8).output();
+    let text = String::from_utf8_lossy(&out.expect("runs").stdout).to_string();
+    assert!(text.contains("MatMuls int8") && text.contains("MB ->"), "{text}");
+}
+
+/// `watch` under another IPC prefix than the agent's sees nothing, and says why after a few seconds instead of
+/// waiting silently; under the agent's own prefix it does not say so.
+#[test]
+fn watch_says_when_no_agent_publishes_under_its_ipc_config() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "wn", &index, "").expect("deployment");
+    let _agent = d.agent().expect("agent");
+    let other = ShmPrefix::new("wo");
+    let watch = |prefix: &str| {
+        agent().args(["watch", "--camera", &d.camera, "--ipc-prefix", prefix, "--timeout", "5"]).output().expect("runs")
+    };
+    let out = watch(&other.0);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains(failrag_process::log_events::WATCH_NO_PUBLISHER), "{log}");
+    assert!(log.contains(&other.0), "the prefix it looked under is named: {log}");
+    let out = watch(&d.prefix);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(!log.contains(failrag_process::log_events::WATCH_NO_PUBLISHER), "{log}");
+}

@@ -115,11 +115,21 @@ fn a_cut_transfer_is_resumed_and_the_model_verified() {
     assert_eq!(ranges, vec![None, Some(format!("bytes={}-", model.len() / 2))], "the second request resumes");
     assert!(!dir.path().join("models/clip.onnx.part").exists());
 
-    // Already there: nothing is downloaded.
-    let out =
-        fetch(&["--url", &server.url("/cut/clip.onnx"), "--sha256", &sha, "--out", target.to_str().expect("utf8")]);
+    // Already there: nothing is downloaded; `--json` says so as one object.
+    let out = fetch(&[
+        "--url",
+        &server.url("/cut/clip.onnx"),
+        "--sha256",
+        &sha,
+        "--out",
+        target.to_str().expect("utf8"),
+        "--json",
+    ]);
     assert!(out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("already present"));
+    let said: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    assert_eq!(said["outcome"], "already-present", "{said}");
+    assert_eq!(said["target"], target.to_str().expect("utf8"), "{said}");
     assert_eq!(server.ranges.lock().expect("lock").len(), 2, "no request for a model already present");
 }
 
