@@ -59,13 +59,20 @@ fn http(addr: &str, method: &str, path: &str, body: &str) -> Result<(u16, String
     Ok((status, String::from_utf8_lossy(&body).into_owned()))
 }
 
+/// The time zone the test browser runs in (UTC+9, no daylight saving).
+pub const BROWSER_TIME_ZONE: &str = "Asia/Tokyo";
+
 impl Browser {
     /// Starts chromedriver and a headless Chromium session.
     pub fn start(chromium: &str, driver: &str) -> Result<Self> {
         let port = free_port()?;
         let driver = Process::spawn(
             "chromedriver",
-            Command::new(driver).arg(format!("--port={port}")).stdout(std::process::Stdio::null()),
+            // A fixed zone away from UTC, so that the page's local times can be told from UTC.
+            Command::new(driver)
+                .arg(format!("--port={port}"))
+                .env("TZ", BROWSER_TIME_ZONE)
+                .stdout(std::process::Stdio::null()),
         )?;
         let addr = format!("127.0.0.1:{port}");
         let until = Instant::now() + Duration::from_secs(20);

@@ -92,22 +92,16 @@ pub fn cosine_matrix<V: AsRef<[f32]>>(vectors: &[V]) -> (Vec<f32>, f32) {
     (distances, mean)
 }
 
-const FONT_PATHS: [&str; 2] =
-    ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
+/// DejaVu Sans 2.37 (Debian's fonts-dejavu-core), cut down to Latin-1, Greek, punctuation, arrows and maths signs
+/// with fontTools' pyftsubset (81 KB; licence in tools/fonts/LICENSE-DejaVu.txt): bundled, so every caption, axis and
+/// legend is drawn on any machine, whatever fonts it has.
+const BUNDLED_FONT: &[u8] = include_bytes!("../fonts/DejaVuSans-subset.ttf");
 
-/// Registers a system font for plot labels; false when none is installed (plots are then drawn without text).
+/// Registers the bundled font for plot labels; false only if plotters refused it (then plots have no text).
 pub(crate) fn register_font() -> bool {
     static DONE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *DONE.get_or_init(|| {
-        for p in FONT_PATHS {
-            if let Ok(bytes) = std::fs::read(p) {
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                if plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, bytes).is_ok() {
-                    return true;
-                }
-            }
-        }
-        false
+        plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, BUNDLED_FONT).is_ok()
     })
 }
 
@@ -227,5 +221,27 @@ mod file_stem_tests {
         assert_eq!(super::file_stem_for("pick/place", &mut taken), "pick_place-2", "a collision gets a suffix");
         assert_eq!(super::file_stem_for(&"x".repeat(500), &mut taken).len(), 64);
         assert_eq!(super::file_stem_for("..", &mut taken), "__");
+    }
+}
+
+#[cfg(test)]
+mod font_tests {
+    use plotters::prelude::*;
+
+    /// The labels never depend on the machine's fonts: the bundled font registers, and a caption drawn with it puts
+    /// dark pixels where it is written (a plot without a usable font would leave that band white).
+    #[test]
+    fn captions_are_drawn_with_the_bundled_font() {
+        assert!(super::register_font(), "the bundled font is refused");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let out = dir.path().join("caption.png");
+        super::render_png(200, 40, &out, |root| {
+            root.draw_text("ROC 0.93 ≥ µ±σ", &("sans-serif", 20).into_font().color(&BLACK), (5, 10))
+                .map_err(super::plot_err)
+        })
+        .expect("render");
+        let img = image::open(&out).expect("png").to_rgb8();
+        let dark = img.pixels().filter(|p| p.0.iter().all(|c| *c < 128)).count();
+        assert!(dark > 100, "only {dark} dark pixels: the caption was not drawn");
     }
 }

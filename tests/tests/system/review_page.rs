@@ -115,6 +115,14 @@ fn a_window_labelled_in_the_browser_is_retrieved_as_the_new_entry_next_time() {
     }
     assert!(dataset.join("pick_place/box_dropped/ground_truth.json").is_file(), "the label went into the dataset too");
 
+    // Wall times in the viewer's zone (the browser runs in UTC+9), UTC kept in the title.
+    let time = browser.wait_for("time[datetime]", Duration::from_secs(10)).expect("a wall time on the page");
+    let shown = browser.text(&time).expect("text");
+    let utc = browser.attr(&time, "title").expect("attr").unwrap_or_default();
+    assert!(shown.ends_with(failrag_tests::browser::BROWSER_TIME_ZONE), "{shown:?} (UTC {utc:?})");
+    let hour = |t: &str| t.get(11..13).and_then(|h| h.parse::<u32>().ok());
+    assert_eq!(hour(&shown), hour(&utc).map(|h| (h + 9) % 24), "{shown:?} is not {utc:?} + 9 h");
+
     // The history's filters, and the other two labels, as the page's forms send them.
     let (status, page) =
         http_with_host(&listen, &listen, "GET", &format!("/?camera={}&status=anomalous", d.camera), "").expect("http");

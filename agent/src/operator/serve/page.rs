@@ -63,8 +63,19 @@ es.addEventListener('verdict',e=>{const d=JSON.parse(e.data);const el=document.g
 if(!el)return;fetch('/card/'+encodeURIComponent(d.camera)).then(r=>r.ok?r.text():null).then(h=>{if(h)el.outerHTML=h;});});
 ";
 
+/// Shows every `<time datetime>` in the viewer's own time zone (the operator reads the cell's clock, not UTC); the
+/// UTC time stays in the title, and is the text where script is off. A card replaced by the live script is converted
+/// too (the observer); a text already converted is left alone, so the observer's own change does not call it again.
+const LOCAL_TIMES: &str = "
+function localTimes(){const z=Intl.DateTimeFormat().resolvedOptions().timeZone||'local';
+for(const t of document.querySelectorAll('time[datetime]')){const d=new Date(t.getAttribute('datetime'));
+const s=isNaN(d)?null:d.toLocaleString('sv-SE')+' '+z;if(s&&t.textContent!==s)t.textContent=s;}}
+localTimes();new MutationObserver(localTimes).observe(document.body,{childList:true,subtree:true});
+";
+
 pub fn page(title: &str, body: &str, live: bool) -> String {
-    let script = if live { format!("<script>{LIVE}</script>") } else { String::new() };
+    let live_script = if live { LIVE } else { "" };
+    let script = format!("<script>{LOCAL_TIMES}{live_script}</script>");
     format!(
         "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><meta name=\"viewport\" content=\"width=device-width\">\
 <title>{}</title><style>{STYLE}</style></head><body>{body}{script}</body></html>",
@@ -219,7 +230,7 @@ status <select name=\"status\"><option value=\"\">any</option>{}{}{}</select> ne
             id = v.window_id,
             c = seg(camera),
             k = seg(&w.key),
-            time = esc(&wall_time(w.meta.start_wall_ns)),
+            time = wall_time_html(w.meta.start_wall_ns),
         );
     }
     out.push_str("</table>");
@@ -230,6 +241,13 @@ status <select name=\"status\"><option value=\"\">any</option>{}{}{}</select> ne
 pub fn wall_time(ns: u64) -> String {
     let (y, m, d, h, mi, sec) = failrag_ipc::clock::civil_utc(ns / 1_000_000_000);
     format!("{y:04}-{m:02}-{d:02} {h:02}:{mi:02}:{sec:02} UTC")
+}
+
+/// [`wall_time`] as a `<time>` element: UTC in the markup, the viewer's local time once the page's script ran.
+pub fn wall_time_html(ns: u64) -> String {
+    let (y, m, d, h, mi, sec) = failrag_ipc::clock::civil_utc(ns / 1_000_000_000);
+    let utc = wall_time(ns);
+    format!("<time datetime=\"{y:04}-{m:02}-{d:02}T{h:02}:{mi:02}:{sec:02}Z\" title=\"{utc}\">{utc}</time>")
 }
 
 /// The label a person gave a window, if any (`label.json` in its folder).
@@ -254,7 +272,7 @@ pub fn window_page(
         esc(cam),
         esc(&w.meta.operation),
         w.meta.rate_hz,
-        esc(&wall_time(w.meta.start_wall_ns)),
+        wall_time_html(w.meta.start_wall_ns),
         w.meta.frames.len(),
         esc(&w.key)
     );
@@ -372,6 +390,10 @@ mod tests {
         assert_eq!(seg("cell 1/../x"), "cell%201%2F..%2Fx");
         assert_eq!(wall_time(0), "1970-01-01 00:00:00 UTC");
         assert_eq!(wall_time(1_765_895_412_000_000_000), "2025-12-16 14:30:12 UTC");
+        assert_eq!(
+            wall_time_html(1_765_895_412_000_000_000),
+            "<time datetime=\"2025-12-16T14:30:12Z\" title=\"2025-12-16 14:30:12 UTC\">2025-12-16 14:30:12 UTC</time>"
+        );
     }
 
     /// A window whose frames were cropped gets the region drawn on each of its (whole) frames, in percent of the
