@@ -133,15 +133,8 @@ pub fn check_shm_budget(dir: &Path, budget: usize, width: u32, height: u32) -> R
 
 /// Free bytes of the filesystem holding `dir`.
 pub fn free_bytes(dir: &Path) -> Result<u64> {
-    use std::os::unix::ffi::OsStrExt;
-    let c = std::ffi::CString::new(dir.as_os_str().as_bytes())?;
-    // SAFETY: statvfs is a plain C struct of integers, for which all-zero bytes are a valid value.
-    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
-    // SAFETY: statvfs(3) with a NUL-terminated path that outlives the call and an out-parameter it fills.
-    if unsafe { libc::statvfs(c.as_ptr(), &mut st) } != 0 {
-        anyhow::bail!("statvfs {}: {}", dir.display(), std::io::Error::last_os_error());
-    }
-    Ok(st.f_bavail as u64 * st.f_frsize as u64)
+    let st = rustix::fs::statvfs(dir).map_err(|e| anyhow::anyhow!("statvfs {}: {e}", dir.display()))?;
+    Ok(st.f_bavail.saturating_mul(st.f_frsize))
 }
 
 /// Publishes frames from `source` until it ends, `max_frames` is reached or `stop` is set.
