@@ -617,7 +617,8 @@ fn parse_chat(emu: &Emulator, body: &[u8]) -> Result<ChatInput, (u16, String)> {
                 Ok(bytes) => images.push(bytes),
                 Err(e) => {
                     let at = match e {
-                        base64::DecodeError::InvalidByte(at, _) | base64::DecodeError::InvalidLastSymbol { offset: at, .. } => at,
+                        base64::DecodeError::InvalidByte(at, _)
+                        | base64::DecodeError::InvalidLastSymbol { offset: at, .. } => at,
                         _ => text.len(),
                     };
                     return Err((400, format!("illegal base64 data at input byte {at}")));

@@ -1,6 +1,7 @@
-//! Deployment as far as a machine without systemd as PID 1 allows: the installer into a staging root, the units
-//! checked by `systemd-analyze verify` and `security --offline`, and the agent's sd_notify protocol (READY, STATUS,
-//! WATCHDOG) on a socket of the test's own. Starting the units under a real systemd is not possible here.
+//! Deployment on a machine without systemd as PID 1: the installer into a staging root, the units checked by
+//! `systemd-analyze verify` and `security --offline`, the agent's sd_notify protocol (READY, STATUS, WATCHDOG) on a
+//! socket of the test's own, and the agent's unit under a real systemd run as PID 1 of a private PID and mount
+//! namespace (`NamespacedSystemd`).
 
 use failrag_tests::*;
 use std::os::unix::net::UnixDatagram;
@@ -402,4 +403,159 @@ fn an_upgrade_restarts_only_what_the_new_binaries_accept() {
     assert!(err.contains("refuses the config") && err.contains("renamed_key"), "{err}");
     assert!(err.contains("nothing restarted"), "{err}");
     assert!(!calls.exists(), "systemctl was asked to act: {:?}", std::fs::read_to_string(&calls));
+}
+
+/// systemd as PID 1 of a private PID and mount namespace (tmpfs over /run, /tmp and /var/tmp; the test's units bound
+/// over /etc/systemd/system), killed with its namespace when dropped. Root and util-linux's unshare; the host's
+/// services, files and /tmp are not touched.
+struct NamespacedSystemd {
+    unshare: std::process::Child,
+    init: u32,
+}
+
+impl NamespacedSystemd {
+    fn boot(units: &Path, target: &str) -> Option<Self> {
+        let systemd = Path::new("/lib/systemd/systemd");
+        let can = systemd.is_file()
+            && Command::new("unshare")
+                .args(["--pid", "--fork", "--mount", "true"])
+                .output()
+                .is_ok_and(|o| o.status.success());
+        if !can {
+            skip("systemd in a PID namespace needs root, util-linux's unshare and /lib/systemd/systemd");
+            return None;
+        }
+        let script = format!(
+            "mount -t tmpfs tmpfs /run && mount -t tmpfs tmpfs /tmp && mount -t tmpfs tmpfs /var/tmp && \
+             mount --bind {} /etc/systemd/system && exec {} --system --unit={target} --log-target=console",
+            units.display(),
+            systemd.display()
+        );
+        let unshare = Command::new("unshare")
+            .args(["--pid", "--fork", "--mount", "--mount-proc", "--propagation", "private", "sh", "-c", &script])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("unshare");
+        let until = Instant::now() + Duration::from_secs(10);
+        let children = format!("/proc/{0}/task/{0}/children", unshare.id());
+        loop {
+            let init = std::fs::read_to_string(&children).ok().and_then(|s| s.split_whitespace().next()?.parse().ok());
+            if let Some(init) = init {
+                let booted = NamespacedSystemd { unshare, init };
+                while booted.systemctl(&["is-system-running"]).is_none() {
+                    assert!(Instant::now() < until, "systemd in the namespace does not answer");
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                return Some(booted);
+            }
+            assert!(Instant::now() < until, "unshare started no systemd");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// `systemctl ARGS` inside the namespace; its stdout, or None when systemd does not answer.
+    fn systemctl(&self, args: &[&str]) -> Option<String> {
+        let out = Command::new("nsenter")
+            .args(["-t", &self.init.to_string(), "-m", "-p", "systemctl"])
+            .args(args)
+            .output()
+            .ok()?;
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        (!text.is_empty()).then_some(text)
+    }
+
+    fn show(&self, unit: &str) -> std::collections::BTreeMap<String, String> {
+        let text =
+            self.systemctl(&["show", unit, "-p", "ActiveState,Result,ExecMainStatus,NRestarts"]).unwrap_or_default();
+        text.lines().filter_map(|l| l.split_once('=')).map(|(k, v)| (k.to_string(), v.to_string())).collect()
+    }
+}
+
+impl Drop for NamespacedSystemd {
+    fn drop(&mut self) {
+        // SIGKILL to the namespace's init ends every process in it; the mounts go with the namespace.
+        let _ = Command::new("kill").args(["-9", &self.init.to_string()]).status();
+        let _ = self.unshare.wait();
+    }
+}
+
+/// The shipped agent unit under a real systemd: a config the agent refuses exits 78 and the unit stops at once,
+/// failed, never restarted (`RestartPreventExitStatus=78`), with the reason in its log; a failure that is not the
+/// config's (here the metrics port is taken) exits 1 and systemd restarts it. The unit runs as shipped but for a
+/// drop-in: the test's binary and config, root instead of `failrag`, ProtectHome=no (the build is under /root), no
+/// default dependencies (no sysinit in the namespace) and RestartSec=200ms.
+#[test]
+fn a_refused_config_stops_the_unit_and_other_failures_restart_it() {
+    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).expect("tempdir outside /tmp");
+    let index = build_fixture_index(dir.path()).expect("index");
+    let d = Deployment::new(dir.path(), "sd", &index, "").expect("deployment");
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "model = \"nope.onnx\"\n").expect("bad config");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("a port");
+    let port = taken.local_addr().expect("addr").port();
+    let busy = dir.path().join("busy.toml");
+    let text = std::fs::read_to_string(&d.config).expect("config");
+    std::fs::write(&busy, format!("{text}[metrics]\nlisten = \"127.0.0.1:{port}\"\n")).expect("busy config");
+    let agent = binary("failrag-agent").expect("agent");
+
+    let units = dir.path().join("units");
+    std::fs::create_dir(&units).expect("units");
+    let unit = std::fs::read_to_string(workspace_root().join("deploy/systemd/failrag-agent.service")).expect("unit");
+    let mut wants = Vec::new();
+    for (name, config) in [("failrag-agent-refused", &bad), ("failrag-agent-busy", &busy)] {
+        std::fs::write(units.join(format!("{name}.service")), &unit).expect("unit");
+        let dropin = units.join(format!("{name}.service.d"));
+        std::fs::create_dir(&dropin).expect("drop-in");
+        let log = dir.path().join(format!("{name}.log"));
+        std::fs::write(
+            dropin.join("test.conf"),
+            format!(
+                "[Unit]\nDefaultDependencies=no\nOnFailure=\n[Service]\nExecStart=\nExecStart={} run --config {}\n\
+                 User=\nGroup=\nProtectHome=no\nRestartSec=200ms\nUnsetEnvironment=FAILRAG_IPC_CONFIG\n\
+                 Environment=FAILRAG_LOG_FORMAT=text\nStandardOutput=append:{log}\nStandardError=append:{log}\n",
+                agent.display(),
+                config.display(),
+                log = log.display()
+            ),
+        )
+        .expect("drop-in");
+        wants.push(format!("{name}.service"));
+    }
+    std::fs::write(
+        units.join("failrag-test.target"),
+        format!("[Unit]\nDefaultDependencies=no\nWants={}\n", wants.join(" ")),
+    )
+    .expect("target");
+    // Nothing of the host's early boot runs in the namespace (these write to the shared kernel).
+    for masked in [
+        "systemd-sysctl.service",
+        "systemd-udev-trigger.service",
+        "systemd-udevd.service",
+        "systemd-modules-load.service",
+    ] {
+        std::os::unix::fs::symlink("/dev/null", units.join(masked)).expect("mask");
+    }
+    let Some(systemd) = NamespacedSystemd::boot(&units, "failrag-test.target") else { return };
+
+    let until = Instant::now() + Duration::from_secs(30);
+    let (refused, busy) = loop {
+        let (r, b) = (systemd.show("failrag-agent-refused.service"), systemd.show("failrag-agent-busy.service"));
+        let restarts = b.get("NRestarts").and_then(|n| n.parse::<u32>().ok()).unwrap_or(0);
+        if r.get("ActiveState").map(String::as_str) == Some("failed") && restarts >= 3 {
+            break (r, b);
+        }
+        assert!(Instant::now() < until, "refused: {r:?}; busy: {b:?}");
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert_eq!(refused.get("ExecMainStatus").map(String::as_str), Some("78"), "{refused:?}");
+    assert_eq!(refused.get("NRestarts").map(String::as_str), Some("0"), "never restarted: {refused:?}");
+    assert_eq!(refused.get("Result").map(String::as_str), Some("exit-code"), "{refused:?}");
+    assert_ne!(busy.get("Result").map(String::as_str), Some("start-limit-hit"), "still restarting: {busy:?}");
+    let log = std::fs::read_to_string(dir.path().join("failrag-agent-refused.log")).expect("log");
+    assert!(log.contains("refused at start-up") && log.contains("missing field `index`"), "{log}");
+    assert_eq!(log.matches("refused at start-up").count(), 1, "started once: {log}");
+    let log = std::fs::read_to_string(dir.path().join("failrag-agent-busy.log")).expect("log");
+    assert!(log.matches("[metrics] listen").count() >= 3, "restarted: {log}");
+    drop(taken);
 }
