@@ -437,21 +437,23 @@ impl NamespacedSystemd {
             .stderr(std::process::Stdio::null())
             .spawn()
             .expect("unshare");
+        // Owned at once, so that every way out of here (an assertion too) kills and reaps it.
+        let mut booted = NamespacedSystemd { unshare, init: 0 };
         let until = Instant::now() + Duration::from_secs(10);
-        let children = format!("/proc/{0}/task/{0}/children", unshare.id());
-        loop {
-            let init = std::fs::read_to_string(&children).ok().and_then(|s| s.split_whitespace().next()?.parse().ok());
-            if let Some(init) = init {
-                let booted = NamespacedSystemd { unshare, init };
-                while booted.systemctl(&["is-system-running"]).is_none() {
-                    assert!(Instant::now() < until, "systemd in the namespace does not answer");
-                    std::thread::sleep(Duration::from_millis(100));
-                }
-                return Some(booted);
-            }
+        let children = format!("/proc/{0}/task/{0}/children", booted.unshare.id());
+        while booted.init == 0 {
             assert!(Instant::now() < until, "unshare started no systemd");
             std::thread::sleep(Duration::from_millis(50));
+            booted.init = std::fs::read_to_string(&children)
+                .ok()
+                .and_then(|s| s.split_whitespace().next()?.parse().ok())
+                .unwrap_or(0);
         }
+        while booted.systemctl(&["is-system-running"]).is_none() {
+            assert!(Instant::now() < until, "systemd in the namespace does not answer");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        Some(booted)
     }
 
     /// `systemctl ARGS` inside the namespace; its stdout, or None when systemd does not answer.
@@ -475,7 +477,11 @@ impl NamespacedSystemd {
 impl Drop for NamespacedSystemd {
     fn drop(&mut self) {
         // SIGKILL to the namespace's init ends every process in it; the mounts go with the namespace.
-        let _ = Command::new("kill").args(["-9", &self.init.to_string()]).status();
+        if self.init != 0 {
+            let _ = Command::new("kill").args(["-9", &self.init.to_string()]).status();
+        } else {
+            let _ = self.unshare.kill();
+        }
         let _ = self.unshare.wait();
     }
 }
