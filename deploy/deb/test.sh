@@ -15,6 +15,11 @@ fail() { echo "deb/test.sh: FAILED: $*" >&2; exit 1; }
 step() { echo "deb/test.sh: $*" >&2; }
 
 dpkg -s failrag >/dev/null 2>&1 && fail "a failrag package is installed already; remove it first"
+# The package keeps an existing state folder's owner and mode (an operator's), so one left by something else would
+# make the ownership checks below meaningless.
+for d in /var/lib/failrag /etc/failrag; do
+  [ ! -e "$d" ] || fail "$d exists before the package is installed (left by another install); remove it first"
+done
 bash "$here/build.sh" --profile "$profile" --deb-version "$version-1" --output "$out/1" 2>&1 | grep -v 'dev profile\|To enable debug' >&2
 bash "$here/build.sh" --profile "$profile" --deb-version "$version-2" --output "$out/2" 2>&1 | grep -v 'dev profile\|To enable debug' >&2
 first=$out/1/failrag_${version}-1_$(dpkg --print-architecture).deb

@@ -294,3 +294,31 @@ fn watch_says_when_no_agent_publishes_under_its_ipc_config() {
     let log = String::from_utf8_lossy(&out.stderr);
     assert!(!log.contains(failrag_process::log_events::WATCH_NO_PUBLISHER), "{log}");
 }
+
+/// `--version` identifies the build: the release of CHANGELOG.md, the git revision, the profile, the kernels this
+/// CPU runs and the format versions; every binary's long help lists the environment variables and exit statuses.
+#[test]
+fn version_and_help_say_what_an_administrator_needs() {
+    let out = agent().arg("--version").output().expect("runs");
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let release = env!("CARGO_PKG_VERSION");
+    assert!(text.starts_with(&format!("failrag-agent {release}\n")), "{text}");
+    let changelog = std::fs::read_to_string(workspace_root().join("CHANGELOG.md")).expect("CHANGELOG.md");
+    assert!(changelog.contains(&format!("## {release} ")), "CHANGELOG.md has no section for {release}");
+    let rev = Command::new("git").args(["rev-parse", "--short=12", "HEAD"]).current_dir(workspace_root()).output();
+    if let Some(rev) = rev.ok().filter(|o| o.status.success()) {
+        let rev = String::from_utf8_lossy(&rev.stdout).trim().to_string();
+        // The build may be older than HEAD by uncommitted work, never by another revision's name.
+        assert!(text.contains(&format!("git revision   {rev}")), "{text}");
+    }
+    for line in ["build profile  ", "kernels        f32 ", "index format   1.", "verdict        layout 1, schema 1"] {
+        assert!(text.contains(line), "{line:?} missing: {text}");
+    }
+    for bin in ["failrag-agent", "failrag-camera-bridge", "failrag-watch", "failrag-mqtt", "failrag-opcua"] {
+        let out = Command::new(binary(bin).expect("bin")).arg("--help").output().expect("runs");
+        let help = String::from_utf8_lossy(&out.stdout).to_string();
+        for var in ["FAILRAG_LOG ", "FAILRAG_LOG_FORMAT", "FAILRAG_IPC_CONFIG", "JOURNAL_STREAM", "78"] {
+            assert!(help.contains(var), "{bin} --help does not name {var}");
+        }
+    }
+}

@@ -405,7 +405,8 @@ fn an_upgrade_restarts_only_what_the_new_binaries_accept() {
     assert!(!calls.exists(), "systemctl was asked to act: {:?}", std::fs::read_to_string(&calls));
 }
 
-/// systemd as PID 1 of a private PID and mount namespace (tmpfs over /run, /tmp and /var/tmp; the test's units bound
+/// systemd as PID 1 of a private PID and mount namespace (tmpfs over /run, /tmp, /var/tmp and /var/lib — where the
+/// units' StateDirectory= would otherwise make a root-owned /var/lib/failrag on the host —; the test's units bound
 /// over /etc/systemd/system), killed with its namespace when dropped. Root and util-linux's unshare; the host's
 /// services, files and /tmp are not touched.
 struct NamespacedSystemd {
@@ -427,7 +428,8 @@ impl NamespacedSystemd {
         }
         let script = format!(
             "mount -t tmpfs tmpfs /run && mount -t tmpfs tmpfs /tmp && mount -t tmpfs tmpfs /var/tmp && \
-             mount --bind {} /etc/systemd/system && exec {} --system --unit={target} --log-target=console",
+             mount -t tmpfs tmpfs /var/lib && mount --bind {} /etc/systemd/system && \
+             exec {} --system --unit={target} --log-target=console",
             units.display(),
             systemd.display()
         );
