@@ -58,8 +58,15 @@ fn every_exporter_layout_loads_and_matches_onnxruntime() {
         assert_eq!((rewrites.patch_embeddings, rewrites.attention_cores), (1, 2), "{file}: `model info` counts them");
         let ops = embedder.profile_preprocessed(input.clone()).expect("profiles");
         let nodes = |name: &str| ops.iter().filter(|o| o.op == name).map(|o| o.nodes).sum::<usize>();
-        for gone in ["LazyIm2col", "Softmax", "RowSoftmax", "OptMatMul"] {
+        for gone in ["LazyIm2col", "Softmax", "RowSoftmax"] {
             assert_eq!(nodes(gone), 0, "{file}: {gone} left: {ops:?}");
+        }
+        // The projections are the agent's matmuls where it has a kernel for the CPU (AVX-512F, AVX2); elsewhere
+        // (aarch64, x86-64 without AVX2) they stay tract's, on its own NEON or SSE kernels.
+        if failrag_clip::own_matmul_kernel_available() {
+            assert_eq!(nodes("OptMatMul"), 0, "{file}: OptMatMul left: {ops:?}");
+        } else {
+            assert_eq!((nodes("DenseF32"), rewrites.agent_matmuls), (0, 0), "{file}: {ops:?}");
         }
         assert_eq!(nodes("AttentionCore"), 2, "{file}: {ops:?}");
         assert_eq!(nodes("LayerNorm"), 0, "{file}: {ops:?}");

@@ -43,7 +43,10 @@ fn the_profile_shows_where_the_forward_pass_goes() {
     let core = ops.iter().find(|o| o.op == "AttentionCore").expect("the attention core is the agent's");
     assert_eq!(core.nodes, 2, "one per layer of the fixture: {ops:?}");
     assert!(core.ms > 0.0, "{ops:?}");
-    assert!(ops.iter().all(|o| o.op != "Softmax" && o.op != "OptMatMul"), "{ops:?}");
+    assert!(ops.iter().all(|o| o.op != "Softmax"), "{ops:?}");
+    // The projections are tract's only where the agent has no matmul kernel for the CPU (aarch64, no AVX2).
+    let tract_matmuls = ops.iter().any(|o| o.op == "OptMatMul");
+    assert_eq!(tract_matmuls, !failrag_clip::own_matmul_kernel_available(), "{ops:?}");
     assert!(ops.windows(2).all(|w| w[0].ms >= w[1].ms), "slowest first");
 
     let options = failrag_clip::LoadOptions { tract_matmul: true, ..Default::default() };
