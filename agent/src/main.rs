@@ -57,7 +57,7 @@ fn after_help() -> String {
         "{}\nKernel overrides (to compare paths; the default is the best the CPU has, `--version` names it):
   FAILRAG_DENSE_ISA   the encoder's matmul kernels: avx2, sse2 or portable
   FAILRAG_NO_AVX512   set: the index search runs its AVX2 loop
-  FAILRAG_RESIZE_ISA  the compositor's resize: avx2, sse4.1, neon or none",
+  FAILRAG_RESIZE_ISA  the compositor's and CLIP preprocessing's resize: avx2, sse4.1, neon or none",
         failrag_process::ENVIRONMENT_HELP
     )
 }

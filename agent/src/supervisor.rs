@@ -23,7 +23,11 @@ use std::time::{Duration, Instant};
 
 /// Times one embedding here and refuses a config the encoder cannot keep up with (every window's composite, every
 /// sampled frame frame by frame).
-fn check_encoder_time(plans: &[CameraPlan], embedder: &failrag_clip::ClipEncoder) -> Result<()> {
+fn check_encoder_time(
+    plans: &[CameraPlan],
+    embedder: &failrag_clip::ClipEncoder,
+    policy: failrag_method::config::EncoderBudgetPolicy,
+) -> Result<()> {
     let cameras: Vec<EncoderLoad> = plans
         .iter()
         .map(|p| EncoderLoad {
@@ -43,8 +47,12 @@ fn check_encoder_time(plans: &[CameraPlan], embedder: &failrag_clip::ClipEncoder
     }
     // The first run warms caches and the pool; the better of the other two is the steady state.
     let embed_ms = times[1].min(times[2]);
-    tracing::info!(embed_ms, "one embedding timed for the encoder budget");
-    preflight::check_encoder_budget(&cameras, embed_ms)
+    let encoder_share: f64 = cameras.iter().map(|c| c.share(embed_ms)).sum();
+    tracing::info!(embed_ms, encoder_share, cameras = cameras.len(), "one embedding timed for the encoder budget");
+    if let Some(over) = preflight::judge_encoder_budget(&cameras, embed_ms, policy)? {
+        tracing::warn!("{over}; serving anyway (encoder_budget = \"warn\"): windows will come late or be dropped");
+    }
+    Ok(())
 }
 
 /// Everything `run` loads and checks before it serves a camera; `config check` goes through the same.
@@ -67,7 +75,7 @@ pub fn prepare(config_path: &std::path::Path, cfg: &AgentConfig) -> Result<Prepa
     let index = preflight::open_index(config_path, cfg)?;
     preflight::check(config_path, cfg, &embedder.identity().sha256, &index)?;
     let plans = plan_cameras(config_path, cfg, &index)?;
-    check_encoder_time(&plans, &embedder)?;
+    check_encoder_time(&plans, &embedder, cfg.encoder_budget)?;
     let ipc = failrag_ipc::services::ipc_config(cfg.ipc_prefix.as_deref())
         .with_context(|| format!("{}: key `ipc_prefix`", config_path.display()))?;
     let vlm = vlm_shared(cfg, &index, &plans).with_context(|| format!("{}: section [vlm]", config_path.display()))?;

@@ -34,6 +34,12 @@ pub struct AgentConfig {
     /// instead of the agent's own. Off by default; a way back if the agent's kernels are ever in doubt.
     #[serde(default)]
     pub tract_matmul: bool,
+    /// What start-up does when the cameras would need more of the encoder's time than its budget (80 %, timed on
+    /// this PC): `refuse` (the default: exit 78 with each camera's share) or `warn` (log it and serve; windows
+    /// will come late or be dropped). `warn` is for measuring overload (`bench/capacity.py`) or a deliberate
+    /// overcommit.
+    #[serde(default)]
+    pub encoder_budget: EncoderBudgetPolicy,
     /// iceoryx2 prefix isolating this deployment's shared memory (same value for the bridge).
     #[serde(default)]
     pub ipc_prefix: Option<String>,
@@ -58,6 +64,15 @@ pub struct AgentConfig {
     /// Prometheus metrics on a loopback HTTP port; off without this section.
     #[serde(default)]
     pub metrics: Option<MetricsConfig>,
+}
+
+/// `encoder_budget`: whether start-up refuses cameras the encoder cannot keep up with, or only warns.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EncoderBudgetPolicy {
+    #[default]
+    Refuse,
+    Warn,
 }
 
 /// `[metrics]`: where Prometheus scrapes the agent (`GET /metrics`, text format 0.0.4).
@@ -722,6 +737,20 @@ mod shipped_examples {
         let palletizing =
             failrag_vlm::AnswerTemplate::parse(&cfg.operations["palletizing"].template_json().expect("t")).expect("t");
         assert_eq!(palletizing.names(), ["flipping_station", "overall_operation", "pallet", "payload", "robot_arm"]);
+    }
+
+    #[test]
+    fn encoder_budget_is_refuse_by_default_and_takes_warn() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("agent.toml");
+        let base = "model = \"m\"\nindex = \"i\"\n[[camera]]\nname = \"a\"\noperation = \"x\"\nrate_hz = 2.0\n";
+        std::fs::write(&p, base).expect("write");
+        assert_eq!(AgentConfig::load(&p).expect("loads").encoder_budget, EncoderBudgetPolicy::Refuse);
+        std::fs::write(&p, format!("encoder_budget = \"warn\"\n{base}")).expect("write");
+        assert_eq!(AgentConfig::load(&p).expect("loads").encoder_budget, EncoderBudgetPolicy::Warn);
+        std::fs::write(&p, format!("encoder_budget = \"ignore\"\n{base}")).expect("write");
+        let err = format!("{:#}", AgentConfig::load(&p).expect_err("unknown policy"));
+        assert!(err.contains("encoder_budget") || err.contains("ignore"), "{err}");
     }
 
     #[test]

@@ -194,9 +194,34 @@ pub fn check_encoder_budget(cameras: &[EncoderLoad], embed_ms: f64) -> Result<()
     Ok(())
 }
 
+/// [`check_encoder_budget`] under the config's `encoder_budget`: `Ok(None)` within budget, `Ok(Some(why))` over it
+/// when the policy is to warn (the caller logs `why` and serves), the refusal otherwise.
+pub fn judge_encoder_budget(
+    cameras: &[EncoderLoad],
+    embed_ms: f64,
+    policy: crate::config::EncoderBudgetPolicy,
+) -> Result<Option<String>> {
+    match (check_encoder_budget(cameras, embed_ms), policy) {
+        (Ok(()), _) => Ok(None),
+        (Err(over), crate::config::EncoderBudgetPolicy::Warn) => Ok(Some(format!("{over:#}"))),
+        (Err(over), crate::config::EncoderBudgetPolicy::Refuse) => Err(over),
+    }
+}
+
 #[cfg(test)]
 mod budget_tests {
     use super::*;
+    use crate::config::EncoderBudgetPolicy;
+
+    #[test]
+    fn warn_serves_an_overload_with_the_reason_and_refuse_refuses_it() {
+        let three: Vec<EncoderLoad> = ["a", "b", "c"].iter().map(|n| cam(n, 25, RetrievalMode::Frames)).collect();
+        assert_eq!(judge_encoder_budget(&three, 100.0, EncoderBudgetPolicy::Refuse).expect("75 %: within"), None);
+        assert_eq!(judge_encoder_budget(&three, 100.0, EncoderBudgetPolicy::Warn).expect("75 %: within"), None);
+        let why = judge_encoder_budget(&three, 120.0, EncoderBudgetPolicy::Warn).expect("warn serves");
+        assert!(why.as_deref().is_some_and(|w| w.contains("90 %")), "{why:?}");
+        assert!(judge_encoder_budget(&three, 120.0, EncoderBudgetPolicy::Refuse).is_err());
+    }
 
     fn cam(name: &str, stride: usize, mode: RetrievalMode) -> EncoderLoad {
         EncoderLoad { camera: name.into(), rate_hz: 2.5, frames_per_window: 25, stride, mode }
