@@ -29,7 +29,12 @@ def agent(bins, config, prefix, env, stderr=subprocess.DEVNULL, describe=""):
         yield process
     finally:
         process.terminate()
-        process.wait(30)
+        try:
+            # An overloaded agent finishes what its queues hold before it exits: give it a minute, then kill it.
+            process.wait(60)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(10)
         remove_shm(prefix)
 
 

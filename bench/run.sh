@@ -4,7 +4,8 @@
 # stack of bare matmuls of its MLP shapes (where the f32 gap to onnxruntime is), and
 # index search over 10^4, 10^5 and 10^6 random 512-d vectors, the cost of the three retrieval modes live, and the
 # frame transport (iceoryx2 against a Unix socket) at 480p, 720p and 1080p, the compositor's resize against `image`'s,
-# and a window's latency from its last frame to its first verdict at 480p to 4K and N = 5, 15, 25.
+# and a window's latency from its last frame to its first verdict at 480p to 4K and N = 5, 15, 25, CLIP preprocessing
+# against Pillow, and how many cameras one PC serves per retrieval mode, rate and precision (bench/capacity.py).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
@@ -23,6 +24,9 @@ transport="$CARGO_TARGET_DIR/$profile/examples/frame_transport"
 # The compositor's resize against `image`'s, in the same profile.
 cargo build -q -p failrag-method --example compose_bench $([ $profile = release ] && echo --release)
 compose="$CARGO_TARGET_DIR/$profile/examples/compose_bench"
+# CLIP preprocessing against Pillow's, in the same profile.
+cargo build -q -p failrag-clip --example preprocess_bench $([ $profile = release ] && echo --release)
+preprocess="$CARGO_TARGET_DIR/$profile/examples/preprocess_bench"
 # The peers (onnxruntime, faiss-cpu, numpy), the model generator (onnx) and the latency bench's frame writer (Pillow)
 # come from PyPI.
 python3 -c "import onnxruntime, onnx, numpy, faiss, threadpoolctl, PIL" 2>/dev/null ||
@@ -40,6 +44,11 @@ if [ "${1:-}" = "--smoke" ]; then
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 2000 --queries 5
   python3 bench/retrieval_modes.py --agent "$CARGO_TARGET_DIR/$profile" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx \
     --dataset tests/fixtures/dataset --replay tests/fixtures/replay/pick_place --operation pick_place --rate 2.5 --windows 3
+  python3 bench/preprocess_vs_pillow.py --example "$preprocess" --sizes 1920x1080 --rounds 1 --runs 2 \
+    --agent "$agent" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx --images 2 --process-rounds 1
+  python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx \
+    --dataset tests/fixtures/dataset --replay tests/fixtures/replay/pick_place --operation pick_place --rates 2.5 \
+    --modes composite,frames --precisions f32 --windows 1 --max-cameras 2
 else
   "$transport" --sizes 640x480,1280x720,1920x1080 --frames 300 --seconds 2
   "$compose" --runs 9
@@ -56,4 +65,17 @@ else
   [ -d "$synth/dataset" ] || "$agent" dataset synth --operations moma_transport --instances 5 --out "$synth"
   python3 bench/retrieval_modes.py --agent "$CARGO_TARGET_DIR/$profile" --model tests/fixtures/models/efficientnet-lite0-imagenet-not-clip.onnx \
     --dataset "$synth/dataset" --replay "$synth/replay/moma_transport" --operation moma_transport --rate 2.5 --windows 4
+  vitb32="$HOME/.cache/failrag-bench/clip-vit-b-32-untrained-random-init.onnx"
+  # CLIP preprocessing at camera resolutions against Pillow, and a whole `model embed` against Pillow + onnxruntime.
+  python3 bench/preprocess_vs_pillow.py --example "$preprocess" --agent "$agent" --model "$vitb32"
+  FAILRAG_RESIZE_ISA=none python3 bench/preprocess_vs_pillow.py --example "$preprocess" --sizes 1920x1080
+  # Cameras per PC: the mobile-manipulator transport (window period 10 s at every gradation) in 720p frames.
+  synth720="$HOME/.cache/failrag-bench/synth-moma-720p"
+  [ -d "$synth720/dataset" ] || "$agent" dataset synth --operations moma_transport --instances 1 --frame-size 1280x720 --out "$synth720"
+  python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model "$vitb32" --dataset "$synth720/dataset" \
+    --replay "$synth720/replay/moma_transport" --operation moma_transport --rates 0.5,2.5
+  if grep -qw avx512f /proc/cpuinfo; then
+    python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model "$vitb32" --dataset "$synth720/dataset" \
+      --replay "$synth720/replay/moma_transport" --operation moma_transport --rates 0.5,2.5 --isa avx2
+  fi
 fi
