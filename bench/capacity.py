@@ -27,7 +27,6 @@ matter only through their cost: a random-init ViT-B/32 runs exactly as fast as a
 import argparse
 import json
 import os
-import platform
 import re
 import shutil
 import socket
@@ -39,6 +38,7 @@ import time
 import urllib.request
 
 import deployment
+from machine import cpu_name
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 ISA_ENV = {
@@ -47,15 +47,6 @@ ISA_ENV = {
              "TRACT_CPU_ISA": "-avx512f,-avx512vnni,-avx512fp16,-amx-int8,-amx-bf16"},
 }
 
-
-def cpu_name():
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def cpu_flags():

@@ -20,7 +20,6 @@ The models are untrained (random weights): these are speed figures, never qualit
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -29,15 +28,8 @@ import time
 
 import numpy as np
 
+from machine import cpu_name
 
-def cpu_name():
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 # What `--isa` sets for the agent (never for onnxruntime, which has no such switch): the agent's kernels and tract's

@@ -19,7 +19,6 @@ time of each process, and the cost of one more picture (the difference between K
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -27,20 +26,13 @@ import tempfile
 import time
 
 import numpy as np
+
+from machine import cpu_name
 from PIL import Image
 
 MEAN = np.array([0.48145466, 0.4578275, 0.40821073], dtype=np.float32)
 STD = np.array([0.26862954, 0.26130258, 0.27577711], dtype=np.float32)
 
-
-def cpu_name():
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def camera_like(w, h, seed):
