@@ -156,19 +156,19 @@ fn resize_cropped(src: &RgbImage, out_w: u32, out_h: u32, left: u32, top: u32, s
         #[cfg(target_arch = "x86_64")]
         if let Some(spread) = &spread {
             // Two rows at a time share the weights' loads and the final reduction.
+            let mut spare = vec![0u8; out_row];
             let mut rows = (row_lo..row_hi).zip(mid.chunks_exact_mut(out_row));
             while let Some((y, out)) = rows.next() {
                 // The row and everything after it: the kernel loads 16 bytes for 12 and may look past a row's end.
                 let from_row = &pixels[y * in_row..];
-                match rows.next() {
-                    // SAFETY: `spread` is Some only when `avx2`, true only when the CPU has AVX2 (use_avx2, or a
-                    // test that checked it); it was made from `axis`.
-                    Some((_, next_out)) => unsafe {
-                        x86::horizontal_rows(from_row, &pixels[(y + 1) * in_row..], &axis, spread, out, next_out)
-                    },
-                    // SAFETY: as above.
-                    None => unsafe { x86::horizontal_row(from_row, &axis, spread, out) },
-                }
+                // An odd last row goes through as both rows, its second result thrown away.
+                let (next_row, next_out) = match rows.next() {
+                    Some((_, next_out)) => (&pixels[(y + 1) * in_row..], next_out),
+                    None => (from_row, spare.as_mut_slice()),
+                };
+                // SAFETY: `spread` is Some only when `avx2`, true only when the CPU has AVX2 (use_avx2, or a test
+                // that checked it); it was made from `axis`.
+                unsafe { x86::horizontal_rows(from_row, next_row, &axis, spread, out, next_out) };
             }
             return finish_vertical(mid, vertical, row_lo, side, out_row, avx2);
         }
@@ -211,7 +211,7 @@ fn finish_vertical(
     RgbImage::from_raw(side, side, out).expect("side × side × 3 bytes")
 }
 
-/// One row's kept columns, one output pixel and channel at a time. No sum can overflow: |weights| sum to under
+/// One row's kept columns, one output pixel and channel at a time (the AVX2 kernel: `x86::horizontal_rows`). No sum can overflow: |weights| sum to under
 /// 2^23 and a byte is under 2^8 (PIL sums in 32 bits too); wrapping arithmetic only keeps the overflow checks of
 /// the test build from blocking vectorisation.
 fn horizontal_row(from_row: &[u8], axis: &Axis, out: &mut [u8]) {
@@ -287,49 +287,6 @@ mod x86 {
         Some(spread)
     }
 
-    /// [`super::horizontal_row`] four input pixels a step: 16 bytes loaded into both halves of a register, spread
-    /// to 16-bit lanes `[r0 r1 g0 g1 b0 b1 0 0 | r2 r3 g2 g3 b2 b3 0 0]`, and `vpmaddwd` with the high and with the
-    /// low parts of the weights; `high << 11 + low` is PIL's 32-bit sum exactly (each stays far inside 32 bits).
-    /// `from_row` is the row and all that follows it in the image; `spread` from [`spread_weights`].
-    ///
-    /// # Safety
-    /// The CPU must have AVX2; `spread` must come from `spread_weights(axis)`.
-    #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn horizontal_row(from_row: &[u8], axis: &Axis, spread: &[i16], out: &mut [u8]) {
-        let steps = axis.taps / 4;
-        #[rustfmt::skip]
-        let lanes = _mm256_setr_epi8(
-            0, -1, 3, -1, 1, -1, 4, -1, 2, -1, 5, -1, -1, -1, -1, -1,
-            6, -1, 9, -1, 7, -1, 10, -1, 8, -1, 11, -1, -1, -1, -1, -1,
-        );
-        let half = _mm_set1_epi32(HALF);
-        // Where a window's last 16-byte load would pass the image's end: its bytes copied here first.
-        let mut padded = vec![0u8; axis.taps * 3 + 4];
-        for (o, px) in out.chunks_exact_mut(3).enumerate() {
-            let window = window(from_row, axis.first[o] * 3, axis.taps, &mut padded);
-            let weights = &spread[o * steps * 32..(o + 1) * steps * 32];
-            let (mut high, mut low) = (_mm256_setzero_si256(), _mm256_setzero_si256());
-            for s in 0..steps {
-                // SAFETY: `window` holds 3 × taps + 4 bytes, so 16 from 12 × s are inside; `weights` 32 × steps i16.
-                unsafe {
-                    let pixels =
-                        _mm256_broadcastsi128_si256(_mm_loadu_si128(window.as_ptr().add(12 * s) as *const __m128i));
-                    let pixels = _mm256_shuffle_epi8(pixels, lanes);
-                    let w = weights.as_ptr().add(32 * s) as *const __m256i;
-                    high = _mm256_add_epi32(high, _mm256_madd_epi16(pixels, _mm256_loadu_si256(w)));
-                    low = _mm256_add_epi32(low, _mm256_madd_epi16(pixels, _mm256_loadu_si256(w.add(1))));
-                }
-            }
-            let fold = |v: __m256i| _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
-            let sums = _mm_add_epi32(_mm_slli_epi32::<LOW_BITS>(fold(high)), fold(low));
-            let shifted = _mm_srai_epi32::<{ PRECISION_BITS as i32 }>(_mm_add_epi32(sums, half));
-            // Signed saturation to 16 bits, then unsigned to 8: PIL's clamp to 0..=255.
-            let bytes = _mm_packus_epi16(_mm_packs_epi32(shifted, shifted), _mm_setzero_si128());
-            let rgb = (_mm_cvtsi128_si32(bytes) as u32).to_le_bytes();
-            px.copy_from_slice(&rgb[..3]);
-        }
-    }
-
     /// A window's bytes (3 × taps + 4 from `base`), or, past the image's end, those bytes copied into `padded`.
     #[inline(always)]
     fn window<'a>(from_row: &'a [u8], base: usize, taps: usize, padded: &'a mut [u8]) -> &'a [u8] {
@@ -341,8 +298,12 @@ mod x86 {
         }
     }
 
-    /// [`horizontal_row`] on two rows at once (`from_row`, and `next_row` after it): one load of each weight step
-    /// serves both, and the two pixels' sums are reduced, rounded and packed in one register.
+    /// [`super::horizontal_row`] on two rows at once (`from_row`, and `next_row` after it), four input pixels a
+    /// step: 16 bytes of each row loaded into both halves of a register, spread to 16-bit lanes
+    /// `[r0 r1 g0 g1 b0 b1 0 0 | r2 r3 g2 g3 b2 b3 0 0]`, and `vpmaddwd` with the high and with the low parts of the
+    /// weights; `high << 11 + low` is PIL's 32-bit sum exactly (each stays far inside 32 bits). One load of each
+    /// weight step serves both rows, and the two pixels' sums are reduced, rounded and packed in one register. Each
+    /// row is the row and all that follows it in the image; `spread` from [`spread_weights`].
     ///
     /// # Safety
     /// The CPU must have AVX2; `spread` must come from `spread_weights(axis)`.
