@@ -17,7 +17,7 @@ under `--bound-ms`.
 
     python3 bench/capacity.py --bins target/release --model M.onnx --dataset D --replay R --operation moma_transport \\
         [--modes composite,frames,both] [--rates 0.5,2.5] [--precisions f32,int8] [--windows 3] [--max-cameras 16] \\
-        [--isa best|avx2] [--smoke]
+        [--isa best|avx2] [--embed-batch 1|2|4|8] [--tract-matmul] [--smoke]
 
 One JSON line per (precision, mode, rate) — `{"bench": "capacity", ..., "cameras", "p50_ms", "p99_ms", "cpu_cores",
 "peak_rss_mb", "check_accepts", "check_saturates"}` — then a Markdown table for BENCHMARKS.md. The model's weights
@@ -108,7 +108,9 @@ def trial(args, model, index, mode, rate, k, n, work, env):
     config = os.path.join(work, f"agent-{mode}-{rate}-{k}.toml")
     with open(config, "w") as f:
         f.write(f'model = "{model}"\nindex = "{index}"\nipc_prefix = "{prefix}"\nthreads = {args.threads}\n'
-                f'encoder_budget = "warn"\nstats_every_s = 3600\n[metrics]\nlisten = "127.0.0.1:{port}"\n')
+                f'encoder_budget = "warn"\nembed_batch = {args.embed_batch}\ntract_matmul = {str(args.tract_matmul).lower()}\n'
+                f'stats_every_s = 3600\n'
+                f'[metrics]\nlisten = "127.0.0.1:{port}"\n')
         for c in range(k):
             f.write(f'[[camera]]\nname = "cam{c}"\noperation = "{args.operation}"\nrate_hz = {rate}\n')
         f.write(f'[operation.{args.operation}]\nretrieval = "{mode}"\n')
@@ -231,6 +233,10 @@ def main():
     ap.add_argument("--max-cameras", type=int, default=16)
     ap.add_argument("--bound-ms", type=float, default=1000.0, help="the tighter latency bound of the second column")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--embed-batch", type=int, choices=(1, 2, 4, 8), default=1,
+                    help="the agent's `embed_batch`: most queued frames embedded in one pass (frame modes)")
+    ap.add_argument("--tract-matmul", action="store_true",
+                    help="the agent's `tract_matmul = true`: the matmuls on tract's kernels (what an aarch64 PC runs)")
     ap.add_argument("--isa", choices=sorted(ISA_ENV), default="best", help="avx2: the AVX2 kernels on a CPU with more")
     args = ap.parse_args()
     env = dict(os.environ, FAILRAG_LOG="warn", **ISA_ENV[args.isa])
@@ -249,7 +255,8 @@ def main():
                         "--out", index, "--frame-vectors"], check=True, stderr=subprocess.DEVNULL, env=env)
         for mode in args.modes.split(","):
             for rate in (float(r) for r in args.rates.split(",")):
-                row = dict(capacity(args, model, index, mode, rate, env, work), precision=precision, isa=args.isa)
+                row = dict(capacity(args, model, index, mode, rate, env, work), precision=precision, isa=args.isa,
+                           embed_batch=args.embed_batch, tract_matmul=args.tract_matmul)
                 print(json.dumps(row), flush=True)
                 rows.append(row)
     shutil.rmtree(work, ignore_errors=True)

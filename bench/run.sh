@@ -41,6 +41,8 @@ if [ "${1:-}" = "--smoke" ]; then
   python3 bench/stride.py --bins "$CARGO_TARGET_DIR/$profile" --seconds 12
   python3 bench/embed_vs_onnxruntime.py --agent "$agent" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx --rounds 2 --runs 2
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 2 --rounds 1 --runs 1
+  python3 bench/batch.py --agent "$agent" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx --batches 1,2 \
+    --rounds 1 --runs 1
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 2000 --queries 5
   python3 bench/retrieval_modes.py --agent "$CARGO_TARGET_DIR/$profile" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx \
     --dataset tests/fixtures/dataset --replay tests/fixtures/replay/pick_place --operation pick_place --rate 2.5 --windows 3
@@ -48,7 +50,7 @@ if [ "${1:-}" = "--smoke" ]; then
     --agent "$agent" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx --images 2 --process-rounds 1
   python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model tests/fixtures/models/clip-vit-tiny-untrained-random-init.onnx \
     --dataset tests/fixtures/dataset --replay tests/fixtures/replay/pick_place --operation pick_place --rates 2.5 \
-    --modes composite,frames --precisions f32 --windows 1 --max-cameras 2
+    --modes composite,frames --precisions f32 --windows 1 --max-cameras 2 --embed-batch 2
 else
   "$transport" --sizes 640x480,1280x720,1920x1080 --frames 300 --seconds 2
   "$compose" --runs 9
@@ -59,6 +61,8 @@ else
   python3 bench/latency.py --bins "$CARGO_TARGET_DIR/$profile" --model "$HOME/.cache/failrag-bench/clip-vit-b-32-untrained-random-init.onnx" --windows 20
   python3 bench/latency.py --bins "$CARGO_TARGET_DIR/$profile" --model "$HOME/.cache/failrag-bench/clip-vit-b-32-untrained-random-init.onnx" --windows 20 --isa avx2
   python3 bench/matmul_vs_onnxruntime.py --agent "$agent" --layers 24 --rounds 5 --runs 4
+  # Frames embedded in batches (the ViT-B/32 tower made above): per image at batch 1, 2, 4, 8, both matmul kernels.
+  python3 bench/batch.py --agent "$agent" --model "$HOME/.cache/failrag-bench/clip-vit-b-32-untrained-random-init.onnx" --rounds 4
   "${peer_env[@]}" python3 bench/search_vs_faiss.py --example "$search" --sizes 10000,100000,1000000
   # The retrieval modes on the synthetic mobile-manipulator transport at 2.5 Hz (N = 25) with the trained encoder.
   synth="$HOME/.cache/failrag-bench/synth-moma-transport"
@@ -74,6 +78,15 @@ else
   [ -d "$synth720/dataset" ] || "$agent" dataset synth --operations moma_transport --instances 1 --frame-size 1280x720 --out "$synth720"
   python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model "$vitb32" --dataset "$synth720/dataset" \
     --replay "$synth720/replay/moma_transport" --operation moma_transport --rates 0.5,2.5
+  # Frames mode with batches, on both matmul kernels (tract's: what an aarch64 PC runs).
+  for b in 1 4; do
+    python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model "$vitb32" --dataset "$synth720/dataset" \
+      --replay "$synth720/replay/moma_transport" --operation moma_transport --rates 2.5 --modes frames --precisions f32 \
+      --embed-batch $b
+    python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model "$vitb32" --dataset "$synth720/dataset" \
+      --replay "$synth720/replay/moma_transport" --operation moma_transport --rates 2.5 --modes frames --precisions f32 \
+      --embed-batch $b --tract-matmul
+  done
   if grep -qw avx512f /proc/cpuinfo; then
     python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model "$vitb32" --dataset "$synth720/dataset" \
       --replay "$synth720/replay/moma_transport" --operation moma_transport --rates 0.5,2.5 --isa avx2

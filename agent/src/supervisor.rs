@@ -69,7 +69,22 @@ pub struct Prepared {
 /// frame-by-frame cameras, reads the VLM's token and CA files and the iceoryx2 settings. Touches no camera, no shared
 /// memory and no network.
 pub fn prepare(config_path: &std::path::Path, cfg: &AgentConfig) -> Result<Prepared> {
-    let options = LoadOptions { cache_dir: cfg.model_cache_dir(), tract_matmul: cfg.tract_matmul };
+    // Batch plans only where frames are embedded one by one (a composite is one image per window), and by default
+    // only where the matmuls are tract's, which a batch makes faster per frame (BENCHMARKS.md).
+    let frames_mode = cfg.cameras.iter().any(|c| cfg.retrieval_of(&c.operation).0.needs_frames());
+    let on_tract = cfg.tract_matmul || !failrag_clip::own_matmul_kernel_available();
+    let max_batch = match (frames_mode, cfg.embed_batch) {
+        (false, _) => 1,
+        (true, Some(b)) => b,
+        (true, None) => {
+            if on_tract {
+                4
+            } else {
+                1
+            }
+        }
+    };
+    let options = LoadOptions { cache_dir: cfg.model_cache_dir(), tract_matmul: cfg.tract_matmul, max_batch };
     let embedder = load_encoder(&cfg.model, cfg.threads, &options)
         .with_context(|| format!("{}: key `model`", config_path.display()))?;
     let index = preflight::open_index(config_path, cfg)?;
@@ -119,12 +134,19 @@ pub fn run(config_path: &Path, cfg: &AgentConfig, stop: Arc<AtomicBool>) -> Resu
         }
         None => (None, None),
     };
+    let embedder: Arc<dyn failrag_method::embedder::Embedder> = Arc::new(embedder);
+    let fatal = Arc::new(pipeline::Fatal::new(Arc::clone(&stop)));
+    let frame_batcher = match embedder.max_batch() {
+        1 => None,
+        _ => Some(Arc::new(pipeline::FrameBatcher::start(Arc::clone(&embedder), &fatal)?)),
+    };
     let shared = pipeline::Shared {
-        embedder: Arc::new(embedder),
+        embedder,
+        frame_batcher,
         index: slot,
         ipc,
         stop: Arc::clone(&stop),
-        fatal: Arc::new(pipeline::Fatal::new(Arc::clone(&stop))),
+        fatal,
         vlm,
         capture: capture_sink,
         metrics: metrics.as_ref().map(|(_, (_, verdicts))| Arc::clone(verdicts)),

@@ -40,6 +40,13 @@ pub struct AgentConfig {
     /// overcommit.
     #[serde(default)]
     pub encoder_budget: EncoderBudgetPolicy,
+    /// Most frames one forward pass embeds (1, 2, 4 or 8) for the cameras retrieved frame by frame: frames that
+    /// queue up (several cameras, high rates) go through the encoder together. Unset: 4 where the matmuls run on
+    /// tract's kernels (`tract_matmul`, or a CPU without the agent's: aarch64, x86-64 without AVX2), whose time per
+    /// frame a batch cuts by a fifth to a third (at a copy of the weights per batch plan), else 1 (the agent's own
+    /// kernels gain too little from a batch to raise capacity: BENCHMARKS.md "Frames embedded in batches").
+    #[serde(default)]
+    pub embed_batch: Option<usize>,
     /// iceoryx2 prefix isolating this deployment's shared memory (same value for the bridge).
     #[serde(default)]
     pub ipc_prefix: Option<String>,
@@ -341,6 +348,7 @@ fn default_jpeg_quality() -> u8 {
 fn default_threads() -> usize {
     2
 }
+
 fn default_stats_every() -> f64 {
     60.0
 }
@@ -383,6 +391,9 @@ impl AgentConfig {
         }
         if !(1..=64).contains(&self.threads) {
             bail!("threads must be 1..=64, got {}", self.threads);
+        }
+        if let Some(b) = self.embed_batch.filter(|b| ![1, 2, 4, 8].contains(b)) {
+            bail!("embed_batch must be 1, 2, 4 or 8, got {b}");
         }
         for (i, c) in self.cameras.iter().enumerate() {
             failrag_ipc::names::validate_camera_id(&c.name).map_err(|e| anyhow::anyhow!("camera {i}: {e}"))?;
@@ -737,6 +748,23 @@ mod shipped_examples {
         let palletizing =
             failrag_vlm::AnswerTemplate::parse(&cfg.operations["palletizing"].template_json().expect("t")).expect("t");
         assert_eq!(palletizing.names(), ["flipping_station", "overall_operation", "pallet", "payload", "robot_arm"]);
+    }
+
+    #[test]
+    fn embed_batch_is_unset_by_default_and_takes_powers_of_two_up_to_8() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let p = dir.path().join("agent.toml");
+        let base =
+            "model = \"m.onnx\"\nindex = \"i.fidx\"\n[[camera]]\nname = \"cell1\"\noperation = \"op\"\nrate_hz = 1.0\n";
+        std::fs::write(&p, base).expect("write");
+        assert_eq!(AgentConfig::load(&p).expect("loads").embed_batch, None);
+        std::fs::write(&p, format!("embed_batch = 8\n{base}")).expect("write");
+        assert_eq!(AgentConfig::load(&p).expect("loads").embed_batch, Some(8));
+        for bad in [0, 3, 16] {
+            std::fs::write(&p, format!("embed_batch = {bad}\n{base}")).expect("write");
+            let err = format!("{:#}", AgentConfig::load(&p).expect_err("refused"));
+            assert!(err.contains("embed_batch"), "{err}");
+        }
     }
 
     #[test]

@@ -18,6 +18,15 @@ pub trait Embedder: Send + Sync {
     fn embed(&self, image: &RgbImage, embeddings: Embeddings) -> Result<Vec<f32>> {
         Ok(embeddings.prepare(self.embed_raw(image)?))
     }
+    /// [`embed_raw`](Self::embed_raw) of each image, in passes of up to [`max_batch`](Self::max_batch) images
+    /// where the encoder takes several at once.
+    fn embed_raw_batch(&self, images: &[&RgbImage]) -> Vec<Result<Vec<f32>>> {
+        images.iter().map(|image| self.embed_raw(image)).collect()
+    }
+    /// The most images one pass of [`embed_raw_batch`](Self::embed_raw_batch) takes.
+    fn max_batch(&self) -> usize {
+        1
+    }
 }
 
 impl Embedder for ClipEncoder {
@@ -27,6 +36,14 @@ impl Embedder for ClipEncoder {
 
     fn identity(&self) -> ModelIdentity {
         index_identity(ClipEncoder::identity(self))
+    }
+
+    fn embed_raw_batch(&self, images: &[&RgbImage]) -> Vec<Result<Vec<f32>>> {
+        ClipEncoder::embed_raw_batch(self, images).into_iter().map(|r| r.map_err(anyhow::Error::from)).collect()
+    }
+
+    fn max_batch(&self) -> usize {
+        ClipEncoder::max_batch(self)
     }
 }
 

@@ -114,6 +114,10 @@ pub enum ModelCommand {
         /// instead of the agent's own (config `tract_matmul`), e.g. to compare the two.
         #[arg(long)]
         tract_matmul: bool,
+        /// Images per forward pass: the plan is built for this batch and each run embeds that many copies of the
+        /// input (`runs_ms` is per pass; divide by the batch for the time per image).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+        batch: u32,
     },
 }
 
@@ -235,9 +239,10 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             }
             Ok(())
         }
-        ModelCommand::Bench { model, input_f32le, runs, warmup, threads, cache_dir, profile, tract_matmul } => {
+        ModelCommand::Bench { model, input_f32le, runs, warmup, threads, cache_dir, profile, tract_matmul, batch } => {
             let t = Instant::now();
-            let m = load_encoder(&model, threads, &LoadOptions { cache_dir, tract_matmul })?;
+            let batch = batch as usize;
+            let m = load_encoder(&model, threads, &LoadOptions { cache_dir, tract_matmul, max_batch: batch })?;
             let load_ms = t.elapsed().as_secs_f64() * 1e3;
             let side = m.info().input_size;
             // Preprocessing cost of a full-HD composed grid, the largest image the agent resizes.
@@ -258,6 +263,7 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
                 }
                 None => synthetic,
             };
+            let input = input.repeat(batch);
             for _ in 0..warmup {
                 m.run_preprocessed(input.clone())?;
             }
@@ -287,7 +293,7 @@ pub fn run(cmd: ModelCommand) -> Result<()> {
             println!(
                 "{}",
                 serde_json::json!({
-                    "engine": "failrag-agent (tract)", "threads": threads, "load_ms": load_ms,
+                    "engine": "failrag-agent (tract)", "threads": threads, "batch": batch, "load_ms": load_ms,
                     "preprocess_1080p_ms": preprocess_1080p_ms, "runs_ms": runs_ms,
                     "peak_rss_mb": kb("VmHWM:").map(|k| k as f64 / 1024.0), "rss_mb": kb("VmRSS:").map(|k| k as f64 / 1024.0),
                     "model_file_mb": model_bytes as f64 / 1048576.0,

@@ -10,6 +10,7 @@
 
 mod composite_embedder;
 mod compositor;
+mod frame_batcher;
 mod frame_embedder;
 pub mod intake;
 pub mod metrics;
@@ -29,6 +30,7 @@ use failrag_method::channel::drop_oldest;
 use failrag_method::embedder::verdict_identity;
 use failrag_method::plan::CameraPlan;
 use failrag_method::retrieve::RetrievalMode;
+pub use frame_batcher::FrameBatcher;
 use stage::{Composed, Embedded, Outgoing};
 pub use stage::{Fatal, IntakeCounters, PipelineCounters, Shared, VlmShared};
 use std::sync::atomic::{AtomicU64, Ordering};

@@ -76,6 +76,9 @@ pub struct PipelineCounters {
 /// Everything a pipeline shares with others.
 pub struct Shared {
     pub embedder: Arc<dyn Embedder>,
+    /// The frames of the cameras retrieved frame by frame go through this to the encoder, several per pass (config
+    /// `embed_batch` > 1 and a model with batch plans); `None`: each frame embedder calls the encoder itself.
+    pub frame_batcher: Option<Arc<super::frame_batcher::FrameBatcher>>,
     pub index: Arc<IndexSlot>,
     pub ipc: iceoryx2::config::Config,
     pub stop: Arc<AtomicBool>,
@@ -121,6 +124,18 @@ impl Fatal {
 pub struct VlmShared {
     pub host: Arc<failrag_vlm::host::VlmHost>,
     pub config: failrag_method::config::VlmConfig,
+}
+
+/// `first` and whatever is already queued behind it in `queue`, up to `most` items in all; never waits for more.
+pub(crate) fn with_queued<T>(first: T, queue: &crossbeam_channel::Receiver<T>, most: usize) -> Vec<T> {
+    let mut items = vec![first];
+    while items.len() < most {
+        match queue.try_recv() {
+            Ok(item) => items.push(item),
+            Err(_) => break,
+        }
+    }
+    items
 }
 
 /// Starts one stage thread. A panic in it (a bug: input errors are handled where they occur) is a fatal error of the

@@ -47,6 +47,9 @@ pub struct ModelInfo {
     /// What the agent rewrote in the graph for speed (same function): a way to check an export takes the fast path.
     #[serde(default)]
     pub rewrites: Rewrites,
+    /// The batch sizes a plan was built for (`[1]` unless [`LoadOptions::max_batch`] asked for more).
+    #[serde(default)]
+    pub batches: Vec<usize>,
 }
 
 /// Counts of the loader's graph rewrites (patchify.rs, int8_ops.rs, row_softmax.rs, dense.rs).
@@ -95,6 +98,11 @@ pub struct LoadOptions {
     /// agent's (dense.rs, dense_i8.rs, attention.rs, layer_norm.rs): config `tract_matmul`, `model bench --tract-matmul`. The agent's kernels need AVX-512 or AVX2
     /// either way (or `FAILRAG_DENSE_ISA=portable` for the int8 one).
     pub tract_matmul: bool,
+    /// The largest number of images one forward pass takes ([`ClipEncoder::embed_raw_batch`]): a plan is built for
+    /// one image and for every power of two up to this; 0 and 1 both mean one image per pass. The int8 matmuls of a
+    /// batch plan quantize each image with its own scale; a model whose batch plan would still let its images move
+    /// each other's outputs (checked at load on synthetic images) runs one image per pass.
+    pub max_batch: usize,
 }
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -136,13 +144,21 @@ fn shape_text(fact: &InferenceFact) -> String {
 
 /// A CLIP image encoder loaded and optimised for this CPU; shared between threads (`&self` everywhere).
 pub struct ClipEncoder {
-    plan: Arc<TypedRunnableModel>,
+    /// One plan per batch size, the batch of one first, then ascending (see [`LoadOptions::max_batch`]).
+    plans: Vec<(usize, Arc<TypedRunnableModel>)>,
     identity: EncoderIdentity,
     info: ModelInfo,
+    /// `Some` where a plan has tract's matmuls: held for the length of a pass, one pass at a time. Why: two passes
+    /// at once let a pool worker, waiting inside one pass's matmul, take up the other pass and run its operators
+    /// nested on the same thread, where tract's matmul finds its per-thread scratch space still borrowed and
+    /// panics (two cameras on `tract_matmul = true`, found by bench/capacity.py). The agent's own operators are
+    /// safe nested, and passes side by side serve more cameras (5 against 4 at 2.5 Hz in frames mode, this host),
+    /// so plans without tract's matmuls run unlocked.
+    pass: Option<std::sync::Mutex<()>>,
 }
 
 impl ClipEncoder {
-    /// Loads, pins the input to 1×3×S×S, optimises. No cache.
+    /// Loads, pins the input to 1×3×S×S, optimises. No cache, one image per pass.
     pub fn load(path: &Path) -> Result<Self> {
         Self::load_cached(path, None)
     }
@@ -156,39 +172,113 @@ impl ClipEncoder {
         Self::load_with(path, &LoadOptions { cache_dir: cache_dir.map(Path::to_path_buf), ..LoadOptions::default() })
     }
 
-    /// Loads with the options given (cache, matmul kernel).
+    /// Loads with the options given (cache, matmul kernel, batch sizes).
     pub fn load_with(path: &Path, options: &LoadOptions) -> Result<Self> {
-        let cache_dir = options.cache_dir.as_deref();
         let t = std::time::Instant::now();
         // The digest is computed while tract reads the same file.
-        let hashing = {
-            let path = path.to_path_buf();
-            std::thread::spawn(move || sha256_file(&path))
+        let mut digest = FileDigest::start(path);
+        let batches = plan_batches(options.max_batch);
+        let (mut plans, mut first_info, mut reference, mut shared) = (Vec::new(), None, None, 0);
+        for &batch in &batches {
+            let (mut model, info) = Self::substituted(path, options, batch, &mut digest)?;
+            match &reference {
+                None if batches.len() > 1 => reference = Some(crate::ops::PackedByName::of(&model)),
+                Some(r) => {
+                    shared += crate::ops::share_weights(&mut model, r);
+                    // The int8 matmuls quantize each image with its own scale, as a pass of that image alone does.
+                    if let Err(why) = crate::ops::assign_images(&mut model, r, batch) {
+                        tracing::warn!(model = %path.display(), batch, "{why}; this model embeds one image per pass");
+                        break;
+                    }
+                }
+                None => {}
+            }
+            let mut optimised = model.into_optimized().map_err(ClipError::onnx(path))?;
+            let row_softmaxes = crate::ops::row_softmax::substitute(&mut optimised).map_err(ClipError::onnx(path))?;
+            let plan = optimised.into_runnable().map_err(ClipError::onnx(path))?;
+            match &first_info {
+                None => {
+                    let mut info: ModelInfo = info;
+                    info.rewrites.row_softmaxes = row_softmaxes;
+                    first_info = Some(info);
+                }
+                // A plan the rewrites did not reach alike would be slower per image than the batch of one.
+                Some(one)
+                    if one.rewrites.attention_cores != info.rewrites.attention_cores
+                        || one.rewrites.agent_matmuls != info.rewrites.agent_matmuls
+                        || one.rewrites.agent_int8_matmuls != info.rewrites.agent_int8_matmuls =>
+                {
+                    tracing::warn!(model = %path.display(), batch, one = ?one.rewrites, this = ?info.rewrites,
+                        "the plan for this batch size took fewer of the agent's operators than the plan for one image");
+                }
+                Some(_) => {}
+            }
+            plans.push((batch, plan));
+        }
+        let mut info = first_info.ok_or_else(|| ClipError::Inference("no plan was built".into()))?;
+        if plans.len() > 1 {
+            // Whatever the graph does, a batch plan is kept only if each image comes out as it does alone: a graph
+            // with a statistic over the whole tensor (a per-pass quantization scale the agent did not take over, a
+            // norm over the batch) would let the images of a batch move each other's embeddings.
+            match images_stay_apart(&plans, info.input_size) {
+                Ok(()) => {}
+                Err(why) => {
+                    tracing::warn!(model = %path.display(), "{why}; this model embeds one image per pass");
+                    plans.truncate(1);
+                }
+            }
+        }
+        info.batches = plans.iter().map(|(b, _)| *b).collect();
+        if plans.len() > 1 {
+            tracing::debug!(batches = ?batches, shared_weights = shared, load_ms = t.elapsed().as_secs_f64() * 1e3,
+                "plans for batches built");
+        }
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let identity = EncoderIdentity {
+            name,
+            sha256: info.sha256.clone(),
+            input_size: info.input_size,
+            embedding_dim: info.embedding_dim,
         };
-        let entry = cache_dir.and_then(|d| cache::Entry::for_model(d, path).ok());
+        let tract_matmuls = plans
+            .iter()
+            .flat_map(|(_, p)| p.model().nodes().iter())
+            .filter(|n| n.op().name().contains("MatMul"))
+            .count();
+        let pass = (tract_matmuls > 0).then(|| std::sync::Mutex::new(()));
+        Ok(Self { plans, identity, info, pass })
+    }
+
+    /// The decluttered model for `batch` images per pass (from the NNEF cache or the ONNX file), with the agent's
+    /// operators put in, and what the loader found.
+    fn substituted(
+        path: &Path,
+        options: &LoadOptions,
+        batch: usize,
+        digest: &mut FileDigest,
+    ) -> Result<(TypedModel, ModelInfo)> {
+        let t = std::time::Instant::now();
+        let entry = options.cache_dir.as_deref().and_then(|d| cache::Entry::for_model(d, path, batch).ok());
         let cached = entry.as_ref().and_then(|e| e.load());
         // Without a cache entry the ONNX parse runs while the digest is computed.
         let (model, info, from_cache) = match cached {
             Some((m, i)) => (m, i, true),
             None => {
-                let (m, i) = Self::decluttered_from_onnx(path, options.tract_matmul)?;
+                let (m, i) = Self::decluttered_from_onnx(path, options.tract_matmul, batch)?;
                 (m, i, false)
             }
         };
-        let sha256 = hashing
-            .join()
-            .map_err(|_| ClipError::Inference("the digest thread panicked".into()))?
-            .map_err(ClipError::io(path))?;
+        let sha256 = digest.get(path)?;
         let (model, mut info, from_cache) = if from_cache && info.sha256 != sha256 {
             // Same size and time, other bytes: never serve a stale entry.
             tracing::info!(model = %path.display(), "the NNEF cache entry is for another version of the model file; rebuilding it");
-            let (m, i) = Self::decluttered_from_onnx(path, options.tract_matmul)?;
+            let (m, i) = Self::decluttered_from_onnx(path, options.tract_matmul, batch)?;
             (m, i, false)
         } else {
             (model, info, from_cache)
         };
         let read_ms = t.elapsed().as_secs_f64() * 1e3;
-        info.sha256 = sha256.clone();
+        info.sha256 = sha256;
         info.path = path.display().to_string();
         match (&entry, from_cache) {
             // The fused int8 operators (int8_ops.rs) have no NNEF form.
@@ -212,20 +302,14 @@ impl ClipEncoder {
                 .and_then(|f32s| Ok(f32s + fuse_quick_gelus::<DenseI8>(&mut model)?))
                 .map_err(ClipError::onnx(path))?;
         }
-        let mut optimised = model.into_optimized().map_err(ClipError::onnx(path))?;
-        info.rewrites.row_softmaxes =
-            crate::ops::row_softmax::substitute(&mut optimised).map_err(ClipError::onnx(path))?;
-        let plan = optimised.into_runnable().map_err(ClipError::onnx(path))?;
-        tracing::debug!(from_cache, rewrites = ?info.rewrites, read_and_digest_ms = read_ms, optimise_ms = t.elapsed().as_secs_f64() * 1e3 - read_ms,
-            "model load phases");
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let identity = EncoderIdentity { name, sha256, input_size: info.input_size, embedding_dim: info.embedding_dim };
-        Ok(Self { plan, identity, info })
+        tracing::debug!(batch, from_cache, rewrites = ?info.rewrites, read_and_digest_ms = read_ms,
+            substitute_ms = t.elapsed().as_secs_f64() * 1e3 - read_ms, "model load phases");
+        Ok((model, info))
     }
 
     /// Parses the ONNX file, picks the embedding output, pins the input, types and declutters the graph. The int8
     /// matmuls of a `model quantize` file go to the agent's kernel here, unless `tract_matmul`.
-    fn decluttered_from_onnx(path: &Path, tract_matmul: bool) -> Result<(TypedModel, ModelInfo)> {
+    fn decluttered_from_onnx(path: &Path, tract_matmul: bool, batch: usize) -> Result<(TypedModel, ModelInfo)> {
         // What `Onnx::model_for_path` does, in two steps, to read the metadata on the way.
         let mut onnx = tract_onnx::onnx().with_ignore_value_info(true);
         crate::ops::int8_ops::register(&mut onnx);
@@ -316,9 +400,11 @@ impl ClipEncoder {
         let input_size = Self::declared_input_size(&model).map_err(unsupported)?;
         let side = input_size as usize;
         let model = model
-            .with_input_fact(0, f32::fact([1, 3, side, side]).into())
+            .with_input_fact(0, f32::fact([batch, 3, side, side]).into())
             .and_then(|m| m.into_typed())
-            .map_err(|e| unsupported(format!("cannot infer the model's shapes for a 1x3x{side}x{side} input: {e:#}")))?
+            .map_err(|e| {
+                unsupported(format!("cannot infer the model's shapes for a {batch}x3x{side}x{side} input: {e:#}"))
+            })?
             .into_decluttered()
             .map_err(tract_error())?;
         rewrites.agent_int8_matmuls_u8 = crate::ops::dense_i8::count_unsigned(&model);
@@ -330,15 +416,17 @@ impl ClipEncoder {
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| unsupported(format!("output shape {:?} is not concrete: {e}", out_fact.shape)))?;
         let embedding_dim = match dims.as_slice() {
-            [1, d] | [d] => *d,
+            [b, d] if *b == batch => *d,
+            [d] if batch == 1 => *d,
             other => {
                 return Err(unsupported(format!(
-                    "output {} has shape {other:?}; expected [1, D]",
+                    "output {} has shape {other:?}; expected [{batch}, D]",
                     outputs[chosen].name
                 )))
             }
         };
         let info = ModelInfo {
+            batches: vec![batch],
             path: path.display().to_string(),
             sha256: String::new(),
             inputs,
@@ -388,42 +476,98 @@ impl ClipEncoder {
     /// The model's output for `image` after CLIP's preprocessing, unscaled; an error if any value is not finite.
     pub fn embed_raw(&self, image: &RgbImage) -> Result<Vec<f32>> {
         let data = crate::loader::preprocess::to_clip_tensor(image, self.identity.input_size);
-        let raw = self.run_preprocessed(data)?;
-        if raw.iter().any(|v| !v.is_finite()) {
-            return Err(ClipError::Inference("the model produced a non-finite embedding".into()));
+        finite(self.run_preprocessed(data)?)
+    }
+
+    /// [`embed_raw`](Self::embed_raw) of each image, in passes of as many images as the plans take (the largest
+    /// batch that fits what is left, down to one): the same outputs as one image at a time, within the last bits
+    /// of a different summation order, in less time per image where the batch plan is faster (BENCHMARKS.md).
+    /// A pass that fails fails each of its images.
+    pub fn embed_raw_batch(&self, images: &[&RgbImage]) -> Vec<Result<Vec<f32>>> {
+        let side = self.identity.input_size;
+        let mut results = Vec::with_capacity(images.len());
+        let mut rest = images;
+        while !rest.is_empty() {
+            let batch = self.plans.iter().map(|(b, _)| *b).filter(|b| *b <= rest.len()).max().unwrap_or(1);
+            let (now, later) = rest.split_at(batch.min(rest.len()));
+            rest = later;
+            let mut data = Vec::with_capacity(now.len() * 3 * (side * side) as usize);
+            for image in now {
+                data.extend(crate::loader::preprocess::to_clip_tensor(image, side));
+            }
+            match self.run_preprocessed_batch(data) {
+                Ok(outputs) => results.extend(outputs.into_iter().map(finite)),
+                Err(e) => results.extend(now.iter().map(|_| Err(ClipError::Inference(e.to_string())))),
+            }
         }
-        Ok(raw)
+        results
+    }
+
+    /// The agent's matmuls over every plan, and the packed weight copies they hold between them: with plans for
+    /// several batch sizes, the weights are packed once and shared, so the second figure stays that of one plan.
+    pub fn packed_weights(&self) -> (usize, usize) {
+        let addresses: Vec<usize> =
+            self.plans.iter().flat_map(|(_, p)| crate::ops::packed_weight_addresses(p.model())).collect();
+        let distinct: std::collections::HashSet<&usize> = addresses.iter().collect();
+        (addresses.len(), distinct.len())
+    }
+
+    /// The largest batch a plan was built for.
+    pub fn max_batch(&self) -> usize {
+        self.plans.iter().map(|(b, _)| *b).max().unwrap_or(1)
     }
 
     /// Runs the model on an already preprocessed 1×3×S×S tensor and returns the raw (unnormalised) output.
     pub fn run_preprocessed(&self, data: Vec<f32>) -> Result<Vec<f32>> {
-        let tensor = self.input_tensor(data)?;
+        let (plan, tensor) = self.plan_and_input(data)?;
         // The whole inference runs on a pool thread, not only its matmuls. Why: called from outside, the caller
         // thread would do the ops between matmuls while the pool's N threads, done with the last matmul, still
         // spin waiting for work, so N + 1 threads compete for N cores and the second core bought almost nothing
         // (BENCHMARKS.md). Inside the pool, a matmul's split runs on the calling worker and one other.
-        let plan = &self.plan;
         let run = move || plan.run(tvec!(tensor.into()));
-        let out = in_pool(run).map_err(|e| ClipError::Inference(format!("{e:#}")))?;
+        let out = {
+            let _pass = self.pass.as_ref().map(|m| m.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
+            in_pool(run)
+        }
+        .map_err(|e| ClipError::Inference(format!("{e:#}")))?;
         let view = out[0].to_plain_array_view::<f32>().map_err(|e| ClipError::Inference(format!("{e:#}")))?;
         Ok(view.iter().copied().collect())
     }
 
-    /// The 1×3×S×S input tensor, taking the preprocessed values without a copy.
-    fn input_tensor(&self, data: Vec<f32>) -> Result<Tensor> {
+    /// Runs the model on B preprocessed images, their 3×S×S tensors one after another in `data`, B one of the
+    /// batch sizes a plan was built for ([`ModelInfo::batches`]); returns each image's raw output.
+    pub fn run_preprocessed_batch(&self, data: Vec<f32>) -> Result<Vec<Vec<f32>>> {
+        let dim = self.identity.embedding_dim as usize;
+        let out = self.run_preprocessed(data)?;
+        if dim == 0 || out.len() % dim != 0 {
+            return Err(ClipError::Inference(format!("{} output values for embeddings of {dim}", out.len())));
+        }
+        Ok(out.chunks_exact(dim).map(<[f32]>::to_vec).collect())
+    }
+
+    /// The plan for as many images as `data` holds, and `data` as its B×3×S×S input tensor (without a copy).
+    fn plan_and_input(&self, data: Vec<f32>) -> Result<(&Arc<TypedRunnableModel>, Tensor)> {
         let side = self.identity.input_size as usize;
         let len = data.len();
-        let array = tract_ndarray::Array4::from_shape_vec((1, 3, side, side), data)
-            .map_err(|_| ClipError::Input(format!("{len} input values for a 1x3x{side}x{side} tensor")))?;
-        Ok(array.into_tensor())
+        let image = 3 * side * side;
+        let batch = len / image.max(1);
+        let plan = self.plans.iter().find(|(b, _)| *b == batch && batch * image == len).map(|(_, p)| p);
+        let Some(plan) = plan else {
+            let sizes: Vec<usize> = self.plans.iter().map(|(b, _)| *b).collect();
+            return Err(ClipError::Input(format!(
+                "{len} input values: not B x 3 x {side} x {side} for a batch size B the plans take ({sizes:?})"
+            )));
+        };
+        let array = tract_ndarray::Array4::from_shape_vec((batch, 3, side, side), data)
+            .map_err(|_| ClipError::Input(format!("{len} input values for a {batch}x3x{side}x{side} tensor")))?;
+        Ok((plan, array.into_tensor()))
     }
 
     /// Runs once like [`run_preprocessed`](Self::run_preprocessed), timing every node; returns the time per operator
     /// kind, slowest first. Why: the forward pass is a few hundred nodes, and where the time goes decides what to
     /// optimise.
     pub fn profile_preprocessed(&self, data: Vec<f32>) -> Result<Vec<OpTime>> {
-        let tensor = self.input_tensor(data)?;
-        let plan = &self.plan;
+        let (plan, tensor) = self.plan_and_input(data)?;
         let run = move || -> TractResult<Vec<OpTime>> {
             let mut state = TypedSimpleState::new(plan)?;
             let mut by_op: std::collections::BTreeMap<String, (usize, f64)> = Default::default();
@@ -439,6 +583,7 @@ impl ClipEncoder {
             times.sort_by(|a, b| b.ms.total_cmp(&a.ms));
             Ok(times)
         };
+        let _pass = self.pass.as_ref().map(|m| m.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
         in_pool(run).map_err(|e| ClipError::Inference(format!("{e:#}")))
     }
 }
@@ -511,6 +656,84 @@ fn with_workers_awake<T: Send>(
     })
 }
 
+/// Runs the largest batch plan on distinct synthetic images and each of them through the plan for one, and checks
+/// that every image's output is its own (within a summation order's last bits); the reason if not.
+fn images_stay_apart(plans: &[(usize, Arc<TypedRunnableModel>)], side: u32) -> std::result::Result<(), String> {
+    let image = 3 * (side as usize) * (side as usize);
+    let run = |plan: &Arc<TypedRunnableModel>, batch: usize, data: Vec<f32>| -> std::result::Result<Vec<f32>, String> {
+        let input = tract_ndarray::Array4::from_shape_vec((batch, 3, side as usize, side as usize), data)
+            .map_err(|e| e.to_string())?
+            .into_tensor();
+        let out = in_pool(|| plan.run(tvec!(input.into()))).map_err(|e| format!("{e:#}"))?;
+        let view = out[0].to_plain_array_view::<f32>().map_err(|e| format!("{e:#}"))?;
+        Ok(view.iter().copied().collect())
+    };
+    let (one, (batch, largest)) = match (plans.first(), plans.last()) {
+        (Some((_, one)), Some((b, p))) => (one, (*b, p)),
+        _ => return Ok(()),
+    };
+    // Each image its own pattern and range, so one image's values would show in another's output.
+    let pixels: Vec<Vec<f32>> = (0..batch)
+        .map(|i| (0..image).map(|p| ((p * (7 + 2 * i) % 101) as f32 / 50.0 - 1.0) * (1.0 + i as f32)).collect())
+        .collect();
+    let together = run(largest, batch, pixels.concat())?;
+    let dim = together.len() / batch.max(1);
+    for (i, alone) in pixels.into_iter().enumerate() {
+        let alone = run(one, 1, alone)?;
+        let mine = &together[i * dim..(i + 1) * dim];
+        let scale = alone.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+        // A NaN anywhere counts as the largest difference (f32::max would skip it).
+        let worst = mine.iter().zip(&alone).map(|(a, b)| (a - b).abs()).fold(0f32, |m, d| match d.is_nan() {
+            true => f32::INFINITY,
+            false => m.max(d),
+        });
+        if alone.len() != dim || worst > 1e-3 * scale {
+            return Err(format!(
+                "image {i} of a batch of {batch} came out {worst:e} away from the same image alone (outputs up to {scale:e})"
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// `raw`, or an error if any value is not finite.
+fn finite(raw: Vec<f32>) -> Result<Vec<f32>> {
+    if raw.iter().any(|v| !v.is_finite()) {
+        return Err(ClipError::Inference("the model produced a non-finite embedding".into()));
+    }
+    Ok(raw)
+}
+
+/// The batch sizes plans are built for: 1, then each power of two up to `max_batch`.
+fn plan_batches(max_batch: usize) -> Vec<usize> {
+    std::iter::successors(Some(1usize), |b| b.checked_mul(2)).take_while(|b| *b == 1 || *b <= max_batch).collect()
+}
+
+/// The model file's SHA-256, computed on a thread of its own from the start of the load.
+struct FileDigest {
+    thread: Option<std::thread::JoinHandle<std::io::Result<String>>>,
+    value: Option<String>,
+}
+
+impl FileDigest {
+    fn start(path: &Path) -> Self {
+        let path = path.to_path_buf();
+        Self { thread: Some(std::thread::spawn(move || sha256_file(&path))), value: None }
+    }
+
+    /// The digest (waiting for it the first time).
+    fn get(&mut self, path: &Path) -> Result<String> {
+        if let Some(thread) = self.thread.take() {
+            let digest = thread
+                .join()
+                .map_err(|_| ClipError::Inference("the digest thread panicked".into()))?
+                .map_err(ClipError::io(path))?;
+            self.value = Some(digest);
+        }
+        self.value.clone().ok_or_else(|| ClipError::Inference("the digest was not computed".into()))
+    }
+}
+
 /// Scales `v` to unit length (a zero vector stays zero).
 pub fn l2_normalise(mut v: Vec<f32>) -> Vec<f32> {
     let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
@@ -542,12 +765,14 @@ mod cache {
 
     impl Entry {
         /// The entry for `model` as it is on disk now (size and modification time in the name).
-        pub fn for_model(dir: &Path, model: &Path) -> std::io::Result<Self> {
+        pub fn for_model(dir: &Path, model: &Path, batch: usize) -> std::io::Result<Self> {
             let meta = std::fs::metadata(model)?;
             let mtime = meta.modified()?.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
             let stem = model.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
             // The agent's version stands for tract's: the workspace pins tract to one exact version per release.
-            let key = format!("{stem}.{}-{mtime}.v{CACHE_VERSION}-agent{}", meta.len(), env!("CARGO_PKG_VERSION"));
+            let batch = if batch > 1 { format!(".batch{batch}") } else { String::new() };
+            let key =
+                format!("{stem}.{}-{mtime}{batch}.v{CACHE_VERSION}-agent{}", meta.len(), env!("CARGO_PKG_VERSION"));
             Ok(Self { tar: dir.join(format!("{key}.nnef.tar")), info: dir.join(format!("{key}.json")) })
         }
 

@@ -28,6 +28,8 @@ use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 /// Where a role's axis is in a tensor: its stride in elements (0 if the tensor has no such axis of size > 1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 struct Strides {
+    /// The image of a batch (0 for a batch of one).
+    image: usize,
     head: usize,
     /// Query (Q and the output), key (K and V) or feature (Q and K; V and the output): the tensor's second role.
     row: usize,
@@ -37,6 +39,8 @@ struct Strides {
 /// `softmax(Q·Kᵀ · scale) · V` per head, reading Q, K, V in their layouts, writing the output in its own.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct AttentionCore {
+    /// Images in the batch (1 without a batch axis); each image's heads are tasks of their own.
+    images: usize,
     heads: usize,
     /// The queries computed: `queries` of them from `query_offset` (a ViT's last layer needs only the class token's,
     /// and tract slices them off after the softmax).
@@ -72,7 +76,8 @@ impl Op for AttentionCore {
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "heads={} queries={} (from {}) keys={} depth={} width={} scale={:?} {:?}",
+            "images={} heads={} queries={} (from {}) keys={} depth={} width={} scale={:?} {:?}",
+            self.images,
             self.heads,
             self.queries,
             self.query_offset,
@@ -95,7 +100,10 @@ impl EvalOp for AttentionCore {
         let (q, k, v) = (q.try_as_plain_ram()?, k.try_as_plain_ram()?, v.try_as_plain_ram()?);
         let (q, k, v) = (q.as_slice::<f32>()?, k.as_slice::<f32>()?, v.as_slice::<f32>()?);
         let last = |s: Strides, a: usize, b: usize, c: usize| {
-            (a.saturating_sub(1)) * s.head + (b.saturating_sub(1)) * s.row + (c.saturating_sub(1)) * s.col
+            (self.images.saturating_sub(1)) * s.image
+                + (a.saturating_sub(1)) * s.head
+                + (b.saturating_sub(1)) * s.row
+                + (c.saturating_sub(1)) * s.col
         };
         ensure!(
             last(self.q, self.heads, self.query_offset + self.queries, self.depth) < q.len()
@@ -114,19 +122,20 @@ impl EvalOp for AttentionCore {
             ensure!(last(self.out, self.heads, self.queries, self.width) < o.len(), "AttentionCore: output size");
             let out_ptr = SendPtr(o.as_mut_ptr());
             let next = std::sync::atomic::AtomicUsize::new(0);
+            let tasks = self.images * self.heads;
             let worker = || {
                 let mut scratch = Scratch::default();
                 loop {
-                    let h = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    if h >= self.heads {
+                    let t = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if t >= tasks {
                         break;
                     }
-                    // SAFETY: each head's output elements (offsets h * out.head + …) are written by this worker only;
-                    // the bounds were checked above.
-                    unsafe { self.head(h, q, k, v, out_ptr.get(), &mut scratch) };
+                    // SAFETY: each head's output elements (offsets image * out.image + h * out.head + …) are written
+                    // by this worker only; the bounds were checked above.
+                    unsafe { self.head(t / self.heads, t % self.heads, q, k, v, out_ptr.get(), &mut scratch) };
                 }
             };
-            on_pool(pool_threads(), self.heads, worker);
+            on_pool(pool_threads(), tasks, worker);
         }
         Ok(tvec!(out.into_tvalue()))
     }
@@ -153,17 +162,19 @@ struct Scratch {
 }
 
 impl AttentionCore {
-    /// Head `h`: gathers its Q, Kᵀ and V, then each query's scores, softmax and output row.
+    /// Head `h` of image `image`: gathers its Q, Kᵀ and V, then each query's scores, softmax and output row.
     ///
     /// # Safety
     ///
-    /// `out` must be valid for writes at every offset of head `h` in the output layout, which nothing else writes.
-    unsafe fn head(&self, h: usize, q: &[f32], k: &[f32], v: &[f32], out: *mut f32, s: &mut Scratch) {
+    /// `out` must be valid for writes at every offset of that head in the output layout, which nothing else writes.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn head(&self, image: usize, h: usize, q: &[f32], k: &[f32], v: &[f32], out: *mut f32, s: &mut Scratch) {
         let (nq, nk, d, w) = (self.queries, self.keys, self.depth, self.width);
-        gather(&mut s.q, q, h * self.q.head + self.query_offset * self.q.row, nq, self.q.row, d, self.q.col);
+        let at = |st: Strides| image * st.image + h * st.head;
+        gather(&mut s.q, q, at(self.q) + self.query_offset * self.q.row, nq, self.q.row, d, self.q.col);
         // Kᵀ: depth rows of keys.
-        gather(&mut s.kt, k, h * self.k.head, d, self.k.col, nk, self.k.row);
-        gather(&mut s.v, v, h * self.v.head, nk, self.v.row, w, self.v.col);
+        gather(&mut s.kt, k, at(self.k), d, self.k.col, nk, self.k.row);
+        gather(&mut s.v, v, at(self.v), nk, self.v.row, w, self.v.col);
         s.scores.resize(nk, 0.0);
         s.row.resize(w, 0.0);
         let scale = self.scale_bits.map(f32::from_bits);
@@ -178,7 +189,7 @@ impl AttentionCore {
                 Isa::Avx2Fma => unsafe { x86::row_avx2(q_row, &s.kt, &s.v, scale, &mut s.scores, &mut s.row) },
                 _ => attend_row(q_row, &s.kt, &s.v, scale, &mut s.scores, &mut s.row),
             }
-            let base = h * self.out.head + i * self.out.row;
+            let base = at(self.out) + i * self.out.row;
             for (c, value) in s.row.iter().enumerate() {
                 // SAFETY: an offset of head h (the contract).
                 unsafe { *out.add(base + c * self.out.col) = *value };
@@ -497,10 +508,12 @@ fn attention_at(
     let (Some(q_str), Some(k_str)) = (strides_of(model, q_outlet)?, strides_of(model, k_outlet)?) else {
         return Ok(None);
     };
-    let (mut head, mut query, mut depth) = (None, None, None);
+    // Two axes in all three are a batch's (images) and the heads; which is which does not change the arithmetic.
+    let (mut head, mut image, mut query, mut depth) = (None, None, None, None);
     for u in &uses {
         match (pos(u, q_slot), pos(u, k_slot), u.2) {
             (Some(_), Some(_), Some(_)) if head.is_none() => head = Some(*u),
+            (Some(_), Some(_), Some(_)) if image.is_none() => image = Some(*u),
             (Some(_), None, Some(_)) if query.is_none() => query = Some(*u),
             (None, Some(_), Some(o)) if o == key_axis => {}
             (Some(_), Some(_), None) if depth.is_none() => depth = Some(*u),
@@ -514,13 +527,16 @@ fn attention_at(
         None => (0, query.3),
     };
     let heads = head.map_or(1, |u| u.3);
+    let images = image.map_or(1, |u| u.3);
     let stride = |s: &[usize], p: Option<usize>| p.map_or(0, |p| s[p]);
     let q = Strides {
+        image: image.map_or(0, |u| stride(&q_str, pos(&u, q_slot))),
         head: head.map_or(0, |u| stride(&q_str, pos(&u, q_slot))),
         row: stride(&q_str, pos(&query, q_slot)),
         col: stride(&q_str, pos(&depth, q_slot)),
     };
     let k = Strides {
+        image: image.map_or(0, |u| stride(&k_str, pos(&u, k_slot))),
         head: head.map_or(0, |u| stride(&k_str, pos(&u, k_slot))),
         row: stride(&k_str, pos(&key_use.copied().unwrap_or_default(), k_slot)),
         col: stride(&k_str, pos(&depth, k_slot)),
@@ -536,12 +552,15 @@ fn attention_at(
     };
     let (mut v, mut out) = (Strides::default(), Strides::default());
     let mut width = None;
-    let (mut saw_head, mut saw_query, mut saw_key) = (false, false, false);
+    let (mut saw_head, mut saw_image, mut saw_query, mut saw_key) = (false, false, false, false);
     for u in &uses2 {
         let (p_pos, v_pos, o_pos) = (pos(u, p_slot), pos(u, v_slot), u.2);
         match (p_pos, v_pos, o_pos) {
             (Some(p), Some(vp), Some(op)) if head.and_then(|h| h.2) == Some(p) => {
                 (v.head, out.head, saw_head) = (v_str[vp], o_str[op], true);
+            }
+            (Some(p), Some(vp), Some(op)) if image.and_then(|h| h.2) == Some(p) => {
+                (v.image, out.image, saw_image) = (v_str[vp], o_str[op], true);
             }
             (Some(p), None, Some(op)) if query.2 == Some(p) && u.3 == queries => {
                 (out.row, saw_query) = (o_str[op], true)
@@ -556,13 +575,14 @@ fn attention_at(
     }
     let Some(width) = width else { return Ok(None) };
     // A single query's axis has size 1 in the weighted sum, so it is not among its axes.
-    if !(saw_query || queries == 1) || !saw_key || saw_head != head.is_some() {
+    if !(saw_query || queries == 1) || !saw_key || saw_head != head.is_some() || saw_image != image.is_some() {
         return Ok(None);
     }
     let Some(output_shape) = model.outlet_fact(weighted.id.into())?.shape.as_concrete().map(|s| s.into()) else {
         return Ok(None);
     };
     let core = AttentionCore {
+        images,
         heads,
         queries,
         query_offset,
@@ -633,30 +653,35 @@ mod tests {
 
     #[test]
     fn every_path_matches_the_formula_for_strided_layouts() {
-        // Short rows (in registers on the SIMD paths) and rows past 64 (their generic loops).
-        for dims in [(3, 7, 9, 5, 6), (2, 3, 70, 4, 80), (1, 50, 50, 64, 64), (2, 1, 17, 33, 16)] {
-            check_layouts(dims);
+        // Short rows (in registers on the SIMD paths) and rows past 64 (their generic loops); one image and a batch.
+        for images in [1, 3] {
+            for (h, m, n, d, w) in [(3, 7, 9, 5, 6), (2, 3, 70, 4, 80), (1, 50, 50, 64, 64), (2, 1, 17, 33, 16)] {
+                check_layouts((images, h, m, n, d, w));
+            }
         }
     }
 
-    fn check_layouts((h, m, n, d, w): (usize, usize, usize, usize, usize)) {
-        let q: Vec<f32> = (0..h * m * d).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.07).collect();
-        let k: Vec<f32> = (0..h * n * d).map(|i| ((i * 13 % 29) as f32 - 14.0) * 0.05).collect();
-        let v: Vec<f32> = (0..h * n * w).map(|i| ((i * 7 % 31) as f32 - 15.0) * 0.1).collect();
-        let want = reference(&q, &k, &v, (h, m, n, d, w), 0.4);
-        // Q, K, V row-major (head, row, col); the output written query-major (query, head, width), as ViTs lay it.
+    fn check_layouts((b, h, m, n, d, w): (usize, usize, usize, usize, usize, usize)) {
+        let q: Vec<f32> = (0..b * h * m * d).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.07).collect();
+        let k: Vec<f32> = (0..b * h * n * d).map(|i| ((i * 13 % 29) as f32 - 14.0) * 0.05).collect();
+        let v: Vec<f32> = (0..b * h * n * w).map(|i| ((i * 7 % 31) as f32 - 15.0) * 0.1).collect();
+        // Row-major (image, head, row, col) is (image · heads + head, row, col) to the reference.
+        let want = reference(&q, &k, &v, (b * h, m, n, d, w), 0.4);
+        // Q, K, V row-major (image, head, row, col); the output written query-major (image, query, head, width), as
+        // ViTs lay it.
         let core = |isa| AttentionCore {
+            images: b,
             heads: h,
             queries: m,
             query_offset: 0,
             keys: n,
             depth: d,
             width: w,
-            q: Strides { head: m * d, row: d, col: 1 },
-            k: Strides { head: n * d, row: d, col: 1 },
-            v: Strides { head: n * w, row: w, col: 1 },
-            out: Strides { head: w, row: h * w, col: 1 },
-            output_shape: tvec![m, h, w],
+            q: Strides { image: h * m * d, head: m * d, row: d, col: 1 },
+            k: Strides { image: h * n * d, head: n * d, row: d, col: 1 },
+            v: Strides { image: h * n * w, head: n * w, row: w, col: 1 },
+            out: Strides { image: m * h * w, head: w, row: h * w, col: 1 },
+            output_shape: tvec![b, m, h, w],
             scale_bits: Some(0.4f32.to_bits()),
             isa,
         };
@@ -667,17 +692,22 @@ mod tests {
                 continue;
             }
             let inputs = tvec![
-                Tensor::from_shape(&[h, m, d], &q).expect("q").into_tvalue(),
-                Tensor::from_shape(&[h, n, d], &k).expect("k").into_tvalue(),
-                Tensor::from_shape(&[h, n, w], &v).expect("v").into_tvalue(),
+                Tensor::from_shape(&[b, h, m, d], &q).expect("q").into_tvalue(),
+                Tensor::from_shape(&[b, h, n, d], &k).expect("k").into_tvalue(),
+                Tensor::from_shape(&[b, h, n, w], &v).expect("v").into_tvalue(),
             ];
             let out = core(isa).eval(&EvalContext::out_of_plan(), inputs).expect("runs");
             let got = out[0].to_plain_array_view::<f32>().expect("f32");
-            for hh in 0..h {
-                for i in 0..m {
-                    for c in 0..w {
-                        let (g, e) = (got[[i, hh, c]], want[(hh * m + i) * w + c]);
-                        assert!((g - e).abs() < 1e-5 * (1.0 + e.abs()), "{isa:?} ({hh}, {i}, {c}): {g} vs {e}");
+            for img in 0..b {
+                for hh in 0..h {
+                    for i in 0..m {
+                        for c in 0..w {
+                            let (g, e) = (got[[img, i, hh, c]], want[((img * h + hh) * m + i) * w + c]);
+                            assert!(
+                                (g - e).abs() < 1e-5 * (1.0 + e.abs()),
+                                "{isa:?} image {img} ({hh}, {i}, {c}): {g} vs {e}"
+                            );
+                        }
                     }
                 }
             }

@@ -662,6 +662,19 @@ impl Op for DenseF32 {
     op_as_typed_op!();
 }
 
+impl DenseF32 {
+    /// This operator on `other`'s packed weights, when they are equal and not already the same copy.
+    /// Where the packed weights are (to tell shared copies apart).
+    pub(crate) fn weights_address(&self) -> usize {
+        Arc::as_ptr(&self.weights) as usize
+    }
+
+    pub(crate) fn sharing(&self, other: &DenseF32) -> Option<DenseF32> {
+        (!Arc::ptr_eq(&self.weights, &other.weights) && *self.weights == *other.weights)
+            .then(|| DenseF32 { weights: Arc::clone(&other.weights), ..self.clone() })
+    }
+}
+
 impl EvalOp for DenseF32 {
     op_out_of_plan!();
 

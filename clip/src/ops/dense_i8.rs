@@ -298,6 +298,25 @@ impl std::hash::Hash for PackedI8 {
 
 impl Eq for PackedI8 {}
 
+/// Which image of a batch each row of an activation belongs to: image `(r / stride) % images` (the batch axis
+/// with `stride` rows under each of its steps). Each image's rows are quantized with a scale of their own, so an
+/// image's result does not depend on the others in its batch: exactly what a pass of that image alone computes.
+#[derive(Debug, Clone, Copy, Hash, PartialEq, Eq)]
+pub(crate) struct RowImages {
+    pub images: usize,
+    pub stride: usize,
+}
+
+impl RowImages {
+    /// No batch: one scale for the whole tensor, as the file's nodes compute it.
+    pub(crate) const ONE: RowImages = RowImages { images: 1, stride: 1 };
+
+    #[inline(always)]
+    fn of(self, row: usize) -> usize {
+        (row / self.stride) % self.images
+    }
+}
+
 /// `out[rows × n] = activation(dequantize(quantize(x) · W))` as [`DenseI8`] computes it, on `isa` (which this CPU
 /// must have) and `threads` of tract's pool.
 #[allow(clippy::too_many_arguments)]
@@ -311,6 +330,23 @@ pub(crate) fn matmul_on(
     threads: usize,
     activation: Activation,
 ) -> TractResult<()> {
+    matmul_images_on(isa, x, rows, RowImages::ONE, eps, w, out, threads, activation)
+}
+
+/// [`matmul_on`] with each image's rows (`images`) quantized with their own scale.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_images_on(
+    isa: IsaI8,
+    x: &[f32],
+    rows: usize,
+    images: RowImages,
+    eps: f32,
+    w: &PackedI8,
+    out: &mut [f32],
+    threads: usize,
+    activation: Activation,
+) -> TractResult<()> {
+    ensure!(images.images >= 1 && images.stride >= 1, "int8 matmul: {images:?}");
     ensure!(
         x.len() == rows * w.k && out.len() == rows * w.n,
         "int8 matmul: {} and {} values for {rows} rows of k = {}, n = {}",
@@ -338,9 +374,9 @@ pub(crate) fn matmul_on(
     BUFFERS.with(|cell| match cell.try_borrow_mut() {
         Ok(mut b) => {
             let (q, packed) = &mut *b;
-            multiply(isa, x, rows, eps, w, out, threads, activation, q, packed)
+            multiply(isa, x, rows, images, eps, w, out, threads, activation, q, packed)
         }
-        Err(_) => multiply(isa, x, rows, eps, w, out, threads, activation, &mut Vec::new(), &mut Vec::new()),
+        Err(_) => multiply(isa, x, rows, images, eps, w, out, threads, activation, &mut Vec::new(), &mut Vec::new()),
     });
     Ok(())
 }
@@ -350,6 +386,7 @@ fn multiply(
     isa: IsaI8,
     x: &[f32],
     rows: usize,
+    images: RowImages,
     eps: f32,
     w: &PackedI8,
     out: &mut [f32],
@@ -364,14 +401,29 @@ fn multiply(
     // implies it, AVX-VNNI is checked with it); 8 lanes where the baseline build has SSE2's 4. They were a fifth of the int8 pass on one thread.
     // (SSE2's kernel reads the rows as the portable one does, and runs on CPUs without AVX2.)
     let portable = matches!(isa, IsaI8::Portable | IsaI8::Sse2);
-    // SAFETY: AVX2 is on this CPU when the kernel is not the portable one (above).
-    #[cfg(target_arch = "x86_64")]
-    let s_x = if portable { symmetric_scale_inline(x, eps) } else { unsafe { x86::scale(x, eps) } };
-    #[cfg(not(target_arch = "x86_64"))]
-    let s_x = symmetric_scale_inline(x, eps);
-    // The epilogue's order: the scale product first, then the multiply.
-    let scales: Vec<f32> = w.scales.iter().map(|s_w| s_x * s_w).collect();
+    let scale_of = |values: &[f32]| {
+        // SAFETY: AVX2 is on this CPU when the kernel is not the portable one (above).
+        #[cfg(target_arch = "x86_64")]
+        let s = if portable { symmetric_scale_inline(values, eps) } else { unsafe { x86::scale(values, eps) } };
+        #[cfg(not(target_arch = "x86_64"))]
+        let s = symmetric_scale_inline(values, eps);
+        s
+    };
     let k = w.k;
+    // One scale per image: the largest of its rows' (the scale is max(|x|, eps) / 127, and a NaN anywhere makes it
+    // NaN, so the largest row scale is the scale of all its rows, bit for bit).
+    let s_x: Vec<f32> = if images.images == 1 {
+        vec![scale_of(x)]
+    } else {
+        let mut s = vec![0f32; images.images];
+        for (r, row) in x.chunks_exact(k.max(1)).take(rows).enumerate() {
+            let (v, g) = (scale_of(row), &mut s[images.of(r)]);
+            *g = if v.is_nan() || g.is_nan() { f32::NAN } else { g.max(v) };
+        }
+        s
+    };
+    // The epilogue's order: the scale product first, then the multiply.
+    let scales: Vec<f32> = s_x.iter().flat_map(|s| w.scales.iter().map(move |s_w| s * s_w)).collect();
     if !portable {
         packed.resize(rows * w.steps, 0);
     }
@@ -394,12 +446,12 @@ fn multiply(
             if !portable {
                 // SAFETY: AVX2 (above); row r's steps from k0 of the packed rows, which only this part writes.
                 unsafe {
-                    x86::quantize_with(x_part, s_x, q_part);
+                    x86::quantize_with(x_part, s_x[images.of(r)], q_part);
                     pack_row(q_part, k0 / w.layout.group(), steps, r, rows, w.layout, packed_ptr.get());
                 }
                 continue;
             }
-            quantize_with_inline(x_part, s_x, q_part);
+            quantize_with_inline(x_part, s_x[images.of(r)], q_part);
         }
     };
     let panels = w.panel_count();
@@ -453,17 +505,18 @@ fn multiply(
             if !portable {
                 // SAFETY: panel j's columns of every row, which only this worker writes (one panel, one worker);
                 // AVX2 outside the portable kernel (as above).
-                unsafe { x86::dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation) };
+                unsafe { x86::dequantize_panel(&mut tile, rows, images, w, j, scales, out_ptr.get(), activation) };
                 continue;
             }
             // SAFETY: panel j's columns of every row, which only this worker writes.
-            unsafe { dequantize_panel(&mut tile, rows, w, j, scales, out_ptr.get(), activation, portable) };
+            unsafe { dequantize_panel(&mut tile, rows, images, w, j, scales, out_ptr.get(), activation, portable) };
         }
     };
     on_pool_prepared(threads, panels, rows.div_ceil(MR) * chunks, prepare, worker);
 }
 
-/// Writes panel `j`'s `rows × valid` outputs from its i32 tile: `activation(acc as f32 * scale (+ bias))`.
+/// Writes panel `j`'s `rows × valid` outputs from its i32 tile: `activation(acc as f32 * scale (+ bias))`, the
+/// scales of row r's image (`scales`: n per image).
 ///
 /// # Safety
 ///
@@ -473,6 +526,7 @@ fn multiply(
 unsafe fn dequantize_panel(
     tile: &mut [i32],
     rows: usize,
+    images: RowImages,
     w: &PackedI8,
     j: usize,
     scales: &[f32],
@@ -481,7 +535,6 @@ unsafe fn dequantize_panel(
     portable: bool,
 ) {
     let (c0, valid) = (j * NR, (w.n - j * NR).min(NR));
-    let scales = &scales[c0..c0 + valid];
     // The + 128 of the activations in the quads layout, taken off: exact, so both layouts give the same sums (the
     // portable kernel reads unshifted activations, so nothing is added to take off).
     let mut shift = [0i32; NR];
@@ -494,6 +547,8 @@ unsafe fn dequantize_panel(
         for (a, s) in acc.iter_mut().zip(&shift) {
             *a -= s;
         }
+        let first = images.of(r) * w.n + c0;
+        let scales = &scales[first..first + valid];
         let acc = &*acc;
         // SAFETY: row r's columns c0 .. c0 + valid, inside `rows * w.n` (the contract).
         let dst = unsafe { std::slice::from_raw_parts_mut(out.add(r * w.n + c0), valid) };
@@ -699,9 +754,11 @@ mod x86 {
     ///
     /// The CPU must have AVX2; otherwise as [`super::dequantize_panel`].
     #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn dequantize_panel(
         tile: &mut [i32],
         rows: usize,
+        images: super::RowImages,
         w: &PackedI8,
         j: usize,
         scales: &[f32],
@@ -709,7 +766,7 @@ mod x86 {
         activation: crate::kernels::activation::Activation,
     ) {
         // SAFETY: the caller's contract.
-        unsafe { super::dequantize_panel(tile, rows, w, j, scales, out, activation, false) }
+        unsafe { super::dequantize_panel(tile, rows, images, w, j, scales, out, activation, false) }
     }
     use std::arch::x86_64::*;
 
@@ -1199,6 +1256,8 @@ pub struct DenseI8 {
     eps_bits: u32,
     output_shape: TVec<usize>,
     activation: Activation,
+    /// The images of a batch among the rows (one scale each); [`RowImages::ONE`] outside a batch plan.
+    images: RowImages,
 }
 
 impl DenseI8 {
@@ -1228,7 +1287,44 @@ impl DenseI8 {
         if let Some(last) = output_shape.last_mut() {
             *last = n;
         }
-        Ok(DenseI8 { weights: Arc::new(weights), eps_bits: eps.to_bits(), output_shape, activation: Activation::None })
+        Ok(DenseI8 {
+            weights: Arc::new(weights),
+            eps_bits: eps.to_bits(),
+            output_shape,
+            activation: Activation::None,
+            images: RowImages::ONE,
+        })
+    }
+}
+
+impl DenseI8 {
+    /// This operator on `other`'s packed weights, when they are equal and not already the same copy.
+    /// Where the packed weights are (to tell shared copies apart).
+    pub(crate) fn weights_address(&self) -> usize {
+        Arc::as_ptr(&self.weights) as usize
+    }
+
+    /// This operator in a plan for `batch` images, where `one` is the same operator in the plan for one image: the
+    /// batch axis is the output axis of size `batch` there and 1 in `one`, every other axis alike. `None` when the
+    /// shapes do not show that (then the batch plan must not be used: its images would share a scale).
+    pub(crate) fn for_batch(&self, one: &DenseI8, batch: usize) -> Option<DenseI8> {
+        let (b, o) = (&self.output_shape, &one.output_shape);
+        if b.len() != o.len() || b.len() < 2 {
+            return None;
+        }
+        let rows_axes = b.len() - 1;
+        let differing: Vec<usize> = (0..b.len()).filter(|&a| b[a] != o[a]).collect();
+        let &[axis] = differing.as_slice() else { return None };
+        if axis >= rows_axes || b[axis] != batch || o[axis] != 1 {
+            return None;
+        }
+        let stride = b[axis + 1..rows_axes].iter().product::<usize>().max(1);
+        Some(DenseI8 { images: RowImages { images: batch, stride }, ..self.clone() })
+    }
+
+    pub(crate) fn sharing(&self, other: &DenseI8) -> Option<DenseI8> {
+        (!Arc::ptr_eq(&self.weights, &other.weights) && *self.weights == *other.weights)
+            .then(|| DenseI8 { weights: Arc::clone(&other.weights), ..self.clone() })
     }
 }
 
@@ -1284,7 +1380,7 @@ impl EvalOp for DenseI8 {
             let mut out_plain = out.try_as_plain_ram_mut()?;
             let eps = f32::from_bits(self.eps_bits);
             let o = out_plain.as_slice_mut::<f32>()?;
-            matmul_on(isa, x, rows, eps, &self.weights, o, pool_threads(), self.activation)?;
+            matmul_images_on(isa, x, rows, self.images, eps, &self.weights, o, pool_threads(), self.activation)?;
         }
         Ok(tvec!(out.into_tvalue()))
     }
@@ -1396,6 +1492,63 @@ mod tests {
                                 e.to_bits(),
                                 "{isa:?} {layout:?} {rows}x{k}x{n} bias={with_bias} t={threads} [{i}]"
                             );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// A batch's images, laid image-major (a ViT's rows) or interleaved (sequence-first layouts), each with its own
+    /// range of values: every kernel gives each image's rows bit for bit what a pass of that image alone gives, so
+    /// a bright frame beside a dark one changes nothing of the dark one's result; a NaN stays in its image.
+    #[test]
+    fn each_image_of_a_batch_is_quantized_as_alone() {
+        let (images, per_image, k, n) = (3usize, 5usize, 65usize, 33usize);
+        let w: Vec<i8> = (0..k * n).map(|i| (i * 13 % 127) as i8 - 63).collect();
+        let scales: Vec<f32> = (0..n).map(|i| 0.001 + i as f32 * 1e-4).collect();
+        let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, Quads::WhereExact);
+        let alone: Vec<Vec<f32>> = (0..images)
+            .map(|g| (0..per_image * k).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.05 * 10f32.powi(g as i32)).collect())
+            .collect();
+        let mut with_nan = alone.clone();
+        with_nan[1][7] = f32::NAN;
+        for inputs in [alone, with_nan] {
+            for isa in isas_here() {
+                let want: Vec<Vec<f32>> = inputs
+                    .iter()
+                    .map(|x| {
+                        let mut out = vec![0f32; per_image * n];
+                        matmul_on(isa, x, per_image, 1e-12, &packed, &mut out, 1, Activation::None).expect("runs");
+                        out
+                    })
+                    .collect();
+                // Image-major: image g's rows are g * per_image ..; interleaved: row r is image r % images.
+                for (stride, row_of) in [
+                    (per_image, Box::new(|g: usize, r: usize| g * per_image + r) as Box<dyn Fn(usize, usize) -> usize>),
+                    (1, Box::new(|g: usize, r: usize| r * images + g)),
+                ] {
+                    let rows = images * per_image;
+                    let mut x = vec![0f32; rows * k];
+                    for (g, image) in inputs.iter().enumerate() {
+                        for r in 0..per_image {
+                            x[row_of(g, r) * k..][..k].copy_from_slice(&image[r * k..][..k]);
+                        }
+                    }
+                    let mut got = vec![0f32; rows * n];
+                    let batch = RowImages { images, stride };
+                    matmul_images_on(isa, &x, rows, batch, 1e-12, &packed, &mut got, 2, Activation::None)
+                        .expect("runs");
+                    for (g, want) in want.iter().enumerate() {
+                        for r in 0..per_image {
+                            let got_row = &got[row_of(g, r) * n..][..n];
+                            for (c, (a, b)) in got_row.iter().zip(&want[r * n..][..n]).enumerate() {
+                                assert_eq!(
+                                    a.to_bits(),
+                                    b.to_bits(),
+                                    "{isa:?} stride {stride} image {g} row {r} col {c}"
+                                );
+                            }
                         }
                     }
                 }

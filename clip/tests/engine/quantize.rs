@@ -28,6 +28,20 @@ fn quantized_fixture_embeds_images_through_the_agent_path() {
     let cos = cosine(&a, &b);
     eprintln!("fixture: cosine int8 vs f32 {cos:.6}");
     assert!(cos >= 0.99, "cosine {cos}");
+    // In a batch each image is quantized with its own scale: a dark image beside a bright one comes out as alone.
+    let options = failrag_clip::LoadOptions { max_batch: 2, ..Default::default() };
+    let batched = ClipEncoder::load_with(&out, &options).expect("int8 loads");
+    assert_eq!(batched.info().batches, vec![1, 2]);
+    let dark = image::RgbImage::from_fn(200, 150, |x, y| image::Rgb([(x % 7) as u8, (y % 5) as u8, 3]));
+    let two = batched.embed_raw_batch(&[&dark, &img]);
+    assert_eq!(two.len(), 2);
+    for (image, got) in [&dark, &img].into_iter().zip(&two) {
+        let want = int8_model.embed_raw(image).expect("embeds");
+        let got = got.as_ref().expect("embeds");
+        let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
+        let top = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(worst <= 1e-5 * top, "{worst} against outputs up to {top}");
+    }
 }
 
 /// 7-bit weights (`model quantize --weight-bits 7`) put every int8 matmul on the unsigned × signed kernel, and stay

@@ -107,7 +107,8 @@ fn raw_vectors_and_the_frames_of_the_camera_rate_reach_the_live_pipeline() {
 
 /// Retrieval frame by frame, live: an index with frame vectors, the operation configured `retrieval = "frames"`;
 /// every sampled frame is embedded as it arrives and each window names the replayed scenario exactly. Then
-/// `retrieval = "both"`: the frames' distance mixed with the composite's, which is embedded at window close too.
+/// `retrieval = "both"`: the frames' distance mixed with the composite's, which is embedded at window close too,
+/// and the frames through the frame batcher (`embed_batch = 4`): the same references, as close.
 /// Without frame vectors the same config is refused before anything starts.
 #[test]
 fn frame_by_frame_retrieval_runs_live_and_is_refused_without_frame_vectors() {
@@ -129,8 +130,16 @@ fn frame_by_frame_retrieval_runs_live_and_is_refused_without_frame_vectors() {
     build_fixture_index_at(&framed, &["--frame-vectors"]).expect("index with frame vectors");
     let base = base.replace(&format!("{plain:?}"), &format!("{framed:?}"));
     for mode in ["frames", "both"] {
-        std::fs::write(&d.config, format!("{base}[operation.pick_place]\nretrieval = \"{mode}\"\n")).expect("config");
+        let batch = if mode == "both" { "embed_batch = 4\n" } else { "" };
+        std::fs::write(&d.config, format!("{batch}{base}[operation.pick_place]\nretrieval = \"{mode}\"\n"))
+            .expect("config");
         let mut agent = d.agent().expect("agent starts");
+        assert_eq!(
+            agent.seen.iter().any(|l| l.contains("frame batcher started")),
+            mode == "both",
+            "{mode}: the frame batcher runs when embed_batch asks for it: {:?}",
+            agent.seen
+        );
         assert!(
             agent
                 .seen

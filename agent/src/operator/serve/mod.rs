@@ -598,8 +598,11 @@ fn teach_window(
     // between calls, so what the poisoned lock guards is still sound.
     let mut embedder = app.embedder.lock().unwrap_or_else(|p| p.into_inner());
     if embedder.is_none() {
-        let options =
-            failrag_clip::LoadOptions { cache_dir: app.cfg.model_cache_dir(), tract_matmul: app.cfg.tract_matmul };
+        let options = failrag_clip::LoadOptions {
+            cache_dir: app.cfg.model_cache_dir(),
+            tract_matmul: app.cfg.tract_matmul,
+            max_batch: 1,
+        };
         let loaded = failrag_method::embedder::load_encoder(&app.cfg.model, app.cfg.threads, &options)
             .map_err(|e| format!("{e:#}"))?;
         *embedder = Some(loaded);
