@@ -148,13 +148,8 @@ pub struct ClipEncoder {
     plans: Vec<(usize, Arc<TypedRunnableModel>)>,
     identity: EncoderIdentity,
     info: ModelInfo,
-    /// `Some` where a plan has tract's matmuls: held for the length of a pass, one pass at a time. Why: two passes
-    /// at once let a pool worker, waiting inside one pass's matmul, take up the other pass and run its operators
-    /// nested on the same thread, where tract's matmul finds its per-thread scratch space still borrowed and
-    /// panics (two cameras on `tract_matmul = true`, found by bench/capacity.py). The agent's own operators are
-    /// safe nested, and passes side by side serve more cameras (5 against 4 at 2.5 Hz in frames mode, this host),
-    /// so plans without tract's matmuls run unlocked.
-    pass: Option<std::sync::Mutex<()>>,
+    /// Whether a plan has tract's matmuls: then a pass holds [`TRACT_PASS`] for its length.
+    tract_matmuls: bool,
 }
 
 impl ClipEncoder {
@@ -216,10 +211,13 @@ impl ClipEncoder {
             plans.push((batch, plan));
         }
         let mut info = first_info.ok_or_else(|| ClipError::Inference("no plan was built".into()))?;
+        let tract_matmuls =
+            plans.iter().flat_map(|(_, p)| p.model().nodes().iter()).any(|n| n.op().name().contains("MatMul"));
         if plans.len() > 1 {
             // Whatever the graph does, a batch plan is kept only if each image comes out as it does alone: a graph
             // with a statistic over the whole tensor (a per-pass quantization scale the agent did not take over, a
             // norm over the batch) would let the images of a batch move each other's embeddings.
+            let _pass = tract_matmuls.then(|| TRACT_PASS.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
             match images_stay_apart(&plans, info.input_size) {
                 Ok(()) => {}
                 Err(why) => {
@@ -240,13 +238,7 @@ impl ClipEncoder {
             input_size: info.input_size,
             embedding_dim: info.embedding_dim,
         };
-        let tract_matmuls = plans
-            .iter()
-            .flat_map(|(_, p)| p.model().nodes().iter())
-            .filter(|n| n.op().name().contains("MatMul"))
-            .count();
-        let pass = (tract_matmuls > 0).then(|| std::sync::Mutex::new(()));
-        Ok(Self { plans, identity, info, pass })
+        Ok(Self { plans, identity, info, tract_matmuls })
     }
 
     /// The decluttered model for `batch` images per pass (from the NNEF cache or the ONNX file), with the agent's
@@ -512,6 +504,11 @@ impl ClipEncoder {
         (addresses.len(), distinct.len())
     }
 
+    /// [`TRACT_PASS`], held, where this model's plans have tract's matmuls.
+    fn tract_pass(&self) -> Option<std::sync::MutexGuard<'static, ()>> {
+        self.tract_matmuls.then(|| TRACT_PASS.lock().unwrap_or_else(std::sync::PoisonError::into_inner))
+    }
+
     /// The largest batch a plan was built for.
     pub fn max_batch(&self) -> usize {
         self.plans.iter().map(|(b, _)| *b).max().unwrap_or(1)
@@ -526,7 +523,7 @@ impl ClipEncoder {
         // (BENCHMARKS.md). Inside the pool, a matmul's split runs on the calling worker and one other.
         let run = move || plan.run(tvec!(tensor.into()));
         let out = {
-            let _pass = self.pass.as_ref().map(|m| m.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
+            let _pass = self.tract_pass();
             in_pool(run)
         }
         .map_err(|e| ClipError::Inference(format!("{e:#}")))?;
@@ -583,7 +580,7 @@ impl ClipEncoder {
             times.sort_by(|a, b| b.ms.total_cmp(&a.ms));
             Ok(times)
         };
-        let _pass = self.pass.as_ref().map(|m| m.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
+        let _pass = self.tract_pass();
         in_pool(run).map_err(|e| ClipError::Inference(format!("{e:#}")))
     }
 }
@@ -611,6 +608,14 @@ fn in_pool<T: Send>(work: impl FnOnce() -> T + Send) -> T {
         _ => work(),
     }
 }
+
+/// Held for the length of every pass of a plan with tract's matmuls, process-wide (the pool is): one such pass at a
+/// time. Why: two at once let a pool worker, waiting inside one pass's matmul, take up the other pass and run it
+/// nested on the same thread, where tract's matmul finds its per-thread scratch space still borrowed and panics
+/// (two cameras on `tract_matmul = true`, found by bench/capacity.py). The agent's own operators are safe nested,
+/// and their passes side by side serve more cameras (5 against 4 at 2.5 Hz in frames mode on the AVX2 EPYC), so
+/// plans without tract's matmuls run unlocked.
+static TRACT_PASS: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Workers spinning for [`in_pool`] now.
 static SPINNING: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);

@@ -31,7 +31,10 @@ fn quantized_fixture_embeds_images_through_the_agent_path() {
     // In a batch each image is quantized with its own scale: a dark image beside a bright one comes out as alone.
     let options = failrag_clip::LoadOptions { max_batch: 2, ..Default::default() };
     let batched = ClipEncoder::load_with(&out, &options).expect("int8 loads");
-    assert_eq!(batched.info().batches, vec![1, 2]);
+    // On tract's MatMulInteger (no agent int8 kernel for this CPU: aarch64 without FAILRAG_DENSE_ISA=portable) the
+    // scale stays per pass, and the load's own check refuses the batch plan.
+    let agents = batched.info().rewrites.agent_int8_matmuls > 0;
+    assert_eq!(batched.info().batches, if agents { vec![1, 2] } else { vec![1] });
     let dark = image::RgbImage::from_fn(200, 150, |x, y| image::Rgb([(x % 7) as u8, (y % 5) as u8, 3]));
     let two = batched.embed_raw_batch(&[&dark, &img]);
     assert_eq!(two.len(), 2);
