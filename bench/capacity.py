@@ -11,13 +11,15 @@ missing (window ids without gaps) and the agent's dropped-item counters stayed 0
 K doubles from 1 until a trial fails (or `--max-cameras`), then bisects: the largest passing K is the capacity.
 For it the table gives p50 and p99 of the first-revision latency (last frame to verdict), the agent's CPU (cores)
 and peak memory, and beside it what the agent's start-up check says: from the encoder share the agent logs for
-one camera (one embedding timed at start), the most cameras it accepts (80 % of the encoder) and the most the
+one camera (one embedding timed at start, and a full batch where frames go in batches), the most cameras it accepts (80 % of the encoder) and the most the
 encoder could take (100 %). The tighter column "K at p99 <= BOUND" is the largest passing K whose p99 also stays
 under `--bound-ms`.
 
     python3 bench/capacity.py --bins target/release --model M.onnx --dataset D --replay R --operation moma_transport \\
         [--modes composite,frames,both] [--rates 0.5,2.5] [--precisions f32,int8] [--windows 3] [--max-cameras 16] \\
-        [--isa best|avx2] [--embed-batch 1|2|4|8] [--tract-matmul] [--smoke]
+        [--isa best|avx2] [--embed-batch 1|2|4|8] [--tract-matmul]
+
+(the CI smoke is `--windows 1 --max-cameras 2`: see bench/run.sh)
 
 One JSON line per (precision, mode, rate) — `{"bench": "capacity", ..., "cameras", "p50_ms", "p99_ms", "cpu_cores",
 "peak_rss_mb", "check_accepts", "check_saturates"}` — then a Markdown table for BENCHMARKS.md. The model's weights
@@ -120,22 +122,32 @@ def trial(args, model, index, mode, rate, k, n, work, env):
     with open(log_path, "w") as log, deployment.agent(args.bins, config, prefix, run_env, stderr=log,
                                                       describe=f" ({k} cameras, {mode}, {rate} Hz)") as agent:
         timeout = int(period * (args.windows + 1) + period / 2 + 5)
-        watches = [subprocess.Popen([f"{args.bins}/failrag-agent", "watch", "--camera", f"cam{c}", "--ipc-prefix",
-                                     prefix, "--timeout", str(timeout)], stdout=subprocess.PIPE, env=env, text=True)
-                   for c in range(k)]
-        time.sleep(0.5)
-        bridges = [subprocess.Popen([f"{args.bins}/failrag-camera-bridge", "--camera", f"cam{c}", "--source",
-                                     f"dir:{args.replay}", "--fps", str(rate), "--loop", "--wait-for-subscriber", "10",
-                                     "--ipc-prefix", prefix], env=env, stderr=subprocess.DEVNULL) for c in range(k)]
-        cpu0, t0 = cpu_seconds(agent.pid), time.monotonic()
-        outputs = [w.communicate()[0] for w in watches]
-        cpu1, t1 = cpu_seconds(agent.pid), time.monotonic()
-        rss = peak_rss_mb(agent.pid)
-        dropped = dropped_items(port)
-        for b in bridges:
-            b.terminate()
-        for b in bridges:
-            b.wait(10)
+        watches, bridges = [], []
+        # However the trial ends (the agent gone mid-run makes the metrics read raise), no watch or bridge outlives it.
+        try:
+            watches = [subprocess.Popen([f"{args.bins}/failrag-agent", "watch", "--camera", f"cam{c}", "--ipc-prefix",
+                                         prefix, "--timeout", str(timeout)], stdout=subprocess.PIPE, env=env, text=True)
+                       for c in range(k)]
+            time.sleep(0.5)
+            bridges = [subprocess.Popen([f"{args.bins}/failrag-camera-bridge", "--camera", f"cam{c}", "--source",
+                                         f"dir:{args.replay}", "--fps", str(rate), "--loop", "--wait-for-subscriber",
+                                         "10", "--ipc-prefix", prefix], env=env, stderr=subprocess.DEVNULL)
+                       for c in range(k)]
+            cpu0, t0 = cpu_seconds(agent.pid), time.monotonic()
+            outputs = [w.communicate()[0] for w in watches]
+            cpu1, t1 = cpu_seconds(agent.pid), time.monotonic()
+            rss = peak_rss_mb(agent.pid)
+            dropped = dropped_items(port)
+        finally:
+            for p in bridges + watches:
+                if p.poll() is None:
+                    p.terminate()
+            for p in bridges + watches:
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
     share = None
     for line in open(log_path):
         if "encoder_share" in line:

@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-/// Times one embedding here and refuses a config the encoder cannot keep up with (every window's composite, every
+/// Times one embedding here (and a full batch, where frames are embedded in batches) and refuses a config the encoder cannot keep up with (every window's composite, every
 /// sampled frame frame by frame).
 fn check_encoder_time(
     plans: &[CameraPlan],
@@ -39,17 +39,42 @@ fn check_encoder_time(
         })
         .collect();
     let probe = image::RgbImage::from_pixel(320, 240, image::Rgb([120, 120, 120]));
-    let mut times = Vec::new();
-    for _ in 0..3 {
-        let t = Instant::now();
-        embedder.embed(&probe).context("timing one embedding")?;
-        times.push(t.elapsed().as_secs_f64() * 1000.0);
-    }
     // The first run warms caches and the pool; the better of the other two is the steady state.
-    let embed_ms = times[1].min(times[2]);
-    let encoder_share: f64 = cameras.iter().map(|c| c.share(embed_ms)).sum();
-    tracing::info!(embed_ms, encoder_share, cameras = cameras.len(), "one embedding timed for the encoder budget");
-    if let Some(over) = preflight::judge_encoder_budget(&cameras, embed_ms, policy)? {
+    let best_of_three = |run: &dyn Fn() -> Result<()>| -> Result<f64> {
+        let mut times = [0f64; 3];
+        for t in &mut times {
+            let start = Instant::now();
+            run()?;
+            *t = start.elapsed().as_secs_f64() * 1000.0;
+        }
+        Ok(times[1].min(times[2]))
+    };
+    let image_ms = best_of_three(&|| embedder.embed(&probe).map(drop).context("timing one embedding"))?;
+    // With batch plans, an encoder near saturation has frames queued and runs them in full batches (the frame
+    // batcher): that pass's time per image is what a frame costs then.
+    let batch = embedder.max_batch();
+    let frames = cameras.iter().any(|c| c.mode.needs_frames());
+    let frame_ms = match batch > 1 && frames {
+        true => {
+            let images = vec![&probe; batch];
+            let pass = best_of_three(&|| {
+                embedder.embed_raw_batch(&images).into_iter().try_for_each(|r| r.map(drop)).context("timing a batch")
+            })?;
+            image_ms.min(pass / batch as f64)
+        }
+        false => image_ms,
+    };
+    let time = preflight::EncoderTime { image_ms, frame_ms };
+    let encoder_share: f64 = cameras.iter().map(|c| c.share(time)).sum();
+    tracing::info!(
+        embed_ms = image_ms,
+        frame_ms,
+        batch,
+        encoder_share,
+        cameras = cameras.len(),
+        "embedding timed for the encoder budget"
+    );
+    if let Some(over) = preflight::judge_encoder_budget(&cameras, time, policy)? {
         tracing::warn!("{over}; serving anyway (encoder_budget = \"warn\"): windows will come late or be dropped");
     }
     Ok(())

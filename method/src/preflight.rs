@@ -153,19 +153,46 @@ pub struct EncoderLoad {
     pub mode: RetrievalMode,
 }
 
+/// What one embedding costs the encoder, as the start-up check measures it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EncoderTime {
+    /// One image alone (a window's composite).
+    pub image_ms: f64,
+    /// One frame of frame-by-frame retrieval: where frames are embedded in batches (`embed_batch`), a full batch's
+    /// time per image, since an encoder near saturation has frames queued and runs full batches; else `image_ms`.
+    pub frame_ms: f64,
+}
+
+impl From<f64> for EncoderTime {
+    /// Every image one at a time.
+    fn from(ms: f64) -> Self {
+        Self { image_ms: ms, frame_ms: ms }
+    }
+}
+
+impl std::fmt::Display for EncoderTime {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "one embedding takes {:.0} ms here", self.image_ms)?;
+        if self.frame_ms < self.image_ms {
+            write!(f, " ({:.0} ms a frame in batches)", self.frame_ms)?;
+        }
+        Ok(())
+    }
+}
+
 impl EncoderLoad {
-    /// The share of the encoder's time this camera needs, given one embedding's time: a composite per window — and a
-    /// window closes every `stride` sampled frames, so stride 1 embeds a composite per frame — and in
-    /// `frames`/`both` mode an embedding per sampled frame as well (`frames`: the frames only).
-    pub fn share(&self, embed_ms: f64) -> f64 {
+    /// The share of the encoder's time this camera needs: a composite per window — and a window closes every
+    /// `stride` sampled frames, so stride 1 embeds a composite per frame — and in `frames`/`both` mode an embedding
+    /// per sampled frame as well (`frames`: the frames only).
+    pub fn share(&self, time: EncoderTime) -> f64 {
         let rate = self.rate_hz as f64;
         let windows_per_second = rate / self.stride.clamp(1, self.frames_per_window.max(1) as usize) as f64;
-        let per_second = match self.mode {
-            RetrievalMode::Composite => windows_per_second,
-            RetrievalMode::Frames => rate,
-            RetrievalMode::Both => rate + windows_per_second,
+        let (composites, frames) = match self.mode {
+            RetrievalMode::Composite => (windows_per_second, 0.0),
+            RetrievalMode::Frames => (0.0, rate),
+            RetrievalMode::Both => (windows_per_second, rate),
         };
-        per_second * embed_ms / 1000.0
+        (composites * time.image_ms + frames * time.frame_ms) / 1000.0
     }
 }
 
@@ -173,18 +200,17 @@ impl EncoderLoad {
 /// encoding, so windows are not dropped in steady state.
 pub const ENCODER_BUDGET: f64 = 0.8;
 
-/// Refuses a config whose cameras would need more of the (shared) encoder than [`ENCODER_BUDGET`], given one
-/// embedding's measured time. Every config is judged: composite cameras with a short stride, or many cameras, can
+/// Refuses a config whose cameras would need more of the (shared) encoder than [`ENCODER_BUDGET`], given the
+/// measured embedding time. Every config is judged: composite cameras with a short stride, or many cameras, can
 /// need as much as frame-by-frame ones.
-pub fn check_encoder_budget(cameras: &[EncoderLoad], embed_ms: f64) -> Result<()> {
-    let shares: Vec<(&str, f64)> = cameras.iter().map(|c| (c.camera.as_str(), c.share(embed_ms))).collect();
+pub fn check_encoder_budget(cameras: &[EncoderLoad], time: EncoderTime) -> Result<()> {
+    let shares: Vec<(&str, f64)> = cameras.iter().map(|c| (c.camera.as_str(), c.share(time))).collect();
     let total: f64 = shares.iter().map(|s| s.1).sum();
     if total > ENCODER_BUDGET {
         let each: Vec<String> = shares.iter().map(|(n, s)| format!("{n} {:.0} %", 100.0 * s)).collect();
         bail!(
-            "the cameras need {:.0} % of the encoder's time ({}), more than {:.0} %: one embedding takes {embed_ms:.0} ms \
-             here, a composite is embedded every `stride` sampled frames and retrieval frame by frame embeds every \
-             sampled frame. Lower rate_hz, raise stride, use retrieval = \"composite\" for some operations, give the \
+            "the cameras need {:.0} % of the encoder's time ({}), more than {:.0} %: {time}, a composite is embedded \
+             every `stride` sampled frames and retrieval frame by frame embeds every sampled frame. Lower rate_hz, raise stride, use retrieval = \"composite\" for some operations, give the \
              agent more threads or a faster (quantized) model",
             100.0 * total,
             each.join(", "),
@@ -198,10 +224,10 @@ pub fn check_encoder_budget(cameras: &[EncoderLoad], embed_ms: f64) -> Result<()
 /// when the policy is to warn (the caller logs `why` and serves), the refusal otherwise.
 pub fn judge_encoder_budget(
     cameras: &[EncoderLoad],
-    embed_ms: f64,
+    time: EncoderTime,
     policy: crate::config::EncoderBudgetPolicy,
 ) -> Result<Option<String>> {
-    match (check_encoder_budget(cameras, embed_ms), policy) {
+    match (check_encoder_budget(cameras, time), policy) {
         (Ok(()), _) => Ok(None),
         (Err(over), crate::config::EncoderBudgetPolicy::Warn) => Ok(Some(format!("{over:#}"))),
         (Err(over), crate::config::EncoderBudgetPolicy::Refuse) => Err(over),
@@ -216,11 +242,14 @@ mod budget_tests {
     #[test]
     fn warn_serves_an_overload_with_the_reason_and_refuse_refuses_it() {
         let three: Vec<EncoderLoad> = ["a", "b", "c"].iter().map(|n| cam(n, 25, RetrievalMode::Frames)).collect();
-        assert_eq!(judge_encoder_budget(&three, 100.0, EncoderBudgetPolicy::Refuse).expect("75 %: within"), None);
-        assert_eq!(judge_encoder_budget(&three, 100.0, EncoderBudgetPolicy::Warn).expect("75 %: within"), None);
-        let why = judge_encoder_budget(&three, 120.0, EncoderBudgetPolicy::Warn).expect("warn serves");
+        assert_eq!(
+            judge_encoder_budget(&three, 100.0.into(), EncoderBudgetPolicy::Refuse).expect("75 %: within"),
+            None
+        );
+        assert_eq!(judge_encoder_budget(&three, 100.0.into(), EncoderBudgetPolicy::Warn).expect("75 %: within"), None);
+        let why = judge_encoder_budget(&three, 120.0.into(), EncoderBudgetPolicy::Warn).expect("warn serves");
         assert!(why.as_deref().is_some_and(|w| w.contains("90 %")), "{why:?}");
-        assert!(judge_encoder_budget(&three, 120.0, EncoderBudgetPolicy::Refuse).is_err());
+        assert!(judge_encoder_budget(&three, 120.0.into(), EncoderBudgetPolicy::Refuse).is_err());
     }
 
     fn cam(name: &str, stride: usize, mode: RetrievalMode) -> EncoderLoad {
@@ -230,17 +259,17 @@ mod budget_tests {
     #[test]
     fn frame_by_frame_costs_an_embedding_per_frame_and_an_overload_is_refused_with_the_numbers() {
         // 2.5 Hz, N = 25, tumbling, 100 ms per embedding: composite 1 % of the encoder, frames 25 %, both 26 %.
-        assert!((cam("a", 25, RetrievalMode::Composite).share(100.0) - 0.01).abs() < 1e-12);
-        assert!((cam("a", 25, RetrievalMode::Frames).share(100.0) - 0.25).abs() < 1e-12);
-        assert!((cam("a", 25, RetrievalMode::Both).share(100.0) - 0.26).abs() < 1e-12);
+        assert!((cam("a", 25, RetrievalMode::Composite).share(100.0.into()) - 0.01).abs() < 1e-12);
+        assert!((cam("a", 25, RetrievalMode::Frames).share(100.0.into()) - 0.25).abs() < 1e-12);
+        assert!((cam("a", 25, RetrievalMode::Both).share(100.0.into()) - 0.26).abs() < 1e-12);
         // Three frame-by-frame cameras at 100 ms: 75 %, accepted; at 120 ms: 90 %, refused, with each share named.
         let three = [
             cam("a", 25, RetrievalMode::Frames),
             cam("b", 25, RetrievalMode::Frames),
             cam("c", 25, RetrievalMode::Frames),
         ];
-        assert!(check_encoder_budget(&three, 100.0).is_ok());
-        let err = format!("{:#}", check_encoder_budget(&three, 120.0).expect_err("over budget"));
+        assert!(check_encoder_budget(&three, 100.0.into()).is_ok());
+        let err = format!("{:#}", check_encoder_budget(&three, 120.0.into()).expect_err("over budget"));
         assert!(err.contains("90 %") && err.contains("a 30 %") && err.contains("120 ms"), "{err}");
     }
 
@@ -248,15 +277,35 @@ mod budget_tests {
     /// config of only such cameras is judged and refused like one of frame-by-frame cameras.
     #[test]
     fn the_stride_counts_and_composite_only_configs_are_judged() {
-        assert!((cam("a", 1, RetrievalMode::Composite).share(100.0) - 0.25).abs() < 1e-12);
-        assert!((cam("a", 5, RetrievalMode::Composite).share(100.0) - 0.05).abs() < 1e-12);
-        assert!((cam("a", 1, RetrievalMode::Both).share(100.0) - 0.50).abs() < 1e-12);
+        assert!((cam("a", 1, RetrievalMode::Composite).share(100.0.into()) - 0.25).abs() < 1e-12);
+        assert!((cam("a", 5, RetrievalMode::Composite).share(100.0.into()) - 0.05).abs() < 1e-12);
+        assert!((cam("a", 1, RetrievalMode::Both).share(100.0.into()) - 0.50).abs() < 1e-12);
         let four: Vec<EncoderLoad> = ["a", "b", "c", "d"].iter().map(|n| cam(n, 1, RetrievalMode::Composite)).collect();
-        let err = format!("{:#}", check_encoder_budget(&four, 100.0).expect_err("four stride-1 cameras: 100 %"));
+        let err = format!("{:#}", check_encoder_budget(&four, 100.0.into()).expect_err("four stride-1 cameras: 100 %"));
         assert!(err.contains("100 %") && err.contains("stride"), "{err}");
-        assert!(check_encoder_budget(&four[..3], 100.0).is_ok(), "three: 75 %");
+        assert!(check_encoder_budget(&four[..3], 100.0.into()).is_ok(), "three: 75 %");
         // Tumbling composite windows at the paper's rates stay a small share, even on a slow encoder.
-        assert!(check_encoder_budget(&[cam("a", 25, RetrievalMode::Composite)], 2000.0).is_ok());
+        assert!(check_encoder_budget(&[cam("a", 25, RetrievalMode::Composite)], 2000.0.into()).is_ok());
+    }
+
+    /// Frames embedded in batches cost the batch's time per image; composites still one image's.
+    #[test]
+    fn frames_in_batches_cost_the_batch_time_per_frame_and_composites_one_image() {
+        let time = EncoderTime { image_ms: 100.0, frame_ms: 60.0 };
+        // 2.5 Hz, N = 25: composite 0.1 window/s × 100 ms, frames 2.5/s × 60 ms, both the sum.
+        assert!((cam("a", 25, RetrievalMode::Composite).share(time) - 0.01).abs() < 1e-12);
+        assert!((cam("a", 25, RetrievalMode::Frames).share(time) - 0.15).abs() < 1e-12);
+        assert!((cam("a", 25, RetrievalMode::Both).share(time) - 0.16).abs() < 1e-12);
+        // Five frame-by-frame cameras: 125 % one by one, 75 % in batches.
+        let five: Vec<EncoderLoad> =
+            ["a", "b", "c", "d", "e"].iter().map(|n| cam(n, 25, RetrievalMode::Frames)).collect();
+        assert!(check_encoder_budget(&five, 100.0.into()).is_err());
+        assert!(check_encoder_budget(&five, time).is_ok());
+        let err = format!(
+            "{:#}",
+            check_encoder_budget(&five, EncoderTime { image_ms: 200.0, frame_ms: 120.0 }).expect_err("150 %")
+        );
+        assert!(err.contains("200 ms") && err.contains("120 ms a frame in batches"), "{err}");
     }
 }
 

@@ -152,6 +152,19 @@ pub struct ClipEncoder {
     tract_matmuls: bool,
 }
 
+/// An ONNX file parsed into tract's graph, its embedding output chosen, before its input is pinned to a batch size:
+/// parsed once per load however many batch sizes get a plan (each parse of ViT-B/32 takes about a second).
+#[derive(Clone)]
+struct ParsedOnnx {
+    model: InferenceModel,
+    inputs: Vec<TensorInfo>,
+    outputs: Vec<TensorInfo>,
+    chosen: usize,
+    input_size: u32,
+    quantization: Option<String>,
+    rewrites: Rewrites,
+}
+
 impl ClipEncoder {
     /// Loads, pins the input to 1×3×S×S, optimises. No cache, one image per pass.
     pub fn load(path: &Path) -> Result<Self> {
@@ -174,8 +187,10 @@ impl ClipEncoder {
         let mut digest = FileDigest::start(path);
         let batches = plan_batches(options.max_batch);
         let (mut plans, mut first_info, mut reference, mut shared) = (Vec::new(), None, None, 0);
-        for &batch in &batches {
-            let (mut model, info) = Self::substituted(path, options, batch, &mut digest)?;
+        let mut parsed = None;
+        for (i, &batch) in batches.iter().enumerate() {
+            let last = i + 1 == batches.len();
+            let (mut model, info) = Self::substituted(path, options, batch, last, &mut parsed, &mut digest)?;
             match &reference {
                 None if batches.len() > 1 => reference = Some(crate::ops::PackedByName::of(&model)),
                 Some(r) => {
@@ -210,23 +225,9 @@ impl ClipEncoder {
             }
             plans.push((batch, plan));
         }
-        let mut info = first_info.ok_or_else(|| ClipError::Inference("no plan was built".into()))?;
+        let info = first_info.ok_or_else(|| ClipError::Inference("no plan was built".into()))?;
         let tract_matmuls =
             plans.iter().flat_map(|(_, p)| p.model().nodes().iter()).any(|n| n.op().name().contains("MatMul"));
-        if plans.len() > 1 {
-            // Whatever the graph does, a batch plan is kept only if each image comes out as it does alone: a graph
-            // with a statistic over the whole tensor (a per-pass quantization scale the agent did not take over, a
-            // norm over the batch) would let the images of a batch move each other's embeddings.
-            let _pass = tract_matmuls.then(|| TRACT_PASS.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
-            match images_stay_apart(&plans, info.input_size) {
-                Ok(()) => {}
-                Err(why) => {
-                    tracing::warn!(model = %path.display(), "{why}; this model embeds one image per pass");
-                    plans.truncate(1);
-                }
-            }
-        }
-        info.batches = plans.iter().map(|(b, _)| *b).collect();
         if plans.len() > 1 {
             tracing::debug!(batches = ?batches, shared_weights = shared, load_ms = t.elapsed().as_secs_f64() * 1e3,
                 "plans for batches built");
@@ -238,15 +239,27 @@ impl ClipEncoder {
             input_size: info.input_size,
             embedding_dim: info.embedding_dim,
         };
-        Ok(Self { plans, identity, info, tract_matmuls })
+        let mut encoder = Self { plans, identity, info, tract_matmuls };
+        // Whatever the graph does, a batch plan is kept only if each image comes out as it does alone: a graph with
+        // a statistic over the whole tensor (a per-pass quantization scale the agent did not take over, a norm over
+        // the batch) would let the images of a batch move each other's embeddings.
+        if let Err(why) = encoder.images_stay_apart() {
+            tracing::warn!(model = %path.display(), "{why}; this model embeds one image per pass");
+            encoder.plans.truncate(1);
+        }
+        encoder.info.batches = encoder.plans.iter().map(|(b, _)| *b).collect();
+        Ok(encoder)
     }
 
-    /// The decluttered model for `batch` images per pass (from the NNEF cache or the ONNX file), with the agent's
-    /// operators put in, and what the loader found.
+    /// The decluttered model for `batch` images per pass (from the NNEF cache or the ONNX file, whose parse is kept
+    /// in `parsed` for the next batch size unless this is the `last`), with the agent's operators put in, and what
+    /// the loader found.
     fn substituted(
         path: &Path,
         options: &LoadOptions,
         batch: usize,
+        last: bool,
+        parsed: &mut Option<ParsedOnnx>,
         digest: &mut FileDigest,
     ) -> Result<(TypedModel, ModelInfo)> {
         let t = std::time::Instant::now();
@@ -256,7 +269,7 @@ impl ClipEncoder {
         let (model, info, from_cache) = match cached {
             Some((m, i)) => (m, i, true),
             None => {
-                let (m, i) = Self::decluttered_from_onnx(path, options.tract_matmul, batch)?;
+                let (m, i) = Self::decluttered(path, parsed, options.tract_matmul, batch, last)?;
                 (m, i, false)
             }
         };
@@ -264,7 +277,7 @@ impl ClipEncoder {
         let (model, mut info, from_cache) = if from_cache && info.sha256 != sha256 {
             // Same size and time, other bytes: never serve a stale entry.
             tracing::info!(model = %path.display(), "the NNEF cache entry is for another version of the model file; rebuilding it");
-            let (m, i) = Self::decluttered_from_onnx(path, options.tract_matmul, batch)?;
+            let (m, i) = Self::decluttered(path, parsed, options.tract_matmul, batch, last)?;
             (m, i, false)
         } else {
             (model, info, from_cache)
@@ -299,9 +312,9 @@ impl ClipEncoder {
         Ok((model, info))
     }
 
-    /// Parses the ONNX file, picks the embedding output, pins the input, types and declutters the graph. The int8
-    /// matmuls of a `model quantize` file go to the agent's kernel here, unless `tract_matmul`.
-    fn decluttered_from_onnx(path: &Path, tract_matmul: bool, batch: usize) -> Result<(TypedModel, ModelInfo)> {
+    /// Parses the ONNX file and picks the embedding output. The int8 matmuls of a `model quantize` file go to the
+    /// agent's kernel here, unless `tract_matmul`.
+    fn parsed_onnx(path: &Path, tract_matmul: bool) -> Result<ParsedOnnx> {
         // What `Onnx::model_for_path` does, in two steps, to read the metadata on the way.
         let mut onnx = tract_onnx::onnx().with_ignore_value_info(true);
         crate::ops::int8_ops::register(&mut onnx);
@@ -388,8 +401,34 @@ impl ClipEncoder {
             }
         };
         model.select_output_outlets(&[outlets[chosen]]).map_err(tract_error())?;
-
         let input_size = Self::declared_input_size(&model).map_err(unsupported)?;
+        Ok(ParsedOnnx { model, inputs, outputs, chosen, input_size, quantization, rewrites })
+    }
+
+    /// The parsed graph with its input pinned to `batch`×3×S×S, typed and decluttered. The parse is taken if `last`
+    /// (no other batch size needs it, and its weights would otherwise be held beside the typed graph's), else cloned
+    /// (tract's constants are shared, not copied).
+    fn decluttered(
+        path: &Path,
+        parsed: &mut Option<ParsedOnnx>,
+        tract_matmul: bool,
+        batch: usize,
+        last: bool,
+    ) -> Result<(TypedModel, ModelInfo)> {
+        let parse = match parsed.take() {
+            Some(p) => p,
+            None => Self::parsed_onnx(path, tract_matmul)?,
+        };
+        let ParsedOnnx { model, inputs, outputs, chosen, input_size, quantization, mut rewrites } = match last {
+            true => parse,
+            false => {
+                let copy = parse.clone();
+                *parsed = Some(parse);
+                copy
+            }
+        };
+        let tract_error = || ClipError::onnx(path);
+        let unsupported = |reason: String| ClipError::unsupported(path, reason);
         let side = input_size as usize;
         let model = model
             .with_input_fact(0, f32::fact([batch, 3, side, side]).into())
@@ -507,6 +546,37 @@ impl ClipEncoder {
     /// [`TRACT_PASS`], held, where this model's plans have tract's matmuls.
     fn tract_pass(&self) -> Option<std::sync::MutexGuard<'static, ()>> {
         self.tract_matmuls.then(|| TRACT_PASS.lock().unwrap_or_else(std::sync::PoisonError::into_inner))
+    }
+
+    /// Runs the largest batch plan on distinct synthetic images and each of them through the plan for one, and
+    /// checks that every image's output is its own (within a summation order's last bits); the reason if not.
+    fn images_stay_apart(&self) -> std::result::Result<(), String> {
+        let batch = self.max_batch();
+        if batch < 2 {
+            return Ok(());
+        }
+        let side = self.identity.input_size as usize;
+        let image = 3 * side * side;
+        // Each image its own pattern and range, so one image's values would show in another's output.
+        let pixels: Vec<Vec<f32>> = (0..batch)
+            .map(|i| (0..image).map(|p| ((p * (7 + 2 * i) % 101) as f32 / 50.0 - 1.0) * (1.0 + i as f32)).collect())
+            .collect();
+        let together = self.run_preprocessed_batch(pixels.concat()).map_err(|e| e.to_string())?;
+        for (i, (alone, mine)) in pixels.into_iter().zip(&together).enumerate() {
+            let alone = self.run_preprocessed(alone).map_err(|e| e.to_string())?;
+            let scale = alone.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+            // A NaN anywhere counts as the largest difference (f32::max would skip it).
+            let worst = mine.iter().zip(&alone).map(|(a, b)| (a - b).abs()).fold(0f32, |m, d| match d.is_nan() {
+                true => f32::INFINITY,
+                false => m.max(d),
+            });
+            if alone.len() != mine.len() || worst > 1e-3 * scale {
+                return Err(format!(
+                    "image {i} of a batch of {batch} came out {worst:e} away from the same image alone (outputs up to {scale:e})"
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// The largest batch a plan was built for.
@@ -659,46 +729,6 @@ fn with_workers_awake<T: Send>(
         }
         work()
     })
-}
-
-/// Runs the largest batch plan on distinct synthetic images and each of them through the plan for one, and checks
-/// that every image's output is its own (within a summation order's last bits); the reason if not.
-fn images_stay_apart(plans: &[(usize, Arc<TypedRunnableModel>)], side: u32) -> std::result::Result<(), String> {
-    let image = 3 * (side as usize) * (side as usize);
-    let run = |plan: &Arc<TypedRunnableModel>, batch: usize, data: Vec<f32>| -> std::result::Result<Vec<f32>, String> {
-        let input = tract_ndarray::Array4::from_shape_vec((batch, 3, side as usize, side as usize), data)
-            .map_err(|e| e.to_string())?
-            .into_tensor();
-        let out = in_pool(|| plan.run(tvec!(input.into()))).map_err(|e| format!("{e:#}"))?;
-        let view = out[0].to_plain_array_view::<f32>().map_err(|e| format!("{e:#}"))?;
-        Ok(view.iter().copied().collect())
-    };
-    let (one, (batch, largest)) = match (plans.first(), plans.last()) {
-        (Some((_, one)), Some((b, p))) => (one, (*b, p)),
-        _ => return Ok(()),
-    };
-    // Each image its own pattern and range, so one image's values would show in another's output.
-    let pixels: Vec<Vec<f32>> = (0..batch)
-        .map(|i| (0..image).map(|p| ((p * (7 + 2 * i) % 101) as f32 / 50.0 - 1.0) * (1.0 + i as f32)).collect())
-        .collect();
-    let together = run(largest, batch, pixels.concat())?;
-    let dim = together.len() / batch.max(1);
-    for (i, alone) in pixels.into_iter().enumerate() {
-        let alone = run(one, 1, alone)?;
-        let mine = &together[i * dim..(i + 1) * dim];
-        let scale = alone.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
-        // A NaN anywhere counts as the largest difference (f32::max would skip it).
-        let worst = mine.iter().zip(&alone).map(|(a, b)| (a - b).abs()).fold(0f32, |m, d| match d.is_nan() {
-            true => f32::INFINITY,
-            false => m.max(d),
-        });
-        if alone.len() != dim || worst > 1e-3 * scale {
-            return Err(format!(
-                "image {i} of a batch of {batch} came out {worst:e} away from the same image alone (outputs up to {scale:e})"
-            ));
-        }
-    }
-    Ok(())
 }
 
 /// `raw`, or an error if any value is not finite.

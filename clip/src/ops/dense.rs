@@ -34,6 +34,7 @@ const NR: usize = 32;
 /// Rows per kernel call (twenty accumulators with NR = 32).
 const MR: usize = 10;
 /// k per block: a panel block is KB × NR × 4 = 8 KB.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const KB: usize = 64;
 
 /// A `k × n` weight in panels of [`NR`] columns (the last one zero-padded), each `k × NR`, k-major; and the bias,
@@ -182,7 +183,7 @@ fn multiply_packed(
                 }
             };
             #[cfg(not(target_arch = "x86_64"))]
-            let _ = (isa, packed, out_ptr, &mut tile);
+            let _ = (isa, packed, out_ptr, &mut tile, activation);
         }
     };
     on_pool(threads, panels, worker);

@@ -44,6 +44,7 @@ const NR: usize = 32;
 /// Rows per row block.
 const MR: usize = 10;
 /// Bytes of a panel's k block (8 KB, as dense.rs's: it stays in L1 while every row block uses it).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const STEP_BLOCK_BYTES: usize = 8192;
 /// The largest k whose i32 sums cannot overflow (127 × 127 × k < 2³¹).
 pub const MAX_K: usize = 133_000;
@@ -128,8 +129,9 @@ pub fn agrees_with_portable(isa: IsaI8) -> bool {
     let packed = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, quads);
     let plain = PackedI8::pack(k, n, |p, c| w[p * n + c], &scales, None, Quads::Never);
     let (mut got, mut want) = (vec![f32::NAN; rows * n], vec![f32::NAN; rows * n]);
-    let ran = matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, 1, Activation::None)
-        .and_then(|_| matmul_on(IsaI8::Portable, &x, rows, 1e-12, &plain, &mut want, 1, Activation::None));
+    let ran = matmul_on(isa, &x, rows, RowImages::ONE, 1e-12, &packed, &mut got, 1, Activation::None).and_then(|_| {
+        matmul_on(IsaI8::Portable, &x, rows, RowImages::ONE, 1e-12, &plain, &mut want, 1, Activation::None)
+    });
     ran.is_ok() && got.iter().zip(&want).all(|(g, e)| g.to_bits() == e.to_bits())
 }
 
@@ -318,24 +320,9 @@ impl RowImages {
 }
 
 /// `out[rows × n] = activation(dequantize(quantize(x) · W))` as [`DenseI8`] computes it, on `isa` (which this CPU
-/// must have) and `threads` of tract's pool.
+/// must have) and `threads` of tract's pool, each image's rows (`images`) quantized with their own scale.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn matmul_on(
-    isa: IsaI8,
-    x: &[f32],
-    rows: usize,
-    eps: f32,
-    w: &PackedI8,
-    out: &mut [f32],
-    threads: usize,
-    activation: Activation,
-) -> TractResult<()> {
-    matmul_images_on(isa, x, rows, RowImages::ONE, eps, w, out, threads, activation)
-}
-
-/// [`matmul_on`] with each image's rows (`images`) quantized with their own scale.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn matmul_images_on(
     isa: IsaI8,
     x: &[f32],
     rows: usize,
@@ -434,7 +421,7 @@ fn multiply(
     // memory: parts of single rows would share cache lines between threads): quantize with the scale of the whole
     // tensor, and pack.
     const CHUNK: usize = 256;
-    let (chunks, steps) = (k.div_ceil(CHUNK), w.steps);
+    let chunks = k.div_ceil(CHUNK);
     let prepare = |part: usize| {
         let (r0, k0) = ((part / chunks) * MR, (part % chunks) * CHUNK);
         let k1 = (k0 + CHUNK).min(k);
@@ -447,7 +434,7 @@ fn multiply(
                 // SAFETY: AVX2 (above); row r's steps from k0 of the packed rows, which only this part writes.
                 unsafe {
                     x86::quantize_with(x_part, s_x[images.of(r)], q_part);
-                    pack_row(q_part, k0 / w.layout.group(), steps, r, rows, w.layout, packed_ptr.get());
+                    pack_row(q_part, k0 / w.layout.group(), w.steps, r, rows, w.layout, packed_ptr.get());
                 }
                 continue;
             }
@@ -589,6 +576,7 @@ fn pack_activations(q: &[i8], rows: usize, k: usize, layout: Layout, packed: &mu
 /// `packed` must be valid for `rows * steps` writes, the steps written must be below `steps`, and nothing else may
 /// touch them meanwhile.
 #[inline(always)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 unsafe fn pack_row(values: &[i8], first: usize, steps: usize, r: usize, rows: usize, layout: Layout, packed: *mut i32) {
     let r0 = r - r % MR;
     let rr = MR.min(rows - r0);
@@ -1380,7 +1368,7 @@ impl EvalOp for DenseI8 {
             let mut out_plain = out.try_as_plain_ram_mut()?;
             let eps = f32::from_bits(self.eps_bits);
             let o = out_plain.as_slice_mut::<f32>()?;
-            matmul_images_on(isa, x, rows, self.images, eps, &self.weights, o, pool_threads(), self.activation)?;
+            matmul_on(isa, x, rows, self.images, eps, &self.weights, o, pool_threads(), self.activation)?;
         }
         Ok(tvec!(out.into_tvalue()))
     }
@@ -1483,7 +1471,17 @@ mod tests {
                         // On a pool of its own, so that 3 threads really share the rows and panels.
                         let executor = if threads == 1 { Executor::SingleThread } else { pool.clone() };
                         multithread_tract_scope(executor, || {
-                            matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, threads, Activation::None)
+                            matmul_on(
+                                isa,
+                                &x,
+                                rows,
+                                RowImages::ONE,
+                                1e-12,
+                                &packed,
+                                &mut got,
+                                threads,
+                                Activation::None,
+                            )
                         })
                         .expect("runs");
                         for (i, (g, e)) in got.iter().zip(&want).enumerate() {
@@ -1519,7 +1517,8 @@ mod tests {
                     .iter()
                     .map(|x| {
                         let mut out = vec![0f32; per_image * n];
-                        matmul_on(isa, x, per_image, 1e-12, &packed, &mut out, 1, Activation::None).expect("runs");
+                        matmul_on(isa, x, per_image, RowImages::ONE, 1e-12, &packed, &mut out, 1, Activation::None)
+                            .expect("runs");
                         out
                     })
                     .collect();
@@ -1537,8 +1536,7 @@ mod tests {
                     }
                     let mut got = vec![0f32; rows * n];
                     let batch = RowImages { images, stride };
-                    matmul_images_on(isa, &x, rows, batch, 1e-12, &packed, &mut got, 2, Activation::None)
-                        .expect("runs");
+                    matmul_on(isa, &x, rows, batch, 1e-12, &packed, &mut got, 2, Activation::None).expect("runs");
                     for (g, want) in want.iter().enumerate() {
                         for r in 0..per_image {
                             let got_row = &got[row_of(g, r) * n..][..n];
@@ -1579,11 +1577,12 @@ mod tests {
             assert!((want[0] / exact - 1.0).abs() < 1e-6, "the reference itself: {} vs {exact}", want[0]);
             for isa in isas_here() {
                 let mut got = vec![0f32; rows * n];
-                matmul_on(isa, &x, rows, 1e-12, &packed, &mut got, 2, Activation::None).expect("runs");
+                matmul_on(isa, &x, rows, RowImages::ONE, 1e-12, &packed, &mut got, 2, Activation::None).expect("runs");
                 assert_eq!(got, want, "{isa:?} {layout:?} x = {x_value} w = {w_value}");
                 let mut nan_in = x.clone();
                 nan_in[5] = f32::NAN;
-                matmul_on(isa, &nan_in, rows, 1e-12, &packed, &mut got, 1, Activation::None).expect("runs");
+                matmul_on(isa, &nan_in, rows, RowImages::ONE, 1e-12, &packed, &mut got, 1, Activation::None)
+                    .expect("runs");
                 assert!(got.iter().all(|v| v.is_nan()), "{isa:?}: a NaN activation gives a NaN scale, as in the file");
             }
         }
@@ -1599,8 +1598,8 @@ mod tests {
         let gelu = Activation::QuickGelu { alpha_bits: 1.702f32.to_bits() };
         for isa in isas_here() {
             let (mut plain, mut fused) = (vec![0f32; rows * n], vec![0f32; rows * n]);
-            matmul_on(isa, &x, rows, 1e-12, &packed, &mut plain, 1, Activation::None).expect("runs");
-            matmul_on(isa, &x, rows, 1e-12, &packed, &mut fused, 2, gelu).expect("runs");
+            matmul_on(isa, &x, rows, RowImages::ONE, 1e-12, &packed, &mut plain, 1, Activation::None).expect("runs");
+            matmul_on(isa, &x, rows, RowImages::ONE, 1e-12, &packed, &mut fused, 2, gelu).expect("runs");
             for (p, f) in plain.iter().zip(&fused) {
                 assert_eq!(gelu.apply(*p).to_bits(), f.to_bits(), "{isa:?}");
             }
@@ -1639,12 +1638,48 @@ mod tests {
     fn wrong_sizes_and_a_missing_kernel_are_errors() {
         let packed = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 3], None, Quads::WhereExact);
         let mut out = vec![0f32; 6];
-        assert!(matmul_on(IsaI8::Portable, &[0.0; 7], 2, 1e-12, &packed, &mut out, 1, Activation::None).is_err());
-        assert!(matmul_on(IsaI8::Portable, &[0.0; 8], 2, 1e-12, &packed, &mut out[..5], 1, Activation::None).is_err());
+        assert!(matmul_on(
+            IsaI8::Portable,
+            &[0.0; 7],
+            2,
+            RowImages::ONE,
+            1e-12,
+            &packed,
+            &mut out,
+            1,
+            Activation::None
+        )
+        .is_err());
+        assert!(matmul_on(
+            IsaI8::Portable,
+            &[0.0; 8],
+            2,
+            RowImages::ONE,
+            1e-12,
+            &packed,
+            &mut out[..5],
+            1,
+            Activation::None
+        )
+        .is_err());
         let short_scales = PackedI8::pack(4, 3, |_, _| 1, &[1.0; 2], None, Quads::WhereExact);
-        assert!(matmul_on(IsaI8::Portable, &[0.0; 8], 2, 1e-12, &short_scales, &mut out, 1, Activation::None).is_err());
+        assert!(matmul_on(
+            IsaI8::Portable,
+            &[0.0; 8],
+            2,
+            RowImages::ONE,
+            1e-12,
+            &short_scales,
+            &mut out,
+            1,
+            Activation::None
+        )
+        .is_err());
         for isa in [IsaI8::Avx512Bw, IsaI8::Avx2].into_iter().filter(|i| !runs_here(*i)) {
-            assert!(matmul_on(isa, &[0.0; 8], 2, 1e-12, &packed, &mut out, 1, Activation::None).is_err(), "{isa:?}");
+            assert!(
+                matmul_on(isa, &[0.0; 8], 2, RowImages::ONE, 1e-12, &packed, &mut out, 1, Activation::None).is_err(),
+                "{isa:?}"
+            );
         }
     }
 
@@ -1688,7 +1723,7 @@ mod tests {
         assert!(!packed.exact_on_maddubs);
         let mut out = [0.0f32];
         for isa in isas_here() {
-            let r = matmul_on(isa, &[1.0; 4], 1, 1e-12, &packed, &mut out, 1, Activation::None);
+            let r = matmul_on(isa, &[1.0; 4], 1, RowImages::ONE, 1e-12, &packed, &mut out, 1, Activation::None);
             assert_eq!(r.is_ok(), isa.has_vnni() || matches!(isa, IsaI8::Portable | IsaI8::Sse2), "{isa:?}: {r:?}");
         }
     }
