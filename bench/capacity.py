@@ -158,11 +158,14 @@ def trial(args, model, index, mode, rate, k, n, work, env):
 
 
 def judge(verdicts, windows, budget_ms):
-    """(passed, why, first-revision latencies after each camera's warm-up window). Besides the budget, a camera's
-    latency must not climb from its first measured window to its last by more than a tenth of the budget: an
-    encoder that cannot keep up grows a backlog (the frame queues hold 2N frames before they drop any), which a
-    short run shows as a rising latency long before one exceeds the window period."""
-    latencies, why = [], []
+    """(passed, why, first-revision latencies after each camera's warm-up window). Besides the budget, the latency
+    must not climb from the first measured window to the last by more than a tenth of the budget: an encoder that
+    cannot keep up grows a backlog (the frame queues hold 2N frames before they drop any), which a short run shows
+    as a rising latency long before one exceeds the window period. A backlog delays every camera, so what is judged
+    is each window's least latency over the cameras: one camera's own latency also moves with the order in which
+    the encoder takes the cameras whose windows closed at the same moment (up to K embeddings apart), which is not
+    a backlog."""
+    latencies, why, by_window = [], [], []
     for c, vs in enumerate(verdicts):
         first = sorted((v for v in vs if v["revision"] == 1), key=lambda v: v["window_id"])[1:]
         ids = [v["window_id"] for v in first]
@@ -171,9 +174,14 @@ def judge(verdicts, windows, budget_ms):
         if ids and ids != list(range(ids[0], ids[0] + len(ids))):
             why.append(f"cam{c}: windows missing ({ids})")
         own = [v["latency"]["total_ms"] for v in first]
-        if len(own) >= 2 and own[-1] - own[0] > budget_ms / 10:
-            why.append(f"cam{c}: latency climbing ({own[0]:.0f} → {own[-1]:.0f} ms)")
+        for i, latency in enumerate(own):
+            if i == len(by_window):
+                by_window.append([])
+            by_window[i].append(latency)
         latencies += own
+    least = [min(w) for w in by_window]
+    if len(least) >= 2 and least[-1] - least[0] > budget_ms / 10:
+        why.append(f"latency climbing: every camera's ({least[0]:.0f} → {least[-1]:.0f} ms at the least)")
     late = [l for l in latencies if l > budget_ms]
     if late:
         why.append(f"{len(late)} windows over {budget_ms:.0f} ms (worst {max(late):.0f} ms)")

@@ -78,6 +78,10 @@ else
   [ -d "$synth720/dataset" ] || "$agent" dataset synth --operations moma_transport --instances 1 --frame-size 1280x720 --out "$synth720"
   python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model "$vitb32" --dataset "$synth720/dataset" \
     --replay "$synth720/replay/moma_transport" --operation moma_transport --rates 0.5,2.5
+  # The gradations between, in the modes that embed frames (composite is 12+ at both ends).
+  python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model "$vitb32" --dataset "$synth720/dataset" \
+    --replay "$synth720/replay/moma_transport" --operation moma_transport --rates 1.0,1.5,2.0 --modes frames,both \
+    --max-cameras 12
   # Frames mode with batches, on both matmul kernels (tract's: what an aarch64 PC runs).
   for b in 1 4; do
     python3 bench/capacity.py --bins "$CARGO_TARGET_DIR/$profile" --model "$vitb32" --dataset "$synth720/dataset" \

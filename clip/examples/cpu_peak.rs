@@ -1,9 +1,11 @@
 //! This CPU's peak for each of the encoder's kernel families, measured, so that a forward pass can be written as a
 //! share of it (BENCHMARKS.md, "The forward pass as a share of the CPU's peak"): f32 FMA (AVX2 `vfmadd231ps` on
 //! ymm, and AVX-512 on zmm where present), the AVX2 int8 pairs (`vpmaddubsw` + `vpmaddwd` + `vpaddd`, the AVX2
-//! int8 kernel's inner step: 32 8-bit products), and `vpdpbusd` (AVX-512 VNNI on zmm, 64 products; AVX-VNNI on ymm,
-//! 32). Each is a loop of independent accumulators (no dependency stalls), run on one thread and on `--threads` at
-//! once; one JSON line per family with multiply-adds per second.
+//! int8 kernel's inner step: 32 8-bit products), `vpdpbusd` (AVX-512 VNNI on zmm, 64 products; AVX-VNNI on ymm,
+//! 32), and `vpmaddwd` + `vpaddd` alone (the exact step of the 8-bit weights' kernel, 16 products). Each is a loop of
+//! independent accumulators (no dependency stalls), run on one thread and on `--threads` at
+//! once; one JSON line per family with multiply-adds per second. Two lines are not peaks but an A/B: the 8-bit
+//! weights' AVX2 kernel's inner loop with its weights as stored (i8) and pre-extended to i16, in L1.
 //!
 //! `cargo run --release -p failrag-clip --example cpu_peak -- [--threads 2] [--seconds 0.5]`
 
@@ -64,6 +66,62 @@ mod x86 {
         _mm256_extract_epi32::<0>(s)
     }
 
+    /// The exact int8 step of the 8-bit weights' kernel: `vpmaddwd` of i16 pairs (16 products into 8 i32) and
+    /// `vpaddd`; 12 chains, 192 products an iteration. Its peak, not the pairs step's, is what that kernel can reach.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn madd_ymm(iters: u64) -> i32 {
+        let w = _mm256_set1_epi16(-2);
+        let mut acc: [__m256i; 12] = std::array::from_fn(|i| _mm256_set1_epi16(i as i16 + 1));
+        for _ in 0..iters {
+            for v in acc.iter_mut() {
+                *v = _mm256_add_epi32(*v, _mm256_madd_epi16(*v, w));
+            }
+        }
+        let s = acc.iter().fold(_mm256_setzero_si256(), |s, v| _mm256_add_epi32(s, *v));
+        _mm256_extract_epi32::<0>(s)
+    }
+
+    /// Steps of [`kernel_step`]'s weights, held in L1 (2 KB as i8, 4 KB as i16).
+    const STEPS: usize = 64;
+    pub const STEPS_F64: f64 = STEPS as f64;
+
+    /// The 8-bit weights' AVX2 kernel inner loop as `dense_i8::kernel_avx2_half::<5>` runs it — per step of 2 k
+    /// values, 5 rows × 16 columns: one broadcast of a row's i16 pair, two `vpmaddwd` and two `vpaddd` a row, 160
+    /// products — over [`STEPS`] steps of weights in L1, `iters` times. `extended`: the weights stored as i16 (a plain
+    /// load a step), else as i8 sign-extended by `vpmovsxbw` each step, as the kernel does: the A/B of the
+    /// "pre-extended 8-bit weights" lever at its ceiling (no cache misses, no packing, no epilogue).
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn kernel_step(iters: u64, extended: bool) -> i32 {
+        let w8: Vec<i8> = (0..STEPS * 32).map(|i| (i % 251) as i8).collect();
+        let w16: Vec<i16> = w8.iter().map(|&v| v as i16).collect();
+        let x: Vec<i32> = (0..STEPS * 5).map(|i| (i as i32 % 97) * 0x0001_0003).collect();
+        let mut acc = [[_mm256_setzero_si256(); 2]; 5];
+        // SAFETY: every load is of step s < STEPS of buffers holding STEPS steps (32 values each).
+        unsafe {
+            for _ in 0..iters {
+                for s in 0..STEPS {
+                    let (w0, w1) = match extended {
+                        true => (
+                            _mm256_loadu_si256(w16.as_ptr().add(s * 32).cast()),
+                            _mm256_loadu_si256(w16.as_ptr().add(s * 32 + 16).cast()),
+                        ),
+                        false => (
+                            _mm256_cvtepi8_epi16(_mm_loadu_si128(w8.as_ptr().add(s * 32).cast())),
+                            _mm256_cvtepi8_epi16(_mm_loadu_si128(w8.as_ptr().add(s * 32 + 16).cast())),
+                        ),
+                    };
+                    for (r, a) in acc.iter_mut().enumerate() {
+                        let xv = _mm256_set1_epi32(x[s * 5 + r]);
+                        a[0] = _mm256_add_epi32(a[0], _mm256_madd_epi16(xv, w0));
+                        a[1] = _mm256_add_epi32(a[1], _mm256_madd_epi16(xv, w1));
+                    }
+                }
+            }
+        }
+        let s = acc.iter().flatten().fold(_mm256_setzero_si256(), |s, v| _mm256_add_epi32(s, *v));
+        _mm256_extract_epi32::<0>(s)
+    }
+
     /// `vpdpbusd` on zmm: 12 chains, 768 products an iteration.
     #[target_feature(enable = "avx512f,avx512vnni")]
     pub unsafe fn vnni_zmm(iters: u64) -> i32 {
@@ -114,6 +172,18 @@ fn families() -> Vec<Family> {
             // SAFETY: listed only where AVX2 was detected.
             unsafe { x86::pairs_ymm(n) as f64 }
         };
+        let madd_ymm: fn(u64) -> f64 = |n| {
+            // SAFETY: listed only where AVX2 was detected.
+            unsafe { x86::madd_ymm(n) as f64 }
+        };
+        let kernel_i8: fn(u64) -> f64 = |n| {
+            // SAFETY: listed only where AVX2 was detected.
+            unsafe { x86::kernel_step(n, false) as f64 }
+        };
+        let kernel_i16: fn(u64) -> f64 = |n| {
+            // SAFETY: listed only where AVX2 was detected.
+            unsafe { x86::kernel_step(n, true) as f64 }
+        };
         let vnni_zmm: fn(u64) -> f64 = |n| {
             // SAFETY: listed only where AVX-512F and AVX-512 VNNI were detected.
             unsafe { x86::vnni_zmm(n) as f64 }
@@ -126,6 +196,10 @@ fn families() -> Vec<Family> {
             ("f32-fma-avx2", 96.0, (has!("avx2") && has!("fma")).then_some(fma_ymm)),
             ("f32-fma-avx512", 256.0, has!("avx512f").then_some(fma_zmm)),
             ("int8-avx2-pairs", 384.0, has!("avx2").then_some(pairs_ymm)),
+            ("int8-avx2-madd", 192.0, has!("avx2").then_some(madd_ymm)),
+            // Not peaks: the 8-bit kernel's inner loop on i8 weights as stored, and on weights pre-extended to i16.
+            ("int8-avx2-kernel-i8-weights", 160.0 * x86::STEPS_F64, has!("avx2").then_some(kernel_i8)),
+            ("int8-avx2-kernel-i16-weights", 160.0 * x86::STEPS_F64, has!("avx2").then_some(kernel_i16)),
             ("int8-avx512-vnni", 768.0, (has!("avx512f") && has!("avx512vnni")).then_some(vnni_zmm)),
             ("int8-avx-vnni", 384.0, has!("avxvnni").then_some(avxvnni_ymm)),
         ]
